@@ -1,0 +1,278 @@
+"""The bridge: project a target's statistics onto the convex hull of a library.
+
+Minimise over the simplex {w >= 0, sum(w) = 1}
+
+    J(w) = ||A w - b||^2 + lam * sum_j u_j w_j^2
+
+with A = [Gamma_1 ... Gamma_K] (2C x K), b = Gamma_t (SPEC "The bridge";
+paper Eq. 6-8). With H = A^T A + lam diag(u) and g = A^T b, the
+equality-constrained minimiser is w = H^-1 (g - nu 1) (paper Eq. 8).
+
+Two methods:
+- ``paper``: that closed form on all K assets, negative weights clipped to zero
+  and the rest renormalised. Feasible, not optimal in general.
+- ``exact``: the true minimiser of J on the simplex, by a primal active-set loop
+  over the same closed form, started from the paper's point. Each round is one
+  small KKT solve; it ends in a handful of rounds in practice.
+
+H may be singular (duplicate assets, u = 0, lam = 0, K = 1). Every solve falls
+back to a least-norm null-space solution then, so both methods return a valid
+simplex point without NaN for any well-formed library; among tied minimisers
+``exact`` prefers the least-norm one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+BridgeMethod = Literal["exact", "paper"]
+BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper")
+
+# Eigenvalues of the reduced Hessian below this fraction of the largest are
+# treated as exact zeros (flat directions of J).
+_RCOND = 1e-12
+# A fast KKT solve whose weights exceed this is taken as a singular system.
+_MAX_WEIGHT = 1e6
+
+
+@dataclass(frozen=True)
+class BridgeSolution:
+    """A bridge in weight space.
+
+    weights: (K,) on the simplex; stats: (2C,) = A w, the induced statistics;
+    residual: W2(Gamma_t, Gamma_b) = ||A w - b||; objective: J(w);
+    rounds: closed-form solves used.
+    """
+
+    weights: np.ndarray
+    stats: np.ndarray
+    residual: float
+    objective: float
+    rounds: int
+
+
+def solve_bridge(stats, target, uncertainty, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
+    """Bridge weights of a library for one target.
+
+    stats: (K, 2C) rows [mean; std]; target: (2C,); uncertainty: (K,) >= 0;
+    lam >= 0. K must be at least 1 (an empty library has no bridge).
+    """
+    stats = np.asarray(stats, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    uncertainty = np.asarray(uncertainty, dtype=np.float64)
+    if stats.ndim != 2 or stats.shape[0] == 0:
+        raise ValueError(f"stats must be (K, 2C) with K >= 1, got shape {stats.shape}")
+    if target.shape != (stats.shape[1],):
+        raise ValueError(f"target must have shape ({stats.shape[1]},), got {target.shape}")
+    if uncertainty.shape != (stats.shape[0],):
+        raise ValueError(f"uncertainty must have shape ({stats.shape[0]},), got {uncertainty.shape}")
+    centered, shifted_target = center_stats(stats, target)
+    weights, rounds = bridge_weights(centered @ centered.T, centered @ shifted_target, uncertainty, lam, method)
+    return evaluate_bridge(stats, target, uncertainty, lam, weights, rounds)
+
+
+def center_stats(stats: np.ndarray, target: np.ndarray | None = None):
+    """Shift statistics by the library mean m: (A - m, b - m).
+
+    On the simplex A w - b = (A - m 1^T) w - (b - m), so J is unchanged, but the
+    Gram matrix of assets that cluster far from the origin (the usual case:
+    every environment is near the source statistics) loses its huge common
+    component and with it most of its rounding error.
+    """
+    shift = stats.mean(axis=0)
+    if target is None:
+        return stats - shift, shift
+    return stats - shift, target - shift
+
+
+def evaluate_bridge(stats, target, uncertainty, lam: float, weights, rounds: int = 0) -> BridgeSolution:
+    """J, residual and induced statistics of given weights.
+
+    The residual is formed directly (A w - b) rather than from the quadratic
+    form, so J stays accurate when the target lies inside the hull.
+    """
+    mixed = weights @ stats
+    diff = mixed - target
+    sq_residual = float(diff @ diff)
+    objective = sq_residual + float(lam) * float(np.dot(uncertainty, weights * weights))
+    return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
+
+
+def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exact") -> tuple[np.ndarray, int]:
+    """Simplex weights from the cached Gram matrix.
+
+    gram: (K, K) = A_c^T A_c and g: (K,) = A_c^T (b - m), for A_c = A - m 1^T
+    with any fixed shift m (see center_stats; m = 0 is the paper's form).
+    uncertainty: (K,).
+    Returns (weights (K,), closed-form solves used).
+    """
+    if method not in BRIDGE_METHODS:
+        raise ValueError(f"unknown bridge method {method!r}; expected one of {BRIDGE_METHODS}")
+    k = len(g)
+    if k == 1:
+        return np.ones(1), 0
+    h = np.array(gram, dtype=np.float64)
+    h[np.diag_indices(k)] += float(lam) * np.asarray(uncertainty, dtype=np.float64)
+    # Normalise so the solver's tolerances mean the same at any data scale.
+    scale = np.trace(h) / k
+    if not np.isfinite(scale) or scale <= 0:
+        scale = 1.0
+    h /= scale
+    g = np.asarray(g, dtype=np.float64) / scale
+
+    everything = np.arange(k)
+    paper = _clip_to_simplex(_equality_minimiser(h, g, everything), everything, k)
+    if method == "paper":
+        return paper, 1
+    return _active_set(h, g, paper)
+
+
+def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
+    w = np.zeros(k)
+    w[free] = np.maximum(w_free, 0.0)
+    total = w.sum()
+    if total <= 0:  # cannot happen for a solution of sum 1; kept as a guard
+        w[free] = 1.0 / len(free)
+        return w
+    return w / total
+
+
+def _active_set(h: np.ndarray, g: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
+    """Primal active-set loop from a feasible start; returns (weights, rounds)."""
+    k = len(g)
+    w = start.copy()
+    free = w > 0
+    rounds = 1  # the paper solve that produced `start`
+    grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(h @ w))))
+    tol = 1e-12 * grad_scale
+    for _ in range(4 * k + 8):
+        idx = np.flatnonzero(free)
+        target = _equality_minimiser(h, g, idx)
+        rounds += 1
+        if np.all(target >= -tol):
+            w = np.zeros(k)
+            w[idx] = np.maximum(target, 0.0)
+            w /= w.sum()
+            multipliers = _multipliers(h, g, w, free)
+            worst = int(np.argmin(multipliers))
+            if multipliers[worst] >= -tol:
+                return _prefer_least_norm(h, g, w, free, multipliers, tol), rounds
+            free[worst] = True
+            continue
+        # Step towards the face minimiser until the first weight hits zero.
+        step = w[idx] - target
+        blocking = step > 0
+        ratios = np.full(len(idx), np.inf)
+        ratios[blocking] = w[idx][blocking] / step[blocking]
+        first = int(np.argmin(ratios))
+        alpha = min(1.0, float(ratios[first]))
+        w[idx] = w[idx] + alpha * (target - w[idx])
+        w[idx[first]] = 0.0
+        w = np.maximum(w, 0.0)
+        w /= w.sum()
+        free = w > 0
+    return w, rounds  # iteration cap: still a feasible point, never reached in tests
+
+
+def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """KKT multipliers of w >= 0; +inf on the free set. Negative means: enter."""
+    grad = h @ w - g
+    level = float(np.mean(grad[free]))
+    out = grad - level
+    out[free] = np.inf
+    return out
+
+
+def _prefer_least_norm(h, g, w, free, multipliers, tol) -> np.ndarray:
+    """Among tied minimisers, take the least-norm one.
+
+    Assets outside the support with a zero multiplier (a duplicate of a chosen
+    asset, say) can share weight without changing J; re-solve on the enlarged
+    set with the least-norm solver and keep it if it stays feasible.
+    """
+    tied = np.isfinite(multipliers) & (np.abs(multipliers) <= 1e3 * tol)
+    if not tied.any():
+        return w
+    idx = np.flatnonzero(free | tied)
+    candidate_free = _least_norm_minimiser(h[np.ix_(idx, idx)], g[idx])
+    if np.any(candidate_free < -tol):
+        return w
+    candidate = np.zeros(len(w))
+    candidate[idx] = np.maximum(candidate_free, 0.0)
+    candidate /= candidate.sum()
+    if _objective(h, g, candidate) <= _objective(h, g, w) + 1e3 * tol:
+        return candidate
+    return w
+
+
+def _objective(h: np.ndarray, g: np.ndarray, w: np.ndarray) -> float:
+    """J up to the constant b^T b (normalised units)."""
+    return float(w @ h @ w - 2.0 * g @ w)
+
+
+def _equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """argmin of w^T H w - 2 g^T w over sum(w) = 1 on the index set idx.
+
+    Fast path: one LU solve of the (n+1) x (n+1) KKT system
+    [H 1; 1^T 0][w; nu] = [g; 1]. A singular or near-singular system falls back
+    to the least-norm null-space solution.
+    """
+    n = len(idx)
+    if n == 1:
+        return np.ones(1)
+    sub_h = h[np.ix_(idx, idx)]
+    sub_g = g[idx]
+    kkt = np.empty((n + 1, n + 1))
+    kkt[:n, :n] = sub_h
+    kkt[:n, n] = 1.0
+    kkt[n, :n] = 1.0
+    kkt[n, n] = 0.0
+    rhs = np.append(sub_g, 1.0)
+    try:
+        solution = np.linalg.solve(kkt, rhs)
+    except np.linalg.LinAlgError:
+        return _least_norm_minimiser(sub_h, sub_g)
+    w = solution[:n]
+    if not np.all(np.isfinite(w)) or np.max(np.abs(w)) > _MAX_WEIGHT:
+        return _least_norm_minimiser(sub_h, sub_g)
+    return w
+
+
+def _least_norm_minimiser(h: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Least-norm argmin of w^T H w - 2 g^T w over sum(w) = 1, H PSD, possibly singular.
+
+    Write w = 1/n + Z y with Z an orthonormal basis of {v : sum(v) = 0}. Since
+    1/n is orthogonal to Z y, the least-norm y (pseudo-inverse) gives the
+    least-norm w among all minimisers.
+    """
+    n = len(g)
+    if n == 1:
+        return np.ones(1)
+    z = _sum_zero_basis(n)
+    w0 = np.full(n, 1.0 / n)
+    reduced = z.T @ h @ z
+    rhs = z.T @ (g - h @ w0)
+    vals, vecs = np.linalg.eigh(0.5 * (reduced + reduced.T))
+    # Flat directions are judged against the scale of H itself: the reduced
+    # matrix can be pure rounding noise (H = c 11^T for duplicates).
+    top = max(float(np.max(vals)), float(np.max(np.abs(np.diag(h)))))
+    keep = vals > _RCOND * top
+    if top <= 0 or not keep.any():
+        return w0
+    coeff = (vecs[:, keep].T @ rhs) / vals[keep]
+    return w0 + z @ (vecs[:, keep] @ coeff)
+
+
+def _sum_zero_basis(n: int) -> np.ndarray:
+    """Orthonormal basis (n, n-1) of the vectors summing to zero.
+
+    The Householder reflection that maps e_1 onto 1/sqrt(n) is orthogonal and
+    symmetric; its columns 2..n are orthogonal to the ones vector.
+    """
+    v = -np.full(n, 1.0 / np.sqrt(n))
+    v[0] += 1.0
+    reflection = np.eye(n) - 2.0 * np.outer(v, v) / (v @ v)
+    return reflection[:, 1:]

@@ -1,0 +1,47 @@
+"""The capacity budget: where a new asset goes when the library is full.
+
+SPEC "Merging under the budget" (paper Eq. 9): below K_max a submission is
+inserted; at K_max it is averaged into its nearest asset by W2. ``paper``
+averages half/half; ``count_weighted`` weights each side by the submissions it
+already carries, so an asset merged 40 times is not dragged half-way by the
+41st.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from .distance import pairwise_w2, stats_w2
+
+MergeRule = Literal["paper", "count_weighted"]
+MERGE_RULES: tuple[str, ...] = ("paper", "count_weighted")
+
+
+def nearest_asset(stats, query) -> int:
+    """Index of the asset nearest to query in W2. stats: (K, 2C), query: (2C,)."""
+    return int(np.argmin(stats_w2(stats, query)))
+
+
+def closest_pair(stats) -> tuple[int, int]:
+    """(i, j), i < j: the two assets nearest to each other in W2. stats: (K, 2C), K >= 2."""
+    dist = pairwise_w2(stats)
+    dist[np.tril_indices(len(dist))] = np.inf
+    flat = int(np.argmin(dist))
+    return divmod(flat, len(dist))
+
+
+def keep_share(rule: MergeRule, kept_count: int, incoming_count: int) -> float:
+    """Weight of the kept asset in the average; the incoming one gets 1 - share."""
+    if rule == "paper":
+        return 0.5
+    if rule == "count_weighted":
+        return kept_count / (kept_count + incoming_count)
+    raise ValueError(f"unknown merge rule {rule!r}; expected one of {MERGE_RULES}")
+
+
+def blend(kept: np.ndarray, incoming: np.ndarray, share: float) -> np.ndarray:
+    """share * kept + (1 - share) * incoming, computed in float64, returned in kept's dtype."""
+    out = share * np.asarray(kept, dtype=np.float64) + (1.0 - share) * np.asarray(incoming, dtype=np.float64)
+    return out.astype(np.asarray(kept).dtype, copy=False)

@@ -1,0 +1,261 @@
+"""An in-memory asset library: the one class behind the server's cache and the
+client's offline mode.
+
+It holds up to k_max assets of one feature space, inserts or merges
+submissions under that budget, and answers bridges from matrices cached per
+library version (A, A^T A and the stacked prompts), so a bridge costs one
+matrix-vector product, a small K x K solve and one K x (L*C) product.
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Literal
+
+import numpy as np
+
+from .bridge import BridgeMethod, bridge_weights, center_stats, evaluate_bridge
+from .budget import MERGE_RULES, MergeRule, blend, closest_pair, keep_share, nearest_asset
+
+
+@dataclass(frozen=True)
+class LibrarySpec:
+    """What every asset of a library shares. dim = C, prompt_len = L."""
+
+    dim: int
+    prompt_len: int
+    k_max: int = 32
+    lam: float = 0.4
+    tau: float = 0.7
+    feature_space: str = ""
+    merge_rule: MergeRule = "paper"
+
+    def __post_init__(self) -> None:
+        if self.dim < 1 or self.prompt_len < 1 or self.k_max < 1:
+            raise ValueError("dim, prompt_len and k_max must be >= 1")
+        if not (self.lam >= 0 and np.isfinite(self.lam)):
+            raise ValueError("lam must be finite and >= 0")
+        if self.merge_rule not in MERGE_RULES:
+            raise ValueError(f"unknown merge rule {self.merge_rule!r}")
+
+    @property
+    def stats_dim(self) -> int:
+        return 2 * self.dim
+
+
+@dataclass
+class Asset:
+    """One reusable adaptation: prompt (L, C), stats (2C,) = [mean; std], uncertainty u >= 0.
+
+    count: how many submissions this asset carries (1 + everything merged into it).
+    """
+
+    id: str
+    prompt: np.ndarray
+    stats: np.ndarray
+    uncertainty: float
+    count: int = 1
+    agent_id: str | None = None
+
+
+@dataclass(frozen=True)
+class SubmitOutcome:
+    action: Literal["added", "merged"]
+    asset: Asset
+    version: int
+
+
+@dataclass(frozen=True)
+class LibraryBridge:
+    """A bridge answer. weights: (K,) aligned with asset_ids; prompt: (L, C); stats: (2C,)."""
+
+    empty: bool
+    asset_ids: tuple[str, ...]
+    weights: np.ndarray
+    prompt: np.ndarray | None
+    stats: np.ndarray | None
+    residual: float | None
+    objective: float | None
+    version: int
+
+    def weight_map(self) -> dict[str, float]:
+        return {aid: float(w) for aid, w in zip(self.asset_ids, self.weights)}
+
+
+@dataclass
+class _Cache:
+    version: int
+    stats: np.ndarray  # (K, 2C) float64
+    centered: np.ndarray  # (K, 2C): stats minus their mean
+    shift: np.ndarray  # (2C,): that mean
+    gram: np.ndarray  # (K, K) of the centered stats
+    prompts: np.ndarray  # (K, L*C) float64
+    uncertainty: np.ndarray  # (K,)
+    ids: tuple[str, ...]
+
+
+def new_asset_id() -> str:
+    return uuid.uuid4().hex
+
+
+@dataclass
+class Library:
+    """Assets in insertion order, a version bumped by every change, and the submissions accepted."""
+
+    spec: LibrarySpec
+    assets: list[Asset] = field(default_factory=list)
+    source_stats: np.ndarray | None = None  # (M, 2C)
+    version: int = 0
+    submissions: int = 0
+    _cache: _Cache | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def size(self) -> int:
+        return len(self.assets)
+
+    def get(self, asset_id: str) -> Asset:
+        for asset in self.assets:
+            if asset.id == asset_id:
+                return asset
+        raise KeyError(asset_id)
+
+    def stats_matrix(self) -> np.ndarray:
+        """(K, 2C) float32 statistics in asset order."""
+        if not self.assets:
+            return np.zeros((0, self.spec.stats_dim), dtype=np.float32)
+        return np.stack([a.stats for a in self.assets])
+
+    # ---- changes -------------------------------------------------------------
+
+    def submit(
+        self,
+        prompt,
+        stats,
+        uncertainty: float,
+        *,
+        count: int = 1,
+        asset_id: str | None = None,
+        agent_id: str | None = None,
+    ) -> SubmitOutcome:
+        """Insert below the budget, else average into the nearest asset (SPEC "Merging").
+
+        prompt: (L, C); stats: (2C,). count > 1 for assets that already carry
+        several submissions (imports, library merges).
+        """
+        incoming = Asset(
+            id=asset_id or new_asset_id(),
+            prompt=np.asarray(prompt, dtype=np.float32).reshape(self.spec.prompt_len, self.spec.dim),
+            stats=np.asarray(stats, dtype=np.float32).reshape(self.spec.stats_dim),
+            uncertainty=float(uncertainty),
+            count=int(count),
+            agent_id=agent_id,
+        )
+        self.submissions += incoming.count
+        if self.size < self.spec.k_max:
+            self.assets.append(incoming)
+            return SubmitOutcome("added", incoming, self._bump())
+        k = nearest_asset(self.stats_matrix(), incoming.stats)
+        self.assets[k] = merge_into(self.assets[k], incoming, self.spec.merge_rule)
+        return SubmitOutcome("merged", self.assets[k], self._bump())
+
+    def remove(self, asset_id: str) -> Asset:
+        asset = self.get(asset_id)
+        self.assets.remove(asset)
+        self._bump()
+        return asset
+
+    def set_k_max(self, k_max: int) -> int:
+        """Change the budget; a lower one merges nearest pairs until it holds. Returns merges done."""
+        self.spec = replace(self.spec, k_max=k_max)
+        merges = 0
+        while self.size > k_max:
+            i, j = closest_pair(self.stats_matrix())
+            absorbed = self.assets.pop(j)
+            self.assets[i] = merge_into(self.assets[i], absorbed, self.spec.merge_rule)
+            merges += 1
+        self._bump()
+        return merges
+
+    def update_spec(self, **changes) -> None:
+        """Change lam, tau or merge_rule (k_max goes through set_k_max)."""
+        k_max = changes.pop("k_max", None)
+        self.spec = replace(self.spec, **changes)
+        if k_max is not None:
+            self.set_k_max(k_max)
+        else:
+            self._bump()
+
+    def set_source_stats(self, layers) -> None:
+        """layers: (M, 2C)."""
+        self.source_stats = np.asarray(layers, dtype=np.float32).reshape(-1, self.spec.stats_dim)
+        self._bump()
+
+    def _bump(self) -> int:
+        self.version += 1
+        return self.version
+
+    # ---- bridges ---------------------------------------------------------------
+
+    def bridge(self, target, method: BridgeMethod = "exact") -> LibraryBridge:
+        """Bridge for target statistics (2C,). K = 0 answers empty=True."""
+        if not self.assets:
+            return LibraryBridge(True, (), np.zeros(0), None, None, None, None, self.version)
+        cache = self._cached()
+        target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
+        weights, rounds = bridge_weights(
+            cache.gram, cache.centered @ (target - cache.shift), cache.uncertainty, self.spec.lam, method
+        )
+        solution = evaluate_bridge(cache.stats, target, cache.uncertainty, self.spec.lam, weights, rounds)
+        prompt = (weights @ cache.prompts).reshape(self.spec.prompt_len, self.spec.dim)
+        return LibraryBridge(
+            empty=False,
+            asset_ids=cache.ids,
+            weights=weights,
+            prompt=prompt.astype(np.float32),
+            stats=solution.stats.astype(np.float32),
+            residual=solution.residual,
+            objective=solution.objective,
+            version=self.version,
+        )
+
+    def _cached(self) -> _Cache:
+        if self._cache is None or self._cache.version != self.version:
+            stats = self.stats_matrix().astype(np.float64)
+            centered, shift = center_stats(stats)
+            self._cache = _Cache(
+                version=self.version,
+                stats=stats,
+                centered=centered,
+                shift=shift,
+                gram=centered @ centered.T,
+                prompts=np.stack([a.prompt.reshape(-1) for a in self.assets]).astype(np.float64),
+                uncertainty=np.array([a.uncertainty for a in self.assets], dtype=np.float64),
+                ids=tuple(a.id for a in self.assets),
+            )
+        return self._cache
+
+
+def merge_into(kept: Asset, incoming: Asset, rule: MergeRule) -> Asset:
+    """kept averaged with incoming (P, Gamma and u alike); kept's id, summed counts."""
+    share = keep_share(rule, kept.count, incoming.count)
+    return Asset(
+        id=kept.id,
+        prompt=blend(kept.prompt, incoming.prompt, share),
+        stats=blend(kept.stats, incoming.stats, share),
+        uncertainty=share * kept.uncertainty + (1.0 - share) * incoming.uncertainty,
+        count=kept.count + incoming.count,
+        agent_id=kept.agent_id,
+    )
+
+
+def merge_libraries(target: Library, sources: Iterable[Library]) -> dict[str, int]:
+    """Submit every source asset into target, heaviest first, under target's budget."""
+    incoming = sorted((a for lib in sources for a in lib.assets), key=lambda a: -a.count)
+    tally = {"added": 0, "merged": 0}
+    for asset in incoming:
+        outcome = target.submit(
+            asset.prompt, asset.stats, asset.uncertainty, count=asset.count, agent_id=asset.agent_id
+        )
+        tally[outcome.action] += 1
+    return tally

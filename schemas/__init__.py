@@ -1,0 +1,51 @@
+"""The wire contract: what crosses the network, and its validation."""
+
+from .asset import AssetOut, AssetSubmission, Moments, SourceStats, SubmitResponse
+from .bridge import BridgeRequest, BridgeResponse
+from .errors import ErrorBody, ErrorItem, SpecMismatch
+from .keys import KeyCreate, KeyCreated, KeyOut, Role
+from .library import (
+    LIBRARY_NAME_PATTERN,
+    EventOut,
+    ImportResult,
+    LibraryCreate,
+    LibraryName,
+    LibraryOut,
+    LibraryUpdate,
+    MergeRequest,
+    MergeResult,
+    Page,
+)
+from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
+
+__all__ = [
+    "ENCODINGS",
+    "LIBRARY_NAME_PATTERN",
+    "AssetOut",
+    "AssetSubmission",
+    "BridgeRequest",
+    "BridgeResponse",
+    "Encoding",
+    "ErrorBody",
+    "ErrorItem",
+    "EventOut",
+    "ImportResult",
+    "KeyCreate",
+    "KeyCreated",
+    "KeyOut",
+    "LibraryCreate",
+    "LibraryName",
+    "LibraryOut",
+    "LibraryUpdate",
+    "Matrix",
+    "MergeRequest",
+    "MergeResult",
+    "Moments",
+    "Page",
+    "Role",
+    "SourceStats",
+    "SpecMismatch",
+    "SubmitResponse",
+    "Tensor",
+    "Vector",
+]

@@ -1,0 +1,100 @@
+"""Assets, submissions and source statistics on the wire.
+
+Field-level checks (rank, finiteness, std >= 0, u >= 0) happen on parsing; the
+fit to a particular library (L, C) is checked by ``check_spec`` once the
+library is known, and raises SpecMismatch naming the field.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_validator
+
+from assetbridge.core import LibrarySpec, stack_stats
+
+from .errors import SpecMismatch
+from .library import Strict
+from .tensor import Matrix, Vector
+
+Uncertainty = Annotated[float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")]
+AgentId = Annotated[str, StringConstraints(min_length=1, max_length=128)]
+
+
+def check_width(vector: Vector, dim: int, loc: tuple[str | int, ...]) -> None:
+    if vector.shape != (dim,):
+        raise SpecMismatch(loc, f"expected shape [{dim}] (the library's dim), got {list(vector.shape)}", "shape_mismatch")
+
+
+class Moments(Strict):
+    """Statistics of one layer: mean and std over the candidate tokens, each (C,)."""
+
+    mean: Vector
+    std: Vector
+
+    @field_validator("std")
+    @classmethod
+    def _std_fits_mean(cls, std: Vector, info: ValidationInfo) -> Vector:
+        # Fields validate in order, so a valid mean is in info.data by now.
+        mean = info.data.get("mean")
+        if mean is not None and mean.shape != std.shape:
+            raise ValueError(f"std has shape {list(std.shape)} but mean has {list(mean.shape)}")
+        if np.any(std.array < 0):
+            raise ValueError("std must be >= 0 everywhere")
+        return std
+
+    def stats(self) -> np.ndarray:
+        """(2C,) = [mean; std]."""
+        return stack_stats(self.mean.array, self.std.array)
+
+
+class AssetSubmission(Moments):
+    """A new asset (P*, Gamma*, u*): prompt (L, C), mean and std (C,), u >= 0."""
+
+    prompt: Matrix
+    uncertainty: Uncertainty
+    agent_id: AgentId | None = None
+
+    def check_spec(self, spec: LibrarySpec, where: tuple[str | int, ...] = ("body",)) -> None:
+        expected = (spec.prompt_len, spec.dim)
+        if self.prompt.shape != expected:
+            raise SpecMismatch(
+                (*where, "prompt"),
+                f"expected shape {list(expected)} (prompt_len, dim), got {list(self.prompt.shape)}",
+                "shape_mismatch",
+            )
+        check_width(self.mean, spec.dim, (*where, "mean"))
+
+
+class SourceStats(Strict):
+    """Source statistics Gamma_S^(l), l = 1..M, of the policy's watched layers."""
+
+    layers: Annotated[list[Moments], Field(min_length=1, max_length=64)]
+
+    def check_spec(self, spec: LibrarySpec) -> None:
+        for i, layer in enumerate(self.layers):
+            check_width(layer.mean, spec.dim, ("body", "layers", i, "mean"))
+
+    def matrix(self) -> np.ndarray:
+        """(M, 2C)."""
+        return np.stack([layer.stats() for layer in self.layers])
+
+
+class AssetOut(BaseModel):
+    id: str
+    count: int
+    uncertainty: float
+    agent_id: str | None
+    created_at: datetime
+    updated_at: datetime
+    prompt: Matrix | None = None
+    mean: Vector | None = None
+    std: Vector | None = None
+
+
+class SubmitResponse(BaseModel):
+    action: Literal["added", "merged"]
+    asset: AssetOut
+    library_version: int

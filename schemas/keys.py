@@ -1,0 +1,30 @@
+"""API keys on the wire. The secret is shown once, in KeyCreated."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, Field
+
+from .library import LibraryName, Strict
+
+Role = Literal["admin", "agent"]
+
+
+class KeyCreate(Strict):
+    role: Role
+    libraries: Annotated[list[LibraryName], Field(max_length=256)] | None = Field(
+        default=None, description="scope: the libraries this key may touch; null means all"
+    )
+
+
+class KeyOut(BaseModel):
+    id: str
+    role: Role
+    libraries: list[str] | None
+    created_at: datetime
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="the secret; shown only in this answer")

@@ -1,0 +1,139 @@
+"""Libraries on the wire: creation, settings changes, what a library shows."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+from assetbridge.core import LibrarySpec, MergeRule
+
+LIBRARY_NAME_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
+LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min_length=1, max_length=64)]
+
+# Bounds keep a single request from asking for absurd allocations; they are far
+# above any policy in use (DUET/HAMT: C = 768, L = 4, K_max = 32).
+MAX_DIM = 16384
+MAX_PROMPT_LEN = 1024
+MAX_K = 4096
+
+KMax = Annotated[int, Field(ge=1, le=MAX_K, description="capacity budget K_max")]
+Lam = Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False, description="uncertainty regulariser lambda")]
+Tau = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False, description="coverage ratio: covered if d_p < tau * d_0")]
+
+
+class Strict(BaseModel):
+    """Unknown fields are refused: a typo must not be silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class LibraryCreate(Strict):
+    name: LibraryName
+    feature_space: Annotated[str, StringConstraints(min_length=1, max_length=256)] = Field(
+        description="model name + checkpoint hash; assets of another feature space are refused"
+    )
+    dim: Annotated[int, Field(ge=1, le=MAX_DIM, description="feature width C")]
+    prompt_len: Annotated[int, Field(ge=1, le=MAX_PROMPT_LEN, description="prompt length L")]
+    k_max: KMax = 32
+    lam: Lam = 0.4
+    tau: Tau = 0.7
+    merge_rule: MergeRule = "paper"
+
+    def to_spec(self) -> LibrarySpec:
+        return LibrarySpec(
+            dim=self.dim,
+            prompt_len=self.prompt_len,
+            k_max=self.k_max,
+            lam=self.lam,
+            tau=self.tau,
+            feature_space=self.feature_space,
+            merge_rule=self.merge_rule,
+        )
+
+
+class LibraryUpdate(Strict):
+    """PATCH body: any of the mutable settings. Lowering k_max merges nearest pairs."""
+
+    k_max: KMax | None = None
+    lam: Lam | None = None
+    tau: Tau | None = None
+    merge_rule: MergeRule | None = None
+
+    @model_validator(mode="after")
+    def _something_to_change(self) -> "LibraryUpdate":
+        if not self.model_fields_set:
+            raise ValueError("give at least one of k_max, lam, tau, merge_rule")
+        for name in self.model_fields_set:
+            if getattr(self, name) is None:
+                raise ValueError(f"{name} may not be null")
+        return self
+
+
+class LibraryOut(BaseModel):
+    name: str
+    feature_space: str
+    dim: int
+    prompt_len: int
+    k_max: int
+    lam: float
+    tau: float
+    merge_rule: MergeRule
+    size: int
+    version: int
+    submissions: int
+    created_at: datetime
+    updated_at: datetime
+
+    def to_spec(self) -> LibrarySpec:
+        return LibrarySpec(
+            dim=self.dim,
+            prompt_len=self.prompt_len,
+            k_max=self.k_max,
+            lam=self.lam,
+            tau=self.tau,
+            feature_space=self.feature_space,
+            merge_rule=self.merge_rule,
+        )
+
+
+class MergeRequest(Strict):
+    sources: Annotated[list[LibraryName], Field(min_length=1, max_length=64)]
+
+
+class MergeResult(BaseModel):
+    added: int
+    merged: int
+    library_version: int
+
+
+ImportResult = MergeResult
+
+Item = TypeVar("Item")
+
+
+class Page(BaseModel, Generic[Item]):
+    """A page of a list; pass next_cursor back as ?cursor= for the next one (null: the end)."""
+
+    items: list[Item]
+    next_cursor: str | None = None
+
+
+class EventOut(BaseModel):
+    id: int
+    library: str
+    kind: Literal[
+        "library_created",
+        "library_updated",
+        "library_deleted",
+        "source_stats_set",
+        "asset_added",
+        "asset_merged",
+        "asset_deleted",
+        "imported",
+        "merged_from",
+    ]
+    actor: str
+    detail: dict
+    created_at: datetime

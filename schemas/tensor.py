@@ -1,0 +1,164 @@
+"""Tensor fields on the wire (SPEC "Wire format for tensors").
+
+A tensor field accepts either a (nested) JSON list of numbers or
+``{"dtype": "float32", "shape": [...], "b64": "..."}`` with little-endian raw
+bytes. It decodes to float32 and remembers which encoding it came in, so a
+response can answer in the encoding the request used. Non-finite values,
+ragged lists, a wrong rank, unknown dtypes, bad base64 and byte counts that do
+not match the shape are refused (pydantic turns the ValueError into a 422 that
+names the field).
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import math
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import core_schema
+
+Encoding = Literal["list", "b64"]
+ENCODINGS: tuple[str, ...] = ("list", "b64")
+WIRE_DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
+# One tensor may not hold more numbers than this; the request body limit is the
+# first line of defence, this keeps a shape lie from allocating.
+MAX_ELEMENTS = 1 << 24
+
+
+class Tensor:
+    """A float32 array plus the encoding it travels in. Subclasses fix the rank."""
+
+    ndim: ClassVar[int | None] = None
+    __slots__ = ("array", "encoding")
+
+    def __init__(self, array, encoding: Encoding = "b64") -> None:
+        if hasattr(array, "detach"):  # a torch tensor, without importing torch
+            array = array.detach().cpu().numpy()
+        self.array = np.ascontiguousarray(np.asarray(array, dtype=np.float32))
+        self.encoding = encoding
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(shape={self.array.shape}, encoding={self.encoding!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Tensor) and np.array_equal(self.array, other.array)
+
+    __hash__ = None  # mutable array inside
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.array.shape
+
+    # ---- decode / encode -------------------------------------------------------
+
+    @classmethod
+    def decode(cls, value: Any) -> "Tensor":
+        if isinstance(value, Tensor):
+            array, encoding = value.array, value.encoding
+        elif isinstance(value, dict):
+            array, encoding = _decode_b64(value), "b64"
+        elif isinstance(value, (list, tuple)):
+            array, encoding = _decode_list(value), "list"
+        elif isinstance(value, np.ndarray) or hasattr(value, "detach"):
+            return cls(value, "b64")
+        else:
+            raise ValueError("a tensor is a JSON list of numbers or an object {dtype, shape, b64}")
+        if cls.ndim is not None and array.ndim != cls.ndim:
+            raise ValueError(f"expected a {cls.ndim}-D tensor, got shape {list(array.shape)}")
+        if not np.all(np.isfinite(array)):
+            raise ValueError("tensor holds NaN or Inf (or a value outside float32 range)")
+        return cls(array, encoding)
+
+    def encode(self, encoding: Encoding | None = None) -> Any:
+        encoding = encoding or self.encoding
+        if encoding == "list":
+            return self.array.tolist()
+        return {
+            "dtype": "float32",
+            "shape": list(self.array.shape),
+            "b64": base64.b64encode(self.array.astype("<f4", copy=False).tobytes()).decode("ascii"),
+        }
+
+    # ---- pydantic hooks --------------------------------------------------------
+
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        return core_schema.no_info_plain_validator_function(
+            cls.decode,
+            serialization=core_schema.plain_serializer_function_ser_schema(lambda t: t.encode(), when_used="always"),
+        )
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        nested: dict[str, Any] = {"type": "number"}
+        for _ in range(cls.ndim or 1):
+            nested = {"type": "array", "items": nested}
+        return {
+            "anyOf": [
+                nested,
+                {
+                    "type": "object",
+                    "title": "B64Tensor",
+                    "required": ["dtype", "shape", "b64"],
+                    "additionalProperties": False,
+                    "properties": {
+                        "dtype": {"type": "string", "enum": list(WIRE_DTYPES)},
+                        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                        "b64": {"type": "string", "description": "little-endian raw bytes, base64"},
+                    },
+                },
+            ],
+            "description": f"{cls.ndim}-D float tensor: a JSON list or base64 raw little-endian bytes",
+        }
+
+
+class Vector(Tensor):
+    """A 1-D tensor, e.g. mean or std: (C,)."""
+
+    ndim = 1
+
+
+class Matrix(Tensor):
+    """A 2-D tensor, e.g. a prompt: (L, C)."""
+
+    ndim = 2
+
+
+def _decode_list(value: list | tuple) -> np.ndarray:
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError):
+        raise ValueError("tensor list is ragged (rows of different lengths)") from None
+    # numpy would coerce strings ("1.0") and keep booleans; only numbers pass.
+    if array.dtype.kind not in "iuf":
+        raise ValueError("tensor list must hold numbers only")
+    with np.errstate(over="ignore"):
+        return array.astype(np.float32)
+
+
+def _decode_b64(value: dict) -> np.ndarray:
+    if set(value) != {"dtype", "shape", "b64"}:
+        raise ValueError(f"a base64 tensor has exactly the keys dtype, shape, b64; got {sorted(value)}")
+    dtype_name, shape, payload = value["dtype"], value["shape"], value["b64"]
+    if dtype_name not in WIRE_DTYPES:
+        raise ValueError(f"unknown dtype {dtype_name!r}; expected one of {list(WIRE_DTYPES)}")
+    if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise ValueError("shape must be a list of non-negative integers")
+    count = math.prod(shape)
+    if count > MAX_ELEMENTS:
+        raise ValueError(f"tensor of {count} elements exceeds the limit of {MAX_ELEMENTS}")
+    if not isinstance(payload, str):
+        raise ValueError("b64 must be a base64 string")
+    try:
+        raw = base64.b64decode(payload, validate=True)
+    except (binascii.Error, ValueError):
+        raise ValueError("b64 is not valid base64") from None
+    dtype = WIRE_DTYPES[dtype_name]
+    if len(raw) != count * dtype.itemsize:
+        raise ValueError(f"b64 holds {len(raw)} bytes but shape {shape} of {dtype_name} needs {count * dtype.itemsize}")
+    with np.errstate(over="ignore"):
+        return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(np.float32)

@@ -1,0 +1,140 @@
+"""The in-memory Library: budget, merge rules, counts, version, cached bridges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from assetbridge.core import Library, LibrarySpec, gaussian_w2, merge_libraries, solve_bridge, stack_stats
+
+
+def spec(**kw):
+    return LibrarySpec(**{"dim": 6, "prompt_len": 2, "k_max": 4, **kw})
+
+
+def random_asset(rng, dim=6, length=2):
+    mean, std = rng.normal(size=dim), rng.uniform(0.5, 1.5, size=dim)
+    return rng.normal(size=(length, dim)), stack_stats(mean, std), float(rng.uniform(0, 2))
+
+
+def test_below_budget_submissions_are_added():
+    lib = Library(spec())
+    rng = np.random.default_rng(0)
+    actions = [lib.submit(*random_asset(rng)).action for _ in range(4)]
+    assert actions == ["added"] * 4
+    assert lib.size == 4 and lib.submissions == 4 and lib.version == 4
+
+
+def test_full_library_merges_into_the_nearest_asset_half_half():
+    lib = Library(spec(k_max=2))
+    rng = np.random.default_rng(1)
+    far = stack_stats(np.full(6, 10.0), np.ones(6))
+    near = stack_stats(np.zeros(6), np.ones(6))
+    lib.submit(np.ones((2, 6)), far, 1.0)
+    lib.submit(np.zeros((2, 6)), near, 0.0)
+    query = stack_stats(np.full(6, 0.5), np.ones(6))
+    out = lib.submit(np.full((2, 6), 4.0), query, 2.0)
+    assert out.action == "merged" and out.asset.id == lib.assets[1].id
+    merged = lib.assets[1]
+    np.testing.assert_allclose(merged.prompt, 2.0)
+    np.testing.assert_allclose(merged.stats[:6], 0.25)
+    assert merged.uncertainty == pytest.approx(1.0) and merged.count == 2
+    assert lib.size == 2 and lib.submissions == 3
+
+
+def test_count_weighted_rule_weights_by_carried_submissions():
+    lib = Library(spec(k_max=1, merge_rule="count_weighted"))
+    lib.submit(np.zeros((2, 6)), stack_stats(np.zeros(6), np.ones(6)), 0.0, count=3)
+    lib.submit(np.full((2, 6), 4.0), stack_stats(np.zeros(6), np.ones(6)), 4.0)
+    asset = lib.assets[0]
+    np.testing.assert_allclose(asset.prompt, 1.0)  # 3/4 * 0 + 1/4 * 4
+    assert asset.uncertainty == pytest.approx(1.0) and asset.count == 4
+
+
+def test_counts_sum_to_submissions_and_size_stays_within_budget():
+    lib = Library(spec(k_max=3))
+    rng = np.random.default_rng(2)
+    for i in range(50):
+        lib.submit(*random_asset(rng), count=1 + i % 3)
+        assert lib.size <= 3
+        assert sum(a.count for a in lib.assets) == lib.submissions
+    assert lib.version == 50
+
+
+def test_lowering_k_max_merges_nearest_pairs():
+    lib = Library(spec(k_max=5))
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        lib.submit(*random_asset(rng))
+    stats = lib.stats_matrix()
+    d = np.array([[gaussian_w2(a[:6], a[6:], b[:6], b[6:]) if i != j else np.inf for j, b in enumerate(stats)] for i, a in enumerate(stats)])
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    survivor, absorbed = lib.assets[min(i, j)].id, lib.assets[max(i, j)].id
+    assert lib.set_k_max(4) == 1
+    ids = [a.id for a in lib.assets]
+    assert survivor in ids and absorbed not in ids
+    assert lib.set_k_max(2) == 2 and lib.size == 2
+    assert sum(a.count for a in lib.assets) == 5
+
+
+def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
+    lib = Library(spec(k_max=8))
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        lib.submit(*random_asset(rng))
+    target = stack_stats(rng.normal(size=6), rng.uniform(0.5, 1.5, size=6))
+    bridge = lib.bridge(target)
+    direct = solve_bridge(lib.stats_matrix(), target, [a.uncertainty for a in lib.assets], lib.spec.lam)
+    np.testing.assert_allclose(bridge.weights, direct.weights, atol=1e-12)
+    expected_prompt = sum(w * a.prompt.astype(np.float64) for w, a in zip(bridge.weights, lib.assets))
+    np.testing.assert_allclose(bridge.prompt, expected_prompt, rtol=1e-6, atol=1e-6)
+    assert bridge.objective == pytest.approx(direct.objective)
+    assert bridge.version == lib.version
+    assert set(bridge.weight_map()) == {a.id for a in lib.assets}
+
+
+def test_bridge_cache_follows_the_version():
+    lib = Library(spec(k_max=8))
+    rng = np.random.default_rng(5)
+    lib.submit(*random_asset(rng))
+    target = random_asset(rng)[1]
+    first = lib.bridge(target)
+    assert first.weights.tolist() == [1.0]
+    lib.submit(*random_asset(rng))
+    second = lib.bridge(target)
+    assert len(second.weights) == 2 and second.version == first.version + 1
+
+
+def test_empty_library_answers_no_bridge():
+    bridge = Library(spec()).bridge(np.zeros(12))
+    assert bridge.empty and bridge.prompt is None and bridge.weights.size == 0
+
+
+def test_removing_an_asset_bumps_the_version():
+    lib = Library(spec())
+    rng = np.random.default_rng(6)
+    asset = lib.submit(*random_asset(rng)).asset
+    lib.remove(asset.id)
+    assert lib.size == 0 and lib.version == 2
+    with pytest.raises(KeyError):
+        lib.remove(asset.id)
+
+
+def test_merging_libraries_submits_heaviest_first_under_the_budget():
+    rng = np.random.default_rng(7)
+    a, b = Library(spec(k_max=3)), Library(spec(k_max=8))
+    for i in range(5):
+        b.submit(*random_asset(rng), count=i + 1)
+    tally = merge_libraries(a, [b])
+    assert tally == {"added": 3, "merged": 2}
+    assert sorted(x.count for x in a.assets)[-1] >= 5
+    assert sum(x.count for x in a.assets) == 15 == a.submissions
+
+
+def test_spec_refuses_nonsense():
+    with pytest.raises(ValueError):
+        LibrarySpec(dim=0, prompt_len=4)
+    with pytest.raises(ValueError):
+        LibrarySpec(dim=4, prompt_len=4, merge_rule="average")
+    with pytest.raises(ValueError):
+        LibrarySpec(dim=4, prompt_len=4, lam=float("nan"))
