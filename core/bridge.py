@@ -124,10 +124,9 @@ def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exa
     g = np.asarray(g, dtype=np.float64) / scale
 
     everything = np.arange(k)
-    paper = _clip_to_simplex(_equality_minimiser(h, g, everything), everything, k)
     if method == "paper":
-        return paper, 1
-    return _active_set(h, g, paper)
+        return _clip_to_simplex(_equality_minimiser(h, g, everything), everything, k), 1
+    return _active_set(h, g)
 
 
 def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
@@ -140,41 +139,60 @@ def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray
     return w / total
 
 
-def _active_set(h: np.ndarray, g: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
-    """Primal active-set loop from a feasible start; returns (weights, rounds)."""
+def _active_set(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int]:
+    """Exact simplex minimiser; returns (weights, closed-form solves used).
+
+    Phase 1 drops every negative weight at once and re-solves on the rest (the
+    first round is the paper's solve); it usually lands on the optimal support
+    in two or three solves. Whatever it ends on is a feasible face minimiser,
+    from which phase 2, a textbook primal active-set loop, finishes with a
+    guarantee: add the most violated multiplier, or step to the first blocking
+    weight, until the KKT conditions hold.
+    """
     k = len(g)
-    w = start.copy()
-    free = w > 0
-    rounds = 1  # the paper solve that produced `start`
-    grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(h @ w))))
+    grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(np.diag(h)))))
     tol = 1e-12 * grad_scale
-    for _ in range(4 * k + 8):
+    free = np.ones(k, dtype=bool)
+    rounds = 0
+    while True:
         idx = np.flatnonzero(free)
         target = _equality_minimiser(h, g, idx)
         rounds += 1
-        if np.all(target >= -tol):
-            w = np.zeros(k)
-            w[idx] = np.maximum(target, 0.0)
+        negative = target < -tol
+        if not negative.any():
+            break
+        free[idx[negative]] = False
+    w = np.zeros(k)
+    w[idx] = np.maximum(target, 0.0)
+    w /= w.sum()
+    free = w > 0
+    for _ in range(4 * k + 8):
+        multipliers = _multipliers(h, g, w, free)
+        worst = int(np.argmin(multipliers))
+        if multipliers[worst] >= -tol:
+            return _prefer_least_norm(h, g, w, free, multipliers, tol), rounds
+        free[worst] = True
+        while True:  # re-solve on the enlarged face; step back to feasibility if needed
+            idx = np.flatnonzero(free)
+            target = _equality_minimiser(h, g, idx)
+            rounds += 1
+            if np.all(target >= -tol):
+                w = np.zeros(k)
+                w[idx] = np.maximum(target, 0.0)
+                w /= w.sum()
+                free = w > 0
+                break
+            step = w[idx] - target
+            blocking = step > 0
+            ratios = np.full(len(idx), np.inf)
+            ratios[blocking] = w[idx][blocking] / step[blocking]
+            first = int(np.argmin(ratios))
+            w[idx] = w[idx] + min(1.0, float(ratios[first])) * (target - w[idx])
+            w[idx[first]] = 0.0
+            w = np.maximum(w, 0.0)
             w /= w.sum()
-            multipliers = _multipliers(h, g, w, free)
-            worst = int(np.argmin(multipliers))
-            if multipliers[worst] >= -tol:
-                return _prefer_least_norm(h, g, w, free, multipliers, tol), rounds
-            free[worst] = True
-            continue
-        # Step towards the face minimiser until the first weight hits zero.
-        step = w[idx] - target
-        blocking = step > 0
-        ratios = np.full(len(idx), np.inf)
-        ratios[blocking] = w[idx][blocking] / step[blocking]
-        first = int(np.argmin(ratios))
-        alpha = min(1.0, float(ratios[first]))
-        w[idx] = w[idx] + alpha * (target - w[idx])
-        w[idx[first]] = 0.0
-        w = np.maximum(w, 0.0)
-        w /= w.sum()
-        free = w > 0
-    return w, rounds  # iteration cap: still a feasible point, never reached in tests
+            free = w > 0
+    return w, rounds  # iteration cap: still a feasible point; not reached in tests
 
 
 def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -223,14 +241,14 @@ def _equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.nda
     n = len(idx)
     if n == 1:
         return np.ones(1)
-    sub_h = h[np.ix_(idx, idx)]
+    sub_h = h[idx][:, idx]
     sub_g = g[idx]
-    kkt = np.empty((n + 1, n + 1))
+    kkt = np.ones((n + 1, n + 1))
     kkt[:n, :n] = sub_h
-    kkt[:n, n] = 1.0
-    kkt[n, :n] = 1.0
     kkt[n, n] = 0.0
-    rhs = np.append(sub_g, 1.0)
+    rhs = np.empty(n + 1)
+    rhs[:n] = sub_g
+    rhs[n] = 1.0
     try:
         solution = np.linalg.solve(kkt, rhs)
     except np.linalg.LinAlgError:

@@ -1,0 +1,175 @@
+"""The wire contract: tensor encodings and the validation that refuses bad input, naming the field."""
+
+from __future__ import annotations
+
+import base64
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from pydantic import ValidationError
+
+from assetbridge.core import Library, LibrarySpec
+from assetbridge.schemas import (
+    AssetSubmission,
+    BridgeRequest,
+    BridgeResponse,
+    LibraryCreate,
+    LibraryUpdate,
+    Matrix,
+    SourceStats,
+    SpecMismatch,
+    Vector,
+)
+
+
+def b64(array, dtype="float32"):
+    array = np.asarray(array, dtype=dtype)
+    return {"dtype": dtype, "shape": list(array.shape), "b64": base64.b64encode(array.astype(array.dtype.newbyteorder("<")).tobytes()).decode()}
+
+
+def error_locs(exc: ValidationError):
+    return [tuple(e["loc"]) for e in exc.errors()]
+
+
+finite32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
+
+
+@given(arrays(np.float32, st.tuples(st.integers(1, 5), st.integers(1, 7)), elements=finite32))
+def test_matrix_round_trips_bit_for_bit_in_both_encodings(array):
+    for encoding in ("list", "b64"):
+        wire = Matrix(array, encoding).encode()
+        back = Matrix.decode(wire)
+        assert back.encoding == encoding
+        np.testing.assert_array_equal(back.array, array)
+
+
+def test_float64_payloads_are_accepted_and_stored_as_float32():
+    v = Vector.decode(b64([1.5, 2.5], "float64"))
+    assert v.array.dtype == np.float32 and v.array.tolist() == [1.5, 2.5]
+
+
+def test_torch_like_and_numpy_inputs_are_accepted():
+    assert Vector(np.arange(3)).array.dtype == np.float32
+    assert Vector.decode(np.ones(3)).shape == (3,)
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ([1.0, float("nan")], "NaN or Inf"),
+        ([1.0, float("inf")], "NaN or Inf"),
+        ([1e39], "NaN or Inf"),  # overflows float32
+        ([[1.0], [2.0, 3.0]], "ragged"),
+        (["1.0"], "numbers only"),
+        ([True, False], "numbers only"),
+        ([[1.0]], "1-D"),
+        ("abc", "JSON list"),
+        ({"dtype": "int8", "shape": [2], "b64": "AAA="}, "unknown dtype"),
+        ({"dtype": "float32", "shape": [2], "b64": "@@@"}, "not valid base64"),
+        ({"dtype": "float32", "shape": [3], "b64": b64([1.0, 2.0])["b64"]}, "needs 12"),
+        ({"dtype": "float32", "shape": [-1], "b64": ""}, "non-negative"),
+        ({"dtype": "float32", "shape": [1 << 30], "b64": ""}, "exceeds the limit"),
+        ({"dtype": "float32", "shape": [1], "b64": "AAAAAA==", "extra": 1}, "exactly the keys"),
+        (b64([np.nan]), "NaN or Inf"),
+    ],
+)
+def test_bad_tensors_are_refused_naming_the_field(value, message):
+    with pytest.raises(ValidationError) as info:
+        BridgeRequest.model_validate({"mean": value, "std": [1.0]})
+    assert ("mean",) in error_locs(info.value)
+    assert message in str(info.value)
+
+
+def test_std_must_match_mean_and_be_non_negative():
+    with pytest.raises(ValidationError) as info:
+        BridgeRequest.model_validate({"mean": [0.0, 1.0], "std": [1.0]})
+    assert error_locs(info.value) == [("std",)]
+    with pytest.raises(ValidationError) as info:
+        BridgeRequest.model_validate({"mean": [0.0, 1.0], "std": [1.0, -0.1]})
+    assert error_locs(info.value) == [("std",)] and "std must be >= 0" in str(info.value)
+
+
+def test_negative_or_non_finite_uncertainty_is_refused():
+    base = {"prompt": [[0.0, 0.0]], "mean": [0.0, 0.0], "std": [1.0, 1.0]}
+    for u in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValidationError) as info:
+            AssetSubmission.model_validate({**base, "uncertainty": u})
+        assert error_locs(info.value) == [("uncertainty",)]
+
+
+def test_submission_is_checked_against_the_library_spec():
+    spec = LibrarySpec(dim=2, prompt_len=3)
+    good = AssetSubmission.model_validate({"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0], "std": [1, 1], "uncertainty": 0.5})
+    good.check_spec(spec)
+    wrong_prompt = good.model_copy(update={"prompt": Matrix(np.zeros((2, 2)))})
+    with pytest.raises(SpecMismatch) as info:
+        wrong_prompt.check_spec(spec)
+    assert info.value.loc == ("body", "prompt") and "[3, 2]" in info.value.msg
+    wrong_width = AssetSubmission.model_validate({"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0, 0], "std": [1, 1, 1], "uncertainty": 0.5})
+    with pytest.raises(SpecMismatch) as info:
+        wrong_width.check_spec(spec)
+    assert info.value.loc == ("body", "mean")
+
+
+def test_source_stats_name_the_bad_layer():
+    spec = LibrarySpec(dim=2, prompt_len=1)
+    stats = SourceStats.model_validate({"layers": [{"mean": [0, 0], "std": [1, 1]}, {"mean": [0], "std": [1]}]})
+    with pytest.raises(SpecMismatch) as info:
+        stats.check_spec(spec)
+    assert info.value.loc == ("body", "layers", 1, "mean")
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"name": "a/b"}, "name"),
+        ({"name": "x" * 65}, "name"),
+        ({"name": ""}, "name"),
+        ({"dim": 0}, "dim"),
+        ({"prompt_len": -1}, "prompt_len"),
+        ({"k_max": 0}, "k_max"),
+        ({"lam": -1}, "lam"),
+        ({"tau": 1.5}, "tau"),
+        ({"merge_rule": "mean"}, "merge_rule"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+def test_library_creation_refuses_bad_fields_by_name(body, field):
+    good = {"name": "lib-1.a_b", "feature_space": "duet@abc", "dim": 8, "prompt_len": 4}
+    with pytest.raises(ValidationError) as info:
+        LibraryCreate.model_validate({**good, **body})
+    assert (field,) in error_locs(info.value)
+
+
+def test_library_creation_defaults_follow_the_spec():
+    lib = LibraryCreate.model_validate({"name": "x", "feature_space": "f", "dim": 768, "prompt_len": 4})
+    assert (lib.k_max, lib.lam, lib.tau, lib.merge_rule) == (32, 0.4, 0.7, "paper")
+
+
+def test_library_update_needs_a_change_and_no_nulls():
+    with pytest.raises(ValidationError):
+        LibraryUpdate.model_validate({})
+    with pytest.raises(ValidationError):
+        LibraryUpdate.model_validate({"k_max": None})
+    assert LibraryUpdate.model_validate({"tau": 0.5}).tau == 0.5
+
+
+@pytest.mark.parametrize("encoding", ["list", "b64"])
+def test_bridge_response_answers_in_the_request_encoding(encoding):
+    lib = Library(LibrarySpec(dim=3, prompt_len=2))
+    lib.submit(np.ones((2, 3)), np.r_[np.zeros(3), np.ones(3)], 0.1)
+    request = BridgeRequest.model_validate({"mean": Vector(np.zeros(3)).encode(encoding), "std": [1.0, 1.0, 1.0]})
+    assert request.answer_encoding == encoding
+    body = BridgeResponse.from_bridge(lib.bridge(request.stats()), request.answer_encoding).model_dump(mode="json")
+    assert body["empty"] is False and list(body["weights"].values()) == [1.0]
+    assert isinstance(body["prompt"], list) == (encoding == "list")
+    assert Matrix.decode(body["prompt"]).array.tolist() == [[1.0] * 3] * 2
+
+
+def test_empty_bridge_response_says_so():
+    lib = Library(LibrarySpec(dim=3, prompt_len=2))
+    body = BridgeResponse.from_bridge(lib.bridge(np.zeros(6)), "b64").model_dump(mode="json")
+    assert body["empty"] is True and body["prompt"] is None and body["weights"] == {}
