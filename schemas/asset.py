@@ -11,7 +11,7 @@ from datetime import datetime
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_validator
+from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_validator, model_serializer
 
 from assetbridge.core import LibrarySpec, stack_stats
 
@@ -83,6 +83,8 @@ class SourceStats(Strict):
 
 
 class AssetOut(BaseModel):
+    """An asset; prompt, mean and std only with include=tensors."""
+
     id: str
     count: int
     uncertainty: float
@@ -92,6 +94,14 @@ class AssetOut(BaseModel):
     prompt: Matrix | None = None
     mean: Vector | None = None
     std: Vector | None = None
+
+    @model_serializer(mode="wrap")
+    def _omit_absent_tensors(self, handler):
+        data = handler(self)
+        for name in ("prompt", "mean", "std"):
+            if data.get(name) is None:
+                data.pop(name, None)
+        return data
 
 
 class SubmitResponse(BaseModel):

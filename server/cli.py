@@ -1,4 +1,4 @@
-"""The `assetbridge` command.
+"""The `assetbridge` command: serve, db, keys, demo.
 
 Subcommands import what they need lazily, so `assetbridge --help` works with
 only the core installed.
@@ -7,12 +7,38 @@ only the core installed.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+DEFAULT_DATABASE = "sqlite:///./assetbridge.db"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="assetbridge", description="Shared test-time-adaptation assets for embodied agents.")
     commands = parser.add_subparsers(dest="command", required=True)
+
+    serve = commands.add_parser("serve", help="run the asset-library server")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--database-url", default=None, help=f"SQLAlchemy URL (default $ASSETBRIDGE_DATABASE_URL or {DEFAULT_DATABASE})")
+    serve.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    serve.add_argument("--log-level", default="info")
+    serve.set_defaults(run=_serve)
+
+    db = commands.add_parser("db", help="database schema")
+    db_commands = db.add_subparsers(dest="db_command", required=True)
+    for name, helptext in (("upgrade", "migrate the database to this version's schema"), ("current", "print the schema revision")):
+        sub = db_commands.add_parser(name, help=helptext)
+        sub.add_argument("--database-url", default=None)
+        sub.set_defaults(run=_db)
+
+    keys = commands.add_parser("keys", help="API keys")
+    key_commands = keys.add_subparsers(dest="keys_command", required=True)
+    create = key_commands.add_parser("create", help="create a key and print its secret (shown once)")
+    create.add_argument("--role", choices=["admin", "agent"], required=True)
+    create.add_argument("--libraries", default=None, help="comma-separated scope (default: all libraries)")
+    create.add_argument("--database-url", default=None)
+    create.set_defaults(run=_keys_create)
 
     demo = commands.add_parser(
         "demo",
@@ -30,6 +56,80 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     return int(args.run(args) or 0)
+
+
+def _database_url(args: argparse.Namespace) -> str:
+    return args.database_url or os.environ.get("ASSETBRIDGE_DATABASE_URL") or DEFAULT_DATABASE
+
+
+def _settings(args: argparse.Namespace):
+    from .settings import Settings
+
+    return Settings(database_url=_database_url(args))
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .db import open_database
+    from .schema_version import SchemaMismatch, ensure_schema
+
+    url = _database_url(args)
+    os.environ["ASSETBRIDGE_DATABASE_URL"] = url  # workers build their app from the environment
+    db = open_database(_settings(args))
+    try:
+        ensure_schema(db.write_engine, url)
+    except SchemaMismatch as exc:
+        print(f"assetbridge: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        db.dispose()
+    uvicorn.run(
+        "assetbridge.server.app:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        loop="uvloop",
+        http="httptools",
+        log_level=args.log_level,
+        access_log=False,
+    )
+    return 0
+
+
+def _db(args: argparse.Namespace) -> int:
+    from .db import open_database
+    from .schema_version import current_revision, head_revision, upgrade
+
+    url = _database_url(args)
+    db = open_database(_settings(args))
+    try:
+        if args.db_command == "upgrade":
+            print(f"schema at revision {upgrade(db.write_engine, url)}")
+        else:
+            print(f"database: {current_revision(db.read_engine)}  code: {head_revision()}")
+    finally:
+        db.dispose()
+    return 0
+
+
+def _keys_create(args: argparse.Namespace) -> int:
+    from .auth import create_key
+    from .db import open_database
+    from .schema_version import ensure_schema
+
+    url = _database_url(args)
+    db = open_database(_settings(args))
+    try:
+        ensure_schema(db.write_engine, url)
+        libraries = [x for x in args.libraries.split(",") if x] if args.libraries else None
+        with db.write() as session:
+            row, secret = create_key(session, args.role, libraries)
+        print(f"id:   {row.id}\nrole: {row.role}\nkey:  {secret}   (shown once; store it now)")
+    finally:
+        db.dispose()
+    return 0
 
 
 def _run_demo(args: argparse.Namespace) -> int:

@@ -1,0 +1,169 @@
+"""The FastAPI application: routes, error mapping, body limit, metrics.
+
+A request enters a route (routes/), is validated by a schema (assetbridge.schemas),
+and is answered by the service layer (service.py) over storage and core.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
+
+from assetbridge.schemas import SpecMismatch
+
+from .db import open_database
+from .errors import ServiceError, Unprocessable
+from .metrics import Metrics
+from .routes import assets, bridge, health, keys, libraries, sharing
+from .schema_version import ensure_schema
+from .service import LibraryService
+from .settings import Settings, settings_from_env
+
+log = logging.getLogger("assetbridge.server")
+
+IMPORT_SUFFIX = "/import"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app; migrates an empty database, refuses one at another schema revision."""
+    settings = settings or settings_from_env()
+    db = open_database(settings)
+    ensure_schema(db.write_engine, settings.database_url)
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        yield
+        db.dispose()
+
+    app = FastAPI(
+        lifespan=lifespan,
+        title="assetbridge",
+        version="0.1.0",
+        summary="Shared test-time-adaptation assets: libraries, bridges, budget merges.",
+    )
+    app.state.settings = settings
+    app.state.service = LibraryService(db)
+    app.state.metrics = Metrics()
+    for module in (libraries, assets, bridge, sharing, keys, health):
+        app.include_router(module.router)
+    _install_error_handlers(app, settings)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
+    return app
+
+
+def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
+    @app.exception_handler(ServiceError)
+    def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+        if isinstance(exc, Unprocessable):
+            return JSONResponse({"detail": [{"loc": list(exc.loc), "msg": exc.detail, "type": exc.kind}]}, status_code=422)
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(SpecMismatch)
+    def _spec_mismatch(_request: Request, exc: SpecMismatch) -> JSONResponse:
+        return JSONResponse({"detail": [exc.as_item()]}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # Keep loc/msg/type; drop the echoed input, which can be a whole tensor.
+        items = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))} for e in exc.errors()]
+        return JSONResponse({"detail": items}, status_code=422)
+
+    def _unavailable(_request: Request, exc: Exception) -> JSONResponse:
+        log.warning("database unavailable: %s", exc.__class__.__name__)
+        return JSONResponse(
+            {"detail": "the database is unavailable; retry later"},
+            status_code=503,
+            headers={"Retry-After": str(settings.retry_after_seconds)},
+        )
+
+    @app.exception_handler(OperationalError)
+    def _operational(request: Request, exc: OperationalError) -> JSONResponse:
+        return _unavailable(request, exc)
+
+    @app.exception_handler(PoolTimeout)
+    def _pool_timeout(request: Request, exc: PoolTimeout) -> JSONResponse:
+        return _unavailable(request, exc)
+
+    @app.exception_handler(DBAPIError)
+    def _dbapi(request: Request, exc: DBAPIError) -> JSONResponse:
+        if exc.connection_invalidated:
+            return _unavailable(request, exc)
+        raise exc
+
+
+class BodyLimitMiddleware:
+    """413 for bodies over the limit, by Content-Length or while streaming.
+
+    Imports have their own, larger limit (enforced by that route).
+    """
+
+    def __init__(self, app, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["path"].endswith(IMPORT_SUFFIX):
+            return await self.app(scope, receive, send)
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await _too_large(send, self.limit)
+        seen = 0
+
+        async def limited_receive():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _BodyTooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _BodyTooLarge:
+            await _too_large(send, self.limit)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+async def _too_large(send, limit: int) -> None:
+    body = ('{"detail":"request body exceeds the limit of %d bytes"}' % limit).encode()
+    await send({"type": "http.response.start", "status": 413, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class MetricsMiddleware:
+    """Counts requests by route template and status, and times them."""
+
+    def __init__(self, app, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = 500
+
+        async def recording_send(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recording_send)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            self.metrics.requests.labels(method=scope["method"], route=route, status=str(status)).inc()
+            self.metrics.latency.labels(route=route).observe(time.perf_counter() - start)

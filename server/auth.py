@@ -1,0 +1,75 @@
+"""API keys: random secrets stored only as SHA-256 hashes, roles and library scopes.
+
+Keys are 32 random bytes, so a fast unsalted hash is enough to make a leaked
+table useless; lookups go by hash and the final comparison is constant-time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+from typing import Literal
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from .errors import Forbidden, Unauthorized
+from .models import ApiKeyRow
+
+Role = Literal["admin", "agent"]
+Action = Literal["read", "bridge", "submit", "admin"]
+AGENT_ACTIONS: frozenset[str] = frozenset({"read", "bridge", "submit"})
+KEY_PREFIX = "ab_"
+ENV_ADMIN_ID = "env-admin"
+
+
+@dataclass(frozen=True)
+class Principal:
+    key_id: str
+    role: Role
+    libraries: frozenset[str] | None  # None: every library
+
+    def allows(self, action: Action, library: str | None = None) -> bool:
+        if self.role != "admin" and action not in AGENT_ACTIONS:
+            return False
+        return library is None or self.libraries is None or library in self.libraries
+
+    def require(self, action: Action, library: str | None = None) -> None:
+        if not self.allows(action, library):
+            where = f" on library {library!r}" if library else ""
+            raise Forbidden(f"key {self.key_id!r} (role {self.role}) may not {action}{where}")
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode("utf-8")).hexdigest()
+
+
+def new_key() -> tuple[str, str]:
+    """(key id, secret)."""
+    return secrets.token_hex(8), KEY_PREFIX + secrets.token_urlsafe(32)
+
+
+def create_key(session: Session, role: Role, libraries: list[str] | None) -> tuple[ApiKeyRow, str]:
+    key_id, secret = new_key()
+    row = ApiKeyRow(id=key_id, key_hash=hash_key(secret), role=role, libraries=sorted(set(libraries)) if libraries is not None else None)
+    session.add(row)
+    session.flush()
+    return row, secret
+
+
+def authenticate(session: Session, authorization: str | None, env_admin_key: str | None) -> Principal:
+    if not authorization:
+        raise Unauthorized("missing Authorization: Bearer <key> header")
+    scheme, _, secret = authorization.partition(" ")
+    secret = secret.strip()
+    if scheme.lower() != "bearer" or not secret:
+        raise Unauthorized("the Authorization header must be 'Bearer <key>'")
+    digest = hash_key(secret)
+    if env_admin_key and hmac.compare_digest(digest, hash_key(env_admin_key)):
+        return Principal(ENV_ADMIN_ID, "admin", None)
+    row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == digest)).first()
+    if row is None or not hmac.compare_digest(row.key_hash, digest):
+        raise Unauthorized("unknown or revoked API key")
+    return Principal(row.id, row.role, None if row.libraries is None else frozenset(row.libraries))  # type: ignore[arg-type]

@@ -1,0 +1,95 @@
+"""Engines and transactions.
+
+SQLite (embedded default): WAL, a busy timeout, and every write transaction
+opened with BEGIN IMMEDIATE, so writers queue on the database lock instead of
+failing on upgrade. PostgreSQL: writers take a row lock on their library
+(SELECT ... FOR UPDATE, see storage.lock_library), which serialises them across
+server processes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from .settings import Settings
+
+
+@dataclass
+class Database:
+    url: str
+    read_engine: Engine
+    write_engine: Engine
+    reader: sessionmaker[Session]
+    writer: sessionmaker[Session]
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.read_engine.dialect.name == "sqlite"
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        with self.reader() as session:
+            yield session
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """A session whose transaction commits on success and rolls back on any error."""
+        with self.writer() as session, session.begin():
+            yield session
+
+    def dispose(self) -> None:
+        self.read_engine.dispose()
+        if self.write_engine is not self.read_engine:
+            self.write_engine.dispose()
+
+
+def open_database(settings: Settings) -> Database:
+    url = make_url(settings.database_url)
+    if url.get_backend_name() == "sqlite":
+        read_engine = _sqlite_engine(settings, immediate=False)
+        write_engine = _sqlite_engine(settings, immediate=True)
+    else:
+        pool = {"pool_size": settings.db_pool_size, "max_overflow": settings.db_pool_size, "pool_pre_ping": True}
+        # Reads see one snapshot (a library's version and its assets agree);
+        # writes stay READ COMMITTED behind their row lock.
+        read_engine = create_engine(settings.database_url, isolation_level="REPEATABLE READ", **pool)
+        write_engine = create_engine(settings.database_url, **pool)
+    return Database(
+        url=settings.database_url,
+        read_engine=read_engine,
+        write_engine=write_engine,
+        reader=sessionmaker(read_engine, expire_on_commit=False),
+        writer=sessionmaker(write_engine, expire_on_commit=False),
+    )
+
+
+def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
+    engine = create_engine(
+        settings.database_url,
+        connect_args={"timeout": settings.sqlite_busy_timeout_ms / 1000, "check_same_thread": False},
+        pool_size=settings.db_pool_size,
+        max_overflow=settings.db_pool_size,
+    )
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection, _record):
+        # Let SQLAlchemy, not pysqlite, decide when transactions begin.
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute(f"PRAGMA busy_timeout={settings.sqlite_busy_timeout_ms}")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn):
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine

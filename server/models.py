@@ -1,0 +1,161 @@
+"""Storage tables (SQLAlchemy 2 typed ORM).
+
+Tensors are raw little-endian float32 bytes with explicit dtype and shape
+columns, never JSON text. A library's size is not stored: it is the number of
+its asset rows.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+import numpy as np
+from sqlalchemy import JSON, BigInteger, DateTime, Float, ForeignKey, Index, Integer, LargeBinary, String, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+from assetbridge.core import Asset, LibrarySpec
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """Timezone-aware UTC on every backend (SQLite hands back naive values)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_result_value(self, value, dialect):
+        if value is not None and value.tzinfo is None:
+            return value.replace(tzinfo=timezone.utc)
+        return value
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {datetime: UTCDateTime}
+
+
+class LibraryRow(Base):
+    __tablename__ = "libraries"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    feature_space: Mapped[str] = mapped_column(String(256))
+    dim: Mapped[int] = mapped_column(Integer)
+    prompt_len: Mapped[int] = mapped_column(Integer)
+    k_max: Mapped[int] = mapped_column(Integer)
+    lam: Mapped[float] = mapped_column(Float)
+    tau: Mapped[float] = mapped_column(Float)
+    merge_rule: Mapped[str] = mapped_column(String(32))
+    version: Mapped[int] = mapped_column(BigInteger, default=1)
+    submissions: Mapped[int] = mapped_column(BigInteger, default=0)
+    next_seq: Mapped[int] = mapped_column(BigInteger, default=1)
+    source_stats: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    source_layers: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    def spec(self) -> LibrarySpec:
+        return LibrarySpec(
+            dim=self.dim,
+            prompt_len=self.prompt_len,
+            k_max=self.k_max,
+            lam=self.lam,
+            tau=self.tau,
+            feature_space=self.feature_space,
+            merge_rule=self.merge_rule,  # type: ignore[arg-type]
+        )
+
+    def source_matrix(self) -> np.ndarray | None:
+        """(M, 2C) float32 or None."""
+        if self.source_stats is None:
+            return None
+        return np.frombuffer(self.source_stats, dtype="<f4").reshape(self.source_layers, 2 * self.dim).copy()
+
+    def touch(self) -> int:
+        """Every change bumps the version; returns the new one."""
+        self.version += 1
+        self.updated_at = utcnow()
+        return self.version
+
+
+class AssetRow(Base):
+    __tablename__ = "assets"
+    __table_args__ = (UniqueConstraint("library_id", "seq"), Index("ix_assets_library_seq", "library_id", "seq"))
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    library_id: Mapped[int] = mapped_column(ForeignKey("libraries.id", ondelete="CASCADE"))
+    seq: Mapped[int] = mapped_column(BigInteger)  # insertion order within the library; the list cursor
+    dtype: Mapped[str] = mapped_column(String(16), default="float32")
+    prompt_rows: Mapped[int] = mapped_column(Integer)
+    prompt_cols: Mapped[int] = mapped_column(Integer)
+    prompt: Mapped[bytes] = mapped_column(LargeBinary)  # (L, C) float32
+    stats: Mapped[bytes] = mapped_column(LargeBinary)  # (2C,) float32 = [mean; std]
+    uncertainty: Mapped[float] = mapped_column(Float)
+    count: Mapped[int] = mapped_column(BigInteger, default=1)
+    agent_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    def prompt_array(self) -> np.ndarray:
+        return np.frombuffer(self.prompt, dtype="<f4").reshape(self.prompt_rows, self.prompt_cols).copy()
+
+    def stats_array(self) -> np.ndarray:
+        return np.frombuffer(self.stats, dtype="<f4").copy()
+
+    def to_core(self) -> Asset:
+        return Asset(
+            id=self.id,
+            prompt=self.prompt_array(),
+            stats=self.stats_array(),
+            uncertainty=self.uncertainty,
+            count=self.count,
+            agent_id=self.agent_id,
+        )
+
+    def set_tensors(self, prompt: np.ndarray, stats: np.ndarray) -> None:
+        prompt = np.ascontiguousarray(prompt, dtype="<f4")
+        self.prompt_rows, self.prompt_cols = prompt.shape
+        self.prompt = prompt.tobytes()
+        self.stats = np.ascontiguousarray(stats, dtype="<f4").tobytes()
+        self.dtype = "float32"
+
+
+class IdempotencyRow(Base):
+    """The first answer to a submission with an Idempotency-Key, replayed for retries."""
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (UniqueConstraint("library_id", "key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    library_id: Mapped[int] = mapped_column(ForeignKey("libraries.id", ondelete="CASCADE"))
+    key: Mapped[str] = mapped_column(String(256))
+    request_hash: Mapped[str] = mapped_column(String(64))
+    response: Mapped[dict] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ApiKeyRow(Base):
+    __tablename__ = "api_keys"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    role: Mapped[str] = mapped_column(String(16))
+    libraries: Mapped[list | None] = mapped_column(JSON, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class EventRow(Base):
+    """The audit trail. Keeps the library's name, not a foreign key: deletions stay on record."""
+
+    __tablename__ = "events"
+    __table_args__ = (Index("ix_events_library_id", "library", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    library: Mapped[str] = mapped_column(String(64))
+    kind: Mapped[str] = mapped_column(String(32))
+    actor: Mapped[str] = mapped_column(String(64))
+    detail: Mapped[dict] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -1,0 +1,69 @@
+"""/v1/libraries/{name}/assets: submit (add or merge under the budget), list, read, delete."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Path, Query, Response, status
+from fastapi.responses import JSONResponse
+
+from assetbridge.schemas import AssetOut, AssetSubmission, LibraryName, Page, SubmitResponse
+
+from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, MetricsDep, ServiceDep
+
+router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"])
+
+IdempotencyKey = Annotated[
+    str | None,
+    Header(alias="Idempotency-Key", min_length=1, max_length=256, description="replays with the same key and body return the first answer"),
+]
+AssetId = Annotated[str, Path(min_length=1, max_length=64)]
+Include = Annotated[Literal["tensors"] | None, Query(description="include=tensors adds prompt, mean and std")]
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=SubmitResponse)
+def submit_asset(
+    name: LibraryName, body: AssetSubmission, service: ServiceDep, metrics: MetricsDep, key: CurrentKey, idempotency_key: IdempotencyKey = None
+) -> JSONResponse:
+    key.require("submit", name)
+    response, action = service.submit(name, body, idempotency_key, key)
+    if action is not None:
+        metrics.submissions.labels(action=action).inc()
+        if action == "merged":
+            metrics.merges.inc()
+    headers = {"Idempotent-Replay": "true"} if action is None and idempotency_key else None
+    return JSONResponse(response, status_code=status.HTTP_201_CREATED, headers=headers)
+
+
+@router.get("", response_model=Page[AssetOut])
+def list_assets(
+    name: LibraryName,
+    service: ServiceDep,
+    key: CurrentKey,
+    cursor: Cursor = None,
+    limit: Limit = 100,
+    include: Include = None,
+    encoding: EncodingQuery = "b64",
+) -> Page[AssetOut]:
+    key.require("read", name)
+    return service.list_assets(name, cursor, limit, include == "tensors", encoding)
+
+
+@router.get("/{asset_id}", response_model=AssetOut)
+def get_asset(
+    name: LibraryName,
+    asset_id: AssetId,
+    service: ServiceDep,
+    key: CurrentKey,
+    include: Include = None,
+    encoding: EncodingQuery = "b64",
+) -> AssetOut:
+    key.require("read", name)
+    return service.get_asset(name, asset_id, include == "tensors", encoding)
+
+
+@router.delete("/{asset_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_asset(name: LibraryName, asset_id: AssetId, service: ServiceDep, key: CurrentKey) -> Response:
+    key.require("admin", name)
+    service.delete_asset(name, asset_id, key)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

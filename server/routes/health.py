@@ -1,0 +1,26 @@
+"""/healthz (no auth) and /metrics (Prometheus text)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from sqlalchemy import func, select
+
+from ..deps import MetricsDep, ServiceDep
+from ..models import AssetRow, LibraryRow
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/metrics", response_class=Response)
+def metrics(service: ServiceDep, metrics: MetricsDep) -> Response:
+    with service.db.read() as session:
+        rows = session.execute(
+            select(LibraryRow.name, func.count(AssetRow.id)).outerjoin(AssetRow, AssetRow.library_id == LibraryRow.id).group_by(LibraryRow.name)
+        )
+        sizes = {name: n for name, n in rows}
+    return Response(metrics.render(sizes), media_type=metrics.content_type)

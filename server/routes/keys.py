@@ -1,0 +1,45 @@
+"""/v1/keys: admins create, list and revoke API keys. The secret is shown once."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+from sqlalchemy import select
+
+from assetbridge.schemas import KeyCreate, KeyCreated, KeyOut
+
+from ..auth import create_key
+from ..deps import CurrentKey, ServiceDep
+from ..errors import NotFound
+from ..models import ApiKeyRow
+
+router = APIRouter(prefix="/v1/keys", tags=["keys"])
+
+
+def key_out(row: ApiKeyRow) -> KeyOut:
+    return KeyOut(id=row.id, role=row.role, libraries=row.libraries, created_at=row.created_at)  # type: ignore[arg-type]
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated)
+def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
+    key.require("admin")
+    with service.db.write() as session:
+        row, secret = create_key(session, body.role, body.libraries)
+        return KeyCreated(**key_out(row).model_dump(), key=secret)
+
+
+@router.get("", response_model=list[KeyOut])
+def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
+    key.require("admin")
+    with service.db.read() as session:
+        return [key_out(r) for r in session.scalars(select(ApiKeyRow).order_by(ApiKeyRow.created_at))]
+
+
+@router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
+def revoke(key_id: str, service: ServiceDep, key: CurrentKey) -> Response:
+    key.require("admin")
+    with service.db.write() as session:
+        row = session.get(ApiKeyRow, key_id)
+        if row is None:
+            raise NotFound(f"key {key_id!r} not found")
+        session.delete(row)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,54 @@
+"""/v1/libraries: create, list, read, change, delete; source statistics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+
+from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryUpdate, Page, SourceStats
+
+from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, ServiceDep
+
+router = APIRouter(prefix="/v1/libraries", tags=["libraries"])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=LibraryOut)
+def create_library(body: LibraryCreate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
+    key.require("admin")
+    return service.create_library(body, key)
+
+
+@router.get("", response_model=Page[LibraryOut])
+def list_libraries(service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> Page[LibraryOut]:
+    key.require("read")
+    return service.list_libraries(key, cursor, limit)
+
+
+@router.get("/{name}", response_model=LibraryOut)
+def get_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> LibraryOut:
+    key.require("read", name)
+    return service.get_library(name)
+
+
+@router.patch("/{name}", response_model=LibraryOut)
+def update_library(name: LibraryName, body: LibraryUpdate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
+    key.require("admin", name)
+    return service.update_library(name, body, key)
+
+
+@router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> Response:
+    key.require("admin", name)
+    service.delete_library(name, key)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.put("/{name}/source-stats")
+def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: CurrentKey) -> dict:
+    key.require("admin", name)
+    return service.put_source_stats(name, body, key)
+
+
+@router.get("/{name}/source-stats")
+def get_source_stats(name: LibraryName, service: ServiceDep, key: CurrentKey, encoding: EncodingQuery = "b64") -> dict:
+    key.require("read", name)
+    return service.get_source_stats(name, encoding)

@@ -1,0 +1,49 @@
+"""Moving knowledge between libraries and deployments: export, import, merge; the audit trail."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from assetbridge.schemas import EventOut, LibraryName, MergeRequest, MergeResult, Page
+
+from ..deps import CurrentKey, Cursor, Limit, ServiceDep, SettingsDep
+from ..errors import PayloadTooLarge
+
+router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"])
+
+
+@router.get("/export", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}})
+def export_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> Response:
+    key.require("admin", name)
+    data = service.export(name)
+    headers = {"Content-Disposition": f'attachment; filename="{name}.safetensors"'}
+    return Response(data, media_type="application/octet-stream", headers=headers)
+
+
+@router.post(
+    "/import",
+    response_model=MergeResult,
+    openapi_extra={"requestBody": {"required": True, "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
+)
+async def import_library(name: LibraryName, request: Request, service: ServiceDep, settings: SettingsDep, key: CurrentKey) -> MergeResult:
+    key.require("admin", name)
+    chunks, total = [], 0
+    async for chunk in request.stream():
+        total += len(chunk)
+        if total > settings.max_import_bytes:
+            raise PayloadTooLarge(f"library file exceeds {settings.max_import_bytes} bytes")
+        chunks.append(chunk)
+    return await run_in_threadpool(service.import_file, name, b"".join(chunks), key)
+
+
+@router.post("/merge", response_model=MergeResult)
+def merge_libraries(name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey) -> MergeResult:
+    key.require("admin", name)
+    return service.merge(name, body.sources, key)
+
+
+@router.get("/events", response_model=Page[EventOut])
+def events(name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> Page[EventOut]:
+    key.require("admin", name)
+    return service.events(name, cursor, limit)

@@ -1,0 +1,420 @@
+"""The service layer: each operation of the API as one transaction over storage and core.
+
+Writers lock their library row first (PostgreSQL: SELECT ... FOR UPDATE;
+SQLite: the BEGIN IMMEDIATE write transaction), so the capacity check, the
+nearest-asset merge and the version bump happen as one step, whatever the
+number of writers or server processes. Bridges are read-only and answered from
+a per-process cache of core.Library keyed by library version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from assetbridge.core import Asset, Library, merge_into, nearest_asset, new_asset_id
+from assetbridge.schemas import (
+    AssetOut,
+    AssetSubmission,
+    BridgeRequest,
+    BridgeResponse,
+    Encoding,
+    EventOut,
+    LibraryCreate,
+    LibraryOut,
+    LibraryUpdate,
+    Matrix,
+    MergeResult,
+    Page,
+    SourceStats,
+    SubmitResponse,
+    Vector,
+)
+from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
+
+from . import storage
+from .auth import Principal
+from .db import Database
+from .errors import Conflict, NotFound, Unprocessable
+from .models import AssetRow, EventRow, IdempotencyRow, LibraryRow, utcnow
+
+
+@dataclass
+class Outcome:
+    """What a submission did: for metrics and the response."""
+
+    action: str
+    asset: AssetRow
+
+
+class BridgeCache:
+    """core.Library per library id, valid for one version; least recently used evicted."""
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._items: OrderedDict[int, Library] = OrderedDict()
+        self._lock = threading.Lock()
+        self.capacity = capacity
+
+    def get(self, library_id: int, version: int) -> Library | None:
+        with self._lock:
+            lib = self._items.get(library_id)
+            if lib is None or lib.version != version:
+                return None
+            self._items.move_to_end(library_id)
+            return lib
+
+    def put(self, library_id: int, library: Library) -> None:
+        with self._lock:
+            self._items[library_id] = library
+            self._items.move_to_end(library_id)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+
+def library_out(row: LibraryRow, size: int) -> LibraryOut:
+    return LibraryOut(
+        name=row.name,
+        feature_space=row.feature_space,
+        dim=row.dim,
+        prompt_len=row.prompt_len,
+        k_max=row.k_max,
+        lam=row.lam,
+        tau=row.tau,
+        merge_rule=row.merge_rule,  # type: ignore[arg-type]
+        size=size,
+        version=row.version,
+        submissions=row.submissions,
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+    )
+
+
+def asset_out(row: AssetRow, tensors: bool = False, encoding: Encoding = "b64") -> AssetOut:
+    out = AssetOut(
+        id=row.id,
+        count=row.count,
+        uncertainty=row.uncertainty,
+        agent_id=row.agent_id,
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+    )
+    if tensors:
+        stats = row.stats_array()
+        half = stats.shape[0] // 2
+        out.prompt = Matrix(row.prompt_array(), encoding)
+        out.mean = Vector(stats[:half], encoding)
+        out.std = Vector(stats[half:], encoding)
+    return out
+
+
+def submission_hash(body: AssetSubmission) -> str:
+    digest = hashlib.sha256()
+    for array in (body.prompt.array, body.mean.array, body.std.array):
+        digest.update(str(array.shape).encode())
+        digest.update(array.tobytes())
+    digest.update(repr((float(body.uncertainty), body.agent_id)).encode())
+    return digest.hexdigest()
+
+
+class LibraryService:
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self.cache = BridgeCache()
+
+    # ---- libraries ---------------------------------------------------------------
+
+    def create_library(self, body: LibraryCreate, actor: Principal) -> LibraryOut:
+        spec = body.to_spec()
+        try:
+            with self.db.write() as session:
+                if session.scalars(select(LibraryRow.id).where(LibraryRow.name == body.name)).first() is not None:
+                    raise Conflict(f"library {body.name!r} already exists")
+                now = utcnow()
+                row = LibraryRow(
+                    name=body.name,
+                    feature_space=spec.feature_space,
+                    dim=spec.dim,
+                    prompt_len=spec.prompt_len,
+                    k_max=spec.k_max,
+                    lam=spec.lam,
+                    tau=spec.tau,
+                    merge_rule=spec.merge_rule,
+                    version=1,
+                    submissions=0,
+                    next_seq=1,
+                    created_at=now,
+                    updated_at=now,
+                )
+                session.add(row)
+                session.flush()
+                storage.record_event(session, row.name, "library_created", actor.key_id, spec=body.model_dump(exclude={"name"}))
+                return library_out(row, 0)
+        except IntegrityError:  # a concurrent create won the race on the unique name
+            raise Conflict(f"library {body.name!r} already exists") from None
+
+    def list_libraries(self, principal: Principal, cursor: str | None, limit: int) -> Page[LibraryOut]:
+        after = storage.decode_cursor(cursor)
+        with self.db.read() as session:
+            query = select(LibraryRow).order_by(LibraryRow.name).limit(limit + 1)
+            if after is not None:
+                query = query.where(LibraryRow.name > after)
+            if principal.libraries is not None:
+                query = query.where(LibraryRow.name.in_(sorted(principal.libraries)))
+            rows = list(session.scalars(query))
+            more = len(rows) > limit
+            rows = rows[:limit]
+            sizes = storage.library_sizes(session, [r.id for r in rows])
+            items = [library_out(r, sizes[r.id]) for r in rows]
+        return Page[LibraryOut](items=items, next_cursor=storage.encode_cursor(rows[-1].name) if more else None)
+
+    def get_library(self, name: str) -> LibraryOut:
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            return library_out(row, storage.library_size(session, row.id))
+
+    def update_library(self, name: str, body: LibraryUpdate, actor: Principal) -> LibraryOut:
+        changes = {k: getattr(body, k) for k in body.model_fields_set}
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            merges = 0
+            if "k_max" in changes and changes["k_max"] < storage.library_size(session, row.id):
+                merges = self._shrink(session, row, changes["k_max"])
+            for key, value in changes.items():
+                setattr(row, key, value)
+            row.touch()
+            storage.record_event(session, name, "library_updated", actor.key_id, changes=changes, merges=merges, version=row.version)
+            session.flush()
+            return library_out(row, storage.library_size(session, row.id))
+
+    def _shrink(self, session: Session, row: LibraryRow, k_max: int) -> int:
+        """Merge nearest pairs (core.Library.set_k_max) and write the result back."""
+        rows = storage.asset_rows(session, row.id)
+        library = Library(spec=row.spec(), assets=[r.to_core() for r in rows])
+        merges = library.set_k_max(k_max)
+        kept = {a.id: a for a in library.assets}
+        storage.delete_assets(session, [r.id for r in rows if r.id not in kept])
+        now = utcnow()
+        for r in rows:
+            asset = kept.get(r.id)
+            if asset is not None and asset.count != r.count:
+                r.set_tensors(asset.prompt, asset.stats)
+                r.uncertainty, r.count, r.updated_at = asset.uncertainty, asset.count, now
+        return merges
+
+    def delete_library(self, name: str, actor: Principal) -> None:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            storage.record_event(session, name, "library_deleted", actor.key_id, version=row.version, submissions=row.submissions)
+            session.delete(row)
+
+    def put_source_stats(self, name: str, body: SourceStats, actor: Principal) -> dict:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            body.check_spec(row.spec())
+            matrix = body.matrix().astype("<f4")
+            row.source_stats, row.source_layers = matrix.tobytes(), matrix.shape[0]
+            row.touch()
+            storage.record_event(session, name, "source_stats_set", actor.key_id, layers=matrix.shape[0], version=row.version)
+            return {"layers": matrix.shape[0], "library_version": row.version}
+
+    def get_source_stats(self, name: str, encoding: Encoding) -> dict:
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            matrix = row.source_matrix()
+        if matrix is None:
+            raise NotFound(f"library {name!r} has no source statistics")
+        half = matrix.shape[1] // 2
+        return {
+            "layers": [{"mean": Vector(m[:half]).encode(encoding), "std": Vector(m[half:]).encode(encoding)} for m in matrix],
+            "library_version": row.version,
+        }
+
+    # ---- assets ------------------------------------------------------------------
+
+    def submit(self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal) -> tuple[dict, str | None]:
+        """Returns (response JSON, action or None for a replay)."""
+        request_hash = submission_hash(body) if idempotency_key else ""
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            body.check_spec(row.spec())
+            if idempotency_key:
+                previous = session.scalars(
+                    select(IdempotencyRow).where(IdempotencyRow.library_id == row.id, IdempotencyRow.key == idempotency_key)
+                ).first()
+                if previous is not None:
+                    if previous.request_hash != request_hash:
+                        raise Unprocessable(
+                            "this Idempotency-Key was used with a different body", ("header", "Idempotency-Key"), "idempotency_conflict"
+                        )
+                    return previous.response, None
+            incoming = Asset(
+                id=new_asset_id(),
+                prompt=body.prompt.array,
+                stats=body.stats(),
+                uncertainty=float(body.uncertainty),
+                count=1,
+                agent_id=body.agent_id,
+            )
+            outcome = self._submit_locked(session, row, incoming, actor, keep_id=True)
+            response = SubmitResponse(action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version).model_dump(
+                mode="json"
+            )
+            if idempotency_key:
+                session.add(IdempotencyRow(library_id=row.id, key=idempotency_key, request_hash=request_hash, response=response))
+            return response, outcome.action
+
+    def _submit_locked(self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool) -> Outcome:
+        """Insert below the budget, else merge into the nearest asset. The caller holds the library lock."""
+        stats = storage.asset_stats(session, row.id)
+        now = utcnow()
+        row.submissions += incoming.count
+        if len(stats) < row.k_max:
+            asset_id = incoming.id if keep_id and session.get(AssetRow, incoming.id) is None else new_asset_id()
+            asset = AssetRow(
+                id=asset_id,
+                library_id=row.id,
+                seq=row.next_seq,
+                uncertainty=incoming.uncertainty,
+                count=incoming.count,
+                agent_id=incoming.agent_id,
+                created_at=now,
+                updated_at=now,
+            )
+            asset.set_tensors(incoming.prompt, incoming.stats)
+            row.next_seq += 1
+            session.add(asset)
+            action = "added"
+        else:
+            matrix = np.stack([np.frombuffer(s, dtype="<f4") for _, s in stats])
+            asset = session.get(AssetRow, stats[nearest_asset(matrix, incoming.stats)][0])
+            merged = merge_into(asset.to_core(), incoming, row.merge_rule)  # type: ignore[arg-type]
+            asset.set_tensors(merged.prompt, merged.stats)
+            asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
+            action = "merged"
+        version = row.touch()
+        size = len(stats) + (action == "added")
+        storage.record_event(
+            session, row.name, f"asset_{action}", actor.key_id, asset_id=asset.id, count=asset.count, size=size, version=version
+        )
+        session.flush()
+        return Outcome(action, asset)
+
+    def list_assets(self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding) -> Page[AssetOut]:
+        after = storage.decode_cursor(cursor, int)
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            query = select(AssetRow).where(AssetRow.library_id == row.id).order_by(AssetRow.seq).limit(limit + 1)
+            if after is not None:
+                query = query.where(AssetRow.seq > after)
+            rows = list(session.scalars(query))
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return Page[AssetOut](
+            items=[asset_out(r, tensors, encoding) for r in rows], next_cursor=storage.encode_cursor(rows[-1].seq) if more else None
+        )
+
+    def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:
+        with self.db.read() as session:
+            return asset_out(storage.get_asset(session, storage.get_library(session, name), asset_id), tensors, encoding)
+
+    def delete_asset(self, name: str, asset_id: str, actor: Principal) -> None:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            asset = storage.get_asset(session, row, asset_id)
+            session.delete(asset)
+            version = row.touch()
+            storage.record_event(session, name, "asset_deleted", actor.key_id, asset_id=asset_id, count=asset.count, version=version)
+
+    # ---- bridges -----------------------------------------------------------------
+
+    def bridge(self, name: str, body: BridgeRequest) -> BridgeResponse:
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            body.check_spec(row.spec())
+            library = self.cache.get(row.id, row.version)
+            if library is None:
+                library = storage.load_library(session, row)  # same snapshot as the version read above
+                self.cache.put(row.id, library)
+        return BridgeResponse.from_bridge(library.bridge(body.stats(), body.method), body.answer_encoding)
+
+    # ---- sharing -----------------------------------------------------------------
+
+    def export(self, name: str) -> bytes:
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            library = storage.load_library(session, row)
+        provenance = {"library": name, "version": row.version, "submissions": row.submissions, "exported_at": utcnow().isoformat()}
+        return LibraryFile.from_library(library, provenance).encode()
+
+    def import_file(self, name: str, data: bytes, actor: Principal) -> MergeResult:
+        try:
+            incoming = LibraryFile.decode(data)
+        except LibraryFileError as exc:
+            raise Unprocessable(str(exc), ("body",), "library_file") from None
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            try:
+                incoming.check_fits(row.spec())
+            except LibraryFileError as exc:
+                raise Unprocessable(str(exc), ("body",), "library_file") from None
+            tally = self._absorb(session, row, incoming.to_library().assets, actor)
+            if incoming.source_stats is not None and row.source_stats is None:
+                row.source_stats, row.source_layers = incoming.source_stats.astype("<f4").tobytes(), incoming.source_stats.shape[0]
+                row.touch()
+            storage.record_event(
+                session, name, "imported", actor.key_id, provenance=incoming.provenance, version=row.version, **tally
+            )
+            return MergeResult(library_version=row.version, **tally)
+
+    def merge(self, name: str, sources: list[str], actor: Principal) -> MergeResult:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            spec = row.spec()
+            assets: list[Asset] = []
+            for source in dict.fromkeys(sources):
+                if source == name:
+                    raise Unprocessable("a library cannot be merged into itself", ("body", "sources"))
+                other = storage.get_library(session, source)
+                for field in ("feature_space", "dim", "prompt_len"):
+                    if getattr(other, field) != getattr(spec, field):
+                        raise Unprocessable(
+                            f"library {source!r} has {field} {getattr(other, field)!r}, {name!r} has {getattr(spec, field)!r}",
+                            ("body", "sources"),
+                        )
+                assets.extend(r.to_core() for r in storage.asset_rows(session, other.id))
+            tally = self._absorb(session, row, assets, actor)
+            storage.record_event(session, name, "merged_from", actor.key_id, sources=list(dict.fromkeys(sources)), version=row.version, **tally)
+            return MergeResult(library_version=row.version, **tally)
+
+    def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
+        """Submit assets heaviest first (stable), each carrying its count, under row's budget."""
+        tally = {"added": 0, "merged": 0}
+        for asset in sorted(assets, key=lambda a: -a.count):
+            tally[self._submit_locked(session, row, asset, actor, keep_id=True).action] += 1
+        return tally
+
+    # ---- events ------------------------------------------------------------------
+
+    def events(self, name: str, cursor: str | None, limit: int) -> Page[EventOut]:
+        after = storage.decode_cursor(cursor, int)
+        with self.db.read() as session:
+            query = select(EventRow).where(EventRow.library == name).order_by(EventRow.id).limit(limit + 1)
+            if after is not None:
+                query = query.where(EventRow.id > after)
+            rows = list(session.scalars(query))
+            if not rows and after is None and session.scalars(select(LibraryRow.id).where(LibraryRow.name == name)).first() is None:
+                raise NotFound(f"library {name!r} has no events and does not exist")
+        more = len(rows) > limit
+        rows = rows[:limit]
+        items = [
+            EventOut(id=r.id, library=r.library, kind=r.kind, actor=r.actor, detail=r.detail, created_at=r.created_at)  # type: ignore[arg-type]
+            for r in rows
+        ]
+        return Page[EventOut](items=items, next_cursor=storage.encode_cursor(rows[-1].id) if more else None)

@@ -1,0 +1,95 @@
+"""Queries on the tables: what the service layer reads and locks."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from assetbridge.core import Library
+
+from .errors import BadRequest, NotFound
+from .models import AssetRow, EventRow, LibraryRow, utcnow
+
+
+def get_library(session: Session, name: str, *, lock: bool = False) -> LibraryRow:
+    """The library row; with lock=True a row lock (PostgreSQL) held until the transaction ends."""
+    query = select(LibraryRow).where(LibraryRow.name == name)
+    if lock:
+        query = query.with_for_update()
+    row = session.scalars(query).first()
+    if row is None:
+        raise NotFound(f"library {name!r} not found")
+    return row
+
+
+def library_size(session: Session, library_id: int) -> int:
+    return session.scalar(select(func.count()).select_from(AssetRow).where(AssetRow.library_id == library_id)) or 0
+
+
+def library_sizes(session: Session, library_ids: list[int]) -> dict[int, int]:
+    if not library_ids:
+        return {}
+    rows = session.execute(
+        select(AssetRow.library_id, func.count()).where(AssetRow.library_id.in_(library_ids)).group_by(AssetRow.library_id)
+    )
+    sizes = {lid: 0 for lid in library_ids}
+    sizes.update({lid: n for lid, n in rows})
+    return sizes
+
+
+def asset_rows(session: Session, library_id: int) -> list[AssetRow]:
+    return list(session.scalars(select(AssetRow).where(AssetRow.library_id == library_id).order_by(AssetRow.seq)))
+
+
+def asset_stats(session: Session, library_id: int) -> list[tuple[str, bytes]]:
+    """(id, stats bytes) in insertion order, without loading prompts."""
+    query = select(AssetRow.id, AssetRow.stats).where(AssetRow.library_id == library_id).order_by(AssetRow.seq)
+    return [(aid, stats) for aid, stats in session.execute(query)]
+
+
+def get_asset(session: Session, library: LibraryRow, asset_id: str) -> AssetRow:
+    row = session.get(AssetRow, asset_id)
+    if row is None or row.library_id != library.id:
+        raise NotFound(f"asset {asset_id!r} not found in library {library.name!r}")
+    return row
+
+
+def load_library(session: Session, row: LibraryRow) -> Library:
+    """The in-memory core Library of a stored one (same version)."""
+    return Library(
+        spec=row.spec(),
+        assets=[a.to_core() for a in asset_rows(session, row.id)],
+        source_stats=row.source_matrix(),
+        version=row.version,
+        submissions=row.submissions,
+    )
+
+
+def record_event(session: Session, library: str, kind: str, actor: str, **detail) -> None:
+    session.add(EventRow(library=library, kind=kind, actor=actor, detail=detail, created_at=utcnow()))
+
+
+def delete_assets(session: Session, ids: list[str]) -> None:
+    if ids:
+        session.execute(delete(AssetRow).where(AssetRow.id.in_(ids)))
+
+
+# ---- cursors -------------------------------------------------------------------
+# Opaque to clients: base64url of the last key of the previous page.
+
+
+def encode_cursor(value: str | int) -> str:
+    return base64.urlsafe_b64encode(str(value).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str | None, kind: type = str):
+    if cursor is None:
+        return None
+    try:
+        raw = base64.b64decode(cursor + "=" * (-len(cursor) % 4), altchars=b"-_", validate=True).decode()
+        return kind(raw)
+    except (binascii.Error, UnicodeDecodeError, ValueError):
+        raise BadRequest("cursor is not one this server handed out") from None
