@@ -1,0 +1,129 @@
+"""Asset submissions: budget, idempotency, listing, and bad input that changes nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server_helpers import asset_body, b64, decode
+
+
+def state(client, name):
+    lib = client.get(f"/v1/libraries/{name}").json()
+    assets = client.get(f"/v1/libraries/{name}/assets", params={"include": "tensors"}).json()["items"]
+    return lib["version"], lib["size"], lib["submissions"], [(a["id"], a["count"], a["prompt"]["b64"]) for a in assets]
+
+
+def test_submissions_are_added_then_merged_into_the_nearest(admin, library, rng):
+    actions = [admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng)).json()["action"] for _ in range(6)]
+    assert actions == ["added"] * 4 + ["merged"] * 2
+    lib = admin.get(f"/v1/libraries/{library}").json()
+    assert lib["size"] == 4 and lib["submissions"] == 6
+    items = admin.get(f"/v1/libraries/{library}/assets").json()["items"]
+    assert sum(a["count"] for a in items) == 6
+
+
+def test_merge_averages_prompt_stats_and_uncertainty(admin, lib_name, rng):
+    admin.post("/v1/libraries", json={"name": lib_name, "feature_space": "t", "dim": 8, "prompt_len": 2, "k_max": 1})
+    a, b = asset_body(rng), asset_body(rng)
+    admin.post(f"/v1/libraries/{lib_name}/assets", json=a)
+    merged = admin.post(f"/v1/libraries/{lib_name}/assets", json=b).json()
+    assert merged["action"] == "merged" and merged["asset"]["count"] == 2
+    full = admin.get(f"/v1/libraries/{lib_name}/assets/{merged['asset']['id']}", params={"include": "tensors", "encoding": "list"}).json()
+    expected = (np.array(a["prompt"], np.float32).astype(np.float64) + np.array(b["prompt"], np.float32)) / 2
+    np.testing.assert_allclose(full["prompt"], expected, rtol=1e-6)
+    assert full["uncertainty"] == pytest.approx((a["uncertainty"] + b["uncertainty"]) / 2)
+
+
+def test_idempotent_replay_returns_the_first_answer_and_changes_nothing(admin, library, rng):
+    body = asset_body(rng)
+    headers = {"Idempotency-Key": "agent-7/step-42"}
+    first = admin.post(f"/v1/libraries/{library}/assets", json=body, headers=headers)
+    before = state(admin, library)
+    again = admin.post(f"/v1/libraries/{library}/assets", json=body, headers=headers)
+    assert again.status_code == 201 and again.json() == first.json()
+    assert again.headers.get("Idempotent-Replay") == "true"
+    assert state(admin, library) == before
+
+
+def test_same_idempotency_key_with_another_body_is_422(admin, library, rng):
+    headers = {"Idempotency-Key": "k1"}
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng), headers=headers)
+    before = state(admin, library)
+    r = admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng), headers=headers)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["header", "Idempotency-Key"]
+    assert state(admin, library) == before
+
+
+def test_list_with_tensors_in_both_encodings_and_cursor(admin, library, rng):
+    bodies = [asset_body(rng, agent_id=f"robot-{i}") for i in range(3)]
+    for body in bodies:
+        admin.post(f"/v1/libraries/{library}/assets", json=body)
+    page = admin.get(f"/v1/libraries/{library}/assets", params={"limit": 2, "include": "tensors"}).json()
+    assert len(page["items"]) == 2 and page["next_cursor"]
+    rest = admin.get(f"/v1/libraries/{library}/assets", params={"cursor": page["next_cursor"], "include": "tensors", "encoding": "list"}).json()
+    items = page["items"] + rest["items"]
+    assert [a["agent_id"] for a in items] == ["robot-0", "robot-1", "robot-2"]
+    for item, body in zip(items, bodies):
+        np.testing.assert_array_equal(decode(item["prompt"]), np.array(body["prompt"], np.float32))
+        np.testing.assert_array_equal(decode(item["std"]), np.array(body["std"], np.float32))
+    plain = admin.get(f"/v1/libraries/{library}/assets").json()["items"][0]
+    assert "prompt" not in plain and plain["agent_id"] == "robot-0"
+
+
+def test_base64_submission_is_stored_bit_for_bit(admin, library, rng):
+    prompt = rng.normal(size=(2, 8)).astype(np.float32)
+    body = {"prompt": b64(prompt), "mean": b64(np.zeros(8)), "std": b64(np.ones(8)), "uncertainty": 0.25}
+    asset = admin.post(f"/v1/libraries/{library}/assets", json=body).json()["asset"]
+    back = admin.get(f"/v1/libraries/{library}/assets/{asset['id']}", params={"include": "tensors"}).json()
+    np.testing.assert_array_equal(decode(back["prompt"]), prompt)
+
+
+def test_delete_asset(admin, library, rng):
+    asset = admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng)).json()["asset"]
+    assert admin.delete(f"/v1/libraries/{library}/assets/{asset['id']}").status_code == 204
+    assert admin.get(f"/v1/libraries/{library}/assets/{asset['id']}").status_code == 404
+    assert admin.delete(f"/v1/libraries/{library}/assets/{asset['id']}").status_code == 404
+
+
+def bad_bodies(rng):
+    good = asset_body(rng)
+    nan_prompt = [row[:] for row in good["prompt"]]
+    nan_prompt[0][0] = float("nan")
+    yield "prompt", {**good, "prompt": np.zeros((3, 8)).tolist()}, 422
+    yield "prompt", {**good, "prompt": np.zeros((2, 7)).tolist()}, 422
+    yield "mean", {**good, "mean": [0.0] * 7, "std": [1.0] * 7}, 422
+    yield "std", {**good, "std": [1.0] * 7}, 422
+    yield "std", {**good, "std": [-1.0] + [1.0] * 7}, 422
+    yield "uncertainty", {**good, "uncertainty": -0.5}, 422
+    yield "prompt", {**good, "prompt": {"dtype": "float32", "shape": [2, 8], "b64": "not base64!"}}, 422
+    yield "prompt", {**good, "prompt": {"dtype": "int64", "shape": [2, 8], "b64": ""}}, 422
+    yield "mean", {**good, "mean": "zeros"}, 422
+    yield "agent_id", {**good, "agent_id": "x" * 200}, 422
+    yield "extra", {**good, "extra": 1}, 422
+
+
+def test_bad_submissions_are_4xx_naming_the_field_and_change_nothing(admin, library, rng):
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    before = state(admin, library)
+    for field, body, status in bad_bodies(rng):
+        r = admin.post(f"/v1/libraries/{library}/assets", json=body)
+        assert r.status_code == status, (field, r.text)
+        assert any(field in map(str, item["loc"]) for item in r.json()["detail"]), (field, r.json())
+    # NaN cannot be written in strict JSON; send it raw the way a careless client would
+    raw = '{"prompt": [[NaN, 0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0, 0]], "mean": [0,0,0,0,0,0,0,0], "std": [1,1,1,1,1,1,1,1], "uncertainty": 0}'
+    r = admin.post(f"/v1/libraries/{library}/assets", content=raw, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert admin.post(f"/v1/libraries/{library}/assets", content=b"{not json", headers={"Content-Type": "application/json"}).status_code == 422
+    assert admin.post("/v1/libraries/missing-lib/assets", json=asset_body(rng)).status_code == 404
+    assert state(admin, library) == before
+
+
+def test_oversized_body_is_413_and_changes_nothing(admin, library, rng):
+    before = state(admin, library)
+    huge = {**asset_body(rng), "prompt": np.zeros((2, 8)).tolist(), "agent_id": "a", "padding": "x" * (2 << 20)}
+    r = admin.post(f"/v1/libraries/{library}/assets", json=huge)
+    assert r.status_code == 413
+    chunked = admin.post(f"/v1/libraries/{library}/assets", content=iter([b"x" * (1 << 19)] * 4), headers={"Content-Type": "application/json"})
+    assert chunked.status_code == 413
+    assert state(admin, library) == before

@@ -1,0 +1,64 @@
+"""Bridges over HTTP equal core.solve_bridge on the stored assets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from assetbridge.core import solve_bridge
+from server_helpers import asset_body, b64, decode
+
+
+def stored(admin, library):
+    items = admin.get(f"/v1/libraries/{library}/assets", params={"include": "tensors"}).json()["items"]
+    stats = np.stack([np.r_[decode(a["mean"]), decode(a["std"])] for a in items]).astype(np.float64)
+    prompts = np.stack([decode(a["prompt"]) for a in items]).astype(np.float64)
+    return [a["id"] for a in items], stats, prompts, np.array([a["uncertainty"] for a in items])
+
+
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_bridge_matches_the_core_solver_and_mixes_prompts(admin, library, rng, method):
+    for _ in range(4):
+        admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    mean, std = rng.normal(size=8), rng.uniform(0.5, 1.5, size=8)
+    r = admin.post(f"/v1/libraries/{library}/bridge", json={"mean": b64(mean), "std": b64(std), "method": method})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    ids, stats, prompts, u = stored(admin, library)
+    target = np.r_[mean.astype(np.float32), std.astype(np.float32)].astype(np.float64)
+    direct = solve_bridge(stats, target, u, 0.4, method)
+    weights = np.array([body["weights"][i] for i in ids])
+    np.testing.assert_allclose(weights, direct.weights, atol=1e-12)
+    np.testing.assert_allclose(decode(body["prompt"]), np.tensordot(weights, prompts, axes=1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.r_[decode(body["mean"]), decode(body["std"])], direct.stats, rtol=1e-5, atol=1e-6)
+    assert body["objective"] == pytest.approx(direct.objective, rel=1e-9)
+    assert body["residual"] == pytest.approx(direct.residual, rel=1e-9)
+    assert body["library_version"] == admin.get(f"/v1/libraries/{library}").json()["version"]
+    assert isinstance(body["prompt"], dict)  # answered in the encoding it was asked in
+
+
+def test_bridge_answers_lists_to_list_requests_and_follows_new_versions(admin, library, rng):
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    q = {"mean": [0.0] * 8, "std": [1.0] * 8}
+    first = admin.post(f"/v1/libraries/{library}/bridge", json=q).json()
+    assert isinstance(first["prompt"], list) and len(first["weights"]) == 1
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    second = admin.post(f"/v1/libraries/{library}/bridge", json={**q, "encoding": "b64"}).json()
+    assert len(second["weights"]) == 2 and second["library_version"] > first["library_version"]
+    assert isinstance(second["prompt"], dict)
+
+
+def test_empty_library_says_so(admin, library):
+    body = admin.post(f"/v1/libraries/{library}/bridge", json={"mean": [0.0] * 8, "std": [1.0] * 8}).json()
+    assert body["empty"] is True and body["weights"] == {} and body["prompt"] is None
+
+
+def test_bad_bridge_requests_are_422(admin, library):
+    for body, field in [
+        ({"mean": [0.0] * 7, "std": [1.0] * 7}, "mean"),
+        ({"mean": [0.0] * 8, "std": [-1.0] * 8}, "std"),
+        ({"mean": [0.0] * 8, "std": [1.0] * 8, "method": "clip"}, "method"),
+        ({"mean": [0.0] * 8}, "std"),
+    ]:
+        r = admin.post(f"/v1/libraries/{library}/bridge", json=body)
+        assert r.status_code == 422 and field in map(str, r.json()["detail"][0]["loc"]), r.text

@@ -1,0 +1,126 @@
+"""Export, import and merge: bit-for-bit round trips, refused files change nothing."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+from safetensors.numpy import save
+
+from assetbridge.schemas.library_file import LibraryFile
+from server_helpers import asset_body, decode, make_library
+
+
+def snapshot(client, name):
+    lib = client.get(f"/v1/libraries/{name}").json()
+    items = client.get(f"/v1/libraries/{name}/assets", params={"include": "tensors"}).json()["items"]
+    return lib["version"], lib["size"], [(a["count"], a["prompt"]["b64"], a["mean"]["b64"], a["std"]["b64"], a["uncertainty"]) for a in items]
+
+
+@pytest.fixture
+def filled(admin, library, rng):
+    for i in range(4):
+        admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng, agent_id=f"r{i}"))
+    layers = [{"mean": rng.normal(size=8).tolist(), "std": rng.uniform(0.5, 1, size=8).tolist()} for _ in range(3)]
+    admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": layers})
+    return library
+
+
+def test_export_then_import_into_an_empty_library_is_bit_for_bit(admin, filled, lib_name):
+    r = admin.get(f"/v1/libraries/{filled}/export")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    target = lib_name + "-copy"
+    make_library(admin, target, k_max=4)
+    result = admin.post(f"/v1/libraries/{target}/import", content=r.content)
+    assert result.status_code == 200, result.text
+    assert result.json()["added"] == 4 and result.json()["merged"] == 0
+    src, dst = snapshot(admin, filled)[2], snapshot(admin, target)[2]
+    assert sorted(src) == sorted(dst)
+    a = admin.get(f"/v1/libraries/{filled}/source-stats").json()["layers"]
+    b = admin.get(f"/v1/libraries/{target}/source-stats").json()["layers"]
+    assert a == b
+
+
+def test_exported_file_holds_the_spec_tensors(admin, filled):
+    data = admin.get(f"/v1/libraries/{filled}/export").content
+    f = LibraryFile.decode(data)
+    assert f.prompts.shape == (4, 2, 8) and f.stats.shape == (4, 16) and f.source_stats.shape == (3, 16)
+    assert f.counts.tolist() == [1, 1, 1, 1] and f.agent_ids == ["r0", "r1", "r2", "r3"]
+    assert f.provenance["library"] == filled
+
+
+def test_import_into_a_full_library_merges_under_its_budget(admin, filled, lib_name, rng):
+    target = lib_name + "-small"
+    make_library(admin, target, k_max=2)
+    result = admin.post(f"/v1/libraries/{target}/import", content=admin.get(f"/v1/libraries/{filled}/export").content).json()
+    assert result == {"added": 2, "merged": 2, "library_version": result["library_version"]}
+    lib = admin.get(f"/v1/libraries/{target}").json()
+    assert lib["size"] == 2 and lib["submissions"] == 4
+
+
+def tampered_files(data: bytes):
+    yield "truncated", data[: len(data) // 2]
+    yield "empty", b""
+    yield "garbage", b"\x00" * 64
+    flipped = bytearray(data)
+    flipped[-5] ^= 0xFF
+    yield "bit flip in a tensor", bytes(flipped)
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    header["__metadata__"]["spec"] = header["__metadata__"]["spec"].replace('"k_max": 4', '"k_max": 5')
+    raw = json.dumps(header).encode()
+    yield "metadata edit", struct.pack("<Q", len(raw)) + raw + data[8 + n :]
+    yield "huge header length", struct.pack("<Q", 1 << 40) + data[8:]
+    yield "pickle", b"\x80\x04\x95" + b"cos\nsystem\n" + b"." * 32
+    yield "foreign safetensors", save({"weights": np.zeros((2, 2), np.float32)})
+
+
+def test_tampered_or_foreign_files_are_refused_and_change_nothing(admin, filled, lib_name):
+    data = admin.get(f"/v1/libraries/{filled}/export").content
+    target = lib_name + "-t"
+    make_library(admin, target, k_max=4)
+    before = snapshot(admin, target)
+    for label, bad in tampered_files(data):
+        r = admin.post(f"/v1/libraries/{target}/import", content=bad)
+        assert r.status_code == 422, (label, r.text)
+        assert snapshot(admin, target) == before, label
+
+
+def test_file_of_another_feature_space_is_refused(admin, filled, lib_name):
+    data = admin.get(f"/v1/libraries/{filled}/export").content
+    other = lib_name + "-other"
+    admin.post("/v1/libraries", json={"name": other, "feature_space": "hamt@2", "dim": 8, "prompt_len": 2})
+    r = admin.post(f"/v1/libraries/{other}/import", content=data)
+    assert r.status_code == 422 and "feature_space" in r.json()["detail"][0]["msg"]
+    wide = lib_name + "-wide"
+    make_library(admin, wide, dim=16)
+    assert admin.post(f"/v1/libraries/{wide}/import", content=data).status_code == 422
+
+
+def test_merge_aggregates_sources_under_the_target_budget(admin, lib_name, rng):
+    a, b, target = lib_name + "-a", lib_name + "-b", lib_name + "-m"
+    for name in (a, b):
+        make_library(admin, name, k_max=8)
+        for _ in range(3):
+            admin.post(f"/v1/libraries/{name}/assets", json=asset_body(rng))
+    make_library(admin, target, k_max=4)
+    result = admin.post(f"/v1/libraries/{target}/merge", json={"sources": [a, b]})
+    assert result.status_code == 200, result.text
+    assert result.json()["added"] == 4 and result.json()["merged"] == 2
+    lib = admin.get(f"/v1/libraries/{target}").json()
+    assert lib["size"] == 4 and lib["submissions"] == 6
+    assert admin.get(f"/v1/libraries/{a}").json()["size"] == 3  # sources untouched
+    assert admin.post(f"/v1/libraries/{target}/merge", json={"sources": ["nope"]}).status_code == 404
+    assert admin.post(f"/v1/libraries/{target}/merge", json={"sources": [target]}).status_code == 422
+    assert admin.post(f"/v1/libraries/{target}/merge", json={"sources": []}).status_code == 422
+
+
+def test_events_record_what_changed_and_who(admin, library, rng, server):
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    admin.patch(f"/v1/libraries/{library}", json={"tau": 0.6})
+    events = admin.get(f"/v1/libraries/{library}/events").json()["items"]
+    assert [e["kind"] for e in events] == ["library_created", "asset_added", "library_updated"]
+    assert {e["actor"] for e in events} == {"env-admin"}
+    assert events[1]["detail"]["size"] == 1
