@@ -125,9 +125,9 @@ def render(results: dict, args) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_section(text: str, path: Path = ROOT / "BENCHMARKS.md") -> None:
-    """Replace this benchmark's section of BENCHMARKS.md, keeping the others."""
-    start, end = "<!-- bench:solver -->", "<!-- /bench:solver -->"
+def write_section(text: str, name: str = "solver", path: Path = ROOT / "BENCHMARKS.md") -> None:
+    """Replace one benchmark's section of BENCHMARKS.md, keeping the others."""
+    start, end = f"<!-- bench:{name} -->", f"<!-- /bench:{name} -->"
     block = f"{start}\n{text}{end}"
     old = path.read_text() if path.exists() else "# Benchmarks\n\nNumbers from one run each; the command that made them is given with every table.\n"
     if start in old:

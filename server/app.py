@@ -18,6 +18,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from assetbridge.schemas import SpecMismatch
 
+from .auth import Authenticator
 from .db import open_database
 from .errors import ServiceError, Unprocessable
 from .metrics import Metrics
@@ -50,6 +51,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.service = LibraryService(db)
     app.state.metrics = Metrics()
+    app.state.authenticator = Authenticator(
+        db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
+    )
     for module in (libraries, assets, bridge, sharing, keys, health):
         app.include_router(module.router)
     _install_error_handlers(app, settings)

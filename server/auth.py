@@ -9,6 +9,8 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -59,17 +61,62 @@ def create_key(session: Session, role: Role, libraries: list[str] | None) -> tup
     return row, secret
 
 
-def authenticate(session: Session, authorization: str | None, env_admin_key: str | None) -> Principal:
-    if not authorization:
-        raise Unauthorized("missing Authorization: Bearer <key> header")
-    scheme, _, secret = authorization.partition(" ")
-    secret = secret.strip()
-    if scheme.lower() != "bearer" or not secret:
-        raise Unauthorized("the Authorization header must be 'Bearer <key>'")
-    digest = hash_key(secret)
-    if env_admin_key and hmac.compare_digest(digest, hash_key(env_admin_key)):
-        return Principal(ENV_ADMIN_ID, "admin", None)
-    row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == digest)).first()
-    if row is None or not hmac.compare_digest(row.key_hash, digest):
-        raise Unauthorized("unknown or revoked API key")
-    return Principal(row.id, row.role, None if row.libraries is None else frozenset(row.libraries))  # type: ignore[arg-type]
+class Authenticator:
+    """Turns an Authorization header into a Principal.
+
+    Lookups are cached per process for `ttl` seconds (keyed by the key's hash),
+    so the hot bridge path costs no query; revoking a key clears this
+    process's cache at once, other processes within `ttl`.
+    """
+
+    def __init__(self, db, env_admin_key: str | None, ttl: float = 2.0) -> None:
+        self.db = db
+        self._env_digest = hash_key(env_admin_key) if env_admin_key else None
+        self.ttl = ttl
+        self._cache: dict[str, tuple[Principal, float]] = {}
+        self._lock = threading.Lock()
+
+    def cached(self, authorization: str | None) -> Principal | None:
+        """The principal without touching the database, or None if a lookup is needed."""
+        if not authorization or self._env_digest is None and not self._cache:
+            return None
+        secret = authorization.partition(" ")[2].strip()
+        if not authorization[:7].lower() == "bearer " or not secret:
+            return None
+        digest = hash_key(secret)
+        if self._env_digest is not None and hmac.compare_digest(digest, self._env_digest):
+            return Principal(ENV_ADMIN_ID, "admin", None)
+        cached = self._cache.get(digest)
+        if cached is not None and cached[1] > time.monotonic():
+            return cached[0]
+        return None
+
+    def authenticate(self, authorization: str | None) -> Principal:
+        if not authorization:
+            raise Unauthorized("missing Authorization: Bearer <key> header")
+        scheme, _, secret = authorization.partition(" ")
+        secret = secret.strip()
+        if scheme.lower() != "bearer" or not secret:
+            raise Unauthorized("the Authorization header must be 'Bearer <key>'")
+        digest = hash_key(secret)
+        if self._env_digest is not None and hmac.compare_digest(digest, self._env_digest):
+            return Principal(ENV_ADMIN_ID, "admin", None)
+        now = time.monotonic()
+        cached = self._cache.get(digest)
+        if cached is not None and cached[1] > now:
+            return cached[0]
+        with self.db.read() as session:
+            row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == digest)).first()
+        if row is None or not hmac.compare_digest(row.key_hash, digest):
+            raise Unauthorized("unknown or revoked API key")
+        principal = Principal(row.id, row.role, None if row.libraries is None else frozenset(row.libraries))  # type: ignore[arg-type]
+        if self.ttl > 0:
+            with self._lock:
+                if len(self._cache) > 10_000:
+                    self._cache.clear()
+                self._cache[digest] = (principal, now + self.ttl)
+        return principal
+
+    def forget(self) -> None:
+        with self._lock:
+            self._cache.clear()

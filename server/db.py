@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
@@ -27,6 +28,7 @@ class Database:
     write_engine: Engine
     reader: sessionmaker[Session]
     writer: sessionmaker[Session]
+    _sqlite_writers: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def is_sqlite(self) -> bool:
@@ -39,7 +41,16 @@ class Database:
 
     @contextmanager
     def write(self) -> Iterator[Session]:
-        """A session whose transaction commits on success and rolls back on any error."""
+        """A session whose transaction commits on success and rolls back on any error.
+
+        On SQLite, writers of this process also queue on a lock first: SQLite's
+        own busy handler polls with growing sleeps, which makes waits unfair
+        and long under contention. Other processes still queue on the database lock.
+        """
+        if self.is_sqlite:
+            with self._sqlite_writers, self.writer() as session, session.begin():
+                yield session
+            return
         with self.writer() as session, session.begin():
             yield session
 

@@ -5,35 +5,41 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Header, Query, Request
+from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import Encoding
 
-from .auth import Principal, authenticate
+from .auth import Principal
 from .metrics import Metrics
 from .service import LibraryService
 from .settings import Settings
 
 
-def get_service(request: Request) -> LibraryService:
+# Dependencies are coroutines on purpose: FastAPI runs plain functions in its
+# thread pool, and each hop costs a GIL hand-off (up to the 5 ms switch interval).
+
+
+async def get_service(request: Request) -> LibraryService:
     return request.app.state.service
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-def current_key(
+async def current_key(
     request: Request,
     authorization: Annotated[str | None, Header(description="Bearer <API key>")] = None,
 ) -> Principal:
-    settings: Settings = request.app.state.settings
-    env_key = settings.admin_key.get_secret_value() if settings.admin_key else None
-    with request.app.state.service.db.read() as session:
-        return authenticate(session, authorization, env_key)
+    authenticator = request.app.state.authenticator
+    principal = authenticator.cached(authorization)
+    if principal is None:  # a database lookup: off the event loop
+        principal = await run_in_threadpool(authenticator.authenticate, authorization)
+    return principal
 
 
 ServiceDep = Annotated[LibraryService, Depends(get_service)]

@@ -335,14 +335,26 @@ class LibraryService:
     # ---- bridges -----------------------------------------------------------------
 
     def bridge(self, name: str, body: BridgeRequest) -> BridgeResponse:
-        with self.db.read() as session:
-            row = storage.get_library(session, name)
-            body.check_spec(row.spec())
-            library = self.cache.get(row.id, row.version)
-            if library is None:
-                library = storage.load_library(session, row)  # same snapshot as the version read above
-                self.cache.put(row.id, library)
+        library = self.cached_library(name)
+        body.check_spec(library.spec)
         return BridgeResponse.from_bridge(library.bridge(body.stats(), body.method), body.answer_encoding)
+
+    def cached_library(self, name: str) -> Library:
+        """The library as core.Library, from the cache when its version is current.
+
+        The hot path is one light query for (id, version); a miss loads the row
+        and its assets in one read snapshot.
+        """
+        found = storage.library_version(self.db.read_engine, name)
+        if found is None:
+            raise NotFound(f"library {name!r} not found")
+        library = self.cache.get(*found)
+        if library is None:
+            with self.db.read() as session:
+                row = storage.get_library(session, name)
+                library = storage.load_library(session, row)
+            self.cache.put(row.id, library)
+        return library
 
     # ---- sharing -----------------------------------------------------------------
 

@@ -19,6 +19,7 @@ class Settings(BaseSettings):
     db_pool_size: int = Field(10, ge=1)
     page_limit_max: int = Field(500, ge=1)
     idempotency_ttl_hours: int = Field(24 * 7, ge=1, description="how long Idempotency-Key answers are kept")
+    auth_cache_seconds: float = Field(2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes")
     retry_after_seconds: int = Field(2, ge=1, description="Retry-After sent with 503 when the database is unreachable")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import base64
 import binascii
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import Engine, delete, func, select
 from sqlalchemy.orm import Session
 
 from assetbridge.core import Library
@@ -23,6 +23,24 @@ def get_library(session: Session, name: str, *, lock: bool = False) -> LibraryRo
     if row is None:
         raise NotFound(f"library {name!r} not found")
     return row
+
+
+def library_version(engine: Engine, name: str) -> tuple[int, int] | None:
+    """(id, version) of a library by name, or None: the bridge path's only query.
+
+    A plain DBAPI cursor: through SQLAlchemy's statement layer the same lookup
+    costs about ten times as much, and this runs on every bridge.
+    """
+    marker = "?" if engine.dialect.paramstyle == "qmark" else "%s"
+    conn = engine.raw_connection()
+    try:
+        cursor = conn.cursor()
+        cursor.execute(f"select id, version from libraries where name = {marker}", (name,))
+        found = cursor.fetchone()
+        cursor.close()
+    finally:
+        conn.close()  # back to the pool, which rolls back on return
+    return None if found is None else (int(found[0]), int(found[1]))
 
 
 def library_size(session: Session, library_id: int) -> int:

@@ -1,8 +1,15 @@
-"""/v1/libraries/{name}/bridge: the prompt that best mixes the library for the posted statistics."""
+"""/v1/libraries/{name}/bridge: the prompt that best mixes the library for the posted statistics.
+
+The hot path of the service, so it reads the raw body and lets pydantic-core
+parse and validate it in one pass (FastAPI would decode the JSON in Python and
+validate afterwards), and answers with pydantic's own JSON encoding.
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from assetbridge.schemas import BridgeRequest, BridgeResponse, LibraryName
 
@@ -10,10 +17,27 @@ from ..deps import CurrentKey, MetricsDep, ServiceDep
 
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"])
 
+_BODY_SCHEMA = {
+    "required": True,
+    "content": {"application/json": {"schema": BridgeRequest.model_json_schema(ref_template="#/components/schemas/{model}")}},
+}
 
-@router.post("/bridge", response_model=BridgeResponse)
-def bridge(name: LibraryName, body: BridgeRequest, service: ServiceDep, metrics: MetricsDep, key: CurrentKey) -> BridgeResponse:
+
+def parse_body(raw: bytes) -> BridgeRequest:
+    try:
+        return BridgeRequest.model_validate_json(raw)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{"loc": ("body", *e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors(include_input=False)]
+        ) from None
+
+
+@router.post("/bridge", response_model=BridgeResponse, openapi_extra={"requestBody": _BODY_SCHEMA})
+async def bridge(name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey) -> Response:
     key.require("bridge", name)
+    body = parse_body(await request.body())
+    # On the event loop: one indexed query and a few small matrix products,
+    # cheaper than the thread-pool hop a plain function would take.
     answer = service.bridge(name, body)
     metrics.bridges.labels(method=body.method, empty=str(answer.empty).lower()).inc()
-    return answer
+    return Response(answer.model_dump_json(), media_type="application/json")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Request, Response, status
 from sqlalchemy import select
 
 from assetbridge.schemas import KeyCreate, KeyCreated, KeyOut
@@ -35,11 +35,12 @@ def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
-def revoke(key_id: str, service: ServiceDep, key: CurrentKey) -> Response:
+def revoke(key_id: str, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
     key.require("admin")
     with service.db.write() as session:
         row = session.get(ApiKeyRow, key_id)
         if row is None:
             raise NotFound(f"key {key_id!r} not found")
         session.delete(row)
+    request.app.state.authenticator.forget()
     return Response(status_code=status.HTTP_204_NO_CONTENT)

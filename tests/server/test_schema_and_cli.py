@@ -1,0 +1,86 @@
+"""Schema revisions, the migration itself, and the `assetbridge` command."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import sqlalchemy as sa
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+
+from assetbridge.server.app import create_app
+from assetbridge.server.db import open_database
+from assetbridge.server.models import Base
+from assetbridge.server.schema_version import SchemaMismatch, ensure_schema, head_revision
+from assetbridge.server.settings import Settings
+from live import LiveServer
+
+
+def cli(*args, url=None):
+    env = {**os.environ, **({"ASSETBRIDGE_DATABASE_URL": url} if url else {})}
+    return subprocess.run([sys.executable, "-m", "assetbridge.server.cli", *args], capture_output=True, text=True, env=env, cwd="/")
+
+
+def test_migration_creates_exactly_the_models(database_url):
+    db = open_database(Settings(database_url=database_url))
+    ensure_schema(db.write_engine, database_url)
+    with db.write_engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    db.dispose()
+    assert diff == []
+
+
+def test_server_refuses_a_database_at_another_revision(database_url):
+    db = open_database(Settings(database_url=database_url))
+    ensure_schema(db.write_engine, database_url)
+    with db.write_engine.begin() as conn:
+        conn.execute(sa.text("update alembic_version set version_num = 'ffff'"))
+    db.dispose()
+    with pytest.raises(SchemaMismatch, match="assetbridge db upgrade"):
+        create_app(Settings(database_url=database_url))
+    out = cli("serve", "--port", "1", url=database_url)
+    assert out.returncode == 2 and "assetbridge db upgrade" in out.stderr
+
+
+def test_server_refuses_a_foreign_non_empty_database(tmp_path):
+    url = f"sqlite:///{tmp_path / 'other.db'}"
+    engine = sa.create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(sa.text("create table customers (id integer)"))
+    engine.dispose()
+    with pytest.raises(SchemaMismatch, match="customers"):
+        create_app(Settings(database_url=url))
+
+
+def test_db_upgrade_current_and_keys_create_from_the_command_line(tmp_path):
+    url = f"sqlite:///{tmp_path / 'cli.db'}"
+    up = cli("db", "upgrade", "--database-url", url)
+    assert up.returncode == 0 and head_revision() in up.stdout
+    current = cli("db", "current", "--database-url", url)
+    assert current.stdout.split() == ["database:", head_revision(), "code:", head_revision()]
+    created = cli("keys", "create", "--role", "admin", "--database-url", url)
+    assert created.returncode == 0, created.stderr
+    secret = next(line.split()[1] for line in created.stdout.splitlines() if line.startswith("key:"))
+    live = LiveServer(Settings(database_url=url)).start()
+    try:
+        with live.client(secret) as admin:
+            assert admin.post("/v1/libraries", json={"name": "x", "feature_space": "f", "dim": 4, "prompt_len": 1}).status_code == 201
+        with live.client("ab_" + "x" * 43) as other:
+            assert other.get("/v1/libraries").status_code == 401
+    finally:
+        live.stop()
+
+
+def test_openapi_docs_are_served(tmp_path):
+    live = LiveServer(Settings(database_url=f"sqlite:///{tmp_path / 'docs.db'}")).start()
+    try:
+        with live.client(None) as anon:
+            spec = anon.get("/openapi.json").json()
+            assert anon.get("/docs").status_code == 200
+    finally:
+        live.stop()
+    assert "/v1/libraries/{name}/bridge" in spec["paths"]
+    assert "B64Tensor" in str(spec)
