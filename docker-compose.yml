@@ -1,8 +1,6 @@
 # assetbridge with PostgreSQL: `docker compose up`.
 # db: PostgreSQL with a health check; migrate: one-shot `assetbridge db upgrade`
 # once the database is healthy; server: starts after the migration succeeded.
-# The server and its `db upgrade` / `serve` commands land with the server issue;
-# until then the image builds the package and `migrate`/`server` fail fast.
 services:
   db:
     image: postgres:16

@@ -53,7 +53,16 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
         env = {**os.environ, "ASSETBRIDGE_ADMIN_KEY": KEY, "ASSETBRIDGE_DATABASE_URL": database_url}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
+            [
+                sys.executable,
+                "-m",
+                "assetbridge.server.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+            ],
             env=env,
         )
         for _ in range(300):
@@ -71,28 +80,44 @@ class Server:
 
 def fill_library(url: str, name: str, rng) -> None:
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {KEY}"}, timeout=30) as c:
-        r = c.post("/v1/libraries", json={"name": name, "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K})
+        r = c.post(
+            "/v1/libraries", json={"name": name, "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K}
+        )
         r.raise_for_status()
         for _ in range(K):
-            body = {"prompt": b64(rng.normal(scale=0.02, size=(LEN, DIM))), "mean": b64(rng.normal(size=DIM)),
-                    "std": b64(rng.uniform(0.5, 1.5, size=DIM)), "uncertainty": float(rng.uniform(0.2, 2))}
+            body = {
+                "prompt": b64(rng.normal(scale=0.02, size=(LEN, DIM))),
+                "mean": b64(rng.normal(size=DIM)),
+                "std": b64(rng.uniform(0.5, 1.5, size=DIM)),
+                "uncertainty": float(rng.uniform(0.2, 2)),
+            }
             c.post(f"/v1/libraries/{name}/assets", json=body).raise_for_status()
 
 
 def wrk(url: str, connections: int, seconds: int, body_file: Path | None, method: str = "POST") -> dict:
     script = Path(tempfile.mkstemp(suffix=".lua")[1])
-    lines = [f'wrk.method = "{method}"', f'wrk.headers["Authorization"] = "Bearer {KEY}"', 'wrk.headers["Content-Type"] = "application/json"']
+    lines = [
+        f'wrk.method = "{method}"',
+        f'wrk.headers["Authorization"] = "Bearer {KEY}"',
+        'wrk.headers["Content-Type"] = "application/json"',
+    ]
     if body_file is not None:
         lines.append(f'local f = io.open("{body_file}", "rb"); wrk.body = f:read("*a"); f:close()')
-    lines.append('function response(status, headers, body) if status >= 400 then io.stderr:write("HTTP " .. status .. "\\n") end end')
+    lines.append(
+        'function response(status, headers, body) if status >= 400 then io.stderr:write("HTTP " .. status .. "\\n") end end'
+    )
     script.write_text("\n".join(lines) + "\n")
     out = subprocess.run(
         ["wrk", "-t1", f"-c{connections}", f"-d{seconds}s", "--latency", "-s", str(script), url],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     script.unlink()
     text = out.stdout
-    errors = out.stderr.count("HTTP ") + int(re.search(r"Non-2xx or 3xx responses: (\d+)", text).group(1) if "Non-2xx" in text else 0)
+    errors = out.stderr.count("HTTP ") + int(
+        re.search(r"Non-2xx or 3xx responses: (\d+)", text).group(1) if "Non-2xx" in text else 0
+    )
     return {
         "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", text).group(1)),
         "p50": _ms(re.search(r"50%\s+([\d.]+\w+)", text).group(1)),
@@ -118,8 +143,15 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="assetbridge-bench-"))
     mean, std = rng.normal(size=DIM), rng.uniform(0.5, 1.5, size=DIM)
     (work / "bridge_b64.json").write_text(json.dumps({"mean": b64(mean), "std": b64(std)}))
-    (work / "bridge_list.json").write_text(json.dumps({"mean": mean.astype(np.float32).tolist(), "std": std.astype(np.float32).tolist()}))
-    submission = {"prompt": b64(rng.normal(scale=0.02, size=(LEN, DIM))), "mean": b64(mean), "std": b64(std), "uncertainty": 0.5}
+    (work / "bridge_list.json").write_text(
+        json.dumps({"mean": mean.astype(np.float32).tolist(), "std": std.astype(np.float32).tolist()})
+    )
+    submission = {
+        "prompt": b64(rng.normal(scale=0.02, size=(LEN, DIM))),
+        "mean": b64(mean),
+        "std": b64(std),
+        "uncertainty": 0.5,
+    }
     (work / "submit.json").write_text(json.dumps(submission))
     sizes = {name: (work / f"{name}.json").stat().st_size for name in ("bridge_b64", "bridge_list")}
 
@@ -134,11 +166,20 @@ def main() -> int:
             rows.append(("bridge, JSON lists", c, wrk(bridge, c, args.seconds, work / "bridge_list.json")))
         with httpx.Client(headers={"Authorization": f"Bearer {KEY}"}) as c:
             response_sizes = {
-                enc: len(c.post(bridge, content=(work / f"bridge_{enc}.json").read_bytes(), headers={"Content-Type": "application/json"}).content)
+                enc: len(
+                    c.post(
+                        bridge,
+                        content=(work / f"bridge_{enc}.json").read_bytes(),
+                        headers={"Content-Type": "application/json"},
+                    ).content
+                )
                 for enc in ("b64", "list")
             }
-        httpx.post(f"{server.url}/v1/libraries", headers={"Authorization": f"Bearer {KEY}"},
-                   json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K}).raise_for_status()
+        httpx.post(
+            f"{server.url}/v1/libraries",
+            headers={"Authorization": f"Bearer {KEY}"},
+            json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K},
+        ).raise_for_status()
         submits["SQLite"] = wrk(f"{server.url}/v1/libraries/submit/assets", 8, args.seconds, work / "submit.json")
     finally:
         server.stop()
@@ -151,9 +192,14 @@ def main() -> int:
     try:
         server = Server(f"{POSTGRES_URL}?options=-csearch_path%3D{schema}")
         try:
-            httpx.post(f"{server.url}/v1/libraries", headers={"Authorization": f"Bearer {KEY}"},
-                       json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K}).raise_for_status()
-            submits["PostgreSQL"] = wrk(f"{server.url}/v1/libraries/submit/assets", 8, args.seconds, work / "submit.json")
+            httpx.post(
+                f"{server.url}/v1/libraries",
+                headers={"Authorization": f"Bearer {KEY}"},
+                json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K},
+            ).raise_for_status()
+            submits["PostgreSQL"] = wrk(
+                f"{server.url}/v1/libraries/submit/assets", 8, args.seconds, work / "submit.json"
+            )
         finally:
             server.stop()
     finally:
@@ -189,7 +235,9 @@ def render(rows, submits, sizes, response_sizes, args) -> str:
     ]
     for name, c, r in rows:
         ceiling = by[("GET /healthz", c)]["rps"]
-        lines.append(f"| {name} | {c} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rps'] / ceiling:.2f} | {r['errors']} |")
+        lines.append(
+            f"| {name} | {c} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rps'] / ceiling:.2f} | {r['errors']} |"
+        )
     lines += ["", "| ratio | 1 client | 8 clients | goal |", "|---|---|---|---|"]
     lines.append(
         "| base64 bridge / healthz | "
@@ -201,9 +249,16 @@ def render(rows, submits, sizes, response_sizes, args) -> str:
         + " | ".join(f"{by[('bridge, base64', c)]['rps'] / by[('bridge, JSON lists', c)]['rps']:.2f}" for c in (1, 8))
         + " | >= 5 |"
     )
-    lines.append(f"| base64 bridge p99 (ms) | {by[('bridge, base64', 1)]['p99']:.2f} | {by[('bridge, base64', 8)]['p99']:.2f} | < 10 at 8 |")
-    lines += ["", "Asset submissions into one library (K_max = 32, base64 tensors, 8 connections):", "",
-              "| database | submissions/s | p50 (ms) | p99 (ms) | errors |", "|---|---|---|---|---|"]
+    lines.append(
+        f"| base64 bridge p99 (ms) | {by[('bridge, base64', 1)]['p99']:.2f} | {by[('bridge, base64', 8)]['p99']:.2f} | < 10 at 8 |"
+    )
+    lines += [
+        "",
+        "Asset submissions into one library (K_max = 32, base64 tensors, 8 connections):",
+        "",
+        "| database | submissions/s | p50 (ms) | p99 (ms) | errors |",
+        "|---|---|---|---|---|",
+    ]
     for db, r in submits.items():
         lines.append(f"| {db} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['errors']} |")
     return "\n".join(lines) + "\n"

@@ -35,7 +35,10 @@ def make_problem(k: int, c: int, rng: np.random.Generator):
     mixes = rng.dirichlet(np.full(8, 0.3), size=k)
     means = base_mean + 0.3 * mixes @ directions + 0.1 * rng.normal(size=(k, c))
     stds = base_std * rng.uniform(0.8, 1.2, size=(k, c))
-    target = np.r_[base_mean + 0.3 * rng.dirichlet(np.ones(8)) @ directions + 0.15 * rng.normal(size=c), base_std * rng.uniform(0.8, 1.2, size=c)]
+    target = np.r_[
+        base_mean + 0.3 * rng.dirichlet(np.ones(8)) @ directions + 0.15 * rng.normal(size=c),
+        base_std * rng.uniform(0.8, 1.2, size=c),
+    ]
     return np.hstack([means, stds]), target, rng.uniform(0.2, 2.0, size=k)
 
 
@@ -72,7 +75,7 @@ def bench_shape(k: int, c: int, problems: int, repeats: int, lam: float, rng) ->
         j = {}
         for name, fn in methods.items():
             reps = max(3, repeats // 20) if name == "cvxpy" else repeats
-            times[name].append(time_call(lambda: fn(stats, target, u), reps))
+            times[name].append(time_call(lambda fn=fn, s=stats, t=target, w=u: fn(s, t, w), reps))
             j[name] = objective(stats, target, u, lam, fn(stats, target, u))
         best = min(j.values())
         for name in methods:
@@ -111,13 +114,17 @@ def render(results: dict, args) -> str:
         for name in ("exact", "paper", "quadprog", "cvxpy"):
             t = r["times"][name]
             lines.append(f"| {k} | {c} | {name} | {1e6 * t:.0f} | {t / paper:.2f} | {r['gaps'][name]:.2e} |")
-    lines += ["", "Cached path (Library.bridge: Gram and prompts cached per library version; one A^T b, a K x K solve, one K x L*C product):", ""]
+    lines += [
+        "",
+        "Cached path (Library.bridge: Gram and prompts cached per library version; one A^T b, a K x K solve, one K x L*C product):",
+        "",
+    ]
     lines += ["| K | C | exact (us) | paper (us) | exact / paper |", "|---|---|---|---|---|"]
     for (k, c), r in results.items():
         e, p = r["cached"]["exact"], r["cached"]["paper"]
         lines.append(f"| {k} | {c} | {1e6 * e:.0f} | {1e6 * p:.0f} | {e / p:.2f} |")
     lines += [""]
-    for (k, c), r in results.items():
+    for (k, _c), r in results.items():
         lines.append(
             f"- K={k}: the paper's clip zeroes {r['clipped']:.1f} of {k} weights on average and its J is "
             f"{100 * r['mean_gap_paper']:.2f}% above the exact minimum (worst {100 * r['gaps']['paper']:.2f}%)."
@@ -129,7 +136,11 @@ def write_section(text: str, name: str = "solver", path: Path = ROOT / "BENCHMAR
     """Replace one benchmark's section of BENCHMARKS.md, keeping the others."""
     start, end = f"<!-- bench:{name} -->", f"<!-- /bench:{name} -->"
     block = f"{start}\n{text}{end}"
-    old = path.read_text() if path.exists() else "# Benchmarks\n\nNumbers from one run each; the command that made them is given with every table.\n"
+    old = (
+        path.read_text()
+        if path.exists()
+        else "# Benchmarks\n\nNumbers from one run each; the command that made them is given with every table.\n"
+    )
     if start in old:
         head, rest = old.split(start, 1)
         new = head + block + rest.split(end, 1)[1]

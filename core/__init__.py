@@ -1,10 +1,27 @@
 """The IDEA method's math on numpy arrays: W2, the bridge solver, the budget rule,
 and an in-memory Library. No I/O, no framework."""
 
-from .bridge import BRIDGE_METHODS, BridgeMethod, BridgeSolution, bridge_weights, center_stats, evaluate_bridge, solve_bridge
+from .bridge import (
+    BRIDGE_METHODS,
+    BridgeMethod,
+    BridgeSolution,
+    bridge_weights,
+    center_stats,
+    evaluate_bridge,
+    solve_bridge,
+)
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, keep_share, nearest_asset
 from .distance import gaussian_w2, pairwise_w2, split_stats, stack_stats, stats_w2
-from .library import Asset, Library, LibraryBridge, LibrarySpec, SubmitOutcome, merge_into, merge_libraries, new_asset_id
+from .library import (
+    Asset,
+    Library,
+    LibraryBridge,
+    LibrarySpec,
+    SubmitOutcome,
+    merge_into,
+    merge_libraries,
+    new_asset_id,
+)
 
 __all__ = [
     "BRIDGE_METHODS",

@@ -10,8 +10,9 @@ matrix-vector product, a small K x K solve and one K x (L*C) product.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
-from typing import Iterable, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -80,7 +81,7 @@ class LibraryBridge:
     version: int
 
     def weight_map(self) -> dict[str, float]:
-        return {aid: float(w) for aid, w in zip(self.asset_ids, self.weights)}
+        return {aid: float(w) for aid, w in zip(self.asset_ids, self.weights, strict=True)}
 
 
 @dataclass

@@ -19,13 +19,17 @@ from .errors import SpecMismatch
 from .library import Strict
 from .tensor import Matrix, Vector
 
-Uncertainty = Annotated[float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")]
+Uncertainty = Annotated[
+    float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")
+]
 AgentId = Annotated[str, StringConstraints(min_length=1, max_length=128)]
 
 
 def check_width(vector: Vector, dim: int, loc: tuple[str | int, ...]) -> None:
     if vector.shape != (dim,):
-        raise SpecMismatch(loc, f"expected shape [{dim}] (the library's dim), got {list(vector.shape)}", "shape_mismatch")
+        raise SpecMismatch(
+            loc, f"expected shape [{dim}] (the library's dim), got {list(vector.shape)}", "shape_mismatch"
+        )
 
 
 class Moments(Strict):

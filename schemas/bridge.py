@@ -40,7 +40,7 @@ class BridgeResponse(BaseModel):
     library_version: int
 
     @classmethod
-    def from_bridge(cls, bridge: LibraryBridge, encoding: Encoding) -> "BridgeResponse":
+    def from_bridge(cls, bridge: LibraryBridge, encoding: Encoding) -> BridgeResponse:
         if bridge.empty:
             return cls(empty=True, weights={}, library_version=bridge.version)
         half = bridge.stats.shape[0] // 2

@@ -62,7 +62,7 @@ class LibraryUpdate(Strict):
     merge_rule: MergeRule | None = None
 
     @model_validator(mode="after")
-    def _something_to_change(self) -> "LibraryUpdate":
+    def _something_to_change(self) -> LibraryUpdate:
         if not self.model_fields_set:
             raise ValueError("give at least one of k_max, lam, tau, merge_rule")
         for name in self.model_fields_set:

@@ -58,7 +58,7 @@ class LibraryFile:
         return len(self.asset_ids)
 
     @classmethod
-    def from_library(cls, library: Library, provenance: dict | None = None) -> "LibraryFile":
+    def from_library(cls, library: Library, provenance: dict | None = None) -> LibraryFile:
         spec = library.spec
         k = library.size
         return cls(
@@ -133,7 +133,7 @@ class LibraryFile:
         }
 
     @classmethod
-    def decode(cls, data: bytes) -> "LibraryFile":
+    def decode(cls, data: bytes) -> LibraryFile:
         """Parse and validate a library file; raise LibraryFileError saying what is wrong."""
         metadata = _read_metadata(data)
         try:
@@ -146,7 +146,9 @@ class LibraryFile:
             raise LibraryFileError(f"unexpected tensors {sorted(unknown)} / missing tensors {missing}")
         for name, array in tensors.items():
             if array.dtype != TENSOR_DTYPES[name]:
-                raise LibraryFileError(f"tensor {name!r} has dtype {array.dtype}, expected {np.dtype(TENSOR_DTYPES[name])}")
+                raise LibraryFileError(
+                    f"tensor {name!r} has dtype {array.dtype}, expected {np.dtype(TENSOR_DTYPES[name])}"
+                )
         claimed = metadata.pop("checksum", None)
         if claimed is None or claimed != _checksum(tensors, metadata):
             raise LibraryFileError("checksum mismatch: the file was altered or is incomplete")
@@ -183,11 +185,17 @@ class LibraryFile:
         for name, (got, want) in shapes.items():
             if got != want:
                 raise LibraryFileError(f"tensor {name!r} has shape {list(got)}, the spec and ids say {list(want)}")
-        if self.source_stats is not None and (self.source_stats.ndim != 2 or self.source_stats.shape[1] != 2 * spec.dim):
-            raise LibraryFileError(f"source_stats has shape {list(self.source_stats.shape)}, expected [M, {2 * spec.dim}]")
+        if self.source_stats is not None and (
+            self.source_stats.ndim != 2 or self.source_stats.shape[1] != 2 * spec.dim
+        ):
+            raise LibraryFileError(
+                f"source_stats has shape {list(self.source_stats.shape)}, expected [M, {2 * spec.dim}]"
+            )
         if not all(isinstance(i, str) and 0 < len(i) <= 64 for i in self.asset_ids) or len(set(self.asset_ids)) != k:
             raise LibraryFileError("asset_ids must be unique non-empty strings")
-        if len(self.agent_ids) != k or not all(a is None or (isinstance(a, str) and len(a) <= 128) for a in self.agent_ids):
+        if len(self.agent_ids) != k or not all(
+            a is None or (isinstance(a, str) and len(a) <= 128) for a in self.agent_ids
+        ):
             raise LibraryFileError("agent_ids must list one string or null per asset")
         for name in ("prompts", "stats", "uncertainty", "source_stats"):
             array = getattr(self, name)

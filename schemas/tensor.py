@@ -56,7 +56,7 @@ class Tensor:
     # ---- decode / encode -------------------------------------------------------
 
     @classmethod
-    def decode(cls, value: Any) -> "Tensor":
+    def decode(cls, value: Any) -> Tensor:
         if isinstance(value, Tensor):
             array, encoding = value.array, value.encoding
         elif isinstance(value, dict):
@@ -93,7 +93,9 @@ class Tensor:
         )
 
     @classmethod
-    def __get_pydantic_json_schema__(cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+    def __get_pydantic_json_schema__(
+        cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler
+    ) -> JsonSchemaValue:
         nested: dict[str, Any] = {"type": "number"}
         for _ in range(cls.ndim or 1):
             nested = {"type": "array", "items": nested}
@@ -144,7 +146,7 @@ def _decode_b64(value: dict) -> np.ndarray:
     if set(value) != {"dtype", "shape", "b64"}:
         raise ValueError(f"a base64 tensor has exactly the keys dtype, shape, b64; got {sorted(value)}")
     dtype_name, shape, payload = value["dtype"], value["shape"], value["b64"]
-    if dtype_name not in WIRE_DTYPES:
+    if not isinstance(dtype_name, str) or dtype_name not in WIRE_DTYPES:
         raise ValueError(f"unknown dtype {dtype_name!r}; expected one of {list(WIRE_DTYPES)}")
     if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
         raise ValueError("shape must be a list of non-negative integers")

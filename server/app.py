@@ -37,6 +37,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or settings_from_env()
     db = open_database(settings)
     ensure_schema(db.write_engine, settings.database_url)
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         yield
@@ -66,7 +67,9 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(ServiceError)
     def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         if isinstance(exc, Unprocessable):
-            return JSONResponse({"detail": [{"loc": list(exc.loc), "msg": exc.detail, "type": exc.kind}]}, status_code=422)
+            return JSONResponse(
+                {"detail": [{"loc": list(exc.loc), "msg": exc.detail, "type": exc.kind}]}, status_code=422
+            )
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
         return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
 
@@ -77,7 +80,10 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(RequestValidationError)
     def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
         # Keep loc/msg/type; drop the echoed input, which can be a whole tensor.
-        items = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))} for e in exc.errors()]
+        items = [
+            {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+            for e in exc.errors()
+        ]
         return JSONResponse({"detail": items}, status_code=422)
 
     def _unavailable(_request: Request, exc: Exception) -> JSONResponse:
@@ -144,8 +150,14 @@ class BodyLimitMiddleware:
 
 
 async def _too_large(send, limit: int) -> None:
-    body = ('{"detail":"request body exceeds the limit of %d bytes"}' % limit).encode()
-    await send({"type": "http.response.start", "status": 413, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    body = f'{{"detail":"request body exceeds the limit of {limit} bytes"}}'.encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 413,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 

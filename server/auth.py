@@ -55,7 +55,12 @@ def new_key() -> tuple[str, str]:
 
 def create_key(session: Session, role: Role, libraries: list[str] | None) -> tuple[ApiKeyRow, str]:
     key_id, secret = new_key()
-    row = ApiKeyRow(id=key_id, key_hash=hash_key(secret), role=role, libraries=sorted(set(libraries)) if libraries is not None else None)
+    row = ApiKeyRow(
+        id=key_id,
+        key_hash=hash_key(secret),
+        role=role,
+        libraries=sorted(set(libraries)) if libraries is not None else None,
+    )
     session.add(row)
     session.flush()
     return row, secret

@@ -14,20 +14,27 @@ DEFAULT_DATABASE = "sqlite:///./assetbridge.db"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="assetbridge", description="Shared test-time-adaptation assets for embodied agents.")
+    parser = argparse.ArgumentParser(
+        prog="assetbridge", description="Shared test-time-adaptation assets for embodied agents."
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
     serve = commands.add_parser("serve", help="run the asset-library server")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--database-url", default=None, help=f"SQLAlchemy URL (default $ASSETBRIDGE_DATABASE_URL or {DEFAULT_DATABASE})")
+    serve.add_argument(
+        "--database-url", default=None, help=f"SQLAlchemy URL (default $ASSETBRIDGE_DATABASE_URL or {DEFAULT_DATABASE})"
+    )
     serve.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     serve.add_argument("--log-level", default="info")
     serve.set_defaults(run=_serve)
 
     db = commands.add_parser("db", help="database schema")
     db_commands = db.add_subparsers(dest="db_command", required=True)
-    for name, helptext in (("upgrade", "migrate the database to this version's schema"), ("current", "print the schema revision")):
+    for name, helptext in (
+        ("upgrade", "migrate the database to this version's schema"),
+        ("current", "print the schema revision"),
+    ):
         sub = db_commands.add_parser(name, help=helptext)
         sub.add_argument("--database-url", default=None)
         sub.set_defaults(run=_db)

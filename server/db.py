@@ -9,9 +9,9 @@ server processes.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
-import threading
 from dataclasses import dataclass, field
 
 from sqlalchemy import Engine, create_engine, event

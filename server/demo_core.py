@@ -32,12 +32,16 @@ def run_core_demo(*, dim: int, prompt_len: int, k_max: int, environments: int, t
         stats = environment(mix)
         prompt = rng.normal(scale=0.02, size=(prompt_len, dim))
         library.submit(prompt, stats, uncertainty=float(rng.uniform(0.2, 1.5)))
-    print(f"library: {library.size} assets (budget {k_max}) carrying {library.submissions} submissions, version {library.version}")
+    print(
+        f"library: {library.size} assets (budget {k_max}) carrying {library.submissions} submissions, version {library.version}"
+    )
     print(f"footprint: {footprint_kb(library):.1f} KB as float32\n")
 
     stats = library.stats_matrix().astype(np.float64)
     u = np.array([a.uncertainty for a in library.assets])
-    print(f"{'target':>6} {'W2 to nearest':>14} {'bridge W2':>10} {'J exact':>10} {'J paper':>10} {'paper/exact':>11} {'support':>8}")
+    print(
+        f"{'target':>6} {'W2 to nearest':>14} {'bridge W2':>10} {'J exact':>10} {'J paper':>10} {'paper/exact':>11} {'support':>8}"
+    )
     for t in range(targets):
         target = environment(rng.dirichlet(np.full(6, 0.5)))
         nearest = float(np.min(np.linalg.norm(stats - target, axis=1)))

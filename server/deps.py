@@ -14,7 +14,6 @@ from .metrics import Metrics
 from .service import LibraryService
 from .settings import Settings
 
-
 # Dependencies are coroutines on purpose: FastAPI runs plain functions in its
 # thread pool, and each hop costs a GIL hand-off (up to the 5 ms switch interval).
 

@@ -44,3 +44,23 @@ class Unprocessable(ServiceError):
         super().__init__(detail)
         self.loc = loc
         self.kind = kind
+
+
+def documented(*statuses: int) -> dict[int | str, dict]:
+    """OpenAPI `responses` entries for error statuses, all with the {"detail": ...} body."""
+    from assetbridge.schemas import ErrorBody
+
+    meaning = {
+        400: "bad request (e.g. a cursor this server did not hand out)",
+        401: "missing or unknown API key",
+        403: "the key's role or scope does not allow this",
+        404: "no such library, asset or key",
+        409: "the name is taken",
+        413: "request body over the limit",
+        422: "a field is malformed or does not fit the library (the location names it)",
+        503: "the database is unreachable; retry after Retry-After seconds",
+    }
+    return {s: {"model": ErrorBody, "description": meaning[s]} for s in statuses}
+
+
+ERRORS = documented(400, 401, 403, 404, 409, 413, 422, 503)

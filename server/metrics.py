@@ -24,10 +24,16 @@ class Metrics:
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5),
             registry=self.registry,
         )
-        self.bridges = Counter("assetbridge_bridges_total", "bridges answered", ["method", "empty"], registry=self.registry)
-        self.submissions = Counter("assetbridge_submissions_total", "asset submissions", ["action"], registry=self.registry)
+        self.bridges = Counter(
+            "assetbridge_bridges_total", "bridges answered", ["method", "empty"], registry=self.registry
+        )
+        self.submissions = Counter(
+            "assetbridge_submissions_total", "asset submissions", ["action"], registry=self.registry
+        )
         self.merges = Counter("assetbridge_merges_total", "assets merged under the budget", registry=self.registry)
-        self.library_size = Gauge("assetbridge_library_size", "assets in a library", ["library"], registry=self.registry)
+        self.library_size = Gauge(
+            "assetbridge_library_size", "assets in a library", ["library"], registry=self.registry
+        )
 
     def render(self, sizes: dict[str, int]) -> bytes:
         self.library_size.clear()

@@ -154,7 +154,9 @@ class LibraryService:
                 )
                 session.add(row)
                 session.flush()
-                storage.record_event(session, row.name, "library_created", actor.key_id, spec=body.model_dump(exclude={"name"}))
+                storage.record_event(
+                    session, row.name, "library_created", actor.key_id, spec=body.model_dump(exclude={"name"})
+                )
                 return library_out(row, 0)
         except IntegrityError:  # a concurrent create won the race on the unique name
             raise Conflict(f"library {body.name!r} already exists") from None
@@ -189,7 +191,9 @@ class LibraryService:
             for key, value in changes.items():
                 setattr(row, key, value)
             row.touch()
-            storage.record_event(session, name, "library_updated", actor.key_id, changes=changes, merges=merges, version=row.version)
+            storage.record_event(
+                session, name, "library_updated", actor.key_id, changes=changes, merges=merges, version=row.version
+            )
             session.flush()
             return library_out(row, storage.library_size(session, row.id))
 
@@ -211,7 +215,9 @@ class LibraryService:
     def delete_library(self, name: str, actor: Principal) -> None:
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
-            storage.record_event(session, name, "library_deleted", actor.key_id, version=row.version, submissions=row.submissions)
+            storage.record_event(
+                session, name, "library_deleted", actor.key_id, version=row.version, submissions=row.submissions
+            )
             session.delete(row)
 
     def put_source_stats(self, name: str, body: SourceStats, actor: Principal) -> dict:
@@ -221,7 +227,9 @@ class LibraryService:
             matrix = body.matrix().astype("<f4")
             row.source_stats, row.source_layers = matrix.tobytes(), matrix.shape[0]
             row.touch()
-            storage.record_event(session, name, "source_stats_set", actor.key_id, layers=matrix.shape[0], version=row.version)
+            storage.record_event(
+                session, name, "source_stats_set", actor.key_id, layers=matrix.shape[0], version=row.version
+            )
             return {"layers": matrix.shape[0], "library_version": row.version}
 
     def get_source_stats(self, name: str, encoding: Encoding) -> dict:
@@ -232,13 +240,17 @@ class LibraryService:
             raise NotFound(f"library {name!r} has no source statistics")
         half = matrix.shape[1] // 2
         return {
-            "layers": [{"mean": Vector(m[:half]).encode(encoding), "std": Vector(m[half:]).encode(encoding)} for m in matrix],
+            "layers": [
+                {"mean": Vector(m[:half]).encode(encoding), "std": Vector(m[half:]).encode(encoding)} for m in matrix
+            ],
             "library_version": row.version,
         }
 
     # ---- assets ------------------------------------------------------------------
 
-    def submit(self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal) -> tuple[dict, str | None]:
+    def submit(
+        self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
+    ) -> tuple[dict, str | None]:
         """Returns (response JSON, action or None for a replay)."""
         request_hash = submission_hash(body) if idempotency_key else ""
         with self.db.write() as session:
@@ -246,12 +258,16 @@ class LibraryService:
             body.check_spec(row.spec())
             if idempotency_key:
                 previous = session.scalars(
-                    select(IdempotencyRow).where(IdempotencyRow.library_id == row.id, IdempotencyRow.key == idempotency_key)
+                    select(IdempotencyRow).where(
+                        IdempotencyRow.library_id == row.id, IdempotencyRow.key == idempotency_key
+                    )
                 ).first()
                 if previous is not None:
                     if previous.request_hash != request_hash:
                         raise Unprocessable(
-                            "this Idempotency-Key was used with a different body", ("header", "Idempotency-Key"), "idempotency_conflict"
+                            "this Idempotency-Key was used with a different body",
+                            ("header", "Idempotency-Key"),
+                            "idempotency_conflict",
                         )
                     return previous.response, None
             incoming = Asset(
@@ -263,14 +279,18 @@ class LibraryService:
                 agent_id=body.agent_id,
             )
             outcome = self._submit_locked(session, row, incoming, actor, keep_id=True)
-            response = SubmitResponse(action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version).model_dump(
-                mode="json"
-            )
+            response = SubmitResponse(
+                action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version
+            ).model_dump(mode="json")
             if idempotency_key:
-                session.add(IdempotencyRow(library_id=row.id, key=idempotency_key, request_hash=request_hash, response=response))
+                session.add(
+                    IdempotencyRow(library_id=row.id, key=idempotency_key, request_hash=request_hash, response=response)
+                )
             return response, outcome.action
 
-    def _submit_locked(self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool) -> Outcome:
+    def _submit_locked(
+        self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool
+    ) -> Outcome:
         """Insert below the budget, else merge into the nearest asset. The caller holds the library lock."""
         stats = storage.asset_stats(session, row.id)
         now = utcnow()
@@ -301,12 +321,21 @@ class LibraryService:
         version = row.touch()
         size = len(stats) + (action == "added")
         storage.record_event(
-            session, row.name, f"asset_{action}", actor.key_id, asset_id=asset.id, count=asset.count, size=size, version=version
+            session,
+            row.name,
+            f"asset_{action}",
+            actor.key_id,
+            asset_id=asset.id,
+            count=asset.count,
+            size=size,
+            version=version,
         )
         session.flush()
         return Outcome(action, asset)
 
-    def list_assets(self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding) -> Page[AssetOut]:
+    def list_assets(
+        self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding
+    ) -> Page[AssetOut]:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
             row = storage.get_library(session, name)
@@ -317,12 +346,15 @@ class LibraryService:
         more = len(rows) > limit
         rows = rows[:limit]
         return Page[AssetOut](
-            items=[asset_out(r, tensors, encoding) for r in rows], next_cursor=storage.encode_cursor(rows[-1].seq) if more else None
+            items=[asset_out(r, tensors, encoding) for r in rows],
+            next_cursor=storage.encode_cursor(rows[-1].seq) if more else None,
         )
 
     def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:
         with self.db.read() as session:
-            return asset_out(storage.get_asset(session, storage.get_library(session, name), asset_id), tensors, encoding)
+            return asset_out(
+                storage.get_asset(session, storage.get_library(session, name), asset_id), tensors, encoding
+            )
 
     def delete_asset(self, name: str, asset_id: str, actor: Principal) -> None:
         with self.db.write() as session:
@@ -330,7 +362,9 @@ class LibraryService:
             asset = storage.get_asset(session, row, asset_id)
             session.delete(asset)
             version = row.touch()
-            storage.record_event(session, name, "asset_deleted", actor.key_id, asset_id=asset_id, count=asset.count, version=version)
+            storage.record_event(
+                session, name, "asset_deleted", actor.key_id, asset_id=asset_id, count=asset.count, version=version
+            )
 
     # ---- bridges -----------------------------------------------------------------
 
@@ -362,7 +396,12 @@ class LibraryService:
         with self.db.read() as session:
             row = storage.get_library(session, name)
             library = storage.load_library(session, row)
-        provenance = {"library": name, "version": row.version, "submissions": row.submissions, "exported_at": utcnow().isoformat()}
+        provenance = {
+            "library": name,
+            "version": row.version,
+            "submissions": row.submissions,
+            "exported_at": utcnow().isoformat(),
+        }
         return LibraryFile.from_library(library, provenance).encode()
 
     def import_file(self, name: str, data: bytes, actor: Principal) -> MergeResult:
@@ -378,7 +417,10 @@ class LibraryService:
                 raise Unprocessable(str(exc), ("body",), "library_file") from None
             tally = self._absorb(session, row, incoming.to_library().assets, actor)
             if incoming.source_stats is not None and row.source_stats is None:
-                row.source_stats, row.source_layers = incoming.source_stats.astype("<f4").tobytes(), incoming.source_stats.shape[0]
+                row.source_stats, row.source_layers = (
+                    incoming.source_stats.astype("<f4").tobytes(),
+                    incoming.source_stats.shape[0],
+                )
                 row.touch()
             storage.record_event(
                 session, name, "imported", actor.key_id, provenance=incoming.provenance, version=row.version, **tally
@@ -402,7 +444,15 @@ class LibraryService:
                         )
                 assets.extend(r.to_core() for r in storage.asset_rows(session, other.id))
             tally = self._absorb(session, row, assets, actor)
-            storage.record_event(session, name, "merged_from", actor.key_id, sources=list(dict.fromkeys(sources)), version=row.version, **tally)
+            storage.record_event(
+                session,
+                name,
+                "merged_from",
+                actor.key_id,
+                sources=list(dict.fromkeys(sources)),
+                version=row.version,
+                **tally,
+            )
             return MergeResult(library_version=row.version, **tally)
 
     def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
@@ -421,7 +471,11 @@ class LibraryService:
             if after is not None:
                 query = query.where(EventRow.id > after)
             rows = list(session.scalars(query))
-            if not rows and after is None and session.scalars(select(LibraryRow.id).where(LibraryRow.name == name)).first() is None:
+            if (
+                not rows
+                and after is None
+                and session.scalars(select(LibraryRow.id).where(LibraryRow.name == name)).first() is None
+            ):
                 raise NotFound(f"library {name!r} has no events and does not exist")
         more = len(rows) > limit
         rows = rows[:limit]

@@ -11,15 +11,21 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="ASSETBRIDGE_", extra="ignore")
 
-    database_url: str = Field("sqlite:///./assetbridge.db", description="SQLAlchemy URL; sqlite:///file or postgresql+psycopg://...")
-    admin_key: SecretStr | None = Field(None, description="bootstrap admin key (never stored, compared in constant time)")
+    database_url: str = Field(
+        "sqlite:///./assetbridge.db", description="SQLAlchemy URL; sqlite:///file or postgresql+psycopg://..."
+    )
+    admin_key: SecretStr | None = Field(
+        None, description="bootstrap admin key (never stored, compared in constant time)"
+    )
     max_body_bytes: int = Field(4 << 20, ge=1024, description="request body limit; larger bodies get 413")
     max_import_bytes: int = Field(256 << 20, ge=1024, description="body limit of POST .../import")
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
     db_pool_size: int = Field(10, ge=1)
     page_limit_max: int = Field(500, ge=1)
     idempotency_ttl_hours: int = Field(24 * 7, ge=1, description="how long Idempotency-Key answers are kept")
-    auth_cache_seconds: float = Field(2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes")
+    auth_cache_seconds: float = Field(
+        2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes"
+    )
     retry_after_seconds: int = Field(2, ge=1, description="Retry-After sent with 503 when the database is unreachable")
 
 

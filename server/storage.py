@@ -51,7 +51,9 @@ def library_sizes(session: Session, library_ids: list[int]) -> dict[int, int]:
     if not library_ids:
         return {}
     rows = session.execute(
-        select(AssetRow.library_id, func.count()).where(AssetRow.library_id.in_(library_ids)).group_by(AssetRow.library_id)
+        select(AssetRow.library_id, func.count())
+        .where(AssetRow.library_id.in_(library_ids))
+        .group_by(AssetRow.library_id)
     )
     sizes = {lid: 0 for lid in library_ids}
     sizes.update({lid: n for lid, n in rows})

@@ -10,7 +10,9 @@ DIM, LEN = 8, 2
 
 
 def make_library(client, name, dim=DIM, prompt_len=LEN, **extra):
-    r = client.post("/v1/libraries", json={"name": name, "feature_space": "test@1", "dim": dim, "prompt_len": prompt_len, **extra})
+    r = client.post(
+        "/v1/libraries", json={"name": name, "feature_space": "test@1", "dim": dim, "prompt_len": prompt_len, **extra}
+    )
     assert r.status_code == 201, r.text
     return r.json()
 

@@ -43,7 +43,9 @@ def test_database_stores_float32_tensors_as_raw_bytes(database_url):
     import sqlalchemy as sa
 
     engine = sa.create_engine(database_url)
-    table = sa.Table("probe", sa.MetaData(), sa.Column("id", sa.Integer, primary_key=True), sa.Column("data", sa.LargeBinary))
+    table = sa.Table(
+        "probe", sa.MetaData(), sa.Column("id", sa.Integer, primary_key=True), sa.Column("data", sa.LargeBinary)
+    )
     table.metadata.create_all(engine)
     values = np.random.default_rng(0).normal(size=(4, 768)).astype(np.float32)
     with engine.begin() as conn:
@@ -56,6 +58,8 @@ def test_database_stores_float32_tensors_as_raw_bytes(database_url):
 
 @pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"]])
 def test_cli_answers_help(argv):
-    out = subprocess.run([sys.executable, "-m", "assetbridge.server.cli", *argv], capture_output=True, text=True, cwd="/")
+    out = subprocess.run(
+        [sys.executable, "-m", "assetbridge.server.cli", *argv], capture_output=True, text=True, cwd="/"
+    )
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()

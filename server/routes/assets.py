@@ -10,12 +10,18 @@ from fastapi.responses import JSONResponse
 from assetbridge.schemas import AssetOut, AssetSubmission, LibraryName, Page, SubmitResponse
 
 from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, MetricsDep, ServiceDep
+from ..errors import ERRORS
 
-router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"])
+router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"], responses=ERRORS)
 
 IdempotencyKey = Annotated[
     str | None,
-    Header(alias="Idempotency-Key", min_length=1, max_length=256, description="replays with the same key and body return the first answer"),
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=256,
+        description="replays with the same key and body return the first answer",
+    ),
 ]
 AssetId = Annotated[str, Path(min_length=1, max_length=64)]
 Include = Annotated[Literal["tensors"] | None, Query(description="include=tensors adds prompt, mean and std")]
@@ -23,7 +29,12 @@ Include = Annotated[Literal["tensors"] | None, Query(description="include=tensor
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SubmitResponse)
 def submit_asset(
-    name: LibraryName, body: AssetSubmission, service: ServiceDep, metrics: MetricsDep, key: CurrentKey, idempotency_key: IdempotencyKey = None
+    name: LibraryName,
+    body: AssetSubmission,
+    service: ServiceDep,
+    metrics: MetricsDep,
+    key: CurrentKey,
+    idempotency_key: IdempotencyKey = None,
 ) -> JSONResponse:
     key.require("submit", name)
     response, action = service.submit(name, body, idempotency_key, key)

@@ -14,12 +14,15 @@ from pydantic import ValidationError
 from assetbridge.schemas import BridgeRequest, BridgeResponse, LibraryName
 
 from ..deps import CurrentKey, MetricsDep, ServiceDep
+from ..errors import ERRORS
 
-router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"])
+router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"], responses=ERRORS)
 
 _BODY_SCHEMA = {
     "required": True,
-    "content": {"application/json": {"schema": BridgeRequest.model_json_schema(ref_template="#/components/schemas/{model}")}},
+    "content": {
+        "application/json": {"schema": BridgeRequest.model_json_schema(ref_template="#/components/schemas/{model}")}
+    },
 }
 
 
@@ -33,7 +36,9 @@ def parse_body(raw: bytes) -> BridgeRequest:
 
 
 @router.post("/bridge", response_model=BridgeResponse, openapi_extra={"requestBody": _BODY_SCHEMA})
-async def bridge(name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey) -> Response:
+async def bridge(
+    name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
+) -> Response:
     key.require("bridge", name)
     body = parse_body(await request.body())
     # On the event loop: one indexed query and a few small matrix products,

@@ -6,9 +6,10 @@ from fastapi import APIRouter, Response
 from sqlalchemy import func, select
 
 from ..deps import MetricsDep, ServiceDep
+from ..errors import documented
 from ..models import AssetRow, LibraryRow
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], responses=documented(503))
 
 
 @router.get("/healthz")
@@ -20,7 +21,9 @@ async def healthz() -> dict:
 def metrics(service: ServiceDep, metrics: MetricsDep) -> Response:
     with service.db.read() as session:
         rows = session.execute(
-            select(LibraryRow.name, func.count(AssetRow.id)).outerjoin(AssetRow, AssetRow.library_id == LibraryRow.id).group_by(LibraryRow.name)
+            select(LibraryRow.name, func.count(AssetRow.id))
+            .outerjoin(AssetRow, AssetRow.library_id == LibraryRow.id)
+            .group_by(LibraryRow.name)
         )
         sizes = {name: n for name, n in rows}
     return Response(metrics.render(sizes), media_type=metrics.content_type)

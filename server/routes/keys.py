@@ -9,10 +9,10 @@ from assetbridge.schemas import KeyCreate, KeyCreated, KeyOut
 
 from ..auth import create_key
 from ..deps import CurrentKey, ServiceDep
-from ..errors import NotFound
+from ..errors import ERRORS, NotFound
 from ..models import ApiKeyRow
 
-router = APIRouter(prefix="/v1/keys", tags=["keys"])
+router = APIRouter(prefix="/v1/keys", tags=["keys"], responses=ERRORS)
 
 
 def key_out(row: ApiKeyRow) -> KeyOut:

@@ -7,8 +7,9 @@ from fastapi import APIRouter, Response, status
 from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryUpdate, Page, SourceStats
 
 from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, ServiceDep
+from ..errors import ERRORS
 
-router = APIRouter(prefix="/v1/libraries", tags=["libraries"])
+router = APIRouter(prefix="/v1/libraries", tags=["libraries"], responses=ERRORS)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=LibraryOut)

@@ -8,9 +8,9 @@ from starlette.concurrency import run_in_threadpool
 from assetbridge.schemas import EventOut, LibraryName, MergeRequest, MergeResult, Page
 
 from ..deps import CurrentKey, Cursor, Limit, ServiceDep, SettingsDep
-from ..errors import PayloadTooLarge
+from ..errors import ERRORS, PayloadTooLarge
 
-router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"])
+router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ERRORS)
 
 
 @router.get("/export", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}})
@@ -24,9 +24,16 @@ def export_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> R
 @router.post(
     "/import",
     response_model=MergeResult,
-    openapi_extra={"requestBody": {"required": True, "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        }
+    },
 )
-async def import_library(name: LibraryName, request: Request, service: ServiceDep, settings: SettingsDep, key: CurrentKey) -> MergeResult:
+async def import_library(
+    name: LibraryName, request: Request, service: ServiceDep, settings: SettingsDep, key: CurrentKey
+) -> MergeResult:
     key.require("admin", name)
     chunks, total = [], 0
     async for chunk in request.stream():
@@ -44,6 +51,8 @@ def merge_libraries(name: LibraryName, body: MergeRequest, service: ServiceDep, 
 
 
 @router.get("/events", response_model=Page[EventOut])
-def events(name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> Page[EventOut]:
+def events(
+    name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100
+) -> Page[EventOut]:
     key.require("admin", name)
     return service.events(name, cursor, limit)

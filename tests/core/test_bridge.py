@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference_qp import objective, quadprog_weights, reference_weights
 
 from assetbridge.core import solve_bridge
-from reference_qp import objective, reference_weights, quadprog_weights
 
 REL = 1e-9
 

@@ -15,7 +15,10 @@ def test_w2_is_a_metric_on_random_gaussians():
     rng = np.random.default_rng(0)
     m = rng.normal(size=(3, 16))
     s = rng.uniform(0.1, 2, size=(3, 16))
-    d = lambda i, j: gaussian_w2(m[i], s[i], m[j], s[j])
+
+    def d(i, j):
+        return gaussian_w2(m[i], s[i], m[j], s[j])
+
     assert d(0, 0) == 0
     assert d(0, 1) == pytest.approx(d(1, 0))
     assert d(0, 2) <= d(0, 1) + d(1, 2) + 1e-12

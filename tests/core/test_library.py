@@ -27,7 +27,6 @@ def test_below_budget_submissions_are_added():
 
 def test_full_library_merges_into_the_nearest_asset_half_half():
     lib = Library(spec(k_max=2))
-    rng = np.random.default_rng(1)
     far = stack_stats(np.full(6, 10.0), np.ones(6))
     near = stack_stats(np.zeros(6), np.ones(6))
     lib.submit(np.ones((2, 6)), far, 1.0)
@@ -67,7 +66,12 @@ def test_lowering_k_max_merges_nearest_pairs():
     for _ in range(5):
         lib.submit(*random_asset(rng))
     stats = lib.stats_matrix()
-    d = np.array([[gaussian_w2(a[:6], a[6:], b[:6], b[6:]) if i != j else np.inf for j, b in enumerate(stats)] for i, a in enumerate(stats)])
+    d = np.array(
+        [
+            [gaussian_w2(a[:6], a[6:], b[:6], b[6:]) if i != j else np.inf for j, b in enumerate(stats)]
+            for i, a in enumerate(stats)
+        ]
+    )
     i, j = np.unravel_index(np.argmin(d), d.shape)
     survivor, absorbed = lib.assets[min(i, j)].id, lib.assets[max(i, j)].id
     assert lib.set_k_max(4) == 1
@@ -86,7 +90,7 @@ def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
     bridge = lib.bridge(target)
     direct = solve_bridge(lib.stats_matrix(), target, [a.uncertainty for a in lib.assets], lib.spec.lam)
     np.testing.assert_allclose(bridge.weights, direct.weights, atol=1e-12)
-    expected_prompt = sum(w * a.prompt.astype(np.float64) for w, a in zip(bridge.weights, lib.assets))
+    expected_prompt = sum(w * a.prompt.astype(np.float64) for w, a in zip(bridge.weights, lib.assets, strict=True))
     np.testing.assert_allclose(bridge.prompt, expected_prompt, rtol=1e-6, atol=1e-6)
     assert bridge.objective == pytest.approx(direct.objective)
     assert bridge.version == lib.version

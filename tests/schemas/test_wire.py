@@ -27,7 +27,11 @@ from assetbridge.schemas import (
 
 def b64(array, dtype="float32"):
     array = np.asarray(array, dtype=dtype)
-    return {"dtype": dtype, "shape": list(array.shape), "b64": base64.b64encode(array.astype(array.dtype.newbyteorder("<")).tobytes()).decode()}
+    return {
+        "dtype": dtype,
+        "shape": list(array.shape),
+        "b64": base64.b64encode(array.astype(array.dtype.newbyteorder("<")).tobytes()).decode(),
+    }
 
 
 def error_locs(exc: ValidationError):
@@ -102,13 +106,17 @@ def test_negative_or_non_finite_uncertainty_is_refused():
 
 def test_submission_is_checked_against_the_library_spec():
     spec = LibrarySpec(dim=2, prompt_len=3)
-    good = AssetSubmission.model_validate({"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0], "std": [1, 1], "uncertainty": 0.5})
+    good = AssetSubmission.model_validate(
+        {"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0], "std": [1, 1], "uncertainty": 0.5}
+    )
     good.check_spec(spec)
     wrong_prompt = good.model_copy(update={"prompt": Matrix(np.zeros((2, 2)))})
     with pytest.raises(SpecMismatch) as info:
         wrong_prompt.check_spec(spec)
     assert info.value.loc == ("body", "prompt") and "[3, 2]" in info.value.msg
-    wrong_width = AssetSubmission.model_validate({"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0, 0], "std": [1, 1, 1], "uncertainty": 0.5})
+    wrong_width = AssetSubmission.model_validate(
+        {"prompt": np.zeros((3, 2)).tolist(), "mean": [0, 0, 0], "std": [1, 1, 1], "uncertainty": 0.5}
+    )
     with pytest.raises(SpecMismatch) as info:
         wrong_width.check_spec(spec)
     assert info.value.loc == ("body", "mean")

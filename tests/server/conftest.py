@@ -6,11 +6,11 @@ import uuid
 
 import numpy as np
 import pytest
-
-from assetbridge.server.settings import Settings
 from databases import make_database_url
 from live import ADMIN_KEY, LiveServer
 from server_helpers import make_library
+
+from assetbridge.server.settings import Settings
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])

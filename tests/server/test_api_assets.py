@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from server_helpers import asset_body, b64, decode
 
 
@@ -29,7 +28,9 @@ def test_merge_averages_prompt_stats_and_uncertainty(admin, lib_name, rng):
     admin.post(f"/v1/libraries/{lib_name}/assets", json=a)
     merged = admin.post(f"/v1/libraries/{lib_name}/assets", json=b).json()
     assert merged["action"] == "merged" and merged["asset"]["count"] == 2
-    full = admin.get(f"/v1/libraries/{lib_name}/assets/{merged['asset']['id']}", params={"include": "tensors", "encoding": "list"}).json()
+    full = admin.get(
+        f"/v1/libraries/{lib_name}/assets/{merged['asset']['id']}", params={"include": "tensors", "encoding": "list"}
+    ).json()
     expected = (np.array(a["prompt"], np.float32).astype(np.float64) + np.array(b["prompt"], np.float32)) / 2
     np.testing.assert_allclose(full["prompt"], expected, rtol=1e-6)
     assert full["uncertainty"] == pytest.approx((a["uncertainty"] + b["uncertainty"]) / 2)
@@ -61,10 +62,13 @@ def test_list_with_tensors_in_both_encodings_and_cursor(admin, library, rng):
         admin.post(f"/v1/libraries/{library}/assets", json=body)
     page = admin.get(f"/v1/libraries/{library}/assets", params={"limit": 2, "include": "tensors"}).json()
     assert len(page["items"]) == 2 and page["next_cursor"]
-    rest = admin.get(f"/v1/libraries/{library}/assets", params={"cursor": page["next_cursor"], "include": "tensors", "encoding": "list"}).json()
+    rest = admin.get(
+        f"/v1/libraries/{library}/assets",
+        params={"cursor": page["next_cursor"], "include": "tensors", "encoding": "list"},
+    ).json()
     items = page["items"] + rest["items"]
     assert [a["agent_id"] for a in items] == ["robot-0", "robot-1", "robot-2"]
-    for item, body in zip(items, bodies):
+    for item, body in zip(items, bodies, strict=True):
         np.testing.assert_array_equal(decode(item["prompt"]), np.array(body["prompt"], np.float32))
         np.testing.assert_array_equal(decode(item["std"]), np.array(body["std"], np.float32))
     plain = admin.get(f"/v1/libraries/{library}/assets").json()["items"][0]
@@ -114,7 +118,12 @@ def test_bad_submissions_are_4xx_naming_the_field_and_change_nothing(admin, libr
     raw = '{"prompt": [[NaN, 0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0, 0]], "mean": [0,0,0,0,0,0,0,0], "std": [1,1,1,1,1,1,1,1], "uncertainty": 0}'
     r = admin.post(f"/v1/libraries/{library}/assets", content=raw, headers={"Content-Type": "application/json"})
     assert r.status_code == 422
-    assert admin.post(f"/v1/libraries/{library}/assets", content=b"{not json", headers={"Content-Type": "application/json"}).status_code == 422
+    assert (
+        admin.post(
+            f"/v1/libraries/{library}/assets", content=b"{not json", headers={"Content-Type": "application/json"}
+        ).status_code
+        == 422
+    )
     assert admin.post("/v1/libraries/missing-lib/assets", json=asset_body(rng)).status_code == 404
     assert state(admin, library) == before
 
@@ -124,6 +133,10 @@ def test_oversized_body_is_413_and_changes_nothing(admin, library, rng):
     huge = {**asset_body(rng), "prompt": np.zeros((2, 8)).tolist(), "agent_id": "a", "padding": "x" * (2 << 20)}
     r = admin.post(f"/v1/libraries/{library}/assets", json=huge)
     assert r.status_code == 413
-    chunked = admin.post(f"/v1/libraries/{library}/assets", content=iter([b"x" * (1 << 19)] * 4), headers={"Content-Type": "application/json"})
+    chunked = admin.post(
+        f"/v1/libraries/{library}/assets",
+        content=iter([b"x" * (1 << 19)] * 4),
+        headers={"Content-Type": "application/json"},
+    )
     assert chunked.status_code == 413
     assert state(admin, library) == before

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from server_helpers import asset_body, make_library
 
 
@@ -11,8 +10,17 @@ def test_create_echoes_every_field_with_spec_defaults(admin, lib_name):
     r = admin.post("/v1/libraries", json={"name": lib_name, "feature_space": "duet@abc", "dim": 768, "prompt_len": 4})
     assert r.status_code == 201
     body = r.json()
-    assert {k: body[k] for k in ("name", "feature_space", "dim", "prompt_len", "k_max", "lam", "tau", "merge_rule")} == {
-        "name": lib_name, "feature_space": "duet@abc", "dim": 768, "prompt_len": 4, "k_max": 32, "lam": 0.4, "tau": 0.7, "merge_rule": "paper",
+    assert {
+        k: body[k] for k in ("name", "feature_space", "dim", "prompt_len", "k_max", "lam", "tau", "merge_rule")
+    } == {
+        "name": lib_name,
+        "feature_space": "duet@abc",
+        "dim": 768,
+        "prompt_len": 4,
+        "k_max": 32,
+        "lam": 0.4,
+        "tau": 0.7,
+        "merge_rule": "paper",
     }
     assert body["size"] == 0 and body["submissions"] == 0 and body["version"] >= 1
     assert body["created_at"].endswith("Z") or "+00:00" in body["created_at"]

@@ -8,15 +8,19 @@ import struct
 import numpy as np
 import pytest
 from safetensors.numpy import save
+from server_helpers import asset_body, make_library
 
 from assetbridge.schemas.library_file import LibraryFile
-from server_helpers import asset_body, decode, make_library
 
 
 def snapshot(client, name):
     lib = client.get(f"/v1/libraries/{name}").json()
     items = client.get(f"/v1/libraries/{name}/assets", params={"include": "tensors"}).json()["items"]
-    return lib["version"], lib["size"], [(a["count"], a["prompt"]["b64"], a["mean"]["b64"], a["std"]["b64"], a["uncertainty"]) for a in items]
+    return (
+        lib["version"],
+        lib["size"],
+        [(a["count"], a["prompt"]["b64"], a["mean"]["b64"], a["std"]["b64"], a["uncertainty"]) for a in items],
+    )
 
 
 @pytest.fixture
@@ -54,7 +58,9 @@ def test_exported_file_holds_the_spec_tensors(admin, filled):
 def test_import_into_a_full_library_merges_under_its_budget(admin, filled, lib_name, rng):
     target = lib_name + "-small"
     make_library(admin, target, k_max=2)
-    result = admin.post(f"/v1/libraries/{target}/import", content=admin.get(f"/v1/libraries/{filled}/export").content).json()
+    result = admin.post(
+        f"/v1/libraries/{target}/import", content=admin.get(f"/v1/libraries/{filled}/export").content
+    ).json()
     assert result == {"added": 2, "merged": 2, "library_version": result["library_version"]}
     lib = admin.get(f"/v1/libraries/{target}").json()
     assert lib["size"] == 2 and lib["submissions"] == 4

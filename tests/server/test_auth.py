@@ -6,7 +6,6 @@ import hashlib
 
 import pytest
 import sqlalchemy as sa
-
 from server_helpers import asset_body, make_library
 
 
@@ -43,9 +42,12 @@ def routes(lib, rng):
 
 
 def test_auth_matrix(server, keys, rng):
-    with server.client(None) as anon, server.client("ab_wrong") as wrong, server.client(keys["agent"]["key"]) as agent, server.client(
-        keys["scoped"]["key"]
-    ) as scoped:
+    with (
+        server.client(None) as anon,
+        server.client("ab_wrong") as wrong,
+        server.client(keys["agent"]["key"]) as agent,
+        server.client(keys["scoped"]["key"]) as scoped,
+    ):
         for method, path, body, agent_ok in routes(keys["lib"], rng):
             assert anon.request(method, path, json=body).status_code == 401, path
             r = wrong.request(method, path, json=body)

@@ -7,7 +7,6 @@ import threading
 import httpx
 import numpy as np
 import pytest
-
 from databases import make_database_url
 from live import ADMIN_KEY, ServerProcess
 from server_helpers import asset_body, make_library
@@ -23,11 +22,21 @@ def hammer(urls: list[str], library: str) -> list[dict]:
 
     def writer(i: int) -> None:
         rng = np.random.default_rng(1000 + i)
-        with httpx.Client(base_url=urls[i % len(urls)], headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=60) as client:
+        with httpx.Client(
+            base_url=urls[i % len(urls)], headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=60
+        ) as client:
             for j in range(EACH):
-                r = client.post(f"/v1/libraries/{library}/assets", json=asset_body(rng, agent_id=f"w{i}"), headers={"Idempotency-Key": f"{i}-{j}"})
+                r = client.post(
+                    f"/v1/libraries/{library}/assets",
+                    json=asset_body(rng, agent_id=f"w{i}"),
+                    headers={"Idempotency-Key": f"{i}-{j}"},
+                )
                 with lock:
-                    (results.append(r.json()) if r.status_code == 201 else errors.append(f"{r.status_code} {r.text[:200]}"))
+                    (
+                        results.append(r.json())
+                        if r.status_code == 201
+                        else errors.append(f"{r.status_code} {r.text[:200]}")
+                    )
 
     threads = [threading.Thread(target=writer, args=(i,)) for i in range(WRITERS)]
     for t in threads:
@@ -49,7 +58,9 @@ def check_invariants(client: httpx.Client, library: str, results: list[dict]) ->
     assert sum(a["count"] for a in assets) == lib["submissions"] == total
     events, cursor = [], None
     while True:
-        page = client.get(f"/v1/libraries/{library}/events", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
+        page = client.get(
+            f"/v1/libraries/{library}/events", params={"limit": 500, **({"cursor": cursor} if cursor else {})}
+        ).json()
         events += page["items"]
         cursor = page["next_cursor"]
         if not cursor:
@@ -84,3 +95,18 @@ def test_two_server_processes_over_one_postgres_keep_the_invariants(request, tmp
     finally:
         for s in servers:
             s.stop()
+
+
+@pytest.mark.slow
+def test_several_workers_start_on_one_empty_database_and_serve(tmp_path):
+    server = ServerProcess(f"sqlite:///{tmp_path / 'workers.db'}", workers=2).start()
+    try:
+        with server.client() as client:
+            make_library(client, "w", k_max=4)
+            rng = np.random.default_rng(0)
+            for _ in range(12):
+                assert client.post("/v1/libraries/w/assets", json=asset_body(rng)).status_code == 201
+            lib = client.get("/v1/libraries/w").json()
+            assert lib["size"] == 4 and lib["submissions"] == 12
+    finally:
+        server.stop()

@@ -10,18 +10,20 @@ import pytest
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from live import LiveServer
 
 from assetbridge.server.app import create_app
 from assetbridge.server.db import open_database
 from assetbridge.server.models import Base
 from assetbridge.server.schema_version import SchemaMismatch, ensure_schema, head_revision
 from assetbridge.server.settings import Settings
-from live import LiveServer
 
 
 def cli(*args, url=None):
     env = {**os.environ, **({"ASSETBRIDGE_DATABASE_URL": url} if url else {})}
-    return subprocess.run([sys.executable, "-m", "assetbridge.server.cli", *args], capture_output=True, text=True, env=env, cwd="/")
+    return subprocess.run(
+        [sys.executable, "-m", "assetbridge.server.cli", *args], capture_output=True, text=True, env=env, cwd="/"
+    )
 
 
 def test_migration_creates_exactly_the_models(database_url):
@@ -67,7 +69,12 @@ def test_db_upgrade_current_and_keys_create_from_the_command_line(tmp_path):
     live = LiveServer(Settings(database_url=url)).start()
     try:
         with live.client(secret) as admin:
-            assert admin.post("/v1/libraries", json={"name": "x", "feature_space": "f", "dim": 4, "prompt_len": 1}).status_code == 201
+            assert (
+                admin.post(
+                    "/v1/libraries", json={"name": "x", "feature_space": "f", "dim": 4, "prompt_len": 1}
+                ).status_code
+                == 201
+            )
         with live.client("ab_" + "x" * 43) as other:
             assert other.get("/v1/libraries").status_code == 401
     finally:
