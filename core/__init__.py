@@ -46,6 +46,7 @@ __all__ = [
     "nearest_asset",
     "new_asset_id",
     "pairwise_w2",
+    "retrieval_weights",
     "solve_bridge",
     "split_stats",
     "stack_stats",

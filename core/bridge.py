@@ -15,6 +15,11 @@ Two methods:
   over the same closed form, started from the paper's point. Each round is one
   small KKT solve; it ends in a handful of rounds in practice.
 
+Two retrieval baselines share the interface (they do not minimise J):
+- ``nearest``: all weight on the asset nearest in W2 (hard retrieval);
+- ``dpcore``: DPCore-style soft weights, softmax of minus the W2 distance over a
+  temperature (relative to the mean distance, DPCORE_TEMPERATURE).
+
 H may be singular (duplicate assets, u = 0, lam = 0, K = 1). Every solve falls
 back to a least-norm null-space solution then, so both methods return a valid
 simplex point without NaN for any well-formed library; among tied minimisers
@@ -28,8 +33,11 @@ from typing import Literal
 
 import numpy as np
 
-BridgeMethod = Literal["exact", "paper"]
-BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper")
+BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
+BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
+SOLVED_METHODS: tuple[str, ...] = ("exact", "paper")
+# DPCore-style weights: softmax(-d_j / (T * mean_j d_j)); T relative to the mean distance.
+DPCORE_TEMPERATURE = 0.1
 
 # Eigenvalues of the reduced Hessian below this fraction of the largest are
 # treated as exact zeros (flat directions of J).
@@ -69,9 +77,28 @@ def solve_bridge(stats, target, uncertainty, lam: float, method: BridgeMethod = 
         raise ValueError(f"target must have shape ({stats.shape[1]},), got {target.shape}")
     if uncertainty.shape != (stats.shape[0],):
         raise ValueError(f"uncertainty must have shape ({stats.shape[0]},), got {uncertainty.shape}")
-    centered, shifted_target = center_stats(stats, target)
-    weights, rounds = bridge_weights(centered @ centered.T, centered @ shifted_target, uncertainty, lam, method)
+    if method in SOLVED_METHODS:
+        centered, shifted_target = center_stats(stats, target)
+        weights, rounds = bridge_weights(centered @ centered.T, centered @ shifted_target, uncertainty, lam, method)
+    else:
+        weights, rounds = retrieval_weights(np.linalg.norm(stats - target, axis=1), method), 0
     return evaluate_bridge(stats, target, uncertainty, lam, weights, rounds)
+
+
+def retrieval_weights(distances: np.ndarray, method: BridgeMethod, temperature: float = DPCORE_TEMPERATURE) -> np.ndarray:
+    """Weights of the retrieval baselines from the W2 distances (K,) to each asset."""
+    if method == "nearest":
+        weights = np.zeros(len(distances))
+        weights[int(np.argmin(distances))] = 1.0
+        return weights
+    if method == "dpcore":
+        scale = float(np.mean(distances)) * temperature
+        if not np.isfinite(scale) or scale <= 0:
+            return np.full(len(distances), 1.0 / len(distances))
+        logits = -(distances - distances.min()) / scale
+        weights = np.exp(logits)
+        return weights / weights.sum()
+    raise ValueError(f"unknown bridge method {method!r}; expected one of {BRIDGE_METHODS}")
 
 
 def center_stats(stats: np.ndarray, target: np.ndarray | None = None):
@@ -109,8 +136,8 @@ def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exa
     uncertainty: (K,).
     Returns (weights (K,), closed-form solves used).
     """
-    if method not in BRIDGE_METHODS:
-        raise ValueError(f"unknown bridge method {method!r}; expected one of {BRIDGE_METHODS}")
+    if method not in SOLVED_METHODS:
+        raise ValueError(f"bridge_weights solves {SOLVED_METHODS}, not {method!r} (see retrieval_weights)")
     k = len(g)
     if k == 1:
         return np.ones(1), 0

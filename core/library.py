@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .bridge import BridgeMethod, bridge_weights, center_stats, evaluate_bridge
+from .bridge import SOLVED_METHODS, BridgeMethod, bridge_weights, center_stats, evaluate_bridge, retrieval_weights
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, keep_share, nearest_asset
 
 
@@ -204,9 +204,13 @@ class Library:
             return LibraryBridge(True, (), np.zeros(0), None, None, None, None, self.version)
         cache = self._cached()
         target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
-        weights, rounds = bridge_weights(
-            cache.gram, cache.centered @ (target - cache.shift), cache.uncertainty, self.spec.lam, method
-        )
+        if method in SOLVED_METHODS:
+            weights, rounds = bridge_weights(
+                cache.gram, cache.centered @ (target - cache.shift), cache.uncertainty, self.spec.lam, method
+            )
+        else:
+            weights, rounds = retrieval_weights(np.linalg.norm(cache.stats - target, axis=1), method), 0
+
         solution = evaluate_bridge(cache.stats, target, cache.uncertainty, self.spec.lam, weights, rounds)
         prompt = (weights @ cache.prompts).reshape(self.spec.prompt_len, self.spec.dim)
         return LibraryBridge(

@@ -1,0 +1,263 @@
+"""The IDEA step loop (SPEC "Coverage and the step loop") and the baselines behind the same interface.
+
+Every agent has ``step(observation) -> StepResult`` (the action and a trace
+record) and ``reset()`` (between episodes). IdeaAgent runs, at each step:
+
+1. forward without prompt: tokens Z^(l), logits, Gamma_t; d_0 = sum_l alpha_l d^(l);
+2. a bridge for Gamma_t from the library (empty library: random Gaussian prompt);
+3. forward with P_b: d_p; covered if d_p < tau * d_0 -> act with P_b;
+4. otherwise update alpha by the Fisher rule from step 1's tokens, optimise P
+   from P_b for O AdamW steps, act with P*, and submit (P*, Gamma_t, u*).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from .adapt import (
+    FisherMode,
+    decay_alpha,
+    entropy,
+    fisher_traces,
+    layer_discrepancies,
+    optimise_prompt,
+    stats_vector,
+    update_alpha,
+)
+from .errors import AssetBridgeError
+from .library import AssetLibrary
+from .policy import Policy
+
+Weighting = Literal["fisher", "decay", "uniform"]
+
+
+@dataclass
+class AgentConfig:
+    """Knobs of IdeaAgent; defaults follow SPEC (tau and the bridge's lambda come from the library)."""
+
+    tau: float | None = None  # coverage ratio; None: the library's
+    beta: float = 0.1  # EMA rate of the layer weights
+    steps: int = 50  # AdamW steps per new asset (O)
+    lr: float = 3e-3
+    weight_decay: float = 0.01
+    fisher: FisherMode = "exact"
+    weighting: Weighting = "fisher"  # fisher | decay (baseline) | uniform
+    bridge_method: str = "exact"  # exact | paper | nearest | dpcore
+    init_scale: float = 0.02  # std of the random prompt for the first asset
+    adapt: bool = True  # False: use the library only, never optimise or submit
+    seed: int = 0
+
+
+@dataclass
+class StepTrace:
+    """What one step did and what it cost (seconds)."""
+
+    step: int
+    action: int
+    candidates: int
+    skipped: str | None = None
+    covered: bool | None = None
+    d0: float | None = None
+    dp: float | None = None
+    d_star: float | None = None
+    bridge_weights: dict[str, float] = field(default_factory=dict)
+    bridge_served_by: str | None = None
+    library_version: int | None = None
+    optimised: bool = False
+    submitted: str | None = None
+    uncertainty: float | None = None
+    alpha: list[float] = field(default_factory=list)
+    forward_s: float = 0.0
+    network_s: float = 0.0
+    optimisation_s: float = 0.0
+    total_s: float = 0.0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class StepResult:
+    action: int
+    trace: StepTrace
+
+
+class SourceAgent:
+    """No adaptation: the frozen policy as trained."""
+
+    name = "source"
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy = policy
+        self._step = 0
+
+    def step(self, observation: Any) -> StepResult:
+        start = time.perf_counter()
+        with torch.no_grad():
+            logits = self.policy(observation, None).logits
+        trace = StepTrace(self._step, int(torch.argmax(logits)), int(logits.shape[0]))
+        trace.forward_s = trace.total_s = time.perf_counter() - start
+        self._step += 1
+        return StepResult(trace.action, trace)
+
+    def reset(self) -> None:
+        pass
+
+
+class TentAgent:
+    """Tent (Wang et al., 2021): one entropy-minimisation step per observation on the
+    LayerNorm affine parameters of the given modules; acts on the forward before
+    the update. reset_each_episode restores the parameters in reset()."""
+
+    name = "tent"
+
+    def __init__(self, policy: Policy, modules, lr: float = 1e-3, reset_each_episode: bool = False) -> None:
+        self.policy = policy
+        self.params = [p for m in modules for layer in m.modules() if isinstance(layer, torch.nn.LayerNorm) for p in layer.parameters()]
+        if not self.params:
+            raise ValueError("Tent needs LayerNorm layers in the given modules")
+        self._initial = [p.detach().clone() for p in self.params]
+        self.optimiser = torch.optim.Adam(self.params, lr=lr, betas=(0.9, 0.999))
+        self._initial_state = self.optimiser.state_dict()
+        self.reset_each_episode = reset_each_episode
+        self._step = 0
+
+    def step(self, observation: Any) -> StepResult:
+        start = time.perf_counter()
+        for p in self.params:
+            p.requires_grad_(True)
+        logits = self.policy(observation, None).logits
+        logp = torch.log_softmax(logits, dim=-1)
+        loss = -(logp.exp() * logp).sum()
+        self.optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimiser.step()
+        trace = StepTrace(self._step, int(torch.argmax(logits.detach())), int(logits.shape[0]))
+        trace.uncertainty = float(loss)
+        trace.total_s = time.perf_counter() - start
+        self._step += 1
+        return StepResult(trace.action, trace)
+
+    def reset(self) -> None:
+        if self.reset_each_episode:
+            with torch.no_grad():
+                for p, p0 in zip(self.params, self._initial, strict=True):
+                    p.copy_(p0)
+            self.optimiser.load_state_dict(self._initial_state)
+
+
+class IdeaAgent:
+    """IDEA on one robot: bridges from the shared library, new assets where it does not cover."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        library: AssetLibrary,
+        source: np.ndarray | None = None,
+        config: AgentConfig | None = None,
+        agent_id: str | None = None,
+        name: str = "idea",
+    ) -> None:
+        self.policy = policy
+        self.library = library
+        self.config = config or AgentConfig()
+        self.agent_id = agent_id
+        self.name = name
+        source = source if source is not None else library.source_stats()
+        if source is None:
+            raise ValueError("IdeaAgent needs source statistics: pass source= or put them in the library")
+        self.source = torch.as_tensor(np.asarray(source), dtype=torch.float64)
+        if self.source.shape != (policy.num_layers, 2 * policy.dim):
+            raise ValueError(f"source statistics have shape {tuple(self.source.shape)}, expected {(policy.num_layers, 2 * policy.dim)}")
+        m = policy.num_layers
+        self.alpha = decay_alpha(m) if self.config.weighting == "decay" else torch.full((m,), 1.0 / m, dtype=torch.float64)
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self._step = 0
+
+    @property
+    def tau(self) -> float:
+        return self.config.tau if self.config.tau is not None else self.library.spec.tau
+
+    def reset(self) -> None:
+        pass  # alpha and the library persist across episodes
+
+    def step(self, observation: Any) -> StepResult:
+        start = time.perf_counter()
+        plain = self.policy(observation, None)  # 1. no prompt, with grad for the Fisher traces
+        trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
+        trace.forward_s = time.perf_counter() - start
+        self._step += 1
+        if trace.candidates < 2:
+            trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
+            return self._finish(trace, plain.logits, start)
+        target = stats_vector(plain.layers[-1])
+        d0 = self._discrepancy(plain.layers)
+        trace.d0 = d0
+
+        bridge = self._bridge(target, trace)  # 2.
+        if bridge is not None and not bridge.empty:
+            prompt_b = torch.as_tensor(bridge.prompt, dtype=torch.float64)
+            with torch.no_grad():
+                bridged = self.policy(observation, prompt_b)  # 3.
+            trace.dp = self._discrepancy(bridged.layers)
+            trace.covered = trace.dp < self.tau * d0
+            if trace.covered or not self.config.adapt:
+                return self._finish(trace, bridged.logits, start)
+            init = prompt_b
+        else:
+            trace.covered = False
+            if not self.config.adapt:
+                return self._finish(trace, plain.logits, start)
+            init = torch.randn(self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64)
+            init = init * self.config.init_scale
+
+        if self.config.weighting == "fisher":  # 4.
+            traces = fisher_traces(plain.logits, plain.layers, self.config.fisher, self.generator)
+            self.alpha = update_alpha(self.alpha, traces.double(), self.config.beta)
+            trace.alpha = self.alpha.tolist()
+        opt_start = time.perf_counter()
+        optimised = optimise_prompt(
+            self.policy, observation, init, self.source, self.alpha, self.config.steps, self.config.lr, self.config.weight_decay
+        )
+        trace.optimisation_s = time.perf_counter() - opt_start
+        trace.optimised, trace.d_star = True, optimised.losses[-1]
+        with torch.no_grad():
+            adapted = self.policy(observation, optimised.prompt)
+        trace.uncertainty = entropy(adapted.logits)
+        net_start = time.perf_counter()
+        try:
+            trace.submitted = self.library.submit(
+                optimised.prompt.float().numpy(), target, trace.uncertainty, agent_id=self.agent_id
+            )
+        except AssetBridgeError as exc:  # a RemoteLibrary without spool: act anyway
+            trace.submitted = f"failed: {exc.__class__.__name__}"
+        trace.network_s += time.perf_counter() - net_start
+        return self._finish(trace, adapted.logits, start)
+
+    def _bridge(self, target: np.ndarray, trace: StepTrace):
+        start = time.perf_counter()
+        try:
+            bridge = self.library.bridge(target, self.config.bridge_method)
+        except AssetBridgeError as exc:  # RemoteLibrary with the server down: no bridge this step
+            trace.bridge_served_by = f"failed: {exc.__class__.__name__}"
+            return None
+        finally:
+            trace.network_s += time.perf_counter() - start
+        trace.bridge_weights, trace.bridge_served_by, trace.library_version = bridge.weights, bridge.served_by, bridge.version
+        return bridge
+
+    def _discrepancy(self, layers) -> float:
+        with torch.no_grad():
+            per_layer = layer_discrepancies([t.detach().double() for t in layers], self.source)
+        return float(torch.dot(self.alpha, per_layer))
+
+    @staticmethod
+    def _finish(trace: StepTrace, logits: torch.Tensor, start: float) -> StepResult:
+        trace.action = int(torch.argmax(logits.detach()))
+        trace.total_s = time.perf_counter() - start
+        return StepResult(trace.action, trace)

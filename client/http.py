@@ -1,0 +1,371 @@
+"""HTTP clients for the assetbridge server: AssetBridgeClient (sync) and AsyncAssetBridgeClient.
+
+Both share one request-building and response-parsing core (``_Routes`` builds
+a ``Call`` per route, ``_parse`` reads the answer); they differ only in how
+they send. Tensors travel as base64 float32 by default; numpy arrays and torch
+tensors are both accepted. Asset submissions carry an Idempotency-Key and are
+retried with exponential backoff on connection errors and 5xx answers, so a
+retry never adds an asset twice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+
+from assetbridge.schemas import Encoding, Matrix, Tensor, Vector
+
+from .errors import APIError, ServerError, ServerUnreachable, error_for
+
+DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=2.0)
+
+
+@dataclass(frozen=True)
+class BridgeResult:
+    """A bridge answer with decoded tensors. prompt: (L, C); mean, std: (C,)."""
+
+    empty: bool
+    weights: dict[str, float]
+    prompt: np.ndarray | None
+    mean: np.ndarray | None
+    std: np.ndarray | None
+    residual: float | None
+    objective: float | None
+    library_version: int
+
+    @property
+    def stats(self) -> np.ndarray | None:
+        return None if self.mean is None else np.concatenate([self.mean, self.std])
+
+
+@dataclass
+class Call:
+    method: str
+    path: str
+    params: dict[str, Any] | None = None
+    json: Any = None
+    content: bytes | None = None
+    headers: dict[str, str] = field(default_factory=dict)
+    parse: Callable[[httpx.Response], Any] = lambda r: r.json()
+    retry: bool = False
+    timeout: float | httpx.Timeout | None = None
+
+
+def tensor(value, encoding: Encoding, rank: int):
+    cls = Matrix if rank == 2 else Vector
+    return cls(value).encode(encoding)
+
+
+def decode_tensor(value) -> np.ndarray | None:
+    return None if value is None else Tensor.decode(value).array
+
+
+def decode_asset(item: dict) -> dict:
+    for name in ("prompt", "mean", "std"):
+        if name in item:
+            item[name] = decode_tensor(item[name])
+    return item
+
+
+def parse_bridge(response: httpx.Response) -> BridgeResult:
+    body = response.json()
+    return BridgeResult(
+        empty=body["empty"],
+        weights=body["weights"],
+        prompt=decode_tensor(body.get("prompt")),
+        mean=decode_tensor(body.get("mean")),
+        std=decode_tensor(body.get("std")),
+        residual=body.get("residual"),
+        objective=body.get("objective"),
+        library_version=body["library_version"],
+    )
+
+
+def _no_content(_response: httpx.Response) -> None:
+    return None
+
+
+class _Routes:
+    """Every route of the server as a method; ``_execute`` sends (sync) or returns a coroutine (async)."""
+
+    encoding: Encoding
+
+    def _execute(self, call: Call) -> Any:  # pragma: no cover - provided by the clients
+        raise NotImplementedError
+
+    # ---- libraries ---------------------------------------------------------------
+
+    def create_library(
+        self,
+        name: str,
+        feature_space: str,
+        dim: int,
+        prompt_len: int,
+        k_max: int = 32,
+        lam: float = 0.4,
+        tau: float = 0.7,
+        merge_rule: str = "paper",
+    ):
+        body = {
+            "name": name,
+            "feature_space": feature_space,
+            "dim": dim,
+            "prompt_len": prompt_len,
+            "k_max": k_max,
+            "lam": lam,
+            "tau": tau,
+            "merge_rule": merge_rule,
+        }
+        return self._execute(Call("POST", "/v1/libraries", json=body))
+
+    def get_library(self, name: str):
+        return self._execute(Call("GET", f"/v1/libraries/{name}", retry=True))
+
+    def list_libraries(self, cursor: str | None = None, limit: int = 100):
+        return self._execute(Call("GET", "/v1/libraries", params=_page(cursor, limit), retry=True))
+
+    def update_library(self, name: str, **changes):
+        return self._execute(Call("PATCH", f"/v1/libraries/{name}", json=changes))
+
+    def delete_library(self, name: str):
+        return self._execute(Call("DELETE", f"/v1/libraries/{name}", parse=_no_content))
+
+    def put_source_stats(self, name: str, layers):
+        """layers: (M, 2C) rows [mean; std], or a sequence of (mean, std) pairs."""
+        return self._execute(Call("PUT", f"/v1/libraries/{name}/source-stats", json={"layers": self._layers(layers)}, retry=True))
+
+    def get_source_stats(self, name: str):
+        """(M, 2C) float32 rows [mean; std]."""
+
+        def parse(r: httpx.Response) -> np.ndarray:
+            layers = r.json()["layers"]
+            return np.stack([np.concatenate([decode_tensor(x["mean"]), decode_tensor(x["std"])]) for x in layers])
+
+        return self._execute(Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True))
+
+    # ---- assets ------------------------------------------------------------------
+
+    def submit_asset(
+        self,
+        name: str,
+        prompt,
+        mean,
+        std,
+        uncertainty: float,
+        agent_id: str | None = None,
+        idempotency_key: str | None = None,
+    ):
+        """Add or merge an asset (P*, [mean; std], u*). Retried safely: the key makes replays no-ops."""
+        body = {
+            "prompt": tensor(prompt, self.encoding, 2),
+            "mean": tensor(mean, self.encoding, 1),
+            "std": tensor(std, self.encoding, 1),
+            "uncertainty": float(uncertainty),
+        }
+        if agent_id is not None:
+            body["agent_id"] = agent_id
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        return self._execute(Call("POST", f"/v1/libraries/{name}/assets", json=body, headers=headers, retry=True))
+
+    def list_assets(self, name: str, cursor: str | None = None, limit: int = 100, include_tensors: bool = False):
+        params = _page(cursor, limit)
+        if include_tensors:
+            params.update(include="tensors", encoding="b64")
+
+        def parse(r: httpx.Response) -> dict:
+            page = r.json()
+            page["items"] = [decode_asset(item) for item in page["items"]]
+            return page
+
+        return self._execute(Call("GET", f"/v1/libraries/{name}/assets", params=params, parse=parse, retry=True))
+
+    def get_asset(self, name: str, asset_id: str, include_tensors: bool = False):
+        params = {"include": "tensors", "encoding": "b64"} if include_tensors else None
+        call = Call("GET", f"/v1/libraries/{name}/assets/{asset_id}", params=params, parse=lambda r: decode_asset(r.json()), retry=True)
+        return self._execute(call)
+
+    def delete_asset(self, name: str, asset_id: str):
+        return self._execute(Call("DELETE", f"/v1/libraries/{name}/assets/{asset_id}", parse=_no_content))
+
+    # ---- bridge and sharing ----------------------------------------------------------
+
+    def bridge(self, name: str, mean, std, method: str = "exact", timeout: float | None = None):
+        """The bridge for target statistics; never retried (the caller decides what a miss costs)."""
+        body = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1), "method": method}
+        return self._execute(Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout))
+
+    def export_library(self, name: str):
+        """The library as safetensors bytes."""
+        return self._execute(Call("GET", f"/v1/libraries/{name}/export", parse=lambda r: r.content, retry=True))
+
+    def import_library(self, name: str, data: bytes):
+        headers = {"Content-Type": "application/octet-stream"}
+        return self._execute(Call("POST", f"/v1/libraries/{name}/import", content=data, headers=headers))
+
+    def merge_libraries(self, name: str, sources: Sequence[str]):
+        return self._execute(Call("POST", f"/v1/libraries/{name}/merge", json={"sources": list(sources)}))
+
+    def events(self, name: str, cursor: str | None = None, limit: int = 100):
+        return self._execute(Call("GET", f"/v1/libraries/{name}/events", params=_page(cursor, limit), retry=True))
+
+    # ---- keys and health -----------------------------------------------------------
+
+    def create_key(self, role: str, libraries: Sequence[str] | None = None):
+        body = {"role": role, "libraries": list(libraries) if libraries is not None else None}
+        return self._execute(Call("POST", "/v1/keys", json=body))
+
+    def list_keys(self):
+        return self._execute(Call("GET", "/v1/keys", retry=True))
+
+    def delete_key(self, key_id: str):
+        return self._execute(Call("DELETE", f"/v1/keys/{key_id}", parse=_no_content))
+
+    def healthz(self):
+        return self._execute(Call("GET", "/healthz"))
+
+    def _layers(self, layers) -> list[dict]:
+        if isinstance(layers, np.ndarray) or hasattr(layers, "detach"):
+            matrix = Matrix(layers).array
+            half = matrix.shape[1] // 2
+            pairs = [(row[:half], row[half:]) for row in matrix]
+        else:
+            pairs = list(layers)
+        return [{"mean": tensor(m, self.encoding, 1), "std": tensor(s, self.encoding, 1)} for m, s in pairs]
+
+
+def _page(cursor: str | None, limit: int) -> dict[str, Any]:
+    return {"limit": limit, **({"cursor": cursor} if cursor else {})}
+
+
+def _parse(call: Call, response: httpx.Response) -> Any:
+    if response.status_code >= 400:
+        try:
+            detail = response.json().get("detail", response.text)
+        except ValueError:
+            detail = response.text
+        raise error_for(response.status_code, detail, call.method, call.path)
+    return call.parse(response)
+
+
+class _Base:
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None,
+        timeout: float | httpx.Timeout,
+        retries: int,
+        backoff: float,
+        encoding: Encoding,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.encoding = encoding
+        self.retries = retries
+        self.backoff = backoff
+        self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
+
+    def _attempts(self, call: Call) -> int:
+        return 1 + (self.retries if call.retry else 0)
+
+    def _delay(self, attempt: int) -> float:
+        return self.backoff * (2**attempt) * (0.5 + random.random())
+
+    def _request_args(self, call: Call) -> dict[str, Any]:
+        args: dict[str, Any] = {"params": call.params, "headers": call.headers or None}
+        if call.json is not None:
+            args["json"] = call.json
+        if call.content is not None:
+            args["content"] = call.content
+        if call.timeout is not None:
+            args["timeout"] = call.timeout
+        return args
+
+
+class AssetBridgeClient(_Routes, _Base):
+    """Synchronous client. ``timeout`` in seconds (or an httpx.Timeout); 5xx and network errors
+    are retried ``retries`` times for idempotent calls (GETs, PUT, submissions with their key)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        retries: int = 3,
+        backoff: float = 0.2,
+        encoding: Encoding = "b64",
+    ) -> None:
+        _Base.__init__(self, base_url, api_key, timeout, retries, backoff, encoding)
+        self._http = httpx.Client(base_url=self.base_url, headers=self._headers, timeout=self._timeout)
+
+    def _execute(self, call: Call) -> Any:
+        for attempt in range(self._attempts(call)):
+            last = attempt == self._attempts(call) - 1
+            try:
+                return _parse(call, self._http.request(call.method, call.path, **self._request_args(call)))
+            except httpx.TransportError as exc:
+                if last:
+                    raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
+            except ServerError:
+                if last:
+                    raise
+            time.sleep(self._delay(attempt))
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> AssetBridgeClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class AsyncAssetBridgeClient(_Routes, _Base):
+    """The same routes as AssetBridgeClient; every method returns a coroutine."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        retries: int = 3,
+        backoff: float = 0.2,
+        encoding: Encoding = "b64",
+    ) -> None:
+        _Base.__init__(self, base_url, api_key, timeout, retries, backoff, encoding)
+        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self._headers, timeout=self._timeout)
+
+    async def _execute(self, call: Call) -> Any:
+        for attempt in range(self._attempts(call)):
+            last = attempt == self._attempts(call) - 1
+            try:
+                return _parse(call, await self._http.request(call.method, call.path, **self._request_args(call)))
+            except httpx.TransportError as exc:
+                if last:
+                    raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
+            except ServerError:
+                if last:
+                    raise
+            await asyncio.sleep(self._delay(attempt))
+        raise AssertionError("unreachable")
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncAssetBridgeClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+
+__all__ = ["APIError", "AssetBridgeClient", "AsyncAssetBridgeClient", "BridgeResult"]

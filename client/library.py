@@ -1,0 +1,370 @@
+"""The library an agent talks to, behind one interface: local, remote, or remote with an offline copy.
+
+The step loop only calls ``spec``, ``bridge``, ``submit`` and ``source_stats``;
+it cannot tell the implementations apart.
+
+- LocalLibrary: core.Library in this process; saves to and loads from the same
+  safetensors file the server exports.
+- RemoteLibrary: every call goes to the server.
+- CachedRemoteLibrary: bridges go to the server but never wait longer than
+  ``bridge_timeout`` (default 50 ms); on a timeout or an unreachable server they
+  are computed from the last synced copy. Submissions are written to a spool
+  directory first and delivered by a background thread, each with its own
+  Idempotency-Key, so every one arrives exactly once when the server is back.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+
+from assetbridge.core import Asset, Library, LibrarySpec
+from assetbridge.schemas import Matrix, Vector
+from assetbridge.schemas.library_file import LibraryFile
+
+from .errors import APIError, AssetBridgeError, NotFound, ServerError, ServerUnreachable
+from .http import AssetBridgeClient, BridgeResult
+
+log = logging.getLogger("assetbridge.client")
+
+ServedBy = Literal["local", "remote", "cache", "none"]
+
+
+@dataclass(frozen=True)
+class Bridge:
+    """A bridge as the step loop sees it. prompt: (L, C) float32; stats: (2C,)."""
+
+    empty: bool
+    weights: dict[str, float]
+    prompt: np.ndarray | None
+    stats: np.ndarray | None
+    residual: float | None
+    objective: float | None
+    version: int
+    served_by: ServedBy
+    network_s: float = 0.0
+
+
+class AssetLibrary(Protocol):
+    spec: LibrarySpec
+
+    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge: ...
+
+    def submit(self, prompt: np.ndarray, stats: np.ndarray, uncertainty: float, agent_id: str | None = None) -> str: ...
+
+    def source_stats(self) -> np.ndarray | None: ...
+
+
+def _from_core(library: Library, stats: np.ndarray, method: str, served_by: ServedBy) -> Bridge:
+    answer = library.bridge(stats, method)  # type: ignore[arg-type]
+    return Bridge(
+        empty=answer.empty,
+        weights=answer.weight_map(),
+        prompt=answer.prompt,
+        stats=answer.stats,
+        residual=answer.residual,
+        objective=answer.objective,
+        version=answer.version,
+        served_by=served_by if not answer.empty else "none",
+    )
+
+
+def _from_remote(answer: BridgeResult, network_s: float) -> Bridge:
+    return Bridge(
+        empty=answer.empty,
+        weights=answer.weights,
+        prompt=answer.prompt,
+        stats=answer.stats,
+        residual=answer.residual,
+        objective=answer.objective,
+        version=answer.library_version,
+        served_by="remote" if not answer.empty else "none",
+        network_s=network_s,
+    )
+
+
+class LocalLibrary:
+    """core.Library in this process (one robot alone, or an offline benchmark)."""
+
+    def __init__(self, spec_or_library: LibrarySpec | Library) -> None:
+        self.library = spec_or_library if isinstance(spec_or_library, Library) else Library(spec_or_library)
+        self._lock = threading.Lock()
+
+    @property
+    def spec(self) -> LibrarySpec:
+        return self.library.spec
+
+    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+        with self._lock:
+            return _from_core(self.library, stats, method, "local")
+
+    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
+        with self._lock:
+            return self.library.submit(prompt, stats, uncertainty, agent_id=agent_id).action
+
+    def source_stats(self) -> np.ndarray | None:
+        return self.library.source_stats
+
+    def set_source_stats(self, layers: np.ndarray) -> None:
+        with self._lock:
+            self.library.set_source_stats(layers)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the library as the same safetensors file the server exports."""
+        with self._lock:
+            data = LibraryFile.from_library(self.library, {"saved_by": "LocalLibrary"}).encode()
+        _atomic_write(Path(path), data)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> LocalLibrary:
+        """Read a library file (from save() or a server export); validated, never unpickled."""
+        return cls(LibraryFile.decode(Path(path).read_bytes()).to_library())
+
+
+class RemoteLibrary:
+    """Every call goes to the server. bridge_timeout bounds the wait for a bridge."""
+
+    def __init__(self, client: AssetBridgeClient, name: str, bridge_timeout: float = 0.05) -> None:
+        self.client = client
+        self.name = name
+        self.bridge_timeout = bridge_timeout
+        info = client.get_library(name)
+        self.spec = _spec_of(info)
+
+    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+        half = self.spec.dim
+        start = time.perf_counter()
+        answer = self.client.bridge(self.name, stats[:half], stats[half:], method, timeout=self.bridge_timeout)
+        return _from_remote(answer, time.perf_counter() - start)
+
+    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
+        half = self.spec.dim
+        return self.client.submit_asset(self.name, prompt, stats[:half], stats[half:], uncertainty, agent_id)["action"]
+
+    def source_stats(self) -> np.ndarray | None:
+        try:
+            return self.client.get_source_stats(self.name)
+        except NotFound:
+            return None
+
+
+class CachedRemoteLibrary:
+    """A remote library that keeps the robot going when the server is slow or down.
+
+    spool_dir holds submissions not yet acknowledged (one JSON file each, with
+    its Idempotency-Key); rejected/ beneath it keeps those the server refused
+    for good (4xx), with the reason. After an unreachable server, the remote
+    is not asked again for ``retry_after`` seconds.
+    """
+
+    def __init__(
+        self,
+        client: AssetBridgeClient,
+        name: str,
+        spool_dir: str | os.PathLike,
+        bridge_timeout: float = 0.05,
+        retry_after: float = 1.0,
+        sync_interval: float = 5.0,
+        spec: LibrarySpec | None = None,
+    ) -> None:
+        self.client = client
+        self.name = name
+        self.bridge_timeout = bridge_timeout
+        self.retry_after = retry_after
+        self.sync_interval = sync_interval
+        self.spool = Path(spool_dir)
+        self.rejected = self.spool / "rejected"
+        self.rejected.mkdir(parents=True, exist_ok=True)
+        self._copy: Library | None = None
+        self._source: np.ndarray | None = None
+        self._copy_lock = threading.Lock()
+        self._down_until = 0.0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="assetbridge-bridge")
+        self.delivered = 0
+        self.spec = spec or self._fetch_spec()
+        self.sync()
+        self._thread = threading.Thread(target=self._deliver_forever, name="assetbridge-delivery", daemon=True)
+        self._thread.start()
+
+    # ---- the interface -------------------------------------------------------------
+
+    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+        if time.monotonic() >= self._down_until:
+            start = time.perf_counter()
+            half = self.spec.dim
+            future = self._executor.submit(self.client.bridge, self.name, stats[:half], stats[half:], method, self.bridge_timeout)
+            try:
+                return _from_remote(future.result(timeout=self.bridge_timeout), time.perf_counter() - start)
+            except (FutureTimeout, ServerUnreachable, ServerError) as exc:
+                self._mark_down(exc)
+        with self._copy_lock:
+            if self._copy is None:
+                return Bridge(True, {}, None, None, None, None, 0, "none")
+            return _from_core(self._copy, stats, method, "cache")
+
+    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
+        """Spool the submission (durable at once) and return "queued"; delivery is in the background."""
+        record = {
+            "key": uuid.uuid4().hex,
+            "created": time.time(),
+            "prompt": Matrix(prompt).encode("b64"),
+            "mean": Vector(stats[: self.spec.dim]).encode("b64"),
+            "std": Vector(stats[self.spec.dim :]).encode("b64"),
+            "uncertainty": float(uncertainty),
+            "agent_id": agent_id,
+        }
+        _atomic_write(self.spool / f"{time.time_ns():020d}-{record['key']}.json", json.dumps(record).encode())
+        with self._copy_lock:  # offline bridges see it too, until the next sync replaces the copy
+            if self._copy is not None:
+                self._copy.submit(Matrix.decode(record["prompt"]).array, stats, uncertainty, agent_id=agent_id)
+        self._wake.set()
+        return "queued"
+
+    def source_stats(self) -> np.ndarray | None:
+        return self._source
+
+    # ---- sync and delivery ----------------------------------------------------------
+
+    def pending(self) -> int:
+        return len(list(self.spool.glob("*.json")))
+
+    def flush(self, timeout: float = 30.0) -> bool:
+        """Wait until every spooled submission is acknowledged; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while self.pending():
+            if time.monotonic() > deadline:
+                return False
+            self._wake.set()
+            time.sleep(0.02)
+        return True
+
+    def sync(self) -> bool:
+        """Replace the local copy with the server's library; False if the server is unreachable."""
+        try:
+            info = self.client.get_library(self.name)
+            with self._copy_lock:
+                if self._copy is not None and self._copy.version == info["version"] and not self.pending():
+                    return True
+            assets, cursor = [], None
+            while True:
+                page = self.client.list_assets(self.name, cursor=cursor, limit=500, include_tensors=True)
+                assets += page["items"]
+                cursor = page["next_cursor"]
+                if not cursor:
+                    break
+            try:
+                source = self.client.get_source_stats(self.name)
+            except NotFound:
+                source = None
+        except (ServerUnreachable, ServerError) as exc:
+            self._mark_down(exc)
+            return False
+        copy = Library(
+            spec=_spec_of(info),
+            assets=[
+                Asset(a["id"], a["prompt"], np.concatenate([a["mean"], a["std"]]), a["uncertainty"], a["count"], a["agent_id"])
+                for a in assets
+            ],
+            source_stats=source,
+            version=info["version"],
+            submissions=info["submissions"],
+        )
+        with self._copy_lock:
+            self._copy, self._source, self.spec = copy, source, copy.spec
+        return True
+
+    def close(self, flush_timeout: float = 0.0) -> None:
+        if flush_timeout:
+            self.flush(flush_timeout)
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=5)
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def _fetch_spec(self) -> LibrarySpec:
+        return _spec_of(self.client.get_library(self.name))
+
+    def _mark_down(self, exc: BaseException) -> None:
+        if time.monotonic() >= self._down_until:
+            log.warning("assetbridge server unreachable (%s); bridging from the local copy", exc.__class__.__name__)
+        self._down_until = time.monotonic() + self.retry_after
+
+    def _deliver_forever(self) -> None:
+        last_sync = time.monotonic()
+        while not self._stop.is_set():
+            delivered_any, failed = self._deliver_pending()
+            now = time.monotonic()
+            if (delivered_any or now - last_sync > self.sync_interval) and not failed:
+                self.sync()
+                last_sync = now
+            self._wake.wait(timeout=self.retry_after if failed else self.sync_interval)
+            self._wake.clear()
+
+    def _deliver_pending(self) -> tuple[bool, bool]:
+        """Deliver spooled submissions in order; stop at the first that cannot reach the server."""
+        delivered_any = False
+        for path in sorted(self.spool.glob("*.json")):
+            if self._stop.is_set():
+                break
+            record = json.loads(path.read_text())
+            try:
+                self.client.submit_asset(
+                    self.name,
+                    Matrix.decode(record["prompt"]).array,
+                    Vector.decode(record["mean"]).array,
+                    Vector.decode(record["std"]).array,
+                    record["uncertainty"],
+                    record.get("agent_id"),
+                    idempotency_key=record["key"],
+                )
+            except (ServerUnreachable, ServerError) as exc:
+                self._mark_down(exc)
+                return delivered_any, True
+            except APIError as exc:  # refused for good: keep it, with the reason, out of the queue
+                log.error("submission %s refused by the server: %s", record["key"], exc)
+                record["refused"] = {"status": exc.status, "detail": exc.detail}
+                _atomic_write(self.rejected / path.name, json.dumps(record).encode())
+                path.unlink(missing_ok=True)
+                continue
+            except AssetBridgeError as exc:  # pragma: no cover - any other client error: retry later
+                log.error("submission %s failed: %s", record["key"], exc)
+                return delivered_any, True
+            path.unlink(missing_ok=True)
+            delivered_any = True
+            self.delivered += 1
+        return delivered_any, False
+
+
+def _spec_of(info: dict) -> LibrarySpec:
+    return LibrarySpec(
+        dim=info["dim"],
+        prompt_len=info["prompt_len"],
+        k_max=info["k_max"],
+        lam=info["lam"],
+        tau=info["tau"],
+        feature_space=info["feature_space"],
+        merge_rule=info["merge_rule"],
+    )
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write-then-rename, fsynced: a crash leaves the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)

@@ -1,0 +1,143 @@
+"""How a frozen policy plugs into the step loop.
+
+A policy is called with an observation and an optional prompt (L, C) and
+returns the action logits over the N candidates and the fused candidate
+tokens of its M watched layers (each N x C). The tokens must be in the
+autograd graph *on the path to the logits* (the Fisher weights differentiate
+log pi with respect to them), and the prompt rows must not be among them.
+
+HookedPolicy provides this for any torch.nn.Module without editing it: a
+forward pre-hook appends the prompt to the input token sequence of one module,
+forward hooks read the candidate rows of the watched modules, and a forward
+hook on a later module removes the prompt rows again before the heads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+
+
+@dataclass
+class PolicyOutput:
+    """logits: (N,); layers: M tensors (N, C), last = the last fusion layer."""
+
+    logits: torch.Tensor
+    layers: list[torch.Tensor]
+
+
+class Policy(Protocol):
+    num_layers: int  # M
+    dim: int  # C
+
+    def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput: ...
+
+
+def _first_tensor(value):
+    return value[0] if isinstance(value, tuple) else value
+
+
+def _replace_first(value, tensor):
+    return (tensor, *value[1:]) if isinstance(value, tuple) else tensor
+
+
+def append_rows(x: torch.Tensor, prompt: torch.Tensor, token_dim: int) -> torch.Tensor:
+    """x (..., T, C) with the prompt (L, C) appended along token_dim, broadcast over the batch."""
+    shape = list(x.shape)
+    shape[token_dim] = prompt.shape[0]
+    view = [1] * x.dim()
+    view[token_dim], view[-1] = prompt.shape[0], prompt.shape[1]
+    return torch.cat([x, prompt.to(x.dtype).reshape(view).expand(shape)], dim=token_dim)
+
+
+class HookedPolicy:
+    """Wrap any nn.Module as a Policy.
+
+    model: the frozen network. run(model, observation) calls it and returns its
+    output; logits(output, observation) reads the (N,) action logits from it.
+    inject: name of the module whose first positional input (..., T, C) gets the
+    prompt appended at the end of its token dimension; extend(args, kwargs, L)
+    may grow masks or position tensors to match (return the new args, kwargs).
+    watch: names of the M modules whose outputs are the fused tokens.
+    strip: name of the module after which the prompt rows are removed (its
+    output loses the last L rows), so the heads see only the original tokens.
+    candidate_rows(observation) -> LongTensor (N,): which token rows are the candidates.
+    Batch size 1; token_dim is the sequence dimension of the hooked tensors.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        run: Callable[[nn.Module, Any], Any],
+        logits: Callable[[Any, Any], torch.Tensor],
+        inject: str,
+        watch: Sequence[str],
+        strip: str,
+        candidate_rows: Callable[[Any], torch.Tensor],
+        dim: int,
+        extend: Callable[[tuple, dict, int], tuple[tuple, dict]] | None = None,
+        token_dim: int = 1,
+    ) -> None:
+        modules = dict(model.named_modules())
+        missing = [n for n in (inject, strip, *watch) if n not in modules]
+        if missing:
+            raise ValueError(f"modules not found in the model: {missing}")
+        self.model = model
+        self._run, self._logits, self._rows, self._extend = run, logits, candidate_rows, extend
+        self._inject, self._strip = modules[inject], modules[strip]
+        self._watch = [modules[n] for n in watch]
+        self.num_layers = len(self._watch)
+        self.dim = dim
+        self.token_dim = token_dim
+
+    def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput:
+        rows = self._rows(observation)
+        captured: list[torch.Tensor] = []
+        handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
+        if prompt is not None:
+            length = prompt.shape[0]
+            handles.append(self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True))
+            handles.append(self._strip.register_forward_hook(self._stripper(length)))
+        try:
+            output = self._run(self.model, observation)
+        finally:
+            for h in handles:
+                h.remove()
+        return PolicyOutput(self._logits(output, observation), captured)
+
+    def _injector(self, prompt: torch.Tensor):
+        def hook(_module, args, kwargs):
+            args = (append_rows(args[0], prompt, self.token_dim), *args[1:])
+            if self._extend is not None:
+                args, kwargs = self._extend(args, kwargs, prompt.shape[0])
+            return args, kwargs
+
+        return hook
+
+    def _watcher(self, rows: torch.Tensor, captured: list[torch.Tensor]):
+        def hook(_module, _inputs, output):
+            x = _first_tensor(output)
+            # Route the candidate rows through a tensor of their own, so that the
+            # logits depend on exactly the tokens handed to the step loop.
+            picked = x.index_select(self.token_dim, rows)
+            tokens = picked.reshape(len(rows), x.shape[-1])
+            if torch.is_grad_enabled() and not tokens.requires_grad:
+                # A frozen model on plain inputs builds no graph; make the first watched
+                # tokens a leaf so later layers (and the logits) are differentiable in them.
+                tokens = tokens.detach().requires_grad_(True)
+            captured.append(tokens)
+            return _replace_first(output, x.index_copy(self.token_dim, rows, tokens.reshape(picked.shape)))
+
+        return hook
+
+    def _stripper(self, length: int):
+        def hook(_module, _inputs, output):
+            x = _first_tensor(output)
+            return _replace_first(output, x.narrow(self.token_dim, 0, x.shape[self.token_dim] - length))
+
+        return hook
