@@ -99,13 +99,22 @@ def fisher_traces(
 def _batched_grads(logp: torch.Tensor, tokens: Sequence[torch.Tensor], eye: torch.Tensor) -> list[torch.Tensor]:
     """d logp[a] / d tokens for every action a at once: M tensors (N_actions, N, C)."""
     try:
-        grads = torch.autograd.grad(logp, list(tokens), grad_outputs=eye, retain_graph=True, is_grads_batched=True, allow_unused=True)
-    except RuntimeError:  # an op without a batching rule: one backward per action
-        rows = [torch.autograd.grad(logp[a], list(tokens), retain_graph=True, allow_unused=True) for a in range(eye.shape[0])]
-        grads = tuple(
-            torch.stack([r[m] if r[m] is not None else torch.zeros_like(tokens[m]) for r in rows]) for m in range(len(tokens))
+        grads = torch.autograd.grad(
+            logp, list(tokens), grad_outputs=eye, retain_graph=True, is_grads_batched=True, allow_unused=True
         )
-    return [g if g is not None else torch.zeros((eye.shape[0], *t.shape), dtype=t.dtype) for g, t in zip(grads, tokens, strict=True)]
+    except RuntimeError:  # an op without a batching rule: one backward per action
+        rows = [
+            torch.autograd.grad(logp[a], list(tokens), retain_graph=True, allow_unused=True)
+            for a in range(eye.shape[0])
+        ]
+        grads = tuple(
+            torch.stack([r[m] if r[m] is not None else torch.zeros_like(tokens[m]) for r in rows])
+            for m in range(len(tokens))
+        )
+    return [
+        g if g is not None else torch.zeros((eye.shape[0], *t.shape), dtype=t.dtype)
+        for g, t in zip(grads, tokens, strict=True)
+    ]
 
 
 def _sq_norm(grad: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:

@@ -118,7 +118,13 @@ class TentAgent:
 
     def __init__(self, policy: Policy, modules, lr: float = 1e-3, reset_each_episode: bool = False) -> None:
         self.policy = policy
-        self.params = [p for m in modules for layer in m.modules() if isinstance(layer, torch.nn.LayerNorm) for p in layer.parameters()]
+        self.params = [
+            p
+            for m in modules
+            for layer in m.modules()
+            if isinstance(layer, torch.nn.LayerNorm)
+            for p in layer.parameters()
+        ]
         if not self.params:
             raise ValueError("Tent needs LayerNorm layers in the given modules")
         self._initial = [p.detach().clone() for p in self.params]
@@ -138,7 +144,7 @@ class TentAgent:
         loss.backward()
         self.optimiser.step()
         trace = StepTrace(self._step, int(torch.argmax(logits.detach())), int(logits.shape[0]))
-        trace.uncertainty = float(loss)
+        trace.uncertainty = float(loss.detach())
         trace.total_s = time.perf_counter() - start
         self._step += 1
         return StepResult(trace.action, trace)
@@ -173,9 +179,13 @@ class IdeaAgent:
             raise ValueError("IdeaAgent needs source statistics: pass source= or put them in the library")
         self.source = torch.as_tensor(np.asarray(source), dtype=torch.float64)
         if self.source.shape != (policy.num_layers, 2 * policy.dim):
-            raise ValueError(f"source statistics have shape {tuple(self.source.shape)}, expected {(policy.num_layers, 2 * policy.dim)}")
+            raise ValueError(
+                f"source statistics have shape {tuple(self.source.shape)}, expected {(policy.num_layers, 2 * policy.dim)}"
+            )
         m = policy.num_layers
-        self.alpha = decay_alpha(m) if self.config.weighting == "decay" else torch.full((m,), 1.0 / m, dtype=torch.float64)
+        self.alpha = (
+            decay_alpha(m) if self.config.weighting == "decay" else torch.full((m,), 1.0 / m, dtype=torch.float64)
+        )
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self._step = 0
 
@@ -213,7 +223,9 @@ class IdeaAgent:
             trace.covered = False
             if not self.config.adapt:
                 return self._finish(trace, plain.logits, start)
-            init = torch.randn(self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64)
+            init = torch.randn(
+                self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64
+            )
             init = init * self.config.init_scale
 
         if self.config.weighting == "fisher":  # 4.
@@ -222,7 +234,14 @@ class IdeaAgent:
             trace.alpha = self.alpha.tolist()
         opt_start = time.perf_counter()
         optimised = optimise_prompt(
-            self.policy, observation, init, self.source, self.alpha, self.config.steps, self.config.lr, self.config.weight_decay
+            self.policy,
+            observation,
+            init,
+            self.source,
+            self.alpha,
+            self.config.steps,
+            self.config.lr,
+            self.config.weight_decay,
         )
         trace.optimisation_s = time.perf_counter() - opt_start
         trace.optimised, trace.d_star = True, optimised.losses[-1]
@@ -248,7 +267,11 @@ class IdeaAgent:
             return None
         finally:
             trace.network_s += time.perf_counter() - start
-        trace.bridge_weights, trace.bridge_served_by, trace.library_version = bridge.weights, bridge.served_by, bridge.version
+        trace.bridge_weights, trace.bridge_served_by, trace.library_version = (
+            bridge.weights,
+            bridge.served_by,
+            bridge.version,
+        )
         return bridge
 
     def _discrepancy(self, layers) -> float:

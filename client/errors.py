@@ -32,7 +32,9 @@ class APIError(AssetBridgeError):
     @property
     def message(self) -> str:
         if isinstance(self.detail, list):
-            return "; ".join(f"{'.'.join(map(str, item.get('loc', [])))}: {item.get('msg', '')}" for item in self.detail)
+            return "; ".join(
+                f"{'.'.join(map(str, item.get('loc', [])))}: {item.get('msg', '')}" for item in self.detail
+            )
         return str(self.detail)
 
 

@@ -140,7 +140,9 @@ class _Routes:
 
     def put_source_stats(self, name: str, layers):
         """layers: (M, 2C) rows [mean; std], or a sequence of (mean, std) pairs."""
-        return self._execute(Call("PUT", f"/v1/libraries/{name}/source-stats", json={"layers": self._layers(layers)}, retry=True))
+        return self._execute(
+            Call("PUT", f"/v1/libraries/{name}/source-stats", json={"layers": self._layers(layers)}, retry=True)
+        )
 
     def get_source_stats(self, name: str):
         """(M, 2C) float32 rows [mean; std]."""
@@ -149,7 +151,9 @@ class _Routes:
             layers = r.json()["layers"]
             return np.stack([np.concatenate([decode_tensor(x["mean"]), decode_tensor(x["std"])]) for x in layers])
 
-        return self._execute(Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True))
+        return self._execute(
+            Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
+        )
 
     # ---- assets ------------------------------------------------------------------
 
@@ -189,7 +193,13 @@ class _Routes:
 
     def get_asset(self, name: str, asset_id: str, include_tensors: bool = False):
         params = {"include": "tensors", "encoding": "b64"} if include_tensors else None
-        call = Call("GET", f"/v1/libraries/{name}/assets/{asset_id}", params=params, parse=lambda r: decode_asset(r.json()), retry=True)
+        call = Call(
+            "GET",
+            f"/v1/libraries/{name}/assets/{asset_id}",
+            params=params,
+            parse=lambda r: decode_asset(r.json()),
+            retry=True,
+        )
         return self._execute(call)
 
     def delete_asset(self, name: str, asset_id: str):
@@ -200,7 +210,9 @@ class _Routes:
     def bridge(self, name: str, mean, std, method: str = "exact", timeout: float | None = None):
         """The bridge for target statistics; never retried (the caller decides what a miss costs)."""
         body = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1), "method": method}
-        return self._execute(Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout))
+        return self._execute(
+            Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout)
+        )
 
     def export_library(self, name: str):
         """The library as safetensors bytes."""

@@ -205,7 +205,9 @@ class CachedRemoteLibrary:
         if time.monotonic() >= self._down_until:
             start = time.perf_counter()
             half = self.spec.dim
-            future = self._executor.submit(self.client.bridge, self.name, stats[:half], stats[half:], method, self.bridge_timeout)
+            future = self._executor.submit(
+                self.client.bridge, self.name, stats[:half], stats[half:], method, self.bridge_timeout
+            )
             try:
                 return _from_remote(future.result(timeout=self.bridge_timeout), time.perf_counter() - start)
             except (FutureTimeout, ServerUnreachable, ServerError) as exc:
@@ -217,6 +219,12 @@ class CachedRemoteLibrary:
 
     def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
         """Spool the submission (durable at once) and return "queued"; delivery is in the background."""
+        prompt, stats = np.asarray(prompt, dtype=np.float32), np.asarray(stats, dtype=np.float32)
+        if prompt.shape != (self.spec.prompt_len, self.spec.dim) or stats.shape != (self.spec.stats_dim,):
+            raise ValueError(
+                f"asset shapes prompt {prompt.shape}, stats {stats.shape} do not fit library {self.name!r} "
+                f"(prompt ({self.spec.prompt_len}, {self.spec.dim}), stats ({self.spec.stats_dim},))"
+            )
         record = {
             "key": uuid.uuid4().hex,
             "created": time.time(),
@@ -275,7 +283,14 @@ class CachedRemoteLibrary:
         copy = Library(
             spec=_spec_of(info),
             assets=[
-                Asset(a["id"], a["prompt"], np.concatenate([a["mean"], a["std"]]), a["uncertainty"], a["count"], a["agent_id"])
+                Asset(
+                    a["id"],
+                    a["prompt"],
+                    np.concatenate([a["mean"], a["std"]]),
+                    a["uncertainty"],
+                    a["count"],
+                    a["agent_id"],
+                )
                 for a in assets
             ],
             source_stats=source,

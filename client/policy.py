@@ -59,9 +59,11 @@ class HookedPolicy:
 
     model: the frozen network. run(model, observation) calls it and returns its
     output; logits(output, observation) reads the (N,) action logits from it.
-    inject: name of the module whose first positional input (..., T, C) gets the
-    prompt appended at the end of its token dimension; extend(args, kwargs, L)
-    may grow masks or position tensors to match (return the new args, kwargs).
+    inject: name of the module whose input token sequence (..., T, C) gets the
+    prompt appended at the end of its token dimension; inject_arg says which
+    input that is (a positional index or a keyword name, default the first);
+    extend(args, kwargs, L) may grow masks, position or distance tensors to
+    match (return the new args, kwargs).
     watch: names of the M modules whose outputs are the fused tokens.
     strip: name of the module after which the prompt rows are removed (its
     output loses the last L rows), so the heads see only the original tokens.
@@ -82,6 +84,7 @@ class HookedPolicy:
         dim: int,
         extend: Callable[[tuple, dict, int], tuple[tuple, dict]] | None = None,
         token_dim: int = 1,
+        inject_arg: int | str = 0,
     ) -> None:
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch) if n not in modules]
@@ -94,6 +97,7 @@ class HookedPolicy:
         self.num_layers = len(self._watch)
         self.dim = dim
         self.token_dim = token_dim
+        self.inject_arg = inject_arg
 
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput:
         rows = self._rows(observation)
@@ -112,7 +116,11 @@ class HookedPolicy:
 
     def _injector(self, prompt: torch.Tensor):
         def hook(_module, args, kwargs):
-            args = (append_rows(args[0], prompt, self.token_dim), *args[1:])
+            where = self.inject_arg
+            if isinstance(where, str):
+                kwargs = {**kwargs, where: append_rows(kwargs[where], prompt, self.token_dim)}
+            else:
+                args = (*args[:where], append_rows(args[where], prompt, self.token_dim), *args[where + 1 :])
             if self._extend is not None:
                 args, kwargs = self._extend(args, kwargs, prompt.shape[0])
             return args, kwargs

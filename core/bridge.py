@@ -85,7 +85,9 @@ def solve_bridge(stats, target, uncertainty, lam: float, method: BridgeMethod = 
     return evaluate_bridge(stats, target, uncertainty, lam, weights, rounds)
 
 
-def retrieval_weights(distances: np.ndarray, method: BridgeMethod, temperature: float = DPCORE_TEMPERATURE) -> np.ndarray:
+def retrieval_weights(
+    distances: np.ndarray, method: BridgeMethod, temperature: float = DPCORE_TEMPERATURE
+) -> np.ndarray:
     """Weights of the retrieval baselines from the W2 distances (K,) to each asset."""
     if method == "nearest":
         weights = np.zeros(len(distances))

@@ -15,3 +15,4 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 # ---- databases: see databases.py ------------------------------------------------
 
 from databases import database_url, postgres_url  # noqa: E402,F401  (fixtures)
+from live_fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)

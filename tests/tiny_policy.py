@@ -19,7 +19,8 @@ class FusionNet(nn.Module):
         self.visual = nn.Linear(features, dim)
         self.instruction = nn.Linear(features, dim)
         self.layers = nn.ModuleList(
-            nn.TransformerEncoderLayer(dim, nhead=2, dim_feedforward=2 * dim, dropout=0.0, batch_first=True) for _ in range(layers)
+            nn.TransformerEncoderLayer(dim, nhead=2, dim_feedforward=2 * dim, dropout=0.0, batch_first=True)
+            for _ in range(layers)
         )
         self.head = nn.Linear(dim, 1)
 

@@ -26,7 +26,9 @@ def test_feature_stats_are_mean_and_unbiased_std_plus_eps():
     mean, std = feature_stats(torch.tensor(tokens))
     np.testing.assert_allclose(mean.numpy(), tokens.mean(0))
     np.testing.assert_allclose(std.numpy(), np.sqrt(tokens.var(0, ddof=1) + 1e-6))
-    np.testing.assert_allclose(stats_vector(tokens), np.r_[tokens.mean(0), np.sqrt(tokens.var(0, ddof=1) + 1e-6)], rtol=1e-6)
+    np.testing.assert_allclose(
+        stats_vector(tokens), np.r_[tokens.mean(0), np.sqrt(tokens.var(0, ddof=1) + 1e-6)], rtol=1e-6
+    )
     with pytest.raises(ValueError, match="at least 2"):
         feature_stats(torch.zeros(1, 5))
 

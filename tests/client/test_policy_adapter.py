@@ -79,3 +79,81 @@ def test_unknown_module_names_are_refused():
             candidate_rows=lambda o: torch.arange(1, 3),
             dim=16,
         )
+
+
+class GraphLayer(torch.nn.Module):
+    """One fusion layer with DUET's call shape: (text, text mask, nodes, node mask, graph_sprels)."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.cross = torch.nn.MultiheadAttention(dim, 2, batch_first=True)
+        self.self_att = torch.nn.MultiheadAttention(dim, 2, batch_first=True)
+
+    def forward(self, txt, txt_mask, nodes, node_mask, graph_sprels=None):
+        x = nodes + self.cross(nodes, txt, txt, key_padding_mask=~txt_mask)[0]
+        bias = graph_sprels.repeat_interleave(2, 0) if graph_sprels is not None else None
+        padding = torch.zeros(node_mask.shape, dtype=x.dtype).masked_fill(~node_mask, float("-inf"))
+        return x + self.self_att(x, x, x, key_padding_mask=padding, attn_mask=bias)[0]
+
+
+class GraphEncoder(torch.nn.Module):
+    def __init__(self, dim=16, layers=2):
+        super().__init__()
+        self.x_layers = torch.nn.ModuleList(GraphLayer(dim) for _ in range(layers))
+
+    def forward(self, txt, txt_mask, nodes, node_mask, graph_sprels=None):
+        for layer in self.x_layers:
+            nodes = layer(txt, txt_mask, nodes, node_mask, graph_sprels)
+        return nodes
+
+
+class GraphNav(torch.nn.Module):
+    def __init__(self, dim=16):
+        super().__init__()
+        self.encoder = GraphEncoder(dim)
+        self.head = torch.nn.Linear(dim, 1)
+
+    def forward(self, batch):
+        nodes = self.encoder(
+            batch["txt"], batch["txt_mask"], batch["nodes"], batch["node_mask"], graph_sprels=batch["sprels"]
+        )
+        return self.head(nodes).squeeze(-1).masked_fill(~batch["node_mask"], float("-inf"))
+
+
+def extend_duet_style(args, kwargs, length):
+    """Grow the node mask with valid entries and the graph distances with zero bias."""
+    txt, txt_mask, nodes, node_mask = args
+    node_mask = torch.cat([node_mask, torch.ones(node_mask.shape[0], length, dtype=torch.bool)], 1)
+    sprels = torch.nn.functional.pad(kwargs["graph_sprels"], (0, length, 0, length))
+    return (txt, txt_mask, nodes, node_mask), {**kwargs, "graph_sprels": sprels}
+
+
+def test_duet_shaped_model_with_masks_and_graph_distances():
+    torch.manual_seed(0)
+    net = GraphNav().double().eval()
+    n = 6
+    batch = {
+        "txt": torch.randn(1, 5, 16, dtype=torch.float64),
+        "txt_mask": torch.ones(1, 5, dtype=torch.bool),
+        "nodes": torch.randn(1, n, 16, dtype=torch.float64),
+        "node_mask": torch.tensor([[True] * (n - 1) + [False]]),
+        "sprels": torch.randn(1, n, n, dtype=torch.float64),
+    }
+    policy = HookedPolicy(
+        net,
+        run=lambda m, b: m(b),
+        logits=lambda out, b: out[0, : n - 1],
+        inject="encoder",
+        inject_arg=2,
+        extend=extend_duet_style,
+        watch=["encoder.x_layers.0", "encoder.x_layers.1"],
+        strip="encoder",
+        candidate_rows=lambda b: torch.arange(n - 1),
+        dim=16,
+    )
+    plain = policy(batch)
+    torch.testing.assert_close(plain.logits, net(batch)[0, : n - 1])
+    prompted = policy(batch, torch.randn(4, 16, dtype=torch.float64))
+    assert prompted.logits.shape == (n - 1,) and torch.isfinite(prompted.logits).all()
+    assert not torch.allclose(prompted.logits, plain.logits)
+    assert all(t.shape == (n - 1, 16) for t in prompted.layers)

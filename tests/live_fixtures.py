@@ -1,4 +1,4 @@
-"""A live server per database kind, shared by a test module; tests use fresh library names."""
+"""Fixtures: a live server per database kind, shared by a test module; tests use fresh library names."""
 
 from __future__ import annotations
 

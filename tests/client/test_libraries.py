@@ -1,0 +1,129 @@
+"""LocalLibrary, RemoteLibrary and CachedRemoteLibrary behind one interface."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
+from assetbridge.core import LibrarySpec
+from live import ADMIN_KEY, ServerProcess
+
+
+def asset(rng, dim=8, length=2):
+    return (
+        rng.normal(size=(length, dim)),
+        np.r_[rng.normal(size=dim), rng.uniform(0.5, 1.5, size=dim)],
+        float(rng.uniform(0, 1)),
+    )
+
+
+def test_local_library_saves_and_loads_the_server_file_format(tmp_path, server, lib_name, rng):
+    local = LocalLibrary(LibrarySpec(dim=8, prompt_len=2, k_max=4, feature_space="tiny@1"))
+    for _ in range(6):
+        local.submit(*asset(rng))
+    local.set_source_stats(np.ones((3, 16)))
+    path = tmp_path / "lib.safetensors"
+    local.save(path)
+    again = LocalLibrary.load(path)
+    assert [a.id for a in again.library.assets] == [a.id for a in local.library.assets]
+    np.testing.assert_array_equal(again.library.stats_matrix(), local.library.stats_matrix())
+    target = asset(rng)[1]
+    assert again.bridge(target).weights == local.bridge(target).weights
+    # the same file imports into a server library, and a server export loads locally
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as c:
+        c.create_library(lib_name, "tiny@1", dim=8, prompt_len=2, k_max=4)
+        assert c.import_library(lib_name, path.read_bytes())["added"] == 4
+        exported = tmp_path / "export.safetensors"
+        exported.write_bytes(c.export_library(lib_name))
+    from_server = LocalLibrary.load(exported)
+    assert sorted(a.count for a in from_server.library.assets) == sorted(a.count for a in local.library.assets)
+
+
+def test_remote_and_local_libraries_answer_the_same_bridge(server, lib_name, rng):
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as c:
+        c.create_library(lib_name, "tiny@1", dim=8, prompt_len=2, k_max=4)
+        remote = RemoteLibrary(c, lib_name, bridge_timeout=5.0)
+        local = LocalLibrary(remote.spec)
+        for _ in range(6):
+            a = asset(rng)
+            assert remote.submit(*a) == local.submit(*a)
+        target = asset(rng)[1]
+        r, lo = remote.bridge(target), local.bridge(target)
+        np.testing.assert_allclose(sorted(r.weights.values()), sorted(lo.weights.values()), atol=1e-6)
+        np.testing.assert_allclose(r.prompt, lo.prompt, atol=1e-5)
+        assert r.served_by == "remote" and lo.served_by == "local" and r.network_s > 0
+
+
+@pytest.fixture
+def process(tmp_path):
+    server = ServerProcess(f"sqlite:///{tmp_path / 'srv.db'}").start()
+    with server.client() as admin:
+        admin.post(
+            "/v1/libraries", json={"name": "fleet", "feature_space": "tiny@1", "dim": 8, "prompt_len": 2, "k_max": 16}
+        )
+    yield server
+    server.stop()
+
+
+def test_cached_library_bridges_from_its_copy_when_the_server_dies(process, tmp_path, rng):
+    client = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0)
+    lib = CachedRemoteLibrary(client, "fleet", tmp_path / "spool", bridge_timeout=0.05, retry_after=0.2)
+    for _ in range(3):
+        lib.submit(*asset(rng))
+    assert lib.flush(10) and lib.sync()
+    target = asset(rng)[1]
+    online = lib.bridge(target)
+    assert online.served_by == "remote" and len(online.weights) == 3
+    process.proc.kill()
+    process.proc.wait()
+    start = time.perf_counter()
+    offline = lib.bridge(target)
+    assert time.perf_counter() - start < 0.5
+    assert offline.served_by == "cache" and offline.weights == pytest.approx(online.weights, abs=1e-6)
+    lib.close()
+    client.close()
+
+
+def test_spooled_submissions_arrive_exactly_once_after_a_restart(process, tmp_path, rng):
+    client = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0, timeout=2.0)
+    lib = CachedRemoteLibrary(client, "fleet", tmp_path / "spool", retry_after=0.2)
+    for _ in range(4):
+        lib.submit(*asset(rng))
+    assert lib.flush(10)
+    process.proc.kill()  # SIGKILL: no goodbye
+    process.proc.wait()
+    for _ in range(6):
+        assert lib.submit(*asset(rng)) == "queued"
+    time.sleep(0.5)
+    assert lib.pending() == 6  # nothing lost, nothing delivered yet
+    assert lib.bridge(asset(rng)[1]).served_by == "cache"
+    restarted = ServerProcess(process.database_url, port=process.port).start()
+    try:
+        assert lib.flush(30)
+        with restarted.client() as admin:
+            info = admin.get("/v1/libraries/fleet").json()
+            assets = admin.get("/v1/libraries/fleet/assets").json()["items"]
+        assert info["submissions"] == 10 and info["size"] == 10 and sum(a["count"] for a in assets) == 10
+        assert lib.delivered == 10
+    finally:
+        lib.close()
+        client.close()
+        restarted.stop()
+
+
+def test_refused_submissions_are_kept_aside_with_the_reason(process, tmp_path, rng):
+    client = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0)
+    lib = CachedRemoteLibrary(client, "fleet", tmp_path / "spool")
+    with pytest.raises(ValueError, match="do not fit"):
+        lib.submit(np.zeros((3, 8)), np.r_[np.zeros(8), np.ones(8)], 0.1)  # caught before it is spooled
+    client.delete_library("fleet")  # an admin removed the library meanwhile
+    lib.submit(*asset(rng))
+    assert lib.flush(10)
+    rejected = list((tmp_path / "spool" / "rejected").glob("*.json"))
+    assert len(rejected) == 1 and '"status": 404' in rejected[0].read_text()
+    assert lib.delivered == 0
+    lib.close()
+    client.close()
