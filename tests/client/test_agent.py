@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
+from live import ADMIN_KEY, ServerProcess
+from tiny_policy import DIM, LAYERS, cast, frozen_policy, observation
 
 from assetbridge.client import (
     AgentConfig,
@@ -17,8 +18,6 @@ from assetbridge.client import (
 )
 from assetbridge.client.adapt import source_stats
 from assetbridge.core import LibrarySpec
-from live import ADMIN_KEY, ServerProcess
-from tiny_policy import DIM, LAYERS, cast, frozen_policy, observation
 
 FAST = AgentConfig(steps=15, lr=3e-2)
 

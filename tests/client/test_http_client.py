@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from live import ADMIN_KEY, ServerProcess, free_port
 
 from assetbridge.client import (
     AssetBridgeClient,
@@ -20,7 +21,6 @@ from assetbridge.client import (
     ServerUnreachable,
     Unauthorized,
 )
-from live import ADMIN_KEY, ServerProcess, free_port
 
 
 @pytest.fixture

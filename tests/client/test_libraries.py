@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 import pytest
+from live import ADMIN_KEY, ServerProcess
 
 from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
 from assetbridge.core import LibrarySpec
-from live import ADMIN_KEY, ServerProcess
 
 
 def asset(rng, dim=8, length=2):
