@@ -13,6 +13,7 @@ from assetbridge.client import (
     CachedRemoteLibrary,
     IdeaAgent,
     LocalLibrary,
+    RemoteLibrary,
     SourceAgent,
     TentAgent,
 )
@@ -149,3 +150,16 @@ def test_agents_share_a_live_library_and_survive_a_server_kill(policy_and_source
         library.close()
         client.close()
         server.stop()
+
+
+def test_two_agents_over_an_in_process_server_share_assets(policy_and_source, server, lib_name):
+    policy, source = policy_and_source
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as client:
+        client.create_library(lib_name, "tiny@1", dim=DIM, prompt_len=4, k_max=8, tau=0.9)
+        first = IdeaAgent(policy, RemoteLibrary(client, lib_name, bridge_timeout=5.0), source, FAST, agent_id="a")
+        trace = first.step(shifted(300)).trace
+        assert trace.optimised and trace.submitted == "added"
+        late = IdeaAgent(policy, RemoteLibrary(client, lib_name, bridge_timeout=5.0), source, FAST, agent_id="b")
+        joined = late.step(shifted(300)).trace  # the late agent starts from the shared asset
+        assert joined.bridge_served_by == "remote" and joined.covered and not joined.optimised
+        assert client.get_library(lib_name)["submissions"] == 1

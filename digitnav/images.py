@@ -1,0 +1,108 @@
+"""The images (scikit-learn's digits) and the visual domains that corrupt them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+FAMILIES = (
+    "clean",
+    "gaussian_noise",
+    "salt_pepper",
+    "blur",
+    "contrast",
+    "brightness",
+    "pixel_shift",
+    "occlusion",
+    "camera",  # feature level: a fixed random affine map on the visual tokens
+)
+
+
+@lru_cache(maxsize=1)
+def digits() -> tuple[np.ndarray, np.ndarray]:
+    """(images (1797, 8, 8) float32 in [0, 1], labels (1797,) int64)."""
+    from sklearn.datasets import load_digits
+
+    data = load_digits()
+    return (data.images / 16.0).astype(np.float32), data.target.astype(np.int64)
+
+
+def split_pools(seed: int = 0, fractions=(0.6, 0.2, 0.2)) -> dict[str, np.ndarray]:
+    """Image indices for train / seen / unseen, stratified by label."""
+    _, labels = digits()
+    rng = np.random.default_rng(seed)
+    pools: dict[str, list[int]] = {"train": [], "seen": [], "unseen": []}
+    for digit in range(10):
+        idx = rng.permutation(np.flatnonzero(labels == digit))
+        a = int(len(idx) * fractions[0])
+        b = a + int(len(idx) * fractions[1])
+        pools["train"] += idx[:a].tolist()
+        pools["seen"] += idx[a:b].tolist()
+        pools["unseen"] += idx[b:].tolist()
+    return {k: np.array(sorted(v)) for k, v in pools.items()}
+
+
+@dataclass(frozen=True)
+class Domain:
+    """A visual domain: a corruption family, a severity 1..5 and a seed for its fixed parts."""
+
+    family: str = "clean"
+    severity: int = 0
+    seed: int = 0
+
+    @property
+    def name(self) -> str:
+        return "clean" if self.family == "clean" else f"{self.family}-{self.severity}"
+
+    def render(self, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Corrupt (n, 8, 8) images in [0, 1]; per-image randomness from rng."""
+        s = self.severity
+        x = images.astype(np.float32).copy()
+        if self.family in ("clean", "camera"):
+            return x
+        if self.family == "gaussian_noise":
+            x = x + rng.normal(scale=[0.08, 0.15, 0.22, 0.3, 0.4][s - 1], size=x.shape)
+        elif self.family == "salt_pepper":
+            p = [0.06, 0.12, 0.2, 0.3, 0.4][s - 1]
+            u = rng.random(x.shape)
+            x[u < p / 2] = 0.0
+            x[u > 1 - p / 2] = 1.0
+        elif self.family == "blur":
+            for _ in range([1, 2, 3, 4, 5][s - 1]):
+                x = _box_blur(x, 0.75)
+        elif self.family == "contrast":
+            c = [0.6, 0.45, 0.35, 0.25, 0.15][s - 1]
+            x = (x - x.mean(axis=(1, 2), keepdims=True)) * c + x.mean(axis=(1, 2), keepdims=True)
+        elif self.family == "brightness":
+            x = x + [0.15, 0.25, 0.35, 0.45, 0.55][s - 1]
+        elif self.family == "pixel_shift":
+            signs = np.random.default_rng(self.seed).choice([-1, 1], size=2)
+            dy, dx = np.array([(1, 0), (0, 1), (1, 1), (2, 0), (2, 1)][s - 1]) * signs
+            x = np.roll(x, (int(dy), int(dx)), axis=(1, 2))
+        elif self.family == "occlusion":
+            size = [2, 3, 3, 4, 4][s - 1]
+            for img in x:
+                r, c = rng.integers(0, 8 - size + 1, size=2)
+                img[r : r + size, c : c + size] = 0.0 if s < 4 else rng.random()
+        else:
+            raise ValueError(f"unknown corruption family {self.family!r}; expected one of {FAMILIES}")
+        return np.clip(x, 0.0, 1.0).astype(np.float32)
+
+    def token_map(self, dim: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The camera family's fixed affine map on visual tokens: (A (C, C), b (C,)), else None."""
+        if self.family != "camera":
+            return None
+        rng = np.random.default_rng(10_000 + self.seed)
+        strength = [0.15, 0.25, 0.35, 0.5, 0.65][self.severity - 1]
+        q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
+        a = (1 - strength) * np.eye(dim) + strength * q * rng.uniform(0.6, 1.4, size=dim)
+        b = strength * rng.normal(size=dim)
+        return a.astype(np.float32), b.astype(np.float32)
+
+
+def _box_blur(x: np.ndarray, weight: float) -> np.ndarray:
+    padded = np.pad(x, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    neighbours = sum(padded[:, 1 + dy : 9 + dy, 1 + dx : 9 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)) / 9.0
+    return (1 - weight) * x + weight * neighbours

@@ -1,0 +1,83 @@
+"""Running agents through episodes, and the VLN metrics (paper appendix; distances in hops).
+
+TL   trajectory length: moves made
+NE   navigation error: shortest-path hops from where the agent stopped to the goal
+SR   success: stopped at the goal (NE = 0)
+OSR  oracle success: the goal was visited at some step
+SPL  success weighted by path length: SR * l / max(TL, l), l the start-goal shortest path
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from .policy import observe
+from .world import Episode
+
+
+@dataclass
+class EpisodeResult:
+    house: str
+    domain: str
+    tl: int
+    ne: int
+    success: bool
+    oracle: bool
+    spl: float
+    ms: float
+    steps: int
+    covered: int  # steps answered by a bridge
+    optimised: int  # steps that built a new asset
+    traces: list = field(default_factory=list, repr=False)
+
+
+def run_episode(agent, episode: Episode, keep_traces: bool = False) -> EpisodeResult:
+    """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3)."""
+    house = episode.house
+    node, moves, visited = episode.start, 0, {episode.start}
+    traces = []
+    start = time.perf_counter()
+    agent.reset()
+    for _ in range(episode.max_steps):
+        result = agent.step(observe(episode, node, moves))
+        traces.append(result.trace)
+        neighbours = house.adjacency[node]
+        if result.action >= len(neighbours):  # STOP
+            break
+        node = neighbours[result.action]
+        moves += 1
+        visited.add(node)
+    elapsed_ms = 1e3 * (time.perf_counter() - start)
+    ne = int(house.distances_from(episode.goal)[node])
+    shortest = int(house.distances_from(episode.start)[episode.goal])
+    success = ne == 0
+    return EpisodeResult(
+        house=house.house_id,
+        domain=house.domain.name,
+        tl=moves,
+        ne=ne,
+        success=success,
+        oracle=episode.goal in visited,
+        spl=float(success) * shortest / max(moves, shortest),
+        ms=elapsed_ms,
+        steps=len(traces),
+        covered=sum(bool(t.covered) for t in traces),
+        optimised=sum(bool(t.optimised) for t in traces),
+        traces=traces if keep_traces else [],
+    )
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, float]:
+    n = max(len(results), 1)
+    steps = max(sum(r.steps for r in results), 1)
+    return {
+        "TL": sum(r.tl for r in results) / n,
+        "NE": sum(r.ne for r in results) / n,
+        "SR": 100 * sum(r.success for r in results) / n,
+        "OSR": 100 * sum(r.oracle for r in results) / n,
+        "SPL": 100 * sum(r.spl for r in results) / n,
+        "ms": sum(r.ms for r in results) / n,
+        "coverage": 100 * sum(r.covered for r in results) / steps,
+        "episodes": len(results),
+    }
