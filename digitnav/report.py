@@ -1,0 +1,160 @@
+"""reports/digitnav.md and its plots from one benchmark run."""
+
+from __future__ import annotations
+
+import platform
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .methods import ABLATION, MAIN_METHODS, method
+
+
+def write_report(out: Path, config, grid, ablation, protocols, seconds: float, argv) -> Path:
+    from .bench import SPLITS, aggregate, fmt
+
+    out.mkdir(parents=True, exist_ok=True)
+    main = aggregate(grid)
+    lines = [
+        "# DigitNav-C results",
+        "",
+        f"Command: `python -m assetbridge.digitnav.bench {' '.join(argv)}`".rstrip() + f" ({seconds / 60:.1f} min on "
+        f"{platform.machine()}, CPU). Mean ± 95% interval over {config.seeds} seeds; each seed is a new stream of "
+        f"{config.stream.environments} environments x {config.stream.rounds} rounds x {config.stream.episodes_per_visit} episodes "
+        "per split, walked in order by a fresh agent with an empty library.",
+        "Metrics (paper appendix, distances in hops): TL trajectory length, NE navigation error, SR success, OSR oracle "
+        "success, SPL success weighted by path length; ms per episode; coverage = share of steps answered by a bridge.",
+        "",
+        "## Main results (paper Table 1 shape)",
+        "",
+    ]
+    header = (
+        "| method | "
+        + " | ".join(f"{s} SR | {s} SPL | {s} NE" for s in SPLITS)
+        + " | TL (test) | ms/episode (test) | coverage % (test) |"
+    )
+    lines += [header, "|" + "---|" * (2 + 3 * len(SPLITS) + 2)]
+    for name in MAIN_METHODS:
+        cells = []
+        for split in SPLITS:
+            m = main[(name, split)]
+            cells += [fmt(m["SR"]), fmt(m["SPL"]), fmt(m["NE"], 2)]
+        test = main[(name, "test_unseen")]
+        lines.append(
+            f"| {method(name).label} | "
+            + " | ".join(cells)
+            + f" | {fmt(test['TL'], 2)} | {test['ms'][0]:.0f} | {test['coverage'][0]:.0f} |"
+        )
+
+    lines += ["", "## Asset transfer (paper Table 4 shape), on test unseen", ""]
+    transfer = aggregate(protocols, key=("protocol",))
+    scratch = main[("idea", "test_unseen")]
+    source = main[("source", "test_unseen")]
+    lines += ["| protocol | SR | SPL | NE | coverage % | ms/episode |", "|---|---|---|---|---|---|"]
+    lines.append(
+        f"| source model, no adaptation | {fmt(source['SR'])} | {fmt(source['SPL'])} | {fmt(source['NE'], 2)} | - | {source['ms'][0]:.0f} |"
+    )
+    lines.append(
+        f"| IDEA from an empty library | {fmt(scratch['SR'])} | {fmt(scratch['SPL'])} | {fmt(scratch['NE'], 2)} | {scratch['coverage'][0]:.0f} | {scratch['ms'][0]:.0f} |"
+    )
+    for (protocol,), m in transfer.items():
+        lines.append(
+            f"| {protocol} | {fmt(m['SR'])} | {fmt(m['SPL'])} | {fmt(m['NE'], 2)} | {m['coverage'][0]:.0f} | {m['ms'][0]:.0f} |"
+        )
+
+    lines += ["", "## Component ablation on val unseen (bridge construction x layer weighting)", ""]
+    abl = aggregate(ablation)
+    lines += ["| bridge \\ weights | uniform | decay | fisher |", "|---|---|---|---|"]
+    for bridge in ("nearest", "paper", "exact"):
+        lines.append(
+            f"| {bridge} | "
+            + " | ".join(fmt(abl[(f"{bridge}/{w}", "val_unseen")]["SR"]) for w in ("uniform", "decay", "fisher"))
+            + " |"
+        )
+    lines.append(f"\nSR %; the source model on val unseen: {fmt(main[('source', 'val_unseen')]['SR'])}.")
+
+    plots = _plots(out, grid)
+    lines += ["", "## Plots", ""] + [f"![{title}]({path.name})" for title, path in plots]
+    path = out / "digitnav.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _plots(out: Path, grid) -> list[tuple[str, Path]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    idea = [r for r in grid if r["method"] == "idea" and r["split"] == "test_unseen"]
+
+    # library size and coverage over the stream
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax2 = ax.twinx()
+    for r in idea:
+        ax.plot(r["library_sizes"], color="tab:blue", alpha=0.7)
+        covered = np.cumsum([e["covered"] for e in r["episodes"]]) / np.maximum(
+            np.cumsum([e["steps"] for e in r["episodes"]]), 1
+        )
+        ax2.plot(100 * covered, color="tab:orange", alpha=0.7)
+    ax.set_xlabel("episode in the stream (test unseen)")
+    ax.set_ylabel("library size (assets)", color="tab:blue")
+    ax2.set_ylabel("coverage so far (% of steps)", color="tab:orange")
+    ax.set_title("IDEA: library growth and bridge coverage, one line per seed")
+    fig.tight_layout()
+    made.append(("library size and coverage over the stream", _save(fig, out / "digitnav_library_coverage.png")))
+
+    # d_0 vs d_p per step
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    steps = [s for r in idea for s in r.get("steps", []) if s["dp"] is not None]
+    if steps:
+        d0 = np.array([s["d0"] for s in steps])
+        dp = np.array([s["dp"] for s in steps])
+        cov = np.array([bool(s["covered"]) for s in steps])
+        ax.scatter(d0[~cov], dp[~cov], s=8, label="not covered: optimised", color="tab:red", alpha=0.6)
+        ax.scatter(d0[cov], dp[cov], s=8, label="covered: bridge used", color="tab:green", alpha=0.6)
+        lim = float(max(d0.max(), dp.max())) * 1.05
+        ax.plot([0, lim], [0, lim], color="grey", lw=0.8, label="d_p = d_0")
+        ax.plot([0, lim], [0, 0.7 * lim], color="black", lw=0.8, ls="--", label="d_p = 0.7 d_0")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("d_0 (no prompt)")
+    ax.set_ylabel("d_p (bridge prompt)")
+    ax.set_title("discrepancy with and without the bridge")
+    fig.tight_layout()
+    made.append(("d_0 vs d_p per step", _save(fig, out / "digitnav_d0_dp.png")))
+
+    # SR per corruption family per method, all splits pooled
+    by = defaultdict(lambda: defaultdict(list))
+    for r in grid:
+        for e in r["episodes"]:
+            by[r["method"]][e["domain"].rsplit("-", 1)[0]].append(e["success"])
+    families = sorted({f for m in by.values() for f in m})
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    width = 0.8 / len(MAIN_METHODS)
+    for i, name in enumerate(MAIN_METHODS):
+        ax.bar(
+            np.arange(len(families)) + i * width,
+            [100 * np.mean(by[name][f]) if by[name][f] else 0 for f in families],
+            width,
+            label=method(name).label,
+        )
+    ax.set_xticks(np.arange(len(families)) + 0.4 - width / 2, families, rotation=20, fontsize=8)
+    ax.set_ylabel("SR %")
+    ax.set_title("success rate per corruption family (all splits and seeds)")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    made.append(("SR per corruption family per method", _save(fig, out / "digitnav_sr_per_corruption.png")))
+    return made
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+__all__ = ["ABLATION", "write_report"]
