@@ -150,14 +150,29 @@ def optimise_prompt(
     steps: int = 50,
     lr: float = 3e-3,
     weight_decay: float = 0.01,
+    keep_decision: float = 0.0,
 ) -> Optimised:
-    """P* = argmin_P sum_l alpha_l d^(l)(P) by AdamW (betas 0.9, 0.999), from init (L, C)."""
+    """P* = argmin_P sum_l alpha_l d^(l)(P) by AdamW (betas 0.9, 0.999), from init (L, C).
+
+    keep_decision > 0 adds keep_decision * KL(pi_0 || pi_P), pulling the prompted action
+    distribution towards the unprompted one (not in the paper; off by default).
+    The recorded losses are the discrepancy alone.
+    """
     prompt = init.detach().clone().to(source.dtype).requires_grad_(True)
     optimiser = torch.optim.AdamW([prompt], lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay)
+    reference = None
+    if keep_decision > 0:
+        with torch.no_grad():
+            reference = torch.log_softmax(policy(observation, None).logits.double(), -1)
     losses = []
     for _ in range(steps):
-        loss = discrepancy(policy(observation, prompt).layers, source, alpha)
-        losses.append(float(loss.detach()))
+        out = policy(observation, prompt)
+        d = discrepancy(out.layers, source, alpha)
+        loss = d
+        if reference is not None:
+            logp = torch.log_softmax(out.logits.double(), -1)
+            loss = d + keep_decision * torch.sum(reference.exp() * (reference - logp))
+        losses.append(float(d.detach()))
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()

@@ -50,6 +50,7 @@ class AgentConfig:
     bridge_method: str = "exact"  # exact | paper | nearest | dpcore
     init_scale: float = 0.02  # std of the random prompt for the first asset
     adapt: bool = True  # False: use the library only, never optimise or submit
+    keep_decision: float = 0.0  # > 0: KL to the unprompted decision during optimisation (not in the paper)
     seed: int = 0
 
 
@@ -242,6 +243,7 @@ class IdeaAgent:
             self.config.steps,
             self.config.lr,
             self.config.weight_decay,
+            self.config.keep_decision,
         )
         trace.optimisation_s = time.perf_counter() - opt_start
         trace.optimised, trace.d_star = True, optimised.losses[-1]

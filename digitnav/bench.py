@@ -70,9 +70,10 @@ def run(
     agent = m.make(source_statistics(), library=library, seed=seed, tau=config.tau)
     results = []
     sizes = []
+    reference = load_policy() if m.config is not None else None
     start = time.perf_counter()
     for episode in _stream(split, seed, config):
-        results.append(run_episode(agent, episode, keep_traces=keep))
+        results.append(run_episode(agent, episode, keep_traces=keep, reference=reference))
         lib = getattr(getattr(agent, "library", None), "library", None)
         sizes.append(lib.size if lib is not None else 0)
     out = {
@@ -85,6 +86,7 @@ def run(
             {"domain": r.domain, "success": r.success, "covered": r.covered, "steps": r.steps} for r in results
         ],
         "library_sizes": sizes,
+        "audit": [a for r in results for a in r.audit],
     }
     if keep:
         out["steps"] = [
@@ -96,6 +98,8 @@ def run(
     lib = getattr(getattr(agent, "library", None), "library", None)
     if lib is not None:
         out["library_file"] = _library_bytes(agent.library)
+        out["alpha"] = agent.alpha.tolist()
+        out["prompt_norm"] = float(np.mean([np.linalg.norm(a.prompt) for a in lib.assets])) if lib.assets else 0.0
     return out
 
 

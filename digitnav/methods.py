@@ -46,10 +46,12 @@ METHODS: dict[str, Method] = {
         Method("idea-decay", "IDEA, layer-decay weights", replace(PAPER, weighting="decay")),
         Method("idea-paper", "IDEA, paper's clip bridge", replace(PAPER, bridge_method="paper")),
         Method("idea", "IDEA (Fisher + exact bridge)", PAPER),
+        # Beyond the paper, chosen on the val splits: keep the prompted decision close to the unprompted one.
+        Method("idea-kl", "IDEA + decision-preserving KL (ours)", replace(PAPER, keep_decision=10.0)),
     )
 }
 
-MAIN_METHODS = ("source", "tent", "nearest", "dpcore", "idea-decay", "idea-paper", "idea")
+MAIN_METHODS = ("source", "tent", "nearest", "dpcore", "idea-decay", "idea-paper", "idea", "idea-kl")
 
 # Component ablation (paper Table 5 shape): bridge construction x layer weighting.
 ABLATION: dict[str, Method] = {

@@ -30,19 +30,40 @@ class EpisodeResult:
     covered: int  # steps answered by a bridge
     optimised: int  # steps that built a new asset
     traces: list = field(default_factory=list, repr=False)
+    audit: list = field(default_factory=list, repr=False)  # (kind, agent right, reference right) per on-path step
 
 
-def run_episode(agent, episode: Episode, keep_traces: bool = False) -> EpisodeResult:
-    """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3)."""
+def step_kind(trace) -> str:
+    if trace.skipped:
+        return "skipped"
+    if trace.covered:
+        return "covered"
+    return "optimised" if trace.optimised else "plain"
+
+
+def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=None) -> EpisodeResult:
+    """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3).
+
+    reference: a policy whose unprompted choice is compared with the agent's on every
+    step taken on the described path (where the right action is known).
+    """
+    import torch
+
     house = episode.house
     node, moves, visited = episode.start, 0, {episode.start}
-    traces = []
+    traces, audit = [], []
     start = time.perf_counter()
     agent.reset()
     for _ in range(episode.max_steps):
-        result = agent.step(observe(episode, node, moves))
+        observation = observe(episode, node, moves)
+        result = agent.step(observation)
         traces.append(result.trace)
         neighbours = house.adjacency[node]
+        if reference is not None and moves < len(episode.path) and episode.path[moves] == node:
+            right = neighbours.index(episode.path[moves + 1]) if moves < len(episode.instruction) else len(neighbours)
+            with torch.no_grad():
+                ref_action = int(torch.argmax(reference(observation).logits))
+            audit.append((step_kind(result.trace), result.action == right, ref_action == right))
         if result.action >= len(neighbours):  # STOP
             break
         node = neighbours[result.action]
@@ -65,6 +86,7 @@ def run_episode(agent, episode: Episode, keep_traces: bool = False) -> EpisodeRe
         covered=sum(bool(t.covered) for t in traces),
         optimised=sum(bool(t.optimised) for t in traces),
         traces=traces if keep_traces else [],
+        audit=audit,
     )
 
 

@@ -52,16 +52,15 @@ def write_report(out: Path, config, grid, ablation, protocols, seconds: float, a
     scratch = main[("idea", "test_unseen")]
     source = main[("source", "test_unseen")]
     lines += ["| protocol | SR | SPL | NE | coverage % | ms/episode |", "|---|---|---|---|---|---|"]
-    lines.append(
-        f"| source model, no adaptation | {fmt(source['SR'])} | {fmt(source['SPL'])} | {fmt(source['NE'], 2)} | - | {source['ms'][0]:.0f} |"
-    )
-    lines.append(
-        f"| IDEA from an empty library | {fmt(scratch['SR'])} | {fmt(scratch['SPL'])} | {fmt(scratch['NE'], 2)} | {scratch['coverage'][0]:.0f} | {scratch['ms'][0]:.0f} |"
-    )
+
+    def row(label, m, coverage=True):
+        cov = f"{m['coverage'][0]:.0f}" if coverage else "-"
+        return f"| {label} | {fmt(m['SR'])} | {fmt(m['SPL'])} | {fmt(m['NE'], 2)} | {cov} | {m['ms'][0]:.0f} |"
+
+    lines.append(row("source model, no adaptation", source, coverage=False))
+    lines.append(row("IDEA from an empty library", scratch))
     for (protocol,), m in transfer.items():
-        lines.append(
-            f"| {protocol} | {fmt(m['SR'])} | {fmt(m['SPL'])} | {fmt(m['NE'], 2)} | {m['coverage'][0]:.0f} | {m['ms'][0]:.0f} |"
-        )
+        lines.append(row(protocol, m))
 
     lines += ["", "## Component ablation on val unseen (bridge construction x layer weighting)", ""]
     abl = aggregate(ablation)
@@ -74,11 +73,74 @@ def write_report(out: Path, config, grid, ablation, protocols, seconds: float, a
         )
     lines.append(f"\nSR %; the source model on val unseen: {fmt(main[('source', 'val_unseen')]['SR'])}.")
 
+    lines += ["", "## Where the prompts help and hurt", ""] + _audit_lines(grid) + [""] + _family_lines(grid)
+    lines += [""] + _layer_lines(grid)
+
     plots = _plots(out, grid)
     lines += ["", "## Plots", ""] + [f"![{title}]({path.name})" for title, path in plots]
     path = out / "digitnav.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _audit_lines(grid) -> list[str]:
+    """Errors on on-path steps, by what the agent did, against the unprompted policy on the same steps."""
+    lines = [
+        "On every step taken on the described path the right action is known. For each IDEA variant, the steps are split by "
+        "what the agent did, and its errors are set against the frozen policy's own (unprompted) errors on the same steps:",
+        "",
+        "| method | split | step kind | steps | errors with the prompt | errors without |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in ("idea", "idea-paper", "idea-kl"):
+        for split in ("val_seen", "val_unseen", "test_unseen"):
+            tally = defaultdict(lambda: [0, 0, 0])
+            for r in grid:
+                if r["method"] == name and r["split"] == split:
+                    for kind, agent_ok, ref_ok in r["audit"]:
+                        tally[kind][0] += 1
+                        tally[kind][1] += not agent_ok
+                        tally[kind][2] += not ref_ok
+            for kind in ("covered", "optimised", "plain", "skipped"):
+                if tally[kind][0]:
+                    n, a, b = tally[kind]
+                    lines.append(f"| {method(name).label} | {split} | {kind} | {n} | {a} | {b} |")
+    return lines
+
+
+def _layer_lines(grid) -> list[str]:
+    """Final Fisher layer weights and the scale of the learned prompts."""
+    lines = [
+        "Layer weights alpha at the end of the stream (Fisher rule, from 1/4 each) and the mean prompt norm in the library:",
+        "",
+    ]
+    lines += ["| method | split | alpha (layers 1-4) | mean norm of P | assets |", "|---|---|---|---|---|"]
+    for name in ("idea", "idea-kl"):
+        for split in ("val_seen", "val_unseen", "test_unseen"):
+            rows = [r for r in grid if r["method"] == name and r["split"] == split and r.get("alpha")]
+            if rows:
+                alpha = np.mean([r["alpha"] for r in rows], axis=0)
+                norm = np.mean([r["prompt_norm"] for r in rows])
+                size = np.mean([r["library_sizes"][-1] for r in rows])
+                lines.append(
+                    f"| {method(name).label} | {split} | {' / '.join(f'{a:.2f}' for a in alpha)} | {norm:.2f} | {size:.0f} |"
+                )
+    return lines
+
+
+def _family_lines(grid) -> list[str]:
+    """SR per corruption family, IDEA variants minus the source model (seeds and splits pooled)."""
+    by = defaultdict(lambda: defaultdict(list))
+    for r in grid:
+        for e in r["episodes"]:
+            by[r["method"]][e["domain"].rsplit("-", 1)[0]].append(e["success"])
+    families = sorted(by["source"])
+    lines = ["SR (%) per corruption family, pooled over splits and seeds:", ""]
+    lines += ["| method | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    for name in MAIN_METHODS:
+        cells = [f"{100 * np.mean(by[name][f]):.0f}" if by[name][f] else "-" for f in families]
+        lines.append(f"| {method(name).label} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _plots(out: Path, grid) -> list[tuple[str, Path]]:
