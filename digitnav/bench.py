@@ -229,6 +229,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--quick", action="store_true", help="1 seed, a short stream: a smoke run in seconds")
     parser.add_argument("--out", type=Path, default=Path("reports"))
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
         "--tau", type=float, default=None, help="coverage ratio for every IDEA variant (default: SPEC's 0.7)"
     )
@@ -237,11 +238,11 @@ def main(argv=None) -> int:
 
     config = BenchConfig(seeds=args.seeds, tau=args.tau)
     if args.quick:
-        config = BenchConfig(seeds=1, stream=StreamConfig(environments=2, rounds=2, episodes_per_visit=1), tau=args.tau)
+        config = BenchConfig(seeds=1, stream=StreamConfig(environments=2, rounds=1, episodes_per_visit=1), tau=args.tau)
     from tqdm import tqdm
 
     total = config.seeds * (len(SPLITS) * len(MAIN_METHODS) + len(ABLATION) + 6)
-    bar = tqdm(total=total, desc="DigitNav-C", unit="run")
+    bar = tqdm(total=total, desc="DigitNav-C", unit="run", disable=args.quiet)
 
     def tick(result):
         bar.set_postfix_str(f"{result['method']} {result['split']} s{result['seed']}")

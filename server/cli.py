@@ -14,6 +14,9 @@ DEFAULT_DATABASE = "sqlite:///./assetbridge.db"
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["demo"]:  # the demo parses its own options
+        return _run_demo(argparse.Namespace(demo_args=argv[1:]))
     parser = argparse.ArgumentParser(
         prog="assetbridge", description="Shared test-time-adaptation assets for embodied agents."
     )
@@ -48,17 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     create.set_defaults(run=_keys_create)
 
     demo = commands.add_parser(
-        "demo",
-        help="run the demo",
-        description="Build an in-memory asset library from synthetic environments and bridge unseen ones "
-        "(exact simplex solve vs the paper's clip-and-renormalise).",
+        "demo", help="run the fleet demo on DigitNav-C (see `assetbridge demo --help`)", add_help=False
     )
-    demo.add_argument("--dim", type=int, default=64, help="feature width C (default 64)")
-    demo.add_argument("--prompt-len", type=int, default=4, help="prompt length L (default 4)")
-    demo.add_argument("--k-max", type=int, default=8, help="library capacity budget (default 8)")
-    demo.add_argument("--environments", type=int, default=24, help="environments that submit assets (default 24)")
-    demo.add_argument("--targets", type=int, default=6, help="unseen environments to bridge (default 6)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("demo_args", nargs=argparse.REMAINDER)
     demo.set_defaults(run=_run_demo)
 
     args = parser.parse_args(argv)
@@ -140,16 +135,12 @@ def _keys_create(args: argparse.Namespace) -> int:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    from .demo_core import run_core_demo
-
-    return run_core_demo(
-        dim=args.dim,
-        prompt_len=args.prompt_len,
-        k_max=args.k_max,
-        environments=args.environments,
-        targets=args.targets,
-        seed=args.seed,
-    )
+    try:
+        from assetbridge.digitnav.fleet import main as fleet
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        print(f"assetbridge demo needs the [demo] extra: pip install 'assetbridge[demo]' ({exc})", file=sys.stderr)
+        return 2
+    return fleet(args.demo_args)
 
 
 if __name__ == "__main__":
