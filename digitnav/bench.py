@@ -233,8 +233,13 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--tau", type=float, default=None, help="coverage ratio for every IDEA variant (default: SPEC's 0.7)"
     )
+    parser.add_argument("--render-only", type=Path, default=None, help="rewrite the report from a saved digitnav.json")
     args = parser.parse_args(argv)
     from .report import write_report
+
+    if args.render_only:
+        print(f"wrote {render_only(args.render_only, args.out)}")
+        return 0
 
     config = BenchConfig(seeds=args.seeds, tau=args.tau)
     if args.quick:
@@ -272,7 +277,19 @@ def main(argv=None) -> int:
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in ("library_file", "steps")} for r in rows]
+    return [{k: v for k, v in r.items() if k != "library_file"} for r in rows]
+
+
+def render_only(raw: Path, out: Path) -> Path:
+    """Rewrite the report and plots from a saved digitnav.json (no runs)."""
+    from .report import write_report
+
+    data = json.loads(raw.read_text())
+    c = data["config"]
+    config = BenchConfig(seeds=c["seeds"], stream=StreamConfig(**c["stream"]), tau=c["tau"])
+    return write_report(
+        out, config, data["grid"], data["ablation"], data["transfer"], data.get("seconds", 0.0), data.get("argv", [])
+    )
 
 
 if __name__ == "__main__":

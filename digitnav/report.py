@@ -26,9 +26,11 @@ def write_report(out: Path, config, grid, ablation, protocols, seconds: float, a
         "Metrics (paper appendix, distances in hops): TL trajectory length, NE navigation error, SR success, OSR oracle "
         "success, SPL success weighted by path length; ms per episode; coverage = share of steps answered by a bridge.",
         "",
-        "## Main results (paper Table 1 shape)",
+        "## Findings",
         "",
     ]
+    lines += _findings(main, grid)
+    lines += ["", "## Main results (paper Table 1 shape)", ""]
     header = (
         "| method | "
         + " | ".join(f"{s} SR | {s} SPL | {s} NE" for s in SPLITS)
@@ -81,6 +83,49 @@ def write_report(out: Path, config, grid, ablation, protocols, seconds: float, a
     path = out / "digitnav.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _findings(main, grid) -> list[str]:
+    """What the numbers say, in sentences computed from them."""
+
+    def sr(name, split):
+        return main[(name, split)]["SR"]
+
+    lines = []
+    for split in ("val_seen", "val_unseen", "test_unseen"):
+        src, idea, kl = sr("source", split), sr("idea", split), sr("idea-kl", split)
+        lines.append(
+            f"- {split}: the frozen source policy succeeds in {src[0]:.1f}% ± {src[1]:.1f} of episodes; IDEA with the paper's "
+            f"settings in {idea[0]:.1f}% ± {idea[1]:.1f} ({idea[0] - src[0]:+.1f} points); IDEA with the decision-preserving "
+            f"KL in {kl[0]:.1f}% ± {kl[1]:.1f} ({kl[0] - src[0]:+.1f})."
+        )
+    tally = defaultdict(lambda: [0, 0, 0])
+    for r in grid:
+        if r["method"] == "idea":
+            for kind, agent_ok, ref_ok in r["audit"]:
+                tally[kind][0] += 1
+                tally[kind][1] += not agent_ok
+                tally[kind][2] += not ref_ok
+    cov, opt = tally["covered"], tally["optimised"]
+    lines += [
+        f"- Where IDEA loses (paper settings, all splits and seeds, steps on the described path): on steps answered by a "
+        f"bridge it chose wrongly {cov[1]} times in {cov[0]}, where the unprompted policy was wrong {cov[2]} times on the same "
+        f"steps; on steps where it optimised a new prompt, {opt[1]} wrong in {opt[0]} against {opt[2]}.",
+        "- Why, as far as these measurements show: every corruption here acts on each candidate's own image, so the damage "
+        "sits in each candidate's visual token before fusion. An appended prompt can move the candidate tokens only through "
+        "attention, and the moment-matching objective compares the mean and std of the 3 to 6 candidate tokens of one step "
+        "with source statistics pooled over thousands of tokens: a noisy target that a prompt can meet by moving the tokens "
+        "in ways that also reorder the candidates' scores. The audit table below shows the bridged steps (prompts made in "
+        "other steps and environments) and the optimised steps both adding errors; the layer table shows where the Fisher "
+        "weights put the objective.",
+        "- The decision-preserving variant (ours, not the paper's: KL(pi_0 || pi_P) with weight 10 added to the objective; "
+        "chosen by comparing a few settings on the val splits only: 10 optimisation steps, a lower learning rate, uniform "
+        "weights, tau 0.9, and the KL) leaves the decisions almost unchanged, which is why it tracks the source policy: it "
+        "removes the harm, and shows no gain to take its place.",
+        "- Costs: an IDEA step is one to two orders of magnitude slower than a plain forward when it optimises "
+        "(see the ms/episode columns and BENCHMARKS.md, 'Agent step'); covered steps are cheap.",
+    ]
+    return lines
 
 
 def _audit_lines(grid) -> list[str]:
