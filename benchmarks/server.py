@@ -19,16 +19,16 @@ import os
 import platform
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 import uuid
 from pathlib import Path
 
 import httpx
 import numpy as np
+
+from assetbridge.server.embedded import free_port, spawn_server, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "bench-admin-key"
@@ -41,41 +41,16 @@ def b64(array) -> dict:
     return {"dtype": "float32", "shape": list(array.shape), "b64": base64.b64encode(array.tobytes()).decode()}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Server:
+    """`assetbridge serve`, one worker, as a child process."""
+
     def __init__(self, database_url: str) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        env = {**os.environ, "ASSETBRIDGE_ADMIN_KEY": KEY, "ASSETBRIDGE_DATABASE_URL": database_url}
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "assetbridge.server.cli",
-                "serve",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-            ],
-            env=env,
-        )
-        for _ in range(300):
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        raise RuntimeError("server did not start")
+        self.proc = spawn_server(database_url, self.port, KEY)
 
     def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=20)
+        stop_process(self.proc, timeout=20)
 
 
 def fill_library(url: str, name: str, rng) -> None:

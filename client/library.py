@@ -364,15 +364,7 @@ class CachedRemoteLibrary:
 
 
 def _spec_of(info: dict) -> LibrarySpec:
-    return LibrarySpec(
-        dim=info["dim"],
-        prompt_len=info["prompt_len"],
-        k_max=info["k_max"],
-        lam=info["lam"],
-        tau=info["tau"],
-        feature_space=info["feature_space"],
-        merge_rule=info["merge_rule"],
-    )
+    return LibrarySpec.from_mapping(info)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

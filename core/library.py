@@ -44,6 +44,18 @@ class LibrarySpec:
     def stats_dim(self) -> int:
         return 2 * self.dim
 
+    @classmethod
+    def from_mapping(cls, fields) -> LibrarySpec:
+        """The spec from any mapping or object carrying its fields (extra fields are ignored)."""
+        get = fields.get if isinstance(fields, dict) else (lambda name: getattr(fields, name))
+        return cls(**{name: get(name) for name in SPEC_FIELDS})
+
+    def as_dict(self) -> dict:
+        return {name: getattr(self, name) for name in SPEC_FIELDS}
+
+
+SPEC_FIELDS = ("dim", "prompt_len", "k_max", "lam", "tau", "feature_space", "merge_rule")
+
 
 @dataclass
 class Asset:

@@ -13,13 +13,10 @@ the server's URL and admin key, so /docs and the library can be looked at.
 from __future__ import annotations
 
 import argparse
-import os
 import secrets
-import subprocess
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,9 +69,9 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from assetbridge.client import AssetBridgeClient
+    from assetbridge.server.embedded import free_port
 
     from .bench import source_statistics
-    from .serve import free_port
 
     torch.set_num_threads(1)
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="assetbridge-demo-"))
@@ -111,24 +108,10 @@ def main(argv=None) -> int:
     return 0
 
 
-def _start_server(db: Path, port: int, admin_key: str) -> subprocess.Popen:
-    import httpx
+def _start_server(db: Path, port: int, admin_key: str):
+    from assetbridge.server.embedded import spawn_server
 
-    env = {**os.environ, "ASSETBRIDGE_ADMIN_KEY": admin_key, "ASSETBRIDGE_DATABASE_URL": f"sqlite:///{db}"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(port), "--log-level", "warning"],
-        env=env,
-    )
-    for _ in range(300):
-        if proc.poll() is not None:
-            raise RuntimeError("the server exited at start; see its log above")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.terminate()
-    raise RuntimeError("the server did not become healthy in 30 s")
+    return spawn_server(f"sqlite:///{db}", port, admin_key)
 
 
 def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:

@@ -42,15 +42,7 @@ class LibraryCreate(Strict):
     merge_rule: MergeRule = "paper"
 
     def to_spec(self) -> LibrarySpec:
-        return LibrarySpec(
-            dim=self.dim,
-            prompt_len=self.prompt_len,
-            k_max=self.k_max,
-            lam=self.lam,
-            tau=self.tau,
-            feature_space=self.feature_space,
-            merge_rule=self.merge_rule,
-        )
+        return LibrarySpec.from_mapping(self)
 
 
 class LibraryUpdate(Strict):
@@ -87,15 +79,7 @@ class LibraryOut(BaseModel):
     updated_at: datetime
 
     def to_spec(self) -> LibrarySpec:
-        return LibrarySpec(
-            dim=self.dim,
-            prompt_len=self.prompt_len,
-            k_max=self.k_max,
-            lam=self.lam,
-            tau=self.tau,
-            feature_space=self.feature_space,
-            merge_rule=self.merge_rule,
-        )
+        return LibrarySpec.from_mapping(self)
 
 
 class MergeRequest(Strict):

@@ -115,18 +115,7 @@ class LibraryFile:
         spec = self.spec
         return {
             "format": FORMAT,
-            "spec": json.dumps(
-                {
-                    "dim": spec.dim,
-                    "prompt_len": spec.prompt_len,
-                    "k_max": spec.k_max,
-                    "lam": spec.lam,
-                    "tau": spec.tau,
-                    "feature_space": spec.feature_space,
-                    "merge_rule": spec.merge_rule,
-                },
-                sort_keys=True,
-            ),
+            "spec": json.dumps(spec.as_dict(), sort_keys=True),
             "asset_ids": json.dumps(self.asset_ids),
             "agent_ids": json.dumps(self.agent_ids),
             "provenance": json.dumps(self.provenance, sort_keys=True, default=str),

@@ -69,15 +69,7 @@ class LibraryRow(Base):
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     def spec(self) -> LibrarySpec:
-        return LibrarySpec(
-            dim=self.dim,
-            prompt_len=self.prompt_len,
-            k_max=self.k_max,
-            lam=self.lam,
-            tau=self.tau,
-            feature_space=self.feature_space,
-            merge_rule=self.merge_rule,  # type: ignore[arg-type]
-        )
+        return LibrarySpec.from_mapping(self)
 
     def source_matrix(self) -> np.ndarray | None:
         """(M, 2C) float32 or None."""

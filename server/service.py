@@ -81,13 +81,7 @@ class BridgeCache:
 def library_out(row: LibraryRow, size: int) -> LibraryOut:
     return LibraryOut(
         name=row.name,
-        feature_space=row.feature_space,
-        dim=row.dim,
-        prompt_len=row.prompt_len,
-        k_max=row.k_max,
-        lam=row.lam,
-        tau=row.tau,
-        merge_rule=row.merge_rule,  # type: ignore[arg-type]
+        **row.spec().as_dict(),
         size=size,
         version=row.version,
         submissions=row.submissions,
