@@ -115,7 +115,7 @@ def episodes_in(house: House, count: int, rng: np.random.Generator) -> list[Epis
 SPLIT_FAMILIES = {
     "val_seen": ("gaussian_noise", "brightness", "contrast"),
     "val_unseen": ("salt_pepper", "blur", "occlusion"),
-    "test_unseen": ("pixel_shift", "camera", "gaussian_noise", "blur"),
+    "test_unseen": ("pixel_shift", "camera"),  # families no val split has
 }
 SPLIT_POOLS = {"train": "train", "val_seen": "seen", "val_unseen": "unseen", "test_unseen": "unseen"}
 

@@ -53,6 +53,10 @@ def test_episodes_are_unambiguous_shortest_paths():
         for u, v, digit in zip(ep.path, ep.path[1:], ep.instruction, strict=False):
             assert v in house.adjacency[u] and [house.labels[w] for w in house.adjacency[u]].count(digit) == 1
     assert {ep.house.domain.family for ep in stream} <= {"salt_pepper", "blur", "occlusion"}
+    from assetbridge.digitnav.world import SPLIT_FAMILIES
+
+    seen, unseen, test = (set(SPLIT_FAMILIES[s]) for s in ("val_seen", "val_unseen", "test_unseen"))
+    assert not seen & unseen and not test & (seen | unseen)  # every split has its own corruption families
 
 
 class Scripted:
