@@ -10,6 +10,7 @@ empty library) walks the stream's episodes in order, environments recurring.
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import math
 import os
@@ -117,20 +118,57 @@ def _task(args):
     return run(name, split, seed, config, keep=keep)
 
 
-def run_grid(names, splits, config: BenchConfig, workers: int, keep_for=("idea",), progress=None) -> list[dict]:
-    tasks = [(n, s, seed, config, n in keep_for) for seed in range(config.seeds) for s in splits for n in names]
+class RunCache:
+    """Finished runs on disk (one JSON line each), so an interrupted benchmark resumes where it stopped."""
+
+    def __init__(self, path: Path | None, config: BenchConfig) -> None:
+        self.path = path
+        self.tag = json.dumps(asdict(config), sort_keys=True)
+        self.rows: dict[tuple, dict] = {}
+        if path is not None and path.exists():
+            for line in path.read_text().splitlines():
+                row = json.loads(line)
+                if row.pop("config_tag", None) == self.tag:
+                    if "library_file" in row:
+                        row["library_file"] = base64.b64decode(row["library_file"])
+                    self.rows[(row["method"], row["split"], row["seed"])] = row
+
+    def get(self, key: tuple) -> dict | None:
+        return self.rows.get(key)
+
+    def put(self, row: dict) -> None:
+        self.rows[(row["method"], row["split"], row["seed"])] = row
+        if self.path is not None:
+            stored = {**row, "config_tag": self.tag}
+            if "library_file" in stored:
+                stored["library_file"] = base64.b64encode(stored["library_file"]).decode()
+            with self.path.open("a") as f:
+                f.write(json.dumps(stored) + "\n")
+
+
+def run_grid(
+    names, splits, config: BenchConfig, workers: int, keep_for=("idea",), progress=None, cache: RunCache | None = None
+) -> list[dict]:
+    cache = cache or RunCache(None, config)
+    every = [(n, s, seed, config, n in keep_for) for seed in range(config.seeds) for s in splits for n in names]
+    done = [cache.get(t[:3]) for t in every if cache.get(t[:3]) is not None]
+    for row in done:
+        progress and progress(row)
+    tasks = [t for t in every if cache.get(t[:3]) is None]
     # slow methods first so the pool drains evenly
     tasks.sort(key=lambda t: t[0] in ("source", "tent"))
-    out = []
+    out = list(done)
     if workers <= 1:
-        for t in tasks:
-            out.append(_task(t))
-            progress and progress(out[-1])
-        return out
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for result in pool.map(_task, tasks):
-            out.append(result)
-            progress and progress(result)
+        results = map(_task, tasks)
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        results = pool.map(_task, tasks)
+    for result in results:
+        cache.put(result)
+        out.append(result)
+        progress and progress(result)
+    if workers > 1:
+        pool.shutdown()
     return out
 
 
@@ -170,13 +208,12 @@ def transfer(config: BenchConfig, grid: list[dict], progress=None) -> list[dict]
 def merge_on_server(files: list[bytes]) -> bytes:
     """Import each library into a live server, merge them there (POST /merge), export the result."""
     from assetbridge.client import AssetBridgeClient
+    from assetbridge.server.embedded import thread_server
     from assetbridge.server.settings import Settings
-
-    from .serve import local_server
 
     with (
         tempfile.TemporaryDirectory() as tmp,
-        local_server(Settings(database_url=f"sqlite:///{tmp}/merge.db", admin_key="bench")) as url,
+        thread_server(Settings(database_url=f"sqlite:///{tmp}/merge.db", admin_key="bench")) as url,
     ):
         with AssetBridgeClient(url, api_key="bench") as client:
             names = []
@@ -230,6 +267,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="1 seed, a short stream: a smoke run in seconds")
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--fresh", action="store_true", help="ignore finished runs kept in OUT/.runs.jsonl")
     parser.add_argument(
         "--tau", type=float, default=None, help="coverage ratio for every IDEA variant (default: SPEC's 0.7)"
     )
@@ -254,8 +292,10 @@ def main(argv=None) -> int:
         bar.update(1)
 
     started = time.perf_counter()
-    grid = run_grid(MAIN_METHODS, SPLITS, config, args.workers, progress=tick)
-    ablation = run_grid([n for n in ABLATION], ["val_unseen"], config, args.workers, keep_for=(), progress=tick)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cache = RunCache(None if args.fresh else args.out / ".runs.jsonl", config)
+    grid = run_grid(MAIN_METHODS, SPLITS, config, args.workers, progress=tick, cache=cache)
+    ablation = run_grid(list(ABLATION), ["val_unseen"], config, args.workers, keep_for=(), progress=tick, cache=cache)
     protocols = transfer(config, grid, progress=tick)
     bar.close()
     path = write_report(
