@@ -238,7 +238,7 @@ def _plots(out: Path, grid) -> list[tuple[str, Path]]:
         for e in r["episodes"]:
             by[r["method"]][e["domain"].rsplit("-", 1)[0]].append(e["success"])
     families = sorted({f for m in by.values() for f in m})
-    fig, ax = plt.subplots(figsize=(9, 3.8))
+    fig, ax = plt.subplots(figsize=(9, 4.6))
     width = 0.8 / len(MAIN_METHODS)
     for i, name in enumerate(MAIN_METHODS):
         ax.bar(
@@ -250,7 +250,8 @@ def _plots(out: Path, grid) -> list[tuple[str, Path]]:
     ax.set_xticks(np.arange(len(families)) + 0.4 - width / 2, families, rotation=20, fontsize=8)
     ax.set_ylabel("SR %")
     ax.set_title("success rate per corruption family (all splits and seeds)")
-    ax.legend(fontsize=6, ncol=2)
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
     fig.tight_layout()
     made.append(("SR per corruption family per method", _save(fig, out / "digitnav_sr_per_corruption.png")))
     return made
