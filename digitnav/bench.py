@@ -298,20 +298,15 @@ def main(argv=None) -> int:
     ablation = run_grid(list(ABLATION), ["val_unseen"], config, args.workers, keep_for=(), progress=tick, cache=cache)
     protocols = transfer(config, grid, progress=tick)
     bar.close()
-    path = write_report(
-        args.out, config, grid, ablation, protocols, time.perf_counter() - started, argv or sys.argv[1:]
-    )
-    raw = args.out / "digitnav.json"
-    raw.write_text(
-        json.dumps(
-            {
-                "config": asdict(config),
-                "grid": _strip(grid),
-                "ablation": _strip(ablation),
-                "transfer": _strip(protocols),
-            }
-        )
-    )
+    seconds, command = time.perf_counter() - started, argv if argv is not None else sys.argv[1:]
+    path = write_report(args.out, config, grid, ablation, protocols, seconds, command)
+    payload = {
+        "config": asdict(config),
+        "grid": _strip(grid),
+        "ablation": _strip(ablation),
+        "transfer": _strip(protocols),
+    }
+    (args.out / "digitnav.json").write_text(json.dumps({**payload, "seconds": seconds, "argv": command}))
     print(f"wrote {path} and its plots")
     return 0
 

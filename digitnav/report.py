@@ -99,6 +99,26 @@ def _findings(main, grid) -> list[str]:
             f"settings in {idea[0]:.1f}% ± {idea[1]:.1f} ({idea[0] - src[0]:+.1f} points); IDEA with the decision-preserving "
             f"KL in {kl[0]:.1f}% ± {kl[1]:.1f} ({kl[0] - src[0]:+.1f})."
         )
+    best = {
+        split: max(MAIN_METHODS, key=lambda n, s=split: main[(n, s)]["SR"][0])
+        for split in ("val_seen", "val_unseen", "test_unseen")
+    }
+    lines.append(
+        "- Highest mean SR per split: "
+        + "; ".join(
+            f"{split} {method(name).label} ({main[(name, split)]['SR'][0]:.1f}%)" for split, name in best.items()
+        )
+        + ". The intervals are wide: 3 seeds (t = 4.3) and each seed draws new environments, so differences of a few points "
+        "are not resolved; the IDEA losses show in every split and, step by step, in the audit below."
+    )
+    alphas = [r["alpha"] for r in grid if r["method"] == "idea" and r.get("alpha")]
+    if alphas:
+        a = np.mean(alphas, axis=0)
+        lines.append(
+            f"- The Fisher rule moves the layer weights from 1/4 each to {' / '.join(f'{x:.2f}' for x in a)} (layers 1-4): "
+            "the policy's decision is most sensitive to the early fusion layers' candidate tokens, so the objective "
+            "is mostly about them, while Gamma (the asset's address) is taken from the last layer."
+        )
     tally = defaultdict(lambda: [0, 0, 0])
     for r in grid:
         if r["method"] == "idea":
@@ -122,6 +142,8 @@ def _findings(main, grid) -> list[str]:
         "chosen by comparing a few settings on the val splits only: 10 optimisation steps, a lower learning rate, uniform "
         "weights, tau 0.9, and the KL) leaves the decisions almost unchanged, which is why it tracks the source policy: it "
         "removes the harm, and shows no gain to take its place.",
+        "- Sharing does not rescue it here: every asset-transfer protocol, with or without online adaptation, and the "
+        "library merged from two splits on the server, stays below the source policy on test unseen (table below).",
         "- Costs: an IDEA step is one to two orders of magnitude slower than a plain forward when it optimises "
         "(see the ms/episode columns and BENCHMARKS.md, 'Agent step'); covered steps are cheap.",
     ]
