@@ -10,7 +10,7 @@ from .bridge import (
     evaluate_bridge,
     solve_bridge,
 )
-from .budget import MERGE_RULES, MergeRule, blend, closest_pair, keep_share, nearest_asset
+from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, nearest_asset
 from .distance import gaussian_w2, pairwise_w2, split_stats, stack_stats, stats_w2
 from .library import (
     Asset,
@@ -40,6 +40,7 @@ __all__ = [
     "closest_pair",
     "evaluate_bridge",
     "gaussian_w2",
+    "heaviest_first",
     "keep_share",
     "merge_into",
     "merge_libraries",

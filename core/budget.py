@@ -45,3 +45,8 @@ def blend(kept: np.ndarray, incoming: np.ndarray, share: float) -> np.ndarray:
     """share * kept + (1 - share) * incoming, computed in float64, returned in kept's dtype."""
     out = share * np.asarray(kept, dtype=np.float64) + (1.0 - share) * np.asarray(incoming, dtype=np.float64)
     return out.astype(np.asarray(kept).dtype, copy=False)
+
+
+def heaviest_first(assets):
+    """The order in which a library absorbs another's assets: most submissions first, ties in their order."""
+    return sorted(assets, key=lambda a: -a.count)

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 
 from .bridge import SOLVED_METHODS, BridgeMethod, bridge_weights, center_stats, evaluate_bridge, retrieval_weights
-from .budget import MERGE_RULES, MergeRule, blend, closest_pair, keep_share, nearest_asset
+from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, nearest_asset
 
 
 @dataclass(frozen=True)
@@ -268,7 +268,7 @@ def merge_into(kept: Asset, incoming: Asset, rule: MergeRule) -> Asset:
 
 def merge_libraries(target: Library, sources: Iterable[Library]) -> dict[str, int]:
     """Submit every source asset into target, heaviest first, under target's budget."""
-    incoming = sorted((a for lib in sources for a in lib.assets), key=lambda a: -a.count)
+    incoming = heaviest_first(a for lib in sources for a in lib.assets)
     tally = {"added": 0, "merged": 0}
     for asset in incoming:
         outcome = target.submit(

@@ -19,7 +19,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Asset, Library, merge_into, nearest_asset, new_asset_id
+from assetbridge.core import Asset, Library, heaviest_first, merge_into, nearest_asset, new_asset_id
 from assetbridge.schemas import (
     AssetOut,
     AssetSubmission,
@@ -452,7 +452,7 @@ class LibraryService:
     def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
         """Submit assets heaviest first (stable), each carrying its count, under row's budget."""
         tally = {"added": 0, "merged": 0}
-        for asset in sorted(assets, key=lambda a: -a.count):
+        for asset in heaviest_first(assets):
             tally[self._submit_locked(session, row, asset, actor, keep_id=True).action] += 1
         return tally
 

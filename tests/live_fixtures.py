@@ -6,9 +6,9 @@ import uuid
 
 import numpy as np
 import pytest
+from bodies import make_library
 from databases import make_database_url
 from live import ADMIN_KEY, LiveServer
-from server_helpers import make_library
 
 from assetbridge.server.settings import Settings
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from server_helpers import asset_body, b64, decode
+from bodies import asset_body, b64, decode
 
 from assetbridge.core import solve_bridge
 

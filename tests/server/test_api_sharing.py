@@ -7,8 +7,8 @@ import struct
 
 import numpy as np
 import pytest
+from bodies import asset_body, make_library
 from safetensors.numpy import save
-from server_helpers import asset_body, make_library
 
 from assetbridge.schemas.library_file import LibraryFile
 

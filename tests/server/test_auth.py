@@ -6,7 +6,7 @@ import hashlib
 
 import pytest
 import sqlalchemy as sa
-from server_helpers import asset_body, make_library
+from bodies import asset_body, make_library
 
 
 @pytest.fixture

@@ -7,9 +7,9 @@ import threading
 import httpx
 import numpy as np
 import pytest
+from bodies import asset_body, make_library
 from databases import make_database_url
 from live import ADMIN_KEY, ServerProcess
-from server_helpers import asset_body, make_library
 
 WRITERS, EACH, K_MAX = 16, 25, 8
 
