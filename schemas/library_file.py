@@ -212,8 +212,10 @@ def _read_metadata(data: bytes) -> dict[str, str]:
     if header_len > MAX_HEADER_BYTES or 8 + header_len > len(data):
         raise LibraryFileError(f"header claims {header_len} bytes; the file is truncated or corrupt")
     try:
-        header = json.loads(data[8 : 8 + header_len])
-    except (UnicodeDecodeError, ValueError):
+        header = json.loads(data[8 : 8 + header_len], object_pairs_hook=_refuse_duplicates)
+    except LibraryFileError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError):
         raise LibraryFileError("header is not valid JSON") from None
     metadata = header.get("__metadata__") if isinstance(header, dict) else None
     if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
@@ -221,6 +223,13 @@ def _read_metadata(data: bytes) -> dict[str, str]:
     if not all(isinstance(v, str) for v in metadata.values()):
         raise LibraryFileError("metadata values must be strings")
     return dict(metadata)
+
+
+def _refuse_duplicates(pairs: list[tuple[str, object]]) -> dict:
+    keys = [k for k, _ in pairs]
+    if len(keys) != len(set(keys)):
+        raise LibraryFileError(f"the header names {sorted({k for k in keys if keys.count(k) > 1})} more than once")
+    return dict(pairs)
 
 
 def _checksum(tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> str:
