@@ -181,3 +181,35 @@ def test_empty_bridge_response_says_so():
     lib = Library(LibrarySpec(dim=3, prompt_len=2))
     body = BridgeResponse.from_bridge(lib.bridge(np.zeros(6)), "b64").model_dump(mode="json")
     assert body["empty"] is True and body["prompt"] is None and body["weights"] == {}
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
+    max_leaves=20,
+)
+b64_objects = st.fixed_dictionaries(
+    {
+        "dtype": st.sampled_from(["float32", "float64", "int8", "", "FLOAT32"]) | json_values,
+        "shape": st.lists(st.integers(-2, 1 << 40), max_size=3) | json_values,
+        "b64": st.binary(max_size=64).map(lambda b: base64.b64encode(b).decode()) | st.text(max_size=12) | json_values,
+    }
+)
+
+
+@given(json_values | b64_objects)
+def test_the_tensor_decoder_answers_a_tensor_or_a_value_error(value):
+    for cls in (Vector, Matrix):
+        try:
+            tensor = cls.decode(value)
+        except ValueError:
+            continue
+        assert tensor.array.dtype == np.float32 and np.all(np.isfinite(tensor.array)) and tensor.array.ndim == cls.ndim
+
+
+@given(json_values | b64_objects)
+def test_a_request_with_any_tensor_value_is_valid_or_a_validation_error(value):
+    try:
+        BridgeRequest.model_validate({"mean": value, "std": value})
+    except ValidationError:
+        pass
