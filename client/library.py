@@ -187,6 +187,8 @@ class CachedRemoteLibrary:
         self.rejected = self.spool / "rejected"
         self.rejected.mkdir(parents=True, exist_ok=True)
         self._copy: Library | None = None
+        self._synced_version: int | None = None
+        self._dirty = False  # local submissions applied to the copy since the last sync
         self._source: np.ndarray | None = None
         self._copy_lock = threading.Lock()
         self._down_until = 0.0
@@ -237,7 +239,8 @@ class CachedRemoteLibrary:
         _atomic_write(self.spool / f"{time.time_ns():020d}-{record['key']}.json", json.dumps(record).encode())
         with self._copy_lock:  # offline bridges see it too, until the next sync replaces the copy
             if self._copy is not None:
-                self._copy.submit(Matrix.decode(record["prompt"]).array, stats, uncertainty, agent_id=agent_id)
+                self._copy.submit(prompt, stats, uncertainty, agent_id=agent_id)
+                self._dirty = True
         self._wake.set()
         return "queued"
 
@@ -264,7 +267,9 @@ class CachedRemoteLibrary:
         try:
             info = self.client.get_library(self.name)
             with self._copy_lock:
-                if self._copy is not None and self._copy.version == info["version"] and not self.pending():
+                # The copy's own version moves with local submissions, so compare the server's version at
+                # the last sync, and re-download whenever local submissions were applied since.
+                if self._copy is not None and self._synced_version == info["version"] and not self._dirty:
                     return True
             assets, cursor = [], None
             while True:
@@ -299,6 +304,7 @@ class CachedRemoteLibrary:
         )
         with self._copy_lock:
             self._copy, self._source, self.spec = copy, source, copy.spec
+            self._synced_version, self._dirty = info["version"], False
         return True
 
     def close(self, flush_timeout: float = 0.0) -> None:
