@@ -22,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,7 +130,6 @@ def main() -> int:
 
         write_section(text, name="agent_step")
         print("wrote BENCHMARKS.md")
-    np.set_printoptions()
     return 0
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -71,6 +70,3 @@ def method(name: str) -> Method:
     if name in ABLATION:
         return ABLATION[name]
     raise KeyError(f"unknown method {name!r}; known: {sorted(METHODS) + sorted(ABLATION)}")
-
-
-MakeAgent = Callable[..., object]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .methods import ABLATION, MAIN_METHODS, method
+from .methods import MAIN_METHODS, method
 
 
 def write_report(out: Path, config, grid, ablation, protocols, seconds: float, argv) -> Path:
@@ -287,4 +287,4 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-__all__ = ["ABLATION", "write_report"]
+__all__ = ["write_report"]

@@ -21,8 +21,6 @@ class Settings(BaseSettings):
     max_import_bytes: int = Field(256 << 20, ge=1024, description="body limit of POST .../import")
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
     db_pool_size: int = Field(10, ge=1)
-    page_limit_max: int = Field(500, ge=1)
-    idempotency_ttl_hours: int = Field(24 * 7, ge=1, description="how long Idempotency-Key answers are kept")
     auth_cache_seconds: float = Field(
         2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes"
     )
