@@ -68,7 +68,7 @@ def test_sigkill_under_submissions_loses_nothing_acknowledged(kind, request, tmp
             for key in list(acknowledged)[:5]:  # and a replay of an answered one changes nothing
                 r = admin.post(
                     "/v1/libraries/lib/assets",
-                    json=asset_body(np.random.default_rng(0)),
+                    json=asset_body(np.random.default_rng(10_000)),  # no writer draws from this seed
                     headers={"Idempotency-Key": key},
                 )
                 assert r.status_code == 422  # same key, another body: refused, not added
