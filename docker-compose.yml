@@ -34,6 +34,11 @@ services:
       ASSETBRIDGE_ADMIN_KEY: ${ASSETBRIDGE_ADMIN_KEY:?set ASSETBRIDGE_ADMIN_KEY to the first admin key}
     ports:
       - "8000:8000"
+    healthcheck:  # ready = the server answers and so does its database
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
     depends_on:
       migrate:
         condition: service_completed_successfully

@@ -69,9 +69,13 @@ class InvalidRequest(APIError):
 
 
 class ServerError(APIError):
-    """5xx: retried for idempotent calls before it is raised."""
+    """5xx: retried for idempotent calls before it is raised.
+
+    retry_after: the server's Retry-After hint in seconds (503 while its database is down), or None.
+    """
 
     status = 500
+    retry_after: float | None = None
 
 
 _BY_STATUS: dict[int, type[APIError]] = {
@@ -85,6 +89,9 @@ _BY_STATUS: dict[int, type[APIError]] = {
 }
 
 
-def error_for(status: int, detail: Any, method: str, path: str) -> APIError:
+def error_for(status: int, detail: Any, method: str, path: str, retry_after: str | None = None) -> APIError:
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else APIError)
-    return cls(status, detail, method, path)
+    error = cls(status, detail, method, path)
+    if isinstance(error, ServerError) and retry_after is not None and retry_after.strip().isdigit():
+        error.retry_after = float(retry_after)
+    return error

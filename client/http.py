@@ -26,6 +26,8 @@ from assetbridge.schemas import Encoding, Matrix, Tensor, Vector
 from .errors import APIError, ServerError, ServerUnreachable, error_for
 
 DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=2.0)
+# A Retry-After hint longer than this is not waited out within one call: the caller decides.
+MAX_RETRY_AFTER = 30.0
 
 
 @dataclass(frozen=True)
@@ -263,7 +265,7 @@ def _parse(call: Call, response: httpx.Response) -> Any:
             detail = response.json().get("detail", response.text)
         except ValueError:
             detail = response.text
-        raise error_for(response.status_code, detail, call.method, call.path)
+        raise error_for(response.status_code, detail, call.method, call.path, response.headers.get("retry-after"))
     return call.parse(response)
 
 
@@ -287,8 +289,11 @@ class _Base:
     def _attempts(self, call: Call) -> int:
         return 1 + (self.retries if call.retry else 0)
 
-    def _delay(self, attempt: int) -> float:
-        return self.backoff * (2**attempt) * (0.5 + random.random())
+    def _delay(self, attempt: int, error: BaseException | None = None) -> float:
+        """Jittered exponential backoff; at least the server's Retry-After hint, capped at MAX_RETRY_AFTER."""
+        delay = self.backoff * (2**attempt) * (0.5 + random.random())
+        hint = getattr(error, "retry_after", None)
+        return max(delay, min(hint, MAX_RETRY_AFTER)) if hint else delay
 
     def _request_args(self, call: Call) -> dict[str, Any]:
         args: dict[str, Any] = {"params": call.params, "headers": call.headers or None}
@@ -325,10 +330,12 @@ class AssetBridgeClient(_Routes, _Base):
             except httpx.TransportError as exc:
                 if last:
                     raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
-            except ServerError:
+                error = exc
+            except ServerError as exc:
                 if last:
                     raise
-            time.sleep(self._delay(attempt))
+                error = exc
+            time.sleep(self._delay(attempt, error))
         raise AssertionError("unreachable")
 
     def close(self) -> None:
@@ -364,10 +371,12 @@ class AsyncAssetBridgeClient(_Routes, _Base):
             except httpx.TransportError as exc:
                 if last:
                     raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
-            except ServerError:
+                error = exc
+            except ServerError as exc:
                 if last:
                     raise
-            await asyncio.sleep(self._delay(attempt))
+                error = exc
+            await asyncio.sleep(self._delay(attempt, error))
         raise AssertionError("unreachable")
 
     async def aclose(self) -> None:

@@ -1,10 +1,11 @@
 """The wire contract: what crosses the network, and its validation."""
 
-from .asset import AssetOut, AssetSubmission, Moments, SourceStats, SubmitResponse
+from .asset import AssetOut, AssetPage, AssetSubmission, Moments, SourceStats, SubmitResponse
 from .bridge import BridgeRequest, BridgeResponse
 from .errors import ErrorBody, ErrorItem, SpecMismatch
 from .keys import KeyCreate, KeyCreated, KeyOut, Role
 from .library import (
+    ID_PATTERN,
     LIBRARY_NAME_PATTERN,
     EventOut,
     ImportResult,
@@ -20,8 +21,10 @@ from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
 
 __all__ = [
     "ENCODINGS",
+    "ID_PATTERN",
     "LIBRARY_NAME_PATTERN",
     "AssetOut",
+    "AssetPage",
     "AssetSubmission",
     "BridgeRequest",
     "BridgeResponse",

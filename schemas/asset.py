@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_
 from assetbridge.core import LibrarySpec, stack_stats
 
 from .errors import SpecMismatch
-from .library import Strict
+from .library import Page, Strict
 from .tensor import Matrix, Vector
 
 Uncertainty = Annotated[
@@ -106,6 +106,12 @@ class AssetOut(BaseModel):
             if data.get(name) is None:
                 data.pop(name, None)
         return data
+
+
+class AssetPage(Page[AssetOut]):
+    """A page of a library's assets, read in one snapshot at library_version."""
+
+    library_version: int = Field(description="the library version this page was read at")
 
 
 class SubmitResponse(BaseModel):

@@ -9,8 +9,12 @@ from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_vali
 
 from assetbridge.core import LibrarySpec, MergeRule
 
-LIBRARY_NAME_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
+# A name is a URL path segment and a download's file name: it starts with a letter or digit,
+# so ".", "..", ".hidden" and "-flag" are refused along with slashes, quotes and spaces.
+LIBRARY_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min_length=1, max_length=64)]
+# Asset and key ids: the server makes them (hex); imported files must use the same alphabet.
+ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 
 # Bounds keep a single request from asking for absurd allocations; they are far
 # above any policy in use (DUET/HAMT: C = 768, L = 4, K_max = 32).

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import struct
 from dataclasses import dataclass, field
 
@@ -24,6 +25,8 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from assetbridge.core import Library, LibrarySpec
+
+from .library import ID_PATTERN
 
 FORMAT = "assetbridge.library/1"
 TENSOR_DTYPES = {
@@ -180,8 +183,10 @@ class LibraryFile:
             raise LibraryFileError(
                 f"source_stats has shape {list(self.source_stats.shape)}, expected [M, {2 * spec.dim}]"
             )
-        if not all(isinstance(i, str) and 0 < len(i) <= 64 for i in self.asset_ids) or len(set(self.asset_ids)) != k:
-            raise LibraryFileError("asset_ids must be unique non-empty strings")
+        if not all(isinstance(i, str) and re.fullmatch(ID_PATTERN, i) for i in self.asset_ids):
+            raise LibraryFileError("asset_ids must be 1-64 characters of A-Z, a-z, 0-9, '_' and '-'")
+        if len(set(self.asset_ids)) != k:
+            raise LibraryFileError("asset_ids must be unique")
         if len(self.agent_ids) != k or not all(
             a is None or (isinstance(a, str) and len(a) <= 128) for a in self.agent_ids
         ):

@@ -86,8 +86,19 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
         ]
         return JSONResponse({"detail": items}, status_code=422)
 
+    unlogged = {"since": 0.0, "count": 0}
+
     def _unavailable(_request: Request, exc: Exception) -> JSONResponse:
-        log.warning("database unavailable: %s", exc.__class__.__name__)
+        # One line per 10 s of outage, not one per request: an outage under load would flood the log.
+        unlogged["count"] += 1
+        now = time.monotonic()
+        if now - unlogged["since"] >= 10.0:
+            log.warning(
+                "database unavailable (%s): %d answers 503 since the last such line",
+                exc.__class__.__name__,
+                unlogged["count"],
+            )
+            unlogged["since"], unlogged["count"] = now, 0
         return JSONResponse(
             {"detail": "the database is unavailable; retry later"},
             status_code=503,

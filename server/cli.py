@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     serve.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     serve.add_argument("--log-level", default="info")
+    serve.add_argument(
+        "--access-log", action="store_true", help="log every request (method, path, status); off by default for speed"
+    )
     serve.set_defaults(run=_serve)
 
     db = commands.add_parser("db", help="database schema")
@@ -95,7 +98,7 @@ def _serve(args: argparse.Namespace) -> int:
         loop="uvloop",
         http="httptools",
         log_level=args.log_level,
-        access_log=False,
+        access_log=args.access_log,
     )
     return 0
 

@@ -66,7 +66,13 @@ def open_database(settings: Settings) -> Database:
         read_engine = _sqlite_engine(settings, immediate=False)
         write_engine = _sqlite_engine(settings, immediate=True)
     else:
-        pool = {"pool_size": settings.db_pool_size, "max_overflow": settings.db_pool_size, "pool_pre_ping": True}
+        pool = {
+            "pool_size": settings.db_pool_size,
+            "max_overflow": settings.db_pool_size,
+            # A connection the database dropped (restart, failover) is noticed at checkout, not by a request.
+            "pool_pre_ping": True,
+            "connect_args": {"connect_timeout": settings.db_connect_timeout_seconds},
+        }
         # Reads see one snapshot (a library's version and its assets agree);
         # writes stay READ COMMITTED behind their row lock.
         read_engine = create_engine(settings.database_url, isolation_level="REPEATABLE READ", **pool)

@@ -9,10 +9,12 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import httpx
 import uvicorn
@@ -71,20 +73,40 @@ def thread_server(settings: Settings, port: int | None = None) -> Iterator[str]:
 
 
 def spawn_server(
-    database_url: str, port: int, admin_key: str | None = None, workers: int = 1, timeout: float = 30
+    database_url: str,
+    port: int,
+    admin_key: str | None = None,
+    workers: int = 1,
+    timeout: float = 30,
+    log_path: str | os.PathLike | None = None,
+    log_level: str = "warning",
+    env: dict[str, str] | None = None,
+    access_log: bool = False,
 ) -> subprocess.Popen:
-    """`assetbridge serve` as a child process; returns once /healthz answers."""
-    env = {**os.environ, "ASSETBRIDGE_DATABASE_URL": database_url}
+    """`assetbridge serve` as a child process; returns once /healthz answers.
+
+    Its output goes to log_path (a new temporary file if None; `proc.log_path` says
+    which), not to a pipe: nobody drains a pipe, and a full one would stall the server.
+    """
+    child_env = {**os.environ, **(env or {}), "ASSETBRIDGE_DATABASE_URL": database_url}
     if admin_key:
-        env["ASSETBRIDGE_ADMIN_KEY"] = admin_key
+        child_env["ASSETBRIDGE_ADMIN_KEY"] = admin_key
+    if log_path is None:
+        handle, log_path = tempfile.mkstemp(prefix="assetbridge-server-", suffix=".log")
+        os.close(handle)
     command = [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(port), "--workers", str(workers)]
-    proc = subprocess.Popen(
-        [*command, "--log-level", "warning"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen(
+            [*command, "--log-level", log_level, *(["--access-log"] if access_log else [])],
+            env=child_env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    proc.log_path = Path(log_path)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"the server exited at start: {proc.stderr.read().decode()[-2000:]}")
+            raise RuntimeError(f"the server exited at start: {proc.log_path.read_text(errors='replace')[-2000:]}")
         try:
             if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
                 return proc

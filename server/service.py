@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from assetbridge.core import Asset, Library, heaviest_first, merge_into, nearest_asset, new_asset_id
 from assetbridge.schemas import (
     AssetOut,
+    AssetPage,
     AssetSubmission,
     BridgeRequest,
     BridgeResponse,
@@ -327,9 +328,7 @@ class LibraryService:
         session.flush()
         return Outcome(action, asset)
 
-    def list_assets(
-        self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding
-    ) -> Page[AssetOut]:
+    def list_assets(self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding) -> AssetPage:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
             row = storage.get_library(session, name)
@@ -339,9 +338,10 @@ class LibraryService:
             rows = list(session.scalars(query))
         more = len(rows) > limit
         rows = rows[:limit]
-        return Page[AssetOut](
+        return AssetPage(
             items=[asset_out(r, tensors, encoding) for r in rows],
             next_cursor=storage.encode_cursor(rows[-1].seq) if more else None,
+            library_version=row.version,
         )
 
     def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:

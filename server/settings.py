@@ -21,6 +21,9 @@ class Settings(BaseSettings):
     max_import_bytes: int = Field(256 << 20, ge=1024, description="body limit of POST .../import")
     sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
     db_pool_size: int = Field(10, ge=1)
+    db_connect_timeout_seconds: int = Field(
+        5, ge=1, description="PostgreSQL connect timeout; a database that does not answer gives 503 after this long"
+    )
     auth_cache_seconds: float = Field(
         2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes"
     )

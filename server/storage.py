@@ -6,6 +6,7 @@ import base64
 import binascii
 
 from sqlalchemy import Engine, delete, func, select
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
 from assetbridge.core import Library
@@ -32,14 +33,27 @@ def library_version(engine: Engine, name: str) -> tuple[int, int] | None:
     costs about ten times as much, and this runs on every bridge.
     """
     marker = "?" if engine.dialect.paramstyle == "qmark" else "%s"
-    conn = engine.raw_connection()
+    statement = f"select id, version from libraries where name = {marker}"
+    driver_error = engine.dialect.loaded_dbapi.Error
+    conn = None
     try:
+        conn = engine.raw_connection()
         cursor = conn.cursor()
-        cursor.execute(f"select id, version from libraries where name = {marker}", (name,))
+        cursor.execute(statement, (name,))
         found = cursor.fetchone()
         cursor.close()
+    except driver_error as exc:
+        # Below SQLAlchemy's statement layer nothing wraps driver errors: do what it would do
+        # (a dead connection leaves the pool; the error becomes the one the 503 handler knows).
+        lost = conn is None or engine.dialect.is_disconnect(exc, conn.dbapi_connection, None)
+        if lost and conn is not None:
+            conn.invalidate(exc)
+        raise DBAPIError.instance(
+            statement, (name,), exc, driver_error, dialect=engine.dialect, connection_invalidated=lost
+        ) from exc
     finally:
-        conn.close()  # back to the pool, which rolls back on return
+        if conn is not None:
+            conn.close()  # back to the pool, which rolls back on return
     return None if found is None else (int(found[0]), int(found[1]))
 
 

@@ -14,5 +14,35 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 # ---- databases: see databases.py ------------------------------------------------
 
+# ---- figures: what the reliability tests measured, for RELIABILITY.md ----------------
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import pytest  # noqa: E402
 from databases import database_url, postgres_url  # noqa: E402,F401  (fixtures)
 from live_fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)
+from private_postgres import private_postgres  # noqa: E402,F401  (fixture)
+
+_FIGURES: dict[str, dict] = {}
+
+
+@pytest.fixture
+def figures():
+    """figures(name, **numbers): keep what a test measured; written out when ASSETBRIDGE_FIGURES_OUT is set."""
+
+    def record(name: str, **numbers) -> None:
+        _FIGURES.setdefault(name, {}).update(numbers)
+
+    return record
+
+
+def pytest_sessionfinish(session, exitstatus):
+    out = os.environ.get("ASSETBRIDGE_FIGURES_OUT")
+    if out and _FIGURES:
+        from scale import FULL
+
+        meta = {"full": FULL, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+        meta["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+        with open(out, "w") as f:
+            json.dump({"meta": meta, "figures": _FIGURES}, f, indent=1, sort_keys=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import httpx
 
@@ -32,6 +33,9 @@ class ServerProcess:
     database_url: str
     port: int = field(default_factory=free_port)
     workers: int = 1
+    log_path: Path | None = None  # None: a temporary file (see spawn_server)
+    log_level: str = "warning"
+    access_log: bool = False
     proc: subprocess.Popen | None = None
 
     @property
@@ -39,8 +43,20 @@ class ServerProcess:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout: float = 30) -> ServerProcess:
-        self.proc = spawn_server(self.database_url, self.port, ADMIN_KEY, self.workers, timeout)
+        self.proc = spawn_server(
+            self.database_url,
+            self.port,
+            ADMIN_KEY,
+            self.workers,
+            timeout,
+            log_path=self.log_path,
+            log_level=self.log_level,
+            access_log=self.access_log,
+        )
         return self
+
+    def log_text(self) -> str:
+        return self.proc.log_path.read_text(errors="replace") if self.proc else ""
 
     def stop(self) -> None:
         stop_process(self.proc)

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Header, Path, Query, Response, status
 from fastapi.responses import JSONResponse
 
-from assetbridge.schemas import AssetOut, AssetSubmission, LibraryName, Page, SubmitResponse
+from assetbridge.schemas import ID_PATTERN, AssetOut, AssetPage, AssetSubmission, LibraryName, SubmitResponse
 
 from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, MetricsDep, ServiceDep
 from ..errors import ERRORS
@@ -23,7 +23,7 @@ IdempotencyKey = Annotated[
         description="replays with the same key and body return the first answer",
     ),
 ]
-AssetId = Annotated[str, Path(min_length=1, max_length=64)]
+AssetId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 Include = Annotated[Literal["tensors"] | None, Query(description="include=tensors adds prompt, mean and std")]
 
 
@@ -46,7 +46,7 @@ def submit_asset(
     return JSONResponse(response, status_code=status.HTTP_201_CREATED, headers=headers)
 
 
-@router.get("", response_model=Page[AssetOut])
+@router.get("", response_model=AssetPage)
 def list_assets(
     name: LibraryName,
     service: ServiceDep,
@@ -55,7 +55,7 @@ def list_assets(
     limit: Limit = 100,
     include: Include = None,
     encoding: EncodingQuery = "b64",
-) -> Page[AssetOut]:
+) -> AssetPage:
     key.require("read", name)
     return service.list_assets(name, cursor, limit, include == "tensors", encoding)
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response, status
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Request, Response, status
 from sqlalchemy import select
 
-from assetbridge.schemas import KeyCreate, KeyCreated, KeyOut
+from assetbridge.schemas import ID_PATTERN, KeyCreate, KeyCreated, KeyOut
 
 from ..auth import create_key
 from ..deps import CurrentKey, ServiceDep
@@ -13,6 +15,7 @@ from ..errors import ERRORS, NotFound
 from ..models import ApiKeyRow
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"], responses=ERRORS)
+KeyId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 
 
 def key_out(row: ApiKeyRow) -> KeyOut:
@@ -35,7 +38,7 @@ def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
-def revoke(key_id: str, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
+def revoke(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
     key.require("admin")
     with service.db.write() as session:
         row = session.get(ApiKeyRow, key_id)

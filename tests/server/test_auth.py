@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import uuid
 
 import pytest
 import sqlalchemy as sa
@@ -10,52 +11,103 @@ from bodies import asset_body, make_library
 
 
 @pytest.fixture
-def keys(admin, lib_name):
+def keys(admin, lib_name, rng):
     other = lib_name + "-other"
     make_library(admin, lib_name)
     make_library(admin, other)
     agent = admin.post("/v1/keys", json={"role": "agent"}).json()
     scoped = admin.post("/v1/keys", json={"role": "agent", "libraries": [other]}).json()
-    return {"lib": lib_name, "other": other, "agent": agent, "scoped": scoped}
-
-
-def routes(lib, rng):
-    body = asset_body(rng)
     q = {"mean": [0.0] * 8, "std": [1.0] * 8}
-    # (method, path, json, allowed for agents)
-    return [
-        ("GET", "/v1/libraries", None, True),
-        ("GET", f"/v1/libraries/{lib}", None, True),
-        ("POST", f"/v1/libraries/{lib}/bridge", q, True),
-        ("POST", f"/v1/libraries/{lib}/assets", body, True),
-        ("GET", f"/v1/libraries/{lib}/assets", None, True),
-        ("PATCH", f"/v1/libraries/{lib}", {"tau": 0.5}, False),
-        ("PUT", f"/v1/libraries/{lib}/source-stats", {"layers": [q]}, False),
-        ("GET", f"/v1/libraries/{lib}/export", None, False),
-        ("POST", f"/v1/libraries/{lib}/merge", {"sources": ["x"]}, False),
-        ("GET", f"/v1/libraries/{lib}/events", None, False),
-        ("POST", "/v1/keys", {"role": "agent"}, False),
-        ("GET", "/v1/keys", None, False),
-        ("POST", "/v1/libraries", {"name": "zz", "feature_space": "f", "dim": 8, "prompt_len": 2}, False),
-        ("DELETE", f"/v1/libraries/{lib}", None, False),
-    ]
+    assert admin.put(f"/v1/libraries/{lib_name}/source-stats", json={"layers": [q]}).status_code == 200
+    asset = admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng)).json()["asset"]["id"]
+    doomed = admin.post("/v1/keys", json={"role": "agent"}).json()["id"]
+    export = admin.get(f"/v1/libraries/{lib_name}/export").content
+    return {"lib": lib_name, "other": other, "agent": agent, "scoped": scoped, "asset": asset, "doomed": doomed,
+            "export": export}  # fmt: skip
+
+
+# The intended table: who may call what. "public" needs no key; "agent" is any key whose scope
+# covers the library; "admin" only admin keys. Destructive routes come last (admins run them).
+MATRIX = [
+    ("GET", "/healthz", "public"),
+    ("GET", "/readyz", "public"),
+    ("GET", "/metrics", "public"),
+    ("GET", "/v1/libraries", "agent"),
+    ("GET", "/v1/libraries/{name}", "agent"),
+    ("GET", "/v1/libraries/{name}/source-stats", "agent"),
+    ("POST", "/v1/libraries/{name}/bridge", "agent"),
+    ("POST", "/v1/libraries/{name}/assets", "agent"),
+    ("GET", "/v1/libraries/{name}/assets", "agent"),
+    ("GET", "/v1/libraries/{name}/assets/{asset_id}", "agent"),
+    ("POST", "/v1/libraries", "admin"),
+    ("PATCH", "/v1/libraries/{name}", "admin"),
+    ("PUT", "/v1/libraries/{name}/source-stats", "admin"),
+    ("GET", "/v1/libraries/{name}/export", "admin"),
+    ("POST", "/v1/libraries/{name}/import", "admin"),
+    ("POST", "/v1/libraries/{name}/merge", "admin"),
+    ("GET", "/v1/libraries/{name}/events", "admin"),
+    ("POST", "/v1/keys", "admin"),
+    ("GET", "/v1/keys", "admin"),
+    ("DELETE", "/v1/keys/{key_id}", "admin"),
+    ("DELETE", "/v1/libraries/{name}/assets/{asset_id}", "admin"),
+    ("DELETE", "/v1/libraries/{name}", "admin"),
+]
+
+
+def request_args(method: str, template: str, keys: dict, rng) -> dict:
+    """A valid request for the route, so that only the key decides the answer."""
+    q = {"mean": [0.0] * 8, "std": [1.0] * 8}
+    bodies = {
+        ("POST", "/v1/libraries/{name}/bridge"): {"json": q},
+        ("POST", "/v1/libraries/{name}/assets"): {"json": asset_body(rng)},
+        ("POST", "/v1/libraries"): {
+            "json": {"name": f"zz-{uuid.uuid4().hex[:8]}", "feature_space": "test@1", "dim": 8, "prompt_len": 2}
+        },
+        ("PATCH", "/v1/libraries/{name}"): {"json": {"tau": 0.5}},
+        ("PUT", "/v1/libraries/{name}/source-stats"): {"json": {"layers": [q]}},
+        ("POST", "/v1/libraries/{name}/import"): {
+            "content": keys["export"],
+            "headers": {"Content-Type": "application/octet-stream"},
+        },
+        ("POST", "/v1/libraries/{name}/merge"): {"json": {"sources": [keys["other"]]}},
+        ("POST", "/v1/keys"): {"json": {"role": "agent"}},
+    }
+    return bodies.get((method, template), {})
+
+
+def test_the_matrix_lists_every_route_of_the_api(server):
+    with server.client(None) as anon:
+        paths = anon.get("/openapi.json").json()["paths"]
+    served = {(method.upper(), path) for path, ops in paths.items() for method in ops}
+    assert served == {(method, template) for method, template, _ in MATRIX}
 
 
 def test_auth_matrix(server, keys, rng):
+    """Every route x (no key, wrong key, agent, agent scoped to another library, admin)."""
     with (
         server.client(None) as anon,
         server.client("ab_wrong") as wrong,
         server.client(keys["agent"]["key"]) as agent,
         server.client(keys["scoped"]["key"]) as scoped,
+        server.client() as admin,
     ):
-        for method, path, body, agent_ok in routes(keys["lib"], rng):
-            assert anon.request(method, path, json=body).status_code == 401, path
-            r = wrong.request(method, path, json=body)
-            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", path
-            r = agent.request(method, path, json=body)
-            assert (r.status_code < 400) if agent_ok else r.status_code == 403, (method, path, r.status_code, r.text)
-            if path != "/v1/libraries" and "/v1/keys" not in path:
-                assert scoped.request(method, path, json=body).status_code == 403, (method, path)
+        for method, template, access in MATRIX:
+            path = template.format(name=keys["lib"], asset_id=keys["asset"], key_id=keys["doomed"])
+            call = (method, path)
+            if access == "public":
+                for who in (anon, wrong, agent, scoped, admin):
+                    assert who.request(method, path).status_code == 200, call
+                continue
+            assert anon.request(method, path, **request_args(method, template, keys, rng)).status_code == 401, call
+            r = wrong.request(method, path, **request_args(method, template, keys, rng))
+            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", call
+            r = agent.request(method, path, **request_args(method, template, keys, rng))
+            assert (r.status_code < 400) if access == "agent" else r.status_code == 403, (*call, r.status_code, r.text)
+            r = scoped.request(method, path, **request_args(method, template, keys, rng))
+            scoped_ok = access == "agent" and "{name}" not in template
+            assert (r.status_code < 400) if scoped_ok else r.status_code == 403, (*call, r.status_code, r.text)
+            r = admin.request(method, path, **request_args(method, template, keys, rng))
+            assert r.status_code < 400, (*call, r.status_code, r.text)
         assert scoped.post(f"/v1/libraries/{keys['other']}/assets", json=asset_body(rng)).status_code == 201
         names = [x["name"] for x in scoped.get("/v1/libraries").json()["items"]]
         assert names == [keys["other"]]

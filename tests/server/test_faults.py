@@ -12,6 +12,9 @@ import pytest
 from bodies import asset_body, make_library
 from databases import make_database_url
 from live import ADMIN_KEY, ServerProcess
+from scale import scaled
+
+from assetbridge.client import AssetBridgeClient
 
 WRITERS, K_MAX = 8, 6
 
@@ -79,3 +82,140 @@ def test_sigkill_under_submissions_loses_nothing_acknowledged(kind, request, tmp
     assert lib["submissions"] == len(acknowledged) + len(unanswered)
     assert sum(a["count"] for a in assets) == lib["submissions"]
     assert lib["size"] == len(assets) <= K_MAX
+
+
+class _Traffic:
+    """Writers that submit until acknowledged (same key, same body, honouring Retry-After) and bridge readers;
+    every answer is tallied by status, and anything but 200/201/503-with-Retry-After is kept as an error."""
+
+    def __init__(self, url: str, writers: int, readers: int) -> None:
+        self.url = url
+        self.statuses: dict[int, int] = {}
+        self.errors: list[str] = []
+        self.acknowledged: set[str] = set()
+        self.last_ok = 0.0
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.threads = [threading.Thread(target=self._write, args=(i,)) for i in range(writers)]
+        self.threads += [threading.Thread(target=self._read, args=(i,)) for i in range(readers)]
+
+    def __enter__(self) -> _Traffic:
+        for t in self.threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        for t in self.threads:
+            t.join(timeout=60)
+
+    def _tally(self, r: httpx.Response, ok: int) -> bool:
+        with self.lock:
+            self.statuses[r.status_code] = self.statuses.get(r.status_code, 0) + 1
+            if r.status_code == ok:
+                self.last_ok = time.monotonic()
+                return True
+            if r.status_code != 503 or not r.headers.get("retry-after", "").isdigit():
+                self.errors.append(f"{r.request.method} {r.request.url.path}: {r.status_code} {r.text[:200]}")
+        return False
+
+    def _client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=15)
+
+    def _write(self, i: int) -> None:
+        rng = np.random.default_rng(100 + i)
+        with self._client() as client:
+            j = 0
+            while not self.stop.is_set():
+                key, body = f"w{i}-{j}", asset_body(rng)
+                while True:  # a writer does not give up on a submission; it stops only between them
+                    r = client.post("/v1/libraries/lib/assets", json=body, headers={"Idempotency-Key": key})
+                    if self._tally(r, 201):
+                        with self.lock:
+                            self.acknowledged.add(key)
+                        break
+                    time.sleep(min(float(r.headers.get("retry-after", 1)), 1.0))
+                j += 1
+
+    def _read(self, i: int) -> None:
+        query = {"mean": [0.0] * 8, "std": [1.0] * 8}
+        with self._client() as client:
+            while not self.stop.is_set():
+                if not self._tally(client.post("/v1/libraries/lib/bridge", json=query), 200):
+                    time.sleep(0.2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["fast", "immediate"])
+def test_postgres_outage_answers_503_then_recovers_without_losing_anything(mode, private_postgres, figures):
+    """PostgreSQL stopped under load (`fast`: sessions terminated; `immediate`: as if it crashed):
+    503 + Retry-After while it is down, service again without a server restart, every ack kept."""
+    outage = scaled(3.0, 10.0)
+    server = ServerProcess(private_postgres.url).start()
+    try:
+        with server.client() as admin:
+            make_library(admin, "lib", k_max=K_MAX)
+        with (
+            _Traffic(server.url, writers=4, readers=2) as traffic,
+            AssetBridgeClient(server.url, api_key=ADMIN_KEY, retries=8, backoff=0.1) as sdk,
+        ):
+            time.sleep(1.5)
+            before = dict(traffic.statuses)
+            private_postgres.stop(mode)
+            stopped = time.monotonic()
+            time.sleep(0.5)
+            with server.client(None) as anon:
+                ready, alive = anon.get("/readyz"), anon.get("/healthz")
+            # the SDK rides out the outage on the server's Retry-After hint
+            sdk_result: list = []
+
+            def sdk_submit() -> None:
+                try:
+                    sdk_result.append(sdk.submit_asset("lib", *_sdk_asset(), idempotency_key="sdk-1"))
+                except Exception as exc:  # kept for the assertion below
+                    sdk_result.append(exc)
+
+            sdk_thread = threading.Thread(target=sdk_submit)
+            sdk_thread.start()
+            time.sleep(max(0.0, outage - (time.monotonic() - stopped)))
+            during = {s: n - before.get(s, 0) for s, n in traffic.statuses.items()}
+            private_postgres.start()
+            back = time.monotonic()
+            deadline = back + 30
+            while traffic.last_ok < back and time.monotonic() < deadline:
+                time.sleep(0.05)
+            recovered_s = traffic.last_ok - back
+            sdk_thread.join(timeout=60)
+            time.sleep(1.0)  # and it keeps serving
+        assert len(sdk_result) == 1 and isinstance(sdk_result[0], dict), sdk_result
+        assert ready.status_code == 503 and ready.headers["retry-after"].isdigit()
+        assert alive.status_code == 200  # the process itself is fine: liveness stays green
+        assert during.get(503, 0) > 0, during
+        assert traffic.errors == [], traffic.errors[:5]
+        assert 0 <= recovered_s < 30, "no successful request after PostgreSQL came back"
+        with server.client() as admin:
+            lib = admin.get("/v1/libraries/lib").json()
+            assets = admin.get("/v1/libraries/lib/assets", params={"limit": 500}).json()["items"]
+            replay = admin.post("/v1/libraries/lib/assets", json=asset_body(np.random.default_rng(8)),
+                                headers={"Idempotency-Key": "sdk-1"})  # fmt: skip
+    finally:
+        server.stop()
+    assert replay.status_code == 422  # the SDK's submission landed once, under its key
+    assert lib["submissions"] == len(traffic.acknowledged) + 1  # every ack and the SDK's one, nothing more
+    assert sum(a["count"] for a in assets) == lib["submissions"]
+    assert lib["size"] == len(assets) <= K_MAX
+    figures(
+        f"postgres_outage_{mode}",
+        outage_s=outage,
+        answers_during_outage=during,
+        answers_total=traffic.statuses,
+        recovered_s=round(recovered_s, 3),
+        acknowledged=len(traffic.acknowledged) + 1,
+        submissions=lib["submissions"],
+        errors=len(traffic.errors),
+    )
+
+
+def _sdk_asset():
+    rng = np.random.default_rng(7)
+    return rng.normal(size=(2, 8)), rng.normal(size=8), rng.uniform(0.5, 1.5, size=8), 0.5

@@ -1,12 +1,13 @@
 """Schemathesis against the server's own OpenAPI schema: every route, with an admin key, bounded examples.
 
 No 5xx, status codes and content types as documented, bodies matching the response schemas.
-The full-count run is one command away: ASSETBRIDGE_FUZZ_EXAMPLES=500 ./dev test tests/server/test_fuzz_api.py
+25 examples per operation in the default suite; 500 under ASSETBRIDGE_RELIABILITY=full (see scale.py),
+or any number with ASSETBRIDGE_FUZZ_EXAMPLES=N.
 """
 
 from __future__ import annotations
 
-import os
+import re
 import shutil
 import subprocess
 import sys
@@ -16,14 +17,15 @@ import pytest
 from bodies import make_library
 from databases import make_database_url
 from live import ADMIN_KEY, ServerProcess
+from scale import scaled
 
-EXAMPLES = int(os.environ.get("ASSETBRIDGE_FUZZ_EXAMPLES", "25"))
+EXAMPLES = scaled(25, 500, env="ASSETBRIDGE_FUZZ_EXAMPLES")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
-def test_schemathesis_finds_no_server_error(kind, request, tmp_path):
+def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
     if exe is None:
         pytest.skip("schemathesis is not installed (it comes with the [dev] extra)")
@@ -39,3 +41,9 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path):
     finally:
         server.stop()
     assert out.returncode == 0, out.stdout[-6000:]
+    summary = {"examples_per_operation": EXAMPLES, "exit_code": out.returncode}
+    for label in ("Operations", "Test cases", "Checks"):  # schemathesis's own summary lines
+        found = re.search(rf"{label}:\s*(.+)", out.stdout)
+        if found:
+            summary[label.lower().replace(" ", "_")] = found.group(1).strip()
+    figures(f"fuzz_api_{kind}", **summary)
