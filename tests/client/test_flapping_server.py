@@ -62,7 +62,7 @@ def test_every_queued_asset_arrives_exactly_once_through_a_flapping_server(tmp_p
         assert admin.post("/v1/libraries", json=spec).status_code == 201
     queued: list[bytes] = []
     served_by: dict[str, int] = {}
-    slowest_bridge = [0.0]
+    bridge_s: list[float] = []
     failures: list[BaseException] = []
     lock = threading.Lock()
     stop = threading.Event()
@@ -83,7 +83,7 @@ def test_every_queued_asset_arrives_exactly_once_through_a_flapping_server(tmp_p
                     took = time.perf_counter() - start
                     with lock:
                         served_by[bridged.served_by] = served_by.get(bridged.served_by, 0) + 1
-                        slowest_bridge[0] = max(slowest_bridge[0], took)
+                        bridge_s.append(took)
                     if step % SUBMIT_EVERY == 0:
                         prompt = rng.normal(size=(2, 8)).astype(np.float32)
                         assert lib.submit(prompt, stats, float(rng.uniform(0, 1)), agent_id=f"robot-{i}") == "queued"
@@ -136,5 +136,7 @@ def test_every_queued_asset_arrives_exactly_once_through_a_flapping_server(tmp_p
         landed=len(assets),
         duplicates=len(landed) - len(set(landed)),
         bridges_by_source=served_by,
-        slowest_bridge_ms=round(slowest_bridge[0] * 1000, 1),
+        bridge_ms={
+            q: round(float(np.percentile(bridge_s, p)) * 1000, 1) for q, p in (("p50", 50), ("p99", 99), ("max", 100))
+        },
     )

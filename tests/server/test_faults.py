@@ -20,8 +20,9 @@ WRITERS, K_MAX = 8, 6
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("attempt", range(scaled(1, 5)))
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
-def test_sigkill_under_submissions_loses_nothing_acknowledged(kind, request, tmp_path):
+def test_sigkill_under_submissions_loses_nothing_acknowledged(kind, attempt, request, tmp_path, figures):
     server = ServerProcess(make_database_url(kind, tmp_path, request)).start()
     with server.client() as admin:
         make_library(admin, "lib", k_max=K_MAX)
@@ -82,6 +83,15 @@ def test_sigkill_under_submissions_loses_nothing_acknowledged(kind, request, tmp
     assert lib["submissions"] == len(acknowledged) + len(unanswered)
     assert sum(a["count"] for a in assets) == lib["submissions"]
     assert lib["size"] == len(assets) <= K_MAX
+    figures(
+        f"sigkill_{kind}_{attempt}",
+        writers=WRITERS,
+        acknowledged=len(acknowledged),
+        unanswered=len(unanswered),
+        committed_but_unanswered=before["submissions"] - len(acknowledged),
+        submissions_after_replay=lib["submissions"],
+        size=lib["size"],
+    )
 
 
 class _Traffic:
