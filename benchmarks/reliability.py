@@ -67,7 +67,7 @@ def read_junit(junit: Path) -> dict[str, dict]:
     per_file: dict[str, dict] = {f: {"cases": 0, "failed": 0, "skipped": 0, "seconds": 0.0} for f, _ in SUITES}
     for case in ET.parse(junit).getroot().iter("testcase"):
         module = case.get("classname", "").split(".")
-        name = "tests/" + "/".join(module) + ".py"
+        name = "/".join(module) + ".py"
         row = per_file.setdefault(name, {"cases": 0, "failed": 0, "skipped": 0, "seconds": 0.0})
         row["cases"] += 1
         row["seconds"] += float(case.get("time", 0))
@@ -87,7 +87,7 @@ def held(row: dict) -> str:
 def render(data: dict) -> str:
     meta, fig, per_file = data["meta"], data["figures"], data["tests"]
     lines = [
-        "## Figures of the last full run",
+        "## Figures of the last full run" if meta["full"] else "## Figures of a reduced run (not the full counts)",
         "",
         f"`{COMMAND}{'' if meta['full'] else ' --reduced'}` "
         f"({'full counts' if meta['full'] else 'REDUCED counts, as in CI'}) on {meta['finished']} ({meta['machine']}): "
@@ -110,10 +110,11 @@ def fuzz_lines(fig: dict) -> list[str]:
     for kind in ("sqlite", "postgresql"):
         f = fig.get(f"fuzz_api_{kind}")
         if f:
+            warnings = "; ".join(f.get("warnings", [])) or "none"
             out.append(
-                f"- {kind}: {f['examples_per_operation']} examples per operation; schemathesis reports "
-                f"operations {f.get('operations', '?')}; test cases {f.get('test_cases', '?')}; "
-                f"checks {f.get('checks', '?')}."
+                f"- {kind}: {f['examples_per_operation']} examples per operation; operations "
+                f"{f.get('operations', '?')}; test cases {f.get('test_cases', '?')}; schemathesis's warnings: "
+                f"{warnings}."
             )
     return [*out, ""]
 
@@ -155,8 +156,10 @@ def flap_lines(fig: dict) -> list[str]:
         f"- {f['agents']} agents for {f['seconds']:.0f} s; the server was SIGKILLed {f['kills']} times and restarted; "
         f"{f['queued']} submissions queued, {f['landed']} landed, {f['duplicates']} duplicates; every landed prompt "
         f"matches one queued prompt. Bridges by source: {sources}; bridge latency p50 {b['p50']} ms, "
-        f"p99 {b['p99']} ms, max {b['max']} ms (the remote attempt is cut at 50 ms; the rest is the local "
-        "solve and this 2-core machine restarting a server beside the agents).",
+        f"p99 {b['p99']} ms, max {b['max']} ms. (`none`: the library was still empty.) The remote attempt is cut "
+        "at 50 ms; the tail beyond it is the local solve waiting for CPU: the 3 agents share one Python process "
+        "(one GIL) with their delivery threads, on 2 cores where a server is being restarted. Alone, a cache "
+        "bridge at K = 150 takes about 2 ms.",
         "",
     ]
 

@@ -42,8 +42,9 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
         server.stop()
     assert out.returncode == 0, out.stdout[-6000:]
     summary = {"examples_per_operation": EXAMPLES, "exit_code": out.returncode}
-    for label in ("Operations", "Test cases", "Checks"):  # schemathesis's own summary lines
+    for label in ("Operations", "Test cases"):  # schemathesis's own summary lines
         found = re.search(rf"{label}:\s*(.+)", out.stdout)
         if found:
             summary[label.lower().replace(" ", "_")] = found.group(1).strip()
+    summary["warnings"] = re.findall(r"⚠️\s*(.+)", out.stdout)
     figures(f"fuzz_api_{kind}", **summary)
