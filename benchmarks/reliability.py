@@ -34,6 +34,7 @@ SUITES = [
     ("tests/server/test_fuzz_api.py", "schemathesis over every route, admin key, SQLite and PostgreSQL"),
     ("tests/schemas/test_library_file_fuzz.py", "library files: truncated, flipped, lying headers, duplicates"),
     ("tests/schemas/test_wire.py", "tensor decoder (hypothesis) and the wire schemas"),
+    ("tests/server/test_api_sharing.py", "export/import round trips; mutated exports through the live import route"),
     ("tests/server/test_faults.py", "SIGKILL under submissions; PostgreSQL stopped under load"),
     ("tests/client/test_flapping_server.py", "agents on a server SIGKILLed and restarted every few seconds"),
     ("tests/client/test_libraries.py", "offline bridging and the spool across one restart"),
@@ -156,10 +157,9 @@ def flap_lines(fig: dict) -> list[str]:
         f"- {f['agents']} agents for {f['seconds']:.0f} s; the server was SIGKILLed {f['kills']} times and restarted; "
         f"{f['queued']} submissions queued, {f['landed']} landed, {f['duplicates']} duplicates; every landed prompt "
         f"matches one queued prompt. Bridges by source: {sources}; bridge latency p50 {b['p50']} ms, "
-        f"p99 {b['p99']} ms, max {b['max']} ms. (`none`: the library was still empty.) The remote attempt is cut "
-        "at 50 ms; the tail beyond it is the local solve waiting for CPU: the 3 agents share one Python process "
-        "(one GIL) with their delivery threads, on 2 cores where a server is being restarted. Alone, a cache "
-        "bridge at K = 150 takes about 2 ms.",
+        f"p99 {b['p99']} ms, max {b['max']} ms (`none`: the library was still empty). The remote attempt is cut "
+        "at 50 ms, after which the agent bridges from its copy; the agents run with one BLAS thread (see "
+        "*One BLAS thread on robots* above).",
         "",
     ]
 
@@ -178,8 +178,7 @@ def load_lines(fig: dict) -> list[str]:
         f"time, {f['submit_share']:.0%} submissions. Load generator, both servers and PostgreSQL share the "
         "machine's 2 cores.",
         f"- {f['requests']['bridge']} bridges + {f['requests']['submit']} submissions = {f['throughput_rps']} req/s; "
-        f"errors {f['errors']}; invariant violations {f['violations']} over {f['checks']} checks "
-        f"({f['consistent_checks']} on a consistent snapshot where counts were compared).",
+        f"errors {f['errors']}; invariant violations {f['violations']} over {f['checks']} checks.",
         "",
         "| | p50 ms | p99 ms | p99 first window | p99 last window |",
         "|---|---:|---:|---:|---:|",

@@ -109,9 +109,10 @@ class AssetOut(BaseModel):
 
 
 class AssetPage(Page[AssetOut]):
-    """A page of a library's assets, read in one snapshot at library_version."""
+    """A page of a library's assets, read in one snapshot with the library's version and submissions."""
 
     library_version: int = Field(description="the library version this page was read at")
+    library_submissions: int = Field(description="the library's accepted submissions at that version")
 
 
 class SubmitResponse(BaseModel):

@@ -342,6 +342,7 @@ class LibraryService:
             items=[asset_out(r, tensors, encoding) for r in rows],
             next_cursor=storage.encode_cursor(rows[-1].seq) if more else None,
             library_version=row.version,
+            library_submissions=row.submissions,
         )
 
     def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:

@@ -1,6 +1,8 @@
 """Agents on a server that flaps: SIGKILLed and restarted every few seconds while they bridge and submit.
 
-Every submission is spooled by CachedRemoteLibrary and delivered with its Idempotency-Key,
+The agents run with one BLAS thread, as RELIABILITY.md advises for robots: with OpenBLAS's
+default threads, local solves that share 2 cores with a restarting server stall for up to
+seconds (measured there). Every submission is spooled by CachedRemoteLibrary and delivered with its Idempotency-Key,
 so each must land exactly once: the library ends with one asset per queued submission,
 each with count 1, whose prompts are exactly the queued prompts. Bridges never raise and
 never wait for the dead server beyond their timeout.
@@ -17,6 +19,7 @@ import pytest
 from bodies import decode
 from live import ADMIN_KEY, ServerProcess
 from scale import scaled
+from threadpoolctl import threadpool_limits
 
 from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
 
@@ -97,15 +100,16 @@ def test_every_queued_asset_arrives_exactly_once_through_a_flapping_server(tmp_p
 
     flapper = Flapper(server, seed=1)
     threads = [threading.Thread(target=agent, args=(i,)) for i in range(AGENTS)]
-    for t in threads:
-        t.start()
-    flapper.start()
-    time.sleep(SECONDS)
-    flapper.stop.set()
-    flapper.join(timeout=60)
-    stop.set()  # the server is up for good now; the agents flush their spools
-    for t in threads:
-        t.join(timeout=180)
+    with threadpool_limits(limits=1, user_api="blas"):
+        for t in threads:
+            t.start()
+        flapper.start()
+        time.sleep(SECONDS)
+        flapper.stop.set()
+        flapper.join(timeout=60)
+        stop.set()  # the server is up for good now; the agents flush their spools
+        for t in threads:
+            t.join(timeout=180)
     try:
         assert flapper.failure is None, flapper.failure
         assert failures == [], failures

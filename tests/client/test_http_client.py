@@ -131,3 +131,18 @@ def test_async_client_mirrors_the_sync_one(server, lib_name, rng):
     outs, bridge, lib = asyncio.run(scenario())
     assert [o["action"] for o in outs] == ["added"] * 5 and lib["submissions"] == 5
     assert len(bridge.weights) == 5
+
+
+def test_a_503_retry_hint_sets_the_least_wait_before_the_next_attempt():
+    from assetbridge.client.errors import ServerError, error_for
+    from assetbridge.client.http import MAX_RETRY_AFTER
+
+    client = AssetBridgeClient("http://127.0.0.1:9", retries=3, backoff=0.01)
+    hinted = error_for(503, "the database is unavailable; retry later", "GET", "/v1/libraries", "2")
+    assert isinstance(hinted, ServerError) and hinted.retry_after == 2.0
+    assert all(client._delay(0, hinted) >= 2.0 for _ in range(50))
+    assert client._delay(0, error_for(503, "x", "GET", "/", None)) < 0.1  # no hint: the backoff alone
+    assert error_for(503, "x", "GET", "/", "Wed, 21 Oct 2015 07:28:00 GMT").retry_after is None  # dates ignored
+    huge = error_for(503, "x", "GET", "/", "86400")
+    assert client._delay(0, huge) == MAX_RETRY_AFTER  # a day-long hint is not waited out inside one call
+    client.close()

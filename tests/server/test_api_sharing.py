@@ -8,7 +8,10 @@ import struct
 import numpy as np
 import pytest
 from bodies import asset_body, make_library
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from safetensors.numpy import save
+from scale import scaled
 
 from assetbridge.schemas.library_file import LibraryFile
 
@@ -130,3 +133,24 @@ def test_events_record_what_changed_and_who(admin, library, rng, server):
     assert [e["kind"] for e in events] == ["library_created", "asset_added", "library_updated"]
     assert {e["actor"] for e in events} == {"env-admin"}
     assert events[1]["detail"]["size"] == 1
+
+
+@settings(max_examples=scaled(30, 300), suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_mutated_exports_posted_to_import_are_422_and_change_nothing(admin, filled, data):
+    """A real export, truncated, with bytes flipped, or replaced by noise, sent through the live route."""
+    original = admin.get(f"/v1/libraries/{filled}/export").content
+    kind = data.draw(st.sampled_from(["truncate", "flip", "noise"]))
+    if kind == "truncate":
+        body = original[: data.draw(st.integers(0, len(original) - 1))]
+    elif kind == "flip":
+        position = data.draw(st.integers(8, len(original) - 1))
+        mutated = bytearray(original)
+        mutated[position] ^= data.draw(st.integers(1, 255))
+        body = bytes(mutated)
+    else:
+        body = data.draw(st.binary(max_size=4096))
+    before = snapshot(admin, filled)
+    r = admin.post(f"/v1/libraries/{filled}/import", content=body, headers={"Content-Type": "application/octet-stream"})
+    assert r.status_code == 422, (kind, r.status_code, r.text[:300])
+    assert snapshot(admin, filled) == before

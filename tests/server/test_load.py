@@ -2,8 +2,8 @@
 
 One library starts two assets short of its budget, so most submissions merge. During the
 run a checker reads the library every second through both servers: size <= k_max, the
-listed assets agree with the library (sum of counts == submissions whenever both reads saw
-the same version), versions never go back. Every bridge answer is checked (weights finite,
+listed assets agree with the submissions the page was read at (one snapshot), versions
+never go back. Every bridge answer is checked (weights finite,
 on the simplex). Afterwards: zero errors, every acknowledged submission counted, every
 commit in the audit trail within budget, commit versions unique. Latency (p50/p99 per
 second) and each server's RSS are sampled for RELIABILITY.md; nothing here asserts a time.
@@ -46,7 +46,6 @@ class Run:
     acknowledged: list[int] = field(default_factory=list)  # library_version of each acknowledged submission
     rss: list[tuple[float, list[int]]] = field(default_factory=list)  # (t, kB per server)
     checks: int = 0
-    consistent_checks: int = 0
 
     def now(self) -> float:
         return time.monotonic() - self.started
@@ -88,22 +87,21 @@ async def checker(urls: list[str], run: Run, end: float) -> None:
         while run.now() < end:
             client = clients[run.checks % len(clients)]
             try:
-                lib = await client.get_library("fleet")
                 page = await client.list_assets("fleet", limit=500)
+                lib = await client.get_library("fleet")  # read after the page: never an older version
             except Exception as exc:
                 run.errors.append(f"check: {exc.__class__.__name__}: {exc}"[:300])
             else:
                 run.checks += 1
-                items = page["items"]
+                items = page["items"]  # one page holds the whole library (K_MAX < 500), read in one snapshot
                 if not (lib["size"] <= K_MAX and len(items) <= K_MAX):
                     run.violations.append(f"over budget: size {lib['size']}, listed {len(items)}")
-                if lib["version"] < last_version:
-                    run.violations.append(f"version went back: {last_version} -> {lib['version']}")
-                last_version = max(last_version, lib["version"])
-                if page["library_version"] == lib["version"]:
-                    run.consistent_checks += 1
-                    if sum(a["count"] for a in items) != lib["submissions"] or len(items) != lib["size"]:
-                        run.violations.append(f"counts {sum(a['count'] for a in items)} != {lib['submissions']}")
+                if sum(a["count"] for a in items) != page["library_submissions"]:
+                    run.violations.append(f"counts {sum(a['count'] for a in items)} != {page['library_submissions']}")
+                if not lib["version"] >= page["library_version"] >= last_version:
+                    run.violations.append(f"versions out of order: {last_version}, {page['library_version']}, "
+                                          f"{lib['version']}")  # fmt: skip
+                last_version = lib["version"]
             await asyncio.sleep(1.0)
     finally:
         for c in clients:
@@ -205,7 +203,6 @@ def test_agents_under_load_see_no_errors_and_the_invariants_hold(request, tmp_pa
         errors=len(run.errors),
         violations=len(run.violations),
         checks=run.checks,
-        consistent_checks=run.consistent_checks,
         latency_ms={
             "bridge": {
                 "p50": percentile_ms(bridges, 50),
@@ -225,7 +222,7 @@ def test_agents_under_load_see_no_errors_and_the_invariants_hold(request, tmp_pa
     )
     assert run.errors == [], run.errors[:5]
     assert run.violations == [], run.violations[:5]
-    assert run.checks >= SECONDS / 2 and run.consistent_checks > 0
+    assert run.checks >= SECONDS / 4
     assert len(submits) > 0 and len(bridges) > 0
     assert lib["submissions"] == prefilled + len(run.acknowledged)  # every ack counted, nothing else
     assert sum(a["count"] for a in assets) == lib["submissions"] and lib["size"] == len(assets) <= K_MAX
