@@ -77,12 +77,21 @@ def solve_bridge(stats, target, uncertainty, lam: float, method: BridgeMethod = 
         raise ValueError(f"target must have shape ({stats.shape[1]},), got {target.shape}")
     if uncertainty.shape != (stats.shape[0],):
         raise ValueError(f"uncertainty must have shape ({stats.shape[0]},), got {uncertainty.shape}")
+    check_finite_target(target)
     if method in SOLVED_METHODS:
         centered, shifted_target = center_stats(stats, target)
         weights, rounds = bridge_weights(centered @ centered.T, centered @ shifted_target, uncertainty, lam, method)
     else:
         weights, rounds = retrieval_weights(np.linalg.norm(stats - target, axis=1), method), 0
     return evaluate_bridge(stats, target, uncertainty, lam, weights, rounds)
+
+
+def check_finite_target(target: np.ndarray) -> None:
+    """Refuse NaN / Inf targets: they have no bridge (the solver would fail deep inside, and
+    retrieval would silently pick asset 0)."""
+    bad = ~np.isfinite(target)
+    if bad.any():
+        raise ValueError(f"target statistics must be finite; {int(bad.sum())} of {target.size} entries are NaN or Inf")
 
 
 def retrieval_weights(

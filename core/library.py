@@ -16,7 +16,15 @@ from typing import Literal
 
 import numpy as np
 
-from .bridge import SOLVED_METHODS, BridgeMethod, bridge_weights, center_stats, evaluate_bridge, retrieval_weights
+from .bridge import (
+    SOLVED_METHODS,
+    BridgeMethod,
+    bridge_weights,
+    center_stats,
+    check_finite_target,
+    evaluate_bridge,
+    retrieval_weights,
+)
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, nearest_asset
 
 
@@ -211,11 +219,12 @@ class Library:
     # ---- bridges ---------------------------------------------------------------
 
     def bridge(self, target, method: BridgeMethod = "exact") -> LibraryBridge:
-        """Bridge for target statistics (2C,). K = 0 answers empty=True."""
+        """Bridge for target statistics (2C,). K = 0 answers empty=True; a non-finite target is a ValueError."""
+        target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
+        check_finite_target(target)
         if not self.assets:
             return LibraryBridge(True, (), np.zeros(0), None, None, None, None, self.version)
         cache = self._cached()
-        target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
         if method in SOLVED_METHODS:
             weights, rounds = bridge_weights(
                 cache.gram, cache.centered @ (target - cache.shift), cache.uncertainty, self.spec.lam, method

@@ -142,3 +142,20 @@ def test_spec_refuses_nonsense():
         LibrarySpec(dim=4, prompt_len=4, merge_rule="average")
     with pytest.raises(ValueError):
         LibrarySpec(dim=4, prompt_len=4, lam=float("nan"))
+
+
+@pytest.mark.parametrize("method", ["exact", "paper", "nearest", "dpcore"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_non_finite_target_is_refused_by_every_bridge_method(method, bad):
+    rng = np.random.default_rng(0)
+    lib = Library(LibrarySpec(dim=4, prompt_len=2, k_max=8))
+    for _ in range(3):
+        lib.submit(rng.normal(size=(2, 4)), np.r_[rng.normal(size=4), rng.uniform(0.5, 1, size=4)], 0.5)
+    target = np.r_[np.zeros(4), np.ones(4)]
+    target[2] = bad
+    with pytest.raises(ValueError, match="finite"):
+        lib.bridge(target, method)
+    with pytest.raises(ValueError, match="finite"):
+        Library(lib.spec).bridge(target, method)  # empty library: refused too, not "empty"
+    with pytest.raises(ValueError, match="finite"):
+        solve_bridge(lib.stats_matrix(), target, np.full(3, 0.5), 0.4, method)
