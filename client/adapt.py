@@ -6,7 +6,15 @@ fisher_traces      Tr F_l = E_{a~pi} ||d log pi(a) / d Z_l||^2 per layer
 update_alpha       the EMA of the normalised traces
 optimise_prompt    AdamW on the discrepancy, warm-started from the bridge
 entropy            the uncertainty u of an asset
-source_stats       Gamma_S per layer, pooled over source trajectories
+source_stats       Gamma_S per layer, pooled over source trajectories, or per window
+
+Beyond the paper (docs/method.md, "What v1 taught"):
+window_stats       statistics of the last W steps' rows together (one granularity for
+                   the target, the source and every asset)
+decision_objective windowed entropy anchored by KL(pi_0 || pi_P)
+optimise_window    AdamW on either objective over a window of observations
+fit_prompt         a prompt fitted by cross-entropy to labelled (or pi_0's own) decisions
+heldout_check      whether a fitted prompt beats the unprompted policy on held-out steps
 """
 
 from __future__ import annotations
@@ -181,20 +189,216 @@ def optimise_prompt(
     return Optimised(prompt.detach(), losses)
 
 
-def source_stats(policy: Policy, trajectories: Iterable[Iterable[Any]], limit: int = 128) -> np.ndarray:
-    """Gamma_S^(l): mean and std per layer, pooled over every candidate token of every step
-    of up to `limit` source trajectories (no prompt). Returns (M, 2C) float32."""
-    pooled: list[list[torch.Tensor]] | None = None
+def source_stats(
+    policy: Policy, trajectories: Iterable[Iterable[Any]], limit: int = 128, window: int | None = None
+) -> np.ndarray:
+    """Gamma_S^(l) per layer from up to `limit` source trajectories (no prompt). Returns (M, 2C) float32.
+
+    window None: mean and std pooled over every watched token of every step (the paper).
+    window W: the steps taken in order, cut into consecutive windows of W steps, and the
+    per-window [mean; std] averaged (see windowed_stats): the granularity an agent with
+    AgentConfig(window=W) compares against online.
+    """
+    steps: list[list[torch.Tensor]] = []
     for count, trajectory in enumerate(trajectories):
         if count >= limit:
             break
         for observation in trajectory:
             with torch.no_grad():
-                layers = policy(observation, None).layers
-            if pooled is None:
-                pooled = [[] for _ in layers]
-            for bucket, tokens in zip(pooled, layers, strict=True):
-                bucket.append(tokens.detach().double())
-    if not pooled:
+                steps.append([t.detach().double() for t in policy(observation, None).layers])
+    if not steps:
         raise ValueError("no source observations")
-    return np.stack([stats_vector(torch.cat(bucket)) for bucket in pooled])
+    layers = list(zip(*steps, strict=True))  # M sequences of per-step tokens
+    if window is None:
+        return np.stack([stats_vector(torch.cat(list(per_step))) for per_step in layers])
+    return np.stack([windowed_stats(list(per_step), window) for per_step in layers])
+
+
+def window_stats(steps: Sequence[torch.Tensor]) -> np.ndarray:
+    """[mean; std] (2C,) float32 of the rows of several steps taken together (each (N_i, C))."""
+    return stats_vector(torch.cat([s.detach() for s in steps]))
+
+
+def windowed_stats(steps: Sequence[torch.Tensor], window: int) -> np.ndarray:
+    """The mean, over consecutive windows of `window` steps, of each window's [mean; std].
+
+    A trailing partial window counts when it has at least half the steps (or is the only
+    one). This is how source statistics and assets fitted offline are addressed, so that
+    they compare with an agent's online window at the same granularity.
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    chunks = [steps[i : i + window] for i in range(0, len(steps), window)]
+    kept = [c for c in chunks if len(c) * 2 >= window] or chunks[:1]
+    if not kept:
+        raise ValueError("no steps")
+    return np.mean([window_stats(c) for c in kept], axis=0).astype(np.float32)
+
+
+def windowed_discrepancy(
+    layers_per_step: Sequence[Sequence[torch.Tensor]], source: torch.Tensor, alpha: torch.Tensor
+) -> torch.Tensor:
+    """sum_l alpha_l d^(l) with each layer's statistics pooled over the window's steps."""
+    pooled = [torch.cat(list(per_step)) for per_step in zip(*layers_per_step, strict=True)]
+    return discrepancy(pooled, source, alpha)
+
+
+def kl_to_reference(reference_logp: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """KL(pi_0 || pi_P) for pi_0 given as log-probabilities."""
+    logp = torch.log_softmax(logits.double(), -1)
+    return torch.sum(reference_logp.exp() * (reference_logp - logp))
+
+
+def decision_objective(
+    logits: Sequence[torch.Tensor], reference_logp: Sequence[torch.Tensor], kl_weight: float
+) -> torch.Tensor:
+    """Mean over the window of H(pi_P) + kl_weight * KL(pi_0 || pi_P).
+
+    Entropy alone collapses onto a confident wrong action; the KL to the unprompted
+    decision anchors it, so the prompt can only sharpen decisions pi_0 already leans to.
+    """
+    terms = []
+    for lg, ref in zip(logits, reference_logp, strict=True):
+        logp = torch.log_softmax(lg.double(), -1)
+        terms.append(-(logp.exp() * logp).sum() + kl_weight * kl_to_reference(ref, lg))
+    return torch.stack(terms).mean()
+
+
+Objective = Literal["discrepancy", "entropy-kl"]
+
+
+def optimise_window(
+    policy: Policy,
+    observations: Sequence[Any],
+    init: torch.Tensor,
+    source: torch.Tensor,
+    alpha: torch.Tensor,
+    objective: Objective = "entropy-kl",
+    steps: int = 10,
+    lr: float = 1e-2,
+    weight_decay: float = 0.01,
+    kl_weight: float = 1.0,
+) -> Optimised:
+    """P* by AdamW over a window of observations, from init (L, C); only the prompt has grad.
+
+    discrepancy: the paper's moment matching with statistics pooled over the window;
+    entropy-kl: decision_objective. The recorded losses are the objective's values.
+    """
+    prompt = init.detach().clone().to(source.dtype).requires_grad_(True)
+    optimiser = torch.optim.AdamW([prompt], lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay)
+    reference = []
+    if objective == "entropy-kl":
+        with torch.no_grad():
+            reference = [torch.log_softmax(policy(o, None).logits.double(), -1) for o in observations]
+
+    def loss_of(p: torch.Tensor) -> torch.Tensor:
+        outs = [policy(o, p) for o in observations]
+        if objective == "discrepancy":
+            return windowed_discrepancy([o.layers for o in outs], source, alpha)
+        if objective == "entropy-kl":
+            return decision_objective([o.logits for o in outs], reference, kl_weight)
+        raise ValueError(f"unknown objective {objective!r}; expected discrepancy or entropy-kl")
+
+    losses = []
+    for _ in range(steps):
+        loss = loss_of(prompt)
+        losses.append(float(loss.detach()))
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+    with torch.no_grad():
+        losses.append(float(loss_of(prompt)))
+    return Optimised(prompt.detach(), losses)
+
+
+@dataclass
+class Fitted:
+    prompt: torch.Tensor  # (L, C) float64, detached
+    losses: list[float]  # mean training loss per epoch
+
+
+def fit_prompt(
+    policy: Policy,
+    observations: Sequence[Any],
+    targets: Sequence[int | torch.Tensor],
+    prompt_len: int,
+    *,
+    init: torch.Tensor | None = None,
+    epochs: int = 30,
+    batch_size: int = 16,
+    lr: float = 3e-2,
+    weight_decay: float = 0.0,
+    seed: int = 0,
+) -> Fitted:
+    """A prompt (L, C) fitted by cross-entropy on labelled steps; the policy stays frozen.
+
+    targets: the right action index per observation, or a probability vector (soft
+    target, e.g. pi_0's own decision to fit a neutral prompt). Minibatches of
+    `batch_size` steps, AdamW; init defaults to zeros (a small prompt).
+    """
+    if len(observations) != len(targets) or not observations:
+        raise ValueError(f"need as many targets as observations (got {len(observations)} and {len(targets)})")
+    generator = torch.Generator().manual_seed(seed)
+    start = torch.zeros(prompt_len, policy.dim, dtype=torch.float64) if init is None else init
+    prompt = start.detach().clone().double().requires_grad_(True)
+    optimiser = torch.optim.AdamW([prompt], lr=lr, weight_decay=weight_decay)
+    losses = []
+    for _ in range(epochs):
+        order = torch.randperm(len(observations), generator=generator).tolist()
+        total = 0.0
+        for i in range(0, len(order), batch_size):
+            batch = order[i : i + batch_size]
+            loss = torch.stack([step_loss(policy, observations[j], targets[j], prompt) for j in batch]).mean()
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * len(batch)
+        losses.append(total / len(order))
+    return Fitted(prompt.detach(), losses)
+
+
+def step_loss(policy: Policy, observation: Any, target: int | torch.Tensor, prompt: torch.Tensor | None):
+    """Cross-entropy of the (prompted) policy's decision against a label or a soft target."""
+    logp = torch.log_softmax(policy(observation, prompt).logits.double(), -1)
+    if isinstance(target, torch.Tensor) and target.dim() == 1:
+        return -(target.double() * logp).sum()
+    return -logp[int(target)]
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """A prompt judged on labelled steps it was not fitted on."""
+
+    accuracy: float  # prompted step accuracy
+    plain_accuracy: float  # the unprompted policy's on the same steps
+    loss: float  # prompted mean cross-entropy
+    plain_loss: float
+
+    @property
+    def helps(self) -> bool:
+        """Share only what beats the unprompted policy on held-out steps (accuracy, ties by loss)."""
+        if self.accuracy != self.plain_accuracy:
+            return self.accuracy > self.plain_accuracy
+        return self.loss < self.plain_loss
+
+
+def heldout_check(policy: Policy, prompt: torch.Tensor, observations: Sequence[Any], actions: Sequence[int]) -> HeldOut:
+    if not observations:
+        raise ValueError("held-out check needs at least one labelled step")
+    with torch.no_grad():
+        scores = []
+        for p in (prompt, None):
+            right, loss = 0, 0.0
+            for o, a in zip(observations, actions, strict=True):
+                logits = policy(o, p).logits
+                right += int(torch.argmax(logits)) == int(a)
+                loss += float(step_loss(policy, o, int(a), p))
+            scores.append((right / len(actions), loss / len(actions)))
+    (acc, loss), (plain_acc, plain_loss) = scores
+    return HeldOut(acc, plain_acc, loss, plain_loss)
+
+
+def neutral_targets(policy: Policy, observations: Sequence[Any]) -> list[torch.Tensor]:
+    """pi_0(. | o) for each observation: the soft targets of a prompt that changes nothing."""
+    with torch.no_grad():
+        return [torch.softmax(policy(o, None).logits.double(), -1) for o in observations]

@@ -8,11 +8,26 @@ record) and ``reset()`` (between episodes). IdeaAgent runs, at each step:
 3. forward with P_b: d_p; covered if d_p < tau * d_0 -> act with P_b;
 4. otherwise update alpha by the Fisher rule from step 1's tokens, optimise P
    from P_b for O AdamW steps, act with P*, and submit (P*, Gamma_t, u*).
+
+AgentConfig's defaults are the paper's. The options beyond it (docs/method.md,
+"Options beyond the paper") change the loop so:
+
+- window W > 1: Gamma_t and the discrepancies pool the rows of the last W steps;
+  a new prompt is optimised and submitted at most once per W steps, on the
+  window's observations, and uncovered steps in between act unprompted;
+- gate g: a bridge is used only if its residual W2 is at most g times the
+  window's W2 to the source statistics (the library explains most of the shift);
+  otherwise the agent abstains (acts unprompted, or adapts when adapt is on);
+  with a gate the paper's d_p < tau d_0 test is not run;
+- objective "entropy-kl": windowed entropy anchored by KL(pi_0 || pi_P);
+- init "neutral": optimisation starts from a prompt fitted to change nothing
+  (IdeaAgent(neutral_prompt=...)), not from a random Gaussian one.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -21,14 +36,18 @@ import torch
 
 from .adapt import (
     FisherMode,
+    Objective,
     decay_alpha,
     entropy,
     fisher_traces,
     layer_discrepancies,
     optimise_prompt,
-    stats_vector,
+    optimise_window,
     update_alpha,
+    window_stats,
 )
+from assetbridge.core import stats_w2
+
 from .errors import AssetBridgeError
 from .library import AssetLibrary
 from .policy import Policy
@@ -52,6 +71,22 @@ class AgentConfig:
     adapt: bool = True  # False: use the library only, never optimise or submit
     keep_decision: float = 0.0  # > 0: KL to the unprompted decision during optimisation (not in the paper)
     seed: int = 0
+    # ---- beyond the paper (docs/method.md); the defaults above and here reproduce the paper
+    window: int = 1  # W: statistics over the last W steps; one prompt optimised per W steps
+    gate: float | None = None  # use a bridge only if residual <= gate * W2(window, source); None: paper's test
+    objective: Objective = "discrepancy"  # discrepancy (paper) | entropy-kl
+    kl_weight: float = 1.0  # weight of KL(pi_0 || pi_P) in the entropy-kl objective
+    init: Literal["random", "neutral"] = "random"  # start of a new prompt when there is no bridge
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+        if self.gate is not None and not self.gate > 0:
+            raise ValueError(f"gate must be > 0 or None, got {self.gate}")
+        if self.objective not in ("discrepancy", "entropy-kl"):
+            raise ValueError(f"objective must be 'discrepancy' or 'entropy-kl', got {self.objective!r}")
+        if self.init not in ("random", "neutral"):
+            raise ValueError(f"init must be 'random' or 'neutral', got {self.init!r}")
 
 
 @dataclass
@@ -66,6 +101,8 @@ class StepTrace:
     d0: float | None = None
     dp: float | None = None
     d_star: float | None = None
+    gate: float | None = None  # residual W2 / the window's W2 to the source (with AgentConfig.gate)
+    abstained: bool = False  # the gate refused the bridge: acted unprompted
     bridge_weights: dict[str, float] = field(default_factory=dict)
     bridge_served_by: str | None = None
     library_version: int | None = None
@@ -169,6 +206,7 @@ class IdeaAgent:
         config: AgentConfig | None = None,
         agent_id: str | None = None,
         name: str = "idea",
+        neutral_prompt: np.ndarray | None = None,
     ) -> None:
         self.policy = policy
         self.library = library
@@ -183,68 +221,79 @@ class IdeaAgent:
             raise ValueError(
                 f"source statistics have shape {tuple(self.source.shape)}, expected {(policy.num_layers, 2 * policy.dim)}"
             )
+        if self.config.init == "neutral" and neutral_prompt is None:
+            raise ValueError("AgentConfig(init='neutral') needs IdeaAgent(neutral_prompt=...)")
+        self.neutral_prompt = (
+            None if neutral_prompt is None else torch.as_tensor(np.asarray(neutral_prompt), dtype=torch.float64)
+        )
         m = policy.num_layers
         self.alpha = (
             decay_alpha(m) if self.config.weighting == "decay" else torch.full((m,), 1.0 / m, dtype=torch.float64)
         )
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self._step = 0
+        self._window: deque[tuple[Any, list[torch.Tensor]]] = deque(maxlen=self.config.window)
+        self._since_optimised = self.config.window  # the first uncovered step may optimise
 
     @property
     def tau(self) -> float:
         return self.config.tau if self.config.tau is not None else self.library.spec.tau
 
     def reset(self) -> None:
-        pass  # alpha and the library persist across episodes
+        pass  # alpha, the window and the library persist across episodes (the robot stays where it is)
+
+    def forget(self) -> None:
+        """Drop the window (call it when the robot is known to have moved to another environment)."""
+        self._window.clear()
+        self._since_optimised = self.config.window
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
+        cfg = self.config
         plain = self.policy(observation, None)  # 1. no prompt, with grad for the Fisher traces
         trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
         trace.forward_s = time.perf_counter() - start
         self._step += 1
+        self._since_optimised += 1
+        self._window.append((observation, [t.detach().double() for t in plain.layers]))
         if trace.candidates < 2:
             trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
             return self._finish(trace, plain.logits, start)
-        target = stats_vector(plain.layers[-1])
-        d0 = self._discrepancy(plain.layers)
-        trace.d0 = d0
+        target = window_stats([layers[-1] for _, layers in self._window])
+        trace.d0 = d0 = self._discrepancy([layers for _, layers in self._window])
 
         bridge = self._bridge(target, trace)  # 2.
-        if bridge is not None and not bridge.empty:
+        usable = bridge is not None and not bridge.empty
+        if usable and cfg.gate is not None:
+            trace.gate = float(bridge.residual) / max(stats_w2(target, self.source[-1].numpy()), 1e-12)
+            usable = trace.gate <= cfg.gate
+            trace.abstained = not usable
+        prompt_b = None
+        if usable:
             prompt_b = torch.as_tensor(bridge.prompt, dtype=torch.float64)
             with torch.no_grad():
                 bridged = self.policy(observation, prompt_b)  # 3.
-            trace.dp = self._discrepancy(bridged.layers)
-            trace.covered = trace.dp < self.tau * d0
-            if trace.covered or not self.config.adapt:
+            if cfg.gate is None:
+                trace.dp = self._discrepancy(self._prompted_window(bridged, prompt_b))
+                trace.covered = trace.dp < self.tau * d0
+            else:
+                trace.covered = True  # the gate is the coverage test
+            if trace.covered or not cfg.adapt or self._since_optimised < cfg.window:
                 return self._finish(trace, bridged.logits, start)
             init = prompt_b
         else:
             trace.covered = False
-            if not self.config.adapt:
+            if not cfg.adapt or self._since_optimised < cfg.window:
                 return self._finish(trace, plain.logits, start)
-            init = torch.randn(
-                self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64
-            )
-            init = init * self.config.init_scale
+            init = self._fresh_prompt()
 
-        if self.config.weighting == "fisher":  # 4.
-            traces = fisher_traces(plain.logits, plain.layers, self.config.fisher, self.generator)
-            self.alpha = update_alpha(self.alpha, traces.double(), self.config.beta)
+        if cfg.weighting == "fisher":  # 4.
+            traces = fisher_traces(plain.logits, plain.layers, cfg.fisher, self.generator)
+            self.alpha = update_alpha(self.alpha, traces.double(), cfg.beta)
             trace.alpha = self.alpha.tolist()
         opt_start = time.perf_counter()
-        optimised = optimise_prompt(
-            self.policy,
-            observation,
-            init,
-            self.source,
-            self.alpha,
-            self.config.steps,
-            self.config.lr,
-            self.config.weight_decay,
-            self.config.keep_decision,
-        )
+        optimised = self._optimise(observation, init)
+        self._since_optimised = 0
         trace.optimisation_s = time.perf_counter() - opt_start
         trace.optimised, trace.d_star = True, optimised.losses[-1]
         with torch.no_grad():
@@ -259,6 +308,48 @@ class IdeaAgent:
             trace.submitted = f"failed: {exc.__class__.__name__}"
         trace.network_s += time.perf_counter() - net_start
         return self._finish(trace, adapted.logits, start)
+
+    def _fresh_prompt(self) -> torch.Tensor:
+        if self.config.init == "neutral":
+            return self.neutral_prompt
+        init = torch.randn(self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64)
+        return init * self.config.init_scale
+
+    def _optimise(self, observation: Any, init: torch.Tensor):
+        cfg = self.config
+        if cfg.window == 1 and cfg.objective == "discrepancy":  # the paper's step, exactly
+            return optimise_prompt(
+                self.policy,
+                observation,
+                init,
+                self.source,
+                self.alpha,
+                cfg.steps,
+                cfg.lr,
+                cfg.weight_decay,
+                cfg.keep_decision,
+            )
+        observations = [o for o, _ in self._window]
+        return optimise_window(
+            self.policy,
+            observations,
+            init,
+            self.source,
+            self.alpha,
+            cfg.objective,
+            cfg.steps,
+            cfg.lr,
+            cfg.weight_decay,
+            cfg.kl_weight,
+        )
+
+    def _prompted_window(self, current, prompt: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Per-step prompted tokens of the window: the current step's given, earlier ones recomputed."""
+        earlier = []
+        with torch.no_grad():
+            for o, _ in list(self._window)[:-1]:
+                earlier.append([t.double() for t in self.policy(o, prompt).layers])
+        return [*earlier, [t.double() for t in current.layers]]
 
     def _bridge(self, target: np.ndarray, trace: StepTrace):
         start = time.perf_counter()
@@ -276,9 +367,10 @@ class IdeaAgent:
         )
         return bridge
 
-    def _discrepancy(self, layers) -> float:
+    def _discrepancy(self, layers_per_step: list[list[torch.Tensor]]) -> float:
+        pooled = [torch.cat(per_step) for per_step in zip(*layers_per_step, strict=True)]
         with torch.no_grad():
-            per_layer = layer_discrepancies([t.detach().double() for t in layers], self.source)
+            per_layer = layer_discrepancies(pooled, self.source)
         return float(torch.dot(self.alpha, per_layer))
 
     @staticmethod

@@ -68,6 +68,11 @@ class HookedPolicy:
     strip: name of the module after which the prompt rows are removed (its
     output loses the last L rows), so the heads see only the original tokens.
     candidate_rows(observation) -> LongTensor (N,): which token rows are the candidates.
+    stat_rows(observation) -> LongTensor: the rows whose fused tokens are returned as
+    `layers` (the statistics, the Fisher traces); default the candidate rows. A
+    DUET-like policy passes every visual row (panorama views and graph nodes) here.
+    exclude_rows(observation) -> LongTensor: rows left out of those (e.g. a constant
+    STOP token, which only dilutes the statistics).
     Batch size 1; token_dim is the sequence dimension of the hooked tensors.
     """
 
@@ -85,13 +90,17 @@ class HookedPolicy:
         extend: Callable[[tuple, dict, int], tuple[tuple, dict]] | None = None,
         token_dim: int = 1,
         inject_arg: int | str = 0,
+        stat_rows: Callable[[Any], torch.Tensor] | None = None,
+        exclude_rows: Callable[[Any], torch.Tensor] | None = None,
     ) -> None:
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch) if n not in modules]
         if missing:
             raise ValueError(f"modules not found in the model: {missing}")
         self.model = model
-        self._run, self._logits, self._rows, self._extend = run, logits, candidate_rows, extend
+        self._run, self._logits, self._extend = run, logits, extend
+        self._rows = stat_rows or candidate_rows
+        self._exclude = exclude_rows
         self._inject, self._strip = modules[inject], modules[strip]
         self._watch = [modules[n] for n in watch]
         self.num_layers = len(self._watch)
@@ -100,7 +109,10 @@ class HookedPolicy:
         self.inject_arg = inject_arg
 
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput:
-        rows = self._rows(observation)
+        rows = torch.as_tensor(self._rows(observation), dtype=torch.long)
+        if self._exclude is not None:
+            excluded = torch.as_tensor(self._exclude(observation), dtype=torch.long)
+            rows = rows[~torch.isin(rows, excluded)]
         captured: list[torch.Tensor] = []
         handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
         if prompt is not None:

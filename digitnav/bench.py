@@ -1,24 +1,25 @@
-"""Run DigitNav-C: every method on every split over several seeds, the asset-transfer
-protocols, and the component ablation; write reports/digitnav.md and its plots.
+"""Run DigitNav-C v2 and write reports/digitnav.md with its plots.
 
-    python -m assetbridge.digitnav.bench [--seeds 3] [--workers 2] [--quick]
+    python -m assetbridge.digitnav.bench [--workers 2] [--quick] [--seed 0]
 
-A run is one method on one split's stream with one seed: a fresh agent (and an
-empty library) walks the stream's episodes in order, environments recurring.
+Protocols (docs/method.md and the report say why each exists):
+- main: every method walks each split's stream with a fresh agent; the costly
+  paper-family methods walk the first `costly_visits` rounds only (paired on those);
+- oracle: a prompt per domain fitted on labelled episodes of other houses;
+- sharing, training-free: a fresh agent with no optimisation bridges from a library of
+  those labelled assets (+ the neutral source asset); leave-one-domain-out; and from a
+  library that unsupervised agents built on other houses;
+- the gate threshold of our options is chosen on the val splits only.
+Every comparison is paired (same episodes); intervals are 95% bootstrap over visits.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
 import json
-import math
 import os
-import statistics
 import sys
-import tempfile
 import time
-from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
@@ -26,306 +27,420 @@ from pathlib import Path
 
 import numpy as np
 
-from assetbridge.client.adapt import source_stats
-
 from .images import split_pools
-from .methods import ABLATION, MAIN_METHODS, SPEC, method
-from .navigate import run_episode, summarise
+from .methods import BRIDGE_ONLY, MAIN_METHODS, OURS, SPEC, WINDOW, FixedPromptAgent, method
+from .navigate import run_episode
 from .policy import observe
+from .stats import paired_difference
 from .train import load_policy
-from .world import StreamConfig, make_stream, training_episodes
+from .world import SPLITS, StreamConfig, Visit, make_stream, training_episodes
 
-SPLITS = ("val_seen", "val_unseen", "test_unseen")
+LABELLED_HOUSES, LABELLED_EPISODES, HELDOUT_HOUSES = 6, 10, 2  # per domain: 60 labelled episodes, 2 held-out houses
+GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
 
 
 @dataclass(frozen=True)
 class BenchConfig:
-    seeds: int = 3
-    stream: StreamConfig = StreamConfig(environments=6, rounds=2, episodes_per_visit=3)
-    tau: float | None = None  # None: the method's (SPEC's 0.7)
+    seed: int = 0
+    stream: StreamConfig = StreamConfig()
+    costly_visits: int = 2  # rounds walked by the paper-family methods (50 AdamW steps per uncovered step)
+    fit_epochs: int = 30
+
+
+def visit_key(visit: Visit) -> str:
+    d = visit.domain
+    return f"{d.family}-{d.severity}-{d.seed}"
+
+
+@lru_cache(maxsize=4)
+def source_statistics(window: int | None = None) -> np.ndarray:
+    """Gamma_S per layer from 128 clean training trajectories (None: pooled, the paper; W: per window)."""
+    from assetbridge.client.adapt import source_stats
+
+    policy = load_policy()
+    episodes = training_episodes(split_pools(0), 128, seed=99)
+    return source_stats(policy, [_expert_observations(e) for e in episodes], window=window)
+
+
+def _expert_observations(episode):
+    return [observe(episode, n, t, list(episode.path[: t + 1])) for t, n in enumerate(episode.path)]
+
+
+def _labelled_steps(episodes):
+    return [(observe(e, n, t, list(e.path[: t + 1])), e.right_action(t)) for e in episodes for t, n in enumerate(e.path)]
 
 
 @lru_cache(maxsize=1)
-def source_statistics() -> np.ndarray:
-    """Gamma_S per layer from 128 clean training trajectories (all their steps)."""
-    policy = load_policy()
-    episodes = training_episodes(split_pools(0), 128, seed=99)
-    return source_stats(policy, [[observe(e, n, t) for t, n in enumerate(e.path)] for e in episodes])
+def neutral_asset():
+    """The source asset: a prompt fitted to reproduce pi_0 on clean steps, at the windowed Gamma_S."""
+    from assetbridge.client.fitted import fit_neutral_asset
+
+    episodes = training_episodes(split_pools(0), 80, seed=98)
+    observations = [o for e in episodes for o in _expert_observations(e)]
+    return fit_neutral_asset(load_policy(), observations, SPEC.prompt_len, WINDOW, epochs=15)
 
 
-def _stream(split: str, seed: int, config: BenchConfig):
-    return make_stream(split, split_pools(0), seed, config.stream)
-
-
-def run(
-    method_name: str, split: str, seed: int, config: BenchConfig, library=None, adapt: bool | None = None, keep=False
-) -> dict:
-    """One method on one split's stream; returns its summary, per-episode rows and, with keep, step traces."""
-    import torch
-
-    torch.set_num_threads(1)
-    torch.manual_seed(seed)
-    m = method(method_name)
-    if adapt is not None and m.config is not None:
-        m = replace(m, config=replace(m.config, adapt=adapt))
-    agent = m.make(source_statistics(), library=library, seed=seed, tau=config.tau)
-    results = []
-    sizes = []
-    reference = load_policy() if m.config is not None else None
-    start = time.perf_counter()
-    for episode in _stream(split, seed, config):
-        results.append(run_episode(agent, episode, keep_traces=keep, reference=reference))
-        lib = getattr(getattr(agent, "library", None), "library", None)
-        sizes.append(lib.size if lib is not None else 0)
-    out = {
-        "method": method_name,
-        "split": split,
-        "seed": seed,
-        "summary": summarise(results),
-        "seconds": time.perf_counter() - start,
-        "episodes": [
-            {"domain": r.domain, "success": r.success, "covered": r.covered, "steps": r.steps} for r in results
-        ],
-        "library_sizes": sizes,
-        "audit": [a for r in results for a in r.audit],
-    }
-    if keep:
-        out["steps"] = [
-            {"d0": t.d0, "dp": t.dp, "covered": t.covered, "optimised": t.optimised}
-            for r in results
-            for t in r.traces
-            if t.d0 is not None
-        ]
-    lib = getattr(getattr(agent, "library", None), "library", None)
-    if lib is not None:
-        out["library_file"] = _library_bytes(agent.library)
-        out["alpha"] = agent.alpha.tolist()
-        out["prompt_norm"] = float(np.mean([np.linalg.norm(a.prompt) for a in lib.assets])) if lib.assets else 0.0
-    return out
-
-
-def _library_bytes(library) -> bytes:
-    from assetbridge.schemas.library_file import LibraryFile
-
-    return LibraryFile.from_library(library.library).encode()
-
-
-# ---- the protocols -----------------------------------------------------------------
-
-
-def _task(args):
-    name, split, seed, config, keep = args
-    return run(name, split, seed, config, keep=keep)
-
-
-class RunCache:
-    """Finished runs on disk (one JSON line each), so an interrupted benchmark resumes where it stopped."""
-
-    def __init__(self, path: Path | None, config: BenchConfig) -> None:
-        self.path = path
-        self.tag = json.dumps(asdict(config), sort_keys=True)
-        self.rows: dict[tuple, dict] = {}
-        if path is not None and path.exists():
-            for line in path.read_text().splitlines():
-                row = json.loads(line)
-                if row.pop("config_tag", None) == self.tag:
-                    if "library_file" in row:
-                        row["library_file"] = base64.b64decode(row["library_file"])
-                    self.rows[(row["method"], row["split"], row["seed"])] = row
-
-    def get(self, key: tuple) -> dict | None:
-        return self.rows.get(key)
-
-    def put(self, row: dict) -> None:
-        self.rows[(row["method"], row["split"], row["seed"])] = row
-        if self.path is not None:
-            stored = {**row, "config_tag": self.tag}
-            if "library_file" in stored:
-                stored["library_file"] = base64.b64encode(stored["library_file"]).decode()
-            with self.path.open("a") as f:
-                f.write(json.dumps(stored) + "\n")
-
-
-def run_grid(
-    names, splits, config: BenchConfig, workers: int, keep_for=("idea",), progress=None, cache: RunCache | None = None
-) -> list[dict]:
-    cache = cache or RunCache(None, config)
-    every = [(n, s, seed, config, n in keep_for) for seed in range(config.seeds) for s in splits for n in names]
-    done = [cache.get(t[:3]) for t in every if cache.get(t[:3]) is not None]
-    for row in done:
-        progress and progress(row)
-    tasks = [t for t in every if cache.get(t[:3]) is None]
-    # slow methods first so the pool drains evenly
-    tasks.sort(key=lambda t: t[0] in ("source", "tent"))
-    out = list(done)
-    if workers <= 1:
-        results = map(_task, tasks)
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        results = pool.map(_task, tasks)
-    for result in results:
-        cache.put(result)
-        out.append(result)
-        progress and progress(result)
-    if workers > 1:
-        pool.shutdown()
-    return out
-
-
-def transfer(config: BenchConfig, grid: list[dict], progress=None) -> list[dict]:
-    """Paper Table 4 shape: a library built on one split, shared to a fresh agent on test unseen,
-    with and without online adaptation; and two libraries merged on a live server (multi-source)."""
+def fresh_library(with_neutral: bool = True):
     from assetbridge.client import LocalLibrary
-    from assetbridge.schemas.library_file import LibraryFile
 
-    def built(split, seed):
-        row = next(r for r in grid if r["method"] == "idea" and r["split"] == split and r["seed"] == seed)
-        return row["library_file"]
+    library = LocalLibrary(SPEC)
+    library.set_source_stats(source_statistics(WINDOW))
+    if with_neutral:
+        n = neutral_asset()
+        library.submit(n.prompt, n.stats, n.uncertainty, agent_id="neutral")
+    return library
 
+
+# ---- one run: an agent walking a stream ------------------------------------------------
+
+
+def walk(agent, visits: list[Visit], reference=None, on_visit=None) -> list[dict]:
     rows = []
-    for seed in range(config.seeds):
-        for source_split in ("val_seen", "val_unseen"):
-            for adapt in (False, True):
-                library = LocalLibrary(LibraryFile.decode(built(source_split, seed)).to_library())
-                result = run("idea", "test_unseen", seed, config, library=library, adapt=adapt)
-                result["protocol"] = (
-                    f"{source_split} -> test_unseen, {'with' if adapt else 'without'} online adaptation"
-                )
-                rows.append(result)
-                progress and progress(result)
-        merged = merge_on_server([built("val_seen", seed), built("val_unseen", seed)])
-        for adapt in (False, True):
-            library = LocalLibrary(LibraryFile.decode(merged).to_library())
-            result = run("idea", "test_unseen", seed, config, library=library, adapt=adapt)
-            result["protocol"] = (
-                f"val_seen + val_unseen merged on the server -> test_unseen, {'with' if adapt else 'without'} online adaptation"
+    for visit in visits:
+        if on_visit is not None:
+            on_visit(visit)
+        for i, episode in enumerate(visit.episodes):
+            r = run_episode(agent, episode, reference=reference)
+            rows.append(
+                {
+                    "visit": visit.index,
+                    "episode": i,
+                    "domain": visit_key(visit),
+                    "family": visit.domain.name,
+                    "control": visit.control,
+                    "success": r.success,
+                    "spl": r.spl,
+                    "ne": r.ne,
+                    "tl": r.tl,
+                    "oracle": r.oracle,
+                    "ms": r.ms,
+                    "steps": r.steps,
+                    "covered": r.covered,
+                    "optimised": r.optimised,
+                    "audit": r.audit,
+                }
             )
-            rows.append(result)
-            progress and progress(result)
     return rows
 
 
-def merge_on_server(files: list[bytes]) -> bytes:
-    """Import each library into a live server, merge them there (POST /merge), export the result."""
-    from assetbridge.client import AssetBridgeClient
-    from assetbridge.server.embedded import thread_server
-    from assetbridge.server.settings import Settings
-
-    with (
-        tempfile.TemporaryDirectory() as tmp,
-        thread_server(Settings(database_url=f"sqlite:///{tmp}/merge.db", admin_key="bench")) as url,
-    ):
-        with AssetBridgeClient(url, api_key="bench") as client:
-            names = []
-            for i, data in enumerate(files):
-                name = f"source-{i}"
-                client.create_library(name, SPEC.feature_space, SPEC.dim, SPEC.prompt_len, k_max=SPEC.k_max)
-                client.import_library(name, data)
-                names.append(name)
-            client.create_library("merged", SPEC.feature_space, SPEC.dim, SPEC.prompt_len, k_max=SPEC.k_max)
-            client.merge_libraries("merged", names)
-            return client.export_library("merged")
+def stream(split: str, config: BenchConfig, house_offset: int = 0, costly: bool = False) -> list[Visit]:
+    c = config.stream
+    if costly:
+        c = replace(c, visits=min(c.visits, config.costly_visits))
+    return make_stream(split, split_pools(0), config.seed, c, house_offset=house_offset)
 
 
-# ---- aggregation ---------------------------------------------------------------------
+def run_method(name: str, split: str, config: BenchConfig) -> dict:
+    import torch
 
+    torch.set_num_threads(1)
+    torch.manual_seed(config.seed)
+    m = method(name)
+    source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
+    library = fresh_library() if m.config is not None and m.config.init == "neutral" else None
+    if library is None and m.config is not None:
+        from assetbridge.client import LocalLibrary
 
-def mean_ci(values: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of a 95% t-interval over seeds."""
-    n = len(values)
-    mean = statistics.fmean(values)
-    if n < 2:
-        return mean, 0.0
-    t = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}.get(n, 1.96)
-    return mean, t * statistics.stdev(values) / math.sqrt(n)
-
-
-def aggregate(rows: list[dict], key=("method", "split")) -> dict:
-    groups = defaultdict(list)
-    for r in rows:
-        groups[tuple(r.get(k) for k in key)].append(r)
-    out = {}
-    for k, rs in groups.items():
-        metrics = {}
-        for name in ("TL", "NE", "SR", "OSR", "SPL", "ms", "coverage"):
-            metrics[name] = mean_ci([r["summary"][name] for r in rs])
-        metrics["seconds"] = statistics.fmean(r["seconds"] for r in rs)
-        metrics["library"] = statistics.fmean(r["library_sizes"][-1] for r in rs) if rs[0]["library_sizes"] else 0
-        out[k] = metrics
+        library = LocalLibrary(SPEC)
+    agent = m.make(source, library=library, seed=config.seed, neutral=neutral_asset().prompt)
+    start = time.perf_counter()
+    rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
+    out = {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
+    if library is not None:
+        out["library_size"] = library.library.size
     return out
 
 
-def fmt(value: tuple[float, float], digits: int = 1) -> str:
-    mean, half = value
-    return f"{mean:.{digits}f} ± {half:.{digits}f}"
+# ---- labelled assets, the oracle, the sharing protocols ----------------------------------------
+
+
+def fit_domain(split: str, domain_index: int, config: BenchConfig) -> dict:
+    """The labelled asset of one domain: fitted on 60 labelled episodes of 6 houses no evaluation shows,
+    judged on 2 further houses."""
+    import torch
+
+    from assetbridge.client.fitted import fit_labelled_asset
+    from assetbridge.digitnav.world import episodes_in, make_house, split_domains
+
+    torch.set_num_threads(1)
+    domain, control = split_domains(split, config.stream, config.seed)[domain_index]
+    rng = np.random.default_rng([config.seed, domain_index, 7])
+    from .world import SPLIT_POOLS
+
+    pool = split_pools(0)[SPLIT_POOLS[split]]
+    houses = [make_house(pool, domain, rng, f"fit-{i}") for i in range(LABELLED_HOUSES + HELDOUT_HOUSES)]
+    train = [e for h in houses[:LABELLED_HOUSES] for e in episodes_in(h, LABELLED_EPISODES, rng)]
+    held = [e for h in houses[LABELLED_HOUSES:] for e in episodes_in(h, LABELLED_EPISODES, rng)]
+    start = time.perf_counter()
+    asset = fit_labelled_asset(
+        load_policy(), _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=config.fit_epochs
+    )
+    key = f"{domain.family}-{domain.severity}-{domain.seed}"
+    return {
+        "kind": "fit",
+        "split": split,
+        "domain": key,
+        "control": control,
+        "prompt": asset.prompt.tolist(),
+        "stats": asset.stats.tolist(),
+        "uncertainty": asset.uncertainty,
+        "heldout": asdict(asset.heldout),
+        "shareable": asset.shareable,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def run_clean(config: BenchConfig, houses: int = 8) -> dict:
+    """The frozen policy on clean houses of the unseen pool: the top of every gate's gap."""
+    from .images import Domain
+    from .world import episodes_in, make_house
+
+    rng = np.random.default_rng([config.seed, 11])
+    visits = []
+    for i in range(houses):
+        house = make_house(split_pools(0)["unseen"], Domain(), rng, f"clean-{i}")
+        visits.append(Visit(i, Domain(), house, tuple(episodes_in(house, config.stream.episodes_per_visit, rng))))
+    return {"kind": "clean", "rows": walk(method("source").make(None), visits)}
+
+
+def run_oracle(split: str, fits: list[dict], config: BenchConfig) -> dict:
+    prompts = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split}
+    agent = FixedPromptAgent(prompts)
+    rows = walk(agent, stream(split, config), on_visit=lambda v: agent.enter(visit_key(v)))
+    return {"kind": "main", "method": "oracle", "split": split, "rows": rows}
+
+
+def labelled_library(fits: list[dict], split: str, leave_out: str | None = None, only_shareable: bool = True):
+    library = fresh_library()
+    for f in fits:
+        if f["split"] != split or f["control"] or (only_shareable and not f["shareable"]):
+            continue
+        if leave_out is not None and f["domain"].rsplit("-", 1)[0] == leave_out:
+            continue
+        library.submit(np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled")
+    return library
+
+
+def run_shared(split: str, fits: list[dict], config: BenchConfig, gate, protocol: str) -> dict:
+    """A fresh agent, no optimisation, bridging from the labelled library (full, or leaving each family out)."""
+    import torch
+
+    torch.set_num_threads(1)
+    agent_config = replace(BRIDGE_ONLY, gate=gate, seed=config.seed)
+    visits = stream(split, config)
+    rows = []
+    if protocol == "labelled":
+        rows = walk(bridge_agent(labelled_library(fits, split), agent_config), visits)
+    elif protocol == "leave-one-out":
+        for family in sorted({v.domain.name for v in visits if not v.control}):
+            agent = bridge_agent(labelled_library(fits, split, family), agent_config)
+            rows += walk(agent, [v for v in visits if v.domain.name == family])
+    return {"kind": "shared", "protocol": protocol, "split": split, "gate": gate, "rows": rows}
+
+
+def bridge_agent(library, agent_config):
+    from assetbridge.client import IdeaAgent
+
+    return IdeaAgent(
+        load_policy(), library, source_statistics(WINDOW), agent_config, name="shared",
+        neutral_prompt=neutral_asset().prompt,
+    )
+
+
+def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
+    """Our default builds a library on other houses of the split's domains; a fresh agent then bridges
+    from it with no optimisation, on the evaluation stream."""
+    import torch
+
+    torch.set_num_threads(1)
+    library = fresh_library()
+    builder = method("ours").make(source_statistics(WINDOW), library, config.seed, neutral=neutral_asset().prompt)
+    built = walk(builder, stream(split, config, house_offset=3))
+    rows = walk(bridge_agent(library, replace(BRIDGE_ONLY, seed=config.seed)), stream(split, config))
+    return {
+        "kind": "shared",
+        "protocol": "unsupervised library",
+        "split": split,
+        "gate": OURS.gate,
+        "rows": rows,
+        "builder_optimised": sum(r["optimised"] for r in built),
+        "library_size": library.library.size,
+    }
+
+
+def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int = 4, windows: int = 6) -> list[dict]:
+    """Cosine between each objective's gradient at the neutral prompt and the supervised cross-entropy's,
+    over windows of expert steps on gated val domains (the check the issue asks before any full run)."""
+    import torch
+
+    from assetbridge.client.adapt import decision_objective, step_loss, windowed_discrepancy
+
+    policy = load_policy()
+    source = torch.as_tensor(source_statistics(WINDOW), dtype=torch.float64)
+    alpha = torch.full((policy.num_layers,), 1.0 / policy.num_layers, dtype=torch.float64)
+    out = []
+    for visit in stream(split, config)[:domains]:
+        steps = _labelled_steps(visit.episodes)
+        for w in range(windows):
+            chunk = steps[w * WINDOW : (w + 1) * WINDOW]
+            if len(chunk) < WINDOW:
+                break
+            grads = {}
+            for name in ("cross-entropy", "discrepancy", "entropy-kl"):
+                prompt = torch.as_tensor(neutral_asset().prompt, dtype=torch.float64).clone().requires_grad_(True)
+                outs = [policy(o, prompt) for o, _ in chunk]
+                if name == "cross-entropy":
+                    loss = torch.stack([step_loss(policy, o, a, prompt) for o, a in chunk]).mean()
+                elif name == "discrepancy":
+                    loss = windowed_discrepancy([x.layers for x in outs], source, alpha)
+                else:
+                    with torch.no_grad():
+                        ref = [torch.log_softmax(policy(o, None).logits.double(), -1) for o, _ in chunk]
+                    loss = decision_objective([x.logits for x in outs], ref, OURS.kl_weight)
+                (g,) = torch.autograd.grad(loss, prompt)
+                grads[name] = g.flatten()
+            for name in ("discrepancy", "entropy-kl"):
+                cos = torch.nn.functional.cosine_similarity(grads[name], grads["cross-entropy"], dim=0)
+                out.append({"domain": visit_key(visit), "objective": name, "cosine": float(cos)})
+    return out
+
+
+# ---- the whole run ---------------------------------------------------------------------------
+
+
+def _call(task):
+    fn, args = task
+    return globals()[fn](*args)
+
+
+def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None = None) -> list[dict]:
+    done: dict[str, dict] = {}
+
+    def key(task) -> str:
+        fn, args = task
+        return json.dumps([fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]])
+
+    tag = json.dumps(asdict(config), sort_keys=True)
+    if cache is not None and cache.exists():
+        for line in cache.read_text().splitlines():
+            row = json.loads(line)
+            if row.pop("config_tag") == tag:
+                done[row.pop("task_key")] = row
+
+    def execute(tasks):
+        todo = [t for t in tasks if key(t) not in done]
+        results = []
+        if workers > 1 and len(todo) > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                results = list(zip(todo, pool.map(_call, todo), strict=True))
+        else:
+            results = [(t, _call(t)) for t in todo]
+        for t, r in results:
+            done[key(t)] = r
+            if cache is not None:
+                with cache.open("a") as f:
+                    f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
+            progress and progress(t)
+        return [done[key(t)] for t in tasks]
+
+    from .world import split_domains
+
+    fit_tasks = [
+        ("fit_domain", (s, i, config)) for s in SPLITS for i in range(len(split_domains(s, config.stream, config.seed)))
+    ]
+    costly = [n for n in MAIN_METHODS if method(n).cost == "costly"]
+    cheap = [n for n in MAIN_METHODS if n not in costly]
+    main_tasks = [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
+    fits = execute(fit_tasks)
+    out = list(fits) + execute(main_tasks)
+    shared = [("run_clean", (config,))] + [("run_oracle", (s, fits, config)) for s in SPLITS]
+    shared += [("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")]
+    shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
+    out += execute(shared)
+    out.append({"kind": "gradient", "rows": gradient_check(config)})
+    return out
+
+
+def choose_gate(results: list[dict]) -> float | None:
+    """The gate with the best mean SR over the val splits' full and leave-one-out libraries."""
+    scores = {}
+    for g in GATES:
+        rows = [
+            r for x in results if x["kind"] == "shared" and x["gate"] == g and x["split"] != "test_unseen"
+            and x["protocol"] in ("labelled", "leave-one-out") for r in x["rows"]
+        ]
+        scores[g] = np.mean([r["success"] for r in rows]) if rows else -1
+    return max(GATES, key=lambda g: scores[g])
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    parser.add_argument("--quick", action="store_true", help="1 seed, a short stream: a smoke run in seconds")
+    parser.add_argument("--seed", type=int, default=0, help="the streams' seed (domains, houses, episodes)")
+    parser.add_argument("--quick", action="store_true", help="a tiny stream: a smoke run in about a minute")
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--fresh", action="store_true", help="ignore finished runs kept in OUT/.runs.jsonl")
-    parser.add_argument(
-        "--tau", type=float, default=None, help="coverage ratio for every IDEA variant (default: SPEC's 0.7)"
-    )
-    parser.add_argument("--render-only", type=Path, default=None, help="rewrite the report from a saved digitnav.json")
+    parser.add_argument("--fresh", action="store_true", help="ignore finished runs kept in OUT/.runs-v2.jsonl")
+    parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/digitnav.json")
     args = parser.parse_args(argv)
     from .report import write_report
 
+    raw = args.out / "digitnav.json"
     if args.render_only:
-        print(f"wrote {render_only(args.render_only, args.out)}")
+        data = json.loads(raw.read_text())
+        print(f"wrote {write_report(args.out, data)}")
         return 0
-
-    config = BenchConfig(seeds=args.seeds, tau=args.tau)
+    config = BenchConfig(seed=args.seed)
     if args.quick:
-        config = BenchConfig(seeds=1, stream=StreamConfig(environments=2, rounds=1, episodes_per_visit=1), tau=args.tau)
+        config = BenchConfig(
+            seed=args.seed,
+            stream=StreamConfig(domains_per_family=1, visits=1, episodes_per_visit=2, control=False),
+            costly_visits=1,
+            fit_epochs=2,
+        )
     from tqdm import tqdm
 
-    total = config.seeds * (len(SPLITS) * len(MAIN_METHODS) + len(ABLATION) + 6)
-    bar = tqdm(total=total, desc="DigitNav-C", unit="run", disable=args.quiet)
-
-    def tick(result):
-        bar.set_postfix_str(f"{result['method']} {result['split']} s{result['seed']}")
-        bar.update(1)
-
+    bar = tqdm(desc="DigitNav-C v2", unit="task", disable=args.quiet)
     started = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
-    cache = RunCache(None if args.fresh else args.out / ".runs.jsonl", config)
-    grid = run_grid(MAIN_METHODS, SPLITS, config, args.workers, progress=tick, cache=cache)
-    ablation = run_grid(list(ABLATION), ["val_unseen"], config, args.workers, keep_for=(), progress=tick, cache=cache)
-    protocols = transfer(config, grid, progress=tick)
+    cache = None if args.fresh else args.out / (".runs-v2-quick.jsonl" if args.quick else ".runs-v2.jsonl")
+
+    def tick(task):
+        bar.set_postfix_str(f"{task[0]} {task[1][:2]}")
+        bar.update(1)
+
+    results = run_all(config, args.workers, tick, cache)
     bar.close()
-    seconds, command = time.perf_counter() - started, argv if argv is not None else sys.argv[1:]
-    path = write_report(args.out, config, grid, ablation, protocols, seconds, command)
-    payload = {
+    command = argv if argv is not None else sys.argv[1:]
+    data = {
         "config": asdict(config),
-        "grid": _strip(grid),
-        "ablation": _strip(ablation),
-        "transfer": _strip(protocols),
+        "results": results,
+        "gate": choose_gate(results),
+        "seconds": time.perf_counter() - started,
+        "argv": command,
     }
-    (args.out / "digitnav.json").write_text(json.dumps({**payload, "seconds": seconds, "argv": command}))
-    print(f"wrote {path} and its plots")
+    raw.write_text(json.dumps(data))
+    print(f"wrote {write_report(args.out, data)} and its plots")
     return 0
 
 
-def _strip(rows):
-    return [{k: v for k, v in r.items() if k != "library_file"} for r in rows]
+def summarise_rows(rows: list[dict]) -> dict:
+    n = max(len(rows), 1)
+    steps = max(sum(r["steps"] for r in rows), 1)
+    return {
+        "SR": 100 * sum(r["success"] for r in rows) / n,
+        "SPL": 100 * sum(r["spl"] for r in rows) / n,
+        "NE": sum(r["ne"] for r in rows) / n,
+        "OSR": 100 * sum(r["oracle"] for r in rows) / n,
+        "TL": sum(r["tl"] for r in rows) / n,
+        "ms": sum(r["ms"] for r in rows) / n,
+        "coverage": 100 * sum(r["covered"] for r in rows) / steps,
+        "optimised": sum(r["optimised"] for r in rows),
+        "episodes": len(rows),
+    }
 
 
-def render_only(raw: Path, out: Path) -> Path:
-    """Rewrite the report and plots from a saved digitnav.json (no runs)."""
-    from .report import write_report
-
-    data = json.loads(raw.read_text())
-    c = data["config"]
-    config = BenchConfig(seeds=c["seeds"], stream=StreamConfig(**c["stream"]), tau=c["tau"])
-    return write_report(
-        out, config, data["grid"], data["ablation"], data["transfer"], data.get("seconds", 0.0), data.get("argv", [])
-    )
-
+__all__ = ["BenchConfig", "main", "paired_difference", "summarise_rows"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -17,6 +17,8 @@ FAMILIES = (
     "pixel_shift",
     "occlusion",
     "camera",  # feature level: a fixed random affine map on the visual tokens
+    "motion_blur",  # a directional smear (horizontal or vertical, fixed per domain)
+    "dead_pixels",  # a damaged sensor: a fixed set of pixels (per domain) always reads 0
 )
 
 
@@ -63,7 +65,7 @@ class Domain:
         if self.family in ("clean", "camera"):
             return x
         if self.family == "gaussian_noise":
-            x = x + rng.normal(scale=[0.08, 0.15, 0.22, 0.3, 0.4][s - 1], size=x.shape)
+            x = x + rng.normal(scale=[0.15, 0.25, 0.35, 0.45, 0.6][s - 1], size=x.shape)
         elif self.family == "salt_pepper":
             p = [0.06, 0.12, 0.2, 0.3, 0.4][s - 1]
             u = rng.random(x.shape)
@@ -73,16 +75,23 @@ class Domain:
             for _ in range([1, 2, 3, 4, 5][s - 1]):
                 x = _box_blur(x, 0.75)
         elif self.family == "contrast":
-            c = [0.6, 0.45, 0.35, 0.25, 0.15][s - 1]
-            x = (x - x.mean(axis=(1, 2), keepdims=True)) * c + x.mean(axis=(1, 2), keepdims=True)
+            c = [0.35, 0.2, 0.1, 0.06, 0.03][s - 1]
+            x = (x - x.mean(axis=(1, 2), keepdims=True)) * c + 0.5  # washed out towards grey
         elif self.family == "brightness":
-            x = x + [0.15, 0.25, 0.35, 0.45, 0.55][s - 1]
+            x = x + [0.4, 0.55, 0.7, 0.8, 0.85][s - 1]
         elif self.family == "pixel_shift":
             signs = np.random.default_rng(self.seed).choice([-1, 1], size=2)
             dy, dx = np.array([(1, 0), (0, 1), (1, 1), (2, 0), (2, 1)][s - 1]) * signs
             x = np.roll(x, (int(dy), int(dx)), axis=(1, 2))
+        elif self.family == "motion_blur":
+            length = [2, 3, 4, 5, 6][s - 1]
+            axis = 1 + int(np.random.default_rng(self.seed).integers(0, 2))
+            x = sum(np.roll(x, k, axis=axis) for k in range(length)) / length
+        elif self.family == "dead_pixels":
+            mask = np.random.default_rng(self.seed).random((8, 8)) < [0.3, 0.4, 0.5, 0.6, 0.7][s - 1]
+            x[:, mask] = 0.0
         elif self.family == "occlusion":
-            size = [2, 3, 3, 4, 4][s - 1]
+            size = [3, 4, 5, 5, 6][s - 1]
             for img in x:
                 r, c = rng.integers(0, 8 - size + 1, size=2)
                 img[r : r + size, c : c + size] = 0.0 if s < 4 else rng.random()
@@ -95,7 +104,7 @@ class Domain:
         if self.family != "camera":
             return None
         rng = np.random.default_rng(10_000 + self.seed)
-        strength = [0.15, 0.25, 0.35, 0.5, 0.65][self.severity - 1]
+        strength = [0.3, 0.5, 0.7, 0.75, 0.8][self.severity - 1]
         q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
         a = (1 - strength) * np.eye(dim) + strength * q * rng.uniform(0.6, 1.4, size=dim)
         b = strength * rng.normal(size=dim)

@@ -1,17 +1,27 @@
-"""The methods compared on DigitNav-C, all behind the client's step interface."""
+"""The methods compared on DigitNav-C v2, all behind the client's step interface."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
 import numpy as np
+import torch
 
-from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
+from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, StepResult, StepTrace, TentAgent
 from assetbridge.core import LibrarySpec
 
 from .train import load_policy
 
-SPEC = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav@shipped")
+SPEC = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped")
+WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, docs/method.md)
+PAPER = AgentConfig()
+# Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
+# start, and the decision-aware objective; chosen on the val splits only.
+OURS = AgentConfig(
+    window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2
+)
+# Training-free sharing: bridge from the library with the same gate, never optimise.
+BRIDGE_ONLY = replace(OURS, adapt=False)
 
 
 @dataclass(frozen=True)
@@ -19,54 +29,68 @@ class Method:
     name: str
     label: str
     config: AgentConfig | None = None  # None: not an IDEA variant
+    cost: str = "cheap"  # "costly": optimises 50 AdamW steps on every uncovered step
 
-    def make(self, source: np.ndarray, library: LocalLibrary | None = None, seed: int = 0, tau: float | None = None):
+    def make(self, source: np.ndarray, library: LocalLibrary | None = None, seed: int = 0, neutral=None):
         """A fresh agent (and, for IDEA variants, its library unless one is given)."""
         if self.name == "source":
             return SourceAgent(load_policy())
         if self.name == "tent":
             policy = load_policy()  # its own copy: Tent changes LayerNorm parameters
-            return TentAgent(policy, [policy.net.layers], lr=1e-3)
-        config = replace(self.config, seed=seed, tau=tau if tau is not None else self.config.tau)
+            return TentAgent(policy, [policy.net.fusion], lr=1e-3)
+        config = replace(self.config, seed=seed)
         return IdeaAgent(
-            load_policy(), library if library is not None else LocalLibrary(SPEC), source, config, name=self.name
+            load_policy(),
+            library if library is not None else LocalLibrary(SPEC),
+            source,
+            config,
+            name=self.name,
+            neutral_prompt=neutral if config.init == "neutral" else None,
         )
 
-
-PAPER = AgentConfig()
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("source", "Source (no adaptation)"),
-        Method("tent", "Tent"),
-        Method("nearest", "Nearest-asset retrieval", replace(PAPER, bridge_method="nearest")),
-        Method("dpcore", "DPCore-style weights", replace(PAPER, bridge_method="dpcore")),
-        Method("idea-decay", "IDEA, layer-decay weights", replace(PAPER, weighting="decay")),
-        Method("idea-paper", "IDEA, paper's clip bridge", replace(PAPER, bridge_method="paper")),
-        Method("idea", "IDEA (Fisher + exact bridge)", PAPER),
-        # Beyond the paper, chosen on the val splits: keep the prompted decision close to the unprompted one.
-        Method("idea-kl", "IDEA + decision-preserving KL (ours)", replace(PAPER, keep_decision=10.0)),
+        Method("tent", "Tent (LayerNorm, per step)"),
+        Method("nearest", "Nearest-asset retrieval", replace(PAPER, bridge_method="nearest"), "costly"),
+        Method("dpcore", "DPCore-style weights", replace(PAPER, bridge_method="dpcore"), "costly"),
+        Method("idea-paper", "IDEA, paper settings (clip bridge)", replace(PAPER, bridge_method="paper"), "costly"),
+        Method("idea", "IDEA, Fisher + exact bridge", PAPER, "costly"),
+        Method("ours", "Ours: windowed, gated, neutral start, entropy+KL", OURS),
     )
 }
+MAIN_METHODS = tuple(METHODS)
 
-MAIN_METHODS = ("source", "tent", "nearest", "dpcore", "idea-decay", "idea-paper", "idea", "idea-kl")
 
-# Component ablation (paper Table 5 shape): bridge construction x layer weighting.
-ABLATION: dict[str, Method] = {
-    f"{bridge}/{weighting}": Method(
-        f"{bridge}/{weighting}",
-        f"{bridge} bridge, {weighting} weights",
-        replace(PAPER, bridge_method=bridge, weighting=weighting),
-    )
-    for bridge in ("nearest", "paper", "exact")
-    for weighting in ("uniform", "decay", "fisher")
-}
+class FixedPromptAgent:
+    """The oracle row: acts with the prompt fitted on labelled episodes of the current domain
+    (the benchmark tells it the domain; no agent can know that)."""
+
+    name = "oracle"
+
+    def __init__(self, prompts: dict[str, np.ndarray]) -> None:
+        self.policy = load_policy()
+        self.prompts = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in prompts.items()}
+        self.prompt: torch.Tensor | None = None
+        self._step = 0
+
+    def enter(self, domain_key: str) -> None:
+        self.prompt = self.prompts.get(domain_key)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, observation) -> StepResult:
+        with torch.no_grad():
+            logits = self.policy(observation, self.prompt).logits
+        trace = StepTrace(self._step, int(torch.argmax(logits)), int(logits.shape[0]), covered=self.prompt is not None)
+        self._step += 1
+        return StepResult(trace.action, trace)
 
 
 def method(name: str) -> Method:
     if name in METHODS:
         return METHODS[name]
-    if name in ABLATION:
-        return ABLATION[name]
-    raise KeyError(f"unknown method {name!r}; known: {sorted(METHODS) + sorted(ABLATION)}")
+    raise KeyError(f"unknown method {name!r}; known: {sorted(METHODS)}")

@@ -41,6 +41,11 @@ def step_kind(trace) -> str:
     return "optimised" if trace.optimised else "plain"
 
 
+def on_path(episode: Episode, walked: list[int]) -> bool:
+    """Every move so far followed the described path (so the right action is known)."""
+    return len(walked) <= len(episode.path) and tuple(walked) == episode.path[: len(walked)]
+
+
 def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=None) -> EpisodeResult:
     """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3).
 
@@ -50,17 +55,17 @@ def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=No
     import torch
 
     house = episode.house
-    node, moves, visited = episode.start, 0, {episode.start}
+    node, moves, walked = episode.start, 0, [episode.start]
     traces, audit = [], []
     start = time.perf_counter()
     agent.reset()
     for _ in range(episode.max_steps):
-        observation = observe(episode, node, moves)
+        observation = observe(episode, node, moves, walked)
         result = agent.step(observation)
         traces.append(result.trace)
         neighbours = house.adjacency[node]
-        if reference is not None and moves < len(episode.path) and episode.path[moves] == node:
-            right = neighbours.index(episode.path[moves + 1]) if moves < len(episode.instruction) else len(neighbours)
+        if reference is not None and on_path(episode, walked):
+            right = episode.right_action(moves)
             with torch.no_grad():
                 ref_action = int(torch.argmax(reference(observation).logits))
             audit.append((step_kind(result.trace), result.action == right, ref_action == right))
@@ -68,7 +73,8 @@ def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=No
             break
         node = neighbours[result.action]
         moves += 1
-        visited.add(node)
+        walked.append(node)
+    visited = set(walked)
     elapsed_ms = 1e3 * (time.perf_counter() - start)
     ne = int(house.distances_from(episode.goal)[node])
     shortest = int(house.distances_from(episode.start)[episode.goal])

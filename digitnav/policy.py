@@ -1,10 +1,17 @@
-"""The DigitNav policy: a visual encoder, an instruction embedding, M = 4 fusion layers, a candidate head.
+"""The DigitNav-C v2 policy: an ordinary nn.Module shaped like DUET, wrapped by HookedPolicy.
 
-Token sequence per step: [progress, digit_1..digit_K] (instruction) then the
-candidates [neighbour_1..neighbour_n, STOP]; a prompt (L, C), when given, is
-appended at the end before the first fusion layer and never reaches the head.
-The policy implements assetbridge.client.Policy natively: it returns the
-candidate rows of every fusion layer, routed so the logits depend on them.
+Per step the fused sequence holds the visual tokens of one kind: the panorama's
+VIEWS views (navigable neighbours and distractors) and the graph nodes visited
+so far (DUET's global map), then a STOP token. The instruction (digits and a
+progress token) is encoded separately and cross-attended in each of the M = 4
+fusion layers (nn.TransformerDecoderLayer: self-attention over the visual
+tokens, cross-attention to the text, MLP). The head scores every row; the
+candidates are the navigable views and STOP.
+
+`policy()` wraps the network exactly as a user wraps DUET (docs/duet.md): the
+prompt is appended to the input of the first fusion layer and stripped after
+the last; the statistics pool over every visual row (views and graph nodes),
+STOP excluded.
 """
 
 from __future__ import annotations
@@ -15,113 +22,145 @@ import numpy as np
 import torch
 from torch import nn
 
-from assetbridge.client.policy import PolicyOutput
+from assetbridge.client import HookedPolicy
 
-from .world import MAX_INSTRUCTION, Episode
+from .world import MAX_INSTRUCTION, VIEWS, Episode
+
+DIM, LAYERS, HEADS = 64, 4, 4
+MAX_HISTORY = MAX_INSTRUCTION + 4  # graph nodes kept (a wandering agent may exceed the path)
 
 
 @dataclass
 class Observation:
-    """What the agent sees at one step. images: (n, 8, 8) of the neighbours, rendered by the house's domain."""
+    """What the agent sees at one step (batch size 1 tensors)."""
 
-    images: torch.Tensor
+    views: torch.Tensor  # (VIEWS, 8, 8) panorama images, as the domain renders them
+    navigable: torch.Tensor  # (VIEWS,) bool
+    candidate_slots: torch.Tensor  # (n,) long: the view slot of each neighbour, in adjacency order
+    history: torch.Tensor  # (H, 8, 8) images of the visited nodes, oldest first, H >= 1
     instruction: torch.Tensor  # (K,) digits
-    progress: int  # moves made so far
+    progress: int  # moves made so far (capped)
     token_map: tuple[torch.Tensor, torch.Tensor] | None = None  # camera: v -> v @ A + b
 
     @property
     def candidates(self) -> int:
-        return self.images.shape[0] + 1
+        return int(self.candidate_slots.shape[0]) + 1
+
+    @property
+    def rows(self) -> int:
+        """Visual rows before STOP."""
+        return VIEWS + int(self.history.shape[0])
 
 
-def observe(episode: Episode, node: int, moves: int) -> Observation:
+def observe(episode: Episode, node: int, moves: int, visited: list[int] | None = None) -> Observation:
     house = episode.house
-    images = torch.from_numpy(house.rendered[house.adjacency[node]])
+    slots = house.panoramas[node]
+    position = {int(r): i for i, r in enumerate(slots)}
+    history = (visited or [node])[-MAX_HISTORY:]
     token_map = house.domain.token_map(DIM)
     return Observation(
-        images=images,
+        views=torch.from_numpy(house.rendered[slots]),
+        navigable=torch.tensor([int(r) < house.size and int(r) in house.adjacency[node] for r in slots]),
+        candidate_slots=torch.tensor([position[v] for v in house.adjacency[node]], dtype=torch.long),
+        history=torch.from_numpy(house.rendered[history]),
         instruction=torch.tensor(episode.instruction, dtype=torch.long),
         progress=min(moves, MAX_INSTRUCTION),
         token_map=None if token_map is None else (torch.from_numpy(token_map[0]), torch.from_numpy(token_map[1])),
     )
 
 
-DIM, LAYERS, HEADS = 64, 4, 4
-
-
 class DigitNavNet(nn.Module):
+    """Batched forward: views (B, V, 8, 8), navigable (B, V), history (B, H, 8, 8) with
+    history_valid (B, H), instruction (B, K) with text_valid (B, K), progress (B,).
+    Returns one score per row (B, V + H + 1), STOP last."""
+
     def __init__(self, dim: int = DIM, layers: int = LAYERS, heads: int = HEADS) -> None:
         super().__init__()
         self.visual = nn.Sequential(nn.Flatten(), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, dim), nn.LayerNorm(dim))
         self.digit = nn.Embedding(10, dim)
         self.slot = nn.Embedding(MAX_INSTRUCTION, dim)
         self.progress = nn.Embedding(MAX_INSTRUCTION + 1, dim)
-        self.kind = nn.Embedding(3, dim)  # instruction, neighbour, stop
+        self.kind = nn.Embedding(4, dim)  # view not navigable, view navigable, graph node, stop
+        self.order = nn.Embedding(MAX_HISTORY, dim)  # graph node age (0 = current node)
         self.stop = nn.Parameter(torch.zeros(dim))
-        self.layers = nn.ModuleList(
-            nn.TransformerEncoderLayer(dim, heads, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
+        self.fusion = nn.ModuleList(
+            nn.TransformerDecoderLayer(dim, heads, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
             for _ in range(layers)
         )
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
 
-    def visual_tokens(self, images: torch.Tensor, token_map=None) -> torch.Tensor:
-        v = self.visual(images)
+    def encode(self, images: torch.Tensor, token_map=None) -> torch.Tensor:
+        """(..., 8, 8) -> (..., C), the camera's token map applied when given."""
+        shape = images.shape[:-2]
+        v = self.visual(images.reshape(-1, 8, 8)).reshape(*shape, -1)
         if token_map is not None:
             v = v @ token_map[0] + token_map[1]
         return v
 
-    def text_tokens(self, instruction: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
-        """(B, 1 + K, C) for instruction (B, K) and progress (B,)."""
-        k = instruction.shape[-1]
-        words = self.digit(instruction) + self.slot(torch.arange(k)) + self.kind.weight[0]
-        return torch.cat([(self.progress(progress) + self.kind.weight[0])[:, None], words], dim=1)
+    def forward(
+        self,
+        views,
+        navigable,
+        history,
+        instruction,
+        progress,
+        history_valid=None,
+        text_valid=None,
+        token_map=None,
+    ) -> torch.Tensor:
+        b, h = views.shape[0], history.shape[1]
+        v = self.encode(views, token_map) + self.kind(navigable.long())
+        age = torch.arange(h - 1, -1, -1).clamp(max=MAX_HISTORY - 1)
+        g = self.encode(history, token_map) + self.kind.weight[2] + self.order(age)
+        stop = (self.stop + self.kind.weight[3]).expand(b, 1, -1)
+        x = torch.cat([v, g, stop], dim=1)
+        k = instruction.shape[1]
+        words = self.digit(instruction) + self.slot(torch.arange(k))
+        text = torch.cat([self.progress(progress)[:, None], words], dim=1)
+        pad = None
+        if history_valid is not None:
+            ones = torch.ones(b, views.shape[1], dtype=torch.bool)
+            pad = ~torch.cat([ones, history_valid, torch.ones(b, 1, dtype=torch.bool)], 1)
+        text_pad = None if text_valid is None else ~torch.cat([torch.ones(b, 1, dtype=torch.bool), text_valid], 1)
+        for layer in self.fusion:
+            x = layer(x, text, tgt_key_padding_mask=pad, memory_key_padding_mask=text_pad)
+        return self.head(x).squeeze(-1)
 
-    def forward_batch(self, images, counts, instruction, progress, text_mask):
-        """Training forward on padded batches. images: (B, n_max, 8, 8); counts: (B,) neighbours;
-        instruction (B, K) with text_mask (B, K) True where real. Returns logits (B, n_max + 1), -inf on padding."""
-        b, n_max = images.shape[:2]
-        v = self.visual(images.reshape(b * n_max, 8, 8)).reshape(b, n_max, -1) + self.kind.weight[1]
-        stop = (self.stop + self.kind.weight[2]).expand(b, 1, -1)
-        x = torch.cat([self.text_tokens(instruction, progress), v, stop], dim=1)
-        cand_valid = torch.arange(n_max)[None] < counts[:, None]
-        valid = torch.cat(
-            [torch.ones(b, 1, dtype=torch.bool), text_mask, cand_valid, torch.ones(b, 1, dtype=torch.bool)], 1
-        )
-        for layer in self.layers:
-            x = layer(x, src_key_padding_mask=~valid)
-        logits = self.head(x[:, 1 + instruction.shape[1] :]).squeeze(-1)
-        return logits.masked_fill(~torch.cat([cand_valid, torch.ones(b, 1, dtype=torch.bool)], 1), float("-inf"))
+
+def _run(net: DigitNavNet, o: Observation) -> torch.Tensor:
+    return net(
+        o.views[None],
+        o.navigable[None],
+        o.history[None],
+        o.instruction[None],
+        torch.tensor([o.progress]),
+        token_map=o.token_map,
+    )
 
 
-class DigitNavPolicy:
-    """The frozen DigitNav network as an assetbridge Policy."""
+def candidate_rows(o: Observation) -> torch.Tensor:
+    return torch.cat([o.candidate_slots, torch.tensor([o.rows])])
 
-    num_layers = LAYERS
-    dim = DIM
 
-    def __init__(self, net: DigitNavNet) -> None:
-        self.net = net.eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
-
-    def __call__(self, observation: Observation, prompt: torch.Tensor | None = None) -> PolicyOutput:
-        net = self.net
-        v = net.visual_tokens(observation.images, observation.token_map) + net.kind.weight[1]
-        cands = torch.cat([v, (net.stop + net.kind.weight[2])[None]])
-        text = net.text_tokens(observation.instruction[None], torch.tensor([observation.progress]))[0]
-        start, n = text.shape[0], cands.shape[0]
-        parts = [text, cands] if prompt is None else [text, cands, prompt.to(v.dtype)]
-        x = torch.cat(parts)[None]
-        layers = []
-        for layer in net.layers:
-            x = layer(x)
-            tokens = x[0, start : start + n]
-            if torch.is_grad_enabled() and not tokens.requires_grad:
-                tokens = tokens.detach().requires_grad_(True)  # frozen net, plain inputs: start the graph here
-            layers.append(tokens)
-            x = torch.cat([x[:, :start], tokens[None], x[:, start + n :]], dim=1)
-        logits = net.head(layers[-1]).squeeze(-1)
-        return PolicyOutput(logits, layers)
+def policy(net: DigitNavNet) -> HookedPolicy:
+    """The frozen network as an assetbridge Policy, through the public adapter."""
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    wrapped = HookedPolicy(
+        net,
+        run=_run,
+        logits=lambda scores, o: scores[0].index_select(0, candidate_rows(o)),
+        inject="fusion.0",
+        watch=[f"fusion.{i}" for i in range(LAYERS)],
+        strip=f"fusion.{LAYERS - 1}",
+        candidate_rows=candidate_rows,
+        stat_rows=lambda o: torch.arange(o.rows + 1),
+        exclude_rows=lambda o: torch.tensor([o.rows]),  # STOP: a constant token, no information
+        dim=DIM,
+    )
+    wrapped.net = net  # Tent adapts the network's LayerNorms
+    return wrapped
 
 
 def checkpoint_tensors(net: DigitNavNet) -> dict[str, np.ndarray]:

@@ -1,4 +1,4 @@
-"""reports/digitnav.md and its plots from one benchmark run."""
+"""reports/digitnav.md and its plots from one DigitNav-C v2 run (bench.main's digitnav.json)."""
 
 from __future__ import annotations
 
@@ -9,282 +9,280 @@ from pathlib import Path
 import numpy as np
 
 from .methods import MAIN_METHODS, method
+from .stats import bootstrap_mean, gain_ratio, paired_difference
+from .world import SPLITS
 
 
-def write_report(out: Path, config, grid, ablation, protocols, seconds: float, argv) -> Path:
-    from .bench import SPLITS, aggregate, fmt
+def _sr(rows) -> str:
+    mean, lo, hi = bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
+    return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def _diff(a, b) -> str:
+    if not a or not b:
+        return "-"
+    mean, lo, hi, n = paired_difference(a, b)
+    return f"{mean:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+
+
+def _headline(rows):
+    return [r for r in rows if not r.get("control")]
+
+
+def write_report(out: Path, data: dict) -> Path:
+    from .bench import summarise_rows
 
     out.mkdir(parents=True, exist_ok=True)
-    main = aggregate(grid)
+    results, gate = data["results"], data["gate"]
+    main = {(r["method"], r["split"]): _headline(r["rows"]) for r in results if r["kind"] == "main"}
+    control = {(r["method"], r["split"]): [x for x in r["rows"] if x.get("control")] for r in results if r["kind"] == "main"}
+    shared = {(r["protocol"], r["split"], r["gate"]): r for r in results if r["kind"] == "shared"}
+    fits = [r for r in results if r["kind"] == "fit"]
+    clean = next(r for r in results if r["kind"] == "clean")["rows"]
+    clean_sr = 100 * np.mean([r["success"] for r in clean])
+    cfg = data["config"]
+    st = cfg["stream"]
     lines = [
-        "# DigitNav-C results",
+        "# DigitNav-C v2 results",
         "",
-        f"Command: `python -m assetbridge.digitnav.bench {' '.join(argv)}`".rstrip() + f" ({seconds / 60:.1f} min on "
-        f"{platform.machine()}, CPU). Mean ± 95% interval over {config.seeds} seeds; each seed is a new stream of "
-        f"{config.stream.environments} environments x {config.stream.rounds} rounds x {config.stream.episodes_per_visit} episodes "
-        "per split, walked in order by a fresh agent with an empty library.",
-        "Metrics (paper appendix, distances in hops): TL trajectory length, NE navigation error, SR success, OSR oracle "
-        "success, SPL success weighted by path length; ms per episode; coverage = share of steps answered by a bridge.",
+        f"Command: `python -m assetbridge.digitnav.bench {' '.join(data['argv'])}`".rstrip()
+        + f" ({data['seconds'] / 60:.1f} min on {platform.machine()}, 2 CPU cores). Stream seed {cfg['seed']}: each split has "
+        f"{st['domains_per_family']} domains per corruption family, each visited {st['visits']} times with a new house, "
+        f"{st['episodes_per_visit']} episodes per visit. The costly paper-family methods (50 AdamW steps per uncovered step) "
+        f"walk the first {cfg['costly_visits']} rounds only, and every comparison with them is paired on those episodes.",
+        "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
+        "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
+        f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
+        f"Abstention gate chosen on the val splits: **{gate}** (candidates {', '.join(map(str, _gates(shared)))}).",
         "",
         "## Findings",
         "",
     ]
-    lines += _findings(main, grid)
-    lines += ["", "## Main results (paper Table 1 shape)", ""]
-    header = (
-        "| method | "
-        + " | ".join(f"{s} SR | {s} SPL | {s} NE" for s in SPLITS)
-        + " | TL (test) | ms/episode (test) | coverage % (test) |"
-    )
-    lines += [header, "|" + "---|" * (2 + 3 * len(SPLITS) + 2)]
-    for name in MAIN_METHODS:
+    lines += _findings(main, shared, gate, fits)
+    lines += ["", "## Gates (every headline family x severity)", ""]
+    lines += [
+        "A family x severity is used if (a) the frozen policy's SR falls to 40-65% and (b) the oracle prompt (fitted on "
+        "labelled episodes of other houses of the domain) recovers at least half of the gap to clean.",
+        "",
+        "| split | domain | source SR | oracle SR | share of the gap recovered | (a) | (b) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for split in SPLITS:
+        src, orc = main.get(("source", split), []), main.get(("oracle", split), [])
+        for family in sorted({r["family"] for r in src}):
+            s = 100 * np.mean([r["success"] for r in src if r["family"] == family])
+            o = 100 * np.mean([r["success"] for r in orc if r["family"] == family])
+            share = (o - s) / max(clean_sr - s, 1e-9)
+            lines.append(
+                f"| {split} | {family} | {s:.1f} | {o:.1f} | {share:.2f} | {'yes' if 40 <= s <= 65 else 'NO'} | "
+                f"{'yes' if share >= 0.5 else 'NO'} |"
+            )
+    lines += ["", "## Main results", ""]
+    lines += [
+        "| method | " + " | ".join(f"{s} SR | Δ vs source" for s in SPLITS) + " | SPL (test) | NE (test) | OSR (test) "
+        "| TL (test) | ms/episode (test) | coverage % (test) | episodes (test) |",
+        "|" + "---|" * (1 + 2 * len(SPLITS) + 7),
+    ]
+    for name in (*MAIN_METHODS, "oracle"):
+        if (name, "test_unseen") not in main:
+            continue
         cells = []
         for split in SPLITS:
-            m = main[(name, split)]
-            cells += [fmt(m["SR"]), fmt(m["SPL"]), fmt(m["NE"], 2)]
-        test = main[(name, "test_unseen")]
+            rows = main[(name, split)]
+            cells += [_sr(rows), "-" if name == "source" else _diff(rows, main[("source", split)])]
+        t = summarise_rows(main[(name, "test_unseen")])
+        label = "Oracle prompt per domain (labelled, knows the domain)" if name == "oracle" else method(name).label
         lines.append(
-            f"| {method(name).label} | "
-            + " | ".join(cells)
-            + f" | {fmt(test['TL'], 2)} | {test['ms'][0]:.0f} | {test['coverage'][0]:.0f} |"
+            f"| {label} | " + " | ".join(cells) + f" | {t['SPL']:.1f} | {t['NE']:.2f} | {t['OSR']:.1f} | {t['TL']:.2f} | "
+            f"{t['ms']:.0f} | {t['coverage']:.0f} | {t['episodes']} |"
         )
-
-    lines += ["", "## Asset transfer (paper Table 4 shape), on test unseen", ""]
-    transfer = aggregate(protocols, key=("protocol",))
-    scratch = main[("idea", "test_unseen")]
-    source = main[("source", "test_unseen")]
-    lines += ["| protocol | SR | SPL | NE | coverage % | ms/episode |", "|---|---|---|---|---|---|"]
-
-    def row(label, m, coverage=True):
-        cov = f"{m['coverage'][0]:.0f}" if coverage else "-"
-        return f"| {label} | {fmt(m['SR'])} | {fmt(m['SPL'])} | {fmt(m['NE'], 2)} | {cov} | {m['ms'][0]:.0f} |"
-
-    lines.append(row("source model, no adaptation", source, coverage=False))
-    lines.append(row("IDEA from an empty library", scratch))
-    for (protocol,), m in transfer.items():
-        lines.append(row(protocol, m))
-
-    lines += ["", "## Component ablation on val unseen (bridge construction x layer weighting)", ""]
-    abl = aggregate(ablation)
-    lines += ["| bridge \\ weights | uniform | decay | fisher |", "|---|---|---|---|"]
-    for bridge in ("nearest", "paper", "exact"):
+    lines += ["", "Ours against Tent, paired: " + ", ".join(
+        f"{s} {_diff(main[('ours', s)], main[('tent', s)])}" for s in SPLITS
+    ) + "."]
+    lines += ["", "## Sharing, training-free (a fresh agent that never optimises)", ""]
+    lines += [
+        "| protocol | split | SR | Δ vs source | share of the oracle's gain |",
+        "|---|---|---|---|---|",
+    ]
+    for protocol in ("labelled", "leave-one-out", "unsupervised library"):
+        for split in SPLITS:
+            g = gate if protocol != "unsupervised library" else next(
+                (k[2] for k in shared if k[0] == protocol and k[1] == split), None
+            )
+            r = shared.get((protocol, split, g))
+            if r is None:
+                continue
+            rows = _headline(r["rows"])
+            ratio = "-"
+            if protocol == "labelled":
+                q, lo, hi = gain_ratio(rows, main[("oracle", split)], main[("source", split)])
+                ratio = f"{q:.2f} [{lo:.2f}, {hi:.2f}]"
+            lines.append(f"| {_protocol_label(protocol)} | {split} | {_sr(rows)} | {_diff(rows, main[('source', split)])} | {ratio} |")
+    lines += ["", "Gate selection (val splits only; labelled and leave-one-out libraries pooled):", ""]
+    lines += ["| gate | " + " | ".join(f"{s} full Δ | {s} leave-one-out Δ" for s in SPLITS) + " |", "|---|" + "---|" * 6]
+    for g in _gates(shared):
+        cells = []
+        for split in SPLITS:
+            for p in ("labelled", "leave-one-out"):
+                r = shared.get((p, split, g))
+                cells.append(_diff(_headline(r["rows"]), main[("source", split)]) if r else "-")
+        lines.append(f"| {g} | " + " | ".join(cells) + " |")
+    lines += ["", "## Per family (SR, test unseen)", ""]
+    lines += _per_family(main, shared, gate)
+    lines += ["", "## Control: pixel_shift (not prompt-addressable; outside every average above)", ""]
+    lines += ["| method | SR | Δ vs source |", "|---|---|---|"]
+    for name in MAIN_METHODS:
+        rows = control.get((name, "test_unseen"), [])
+        if rows:
+            lines.append(f"| {method(name).label} | {_sr(rows)} | {_diff(rows, control[('source', 'test_unseen')])} |")
+    lines += ["", "## Flip audit (on-path steps, against the frozen policy's choice)", ""]
+    lines += ["| method | split | wrong -> right | right -> wrong |", "|---|---|---|---|"]
+    for (name, split), rows in sorted(main.items()):
+        audit = [a for r in rows for a in r.get("audit", [])]
+        if audit and name not in ("source", "oracle"):
+            fixed = sum(1 for _k, agent, ref in audit if agent and not ref)
+            broken = sum(1 for _k, agent, ref in audit if ref and not agent)
+            lines.append(f"| {method(name).label} | {split} | {fixed} | {broken} |")
+    grad = next((r["rows"] for r in results if r["kind"] == "gradient"), [])
+    if grad:
+        lines += ["", "## Gradient check (val_unseen, at the neutral prompt)", ""]
+        lines += [
+            "Cosine between each unsupervised objective's gradient and the supervised cross-entropy's, per window of 8 "
+            "expert steps.",
+            "",
+            "| objective | mean cosine | share of windows > 0 | windows |",
+            "|---|---|---|---|",
+        ]
+        for obj in ("discrepancy", "entropy-kl"):
+            c = [g["cosine"] for g in grad if g["objective"] == obj]
+            lines.append(f"| {obj} | {np.mean(c):+.3f} | {np.mean(np.array(c) > 0):.2f} | {len(c)} |")
+    lines += ["", "## Labelled assets", ""]
+    lines += ["| split | domain | held-out accuracy (prompted / plain) | shared | fit s |", "|---|---|---|---|---|"]
+    for f in fits:
+        h = f["heldout"]
         lines.append(
-            f"| {bridge} | "
-            + " | ".join(fmt(abl[(f"{bridge}/{w}", "val_unseen")]["SR"]) for w in ("uniform", "decay", "fisher"))
-            + " |"
+            f"| {f['split']} | {f['domain']} | {h['accuracy']:.3f} / {h['plain_accuracy']:.3f} | "
+            f"{'yes' if f['shareable'] else 'no'} | {f['seconds']:.0f} |"
         )
-    lines.append(f"\nSR %; the source model on val unseen: {fmt(main[('source', 'val_unseen')]['SR'])}.")
-
-    lines += ["", "## Where the prompts help and hurt", ""] + _audit_lines(grid) + [""] + _family_lines(grid)
-    lines += [""] + _layer_lines(grid)
-
-    plots = _plots(out, grid)
-    lines += ["", "## Plots", ""] + [f"![{title}]({path.name})" for title, path in plots]
+    plot = _plot(out, main, shared, gate)
+    lines += ["", f"![SR difference against the frozen policy]({plot.name})", ""]
     path = out / "digitnav.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _findings(main, grid) -> list[str]:
-    """What the numbers say, in sentences computed from them."""
+def _gates(shared):
+    return sorted({k[2] for k in shared if k[0] == "labelled"}, key=lambda g: (g is None, g or 0))
 
-    def sr(name, split):
-        return main[(name, split)]["SR"]
 
-    lines = []
-    for split in ("val_seen", "val_unseen", "test_unseen"):
-        src, idea, kl = sr("source", split), sr("idea", split), sr("idea-kl", split)
-        lines.append(
-            f"- {split}: the frozen source policy succeeds in {src[0]:.1f}% ± {src[1]:.1f} of episodes; IDEA with the paper's "
-            f"settings in {idea[0]:.1f}% ± {idea[1]:.1f} ({idea[0] - src[0]:+.1f} points); IDEA with the decision-preserving "
-            f"KL in {kl[0]:.1f}% ± {kl[1]:.1f} ({kl[0] - src[0]:+.1f})."
+def _protocol_label(p):
+    return {
+        "labelled": "library of labelled assets (other houses of these domains) + neutral asset",
+        "leave-one-out": "the same, leaving the test family's assets out",
+        "unsupervised library": "library our default built without labels on other houses",
+    }[p]
+
+
+def _findings(main, shared, gate, fits) -> list[str]:
+    out = []
+    test = "test_unseen"
+    if ("ours", test) in main:
+        d = paired_difference(main[("ours", test)], main[("source", test)])
+        t = paired_difference(main[("ours", test)], main[("tent", test)])
+        out.append(
+            f"- Unsupervised online, our default on test_unseen: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] against the frozen "
+            f"policy and {t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}] against Tent (goal: at least +4 and above Tent, interval "
+            f"excluding zero): {'met' if d[1] > 0 and d[0] >= 4 and t[1] > 0 else 'NOT met'}."
         )
-    best = {
-        split: max(MAIN_METHODS, key=lambda n, s=split: main[(n, s)]["SR"][0])
-        for split in ("val_seen", "val_unseen", "test_unseen")
-    }
-    lines.append(
-        "- Highest mean SR per split: "
-        + "; ".join(
-            f"{split} {method(name).label} ({main[(name, split)]['SR'][0]:.1f}%)" for split, name in best.items()
+    for name in ("idea", "idea-paper"):
+        if (name, test) in main:
+            d = paired_difference(main[(name, test)], main[("source", test)])
+            out.append(f"- {method(name).label} on test_unseen: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] ({d[3]} paired episodes).")
+    r = shared.get(("labelled", test, gate))
+    if r is not None:
+        rows = _headline(r["rows"])
+        q = gain_ratio(rows, main[("oracle", test)], main[("source", test)])
+        d = paired_difference(rows, main[("source", test)])
+        out.append(
+            f"- Sharing, training-free: a fresh agent bridging from the labelled library gains {d[0]:+.1f} SR "
+            f"[{d[1]:+.1f}, {d[2]:+.1f}] and recovers {q[0]:.2f} [{q[1]:.2f}, {q[2]:.2f}] of the oracle's gain "
+            f"(goal: at least 0.80, lower end above 0.5): {'met' if q[0] >= 0.8 and q[1] > 0.5 else 'NOT met'}."
         )
-        + ". The intervals are wide: 3 seeds (t = 4.3) and each seed draws new environments, so differences of a few points "
-        "are not resolved; the IDEA losses show in every split and, step by step, in the audit below."
-    )
-    alphas = [r["alpha"] for r in grid if r["method"] == "idea" and r.get("alpha")]
-    if alphas:
-        a = np.mean(alphas, axis=0)
-        lines.append(
-            f"- The Fisher rule moves the layer weights from 1/4 each to {' / '.join(f'{x:.2f}' for x in a)} (layers 1-4): "
-            "the policy's decision is most sensitive to the early fusion layers' candidate tokens, so the objective "
-            "is mostly about them, while Gamma (the asset's address) is taken from the last layer."
+    r = shared.get(("leave-one-out", test, gate))
+    if r is not None:
+        d = paired_difference(_headline(r["rows"]), main[("source", test)])
+        out.append(
+            f"- Leave-one-domain-out: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] against the source (goal: lose at most 1 "
+            f"point): {'met' if d[0] >= -1 else 'NOT met'}."
         )
-    tally = defaultdict(lambda: [0, 0, 0])
-    for r in grid:
-        if r["method"] == "idea":
-            for kind, agent_ok, ref_ok in r["audit"]:
-                tally[kind][0] += 1
-                tally[kind][1] += not agent_ok
-                tally[kind][2] += not ref_ok
-    cov, opt = tally["covered"], tally["optimised"]
-    lines += [
-        f"- Where IDEA loses (paper settings, all splits and seeds, steps on the described path): on steps answered by a "
-        f"bridge it chose wrongly {cov[1]} times in {cov[0]}, where the unprompted policy was wrong {cov[2]} times on the same "
-        f"steps; on steps where it optimised a new prompt, {opt[1]} wrong in {opt[0]} against {opt[2]}.",
-        "- Why, as far as these measurements show: every corruption here acts on each candidate's own image, so the damage "
-        "sits in each candidate's visual token before fusion. An appended prompt can move the candidate tokens only through "
-        "attention, and the moment-matching objective compares the mean and std of the 3 to 6 candidate tokens of one step "
-        "with source statistics pooled over thousands of tokens: a noisy target that a prompt can meet by moving the tokens "
-        "in ways that also reorder the candidates' scores. The audit table below shows the bridged steps (prompts made in "
-        "other steps and environments) and the optimised steps both adding errors; the layer table shows where the Fisher "
-        "weights put the objective.",
-        "- The decision-preserving variant (ours, not the paper's: KL(pi_0 || pi_P) with weight 10 added to the objective; "
-        "chosen by comparing a few settings on the val splits only: 10 optimisation steps, a lower learning rate, uniform "
-        "weights, tau 0.9, and the KL) leaves the decisions almost unchanged, which is why it tracks the source policy: it "
-        "removes the harm, and shows no gain to take its place.",
-        "- Sharing does not rescue it here: every asset-transfer protocol, with or without online adaptation, and the "
-        "library merged from two splits on the server, stays below the source policy on test unseen (table below).",
-        "- Costs: an IDEA step is one to two orders of magnitude slower than a plain forward when it optimises "
-        "(see the ms/episode columns and BENCHMARKS.md, 'Agent step'); covered steps are cheap.",
-    ]
+    r = next((v for k, v in shared.items() if k[0] == "unsupervised library" and k[1] == test), None)
+    if r is not None:
+        d = paired_difference(_headline(r["rows"]), main[("source", test)])
+        out.append(
+            f"- From a library built by unsupervised agents on other houses ({r['library_size']} assets, "
+            f"{r['builder_optimised']} optimisations to build it): {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] (goal: +3): "
+            f"{'met' if d[0] >= 3 and d[1] > 0 else 'NOT met'}."
+        )
+    if ("ours", test) in main:
+        src, ours = main[("source", test)], main[("ours", test)]
+        ratio = np.mean([r["ms"] for r in ours]) / max(np.mean([r["ms"] for r in src]), 1e-9)
+        out.append(f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode (goal: at most 10x).")
+    shared_fits = sum(f["shareable"] for f in fits)
+    out.append(f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared.")
+    return out
+
+
+def _per_family(main, shared, gate) -> list[str]:
+    split = "test_unseen"
+    columns = [(n, main.get((n, split), [])) for n in (*MAIN_METHODS, "oracle")]
+    r = shared.get(("labelled", split, gate))
+    if r is not None:
+        columns.append(("shared labelled library", _headline(r["rows"])))
+    families = sorted({x["family"] for x in main.get(("source", split), [])})
+    lines = ["| method | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    for name, rows in columns:
+        if not rows:
+            continue
+        cells = []
+        for f in families:
+            sub = [x for x in rows if x["family"] == f]
+            cells.append(f"{100 * np.mean([x['success'] for x in sub]):.1f}" if sub else "-")
+        label = name if name not in dict.fromkeys(MAIN_METHODS) else method(name).label
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 
 
-def _audit_lines(grid) -> list[str]:
-    """Errors on on-path steps, by what the agent did, against the unprompted policy on the same steps."""
-    lines = [
-        "On every step taken on the described path the right action is known. For each IDEA variant, the steps are split by "
-        "what the agent did, and its errors are set against the frozen policy's own (unprompted) errors on the same steps:",
-        "",
-        "| method | split | step kind | steps | errors with the prompt | errors without |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name in ("idea", "idea-paper", "idea-kl"):
-        for split in ("val_seen", "val_unseen", "test_unseen"):
-            tally = defaultdict(lambda: [0, 0, 0])
-            for r in grid:
-                if r["method"] == name and r["split"] == split:
-                    for kind, agent_ok, ref_ok in r["audit"]:
-                        tally[kind][0] += 1
-                        tally[kind][1] += not agent_ok
-                        tally[kind][2] += not ref_ok
-            for kind in ("covered", "optimised", "plain", "skipped"):
-                if tally[kind][0]:
-                    n, a, b = tally[kind]
-                    lines.append(f"| {method(name).label} | {split} | {kind} | {n} | {a} | {b} |")
-    return lines
-
-
-def _layer_lines(grid) -> list[str]:
-    """Final Fisher layer weights and the scale of the learned prompts."""
-    lines = [
-        "Layer weights alpha at the end of the stream (Fisher rule, from 1/4 each) and the mean prompt norm in the library:",
-        "",
-    ]
-    lines += ["| method | split | alpha (layers 1-4) | mean norm of P | assets |", "|---|---|---|---|---|"]
-    for name in ("idea", "idea-kl"):
-        for split in ("val_seen", "val_unseen", "test_unseen"):
-            rows = [r for r in grid if r["method"] == name and r["split"] == split and r.get("alpha")]
-            if rows:
-                alpha = np.mean([r["alpha"] for r in rows], axis=0)
-                norm = np.mean([r["prompt_norm"] for r in rows])
-                size = np.mean([r["library_sizes"][-1] for r in rows])
-                lines.append(
-                    f"| {method(name).label} | {split} | {' / '.join(f'{a:.2f}' for a in alpha)} | {norm:.2f} | {size:.0f} |"
-                )
-    return lines
-
-
-def _family_lines(grid) -> list[str]:
-    """SR per corruption family, IDEA variants minus the source model (seeds and splits pooled)."""
-    by = defaultdict(lambda: defaultdict(list))
-    for r in grid:
-        for e in r["episodes"]:
-            by[r["method"]][e["domain"].rsplit("-", 1)[0]].append(e["success"])
-    families = sorted(by["source"])
-    lines = ["SR (%) per corruption family, pooled over splits and seeds:", ""]
-    lines += ["| method | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
-    for name in MAIN_METHODS:
-        cells = [f"{100 * np.mean(by[name][f]):.0f}" if by[name][f] else "-" for f in families]
-        lines.append(f"| {method(name).label} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def _plots(out: Path, grid) -> list[tuple[str, Path]]:
+def _plot(out: Path, main, shared, gate) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = []
-    idea = [r for r in grid if r["method"] == "idea" and r["split"] == "test_unseen"]
-
-    # library size and coverage over the stream
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax2 = ax.twinx()
-    for r in idea:
-        ax.plot(r["library_sizes"], color="tab:blue", alpha=0.7)
-        covered = np.cumsum([e["covered"] for e in r["episodes"]]) / np.maximum(
-            np.cumsum([e["steps"] for e in r["episodes"]]), 1
-        )
-        ax2.plot(100 * covered, color="tab:orange", alpha=0.7)
-    ax.set_xlabel("episode in the stream (test unseen)")
-    ax.set_ylabel("library size (assets)", color="tab:blue")
-    ax2.set_ylabel("coverage so far (% of steps)", color="tab:orange")
-    ax.set_title("IDEA: library growth and bridge coverage, one line per seed")
+    entries = defaultdict(list)
+    for split in SPLITS:
+        src = main.get(("source", split))
+        if not src:
+            continue
+        for name in (*MAIN_METHODS[1:], "oracle"):
+            if (name, split) in main:
+                entries[name].append((split, paired_difference(main[(name, split)], src)))
+        r = shared.get(("labelled", split, gate))
+        if r is not None:
+            entries["shared, no optimisation"].append((split, paired_difference(_headline(r["rows"]), src)))
+    fig, ax = plt.subplots(figsize=(9, 4))
+    width = 0.8 / max(len(entries), 1)
+    for i, (name, values) in enumerate(entries.items()):
+        xs = [SPLITS.index(s) + i * width for s, _ in values]
+        means = [v[0] for _, v in values]
+        errs = [[v[0] - v[1] for _, v in values], [v[2] - v[0] for _, v in values]]
+        ax.bar(xs, means, width, yerr=errs, capsize=2, label=name)
+    ax.axhline(0, color="black", lw=0.8)
+    ax.set_xticks([k + 0.4 - width / 2 for k in range(len(SPLITS))], SPLITS)
+    ax.set_ylabel("SR difference vs frozen policy (points)")
+    ax.set_title("DigitNav-C v2: paired SR differences, 95% bootstrap over visits")
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     fig.tight_layout()
-    made.append(("library size and coverage over the stream", _save(fig, out / "digitnav_library_coverage.png")))
-
-    # d_0 vs d_p per step
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    steps = [s for r in idea for s in r.get("steps", []) if s["dp"] is not None]
-    if steps:
-        d0 = np.array([s["d0"] for s in steps])
-        dp = np.array([s["dp"] for s in steps])
-        cov = np.array([bool(s["covered"]) for s in steps])
-        ax.scatter(d0[~cov], dp[~cov], s=8, label="not covered: optimised", color="tab:red", alpha=0.6)
-        ax.scatter(d0[cov], dp[cov], s=8, label="covered: bridge used", color="tab:green", alpha=0.6)
-        lim = float(max(d0.max(), dp.max())) * 1.05
-        ax.plot([0, lim], [0, lim], color="grey", lw=0.8, label="d_p = d_0")
-        ax.plot([0, lim], [0, 0.7 * lim], color="black", lw=0.8, ls="--", label="d_p = 0.7 d_0")
-        ax.legend(fontsize=7)
-    ax.set_xlabel("d_0 (no prompt)")
-    ax.set_ylabel("d_p (bridge prompt)")
-    ax.set_title("discrepancy with and without the bridge")
-    fig.tight_layout()
-    made.append(("d_0 vs d_p per step", _save(fig, out / "digitnav_d0_dp.png")))
-
-    # SR per corruption family per method, all splits pooled
-    by = defaultdict(lambda: defaultdict(list))
-    for r in grid:
-        for e in r["episodes"]:
-            by[r["method"]][e["domain"].rsplit("-", 1)[0]].append(e["success"])
-    families = sorted({f for m in by.values() for f in m})
-    fig, ax = plt.subplots(figsize=(9, 4.6))
-    width = 0.8 / len(MAIN_METHODS)
-    for i, name in enumerate(MAIN_METHODS):
-        ax.bar(
-            np.arange(len(families)) + i * width,
-            [100 * np.mean(by[name][f]) if by[name][f] else 0 for f in families],
-            width,
-            label=method(name).label,
-        )
-    ax.set_xticks(np.arange(len(families)) + 0.4 - width / 2, families, rotation=20, fontsize=8)
-    ax.set_ylabel("SR %")
-    ax.set_title("success rate per corruption family (all splits and seeds)")
-    ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
-    fig.tight_layout()
-    made.append(("SR per corruption family per method", _save(fig, out / "digitnav_sr_per_corruption.png")))
-    return made
-
-
-def _save(fig, path: Path) -> Path:
+    path = out / "digitnav_sr_difference.png"
     fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt
-
     plt.close(fig)
     return path
-
-
-__all__ = ["write_report"]

@@ -1,4 +1,4 @@
-"""Train the DigitNav policy on clean houses (seeded, about a minute on 2 CPU cores).
+"""Train the DigitNav-C v2 policy on clean houses by imitation of the expert path (seeded, CPU).
 
     python -m assetbridge.digitnav.train [--out PATH]
 
@@ -18,48 +18,48 @@ import torch
 from safetensors.numpy import load_file, save_file
 
 from .images import split_pools
-from .policy import DigitNavNet, DigitNavPolicy, checkpoint_tensors, load_net
-from .world import MAX_INSTRUCTION, training_episodes
+from assetbridge.client import HookedPolicy
+
+from .policy import DigitNavNet, checkpoint_tensors, load_net, observe, policy
+from .world import VIEWS, training_episodes
 
 SHIPPED = Path(__file__).resolve().parent / "checkpoints" / "policy.safetensors"
 
 
 def teacher_samples(episodes):
-    """One sample per step along each expert path: (neighbour images, instruction, progress, target)."""
+    """One sample per step along each expert path: the observation and the right action."""
     samples = []
     for ep in episodes:
-        house = ep.house
         for t, node in enumerate(ep.path):
-            neighbours = house.adjacency[node]
-            target = neighbours.index(ep.path[t + 1]) if t < len(ep.instruction) else len(neighbours)
-            samples.append((house.rendered[neighbours], ep.instruction, t, target))
+            samples.append((observe(ep, node, t, list(ep.path[: t + 1])), ep.right_action(t)))
     return samples
 
 
 def collate(batch):
+    """Padded tensors for DigitNavNet.forward, the candidate mask and the target row of each sample."""
     b = len(batch)
-    n_max = max(len(s[0]) for s in batch)
-    images = np.zeros((b, n_max, 8, 8), np.float32)
-    instruction = np.zeros((b, MAX_INSTRUCTION), np.int64)
-    text_mask = np.zeros((b, MAX_INSTRUCTION), bool)
-    counts, progress, targets = [], [], []
-    for i, (imgs, instr, t, target) in enumerate(batch):
-        images[i, : len(imgs)] = imgs
-        instruction[i, : len(instr)] = instr
-        text_mask[i, : len(instr)] = True
-        counts.append(len(imgs))
-        progress.append(min(t, MAX_INSTRUCTION))
-        # STOP is the last column after padding
-        targets.append(target if target < len(imgs) else n_max)
-    as_long = lambda x: torch.tensor(x, dtype=torch.long)  # noqa: E731
-    return (
-        torch.from_numpy(images),
-        as_long(counts),
-        torch.from_numpy(instruction),
-        as_long(progress),
-        torch.from_numpy(text_mask),
-        as_long(targets),
-    )
+    h_max = max(o.history.shape[0] for o, _ in batch)
+    k_max = max(o.instruction.shape[0] for o, _ in batch)
+    history = torch.zeros(b, h_max, 8, 8)
+    history_valid = torch.zeros(b, h_max, dtype=torch.bool)
+    instruction = torch.zeros(b, k_max, dtype=torch.long)
+    text_valid = torch.zeros(b, k_max, dtype=torch.bool)
+    candidates = torch.zeros(b, VIEWS + h_max + 1, dtype=torch.bool)
+    targets = []
+    for i, (o, action) in enumerate(batch):
+        h, k = o.history.shape[0], o.instruction.shape[0]
+        history[i, h_max - h :] = o.history  # right-aligned: the current node is always last
+        history_valid[i, h_max - h :] = True
+        instruction[i, :k], text_valid[i, :k] = o.instruction, True
+        candidates[i, o.candidate_slots] = True
+        candidates[i, -1] = True
+        slots = o.candidate_slots.tolist()
+        targets.append(slots[action] if action < len(slots) else VIEWS + h_max)
+    views = torch.stack([o.views for o, _ in batch])
+    navigable = torch.stack([o.navigable for o, _ in batch])
+    progress = torch.tensor([o.progress for o, _ in batch])
+    inputs = (views, navigable, history, instruction, progress, history_valid, text_valid)
+    return inputs, candidates, torch.tensor(targets)
 
 
 def train(
@@ -78,28 +78,27 @@ def train(
         order = rng.permutation(len(samples))
         correct = total = 0
         for i in range(len(samples) // batch_size):
-            images, counts, instruction, progress, mask, targets = collate(
-                [samples[j] for j in order[i * batch_size : (i + 1) * batch_size]]
-            )
-            logits = net.forward_batch(images, counts, instruction, progress, mask)
-            loss = torch.nn.functional.cross_entropy(logits, targets)
+            inputs, candidates, targets = collate([samples[j] for j in order[i * batch_size : (i + 1) * batch_size]])
+            scores = net(*inputs).masked_fill(~candidates, float("-inf"))
+            loss = torch.nn.functional.cross_entropy(scores, targets)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             schedule.step()
-            correct += int((logits.argmax(1) == targets).sum())
+            correct += int((scores.argmax(1) == targets).sum())
             total += len(targets)
         log(f"epoch {epoch + 1}/{epochs}: step accuracy {correct / total:.3f} ({time.perf_counter() - start:.0f} s)")
     return net.eval()
 
 
-def load_policy(path: Path | None = None) -> DigitNavPolicy:
-    """The frozen policy from the shipped checkpoint (training and caching one if it is missing)."""
+def load_policy(path: Path | None = None) -> HookedPolicy:
+    """The frozen policy from the shipped checkpoint (training and caching one if it is missing),
+    wrapped by HookedPolicy; each call returns its own copy of the network."""
     path = path or SHIPPED
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         save_file(checkpoint_tensors(train()), str(path))
-    return DigitNavPolicy(load_net(load_file(str(path))))
+    return policy(load_net(load_file(str(path))))
 
 
 def main() -> int:

@@ -1,10 +1,16 @@
-"""Houses, instructions, episodes, splits and streams.
+"""Houses, panoramas, instructions, episodes, splits and streams (DigitNav-C v2).
 
-A house is a random connected graph whose nodes each show one digit image. An
-episode starts at a node and gives 2 to 4 digits: at every step the next digit
-is shown by exactly one neighbour of the node on the path, and after the last
-digit the agent should STOP. Every house renders its images through one
-visual domain.
+A house is a random connected graph whose nodes each show one digit image. At a
+node the agent sees a panorama of VIEWS images: the neighbours (navigable) and
+distractor views (images of the house that cannot be walked to), in a fixed
+order per node, like the views of a real viewpoint. An episode gives 2 to 4
+digits: at every step the next digit is shown by exactly one navigable neighbour
+of the node on the path, and after the last digit the agent should STOP.
+
+A house renders all its images through one visual domain (an environment-level
+shift). Streams visit each domain of a split several times, with a NEW house on
+every visit, so reusing what was learned on a domain is transfer between houses,
+never memorising one house's images.
 """
 
 from __future__ import annotations
@@ -18,16 +24,18 @@ import numpy as np
 from .images import Domain, digits
 
 MAX_INSTRUCTION = 4
+VIEWS = 14  # panorama slots per node: neighbours + distractors
 
 
 @dataclass
 class House:
     adjacency: list[list[int]]  # sorted neighbour lists
-    image_ids: np.ndarray  # (n,) indices into the digits
-    labels: np.ndarray  # (n,)
+    image_ids: np.ndarray  # (n + n_distractors,) indices into the digits; nodes first
+    labels: np.ndarray  # (n + n_distractors,)
     domain: Domain
     house_id: str
-    rendered: np.ndarray = field(repr=False, default=None)  # (n, 8, 8) images as this domain shows them
+    panoramas: list[np.ndarray] = field(repr=False, default=None)  # per node: (VIEWS,) image rows
+    rendered: np.ndarray = field(repr=False, default=None)  # (n + n_distractors, 8, 8) as this domain shows them
 
     @property
     def size(self) -> int:
@@ -61,9 +69,15 @@ class Episode:
     def max_steps(self) -> int:
         return len(self.instruction) + 3
 
+    def right_action(self, t: int) -> int:
+        """The expert's action at step t on the described path: a neighbour index, or STOP (= degree)."""
+        node = self.path[t]
+        neighbours = self.house.adjacency[node]
+        return neighbours.index(self.path[t + 1]) if t < len(self.instruction) else len(neighbours)
+
 
 def make_house(pool: np.ndarray, domain: Domain, rng: np.random.Generator, house_id: str, nodes=(9, 13)) -> House:
-    """A random connected graph (a random tree plus extra edges), images drawn from pool."""
+    """A random connected graph (a random tree plus extra edges), images drawn from pool, a panorama per node."""
     n = int(rng.integers(nodes[0], nodes[1] + 1))
     edges = {tuple(sorted((i, int(rng.integers(0, i))))) for i in range(1, n)}
     for _ in range(n // 2):
@@ -73,11 +87,25 @@ def make_house(pool: np.ndarray, domain: Domain, rng: np.random.Generator, house
     for a, b in edges:
         adjacency[a].append(b)
         adjacency[b].append(a)
+    adjacency = [sorted(x)[: VIEWS - 1] for x in adjacency]
+    adjacency = _symmetric(adjacency)
     images, labels = digits()
-    ids = rng.choice(pool, size=n, replace=False)
-    house = House([sorted(x) for x in adjacency], ids, labels[ids], domain, house_id)
+    extra = VIEWS  # distractor images, never reachable
+    ids = rng.choice(pool, size=n + extra, replace=False)
+    panoramas = []
+    for u in range(n):
+        others = [r for r in range(n, n + extra)]
+        distractors = rng.choice(others, size=VIEWS - len(adjacency[u]), replace=False)
+        slots = np.array([*adjacency[u], *distractors.tolist()])
+        panoramas.append(slots[rng.permutation(VIEWS)])
+    house = House(adjacency, ids, labels[ids], domain, house_id, panoramas)
     house.rendered = domain.render(images[ids], rng)
     return house
+
+
+def _symmetric(adjacency: list[list[int]]) -> list[list[int]]:
+    """Keep an edge only if both ends list it (the degree cap may have cut one side)."""
+    return [sorted(v for v in adj if u in adjacency[v]) for u, adj in enumerate(adjacency)]
 
 
 def make_episode(house: House, rng: np.random.Generator, tries: int = 200) -> Episode | None:
@@ -112,44 +140,78 @@ def episodes_in(house: House, count: int, rng: np.random.Generator) -> list[Epis
 
 # ---- splits and streams ----------------------------------------------------------
 
-SPLIT_FAMILIES = {
-    "val_seen": ("gaussian_noise", "brightness", "contrast"),
-    "val_unseen": ("salt_pepper", "blur", "occlusion"),
-    "test_unseen": ("pixel_shift", "camera"),  # families no val split has
+# Disjoint corruption families per split; each entry is (family, severity). Chosen by the
+# gate (reports/digitnav.md, "Gates"): the frozen policy's SR falls to 40-65% and an
+# oracle prompt recovers at least half the gap. pixel_shift is the control that no
+# prompt fixes, kept outside the headline averages.
+SPLIT_DOMAINS = {
+    "val_seen": (("gaussian_noise", 5), ("occlusion", 4)),
+    "val_unseen": (("blur", 5), ("salt_pepper", 5)),
+    "test_unseen": (("camera", 4), ("motion_blur", 5)),
 }
+CONTROL_DOMAINS = {"test_unseen": (("pixel_shift", 3),)}
 SPLIT_POOLS = {"train": "train", "val_seen": "seen", "val_unseen": "unseen", "test_unseen": "unseen"}
+SPLITS = ("val_seen", "val_unseen", "test_unseen")
 
 
 @dataclass(frozen=True)
 class StreamConfig:
-    environments: int = 6  # distinct (house, domain) environments
-    rounds: int = 3  # how often each environment recurs
-    episodes_per_visit: int = 3
-    severities: tuple[int, ...] = (3, 4, 5)
+    domains_per_family: int = 2  # distinct seeds of each (family, severity): the domains
+    visits: int = 6  # visits of each domain, a new house each time
+    episodes_per_visit: int = 25
+    control: bool = True  # add the split's control domains
+
+
+@dataclass(frozen=True)
+class Visit:
+    """One visit of a domain: a house never seen before, walked for a few episodes."""
+
+    index: int
+    domain: Domain
+    house: House
+    episodes: tuple[Episode, ...]
+    control: bool = False
+
+
+def split_domains(split: str, config: StreamConfig, seed: int) -> list[tuple[Domain, bool]]:
+    """The split's domains as (Domain, is_control); domain seeds depend on the split and seed only."""
+    out = []
+    entries = [(e, False) for e in SPLIT_DOMAINS[split]]
+    if config.control:
+        entries += [(e, True) for e in CONTROL_DOMAINS.get(split, ())]
+    for (family, severity), control in entries:
+        for k in range(config.domains_per_family):
+            domain_seed = zlib.crc32(f"{split}/{family}/{seed}/{k}".encode()) % 100_000
+            out.append((Domain(family, severity, seed=domain_seed), control))
+    return out
 
 
 def make_stream(
-    split: str, pools: dict[str, np.ndarray], seed: int, config: StreamConfig = StreamConfig()
-) -> list[Episode]:
-    """Episodes of a split in stream order: environments visited in rounds, in a shuffled order each round."""
-    rng = np.random.default_rng([zlib.crc32(split.encode()), seed])
-    families = SPLIT_FAMILIES[split]
-    houses = []
-    for e in range(config.environments):
-        domain = Domain(families[e % len(families)], int(rng.choice(config.severities)), seed=seed * 100 + e)
-        houses.append(make_house(pools[SPLIT_POOLS[split]], domain, rng, f"{split}-{seed}-{e}"))
-    stream: list[Episode] = []
-    for _ in range(config.rounds):
-        for e in rng.permutation(len(houses)):
-            stream += episodes_in(houses[e], config.episodes_per_visit, rng)
-    return stream
+    split: str, pools: dict[str, np.ndarray], seed: int, config: StreamConfig = StreamConfig(), house_offset: int = 0
+) -> list[Visit]:
+    """Visits of a split in stream order: every domain visited `visits` times, rounds shuffled.
+
+    house_offset draws other houses of the same domains (for fitting oracle and labelled
+    assets on houses the evaluation never shows).
+    """
+    rng = np.random.default_rng([zlib.crc32(split.encode()), seed, house_offset])
+    domains = split_domains(split, config, seed)
+    visits: list[Visit] = []
+    for _ in range(config.visits):
+        for d in rng.permutation(len(domains)):
+            domain, control = domains[d]
+            house = make_house(pools[SPLIT_POOLS[split]], domain, rng, f"{split}-{seed}-{house_offset}-{len(visits)}")
+            visits.append(
+                Visit(len(visits), domain, house, tuple(episodes_in(house, config.episodes_per_visit, rng)), control)
+            )
+    return visits
 
 
-def training_episodes(pools: dict[str, np.ndarray], count: int, seed: int) -> list[Episode]:
-    """Clean houses from the train pool, a few episodes each."""
+def training_episodes(pools: dict[str, np.ndarray], count: int, seed: int, domain: Domain | None = None) -> list[Episode]:
+    """Houses from the train pool (clean unless a domain is given), a few episodes each."""
     rng = np.random.default_rng(seed)
     out: list[Episode] = []
     while len(out) < count:
-        house = make_house(pools["train"], Domain(), rng, f"train-{len(out)}")
+        house = make_house(pools["train"], domain or Domain(), rng, f"train-{len(out)}")
         out += episodes_in(house, 4, rng)
     return out[:count]

@@ -1,0 +1,72 @@
+"""Intervals for DigitNav-C: 95% bootstrap over environment visits, paired by episode.
+
+Episodes of one visit share a house and a domain, so they are not independent;
+resampling whole visits keeps that correlation inside the interval.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+
+def _by_visit(values: dict[tuple, float]) -> tuple[np.ndarray, np.ndarray]:
+    sums, counts = defaultdict(float), defaultdict(int)
+    for (visit, _episode), v in values.items():
+        sums[visit] += v
+        counts[visit] += 1
+    keys = sorted(sums)
+    return np.array([sums[k] for k in keys]), np.array([counts[k] for k in keys], dtype=float)
+
+
+def bootstrap_mean(
+    values: dict[tuple, float], resamples: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float, float]:
+    """Mean of per-episode values keyed (visit, episode), and a percentile interval over visits."""
+    if not values:
+        return float("nan"), float("nan"), float("nan")
+    sums, counts = _by_visit(values)
+    mean = float(sums.sum() / counts.sum())
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(sums), size=(resamples, len(sums)))
+    draws = sums[idx].sum(1) / counts[idx].sum(1)
+    tail = (1 - level) / 2
+    return mean, float(np.quantile(draws, tail)), float(np.quantile(draws, 1 - tail))
+
+
+def paired_difference(
+    rows_a: list[dict], rows_b: list[dict], metric: str = "success", scale: float = 100.0, **kw
+) -> tuple[float, float, float, int]:
+    """Mean of a - b over the episodes both walked, its bootstrap interval, and the episode count."""
+    a = {(r["visit"], r["episode"]): float(r[metric]) for r in rows_a}
+    b = {(r["visit"], r["episode"]): float(r[metric]) for r in rows_b}
+    common = {k: scale * (a[k] - b[k]) for k in a.keys() & b.keys()}
+    mean, lo, hi = bootstrap_mean(common, **kw)
+    return mean, lo, hi, len(common)
+
+
+def gain_ratio(
+    rows_method: list[dict], rows_oracle: list[dict], rows_source: list[dict], resamples: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """(method - source) / (oracle - source) in SR over shared episodes, interval by resampling visits."""
+    key = lambda r: (r["visit"], r["episode"])  # noqa: E731
+    m, o, s = ({key(r): float(r["success"]) for r in rows} for rows in (rows_method, rows_oracle, rows_source))
+    common = sorted(m.keys() & o.keys() & s.keys())
+    if not common:
+        return float("nan"), float("nan"), float("nan")
+    visits = sorted({k[0] for k in common})
+    index = {v: i for i, v in enumerate(visits)}
+    num, den = np.zeros(len(visits)), np.zeros(len(visits))
+    for k in common:
+        num[index[k[0]]] += m[k] - s[k]
+        den[index[k[0]]] += o[k] - s[k]
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(visits), size=(resamples, len(visits)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        draws = num[idx].sum(1) / den[idx].sum(1)
+    draws = draws[np.isfinite(draws)]
+    ratio = float(num.sum() / den.sum()) if den.sum() != 0 else float("nan")
+    if not len(draws):
+        return ratio, float("nan"), float("nan")
+    return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
