@@ -43,7 +43,7 @@ GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
 class BenchConfig:
     seed: int = 0
     stream: StreamConfig = StreamConfig()
-    costly_visits: int = 2  # rounds walked by the paper-family methods (50 AdamW steps per uncovered step)
+    costly_visits: int = 1  # rounds walked by the paper-family methods (50 AdamW steps per uncovered step)
     fit_epochs: int = 30
 
 

@@ -1,13 +1,19 @@
-"""The demo: a small fleet of DigitNav agents sharing one asset library over HTTP.
+"""The demo: a small fleet of DigitNav-C v2 agents sharing one asset library over HTTP.
 
-    assetbridge demo [--agents 3] [--episodes 30] [--method idea] ...
+    assetbridge demo [--agents 3] [--episodes 30] [--method ours] ...
 
-It starts an assetbridge server on the embedded SQLite default, creates a
-library with the policy's source statistics, and runs the agents (threads,
-each with its own copy of the frozen policy and an offline-tolerant client) on
-streams of the same corrupted environments. One agent joins late and starts
-from what the others shared. It ends with a summary, a report with plots, and
-the server's URL and admin key, so /docs and the library can be looked at.
+It starts an assetbridge server on the embedded SQLite default and creates a
+library with the policy's windowed source statistics and the neutral source
+asset. Then robot-1, which has a few demonstrated episodes in each of the
+fleet's domains, fits a prompt per domain from them, checks each on held-out
+demonstrations, and shares those that beat the unprompted policy. The agents
+(threads, each with its own copy of the frozen policy and an offline-tolerant
+client) then walk NEW houses of those domains with our default options (windowed,
+gated bridges; they optimise only where the library does not cover them). One
+agent joins late; a fresh agent with an empty library walks the late joiner's
+episodes for comparison. It ends with a summary (SR next to the frozen policy's
+on the same episodes, with the paired difference), a report, and the server's
+URL and admin key.
 """
 
 from __future__ import annotations
@@ -22,9 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
+from assetbridge.client import SourceAgent
+from assetbridge.core import split_stats
+
 from .methods import SPEC, method
 from .navigate import run_episode
-from .world import StreamConfig, make_stream
+from .stats import paired_difference
+from .train import load_policy
+from .world import StreamConfig
 
 LIBRARY = "digitnav-fleet"
 
@@ -33,6 +44,7 @@ LIBRARY = "digitnav-fleet"
 class AgentRun:
     name: str
     episodes: list = field(default_factory=list)
+    keys: list = field(default_factory=list)  # (visit, episode index) for pairing
     source_successes: list = field(default_factory=list)
     added: int = 0
     merged: int = 0
@@ -47,12 +59,15 @@ def parse(argv) -> argparse.Namespace:
     )
     p.add_argument(
         "--method",
-        default="idea-kl",
-        help="idea-kl (default: IDEA with the decision-preserving KL, the variant that served best on the val splits), "
+        default="ours",
+        help="ours (default: windowed statistics, gated bridges, neutral start, entropy+KL), "
         "idea (the paper's defaults), idea-paper, nearest, dpcore, source, tent",
     )
     p.add_argument("--split", default="test_unseen", choices=["val_seen", "val_unseen", "test_unseen"])
-    p.add_argument("--environments", type=int, default=4, help="distinct corrupted environments the fleet shares")
+    p.add_argument("--environments", type=int, default=2, help="distinct corrupted domains the fleet shares")
+    p.add_argument(
+        "--demonstrations", type=int, default=30, help="demonstrated episodes robot-1 has per domain (0: share nothing)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--port", type=int, default=0, help="server port (default: a free one)")
     p.add_argument(
@@ -71,7 +86,7 @@ def main(argv=None) -> int:
     from assetbridge.client import AssetBridgeClient
     from assetbridge.server.embedded import free_port
 
-    from .bench import source_statistics
+    from .bench import WINDOW, neutral_asset, source_statistics
 
     torch.set_num_threads(1)
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="assetbridge-demo-"))
@@ -86,13 +101,17 @@ def main(argv=None) -> int:
         admin.create_library(
             LIBRARY, SPEC.feature_space, SPEC.dim, SPEC.prompt_len, k_max=SPEC.k_max, lam=SPEC.lam, tau=SPEC.tau
         )
-        admin.put_source_stats(LIBRARY, source_statistics())
+        admin.put_source_stats(LIBRARY, source_statistics(WINDOW))
+        neutral = neutral_asset()
+        admin.submit_asset(LIBRARY, neutral.prompt, *split_stats(neutral.stats), neutral.uncertainty, agent_id="neutral")
         keys = [admin.create_key("agent", [LIBRARY]) for _ in range(args.agents + 1)]  # one per robot
-        runs = _run_fleet(args, url, [k["key"] for k in keys], data_dir, tqdm)
+        domains = _domains(args)
+        shared = _share_demonstrations(args, url, keys[0]["key"], domains)
+        runs = _run_fleet(args, url, [k["key"] for k in keys], data_dir, tqdm, domains)
         info = admin.get_library(LIBRARY)
         _tally_actions(admin, runs, [k["id"] for k in keys])
-        report = _write_report(args, runs, info)
-        _print_summary(runs, info, report)
+        report = _write_report(args, runs, info, shared)
+        _print_summary(runs, info, report, shared)
         admin.close()
         print(f"\nserver: {url}   docs: {url}/docs   admin key: {admin_key}")
         print(f"library: curl -H 'Authorization: Bearer {admin_key}' {url}/v1/libraries/{LIBRARY}")
@@ -108,6 +127,53 @@ def main(argv=None) -> int:
     return 0
 
 
+def _domains(args):
+    from .world import split_domains
+
+    config = StreamConfig(domains_per_family=1, control=False)
+    return [d for d, _ in split_domains(args.split, config, args.seed)][: args.environments]
+
+
+def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
+    """Robot-1 fits a prompt per domain from its demonstrations and shares those that prove themselves."""
+    from assetbridge.client import AssetBridgeClient, RemoteLibrary
+    from assetbridge.client.fitted import fit_labelled_asset, share
+
+    from .bench import WINDOW, _labelled_steps
+    from .images import split_pools
+    from .train import load_policy
+    from .world import SPLIT_POOLS, episodes_in, make_house
+
+    if args.demonstrations <= 0:
+        return []
+    policy = load_policy()
+    pool = split_pools(0)[SPLIT_POOLS[args.split]]
+    out = []
+    with AssetBridgeClient(url, api_key=key) as client:
+        library = RemoteLibrary(client, LIBRARY, bridge_timeout=5.0)
+        for k, domain in enumerate(domains):
+            rng = np.random.default_rng([args.seed, k, 5])
+            houses = [make_house(pool, domain, rng, f"demo-{k}-{i}") for i in range(4)]
+            per_house = max(1, args.demonstrations // 3)
+            train = [e for h in houses[:3] for e in episodes_in(h, per_house, rng)]
+            held = episodes_in(houses[3], max(4, per_house), rng)
+            print(f"robot-1 fits a prompt from {len(train)} demonstrated episodes of {domain.name} ...", flush=True)
+            asset = fit_labelled_asset(
+                policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20
+            )
+            action = share(library, asset, agent_id="robot-1")
+            out.append(
+                {
+                    "domain": domain.name,
+                    "episodes": len(train),
+                    "heldout": asset.heldout.accuracy,
+                    "plain": asset.heldout.plain_accuracy,
+                    "shared": action is not None,
+                }
+            )
+    return out
+
+
 def _start_server(db: Path, port: int, admin_key: str):
     from assetbridge.server.embedded import spawn_server
 
@@ -116,7 +182,7 @@ def _start_server(db: Path, port: int, admin_key: str):
 
 def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
     """Assets added / merged per agent, from the library's audit trail (each robot has its own key)."""
-    by_key = {k: r for k, r in zip(key_ids, runs, strict=True)}
+    by_key = {k: r for k, r in zip(key_ids, runs, strict=False)}  # the fresh comparison agent has no key
     cursor = None
     while True:
         page = admin.events(LIBRARY, cursor=cursor, limit=500)
@@ -132,47 +198,60 @@ def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
             return
 
 
-def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm) -> list[AgentRun]:
+def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, domains) -> list[AgentRun]:
     from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
 
-    from .bench import source_statistics
+    from .bench import WINDOW, fresh_library, neutral_asset, source_statistics
     from .images import split_pools
-    from .train import load_policy
+    from .world import SPLIT_POOLS, episodes_in, make_house
 
-    stream_config = StreamConfig(environments=args.environments, rounds=50, episodes_per_visit=1)
-    base = make_stream(args.split, split_pools(0), args.seed, stream_config)
-    names = [f"robot-{i + 1}" for i in range(args.agents)] + [f"robot-{args.agents + 1} (late)"]
-    counts = [args.episodes] * args.agents + [max(1, args.episodes // 2)]
+    pool = split_pools(0)[SPLIT_POOLS[args.split]]
+    rng = np.random.default_rng([args.seed, 99])
+    base = []  # (visit, episode index, episode) on houses no demonstration came from
+    for v in range(max(2, args.episodes // 5) * len(domains)):
+        house = make_house(pool, domains[v % len(domains)], rng, f"fleet-{v}")
+        base += [(v, i, e) for i, e in enumerate(episodes_in(house, 5, rng))]
+    names = [f"robot-{i + 1}" for i in range(args.agents)] + [f"robot-{args.agents + 1} (late)", "fresh (alone)"]
+    counts = [args.episodes] * args.agents + [max(1, args.episodes // 2)] * 2
     bar = tqdm(total=sum(counts), desc="fleet", unit="episode")
     lock = threading.Lock()
     half_done = threading.Event()
     done_first = [0]
     runs = [AgentRun(n) for n in names]
     errors: list[BaseException] = []
+    late = args.agents
 
     def drive(i: int) -> None:
         try:
-            if i == args.agents:
+            if i >= late:
                 half_done.wait()  # the late agent joins once the others are half-way
-            rng = np.random.default_rng(args.seed * 100 + i)
-            episodes = [base[j] for j in rng.permutation(len(base))[: counts[i]]]
-            client = AssetBridgeClient(url, api_key=agent_keys[i], retries=2)
-            library = CachedRemoteLibrary(client, LIBRARY, data_dir / f"spool-{i}", bridge_timeout=0.05)
-            agent = method(args.method).make(source_statistics(), library=library, seed=args.seed + i)
+            start = np.random.default_rng(args.seed * 100 + min(i, late)).integers(0, len(base))
+            episodes = [base[(start + j) % len(base)] for j in range(counts[i])]
+            client = library = None
+            if i <= late:
+                client = AssetBridgeClient(url, api_key=agent_keys[i], retries=2)
+                library = CachedRemoteLibrary(client, LIBRARY, data_dir / f"spool-{i}", bridge_timeout=0.05)
+            else:  # the comparison: the same episodes as the late joiner, an empty library of its own
+                library = fresh_library()
+            agent = method(args.method).make(
+                source_statistics(WINDOW), library=library, seed=args.seed + i, neutral=neutral_asset().prompt
+            )
             agent.agent_id = names[i]
-            reference = load_policy()
-            for episode in episodes:
+            reference = SourceAgent(load_policy())
+            for visit, index, episode in episodes:
                 result = run_episode(agent, episode, keep_traces=True)
                 runs[i].episodes.append(result)
-                runs[i].source_successes.append(_source_success(reference, episode))
+                runs[i].keys.append((visit, index))
+                runs[i].source_successes.append(run_episode(reference, episode).success)
                 with lock:
                     bar.update(1)
-                    if i < args.agents:
+                    if i < late:
                         done_first[0] += 1
                         if done_first[0] >= args.agents * args.episodes // 2:
                             half_done.set()
-            library.close(flush_timeout=30)
-            client.close()
+            if client is not None:
+                library.close(flush_timeout=30)
+                client.close()
         except BaseException as exc:  # surface it in the main thread
             errors.append(exc)
             half_done.set()
@@ -188,35 +267,61 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm) -> l
     return runs
 
 
-def _source_success(policy, episode) -> bool:
-    """Would the frozen source policy have succeeded on this episode? (For the summary's comparison.)"""
-    from assetbridge.client import SourceAgent
+def _paired(run: AgentRun) -> tuple[float, float, float]:
+    rows_a = [{"visit": k[0], "episode": k[1], "success": e.success} for k, e in zip(run.keys, run.episodes, strict=True)]
+    rows_b = [{"visit": k[0], "episode": k[1], "success": s} for k, s in zip(run.keys, run.source_successes, strict=True)]
+    mean, lo, hi, _ = paired_difference(rows_a, rows_b)
+    return mean, lo, hi
 
-    return run_episode(SourceAgent(policy), episode).success
+
+def _row(r: AgentRun) -> dict:
+    steps = sum(e.steps for e in r.episodes) or 1
+    traces = [t for e in r.episodes for t in e.traces]
+    diff = _paired(r)
+    return {
+        "episodes": len(r.episodes),
+        "sr": 100 * np.mean([e.success for e in r.episodes]),
+        "source": 100 * np.mean(r.source_successes),
+        "diff": diff,
+        "coverage": 100 * sum(e.covered for e in r.episodes) / steps,
+        "optimised": sum(e.optimised for e in r.episodes),
+        "fallbacks": sum(1 for t in traces if t.bridge_served_by == "cache" or str(t.bridge_served_by).startswith("failed")),
+    }
 
 
-def _print_summary(runs: list[AgentRun], info: dict, report: Path) -> None:
+def _print_summary(runs: list[AgentRun], info: dict, report: Path, shared: list[dict]) -> None:
     print()
+    for s in shared:
+        print(
+            f"robot-1's demonstrations, {s['domain']}: {s['episodes']} episodes, held-out step accuracy "
+            f"{s['heldout']:.3f} prompted vs {s['plain']:.3f} plain -> {'shared' if s['shared'] else 'not shared'}"
+        )
     print(
-        f"{'agent':<20} {'episodes':>8} {'SR %':>6} {'source SR %':>12} {'coverage %':>11} {'added':>6} {'merged':>7}"
+        f"\n{'agent':<16} {'episodes':>8} {'SR %':>6} {'source SR %':>12} {'paired diff [95%]':>22} "
+        f"{'coverage %':>11} {'optimised':>10} {'added':>6} {'merged':>7} {'fallbacks':>10}"
     )
     for r in runs:
-        steps = sum(e.steps for e in r.episodes) or 1
-        covered = sum(e.covered for e in r.episodes)
-        sr = 100 * np.mean([e.success for e in r.episodes])
-        src = 100 * np.mean(r.source_successes)
+        x = _row(r)
+        d = x["diff"]
         print(
-            f"{r.name:<20} {len(r.episodes):>8} {sr:>6.1f} {src:>12.1f} {100 * covered / steps:>11.1f} {r.added:>6} {r.merged:>7}"
+            f"{r.name:<16} {x['episodes']:>8} {x['sr']:>6.1f} {x['source']:>12.1f} "
+            f"{f'{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]':>22} {x['coverage']:>11.1f} {x['optimised']:>10} "
+            f"{r.added:>6} {r.merged:>7} {x['fallbacks']:>10}"
         )
+    late, fresh = _row(runs[-2]), _row(runs[-1])
+    print(
+        f"\nthe late joiner spent {late['optimised']} optimisations for SR {late['sr']:.1f}; an agent starting alone "
+        f"on the same episodes spent {fresh['optimised']} for SR {fresh['sr']:.1f}"
+    )
     footprint = 4 * (info["size"] * (SPEC.prompt_len * SPEC.dim + 2 * SPEC.dim + 2) + 4 * 2 * SPEC.dim) / 1024
     print(
-        f"\nlibrary {LIBRARY!r}: {info['size']} assets (budget {info['k_max']}) carrying {info['submissions']} submissions "
+        f"library {LIBRARY!r}: {info['size']} assets (budget {info['k_max']}) carrying {info['submissions']} submissions "
         f"({info['submissions'] - info['size']} merged), version {info['version']}, footprint {footprint:.1f} KB as float32"
     )
     print(f"report: {report}")
 
 
-def _write_report(args, runs: list[AgentRun], info: dict) -> Path:
+def _write_report(args, runs: list[AgentRun], info: dict, shared: list[dict]) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -226,36 +331,48 @@ def _write_report(args, runs: list[AgentRun], info: dict) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for r in runs:
-        covered = np.cumsum([e.covered for e in r.episodes]) / np.maximum(np.cumsum([e.steps for e in r.episodes]), 1)
-        ax.plot(100 * covered, label=r.name)
+        diff = np.cumsum([e.success for e in r.episodes]) - np.cumsum(r.source_successes)
+        ax.plot(100 * diff / np.arange(1, len(diff) + 1), label=r.name)
+    ax.axhline(0, color="black", lw=0.8)
     ax.set_xlabel("episode of the agent")
-    ax.set_ylabel("steps covered by a bridge so far (%)")
-    ax.set_title("coverage per agent: the late agent starts from the shared library")
+    ax.set_ylabel("SR minus frozen policy's so far (points)")
+    ax.set_title("each agent against the frozen policy on the same episodes")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    plot = out / "demo_coverage.png"
+    plot = out / "demo_sr.png"
     fig.savefig(plot, dpi=110)
     plt.close(fig)
     lines = [
         "# Fleet demo",
         "",
         f"Command: `assetbridge demo --agents {args.agents} --episodes {args.episodes} --method {args.method} "
-        f"--split {args.split} --seed {args.seed}`.",
+        f"--split {args.split} --environments {args.environments} --demonstrations {args.demonstrations} --seed {args.seed}`.",
         "",
-        "| agent | episodes | SR % | source SR % on the same episodes | coverage % | assets added | assets merged |",
-        "|---|---|---|---|---|---|---|",
     ]
-    for r in runs:
-        steps = sum(e.steps for e in r.episodes) or 1
+    for s in shared:
         lines.append(
-            f"| {r.name} | {len(r.episodes)} | {100 * np.mean([e.success for e in r.episodes]):.1f} | "
-            f"{100 * np.mean(r.source_successes):.1f} | {100 * sum(e.covered for e in r.episodes) / steps:.1f} | {r.added} | {r.merged} |"
+            f"- robot-1's demonstrations of {s['domain']}: {s['episodes']} episodes; held-out step accuracy "
+            f"{s['heldout']:.3f} prompted vs {s['plain']:.3f} plain; {'shared' if s['shared'] else 'not shared'}."
         )
     lines += [
         "",
-        f"Library: {info['size']} assets, {info['submissions']} submissions, version {info['version']}.",
+        "| agent | episodes | SR % | source SR % (same episodes) | paired difference [95%] | coverage % | optimisations "
+        "| assets added | assets merged | bridge fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        x = _row(r)
+        d = x["diff"]
+        lines.append(
+            f"| {r.name} | {x['episodes']} | {x['sr']:.1f} | {x['source']:.1f} | {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | "
+            f"{x['coverage']:.1f} | {x['optimised']} | {r.added} | {r.merged} | {x['fallbacks']} |"
+        )
+    lines += [
         "",
-        f"![coverage]({plot.name})",
+        f"Library: {info['size']} assets, {info['submissions']} submissions, version {info['version']}. "
+        "'fresh (alone)' walks the late joiner's episodes with a library of its own (neutral asset only).",
+        "",
+        f"![SR against the frozen policy]({plot.name})",
     ]
     path = out / "demo.md"
     path.write_text("\n".join(lines) + "\n")
