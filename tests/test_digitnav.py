@@ -13,9 +13,13 @@ from assetbridge.digitnav.images import FAMILIES, Domain, digits, split_pools
 from assetbridge.digitnav.navigate import run_episode, summarise
 from assetbridge.digitnav.policy import observe
 from assetbridge.digitnav.train import load_policy
-from assetbridge.digitnav.world import StreamConfig, make_house, make_stream
+from assetbridge.digitnav.world import VIEWS, StreamConfig, make_house, make_stream
 
-TINY = StreamConfig(environments=2, rounds=2, episodes_per_visit=1)
+TINY = StreamConfig(domains_per_family=1, visits=2, episodes_per_visit=2)
+
+
+def episodes_of(visits):
+    return [e for v in visits for e in v.episodes]
 
 
 def test_the_digits_are_real_and_the_pools_disjoint():
@@ -43,8 +47,8 @@ def test_camera_is_a_fixed_affine_map_on_visual_tokens():
 
 
 def test_episodes_are_unambiguous_shortest_paths():
-    stream = make_stream("val_unseen", split_pools(0), seed=3, config=TINY)
-    again = make_stream("val_unseen", split_pools(0), seed=3, config=TINY)
+    stream = episodes_of(make_stream("val_unseen", split_pools(0), seed=3, config=TINY))
+    again = episodes_of(make_stream("val_unseen", split_pools(0), seed=3, config=TINY))
     assert [(e.path, e.instruction) for e in stream] == [(e.path, e.instruction) for e in again]  # seeded
     for ep in stream:
         house = ep.house
@@ -52,11 +56,49 @@ def test_episodes_are_unambiguous_shortest_paths():
         assert house.distances_from(ep.start)[ep.goal] == len(ep.instruction)
         for u, v, digit in zip(ep.path, ep.path[1:], ep.instruction, strict=False):
             assert v in house.adjacency[u] and [house.labels[w] for w in house.adjacency[u]].count(digit) == 1
-    assert {ep.house.domain.family for ep in stream} <= {"salt_pepper", "blur", "occlusion"}
-    from assetbridge.digitnav.world import SPLIT_FAMILIES
+    from assetbridge.digitnav.world import CONTROL_DOMAINS, SPLIT_DOMAINS
 
-    seen, unseen, test = (set(SPLIT_FAMILIES[s]) for s in ("val_seen", "val_unseen", "test_unseen"))
+    assert {ep.house.domain.family for ep in stream} <= {f for f, _ in SPLIT_DOMAINS["val_unseen"]}
+    seen, unseen, test = (
+        {f for f, _ in SPLIT_DOMAINS[s] + CONTROL_DOMAINS.get(s, ())} for s in ("val_seen", "val_unseen", "test_unseen")
+    )
     assert not seen & unseen and not test & (seen | unseen)  # every split has its own corruption families
+
+
+def test_every_visit_is_a_new_house_and_domains_recur():
+    visits = make_stream("test_unseen", split_pools(0), seed=0, config=TINY)
+    assert len({v.house.house_id for v in visits}) == len(visits)
+    assert len({v.house.image_ids.tobytes() for v in visits}) == len(visits)
+    names = [(v.domain.family, v.domain.seed) for v in visits]
+    assert all(names.count(n) == TINY.visits for n in names)  # each domain visited `visits` times
+    assert any(v.control for v in visits) and {v.domain.family for v in visits if v.control} == {"pixel_shift"}
+
+
+def test_a_step_sees_a_panorama_and_the_graph_so_far():
+    ep = episodes_of(make_stream("val_seen", split_pools(0), seed=1, config=TINY))[0]
+    o = observe(ep, ep.path[1], 1, list(ep.path[:2]))
+    assert o.views.shape == (VIEWS, 8, 8) and o.history.shape[0] == 2 and o.rows == VIEWS + 2
+    neighbours = ep.house.adjacency[ep.path[1]]
+    assert int(o.navigable.sum()) == len(neighbours) == o.candidates - 1
+    out = load_policy()(o)
+    assert out.logits.shape == (o.candidates,)
+    assert len(out.layers) == 4 and out.layers[0].shape == (o.rows, 64)  # every visual row, STOP excluded
+
+
+@pytest.mark.parametrize("split", ["val_seen", "val_unseen", "test_unseen"])
+def test_the_headline_domains_lower_the_frozen_policy_into_the_gate(split):
+    """Gate (a) on freshly generated houses: the frozen SR falls well below clean (40-65% in the report's
+    larger sample; a wider band here for 48 episodes per family)."""
+    from assetbridge.digitnav.world import SPLIT_DOMAINS, SPLIT_POOLS, episodes_in
+
+    policy = load_policy()
+    rng = np.random.default_rng(123)
+    for family, severity in SPLIT_DOMAINS[split]:
+        results = []
+        for h in range(6):
+            house = make_house(split_pools(0)[SPLIT_POOLS[split]], Domain(family, severity, seed=500 + h), rng, "g")
+            results += [run_episode(SourceAgent(policy), e) for e in episodes_in(house, 8, rng)]
+        assert 25 <= summarise(results)["SR"] <= 80, (family, summarise(results)["SR"])
 
 
 class Scripted:
@@ -70,16 +112,13 @@ class Scripted:
 
     def step(self, observation):
         ep = self.episode
-        if not self.oracle or self.t >= len(ep.instruction):
-            action = observation.candidates - 1  # STOP
-        else:
-            action = ep.house.adjacency[ep.path[self.t]].index(ep.path[self.t + 1])
+        action = ep.right_action(self.t) if self.oracle else observation.candidates - 1  # STOP
         self.t += 1
         return StepResult(action, StepTrace(self.t, action, observation.candidates))
 
 
 def test_metrics_of_an_oracle_and_of_stopping_at_once():
-    ep = make_stream("val_seen", split_pools(0), seed=0, config=TINY)[0]
+    ep = episodes_of(make_stream("val_seen", split_pools(0), seed=0, config=TINY))[0]
     oracle = run_episode(Scripted(ep, True), ep)
     assert (oracle.success, oracle.oracle, oracle.spl, oracle.ne, oracle.tl) == (
         True,
@@ -102,21 +141,35 @@ def test_the_shipped_policy_navigates_clean_houses():
     from assetbridge.digitnav.world import episodes_in
 
     results = [run_episode(SourceAgent(policy), ep) for ep in episodes_in(house, 10, rng)]
-    assert summarise(results)["SR"] >= 80
-    out = policy(observe(episodes_in(house, 1, rng)[0], 0, 0))
-    assert len(out.layers) == 4 and out.layers[0].shape[1] == 64
+    assert summarise(results)["SR"] >= 90
 
 
 def test_a_tiny_benchmark_run_writes_the_report_and_plots(tmp_path):
     from assetbridge.digitnav.bench import main
 
-    assert main(["--quick", "--workers", "2", "--quiet", "--out", str(tmp_path)]) == 0
+    assert main(["--quick", "--workers", "2", "--quiet", "--fresh", "--out", str(tmp_path)]) == 0
     report = (tmp_path / "digitnav.md").read_text()
-    for heading in ("Main results", "Asset transfer", "Component ablation", "Where the prompts help and hurt"):
+    for heading in ("Gates", "Main results", "Sharing, training-free", "Flip audit", "Gradient check", "Labelled assets"):
         assert heading in report
-    for plot in ("digitnav_library_coverage.png", "digitnav_d0_dp.png", "digitnav_sr_per_corruption.png"):
-        assert (tmp_path / plot).stat().st_size > 1000
-    assert "merged on the server" in report
+    assert "Oracle prompt per domain" in report and "leaving the test family's assets out" in report
+    assert (tmp_path / "digitnav_sr_difference.png").stat().st_size > 1000
+
+
+def test_oracle_and_labelled_assets_never_see_evaluation_houses():
+    from assetbridge.digitnav.bench import BenchConfig, stream
+
+    config = BenchConfig(stream=TINY)
+    for split in ("val_seen", "test_unseen"):
+        evaluation = {v.house.image_ids.tobytes() for v in stream(split, config)}
+        for offset in (1, 2, 3):
+            other = {v.house.image_ids.tobytes() for v in stream(split, config, house_offset=offset)}
+            assert not evaluation & other
+    import inspect
+
+    from assetbridge.digitnav import bench
+
+    # fit_domain draws its houses from an rng of its own, never from the evaluation stream
+    assert "stream(" not in inspect.getsource(bench.fit_domain)
 
 
 def test_the_demo_runs_a_fleet_over_http(tmp_path):
@@ -132,6 +185,8 @@ def test_the_demo_runs_a_fleet_over_http(tmp_path):
             "2",
             "--environments",
             "1",
+            "--demonstrations",
+            "6",
             "--no-wait",
             "--report-dir",
             str(tmp_path),
@@ -141,5 +196,29 @@ def test_the_demo_runs_a_fleet_over_http(tmp_path):
         timeout=300,
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "robot-2 (late)" in out.stdout and "footprint" in out.stdout and "admin key" in out.stdout
-    assert (tmp_path / "demo.md").exists() and (tmp_path / "demo_coverage.png").exists()
+    assert "robot-2 (late)" in out.stdout and "fresh (alone)" in out.stdout and "admin key" in out.stdout
+    assert "robot-1's demonstrations" in out.stdout and "paired diff" in out.stdout
+    assert (tmp_path / "demo.md").exists() and (tmp_path / "demo_sr.png").exists()
+
+
+def test_bootstrap_intervals_reach_their_nominal_coverage_on_synthetic_visits():
+    """Visits with their own success rate (clustered episodes): the 95% interval of the paired
+    difference covers the true difference in about 95% of draws."""
+    from assetbridge.digitnav.stats import paired_difference
+
+    rng = np.random.default_rng(0)
+    true_gain, hits, trials = 0.05, 0, 300
+    for _ in range(trials):
+        a, b = [], []
+        for visit in range(24):
+            p = rng.uniform(0.3, 0.8)  # the visit's own difficulty
+            for e in range(10):
+                base = rng.random() < p
+                lift = rng.random() < true_gain / (1 - p) if not base else False
+                a.append({"visit": visit, "episode": e, "success": base or lift})
+                b.append({"visit": visit, "episode": e, "success": base})
+        # the true mean difference of this generator is E[(1-p) * gain / (1-p)] = gain
+        _, lo, hi, n = paired_difference(a, b, resamples=400, seed=int(rng.integers(1 << 30)))
+        assert n == 240
+        hits += lo <= 100 * true_gain <= hi
+    assert 0.88 <= hits / trials <= 0.99
