@@ -39,7 +39,7 @@ from assetbridge.digitnav.world import make_stream, training_episodes  # noqa: E
 def observations(count: int):
     pools = split_pools(0)
     out = []
-    for ep in make_stream("val_unseen", pools, seed=1):
+    for ep in (e for visit in make_stream("val_unseen", pools, seed=1) for e in visit.episodes):
         out += [observe(ep, node, t) for t, node in enumerate(ep.path)]
         if len(out) >= count:
             return out[:count]

@@ -34,6 +34,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from assetbridge.core import stats_w2
+
 from .adapt import (
     FisherMode,
     Objective,
@@ -46,8 +48,6 @@ from .adapt import (
     update_alpha,
     window_stats,
 )
-from assetbridge.core import stats_w2
-
 from .errors import AssetBridgeError
 from .library import AssetLibrary
 from .policy import Policy

@@ -67,7 +67,9 @@ def _expert_observations(episode):
 
 
 def _labelled_steps(episodes):
-    return [(observe(e, n, t, list(e.path[: t + 1])), e.right_action(t)) for e in episodes for t, n in enumerate(e.path)]
+    return [
+        (observe(e, n, t, list(e.path[: t + 1])), e.right_action(t)) for e in episodes for t, n in enumerate(e.path)
+    ]
 
 
 @lru_cache(maxsize=1)
@@ -217,7 +219,9 @@ def labelled_library(fits: list[dict], split: str, leave_out: str | None = None,
             continue
         if leave_out is not None and f["domain"].rsplit("-", 1)[0] == leave_out:
             continue
-        library.submit(np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled")
+        library.submit(
+            np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled"
+        )
     return library
 
 
@@ -242,7 +246,11 @@ def bridge_agent(library, agent_config):
     from assetbridge.client import IdeaAgent
 
     return IdeaAgent(
-        load_policy(), library, source_statistics(WINDOW), agent_config, name="shared",
+        load_policy(),
+        library,
+        source_statistics(WINDOW),
+        agent_config,
+        name="shared",
         neutral_prompt=neutral_asset().prompt,
     )
 
@@ -318,7 +326,9 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
 
     def key(task) -> str:
         fn, args = task
-        return json.dumps([fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]])
+        return json.dumps(
+            [fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]]
+        )
 
     tag = json.dumps(asdict(config), sort_keys=True)
     if cache is not None and cache.exists():
@@ -354,7 +364,9 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
     fits = execute(fit_tasks)
     out = list(fits) + execute(main_tasks)
     shared = [("run_clean", (config,))] + [("run_oracle", (s, fits, config)) for s in SPLITS]
-    shared += [("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")]
+    shared += [
+        ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
+    ]
     shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
     out += execute(shared)
     out.append({"kind": "gradient", "rows": gradient_check(config)})
@@ -366,8 +378,13 @@ def choose_gate(results: list[dict]) -> float | None:
     scores = {}
     for g in GATES:
         rows = [
-            r for x in results if x["kind"] == "shared" and x["gate"] == g and x["split"] != "test_unseen"
-            and x["protocol"] in ("labelled", "leave-one-out") for r in x["rows"]
+            r
+            for x in results
+            if x["kind"] == "shared"
+            and x["gate"] == g
+            and x["split"] != "test_unseen"
+            and x["protocol"] in ("labelled", "leave-one-out")
+            for r in x["rows"]
         ]
         scores[g] = np.mean([r["success"] for r in rows]) if rows else -1
     return max(GATES, key=lambda g: scores[g])

@@ -103,7 +103,9 @@ def main(argv=None) -> int:
         )
         admin.put_source_stats(LIBRARY, source_statistics(WINDOW))
         neutral = neutral_asset()
-        admin.submit_asset(LIBRARY, neutral.prompt, *split_stats(neutral.stats), neutral.uncertainty, agent_id="neutral")
+        admin.submit_asset(
+            LIBRARY, neutral.prompt, *split_stats(neutral.stats), neutral.uncertainty, agent_id="neutral"
+        )
         keys = [admin.create_key("agent", [LIBRARY]) for _ in range(args.agents + 1)]  # one per robot
         domains = _domains(args)
         shared = _share_demonstrations(args, url, keys[0]["key"], domains)
@@ -268,8 +270,12 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, doma
 
 
 def _paired(run: AgentRun) -> tuple[float, float, float]:
-    rows_a = [{"visit": k[0], "episode": k[1], "success": e.success} for k, e in zip(run.keys, run.episodes, strict=True)]
-    rows_b = [{"visit": k[0], "episode": k[1], "success": s} for k, s in zip(run.keys, run.source_successes, strict=True)]
+    rows_a = [
+        {"visit": k[0], "episode": k[1], "success": e.success} for k, e in zip(run.keys, run.episodes, strict=True)
+    ]
+    rows_b = [
+        {"visit": k[0], "episode": k[1], "success": s} for k, s in zip(run.keys, run.source_successes, strict=True)
+    ]
     mean, lo, hi, _ = paired_difference(rows_a, rows_b)
     return mean, lo, hi
 
@@ -285,7 +291,9 @@ def _row(r: AgentRun) -> dict:
         "diff": diff,
         "coverage": 100 * sum(e.covered for e in r.episodes) / steps,
         "optimised": sum(e.optimised for e in r.episodes),
-        "fallbacks": sum(1 for t in traces if t.bridge_served_by == "cache" or str(t.bridge_served_by).startswith("failed")),
+        "fallbacks": sum(
+            1 for t in traces if t.bridge_served_by == "cache" or str(t.bridge_served_by).startswith("failed")
+        ),
     }
 
 

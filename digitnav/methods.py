@@ -17,9 +17,7 @@ WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, 
 PAPER = AgentConfig()
 # Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
 # start, and the decision-aware objective; chosen on the val splits only.
-OURS = AgentConfig(
-    window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2
-)
+OURS = AgentConfig(window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2)
 # Training-free sharing: bridge from the library with the same gate, never optimise.
 BRIDGE_ONLY = replace(OURS, adapt=False)
 

@@ -35,7 +35,9 @@ def write_report(out: Path, data: dict) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     results, gate = data["results"], data["gate"]
     main = {(r["method"], r["split"]): _headline(r["rows"]) for r in results if r["kind"] == "main"}
-    control = {(r["method"], r["split"]): [x for x in r["rows"] if x.get("control")] for r in results if r["kind"] == "main"}
+    control = {
+        (r["method"], r["split"]): [x for x in r["rows"] if x.get("control")] for r in results if r["kind"] == "main"
+    }
     shared = {(r["protocol"], r["split"], r["gate"]): r for r in results if r["kind"] == "shared"}
     fits = [r for r in results if r["kind"] == "fit"]
     clean = next(r for r in results if r["kind"] == "clean")["rows"]
@@ -93,12 +95,17 @@ def write_report(out: Path, data: dict) -> Path:
         t = summarise_rows(main[(name, "test_unseen")])
         label = "Oracle prompt per domain (labelled, knows the domain)" if name == "oracle" else method(name).label
         lines.append(
-            f"| {label} | " + " | ".join(cells) + f" | {t['SPL']:.1f} | {t['NE']:.2f} | {t['OSR']:.1f} | {t['TL']:.2f} | "
+            f"| {label} | "
+            + " | ".join(cells)
+            + f" | {t['SPL']:.1f} | {t['NE']:.2f} | {t['OSR']:.1f} | {t['TL']:.2f} | "
             f"{t['ms']:.0f} | {t['coverage']:.0f} | {t['episodes']} |"
         )
-    lines += ["", "Ours against Tent, paired: " + ", ".join(
-        f"{s} {_diff(main[('ours', s)], main[('tent', s)])}" for s in SPLITS
-    ) + "."]
+    lines += [
+        "",
+        "Ours against Tent, paired: "
+        + ", ".join(f"{s} {_diff(main[('ours', s)], main[('tent', s)])}" for s in SPLITS)
+        + ".",
+    ]
     lines += ["", "## Sharing, training-free (a fresh agent that never optimises)", ""]
     lines += [
         "| protocol | split | SR | Δ vs source | share of the oracle's gain |",
@@ -106,8 +113,10 @@ def write_report(out: Path, data: dict) -> Path:
     ]
     for protocol in ("labelled", "leave-one-out", "unsupervised library"):
         for split in SPLITS:
-            g = gate if protocol != "unsupervised library" else next(
-                (k[2] for k in shared if k[0] == protocol and k[1] == split), None
+            g = (
+                gate
+                if protocol != "unsupervised library"
+                else next((k[2] for k in shared if k[0] == protocol and k[1] == split), None)
             )
             r = shared.get((protocol, split, g))
             if r is None:
@@ -117,9 +126,14 @@ def write_report(out: Path, data: dict) -> Path:
             if protocol == "labelled":
                 q, lo, hi = gain_ratio(rows, main[("oracle", split)], main[("source", split)])
                 ratio = f"{q:.2f} [{lo:.2f}, {hi:.2f}]"
-            lines.append(f"| {_protocol_label(protocol)} | {split} | {_sr(rows)} | {_diff(rows, main[('source', split)])} | {ratio} |")
+            lines.append(
+                f"| {_protocol_label(protocol)} | {split} | {_sr(rows)} | {_diff(rows, main[('source', split)])} | {ratio} |"
+            )
     lines += ["", "Gate selection (val splits only; labelled and leave-one-out libraries pooled):", ""]
-    lines += ["| gate | " + " | ".join(f"{s} full Δ | {s} leave-one-out Δ" for s in SPLITS) + " |", "|---|" + "---|" * 6]
+    lines += [
+        "| gate | " + " | ".join(f"{s} full Δ | {s} leave-one-out Δ" for s in SPLITS) + " |",
+        "|---|" + "---|" * 6,
+    ]
     for g in _gates(shared):
         cells = []
         for split in SPLITS:
@@ -197,7 +211,9 @@ def _findings(main, shared, gate, fits) -> list[str]:
     for name in ("idea", "idea-paper"):
         if (name, test) in main:
             d = paired_difference(main[(name, test)], main[("source", test)])
-            out.append(f"- {method(name).label} on test_unseen: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] ({d[3]} paired episodes).")
+            out.append(
+                f"- {method(name).label} on test_unseen: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] ({d[3]} paired episodes)."
+            )
     r = shared.get(("labelled", test, gate))
     if r is not None:
         rows = _headline(r["rows"])
@@ -228,7 +244,9 @@ def _findings(main, shared, gate, fits) -> list[str]:
         ratio = np.mean([r["ms"] for r in ours]) / max(np.mean([r["ms"] for r in src]), 1e-9)
         out.append(f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode (goal: at most 10x).")
     shared_fits = sum(f["shareable"] for f in fits)
-    out.append(f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared.")
+    out.append(
+        f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared."
+    )
     return out
 
 

@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from safetensors.numpy import load_file, save_file
 
-from .images import split_pools
 from assetbridge.client import HookedPolicy
 
+from .images import split_pools
 from .policy import DigitNavNet, checkpoint_tensors, load_net, observe, policy
 from .world import VIEWS, training_episodes
 

@@ -207,7 +207,9 @@ def make_stream(
     return visits
 
 
-def training_episodes(pools: dict[str, np.ndarray], count: int, seed: int, domain: Domain | None = None) -> list[Episode]:
+def training_episodes(
+    pools: dict[str, np.ndarray], count: int, seed: int, domain: Domain | None = None
+) -> list[Episode]:
     """Houses from the train pool (clean unless a domain is given), a few episodes each."""
     rng = np.random.default_rng(seed)
     out: list[Episode] = []

@@ -149,7 +149,14 @@ def test_a_tiny_benchmark_run_writes_the_report_and_plots(tmp_path):
 
     assert main(["--quick", "--workers", "2", "--quiet", "--fresh", "--out", str(tmp_path)]) == 0
     report = (tmp_path / "digitnav.md").read_text()
-    for heading in ("Gates", "Main results", "Sharing, training-free", "Flip audit", "Gradient check", "Labelled assets"):
+    for heading in (
+        "Gates",
+        "Main results",
+        "Sharing, training-free",
+        "Flip audit",
+        "Gradient check",
+        "Labelled assets",
+    ):
         assert heading in report
     assert "Oracle prompt per domain" in report and "leaving the test family's assets out" in report
     assert (tmp_path / "digitnav_sr_difference.png").stat().st_size > 1000

@@ -105,7 +105,15 @@ def test_the_objective_moves_the_prompt_only(setup):
     init = torch.zeros(4, DIM, dtype=torch.float64)
     alpha = torch.full((LAYERS,), 1 / LAYERS, dtype=torch.float64)
     for objective in ("entropy-kl", "discrepancy"):
-        out = optimise_window(policy, [shifted(s) for s in range(3)], init, torch.as_tensor(source, dtype=torch.float64), alpha, objective, 5)
+        out = optimise_window(
+            policy,
+            [shifted(s) for s in range(3)],
+            init,
+            torch.as_tensor(source, dtype=torch.float64),
+            alpha,
+            objective,
+            5,
+        )
         assert not torch.allclose(out.prompt, init)
         assert all(p.grad is None and not p.requires_grad for p in net.parameters())
     assert all(torch.equal(a, b) for a, b in zip(before, net.parameters(), strict=True))
@@ -133,9 +141,7 @@ def test_the_gate_abstains_far_from_the_library_and_bridges_near_it(setup):
     assert refused.abstained and not refused.covered and refused.action == plain and not refused.optimised
     with torch.no_grad():
         target = stats_vector(policy(far, None).layers[-1])
-    assert refused.gate == pytest.approx(
-        lib.bridge(target).residual / stats_w2(target, source[-1]), rel=1e-5
-    )
+    assert refused.gate == pytest.approx(lib.bridge(target).residual / stats_w2(target, source[-1]), rel=1e-5)
 
 
 def test_agent_config_refuses_bad_options():
