@@ -1,4 +1,4 @@
-"""The adaptation pieces of IDEA, one function per step of SPEC's loop.
+"""The adaptation pieces of IDEA, one function per step of the loop in docs/method.md.
 
 feature_stats      mean and std of one layer's candidate tokens
 discrepancy        sum_l alpha_l (||mu_S - mu_l|| + ||sigma_S - sigma_l||)

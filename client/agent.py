@@ -1,4 +1,4 @@
-"""The IDEA step loop (SPEC "Coverage and the step loop") and the baselines behind the same interface.
+"""The IDEA step loop (docs/method.md, "The paper's step loop") and the baselines behind the same interface.
 
 Every agent has ``step(observation) -> StepResult`` (the action and a trace
 record) and ``reset()`` (between episodes). IdeaAgent runs, at each step:
@@ -57,7 +57,7 @@ Weighting = Literal["fisher", "decay", "uniform"]
 
 @dataclass
 class AgentConfig:
-    """Knobs of IdeaAgent; defaults follow SPEC (tau and the bridge's lambda come from the library)."""
+    """Knobs of IdeaAgent; defaults follow the paper (tau and the bridge's lambda come from the library)."""
 
     tau: float | None = None  # coverage ratio; None: the library's
     beta: float = 0.1  # EMA rate of the layer weights
