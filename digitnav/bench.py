@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -276,6 +277,49 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
     }
 
 
+def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
+    """N agents with our default share one library on a live server (each walks every N-th visit,
+    in stream order) against the same agents each alone; then a late joiner starting from the
+    fleet's library against a fresh agent, on visits of other houses."""
+    import tempfile
+
+    import torch
+
+    from assetbridge.client import AssetBridgeClient, RemoteLibrary
+    from assetbridge.core import split_stats
+    from assetbridge.server.embedded import thread_server
+    from assetbridge.server.settings import Settings
+
+    torch.set_num_threads(1)
+    visits = [v for v in stream(split, config) if not v.control]
+    late_visits = [v for v in stream(split, config, house_offset=4) if not v.control][: max(1, len(visits) // 4)]
+    n = neutral_asset()
+
+    def agent(library, k):
+        return method("ours").make(source_statistics(WINDOW), library, config.seed + k, neutral=n.prompt)
+
+    out = {"kind": "fleet", "split": split, "agents": agents}
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
+        AssetBridgeClient(url, api_key="bench") as client,
+    ):
+        client.create_library("fleet", SPEC.feature_space, SPEC.dim, SPEC.prompt_len, k_max=SPEC.k_max, lam=SPEC.lam)
+        client.put_source_stats("fleet", source_statistics(WINDOW))
+        client.submit_asset("fleet", n.prompt, *split_stats(n.stats), n.uncertainty, agent_id="neutral")
+        fleet = [agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
+        alone = [agent(fresh_library(), k) for k in range(agents)]
+        out["fleet"], out["alone"] = [], []
+        for i, visit in enumerate(visits):  # interleaved: the fleet's agents walk in turn
+            out["fleet"] += walk(fleet[i % agents], [visit])
+            out["alone"] += walk(alone[i % agents], [visit])
+        out["library_size"] = client.get_library("fleet")["size"]
+        out["late"] = walk(agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents), late_visits)
+    out["fresh"] = walk(agent(fresh_library(), agents), late_visits)
+    out["late_source"] = walk(method("source").make(None), late_visits)
+    return out
+
+
 def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int = 4, windows: int = 6) -> list[dict]:
     """Cosine between each objective's gradient at the neutral prompt and the supervised cross-entropy's,
     over windows of expert steps on gated val domains (the check the issue asks before any full run)."""
@@ -339,18 +383,22 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
 
     def execute(tasks):
         todo = [t for t in tasks if key(t) not in done]
-        results = []
         if workers > 1 and len(todo) > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                results = list(zip(todo, pool.map(_call, todo), strict=True))
+            # spawn, not fork: a forked child inherits locks held by threads it does not have
+            # (torch's pools, a test server's threads) and can hang on its first torch call
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            futures = {pool.submit(_call, t): t for t in todo}
+            results = ((futures[f], f.result()) for f in as_completed(futures))
         else:
-            results = [(t, _call(t)) for t in todo]
-        for t, r in results:
+            pool, results = None, ((t, _call(t)) for t in todo)
+        for t, r in results:  # cached as each finishes, so an interrupted run resumes from there
             done[key(t)] = r
             if cache is not None:
                 with cache.open("a") as f:
                     f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
             progress and progress(t)
+        if pool is not None:
+            pool.shutdown()
         return [done[key(t)] for t in tasks]
 
     from .world import split_domains
@@ -368,6 +416,7 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
         ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
     ]
     shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
+    shared += [("run_fleet", ("test_unseen", config))]
     out += execute(shared)
     out.append({"kind": "gradient", "rows": gradient_check(config)})
     return out
@@ -399,12 +448,34 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--fresh", action="store_true", help="ignore finished runs kept in OUT/.runs-v2.jsonl")
     parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/digitnav.json")
+    parser.add_argument(
+        "--from-cache",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="write the report from the runs finished so far (give the wall time they took)",
+    )
     args = parser.parse_args(argv)
     from .report import write_report
 
     raw = args.out / "digitnav.json"
     if args.render_only:
         data = json.loads(raw.read_text())
+        print(f"wrote {write_report(args.out, data)}")
+        return 0
+    if args.from_cache:  # a report from the runs finished so far (an interrupted run)
+        results = [json.loads(line) for line in (args.out / ".runs-v2.jsonl").read_text().splitlines()]
+        for r in results:
+            r.pop("task_key", None), r.pop("config_tag", None)
+        results.append({"kind": "gradient", "rows": gradient_check(BenchConfig(seed=args.seed))})
+        data = {
+            "config": asdict(BenchConfig(seed=args.seed)),
+            "results": results,
+            "gate": choose_gate(results),
+            "seconds": args.from_cache,
+            "argv": ["(interrupted; rendered with --from-cache)"],
+        }
+        raw.write_text(json.dumps(data))
         print(f"wrote {write_report(args.out, data)}")
         return 0
     config = BenchConfig(seed=args.seed)

@@ -141,6 +141,10 @@ def write_report(out: Path, data: dict) -> Path:
                 r = shared.get((p, split, g))
                 cells.append(_diff(_headline(r["rows"]), main[("source", split)]) if r else "-")
         lines.append(f"| {g} | " + " | ".join(cells) + " |")
+    fleet = next((r for r in results if r["kind"] == "fleet"), None)
+    if fleet is not None:
+        lines += ["", f"## Fleet: {fleet['agents']} agents sharing one library on a live server ({fleet['split']})", ""]
+        lines += _fleet(fleet)
     lines += ["", "## Per family (SR, test unseen)", ""]
     lines += _per_family(main, shared, gate)
     lines += ["", "## Control: pixel_shift (not prompt-addressable; outside every average above)", ""]
@@ -248,6 +252,28 @@ def _findings(main, shared, gate, fits) -> list[str]:
         f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared."
     )
     return out
+
+
+def _fleet(f: dict) -> list[str]:
+    from .bench import summarise_rows
+
+    def cell(rows):
+        t = summarise_rows(rows)
+        return f"{_sr(rows)} | {t['optimised']} | {t['coverage']:.0f}"
+
+    lines = [
+        "| who | SR | optimisations | coverage % |",
+        "|---|---|---|---|",
+        f"| the fleet, sharing (our default) | {cell(f['fleet'])} |",
+        f"| the same agents, each alone | {cell(f['alone'])} |",
+        f"| late joiner, starting from the fleet's library ({f['library_size']} assets) | {cell(f['late'])} |",
+        f"| fresh agent on the late joiner's episodes | {cell(f['fresh'])} |",
+        f"| frozen policy on those episodes | {cell(f['late_source'])} |",
+        "",
+        f"Paired: fleet - alone {_diff(f['fleet'], f['alone'])}; late joiner - fresh {_diff(f['late'], f['fresh'])}; "
+        f"late joiner - frozen {_diff(f['late'], f['late_source'])}.",
+    ]
+    return lines
 
 
 def _per_family(main, shared, gate) -> list[str]:
