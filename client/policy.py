@@ -54,6 +54,15 @@ def append_rows(x: torch.Tensor, prompt: torch.Tensor, token_dim: int) -> torch.
     return torch.cat([x, prompt.to(x.dtype).reshape(view).expand(shape)], dim=token_dim)
 
 
+ASSET_KINDS = ("prompt", "token_map")
+
+
+def token_map(x: torch.Tensor, asset: torch.Tensor) -> torch.Tensor:
+    """x (..., C) -> x * (1 + a) + b + (x . u) w for asset rows [a, b, u, w] (4, C)."""
+    a, b, u, w = asset
+    return x * (1 + a) + b + (x @ u)[..., None] * w
+
+
 class HookedPolicy:
     """Wrap any nn.Module as a Policy.
 
@@ -73,6 +82,11 @@ class HookedPolicy:
     DUET-like policy passes every visual row (panorama views and graph nodes) here.
     exclude_rows(observation) -> LongTensor: rows left out of those (e.g. a constant
     STOP token, which only dilutes the statistics).
+    asset: "prompt" (the paper): the asset tensor (L, C) is appended as L tokens.
+    "token_map": the asset acts before fusion on the watched rows of the inject
+    module's input, x -> x * (1 + a) + b + (x . u) w with rows [a, b, u, w] (L = 4):
+    a per-channel affine map plus a rank-1 term, the identity at zero, for shifts
+    that added tokens cannot undo (docs/method.md). Its tensors mix like prompts.
     Batch size 1; token_dim is the sequence dimension of the hooked tensors.
     """
 
@@ -92,7 +106,11 @@ class HookedPolicy:
         inject_arg: int | str = 0,
         stat_rows: Callable[[Any], torch.Tensor] | None = None,
         exclude_rows: Callable[[Any], torch.Tensor] | None = None,
+        asset: str = "prompt",
     ) -> None:
+        if asset not in ASSET_KINDS:
+            raise ValueError(f"asset must be one of {ASSET_KINDS}, got {asset!r}")
+        self.asset = asset
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch) if n not in modules]
         if missing:
@@ -115,7 +133,9 @@ class HookedPolicy:
             rows = rows[~torch.isin(rows, excluded)]
         captured: list[torch.Tensor] = []
         handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
-        if prompt is not None:
+        if prompt is not None and self.asset == "token_map":
+            handles.append(self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True))
+        elif prompt is not None:
             length = prompt.shape[0]
             handles.append(self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True))
             handles.append(self._strip.register_forward_hook(self._stripper(length)))
@@ -136,6 +156,21 @@ class HookedPolicy:
             if self._extend is not None:
                 args, kwargs = self._extend(args, kwargs, prompt.shape[0])
             return args, kwargs
+
+        return hook
+
+    def _mapper(self, asset: torch.Tensor, rows: torch.Tensor):
+        if asset.shape[0] != 4:
+            raise ValueError(f"a token_map asset has 4 rows [a, b, u, w], got {asset.shape[0]}")
+
+        def hook(_module, args, kwargs):
+            where = self.inject_arg
+            x = kwargs[where] if isinstance(where, str) else args[where]
+            mapped = token_map(x.index_select(self.token_dim, rows), asset.to(x.dtype))
+            x = x.index_copy(self.token_dim, rows, mapped)
+            if isinstance(where, str):
+                return args, {**kwargs, where: x}
+            return (*args[:where], x, *args[where + 1 :]), kwargs
 
         return hook
 

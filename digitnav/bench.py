@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .images import split_pools
-from .methods import BRIDGE_ONLY, MAIN_METHODS, OURS, SPEC, WINDOW, FixedPromptAgent, method
+from .methods import BRIDGE_ONLY, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
 from .policy import observe
 from .stats import paired_difference
@@ -38,6 +38,7 @@ from .world import SPLITS, StreamConfig, Visit, make_stream, training_episodes
 
 LABELLED_HOUSES, LABELLED_EPISODES, HELDOUT_HOUSES = 6, 10, 2  # per domain: 60 labelled episodes, 2 held-out houses
 GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
+FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)
 
 
 @dataclass(frozen=True)
@@ -73,23 +74,28 @@ def _labelled_steps(episodes):
     ]
 
 
-@lru_cache(maxsize=1)
-def neutral_asset():
-    """The source asset: a prompt fitted to reproduce pi_0 on clean steps, at the windowed Gamma_S."""
-    from assetbridge.client.fitted import fit_neutral_asset
+@lru_cache(maxsize=2)
+def neutral_asset(asset: str = "token_map"):
+    """The source asset at the windowed Gamma_S: for token maps the identity (zeros), exactly neutral;
+    for prompts one fitted to reproduce pi_0 on clean steps."""
+    from assetbridge.client.adapt import HeldOut
+    from assetbridge.client.fitted import FittedAsset, address, fit_neutral_asset
 
     episodes = training_episodes(split_pools(0), 80, seed=98)
     observations = [o for e in episodes for o in _expert_observations(e)]
-    return fit_neutral_asset(load_policy(), observations, SPEC.prompt_len, WINDOW, epochs=15)
+    if asset == "prompt":
+        return fit_neutral_asset(load_policy(), observations, SPEC.prompt_len, WINDOW, epochs=15)
+    stats = address(load_policy(asset=asset), observations, WINDOW)
+    return FittedAsset(np.zeros((4, SPEC.dim), np.float32), stats, 0.0, HeldOut(1.0, 1.0, 0.0, 0.0), [])
 
 
-def fresh_library(with_neutral: bool = True):
+def fresh_library(with_neutral: bool = True, asset: str = "token_map"):
     from assetbridge.client import LocalLibrary
 
-    library = LocalLibrary(SPEC)
+    library = LocalLibrary(SPECS[asset])
     library.set_source_stats(source_statistics(WINDOW))
     if with_neutral:
-        n = neutral_asset()
+        n = neutral_asset(asset)
         library.submit(n.prompt, n.stats, n.uncertainty, agent_id="neutral")
     return library
 
@@ -140,12 +146,13 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
     torch.manual_seed(config.seed)
     m = method(name)
     source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
-    library = fresh_library() if m.config is not None and m.config.init == "neutral" else None
+    library = fresh_library(asset=m.asset) if m.config is not None and m.config.init == "neutral" else None
     if library is None and m.config is not None:
         from assetbridge.client import LocalLibrary
 
-        library = LocalLibrary(SPEC)
-    agent = m.make(source, library=library, seed=config.seed, neutral=neutral_asset().prompt)
+        library = LocalLibrary(SPECS[m.asset])
+    neutral = neutral_asset(m.asset).prompt if m.config is not None and m.config.init == "neutral" else None
+    agent = m.make(source, library=library, seed=config.seed, neutral=neutral)
     start = time.perf_counter()
     rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
     out = {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
@@ -157,7 +164,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
 # ---- labelled assets, the oracle, the sharing protocols ----------------------------------------
 
 
-def fit_domain(split: str, domain_index: int, config: BenchConfig) -> dict:
+def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = "token_map") -> dict:
     """The labelled asset of one domain: fitted on 60 labelled episodes of 6 houses no evaluation shows,
     judged on 2 further houses."""
     import torch
@@ -175,8 +182,14 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig) -> dict:
     train = [e for h in houses[:LABELLED_HOUSES] for e in episodes_in(h, LABELLED_EPISODES, rng)]
     held = [e for h in houses[LABELLED_HOUSES:] for e in episodes_in(h, LABELLED_EPISODES, rng)]
     start = time.perf_counter()
-    asset = fit_labelled_asset(
-        load_policy(), _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=config.fit_epochs
+    fitted = fit_labelled_asset(
+        load_policy(asset=asset),
+        _labelled_steps(train),
+        _labelled_steps(held),
+        SPEC.prompt_len,
+        WINDOW,
+        epochs=config.fit_epochs,
+        lr=FIT_LR[asset],
     )
     key = f"{domain.family}-{domain.severity}-{domain.seed}"
     return {
@@ -184,11 +197,12 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig) -> dict:
         "split": split,
         "domain": key,
         "control": control,
-        "prompt": asset.prompt.tolist(),
-        "stats": asset.stats.tolist(),
-        "uncertainty": asset.uncertainty,
-        "heldout": asdict(asset.heldout),
-        "shareable": asset.shareable,
+        "asset": asset,
+        "prompt": fitted.prompt.tolist(),
+        "stats": fitted.stats.tolist(),
+        "uncertainty": fitted.uncertainty,
+        "heldout": asdict(fitted.heldout),
+        "shareable": fitted.shareable,
         "seconds": time.perf_counter() - start,
     }
 
@@ -206,17 +220,18 @@ def run_clean(config: BenchConfig, houses: int = 8) -> dict:
     return {"kind": "clean", "rows": walk(method("source").make(None), visits)}
 
 
-def run_oracle(split: str, fits: list[dict], config: BenchConfig) -> dict:
-    prompts = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split}
-    agent = FixedPromptAgent(prompts)
+def run_oracle(split: str, fits: list[dict], config: BenchConfig, asset: str = "token_map") -> dict:
+    prompts = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == asset}
+    agent = FixedPromptAgent(prompts, asset)
     rows = walk(agent, stream(split, config), on_visit=lambda v: agent.enter(visit_key(v)))
-    return {"kind": "main", "method": "oracle", "split": split, "rows": rows}
+    name = "oracle" if asset == "token_map" else "oracle-prompt"
+    return {"kind": "main", "method": name, "split": split, "rows": rows}
 
 
 def labelled_library(fits: list[dict], split: str, leave_out: str | None = None, only_shareable: bool = True):
     library = fresh_library()
     for f in fits:
-        if f["split"] != split or f["control"] or (only_shareable and not f["shareable"]):
+        if f["asset"] != "token_map" or f["split"] != split or f["control"] or (only_shareable and not f["shareable"]):
             continue
         if leave_out is not None and f["domain"].rsplit("-", 1)[0] == leave_out:
             continue
@@ -247,7 +262,7 @@ def bridge_agent(library, agent_config):
     from assetbridge.client import IdeaAgent
 
     return IdeaAgent(
-        load_policy(),
+        load_policy(asset="token_map"),
         library,
         source_statistics(WINDOW),
         agent_config,
@@ -327,7 +342,7 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
 
     from assetbridge.client.adapt import decision_objective, step_loss, windowed_discrepancy
 
-    policy = load_policy()
+    policy = load_policy(asset="token_map")
     source = torch.as_tensor(source_statistics(WINDOW), dtype=torch.float64)
     alpha = torch.full((policy.num_layers,), 1.0 / policy.num_layers, dtype=torch.float64)
     out = []
@@ -404,14 +419,18 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
     from .world import split_domains
 
     fit_tasks = [
-        ("fit_domain", (s, i, config)) for s in SPLITS for i in range(len(split_domains(s, config.stream, config.seed)))
+        ("fit_domain", (s, i, config, kind))
+        for kind in ("token_map", "prompt")
+        for s in SPLITS
+        for i in range(len(split_domains(s, config.stream, config.seed)))
     ]
     costly = [n for n in MAIN_METHODS if method(n).cost == "costly"]
     cheap = [n for n in MAIN_METHODS if n not in costly]
     main_tasks = [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
     fits = execute(fit_tasks)
     out = list(fits) + execute(main_tasks)
-    shared = [("run_clean", (config,))] + [("run_oracle", (s, fits, config)) for s in SPLITS]
+    shared = [("run_clean", (config,))]
+    shared += [("run_oracle", (s, fits, config, kind)) for s in SPLITS for kind in ("token_map", "prompt")]
     shared += [
         ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
     ]

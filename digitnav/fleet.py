@@ -31,7 +31,8 @@ import numpy as np
 from assetbridge.client import SourceAgent
 from assetbridge.core import split_stats
 
-from .methods import SPEC, method
+from .methods import SPEC_MAP as SPEC
+from .methods import method
 from .navigate import run_episode
 from .stats import paired_difference
 from .train import load_policy
@@ -148,7 +149,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
 
     if args.demonstrations <= 0:
         return []
-    policy = load_policy()
+    policy = load_policy(asset="token_map")
     pool = split_pools(0)[SPLIT_POOLS[args.split]]
     out = []
     with AssetBridgeClient(url, api_key=key) as client:
@@ -161,7 +162,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
             held = episodes_in(houses[3], max(4, per_house), rng)
             print(f"robot-1 fits a prompt from {len(train)} demonstrated episodes of {domain.name} ...", flush=True)
             asset = fit_labelled_asset(
-                policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20
+                policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20, lr=1e-2
             )
             action = share(library, asset, agent_id="robot-1")
             out.append(

@@ -78,7 +78,7 @@ class Domain:
             c = [0.35, 0.2, 0.1, 0.06, 0.03][s - 1]
             x = (x - x.mean(axis=(1, 2), keepdims=True)) * c + 0.5  # washed out towards grey
         elif self.family == "brightness":
-            x = x + [0.4, 0.55, 0.7, 0.8, 0.85][s - 1]
+            x = x + [0.4, 0.55, 0.7, 0.8, 0.9][s - 1]
         elif self.family == "pixel_shift":
             signs = np.random.default_rng(self.seed).choice([-1, 1], size=2)
             dy, dx = np.array([(1, 0), (0, 1), (1, 1), (2, 0), (2, 1)][s - 1]) * signs
@@ -88,7 +88,7 @@ class Domain:
             axis = 1 + int(np.random.default_rng(self.seed).integers(0, 2))
             x = sum(np.roll(x, k, axis=axis) for k in range(length)) / length
         elif self.family == "dead_pixels":
-            mask = np.random.default_rng(self.seed).random((8, 8)) < [0.3, 0.4, 0.5, 0.6, 0.7][s - 1]
+            mask = np.random.default_rng(self.seed).random((8, 8)) < [0.3, 0.45, 0.6, 0.7, 0.8][s - 1]
             x[:, mask] = 0.0
         elif self.family == "occlusion":
             size = [3, 4, 5, 5, 6][s - 1]
@@ -104,7 +104,7 @@ class Domain:
         if self.family != "camera":
             return None
         rng = np.random.default_rng(10_000 + self.seed)
-        strength = [0.3, 0.5, 0.7, 0.75, 0.8][self.severity - 1]
+        strength = [0.3, 0.5, 0.7, 0.78, 0.85][self.severity - 1]
         q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
         a = (1 - strength) * np.eye(dim) + strength * q * rng.uniform(0.6, 1.4, size=dim)
         b = strength * rng.normal(size=dim)

@@ -13,6 +13,10 @@ from assetbridge.core import LibrarySpec
 from .train import load_policy
 
 SPEC = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped")
+# Libraries of token-map assets (a map of the visual tokens before fusion, docs/method.md): the
+# same (4, C) tensors on the wire; the feature space names the kind so libraries never mix.
+SPEC_MAP = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped/token-map")
+SPECS = {"prompt": SPEC, "token_map": SPEC_MAP}
 WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, docs/method.md)
 PAPER = AgentConfig()
 # Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
@@ -28,6 +32,7 @@ class Method:
     label: str
     config: AgentConfig | None = None  # None: not an IDEA variant
     cost: str = "cheap"  # "costly": optimises 50 AdamW steps on every uncovered step
+    asset: str = "prompt"  # the asset kind: prompt (the paper) or token_map
 
     def make(self, source: np.ndarray, library: LocalLibrary | None = None, seed: int = 0, neutral=None):
         """A fresh agent (and, for IDEA variants, its library unless one is given)."""
@@ -38,8 +43,8 @@ class Method:
             return TentAgent(policy, [policy.net.fusion], lr=1e-3)
         config = replace(self.config, seed=seed)
         return IdeaAgent(
-            load_policy(),
-            library if library is not None else LocalLibrary(SPEC),
+            load_policy(asset=self.asset),
+            library if library is not None else LocalLibrary(SPECS[self.asset]),
             source,
             config,
             name=self.name,
@@ -56,7 +61,7 @@ METHODS: dict[str, Method] = {
         Method("dpcore", "DPCore-style weights", replace(PAPER, bridge_method="dpcore"), "costly"),
         Method("idea-paper", "IDEA, paper settings (clip bridge)", replace(PAPER, bridge_method="paper"), "costly"),
         Method("idea", "IDEA, Fisher + exact bridge", PAPER, "costly"),
-        Method("ours", "Ours: windowed, gated, neutral start, entropy+KL", OURS),
+        Method("ours", "Ours: token-map assets, windowed, gated, neutral start, entropy+KL", OURS, asset="token_map"),
     )
 }
 MAIN_METHODS = tuple(METHODS)
@@ -68,8 +73,8 @@ class FixedPromptAgent:
 
     name = "oracle"
 
-    def __init__(self, prompts: dict[str, np.ndarray]) -> None:
-        self.policy = load_policy()
+    def __init__(self, prompts: dict[str, np.ndarray], asset: str = "prompt") -> None:
+        self.policy = load_policy(asset=asset)
         self.prompts = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in prompts.items()}
         self.prompt: torch.Tensor | None = None
         self._step = 0

@@ -142,8 +142,9 @@ def candidate_rows(o: Observation) -> torch.Tensor:
     return torch.cat([o.candidate_slots, torch.tensor([o.rows])])
 
 
-def policy(net: DigitNavNet) -> HookedPolicy:
-    """The frozen network as an assetbridge Policy, through the public adapter."""
+def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
+    """The frozen network as an assetbridge Policy, through the public adapter.
+    asset "prompt" (the paper) or "token_map" (a map of the visual tokens before fusion)."""
     net.eval()
     for p in net.parameters():
         p.requires_grad_(False)
@@ -158,6 +159,7 @@ def policy(net: DigitNavNet) -> HookedPolicy:
         stat_rows=lambda o: torch.arange(o.rows + 1),
         exclude_rows=lambda o: torch.tensor([o.rows]),  # STOP: a constant token, no information
         dim=DIM,
+        asset=asset,
     )
     wrapped.net = net  # Tent adapts the network's LayerNorms
     return wrapped

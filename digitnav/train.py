@@ -91,14 +91,14 @@ def train(
     return net.eval()
 
 
-def load_policy(path: Path | None = None) -> HookedPolicy:
+def load_policy(path: Path | None = None, asset: str = "prompt") -> HookedPolicy:
     """The frozen policy from the shipped checkpoint (training and caching one if it is missing),
     wrapped by HookedPolicy; each call returns its own copy of the network."""
     path = path or SHIPPED
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         save_file(checkpoint_tensors(train()), str(path))
-    return policy(load_net(load_file(str(path))))
+    return policy(load_net(load_file(str(path))), asset)
 
 
 def main() -> int:

@@ -145,7 +145,7 @@ def episodes_in(house: House, count: int, rng: np.random.Generator) -> list[Epis
 # oracle prompt recovers at least half the gap. pixel_shift is the control that no
 # prompt fixes, kept outside the headline averages.
 SPLIT_DOMAINS = {
-    "val_seen": (("gaussian_noise", 5), ("occlusion", 4)),
+    "val_seen": (("brightness", 5), ("dead_pixels", 5)),
     "val_unseen": (("blur", 5), ("salt_pepper", 5)),
     "test_unseen": (("camera", 4), ("motion_blur", 5)),
 }
