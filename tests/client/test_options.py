@@ -200,3 +200,75 @@ def test_the_neutral_asset_keeps_the_decisions(setup):
     observations = [cast(observation(400 + s, n=5)) for s in range(30)]
     neutral = fit_neutral_asset(policy, observations, 4, 3, epochs=20)
     assert neutral.heldout.accuracy == 1.0  # agrees with pi_0 on the held-out fifth
+
+
+def _token_map_policy(net):
+    return HookedPolicy(
+        net,
+        run=lambda model, obs: model(obs["candidates"], obs["instruction"]),
+        logits=lambda output, obs: output,
+        inject="layers.0",
+        watch=[f"layers.{i}" for i in range(LAYERS)],
+        strip=f"layers.{LAYERS - 1}",
+        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
+        dim=DIM,
+        asset="token_map",
+    )
+
+
+def test_a_token_map_asset_is_the_identity_at_zero_and_maps_only_the_watched_rows():
+    net, plain = frozen_policy()
+    mapped = _token_map_policy(net)
+    o = shifted(11)
+    with torch.no_grad():
+        base = plain(o, None)
+        same = mapped(o, torch.zeros(4, DIM, dtype=torch.float64))
+        assert torch.allclose(same.logits, base.logits) and len(same.layers) == LAYERS
+        asset = torch.zeros(4, DIM, dtype=torch.float64)
+        asset[1] = 0.5  # a shift b of every candidate token
+        moved = mapped(o, asset)
+    assert not torch.allclose(moved.logits, base.logits)
+    assert moved.layers[0].shape == base.layers[0].shape  # no rows added, none stripped
+    # the map acts on the candidate rows of the first layer's input, not on the instruction row
+    seen = {}
+    handle = net.layers[0].register_forward_hook(lambda m, args, out: seen.setdefault("x", args[0].clone()))
+    with torch.no_grad():
+        mapped(o, asset)
+    handle.remove()
+    x = seen["x"][0]
+    with torch.no_grad():
+        raw_instruction = net.instruction(o["instruction"])
+        raw_candidates = net.visual(o["candidates"])
+    assert torch.allclose(x[0], raw_instruction) and torch.allclose(x[1:], raw_candidates + 0.5)
+    with pytest.raises(ValueError, match="4 rows"):
+        mapped(o, torch.zeros(3, DIM, dtype=torch.float64))
+    with pytest.raises(ValueError, match="asset"):
+        HookedPolicy(
+            net,
+            run=None,
+            logits=None,
+            inject="layers.0",
+            watch=["layers.0"],
+            strip="layers.0",
+            candidate_rows=None,
+            dim=DIM,
+            asset="adapter",
+        )
+
+
+def test_a_token_map_fitted_on_labels_moves_only_the_asset_and_bridges_like_a_prompt(setup):
+    net, _, _ = setup
+    policy = _token_map_policy(net)
+    train = [shifted(500 + s) for s in range(30)]
+    labels = _teacher(policy, train)
+    before = [p.clone() for p in net.parameters()]
+    fitted = fit_prompt(policy, train, labels, 4, epochs=15, batch_size=8, lr=1e-2)
+    assert fitted.losses[-1] < fitted.losses[0]
+    assert all(torch.equal(a, b) for a, b in zip(before, net.parameters(), strict=True))
+    lib = library()
+    with torch.no_grad():
+        address = stats_vector(policy(train[0], None).layers[-1])
+    lib.submit(fitted.prompt.float().numpy(), address, 0.1)
+    lib.submit(np.zeros((4, DIM), np.float32), address + 5.0, 0.0)
+    bridge = lib.bridge(address)
+    assert np.allclose(bridge.prompt, sum(bridge.weights[a.id] * a.prompt for a in lib.library.assets))
