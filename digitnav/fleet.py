@@ -5,7 +5,7 @@
 It starts an assetbridge server on the embedded SQLite default and creates a
 library with the policy's windowed source statistics and the neutral source
 asset. Then robot-1, which has a few demonstrated episodes in each of the
-fleet's domains, fits a prompt per domain from them, checks each on held-out
+fleet's domains, fits a token-map asset per domain from them, checks each on held-out
 demonstrations, and shares those that beat the unprompted policy. The agents
 (threads, each with its own copy of the frozen policy and an offline-tolerant
 client) then walk NEW houses of those domains with our default options (windowed,
@@ -61,7 +61,7 @@ def parse(argv) -> argparse.Namespace:
     p.add_argument(
         "--method",
         default="ours",
-        help="ours (default: windowed statistics, gated bridges, neutral start, entropy+KL), "
+        help="ours (default: token-map assets, windowed statistics, gated bridges, neutral start, entropy+KL), "
         "idea (the paper's defaults), idea-paper, nearest, dpcore, source, tent",
     )
     p.add_argument("--split", default="test_unseen", choices=["val_seen", "val_unseen", "test_unseen"])
@@ -160,7 +160,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
             per_house = max(1, args.demonstrations // 3)
             train = [e for h in houses[:3] for e in episodes_in(h, per_house, rng)]
             held = episodes_in(houses[3], max(4, per_house), rng)
-            print(f"robot-1 fits a prompt from {len(train)} demonstrated episodes of {domain.name} ...", flush=True)
+            print(f"robot-1 fits a token-map asset from {len(train)} demonstrated episodes of {domain.name} ...", flush=True)
             asset = fit_labelled_asset(
                 policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20, lr=1e-2
             )
