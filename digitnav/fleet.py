@@ -160,7 +160,10 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
             per_house = max(1, args.demonstrations // 3)
             train = [e for h in houses[:3] for e in episodes_in(h, per_house, rng)]
             held = episodes_in(houses[3], max(4, per_house), rng)
-            print(f"robot-1 fits a token-map asset from {len(train)} demonstrated episodes of {domain.name} ...", flush=True)
+            print(
+                f"robot-1 fits a token-map asset from {len(train)} demonstrated episodes of {domain.name} ...",
+                flush=True,
+            )
             asset = fit_labelled_asset(
                 policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20, lr=1e-2
             )

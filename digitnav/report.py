@@ -52,6 +52,10 @@ def write_report(out: Path, data: dict) -> Path:
         f"{st['domains_per_family']} domains per corruption family, each visited {st['visits']} times with a new house, "
         f"{st['episodes_per_visit']} episodes per visit. The costly paper-family methods (50 AdamW steps per uncovered step) "
         f"walk the first {cfg['costly_visits']} rounds only, and every comparison with them is paired on those episodes.",
+        "Shared assets, oracles and our default use token-map assets (docs/method.md); the paper-family methods keep "
+        "the paper's prompts. Disclosure: before this run, the token-map fit (same settings as here) was probed on one "
+        "val family (blur-5, where its learning rate was set) and then on camera-4, motion_blur-5 and pixel_shift-3 of "
+        "test_unseen; no setting was changed after that probe.",
         "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
         "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
         f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
@@ -66,18 +70,22 @@ def write_report(out: Path, data: dict) -> Path:
         "A family x severity is used if (a) the frozen policy's SR falls to 40-65% and (b) the oracle prompt (fitted on "
         "labelled episodes of other houses of the domain) recovers at least half of the gap to clean.",
         "",
-        "| split | domain | source SR | oracle SR | share of the gap recovered | (a) | (b) |",
-        "|---|---|---|---|---|---|---|",
+        "| split | domain | source SR | oracle token map SR | share of the gap recovered | (a) | (b) "
+        "| oracle prompt SR | prompt's share of the gap |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for split in SPLITS:
         src, orc = main.get(("source", split), []), main.get(("oracle", split), [])
+        orp = main.get(("oracle-prompt", split), [])
         for family in sorted({r["family"] for r in src}):
             s = 100 * np.mean([r["success"] for r in src if r["family"] == family])
             o = 100 * np.mean([r["success"] for r in orc if r["family"] == family])
+            op = 100 * np.mean([r["success"] for r in orp if r["family"] == family]) if orp else float("nan")
             share = (o - s) / max(clean_sr - s, 1e-9)
+            share_p = (op - s) / max(clean_sr - s, 1e-9)
             lines.append(
                 f"| {split} | {family} | {s:.1f} | {o:.1f} | {share:.2f} | {'yes' if 40 <= s <= 65 else 'NO'} | "
-                f"{'yes' if share >= 0.5 else 'NO'} |"
+                f"{'yes' if share >= 0.5 else 'NO'} | {op:.1f} | {share_p:.2f} |"
             )
     lines += ["", "## Main results", ""]
     lines += [
@@ -85,7 +93,7 @@ def write_report(out: Path, data: dict) -> Path:
         "| TL (test) | ms/episode (test) | coverage % (test) | episodes (test) |",
         "|" + "---|" * (1 + 2 * len(SPLITS) + 7),
     ]
-    for name in (*MAIN_METHODS, "oracle"):
+    for name in (*MAIN_METHODS, "oracle-prompt", "oracle"):
         if (name, "test_unseen") not in main:
             continue
         cells = []
@@ -93,7 +101,7 @@ def write_report(out: Path, data: dict) -> Path:
             rows = main[(name, split)]
             cells += [_sr(rows), "-" if name == "source" else _diff(rows, main[("source", split)])]
         t = summarise_rows(main[(name, "test_unseen")])
-        label = "Oracle prompt per domain (labelled, knows the domain)" if name == "oracle" else method(name).label
+        label = _label(name)
         lines.append(
             f"| {label} | "
             + " | ".join(cells)
@@ -157,7 +165,7 @@ def write_report(out: Path, data: dict) -> Path:
     lines += ["| method | split | wrong -> right | right -> wrong |", "|---|---|---|---|"]
     for (name, split), rows in sorted(main.items()):
         audit = [a for r in rows for a in r.get("audit", [])]
-        if audit and name not in ("source", "oracle"):
+        if audit and name not in ("source", "oracle", "oracle-prompt"):
             fixed = sum(1 for _k, agent, ref in audit if agent and not ref)
             broken = sum(1 for _k, agent, ref in audit if ref and not agent)
             lines.append(f"| {method(name).label} | {split} | {fixed} | {broken} |")
@@ -175,11 +183,17 @@ def write_report(out: Path, data: dict) -> Path:
             c = [g["cosine"] for g in grad if g["objective"] == obj]
             lines.append(f"| {obj} | {np.mean(c):+.3f} | {np.mean(np.array(c) > 0):.2f} | {len(c)} |")
     lines += ["", "## Labelled assets", ""]
-    lines += ["| split | domain | held-out accuracy (prompted / plain) | shared | fit s |", "|---|---|---|---|---|"]
-    for f in fits:
+    lines += [
+        "Fitted on 60 labelled episodes of 6 houses per domain, checked on 2 further houses; only token maps that "
+        "beat the unprompted policy there enter the shared libraries.",
+        "",
+        "| kind | split | domain | held-out step accuracy (with asset / plain) | shareable | fit s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in sorted(fits, key=lambda f: (f.get("asset", "prompt"), SPLITS.index(f["split"]), f["domain"])):
         h = f["heldout"]
         lines.append(
-            f"| {f['split']} | {f['domain']} | {h['accuracy']:.3f} / {h['plain_accuracy']:.3f} | "
+            f"| {f.get('asset', 'prompt')} | {f['split']} | {f['domain']} | {h['accuracy']:.3f} / {h['plain_accuracy']:.3f} | "
             f"{'yes' if f['shareable'] else 'no'} | {f['seconds']:.0f} |"
         )
     plot = _plot(out, main, shared, gate)
@@ -187,6 +201,14 @@ def write_report(out: Path, data: dict) -> Path:
     path = out / "digitnav.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _label(name: str) -> str:
+    extra = {
+        "oracle": "Oracle token map per domain (labelled, knows the domain)",
+        "oracle-prompt": "Oracle prompt per domain (the paper's asset; labelled, knows the domain)",
+    }
+    return extra.get(name) or method(name).label
 
 
 def _gates(shared):
@@ -278,7 +300,7 @@ def _fleet(f: dict) -> list[str]:
 
 def _per_family(main, shared, gate) -> list[str]:
     split = "test_unseen"
-    columns = [(n, main.get((n, split), [])) for n in (*MAIN_METHODS, "oracle")]
+    columns = [(n, main.get((n, split), [])) for n in (*MAIN_METHODS, "oracle-prompt", "oracle")]
     r = shared.get(("labelled", split, gate))
     if r is not None:
         columns.append(("shared labelled library", _headline(r["rows"])))
@@ -291,7 +313,7 @@ def _per_family(main, shared, gate) -> list[str]:
         for f in families:
             sub = [x for x in rows if x["family"] == f]
             cells.append(f"{100 * np.mean([x['success'] for x in sub]):.1f}" if sub else "-")
-        label = name if name not in dict.fromkeys(MAIN_METHODS) else method(name).label
+        label = name if name not in (*MAIN_METHODS, "oracle", "oracle-prompt") else _label(name)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
 
