@@ -67,7 +67,7 @@ def write_report(out: Path, data: dict) -> Path:
     lines += _findings(main, shared, gate, fits)
     lines += ["", "## Gates (every headline family x severity)", ""]
     lines += [
-        "A family x severity is used if (a) the frozen policy's SR falls to 40-65% and (b) the oracle prompt (fitted on "
+        "A family x severity passes if (a) the frozen policy's SR falls to 40-65% and (b) the oracle asset (fitted on "
         "labelled episodes of other houses of the domain) recovers at least half of the gap to clean.",
         "",
         "| split | domain | source SR | oracle token map SR | share of the gap recovered | (a) | (b) "
