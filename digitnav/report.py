@@ -65,6 +65,21 @@ def write_report(out: Path, data: dict) -> Path:
         "",
     ]
     lines += _findings(main, shared, gate, fits)
+    lines += ["", "## What changed from v1, and why", ""]
+    lines += [
+        "- **Observations shaped like DUET's.** v1 fused 3-6 candidate tokens; statistics over so few rows could not "
+        "address an environment. v2 shows a panorama of 14 views per node (navigable neighbours and distractor views) "
+        "plus one token per visited graph node, so a step carries 15-19 visual tokens of one kind; the instruction is "
+        "encoded separately and cross-attended in each of 4 fusion layers (C = 64). The statistics pool every visual "
+        "row and exclude STOP, declared through the adapter.",
+        "- **The policy is an ordinary nn.Module wrapped by HookedPolicy**, as a user wraps DUET (docs/duet.md).",
+        "- **Shifts act on the whole environment**: every image of a house through one domain; severities set so the "
+        "frozen policy loses SR (the gate table); pixel_shift stays as a control outside the headline.",
+        "- **A new house on every visit** of a domain, so reuse is transfer between houses, never memorising one.",
+        "- **Statistics**: every method on identical episodes; 95% bootstrap intervals over visits; paired differences.",
+        "- **Windows, abstention, a neutral start, labelled assets and token-map assets** in the client "
+        "(docs/method.md), each measured below; the paper's IDEA runs unchanged beside them.",
+    ]
     lines += ["", "## Gates (every headline family x severity)", ""]
     lines += [
         "A family x severity passes if (a) the frozen policy's SR falls to 40-65% and (b) the oracle asset (fitted on "
