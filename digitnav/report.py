@@ -59,7 +59,10 @@ def write_report(out: Path, data: dict) -> Path:
         "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
         "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
         f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
-        f"Abstention gate chosen on the val splits: **{gate}** (candidates {', '.join(map(str, _gates(shared)))}).",
+        f"Abstention gate chosen on the val splits: **{gate}** (candidates {', '.join(map(str, _gates(shared)))}). "
+        "Our default's other settings were fixed before the run; a val-only sweep of six variants "
+        "([digitnav_sweep.md](digitnav_sweep.md), `python benchmarks/digitnav_sweep.py`) found none that resolves from "
+        "another.",
         "",
         "## Findings",
         "",
