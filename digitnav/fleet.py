@@ -23,7 +23,7 @@ import secrets
 import sys
 import tempfile
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +56,14 @@ def parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="assetbridge demo", description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=3, help="agents from the start (default 3); one more joins late")
     p.add_argument(
-        "--episodes", type=int, default=30, help="episodes per agent (default 30); the late agent walks half"
+        "--episodes", type=int, default=60, help="episodes per agent (default 60); the late agent walks half"
+    )
+    p.add_argument(
+        "--gate",
+        type=float,
+        default=0.5,
+        help="abstention gate of the agents' bridges (default 0.5, the value chosen on the val splits in "
+        "reports/digitnav.md); 0 turns it off",
     )
     p.add_argument(
         "--method",
@@ -242,6 +249,8 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, doma
             agent = method(args.method).make(
                 source_statistics(WINDOW), library=library, seed=args.seed + i, neutral=neutral_asset().prompt
             )
+            if getattr(agent, "config", None) is not None and agent.config.window > 1:
+                agent.config = replace(agent.config, gate=args.gate or None)
             agent.agent_id = names[i]
             reference = SourceAgent(load_policy())
             for visit, index, episode in episodes:
@@ -358,7 +367,8 @@ def _write_report(args, runs: list[AgentRun], info: dict, shared: list[dict]) ->
         "# Fleet demo",
         "",
         f"Command: `assetbridge demo --agents {args.agents} --episodes {args.episodes} --method {args.method} "
-        f"--split {args.split} --environments {args.environments} --demonstrations {args.demonstrations} --seed {args.seed}`.",
+        f"--split {args.split} --environments {args.environments} --demonstrations {args.demonstrations} "
+        f"--gate {args.gate} --seed {args.seed}`.",
         "",
     ]
     for s in shared:
