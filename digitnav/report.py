@@ -62,7 +62,7 @@ def write_report(out: Path, data: dict) -> Path:
         f"Abstention gate chosen on the val splits: **{gate}** (candidates {', '.join(map(str, _gates(shared)))}). "
         "Our default's other settings were fixed before the run; a val-only sweep of six variants "
         "([digitnav_sweep.md](digitnav_sweep.md), `python benchmarks/digitnav_sweep.py`) found none that resolves from "
-        "another.",
+        "another. The sharing result on a fresh stream seed: [digitnav_seed_check.md](digitnav_seed_check.md).",
         "",
         "## Findings",
         "",
