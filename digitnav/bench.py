@@ -36,7 +36,7 @@ from .stats import paired_difference
 from .train import load_policy
 from .world import SPLITS, StreamConfig, Visit, make_stream, training_episodes
 
-LABELLED_HOUSES, LABELLED_EPISODES, HELDOUT_HOUSES = 6, 10, 2  # per domain: 60 labelled episodes, 2 held-out houses
+LABELLED_HOUSES, HELDOUT_HOUSES = 6, 2  # per domain: labelled episodes on 6 houses, 2 held-out houses
 GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
 FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)
 
@@ -47,6 +47,7 @@ class BenchConfig:
     stream: StreamConfig = StreamConfig()
     costly_visits: int = 1  # rounds walked by the paper-family methods (50 AdamW steps per uncovered step)
     fit_epochs: int = 30
+    labelled_episodes: int = 10  # per labelled house (60 per domain)
 
 
 def visit_key(visit: Visit) -> str:
@@ -179,8 +180,8 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = 
 
     pool = split_pools(0)[SPLIT_POOLS[split]]
     houses = [make_house(pool, domain, rng, f"fit-{i}") for i in range(LABELLED_HOUSES + HELDOUT_HOUSES)]
-    train = [e for h in houses[:LABELLED_HOUSES] for e in episodes_in(h, LABELLED_EPISODES, rng)]
-    held = [e for h in houses[LABELLED_HOUSES:] for e in episodes_in(h, LABELLED_EPISODES, rng)]
+    train = [e for h in houses[:LABELLED_HOUSES] for e in episodes_in(h, config.labelled_episodes, rng)]
+    held = [e for h in houses[LABELLED_HOUSES:] for e in episodes_in(h, config.labelled_episodes, rng)]
     start = time.perf_counter()
     fitted = fit_labelled_asset(
         load_policy(asset=asset),
@@ -504,6 +505,7 @@ def main(argv=None) -> int:
             stream=StreamConfig(domains_per_family=1, visits=1, episodes_per_visit=2, control=False),
             costly_visits=1,
             fit_epochs=2,
+            labelled_episodes=2,
         )
     from tqdm import tqdm
 
