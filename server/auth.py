@@ -43,6 +43,30 @@ class Principal:
             where = f" on library {library!r}" if library else ""
             raise Forbidden(f"key {self.key_id!r} (role {self.role}) may not {action}{where}")
 
+    def require_each(self, action: Action, libraries) -> None:
+        """require() on every library a request names (a path and body fields alike)."""
+        for library in libraries:
+            self.require(action, library)
+
+    def covers(self, role: Role, libraries) -> bool:
+        """A key with this role and scope has no right this principal lacks: an agent never
+        covers an admin, and a scoped principal covers only keys scoped within its own
+        libraries (never an unscoped one)."""
+        if role == "admin" and self.role != "admin":
+            return False
+        if self.libraries is None:
+            return True
+        return libraries is not None and set(libraries) <= self.libraries
+
+    def require_covers(self, role: Role, libraries) -> None:
+        if not self.covers(role, libraries):
+            scope = "every library" if libraries is None else f"libraries {sorted(libraries)}"
+            raise Forbidden(
+                f"key {self.key_id!r} (role {self.role}, libraries "
+                f"{'all' if self.libraries is None else sorted(self.libraries)}) may not manage a {role} key for "
+                f"{scope}: a key can only create, list or revoke keys within its own role and scope"
+            )
+
 
 def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode("utf-8")).hexdigest()

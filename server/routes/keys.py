@@ -1,4 +1,9 @@
-"""/v1/keys: admins create, list and revoke API keys. The secret is shown once."""
+"""/v1/keys: admins create, list and revoke API keys. The secret is shown once.
+
+A key only ever manages keys within its own role and scope (auth.Principal.covers):
+a scoped admin creates agent or admin keys for its own libraries, lists only those,
+and cannot see or revoke an unscoped key.
+"""
 
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ def key_out(row: ApiKeyRow) -> KeyOut:
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated)
 def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
     key.require("admin")
+    key.require_covers(body.role, body.libraries)
     with service.db.write() as session:
         row, secret = create_key(session, body.role, body.libraries)
         return KeyCreated(**key_out(row).model_dump(), key=secret)
@@ -34,7 +40,8 @@ def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
 def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
     key.require("admin")
     with service.db.read() as session:
-        return [key_out(r) for r in session.scalars(select(ApiKeyRow).order_by(ApiKeyRow.created_at))]
+        rows = session.scalars(select(ApiKeyRow).order_by(ApiKeyRow.created_at))
+        return [key_out(r) for r in rows if key.covers(r.role, r.libraries)]  # type: ignore[arg-type]
 
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
@@ -42,8 +49,8 @@ def revoke(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey
     key.require("admin")
     with service.db.write() as session:
         row = session.get(ApiKeyRow, key_id)
-        if row is None:
-            raise NotFound(f"key {key_id!r} not found")
+        if row is None or not key.covers(row.role, row.libraries):  # type: ignore[arg-type]
+            raise NotFound(f"key {key_id!r} not found")  # a key outside the caller's scope is not revealed
         session.delete(row)
     request.app.state.authenticator.forget()
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -14,7 +14,7 @@ router = APIRouter(prefix="/v1/libraries", tags=["libraries"], responses=ERRORS)
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=LibraryOut)
 def create_library(body: LibraryCreate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
-    key.require("admin")
+    key.require("admin", body.name)  # a scoped admin creates libraries only inside its scope
     return service.create_library(body, key)
 
 

@@ -47,6 +47,7 @@ async def import_library(
 @router.post("/merge", response_model=MergeResult)
 def merge_libraries(name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey) -> MergeResult:
     key.require("admin", name)
+    key.require_each("admin", body.sources)  # merging copies the sources' assets: the key must hold them too
     return service.merge(name, body.sources, key)
 
 

@@ -141,3 +141,43 @@ def test_keys_are_listed_without_secrets_revoked_and_stored_hashed(server, admin
         assert admin.delete(f"/v1/keys/{created['id']}").status_code == 204
         assert agent.get("/v1/libraries").status_code == 401
     assert admin.post("/v1/keys", json={"role": "root"}).status_code == 422
+
+
+def test_a_scoped_admin_cannot_gain_rights_through_keys_merges_or_new_libraries(server, admin, lib_name, rng):
+    """The escalation a scoped admin key had: minting an unscoped admin key, and copying
+    another library into its own by a merge. Each refused request changes nothing."""
+    mine, theirs = lib_name, lib_name + "-theirs"
+    make_library(admin, mine)
+    make_library(admin, theirs)
+    secret_asset = admin.post(f"/v1/libraries/{theirs}/assets", json=asset_body(rng)).json()["asset"]["id"]
+    scoped = admin.post("/v1/keys", json={"role": "admin", "libraries": [mine]}).json()
+    unscoped_agent = admin.post("/v1/keys", json={"role": "agent"}).json()
+    with server.client(scoped["key"]) as me:
+        before = {k["id"] for k in admin.get("/v1/keys").json()}
+        for body in (
+            {"role": "admin"},  # unscoped
+            {"role": "agent"},  # unscoped, even as an agent
+            {"role": "admin", "libraries": [mine, theirs]},
+            {"role": "agent", "libraries": [theirs]},
+        ):
+            r = me.post("/v1/keys", json=body)
+            assert r.status_code == 403 and "within its own role and scope" in r.json()["detail"], (body, r.text)
+        assert {k["id"] for k in admin.get("/v1/keys").json()} == before
+        assert me.post("/v1/keys", json={"role": "agent", "libraries": [mine]}).status_code == 201
+        assert me.post("/v1/keys", json={"role": "admin", "libraries": [mine]}).status_code == 201
+        # it sees and revokes only keys within its scope
+        listed = {k["id"] for k in me.get("/v1/keys").json()}
+        assert scoped["id"] in listed and unscoped_agent["id"] not in listed
+        assert me.delete(f"/v1/keys/{unscoped_agent['id']}").status_code == 404
+        with server.client(unscoped_agent["key"]) as still:
+            assert still.get("/v1/libraries").status_code == 200
+        # merging another library into its own would copy assets it may not read
+        r = me.post(f"/v1/libraries/{mine}/merge", json={"sources": [theirs]})
+        assert r.status_code == 403 and theirs in r.json()["detail"]
+        assert admin.get(f"/v1/libraries/{mine}").json()["size"] == 0
+        ids = [a["id"] for a in admin.get(f"/v1/libraries/{mine}/assets").json()["items"]]
+        assert secret_asset not in ids
+        # and it creates libraries only inside its scope
+        assert me.post("/v1/libraries", json={"name": lib_name + "-new", "feature_space": "x", "dim": 8,
+                                              "prompt_len": 2}).status_code == 403  # fmt: skip
+    assert admin.get(f"/v1/libraries/{lib_name}-new").status_code == 404
