@@ -81,12 +81,23 @@ def test_db_upgrade_current_and_keys_create_from_the_command_line(tmp_path):
         live.stop()
 
 
-def test_openapi_docs_are_served(tmp_path):
+def test_openapi_docs_are_served_without_a_cdn(tmp_path):
+    """An offline fleet LAN must still get working /docs and /redoc: every script and style
+    they load comes from this server."""
+    import re
+
     live = LiveServer(Settings(database_url=f"sqlite:///{tmp_path / 'docs.db'}")).start()
     try:
         with live.client(None) as anon:
             spec = anon.get("/openapi.json").json()
-            assert anon.get("/docs").status_code == 200
+            for page in ("/docs", "/redoc"):
+                html = anon.get(page)
+                assert html.status_code == 200
+                urls = re.findall(r'(?:src|href)="([^"]+)"', html.text)
+                assert any(u.endswith(".js") for u in urls), (page, urls)
+                for url in urls:
+                    assert url.startswith("/"), f"{page} loads {url} from outside the server"
+                    assert anon.get(url).status_code == 200, url
     finally:
         live.stop()
     assert "/v1/libraries/{name}/bridge" in spec["paths"]
