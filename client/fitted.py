@@ -70,13 +70,7 @@ def fit_labelled_asset(
     observations, actions = [o for o, _ in train], [int(a) for _, a in train]
     fitted = fit_prompt(policy, observations, actions, prompt_len, **fit)
     check = heldout_check(policy, fitted.prompt, [o for o, _ in heldout], [int(a) for _, a in heldout])
-    return FittedAsset(
-        prompt=fitted.prompt.float().numpy(),
-        stats=address(policy, observations, window),
-        uncertainty=float(check.loss),
-        heldout=check,
-        losses=fitted.losses,
-    )
+    return _asset(fitted, address(policy, observations, window), check)
 
 
 def share(library: AssetLibrary, asset: FittedAsset, agent_id: str | None = None) -> str | None:
@@ -99,10 +93,9 @@ def fit_neutral_asset(
     with torch.no_grad():
         agreed = [int(torch.argmax(policy(o, None).logits)) for o in rest]
     check = heldout_check(policy, fitted.prompt, rest, agreed)
-    return FittedAsset(
-        prompt=fitted.prompt.float().numpy(),
-        stats=address(policy, source_observations, window),
-        uncertainty=float(check.loss),
-        heldout=check,
-        losses=fitted.losses,
-    )
+    return _asset(fitted, address(policy, source_observations, window), check)
+
+
+def _asset(fitted, stats: np.ndarray, check: HeldOut) -> FittedAsset:
+    """The uncertainty of an asset fitted offline is its held-out cross-entropy."""
+    return FittedAsset(fitted.prompt.float().numpy(), stats, float(check.loss), check, fitted.losses)

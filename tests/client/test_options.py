@@ -58,17 +58,10 @@ def test_the_window_pools_the_last_w_steps_and_optimises_once_per_window(setup):
 def test_excluded_rows_never_reach_the_statistics():
     net, _ = frozen_policy()
     base = hooked(net)
-    without_first = HookedPolicy(
+    without_first = _tiny_hooked(
         net,
-        run=lambda model, obs: model(obs["candidates"], obs["instruction"]),
-        logits=lambda output, obs: output,
-        inject="layers.0",
-        watch=[f"layers.{i}" for i in range(LAYERS)],
-        strip=f"layers.{LAYERS - 1}",
-        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
         stat_rows=lambda obs: torch.arange(0, 1 + obs["candidates"].shape[0]),  # the instruction row too
         exclude_rows=lambda obs: torch.tensor([1]),  # ... but not the first candidate
-        dim=DIM,
     )
     o = cast(observation(3, n=5))
     with torch.no_grad():
@@ -202,7 +195,8 @@ def test_the_neutral_asset_keeps_the_decisions(setup):
     assert neutral.heldout.accuracy == 1.0  # agrees with pi_0 on the held-out fifth
 
 
-def _token_map_policy(net):
+def _tiny_hooked(net, **options):
+    """tiny_policy.hooked with adapter options of the step loop's."""
     return HookedPolicy(
         net,
         run=lambda model, obs: model(obs["candidates"], obs["instruction"]),
@@ -212,8 +206,12 @@ def _token_map_policy(net):
         strip=f"layers.{LAYERS - 1}",
         candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
         dim=DIM,
-        asset="token_map",
+        **options,
     )
+
+
+def _token_map_policy(net):
+    return _tiny_hooked(net, asset="token_map")
 
 
 def test_a_token_map_asset_is_the_identity_at_zero_and_maps_only_the_watched_rows():
