@@ -178,8 +178,7 @@ def optimise_prompt(
         d = discrepancy(out.layers, source, alpha)
         loss = d
         if reference is not None:
-            logp = torch.log_softmax(out.logits.double(), -1)
-            loss = d + keep_decision * torch.sum(reference.exp() * (reference - logp))
+            loss = d + keep_decision * kl_to_reference(reference, out.logits)
         losses.append(float(d.detach()))
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

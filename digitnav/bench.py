@@ -75,28 +75,26 @@ def _labelled_steps(episodes):
     ]
 
 
-@lru_cache(maxsize=2)
-def neutral_asset(asset: str = "token_map"):
-    """The source asset at the windowed Gamma_S: for token maps the identity (zeros), exactly neutral;
-    for prompts one fitted to reproduce pi_0 on clean steps."""
+@lru_cache(maxsize=1)
+def neutral_asset():
+    """The source asset of a token-map library: the identity (zeros), exactly neutral, at the windowed Gamma_S."""
     from assetbridge.client.adapt import HeldOut
-    from assetbridge.client.fitted import FittedAsset, address, fit_neutral_asset
+    from assetbridge.client.fitted import FittedAsset, address
 
     episodes = training_episodes(split_pools(0), 80, seed=98)
     observations = [o for e in episodes for o in _expert_observations(e)]
-    if asset == "prompt":
-        return fit_neutral_asset(load_policy(), observations, SPEC.prompt_len, WINDOW, epochs=15)
-    stats = address(load_policy(asset=asset), observations, WINDOW)
+    stats = address(load_policy(asset="token_map"), observations, WINDOW)
     return FittedAsset(np.zeros((4, SPEC.dim), np.float32), stats, 0.0, HeldOut(1.0, 1.0, 0.0, 0.0), [])
 
 
-def fresh_library(with_neutral: bool = True, asset: str = "token_map"):
+def fresh_library(with_neutral: bool = True):
+    """A token-map library with the windowed source statistics (and the neutral asset)."""
     from assetbridge.client import LocalLibrary
 
-    library = LocalLibrary(SPECS[asset])
+    library = LocalLibrary(SPECS["token_map"])
     library.set_source_stats(source_statistics(WINDOW))
     if with_neutral:
-        n = neutral_asset(asset)
+        n = neutral_asset()
         library.submit(n.prompt, n.stats, n.uncertainty, agent_id="neutral")
     return library
 
@@ -147,12 +145,13 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
     torch.manual_seed(config.seed)
     m = method(name)
     source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
-    library = fresh_library(asset=m.asset) if m.config is not None and m.config.init == "neutral" else None
+    neutral_start = m.config is not None and m.config.init == "neutral"  # our default: token maps
+    library = fresh_library() if neutral_start else None
     if library is None and m.config is not None:
         from assetbridge.client import LocalLibrary
 
         library = LocalLibrary(SPECS[m.asset])
-    neutral = neutral_asset(m.asset).prompt if m.config is not None and m.config.init == "neutral" else None
+    neutral = neutral_asset().prompt if neutral_start else None
     agent = m.make(source, library=library, seed=config.seed, neutral=neutral)
     start = time.perf_counter()
     rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
@@ -356,10 +355,13 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
             grads = {}
             for name in ("cross-entropy", "discrepancy", "entropy-kl"):
                 prompt = torch.as_tensor(neutral_asset().prompt, dtype=torch.float64).clone().requires_grad_(True)
-                outs = [policy(o, prompt) for o, _ in chunk]
                 if name == "cross-entropy":
                     loss = torch.stack([step_loss(policy, o, a, prompt) for o, a in chunk]).mean()
-                elif name == "discrepancy":
+                    (g,) = torch.autograd.grad(loss, prompt)
+                    grads[name] = g.flatten()
+                    continue
+                outs = [policy(o, prompt) for o, _ in chunk]
+                if name == "discrepancy":
                     loss = windowed_discrepancy([x.layers for x in outs], source, alpha)
                 else:
                     with torch.no_grad():

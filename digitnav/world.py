@@ -94,8 +94,7 @@ def make_house(pool: np.ndarray, domain: Domain, rng: np.random.Generator, house
     ids = rng.choice(pool, size=n + extra, replace=False)
     panoramas = []
     for u in range(n):
-        others = [r for r in range(n, n + extra)]
-        distractors = rng.choice(others, size=VIEWS - len(adjacency[u]), replace=False)
+        distractors = rng.choice(np.arange(n, n + extra), size=VIEWS - len(adjacency[u]), replace=False)
         slots = np.array([*adjacency[u], *distractors.tolist()])
         panoramas.append(slots[rng.permutation(VIEWS)])
     house = House(adjacency, ids, labels[ids], domain, house_id, panoramas)
