@@ -108,7 +108,8 @@ def main() -> int:
         "## Agent step",
         "",
         f"Command: `./dev bench agent_step` ({args.steps} timed steps per row, medians); one run on {platform.machine()}, "
-        f"CPU, torch {torch.__version__}, one thread. DigitNav policy: C = 64, M = 4 fusion layers, L = 4.",
+        f"CPU, torch {torch.__version__}, one thread. DigitNav-C v2 policy through HookedPolicy "
+        "(15-19 visual tokens a step): C = 64, M = 4 fusion layers, a prompt of L = 4 (the paper's step).",
         "",
         "| step | median (ms) | x plain forward | of which network (ms) | of which optimisation (ms) |",
         "|---|---|---|---|---|",
