@@ -220,12 +220,19 @@ class _Routes:
         """The library as safetensors bytes."""
         return self._execute(Call("GET", f"/v1/libraries/{name}/export", parse=lambda r: r.content, retry=True))
 
-    def import_library(self, name: str, data: bytes):
-        headers = {"Content-Type": "application/octet-stream"}
-        return self._execute(Call("POST", f"/v1/libraries/{name}/import", content=data, headers=headers))
+    def import_library(self, name: str, data: bytes, force: bool = False, idempotency_key: str | None = None):
+        """Import an exported file exactly once: retried safely under one Idempotency-Key; a file this
+        library already imported is refused (409) unless force."""
+        headers = {"Content-Type": "application/octet-stream", "Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        params = {"force": "true"} if force else None
+        call = Call("POST", f"/v1/libraries/{name}/import", params=params, content=data, headers=headers, retry=True)
+        return self._execute(call)
 
-    def merge_libraries(self, name: str, sources: Sequence[str]):
-        return self._execute(Call("POST", f"/v1/libraries/{name}/merge", json={"sources": list(sources)}))
+    def merge_libraries(self, name: str, sources: Sequence[str], idempotency_key: str | None = None):
+        """Merge the sources into this library once: retried safely under one Idempotency-Key."""
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
+        body = {"sources": list(sources)}
+        return self._execute(Call("POST", f"/v1/libraries/{name}/merge", json=body, headers=headers, retry=True))
 
     def events(self, name: str, cursor: str | None = None, limit: int = 100):
         return self._execute(Call("GET", f"/v1/libraries/{name}/events", params=_page(cursor, limit), retry=True))

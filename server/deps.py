@@ -48,3 +48,12 @@ CurrentKey = Annotated[Principal, Depends(current_key)]
 Cursor = Annotated[str | None, Query(max_length=512, description="next_cursor of the previous page")]
 Limit = Annotated[int, Query(ge=1, le=500, description="page size")]
 EncodingQuery = Annotated[Encoding, Query(description="tensor encoding of the answer")]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=256,
+        description="replays with the same key and body return the first answer and apply nothing again",
+    ),
+]

@@ -55,7 +55,7 @@ def documented(*statuses: int) -> dict[int | str, dict]:
         401: "missing or unknown API key",
         403: "the key's role or scope does not allow this",
         404: "no such library, asset or key",
-        409: "the name is taken",
+        409: "the name is taken, or this file was already imported (?force=true to import it again)",
         413: "request body over the limit",
         422: "a field is malformed or does not fit the library (the location names it)",
         503: "the database is unreachable; retry after Retry-After seconds",

@@ -162,3 +162,29 @@ class EventRow(Base):
     actor: Mapped[str] = mapped_column(String(64))
     detail: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ImportRow(Base):
+    """One library file imported into a library: what it was (checksum), where it came from, who and when."""
+
+    __tablename__ = "imports"
+    __table_args__ = (Index("ix_imports_library_checksum", "library_id", "checksum"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    library_id: Mapped[int] = mapped_column(ForeignKey("libraries.id", ondelete="CASCADE"))
+    checksum: Mapped[str] = mapped_column(String(64))  # sha256 of the file's bytes
+    deployment: Mapped[str | None] = mapped_column(String(64), nullable=True)  # the exporting deployment's id
+    exported_library: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    exported_version: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    actor: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DeploymentRow(Base):
+    """This deployment's stable id (one row, made on first use), written into every export."""
+
+    __tablename__ = "deployment"
+
+    slot: Mapped[int] = mapped_column(Integer, primary_key=True)  # always 1: a second insert fails, so workers agree
+    id: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)

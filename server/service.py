@@ -10,7 +10,9 @@ a per-process cache of core.Library keyed by library version.
 from __future__ import annotations
 
 import hashlib
+import json
 import threading
+import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -44,7 +46,7 @@ from . import storage
 from .auth import Principal
 from .db import Database
 from .errors import Conflict, NotFound, Unprocessable
-from .models import AssetRow, EventRow, IdempotencyRow, LibraryRow, utcnow
+from .models import AssetRow, DeploymentRow, EventRow, IdempotencyRow, ImportRow, LibraryRow, utcnow
 
 
 @dataclass
@@ -118,10 +120,68 @@ def submission_hash(body: AssetSubmission) -> str:
     return digest.hexdigest()
 
 
+def _text(value) -> str | None:
+    return None if value is None else str(value)[:64]
+
+
+def _integer(value) -> int | None:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def _hash(kind: str, payload: bytes) -> str:
+    """The request hash an Idempotency-Key is bound to: the operation and its body."""
+    return hashlib.sha256(kind.encode() + b"\0" + payload).hexdigest()
+
+
 class LibraryService:
     def __init__(self, db: Database) -> None:
         self.db = db
         self.cache = BridgeCache()
+        self._deployment: str | None = None
+
+    def deployment_id(self) -> str:
+        """This deployment's stable id: made once (the first worker to ask wins), then read."""
+        if self._deployment is None:
+            with self.db.read() as session:
+                row = session.scalars(select(DeploymentRow)).first()
+            if row is None:
+                try:
+                    with self.db.write() as session:
+                        session.add(DeploymentRow(slot=1, id=f"dep_{uuid.uuid4().hex[:20]}", created_at=utcnow()))
+                except IntegrityError:
+                    pass  # another worker made it first
+                with self.db.read() as session:
+                    row = session.scalars(select(DeploymentRow)).one()
+            self._deployment = row.id
+        return self._deployment
+
+    # ---- idempotency -------------------------------------------------------------
+
+    @staticmethod
+    def _replay(session: Session, row: LibraryRow, key: str | None, request_hash: str) -> dict | None:
+        """The stored answer for this Idempotency-Key, None if the key is new; 422 if it came with another body."""
+        if not key:
+            return None
+        previous = session.scalars(
+            select(IdempotencyRow).where(IdempotencyRow.library_id == row.id, IdempotencyRow.key == key)
+        ).first()
+        if previous is None:
+            return None
+        if previous.request_hash != request_hash:
+            raise Unprocessable(
+                "this Idempotency-Key was used with a different body",
+                ("header", "Idempotency-Key"),
+                "idempotency_conflict",
+            )
+        return previous.response
+
+    @staticmethod
+    def _remember(session: Session, row: LibraryRow, key: str | None, request_hash: str, response: dict) -> None:
+        if key:
+            session.add(IdempotencyRow(library_id=row.id, key=key, request_hash=request_hash, response=response))
 
     # ---- libraries ---------------------------------------------------------------
 
@@ -251,20 +311,9 @@ class LibraryService:
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             body.check_spec(row.spec())
-            if idempotency_key:
-                previous = session.scalars(
-                    select(IdempotencyRow).where(
-                        IdempotencyRow.library_id == row.id, IdempotencyRow.key == idempotency_key
-                    )
-                ).first()
-                if previous is not None:
-                    if previous.request_hash != request_hash:
-                        raise Unprocessable(
-                            "this Idempotency-Key was used with a different body",
-                            ("header", "Idempotency-Key"),
-                            "idempotency_conflict",
-                        )
-                    return previous.response, None
+            replay = self._replay(session, row, idempotency_key, request_hash)
+            if replay is not None:
+                return replay, None
             incoming = Asset(
                 id=new_asset_id(),
                 prompt=body.prompt.array,
@@ -277,10 +326,7 @@ class LibraryService:
             response = SubmitResponse(
                 action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version
             ).model_dump(mode="json")
-            if idempotency_key:
-                session.add(
-                    IdempotencyRow(library_id=row.id, key=idempotency_key, request_hash=request_hash, response=response)
-                )
+            self._remember(session, row, idempotency_key, request_hash, response)
             return response, outcome.action
 
     def _submit_locked(
@@ -396,16 +442,40 @@ class LibraryService:
             "version": row.version,
             "submissions": row.submissions,
             "exported_at": utcnow().isoformat(),
+            "deployment": self.deployment_id(),
         }
         return LibraryFile.from_library(library, provenance).encode()
 
-    def import_file(self, name: str, data: bytes, actor: Principal) -> MergeResult:
+    def import_file(
+        self, name: str, data: bytes, actor: Principal, idempotency_key: str | None = None, force: bool = False
+    ) -> tuple[dict, bool]:
+        """Absorb a library file once. Returns (MergeResult JSON, replayed).
+
+        The same Idempotency-Key with the same file replays the first answer; a file this
+        library has already imported (same sha256) is refused with 409 unless force."""
+        checksum = hashlib.sha256(data).hexdigest()
         try:
             incoming = LibraryFile.decode(data)
         except LibraryFileError as exc:
             raise Unprocessable(str(exc), ("body",), "library_file") from None
+        request_hash = _hash("import", checksum.encode())
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
+            replay = self._replay(session, row, idempotency_key, request_hash)
+            if replay is not None:
+                return replay, True
+            if not force:
+                earlier = session.scalars(
+                    select(ImportRow)
+                    .where(ImportRow.library_id == row.id, ImportRow.checksum == checksum)
+                    .order_by(ImportRow.id)
+                ).first()
+                if earlier is not None:
+                    raise Conflict(
+                        f"this file (sha256 {checksum[:16]}...) was already imported into {name!r} at "
+                        f"{earlier.created_at.isoformat()} by key {earlier.actor}; importing it again would count its "
+                        "assets twice. Add ?force=true to import it anyway"
+                    )
             try:
                 incoming.check_fits(row.spec())
             except LibraryFileError as exc:
@@ -417,17 +487,49 @@ class LibraryService:
                     incoming.source_stats.shape[0],
                 )
                 row.touch()
-            storage.record_event(
-                session, name, "imported", actor.key_id, provenance=incoming.provenance, version=row.version, **tally
+            origin = incoming.provenance or {}
+            record = ImportRow(
+                library_id=row.id,
+                checksum=checksum,
+                deployment=_text(origin.get("deployment")),
+                exported_library=_text(origin.get("library")),
+                exported_version=_integer(origin.get("version")),
+                actor=actor.key_id,
+                created_at=utcnow(),
             )
-            return MergeResult(library_version=row.version, **tally)
+            session.add(record)
+            storage.record_event(
+                session,
+                name,
+                "imported",
+                actor.key_id,
+                provenance=incoming.provenance,
+                checksum=checksum,
+                deployment=record.deployment,
+                exported_version=record.exported_version,
+                forced=bool(force),
+                version=row.version,
+                **tally,
+            )
+            response = MergeResult(library_version=row.version, **tally).model_dump(mode="json")
+            self._remember(session, row, idempotency_key, request_hash, response)
+            return response, False
 
-    def merge(self, name: str, sources: list[str], actor: Principal) -> MergeResult:
+    def merge(
+        self, name: str, sources: list[str], actor: Principal, idempotency_key: str | None = None
+    ) -> tuple[dict, bool]:
+        """Absorb the sources' assets. Returns (MergeResult JSON, replayed); the same Idempotency-Key
+        with the same sources replays the first answer instead of merging twice."""
+        unique = list(dict.fromkeys(sources))
+        request_hash = _hash("merge", json.dumps(unique).encode())
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
+            replay = self._replay(session, row, idempotency_key, request_hash)
+            if replay is not None:
+                return replay, True
             spec = row.spec()
             assets: list[Asset] = []
-            for source in dict.fromkeys(sources):
+            for source in unique:
                 if source == name:
                     raise Unprocessable("a library cannot be merged into itself", ("body", "sources"))
                 other = storage.get_library(session, source)
@@ -440,15 +542,11 @@ class LibraryService:
                 assets.extend(r.to_core() for r in storage.asset_rows(session, other.id))
             tally = self._absorb(session, row, assets, actor)
             storage.record_event(
-                session,
-                name,
-                "merged_from",
-                actor.key_id,
-                sources=list(dict.fromkeys(sources)),
-                version=row.version,
-                **tally,
+                session, name, "merged_from", actor.key_id, sources=unique, version=row.version, **tally
             )
-            return MergeResult(library_version=row.version, **tally)
+            response = MergeResult(library_version=row.version, **tally).model_dump(mode="json")
+            self._remember(session, row, idempotency_key, request_hash, response)
+            return response, False
 
     def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
         """Submit assets heaviest first (stable), each carrying its count, under row's budget."""

@@ -4,25 +4,16 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Path, Query, Response, status
+from fastapi import APIRouter, Path, Query, Response, status
 from fastapi.responses import JSONResponse
 
 from assetbridge.schemas import ID_PATTERN, AssetOut, AssetPage, AssetSubmission, LibraryName, SubmitResponse
 
-from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, MetricsDep, ServiceDep
+from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, Limit, MetricsDep, ServiceDep
 from ..errors import ERRORS
 
 router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"], responses=ERRORS)
 
-IdempotencyKey = Annotated[
-    str | None,
-    Header(
-        alias="Idempotency-Key",
-        min_length=1,
-        max_length=256,
-        description="replays with the same key and body return the first answer",
-    ),
-]
 AssetId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 Include = Annotated[Literal["tensors"] | None, Query(description="include=tensors adds prompt, mean and std")]
 

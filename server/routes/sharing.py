@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import EventOut, LibraryName, MergeRequest, MergeResult, Page
 
-from ..deps import CurrentKey, Cursor, Limit, ServiceDep, SettingsDep
+from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
 from ..errors import ERRORS, PayloadTooLarge
 
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ERRORS)
+
+Force = Annotated[
+    bool, Query(description="import a file this library has already imported (same sha256); its assets count twice")
+]
+
+
+def _answer(response: dict, replayed: bool) -> JSONResponse:
+    return JSONResponse(response, headers={"Idempotent-Replay": "true"} if replayed else None)
 
 
 @router.get("/export", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}})
@@ -32,8 +43,17 @@ def export_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> R
     },
 )
 async def import_library(
-    name: LibraryName, request: Request, service: ServiceDep, settings: SettingsDep, key: CurrentKey
-) -> MergeResult:
+    name: LibraryName,
+    request: Request,
+    service: ServiceDep,
+    settings: SettingsDep,
+    key: CurrentKey,
+    idempotency_key: IdempotencyKey = None,
+    force: Force = False,
+) -> JSONResponse:
+    """Absorb an exported library file under this library's budget, exactly once: a file already
+    imported here (same sha256) is refused with 409 unless force=true; a retry with the same
+    Idempotency-Key returns the first answer."""
     key.require("admin", name)
     chunks, total = [], 0
     async for chunk in request.stream():
@@ -41,14 +61,17 @@ async def import_library(
         if total > settings.max_import_bytes:
             raise PayloadTooLarge(f"library file exceeds {settings.max_import_bytes} bytes")
         chunks.append(chunk)
-    return await run_in_threadpool(service.import_file, name, b"".join(chunks), key)
+    return _answer(*await run_in_threadpool(service.import_file, name, b"".join(chunks), key, idempotency_key, force))
 
 
 @router.post("/merge", response_model=MergeResult)
-def merge_libraries(name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey) -> MergeResult:
+def merge_libraries(
+    name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey, idempotency_key: IdempotencyKey = None
+) -> JSONResponse:
+    """Absorb the sources' assets; a retry with the same Idempotency-Key returns the first answer."""
     key.require("admin", name)
     key.require_each("admin", body.sources)  # merging copies the sources' assets: the key must hold them too
-    return service.merge(name, body.sources, key)
+    return _answer(*service.merge(name, body.sources, key, idempotency_key))
 
 
 @router.get("/events", response_model=Page[EventOut])

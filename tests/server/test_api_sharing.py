@@ -154,3 +154,66 @@ def test_mutated_exports_posted_to_import_are_422_and_change_nothing(admin, fill
     r = admin.post(f"/v1/libraries/{filled}/import", content=body, headers={"Content-Type": "application/octet-stream"})
     assert r.status_code == 422, (kind, r.status_code, r.text[:300])
     assert snapshot(admin, filled) == before
+
+
+def test_an_import_applies_once_a_retry_replays_and_a_second_copy_needs_force(admin, filled, lib_name):
+    data = admin.get(f"/v1/libraries/{filled}/export").content
+    target = lib_name + "-once"
+    make_library(admin, target, k_max=16)
+    first = admin.post(f"/v1/libraries/{target}/import", content=data, headers={"Idempotency-Key": "copy-1"})
+    assert first.status_code == 200 and first.json()["added"] == 4
+    before = snapshot(admin, target)
+    # a retry of the same request (lost answer): the first answer again, nothing applied
+    again = admin.post(f"/v1/libraries/{target}/import", content=data, headers={"Idempotency-Key": "copy-1"})
+    assert again.status_code == 200 and again.json() == first.json() and again.headers["Idempotent-Replay"] == "true"
+    assert snapshot(admin, target) == before
+    # the same key with another file: 422 naming the header, nothing applied
+    other = admin.get(f"/v1/libraries/{target}/export").content
+    clash = admin.post(f"/v1/libraries/{target}/import", content=other, headers={"Idempotency-Key": "copy-1"})
+    assert clash.status_code == 422 and clash.json()["detail"][0]["loc"] == ["header", "Idempotency-Key"]
+    # the same file again without a key (or with a new one): 409, nothing applied
+    for headers in ({}, {"Idempotency-Key": "copy-2"}):
+        dup = admin.post(f"/v1/libraries/{target}/import", content=data, headers=headers)
+        assert dup.status_code == 409 and "force=true" in dup.json()["detail"], dup.text
+    assert snapshot(admin, target) == before
+    lib = admin.get(f"/v1/libraries/{target}").json()
+    assert lib["size"] == 4 and lib["submissions"] == 4
+    # force: imported again, on purpose
+    forced = admin.post(f"/v1/libraries/{target}/import", params={"force": "true"}, content=data)
+    assert forced.status_code == 200 and admin.get(f"/v1/libraries/{target}").json()["submissions"] == 8
+
+
+def test_imports_are_recorded_with_their_origin_and_exports_carry_the_deployment(admin, filled, lib_name):
+    data = admin.get(f"/v1/libraries/{filled}/export").content
+    deployment = LibraryFile.decode(data).provenance["deployment"]
+    assert deployment.startswith("dep_")
+    assert (
+        LibraryFile.decode(admin.get(f"/v1/libraries/{filled}/export").content).provenance["deployment"] == deployment
+    )
+    target = lib_name + "-rec"
+    make_library(admin, target)
+    admin.post(f"/v1/libraries/{target}/import", content=data)
+    event = [e for e in admin.get(f"/v1/libraries/{target}/events").json()["items"] if e["kind"] == "imported"][-1]
+    import hashlib
+
+    assert event["detail"]["checksum"] == hashlib.sha256(data).hexdigest()
+    assert event["detail"]["deployment"] == deployment and event["detail"]["forced"] is False
+    assert event["detail"]["exported_version"] == admin.get(f"/v1/libraries/{filled}").json()["version"]
+    assert event["actor"] == "env-admin"
+
+
+def test_a_merge_retried_under_its_idempotency_key_applies_once(admin, lib_name, rng):
+    source, target = lib_name + "-src", lib_name + "-dst"
+    make_library(admin, source)
+    make_library(admin, target)
+    for _ in range(3):
+        admin.post(f"/v1/libraries/{source}/assets", json=asset_body(rng))
+    first = admin.post(f"/v1/libraries/{target}/merge", json={"sources": [source]}, headers={"Idempotency-Key": "m-1"})
+    again = admin.post(f"/v1/libraries/{target}/merge", json={"sources": [source]}, headers={"Idempotency-Key": "m-1"})
+    assert first.status_code == again.status_code == 200 and again.json() == first.json()
+    assert again.headers["Idempotent-Replay"] == "true"
+    assert admin.get(f"/v1/libraries/{target}").json()["submissions"] == 3
+    other = admin.post(
+        f"/v1/libraries/{target}/merge", json={"sources": [source, target]}, headers={"Idempotency-Key": "m-1"}
+    )
+    assert other.status_code == 422
