@@ -392,7 +392,10 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
             [fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]]
         )
 
-    tag = json.dumps(asdict(config), sort_keys=True)
+    from .world import CONTROL_DOMAINS, SPLIT_DOMAINS
+
+    # the families are part of what a cached run measured: changing them invalidates the cache
+    tag = json.dumps([asdict(config), SPLIT_DOMAINS, CONTROL_DOMAINS], sort_keys=True)
     if cache is not None and cache.exists():
         for line in cache.read_text().splitlines():
             row = json.loads(line)

@@ -140,7 +140,7 @@ def main(argv=None) -> int:
 def _domains(args):
     from .world import split_domains
 
-    config = StreamConfig(domains_per_family=1, control=False)
+    config = StreamConfig(domains_per_family=max(1, args.environments), control=False)
     return [d for d, _ in split_domains(args.split, config, args.seed)][: args.environments]
 
 

@@ -16,10 +16,17 @@ FAMILIES = (
     "brightness",
     "pixel_shift",
     "occlusion",
-    "camera",  # feature level: a fixed random affine map on the visual tokens
+    "camera",  # feature level: a fixed random affine map on the visual tokens (rotation, scale, bias)
+    "sensor",  # feature level: a fixed per-channel gain (some channels reversed) and offset of the visual tokens
+    "crosstalk",  # feature level: channels leak into each other through a fixed rank-8 map, plus an offset
     "motion_blur",  # a directional smear (horizontal or vertical, fixed per domain)
     "dead_pixels",  # a damaged sensor: a fixed set of pixels (per domain) always reads 0
+    "gamma",  # a sensor's tone curve: x -> x ** gamma, darkening the strokes
+    "uneven_light",  # a fixed lighting ramp per domain: the image fades towards one side
 )
+
+
+FEATURE_FAMILIES = ("camera", "sensor", "crosstalk")  # act on the visual tokens, not the pixels
 
 
 @lru_cache(maxsize=1)
@@ -62,7 +69,7 @@ class Domain:
         """Corrupt (n, 8, 8) images in [0, 1]; per-image randomness from rng."""
         s = self.severity
         x = images.astype(np.float32).copy()
-        if self.family in ("clean", "camera"):
+        if self.family == "clean" or self.family in FEATURE_FAMILIES:
             return x
         if self.family == "gaussian_noise":
             x = x + rng.normal(scale=[0.15, 0.25, 0.35, 0.45, 0.6][s - 1], size=x.shape)
@@ -90,6 +97,14 @@ class Domain:
         elif self.family == "dead_pixels":
             mask = np.random.default_rng(self.seed).random((8, 8)) < [0.3, 0.45, 0.6, 0.7, 0.8][s - 1]
             x[:, mask] = 0.0
+        elif self.family == "gamma":
+            x = x ** [1.5, 2.2, 3.0, 4.0, 6.0][s - 1]
+        elif self.family == "uneven_light":
+            angle = np.random.default_rng(self.seed).uniform(0, 2 * np.pi)
+            yy, xx = np.mgrid[0:8, 0:8] / 7.0 - 0.5
+            ramp = (np.cos(angle) * xx + np.sin(angle) * yy) / 0.71 + 0.5  # 0..1 across the image
+            strength = [0.4, 0.6, 0.75, 0.85, 0.95][s - 1]
+            x = x * (1 - strength * np.clip(ramp, 0, 1))[None]
         elif self.family == "occlusion":
             size = [3, 4, 5, 5, 6][s - 1]
             for img in x:
@@ -100,14 +115,28 @@ class Domain:
         return np.clip(x, 0.0, 1.0).astype(np.float32)
 
     def token_map(self, dim: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The camera family's fixed affine map on visual tokens: (A (C, C), b (C,)), else None."""
-        if self.family != "camera":
+        """A feature-level family's fixed affine map on visual tokens, v -> v @ A + b: (A (C, C), b (C,)), else None."""
+        if self.family not in FEATURE_FAMILIES:
             return None
-        rng = np.random.default_rng(10_000 + self.seed)
-        strength = [0.3, 0.5, 0.7, 0.78, 0.85][self.severity - 1]
-        q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
-        a = (1 - strength) * np.eye(dim) + strength * q * rng.uniform(0.6, 1.4, size=dim)
-        b = strength * rng.normal(size=dim)
+        s = self.severity - 1
+        if self.family == "camera":
+            rng = np.random.default_rng(10_000 + self.seed)
+            strength = [0.3, 0.5, 0.7, 0.78, 0.85][s]
+            q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
+            a = (1 - strength) * np.eye(dim) + strength * q * rng.uniform(0.6, 1.4, size=dim)
+            b = strength * rng.normal(size=dim)
+        elif self.family == "sensor":
+            rng = np.random.default_rng(20_000 + self.seed)
+            flipped = [0.1, 0.2, 0.3, 0.4, 0.5][s]  # share of channels whose polarity is reversed
+            signs = np.where(rng.random(dim) < flipped, -1.0, 1.0)
+            a = np.diag(signs * np.exp(0.5 * rng.normal(size=dim)))
+            b = 0.5 * rng.normal(size=dim)
+        else:  # crosstalk
+            rng = np.random.default_rng(30_000 + self.seed)
+            strength = [0.3, 0.45, 0.6, 0.75, 0.9][s]
+            u, v = rng.normal(size=(dim, 8)) / np.sqrt(dim), rng.normal(size=(8, dim))
+            a = np.eye(dim) + strength * u @ v
+            b = strength * rng.normal(size=dim)
         return a.astype(np.float32), b.astype(np.float32)
 
 

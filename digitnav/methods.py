@@ -68,13 +68,14 @@ MAIN_METHODS = tuple(METHODS)
 
 
 class FixedPromptAgent:
-    """The oracle row: acts with the prompt fitted on labelled episodes of the current domain
-    (the benchmark tells it the domain; no agent can know that)."""
+    """The oracle row: acts with the asset fitted on labelled episodes of the current domain
+    (the benchmark tells it the domain; no agent can know that). Any benchmark's policy may be
+    given (BabyAI-C uses this too); the default is the DigitNav policy for that asset kind."""
 
     name = "oracle"
 
-    def __init__(self, prompts: dict[str, np.ndarray], asset: str = "prompt") -> None:
-        self.policy = load_policy(asset=asset)
+    def __init__(self, prompts: dict[str, np.ndarray], asset: str = "prompt", policy=None) -> None:
+        self.policy = policy if policy is not None else load_policy(asset=asset)
         self.prompts = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in prompts.items()}
         self.prompt: torch.Tensor | None = None
         self._step = 0

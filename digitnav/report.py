@@ -53,9 +53,12 @@ def write_report(out: Path, data: dict) -> Path:
         f"{st['episodes_per_visit']} episodes per visit. The costly paper-family methods (50 AdamW steps per uncovered step) "
         f"walk the first {cfg['costly_visits']} rounds only, and every comparison with them is paired on those episodes.",
         "Shared assets, oracles and our default use token-map assets (docs/method.md); the paper-family methods keep "
-        "the paper's prompts. Disclosure: before this run, the token-map fit (same settings as here) was probed on one "
-        "val family (blur-5, where its learning rate was set) and then on camera-4, motion_blur-5 and pixel_shift-3 of "
-        "test_unseen; no setting was changed after that probe.",
+        "the paper's prompts. Disclosure: the families were chosen by their gate alone "
+        "([digitnav_gate_probe.md](digitnav_gate_probe.md): only the frozen policy and the oracle run, on the split "
+        "each family then joined, test_unseen included, since the gate is part of the benchmark's definition). Our "
+        "default's settings (window, gate 0.7, objective, steps) were fixed on the previous val families (brightness-5, "
+        "dead_pixels-5, blur-5, salt_pepper-5) and were not re-tuned for these; the token-map fit's learning rate was "
+        "set on blur-5.",
         "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
         "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
         f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
@@ -78,6 +81,11 @@ def write_report(out: Path, data: dict) -> Path:
         "- **The policy is an ordinary nn.Module wrapped by HookedPolicy**, as a user wraps DUET (docs/duet.md).",
         "- **Shifts act on the whole environment**: every image of a house through one domain; severities set so the "
         "frozen policy loses SR (the gate table); pixel_shift stays as a control outside the headline.",
+        "- **Only gated families in the headline.** On this policy no pixel-level family passes both gates "
+        "([digitnav_gate_probe.md](digitnav_gate_probe.md)): intensity shifts are absorbed by the encoder's LayerNorm "
+        "and blur or noise destroy what no asset restores. The headline families are feature-level (camera, "
+        "crosstalk, sensor: fixed maps of the visual tokens, as another camera behind a frozen backbone would give); "
+        "one family per split, 4 domains each, so every family has 24 visits.",
         "- **A new house on every visit** of a domain, so reuse is transfer between houses, never memorising one.",
         "- **Statistics**: every method on identical episodes; 95% bootstrap intervals over visits; paired differences.",
         "- **Windows, abstention, a neutral start, labelled assets and token-map assets** in the client "

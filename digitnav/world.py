@@ -140,13 +140,16 @@ def episodes_in(house: House, count: int, rng: np.random.Generator) -> list[Epis
 # ---- splits and streams ----------------------------------------------------------
 
 # Disjoint corruption families per split; each entry is (family, severity). Chosen by the
-# gate (reports/digitnav.md, "Gates"): the frozen policy's SR falls to 40-65% and an
-# oracle prompt recovers at least half the gap. pixel_shift is the control that no
-# prompt fixes, kept outside the headline averages.
+# gate (reports/digitnav_gate_probe.md, re-measured in reports/digitnav.md): the frozen
+# policy's SR falls to 40-65% and an oracle asset recovers at least half the gap. On this
+# policy only the feature-level families pass: the pixel-level ones are either absorbed
+# by the encoder's LayerNorm (contrast, brightness, gamma, lighting) or destroy what no
+# asset can restore (blur, noise, dead pixels). pixel_shift is the control that no asset
+# fixes, kept outside the headline averages.
 SPLIT_DOMAINS = {
-    "val_seen": (("brightness", 5), ("dead_pixels", 5)),
-    "val_unseen": (("blur", 5), ("salt_pepper", 5)),
-    "test_unseen": (("camera", 4), ("motion_blur", 5)),
+    "val_seen": (("sensor", 3),),
+    "val_unseen": (("crosstalk", 5),),
+    "test_unseen": (("camera", 5),),
 }
 CONTROL_DOMAINS = {"test_unseen": (("pixel_shift", 3),)}
 SPLIT_POOLS = {"train": "train", "val_seen": "seen", "val_unseen": "unseen", "test_unseen": "unseen"}
@@ -155,7 +158,7 @@ SPLITS = ("val_seen", "val_unseen", "test_unseen")
 
 @dataclass(frozen=True)
 class StreamConfig:
-    domains_per_family: int = 2  # distinct seeds of each (family, severity): the domains
+    domains_per_family: int = 4  # distinct seeds of each (family, severity): the domains (controls: at most 2)
     visits: int = 6  # visits of each domain, a new house each time
     episodes_per_visit: int = 25
     control: bool = True  # add the split's control domains
@@ -179,7 +182,7 @@ def split_domains(split: str, config: StreamConfig, seed: int) -> list[tuple[Dom
     if config.control:
         entries += [(e, True) for e in CONTROL_DOMAINS.get(split, ())]
     for (family, severity), control in entries:
-        for k in range(config.domains_per_family):
+        for k in range(min(2, config.domains_per_family) if control else config.domains_per_family):
             domain_seed = zlib.crc32(f"{split}/{family}/{seed}/{k}".encode()) % 100_000
             out.append((Domain(family, severity, seed=domain_seed), control))
     return out

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from assetbridge.client import SourceAgent, StepResult, StepTrace
-from assetbridge.digitnav.images import FAMILIES, Domain, digits, split_pools
+from assetbridge.digitnav.images import FAMILIES, FEATURE_FAMILIES, Domain, digits, split_pools
 from assetbridge.digitnav.navigate import run_episode, summarise
 from assetbridge.digitnav.policy import observe
 from assetbridge.digitnav.train import load_policy
@@ -31,7 +31,7 @@ def test_the_digits_are_real_and_the_pools_disjoint():
     assert set(labels[pools["unseen"]]) == set(range(10))
 
 
-@pytest.mark.parametrize("family", [f for f in FAMILIES if f not in ("clean", "camera")])
+@pytest.mark.parametrize("family", [f for f in FAMILIES if f != "clean" and f not in FEATURE_FAMILIES])
 def test_every_corruption_changes_images_and_stays_in_range(family):
     images = digits()[0][:20]
     out = Domain(family, 4, seed=1).render(images, np.random.default_rng(0))
@@ -39,10 +39,17 @@ def test_every_corruption_changes_images_and_stays_in_range(family):
     assert 0 <= out.min() and out.max() <= 1 and not np.allclose(out, images)
 
 
-def test_camera_is_a_fixed_affine_map_on_visual_tokens():
-    a, b = Domain("camera", 3, seed=2).token_map(64)
-    a2, b2 = Domain("camera", 3, seed=2).token_map(64)
+@pytest.mark.parametrize("family", FEATURE_FAMILIES)
+def test_feature_level_families_are_fixed_affine_maps_on_visual_tokens(family):
+    a, b = Domain(family, 3, seed=2).token_map(64)
+    a2, b2 = Domain(family, 3, seed=2).token_map(64)
+    a3, _ = Domain(family, 3, seed=3).token_map(64)
     assert a.shape == (64, 64) and b.shape == (64,) and np.array_equal(a, a2) and np.array_equal(b, b2)
+    assert not np.allclose(a, a3), "two domains of one family differ"
+    images = digits()[0][:5]
+    assert np.array_equal(Domain(family, 3).render(images, np.random.default_rng(0)), images), (
+        "the pixels are untouched"
+    )
     assert Domain("blur", 3).token_map(64) is None
 
 
@@ -99,6 +106,34 @@ def test_the_headline_domains_lower_the_frozen_policy_into_the_gate(split):
             house = make_house(split_pools(0)[SPLIT_POOLS[split]], Domain(family, severity, seed=500 + h), rng, "g")
             results += [run_episode(SourceAgent(policy), e) for e in episodes_in(house, 8, rng)]
         assert 25 <= summarise(results)["SR"] <= 80, (family, summarise(results)["SR"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("split", ["val_seen", "val_unseen", "test_unseen"])
+def test_an_oracle_asset_recovers_much_of_each_headline_familys_gap(split):
+    """Gate (b) on freshly generated houses: a token map fitted on labelled episodes of other houses
+    of a domain lifts new houses of it (half of the gap in the report; a third here, with a short fit
+    and 48 episodes)."""
+    from assetbridge.client.fitted import fit_labelled_asset
+    from assetbridge.digitnav.bench import _labelled_steps
+    from assetbridge.digitnav.methods import FixedPromptAgent
+    from assetbridge.digitnav.world import SPLIT_DOMAINS, SPLIT_POOLS, episodes_in
+
+    pool = split_pools(0)[SPLIT_POOLS[split]]
+    rng = np.random.default_rng(321)
+    for family, severity in SPLIT_DOMAINS[split]:
+        domain = Domain(family, severity, seed=900)
+        train = [e for h in range(4) for e in episodes_in(make_house(pool, domain, rng, f"fit-{h}"), 10, rng)]
+        held = episodes_in(make_house(pool, domain, rng, "held"), 10, rng)
+        fitted = fit_labelled_asset(
+            load_policy(asset="token_map"), _labelled_steps(train), _labelled_steps(held), 4, 8, epochs=15, lr=1e-2
+        )
+        test = [e for h in range(6) for e in episodes_in(make_house(pool, domain, rng, f"test-{h}"), 8, rng)]
+        oracle = FixedPromptAgent({"d": fitted.prompt}, "token_map")
+        oracle.enter("d")
+        source_sr = summarise([run_episode(SourceAgent(load_policy()), e) for e in test])["SR"]
+        oracle_sr = summarise([run_episode(oracle, e) for e in test])["SR"]
+        assert oracle_sr - source_sr >= (100 - source_sr) / 3, (family, source_sr, oracle_sr)
 
 
 class Scripted:
