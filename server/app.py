@@ -51,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Shared test-time-adaptation assets: libraries, bridges, budget merges.",
     )
     app.state.settings = settings
-    app.state.service = LibraryService(db)
+    app.state.service = LibraryService(db, idempotency_ttl=settings.idempotency_ttl_seconds)
     app.state.metrics = Metrics()
     app.state.authenticator = Authenticator(
         db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds

@@ -15,9 +15,10 @@ import threading
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
+from datetime import timedelta
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -137,9 +138,10 @@ def _hash(kind: str, payload: bytes) -> str:
 
 
 class LibraryService:
-    def __init__(self, db: Database) -> None:
+    def __init__(self, db: Database, idempotency_ttl: float = 86_400.0) -> None:
         self.db = db
         self.cache = BridgeCache()
+        self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
 
     def deployment_id(self) -> str:
@@ -160,11 +162,16 @@ class LibraryService:
 
     # ---- idempotency -------------------------------------------------------------
 
-    @staticmethod
-    def _replay(session: Session, row: LibraryRow, key: str | None, request_hash: str) -> dict | None:
-        """The stored answer for this Idempotency-Key, None if the key is new; 422 if it came with another body."""
+    def _replay(self, session: Session, row: LibraryRow, key: str | None, request_hash: str) -> dict | None:
+        """The stored answer for this Idempotency-Key, None if the key is new or its answer expired;
+        422 if it came with another body. Every keyed write first sweeps the library's expired answers."""
         if not key:
             return None
+        session.execute(
+            delete(IdempotencyRow).where(
+                IdempotencyRow.library_id == row.id, IdempotencyRow.created_at < utcnow() - self.idempotency_ttl
+            )
+        )
         previous = session.scalars(
             select(IdempotencyRow).where(IdempotencyRow.library_id == row.id, IdempotencyRow.key == key)
         ).first()
@@ -181,7 +188,11 @@ class LibraryService:
     @staticmethod
     def _remember(session: Session, row: LibraryRow, key: str | None, request_hash: str, response: dict) -> None:
         if key:
-            session.add(IdempotencyRow(library_id=row.id, key=key, request_hash=request_hash, response=response))
+            session.add(
+                IdempotencyRow(
+                    library_id=row.id, key=key, request_hash=request_hash, response=response, created_at=utcnow()
+                )
+            )
 
     # ---- libraries ---------------------------------------------------------------
 

@@ -28,6 +28,11 @@ class Settings(BaseSettings):
         2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes"
     )
     retry_after_seconds: int = Field(2, ge=1, description="Retry-After sent with 503 when the database is unreachable")
+    idempotency_ttl_seconds: float = Field(
+        86_400.0,
+        gt=0,
+        description="how long an Idempotency-Key's answer is kept for replays; older ones are swept on the library's next write",
+    )
 
 
 @lru_cache(maxsize=1)

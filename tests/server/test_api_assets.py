@@ -140,3 +140,33 @@ def test_oversized_body_is_413_and_changes_nothing(admin, library, rng):
     )
     assert chunked.status_code == 413
     assert state(admin, library) == before
+
+
+def test_idempotency_answers_expire_and_are_swept(tmp_path, rng):
+    """After the TTL a key is new again (its answer swept on the library's next keyed write), so the
+    table holds at most a TTL's worth of keys per library."""
+    import time
+
+    from bodies import make_library
+    from live import ADMIN_KEY, LiveServer
+    from sqlalchemy import create_engine, text
+
+    from assetbridge.server.settings import Settings
+
+    url = f"sqlite:///{tmp_path}/ttl.db"
+    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, idempotency_ttl_seconds=1.0)).start()
+    try:
+        with live.client() as admin:
+            make_library(admin, "ttl", k_max=8)
+            for i in range(5):
+                admin.post("/v1/libraries/ttl/assets", json=asset_body(rng), headers={"Idempotency-Key": f"old-{i}"})
+            body = asset_body(rng)
+            admin.post("/v1/libraries/ttl/assets", json=body, headers={"Idempotency-Key": "k"})
+            time.sleep(1.2)
+            again = admin.post("/v1/libraries/ttl/assets", json=body, headers={"Idempotency-Key": "k"})
+            assert again.status_code == 201 and "Idempotent-Replay" not in again.headers  # applied anew
+            assert admin.get("/v1/libraries/ttl").json()["submissions"] == 7
+        with create_engine(url).connect() as conn:
+            assert conn.execute(text("select key from idempotency_keys")).scalars().all() == ["k"]
+    finally:
+        live.stop()
