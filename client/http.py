@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import random
+import ssl
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -315,7 +316,9 @@ class _Base:
 
 class AssetBridgeClient(_Routes, _Base):
     """Synchronous client. ``timeout`` in seconds (or an httpx.Timeout); 5xx and network errors
-    are retried ``retries`` times for idempotent calls (GETs, PUT, submissions with their key)."""
+    are retried ``retries`` times for idempotent calls (GETs, PUT, submissions, imports and merges
+    with their key). ``verify``: an ssl.SSLContext that trusts the server's certificate (e.g.
+    ``ssl.create_default_context(cafile="cert.pem")``), or True for the system's store."""
 
     def __init__(
         self,
@@ -325,9 +328,10 @@ class AssetBridgeClient(_Routes, _Base):
         retries: int = 3,
         backoff: float = 0.2,
         encoding: Encoding = "b64",
+        verify: ssl.SSLContext | bool = True,
     ) -> None:
         _Base.__init__(self, base_url, api_key, timeout, retries, backoff, encoding)
-        self._http = httpx.Client(base_url=self.base_url, headers=self._headers, timeout=self._timeout)
+        self._http = httpx.Client(base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify)
 
     def _execute(self, call: Call) -> Any:
         for attempt in range(self._attempts(call)):
@@ -366,9 +370,12 @@ class AsyncAssetBridgeClient(_Routes, _Base):
         retries: int = 3,
         backoff: float = 0.2,
         encoding: Encoding = "b64",
+        verify: ssl.SSLContext | bool = True,
     ) -> None:
         _Base.__init__(self, base_url, api_key, timeout, retries, backoff, encoding)
-        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self._headers, timeout=self._timeout)
+        self._http = httpx.AsyncClient(
+            base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify
+        )
 
     async def _execute(self, call: Call) -> Any:
         for attempt in range(self._attempts(call)):

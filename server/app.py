@@ -61,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _install_error_handlers(app, settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
+    app.add_middleware(DocsPolicyMiddleware)
     return app
 
 
@@ -171,6 +172,36 @@ async def _too_large(send, limit: int) -> None:
         }
     )
     await send({"type": "http.response.body", "body": body})
+
+
+# The docs pages load only what this server serves (fastapi-offline); swagger-ui starts from an
+# inline script and redoc runs its search in a blob: worker, so those two are allowed, nothing else.
+DOCS_POLICY = (
+    b"default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    b"img-src 'self' data:; worker-src 'self' blob:; connect-src 'self'; frame-ancestors 'none'; base-uri 'self'"
+)
+
+
+class DocsPolicyMiddleware:
+    """A Content-Security-Policy header on /docs and /redoc (and their static files)."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        path = scope.get("path", "") if scope["type"] == "http" else ""
+        if not (path.startswith("/docs") or path.startswith("/redoc") or path.startswith("/static-offline-docs")):
+            return await self.app(scope, receive, send)
+
+        async def with_policy(message):
+            if message["type"] == "http.response.start":
+                message = {
+                    **message,
+                    "headers": [*message.get("headers", []), (b"content-security-policy", DOCS_POLICY)],
+                }
+            await send(message)
+
+        await self.app(scope, receive, with_policy)
 
 
 class MetricsMiddleware:

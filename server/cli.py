@@ -33,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     serve.add_argument(
         "--access-log", action="store_true", help="log every request (method, path, status); off by default for speed"
     )
+    serve.add_argument("--ssl-certfile", default=None, help="serve HTTPS with this PEM certificate (chain)")
+    serve.add_argument("--ssl-keyfile", default=None, help="the certificate's PEM private key")
     serve.set_defaults(run=_serve)
 
     db = commands.add_parser("db", help="database schema")
@@ -79,6 +81,13 @@ def _serve(args: argparse.Namespace) -> int:
     from .db import open_database
     from .schema_version import SchemaMismatch, ensure_schema
 
+    if bool(args.ssl_certfile) != bool(args.ssl_keyfile):
+        print("assetbridge: --ssl-certfile and --ssl-keyfile go together", file=sys.stderr)
+        return 2
+    for path in filter(None, (args.ssl_certfile, args.ssl_keyfile)):
+        if not os.path.isfile(path):
+            print(f"assetbridge: no such file: {path}", file=sys.stderr)
+            return 2
     url = _database_url(args)
     os.environ["ASSETBRIDGE_DATABASE_URL"] = url  # workers build their app from the environment
     db = open_database(_settings(args))
@@ -99,6 +108,8 @@ def _serve(args: argparse.Namespace) -> int:
         http="httptools",
         log_level=args.log_level,
         access_log=args.access_log,
+        ssl_certfile=args.ssl_certfile,
+        ssl_keyfile=args.ssl_keyfile,
     )
     return 0
 

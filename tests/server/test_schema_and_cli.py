@@ -93,6 +93,8 @@ def test_openapi_docs_are_served_without_a_cdn(tmp_path):
             for page in ("/docs", "/redoc"):
                 html = anon.get(page)
                 assert html.status_code == 200
+                policy = html.headers["content-security-policy"]
+                assert "default-src 'self'" in policy and "http" not in policy, policy
                 urls = re.findall(r'(?:src|href)="([^"]+)"', html.text)
                 assert any(u.endswith(".js") for u in urls), (page, urls)
                 for url in urls:
@@ -102,3 +104,49 @@ def test_openapi_docs_are_served_without_a_cdn(tmp_path):
         live.stop()
     assert "/v1/libraries/{name}/bridge" in spec["paths"]
     assert "B64Tensor" in str(spec)
+
+
+def test_serve_speaks_https_with_a_given_certificate(tmp_path):
+    """`assetbridge serve --ssl-certfile/--ssl-keyfile`: a self-signed certificate on loopback."""
+    import time
+
+    import httpx
+
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    made = subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+         "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    half = cli("serve", "--ssl-certfile", str(cert), "--database-url", f"sqlite:///{tmp_path / 'x.db'}")
+    assert half.returncode == 2 and "go together" in half.stderr
+    import ssl
+
+    from live import free_port
+
+    trusted = ssl.create_default_context(cafile=str(cert))
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(port), "--log-level", "warning",
+         "--database-url", f"sqlite:///{tmp_path / 'tls.db'}", "--ssl-certfile", str(cert), "--ssl-keyfile", str(key)],
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                r = httpx.get(f"https://127.0.0.1:{port}/healthz", verify=trusted, timeout=2)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline and proc.poll() is None, "the HTTPS server did not come up"
+                time.sleep(0.3)
+        assert r.status_code == 200
+        from assetbridge.client import AssetBridgeClient
+
+        with AssetBridgeClient(f"https://127.0.0.1:{port}", verify=trusted) as client:
+            assert client.healthz()["status"] == "ok"
+        with pytest.raises(httpx.TransportError):  # plain HTTP on the TLS port is not answered as HTTP
+            httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).raise_for_status()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
