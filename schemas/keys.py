@@ -7,14 +7,14 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field
 
-from .library import LibraryName, Strict
+from .library import LibraryRef, Strict
 
 Role = Literal["admin", "agent"]
 
 
 class KeyCreate(Strict):
     role: Role
-    libraries: Annotated[list[LibraryName], Field(max_length=256)] | None = Field(
+    libraries: Annotated[list[LibraryRef], Field(max_length=256)] | None = Field(
         default=None, description="scope: the libraries this key may touch; null means all"
     )
 

@@ -13,6 +13,10 @@ from assetbridge.core import LibrarySpec, MergeRule
 # so ".", "..", ".hidden" and "-flag" are refused along with slashes, quotes and spaces.
 LIBRARY_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min_length=1, max_length=64)]
+# A body field that names a library. The server checks the caller's scope on every one of them
+# (server/auth.py libraries_named), so a new field of this type is authorised without a new line.
+NAMES_LIBRARY = "x-names-library"
+LibraryRef = Annotated[LibraryName, Field(json_schema_extra={NAMES_LIBRARY: True})]
 # Asset and key ids: the server makes them (hex); imported files must use the same alphabet.
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 
@@ -34,7 +38,7 @@ class Strict(BaseModel):
 
 
 class LibraryCreate(Strict):
-    name: LibraryName
+    name: LibraryRef
     feature_space: Annotated[str, StringConstraints(min_length=1, max_length=256)] = Field(
         description="model name + checkpoint hash; assets of another feature space are refused"
     )
@@ -87,7 +91,7 @@ class LibraryOut(BaseModel):
 
 
 class MergeRequest(Strict):
-    sources: Annotated[list[LibraryName], Field(min_length=1, max_length=64)]
+    sources: Annotated[list[LibraryRef], Field(min_length=1, max_length=64)]
 
 
 class MergeResult(BaseModel):

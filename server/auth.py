@@ -2,6 +2,12 @@
 
 Keys are 32 random bytes, so a fast unsalted hash is enough to make a leaked
 table useless; lookups go by hash and the final comparison is constant-time.
+
+Authorisation has one rule, `Principal.authorize`: the key's role must allow the
+action, and its scope must hold every library the request names: the one in the
+path and every body field typed `LibraryRef` (found from the schema, so a new field
+of that type is checked without a new line in a route). Managing keys adds one more
+rule, `require_covers`: no key creates, lists or revokes a key with rights it lacks.
 """
 
 from __future__ import annotations
@@ -12,10 +18,14 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass
+from functools import cache
 from typing import Literal
 
+from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+
+from assetbridge.schemas import NAMES_LIBRARY
 
 from .errors import Forbidden, Unauthorized
 from .models import ApiKeyRow
@@ -47,6 +57,12 @@ class Principal:
         """require() on every library a request names (a path and body fields alike)."""
         for library in libraries:
             self.require(action, library)
+
+    def authorize(self, action: Action, library: str | None = None, body: BaseModel | None = None) -> None:
+        """The one authorisation rule: the action on the path's library and on every library the body names."""
+        self.require(action, library)
+        if body is not None:
+            self.require_each(action, libraries_named(body))
 
     def covers(self, role: Role, libraries) -> bool:
         """A key with this role and scope has no right this principal lacks: an agent never
@@ -149,3 +165,30 @@ class Authenticator:
     def forget(self) -> None:
         with self._lock:
             self._cache.clear()
+
+
+def _marked(schema) -> bool:
+    if isinstance(schema, dict):
+        return bool(schema.get(NAMES_LIBRARY)) or any(_marked(v) for k, v in schema.items() if k != "$defs")
+    if isinstance(schema, list):
+        return any(_marked(v) for v in schema)
+    return False
+
+
+@cache
+def library_fields(model: type[BaseModel]) -> tuple[str, ...]:
+    """The fields of a request model that name libraries (typed LibraryRef, alone, in a list or optional)."""
+    properties = model.model_json_schema().get("properties", {})
+    return tuple(name for name, schema in properties.items() if _marked(schema))
+
+
+def libraries_named(body: BaseModel) -> list[str]:
+    """Every library a request body names, in field order."""
+    names: list[str] = []
+    for field in library_fields(type(body)):
+        value = getattr(body, field)
+        if isinstance(value, str):
+            names.append(value)
+        elif value is not None:
+            names.extend(value)
+    return names

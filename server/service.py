@@ -469,6 +469,11 @@ class LibraryService:
             incoming = LibraryFile.decode(data)
         except LibraryFileError as exc:
             raise Unprocessable(str(exc), ("body",), "library_file") from None
+        origin = incoming.provenance or {}
+        exported_from = _text(origin.get("library"))
+        if exported_from and exported_from != name and _text(origin.get("deployment")) == self.deployment_id():
+            # a file of this deployment's own library is a merge by another route: the same rights
+            actor.authorize("admin", exported_from)
         request_hash = _hash("import", checksum.encode())
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
@@ -498,7 +503,6 @@ class LibraryService:
                     incoming.source_stats.shape[0],
                 )
                 row.touch()
-            origin = incoming.provenance or {}
             record = ImportRow(
                 library_id=row.id,
                 checksum=checksum,

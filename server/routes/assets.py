@@ -27,7 +27,7 @@ def submit_asset(
     key: CurrentKey,
     idempotency_key: IdempotencyKey = None,
 ) -> JSONResponse:
-    key.require("submit", name)
+    key.authorize("submit", name, body)
     response, action = service.submit(name, body, idempotency_key, key)
     if action is not None:
         metrics.submissions.labels(action=action).inc()
@@ -47,7 +47,7 @@ def list_assets(
     include: Include = None,
     encoding: EncodingQuery = "b64",
 ) -> AssetPage:
-    key.require("read", name)
+    key.authorize("read", name)
     return service.list_assets(name, cursor, limit, include == "tensors", encoding)
 
 
@@ -60,12 +60,12 @@ def get_asset(
     include: Include = None,
     encoding: EncodingQuery = "b64",
 ) -> AssetOut:
-    key.require("read", name)
+    key.authorize("read", name)
     return service.get_asset(name, asset_id, include == "tensors", encoding)
 
 
 @router.delete("/{asset_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_asset(name: LibraryName, asset_id: AssetId, service: ServiceDep, key: CurrentKey) -> Response:
-    key.require("admin", name)
+    key.authorize("admin", name)
     service.delete_asset(name, asset_id, key)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

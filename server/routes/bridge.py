@@ -39,7 +39,7 @@ def parse_body(raw: bytes) -> BridgeRequest:
 async def bridge(
     name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
 ) -> Response:
-    key.require("bridge", name)
+    key.authorize("bridge", name)
     body = parse_body(await request.body())
     # On the event loop: one indexed query and a few small matrix products,
     # cheaper than the thread-pool hop a plain function would take.

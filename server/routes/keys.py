@@ -29,8 +29,9 @@ def key_out(row: ApiKeyRow) -> KeyOut:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated)
 def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
-    key.require("admin")
-    key.require_covers(body.role, body.libraries)
+    key.authorize("admin")
+    key.require_covers(body.role, body.libraries)  # the clearer refusal: what a key may manage
+    key.authorize("admin", body=body)
     with service.db.write() as session:
         row, secret = create_key(session, body.role, body.libraries)
         return KeyCreated(**key_out(row).model_dump(), key=secret)
@@ -38,7 +39,7 @@ def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
 
 @router.get("", response_model=list[KeyOut])
 def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
-    key.require("admin")
+    key.authorize("admin")
     with service.db.read() as session:
         rows = session.scalars(select(ApiKeyRow).order_by(ApiKeyRow.created_at))
         return [key_out(r) for r in rows if key.covers(r.role, r.libraries)]  # type: ignore[arg-type]
@@ -46,7 +47,7 @@ def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
 def revoke(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
-    key.require("admin")
+    key.authorize("admin")
     with service.db.write() as session:
         row = session.get(ApiKeyRow, key_id)
         if row is None or not key.covers(row.role, row.libraries):  # type: ignore[arg-type]

@@ -14,42 +14,42 @@ router = APIRouter(prefix="/v1/libraries", tags=["libraries"], responses=ERRORS)
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=LibraryOut)
 def create_library(body: LibraryCreate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
-    key.require("admin", body.name)  # a scoped admin creates libraries only inside its scope
+    key.authorize("admin", body=body)  # a scoped admin creates libraries only inside its scope
     return service.create_library(body, key)
 
 
 @router.get("", response_model=Page[LibraryOut])
 def list_libraries(service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> Page[LibraryOut]:
-    key.require("read")
+    key.authorize("read")
     return service.list_libraries(key, cursor, limit)
 
 
 @router.get("/{name}", response_model=LibraryOut)
 def get_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> LibraryOut:
-    key.require("read", name)
+    key.authorize("read", name)
     return service.get_library(name)
 
 
 @router.patch("/{name}", response_model=LibraryOut)
 def update_library(name: LibraryName, body: LibraryUpdate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
-    key.require("admin", name)
+    key.authorize("admin", name, body)
     return service.update_library(name, body, key)
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> Response:
-    key.require("admin", name)
+    key.authorize("admin", name)
     service.delete_library(name, key)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.put("/{name}/source-stats")
 def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: CurrentKey) -> dict:
-    key.require("admin", name)
+    key.authorize("admin", name, body)
     return service.put_source_stats(name, body, key)
 
 
 @router.get("/{name}/source-stats")
 def get_source_stats(name: LibraryName, service: ServiceDep, key: CurrentKey, encoding: EncodingQuery = "b64") -> dict:
-    key.require("read", name)
+    key.authorize("read", name)
     return service.get_source_stats(name, encoding)

@@ -26,7 +26,7 @@ def _answer(response: dict, replayed: bool) -> JSONResponse:
 
 @router.get("/export", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}})
 def export_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> Response:
-    key.require("admin", name)
+    key.authorize("admin", name)
     data = service.export(name)
     headers = {"Content-Disposition": f'attachment; filename="{name}.safetensors"'}
     return Response(data, media_type="application/octet-stream", headers=headers)
@@ -54,7 +54,7 @@ async def import_library(
     """Absorb an exported library file under this library's budget, exactly once: a file already
     imported here (same sha256) is refused with 409 unless force=true; a retry with the same
     Idempotency-Key returns the first answer."""
-    key.require("admin", name)
+    key.authorize("admin", name)
     chunks, total = [], 0
     async for chunk in request.stream():
         total += len(chunk)
@@ -69,8 +69,7 @@ def merge_libraries(
     name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey, idempotency_key: IdempotencyKey = None
 ) -> JSONResponse:
     """Absorb the sources' assets; a retry with the same Idempotency-Key returns the first answer."""
-    key.require("admin", name)
-    key.require_each("admin", body.sources)  # merging copies the sources' assets: the key must hold them too
+    key.authorize("admin", name, body)  # merging copies the sources' assets: the key must hold them too
     return _answer(*service.merge(name, body.sources, key, idempotency_key))
 
 
@@ -78,5 +77,5 @@ def merge_libraries(
 def events(
     name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100
 ) -> Page[EventOut]:
-    key.require("admin", name)
+    key.authorize("admin", name)
     return service.events(name, cursor, limit)

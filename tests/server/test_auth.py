@@ -181,3 +181,137 @@ def test_a_scoped_admin_cannot_gain_rights_through_keys_merges_or_new_libraries(
         assert me.post("/v1/libraries", json={"name": lib_name + "-new", "feature_space": "x", "dim": 8,
                                               "prompt_len": 2}).status_code == 403  # fmt: skip
     assert admin.get(f"/v1/libraries/{lib_name}-new").status_code == 404
+
+
+# Every request-body field that names a library (typed LibraryRef, marked in the schema), with a body
+# naming a given library. The test below finds these fields from /openapi.json, so a new field or
+# route that names a library fails it until it has an entry here (and the server checks it).
+LIBRARY_FIELDS = {
+    ("POST", "/v1/libraries", "name"): lambda lib: {"name": lib, "feature_space": "test@1", "dim": 8, "prompt_len": 2},
+    ("POST", "/v1/libraries/{name}/merge", "sources"): lambda lib: {"sources": [lib]},
+    ("POST", "/v1/keys", "libraries"): lambda lib: {"role": "agent", "libraries": [lib]},
+}
+
+
+def _body_schema(spec, op):
+    content = op.get("requestBody", {}).get("content", {}).get("application/json", {})
+    schema = content.get("schema", {})
+    if "$ref" in schema:
+        schema = spec["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+    return schema
+
+
+def _names_library(schema) -> bool:
+    if isinstance(schema, dict):
+        return bool(schema.get("x-names-library")) or any(_names_library(v) for v in schema.values())
+    if isinstance(schema, list):
+        return any(_names_library(v) for v in schema)
+    return False
+
+
+def test_every_body_field_that_names_a_library_has_an_entry(server):
+    with server.client(None) as anon:
+        spec = anon.get("/openapi.json").json()
+    found = set()
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            for field, schema in _body_schema(spec, op).get("properties", {}).items():
+                if _names_library(schema):
+                    found.add((method.upper(), path, field))
+    assert found == set(LIBRARY_FIELDS)
+
+
+def test_scoped_admin_and_agent_keys_on_every_route_and_every_library_field(server, admin, keys, rng, figures):
+    """Scoped keys on every route of the matrix, then on every body field that names a library:
+    a key acts only inside its scope and never gains a right. Counts the cases tried."""
+    lib, other = keys["lib"], keys["other"]
+    fresh = lib + "-fresh"  # in the scoped admin's scope, not created yet
+    mine = admin.post("/v1/keys", json={"role": "admin", "libraries": [lib, fresh]}).json()
+    theirs = admin.post("/v1/keys", json={"role": "admin", "libraries": [other]}).json()
+    agent = admin.post("/v1/keys", json={"role": "agent", "libraries": [lib]}).json()
+    tried = 0
+    with (
+        server.client(mine["key"]) as a_lib,
+        server.client(theirs["key"]) as a_other,
+        server.client(agent["key"]) as g_lib,
+    ):
+        # each lists only its own libraries and the keys it covers
+        assert [x["name"] for x in g_lib.get("/v1/libraries").json()["items"]] == [lib]
+        assert [x["name"] for x in a_other.get("/v1/libraries").json()["items"]] == [other]
+        assert {k["id"] for k in a_other.get("/v1/keys").json()} == {theirs["id"], keys["scoped"]["id"]}
+        for method, template, access in MATRIX:
+            if access == "public":
+                continue
+            path = template.format(name=lib, asset_id=keys["asset"], key_id=keys["doomed"])
+            args = request_args(method, template, keys, rng)
+            if template == "/v1/libraries/{name}/merge":  # sources in the scoped admin's scope
+                args = {"json": {"sources": [lib]}} if method == "POST" else args
+            expected = {}
+            if "{name}" in template:
+                expected[g_lib] = "ok" if access == "agent" else 403
+                expected[a_other] = 403
+                expected[a_lib] = "ok"
+            elif template == "/v1/libraries" and method == "GET":
+                expected = {g_lib: "ok", a_other: "ok", a_lib: "ok"}  # each sees only its own (checked below)
+            elif template == "/v1/libraries":  # creating a library outside the scope
+                expected = {g_lib: 403, a_other: 403, a_lib: 403}
+            elif template == "/v1/keys" and method == "GET":
+                expected = {g_lib: 403, a_other: "ok", a_lib: "ok"}  # each lists only keys it covers
+            elif template == "/v1/keys":  # an unscoped key: more than any scoped key holds
+                expected = {g_lib: 403, a_other: 403, a_lib: 403}
+            elif template == "/v1/keys/{key_id}":  # the doomed key is unscoped: not revealed to scoped admins
+                expected = {g_lib: 403, a_other: 404, a_lib: 404}
+            assert expected, (method, template)
+            if template == "/v1/libraries/{name}/merge":
+                admin.post(f"/v1/libraries/{lib}/assets", json=asset_body(rng))
+            for who, want in expected.items():
+                if template == "/v1/libraries/{name}/merge" and who is a_lib:
+                    args = {"json": {"sources": [lib]}}
+                r = who.request(method, path, **args)
+                if template == "/v1/libraries/{name}/merge" and who is a_lib:
+                    assert r.status_code == 422, r.text  # authorised (a library cannot merge into itself)
+                elif want == "ok":
+                    assert r.status_code < 400, (method, template, r.status_code, r.text)
+                else:
+                    assert r.status_code == want, (method, template, want, r.status_code, r.text)
+                tried += 1
+    # every body field that names a library: outside the scope 403 and nothing changes; inside, it works
+    make_library(admin, lib + "-2")
+    scoped = admin.post("/v1/keys", json={"role": "admin", "libraries": [lib + "-2", lib + "-3", lib + "-4"]}).json()
+    with server.client(scoped["key"]) as me:
+        for (method, template, field), body in LIBRARY_FIELDS.items():
+            path = template.format(name=lib + "-2")
+            before = (admin.get("/v1/keys").json(), admin.get("/v1/libraries", params={"limit": 500}).json())
+            r = me.request(method, path, json=body(other))
+            assert r.status_code == 403 and other in r.json()["detail"], (template, field, r.text)
+            assert (admin.get("/v1/keys").json(), admin.get("/v1/libraries", params={"limit": 500}).json()) == before
+            inside = {"name": lib + "-3", "sources": lib + "-4", "libraries": lib + "-2"}[field]
+            if field == "sources":
+                make_library(admin, inside)
+            r = me.request(method, path, json=body(inside))
+            assert r.status_code < 400, (template, field, r.text)
+            tried += 2
+    figures("auth_matrix", scoped_cases=tried)
+
+
+def test_an_imported_file_of_this_deployment_needs_rights_on_the_library_it_came_from(server, admin, keys, rng):
+    """A file exported from another library of this deployment is a merge by another route: a key
+    scoped to the target alone gets 403 naming the source, and nothing changes. A file from another
+    deployment names libraries that are not ours, so only the target is checked."""
+    from assetbridge.schemas.library_file import LibraryFile
+
+    lib, other = keys["lib"], keys["other"]
+    admin.post(f"/v1/libraries/{other}/assets", json=asset_body(rng))
+    data = admin.get(f"/v1/libraries/{other}/export").content
+    scoped = admin.post("/v1/keys", json={"role": "admin", "libraries": [lib]}).json()
+    before = admin.get(f"/v1/libraries/{lib}").json()
+    with server.client(scoped["key"]) as me:
+        r = me.post(f"/v1/libraries/{lib}/import", content=data)
+        assert r.status_code == 403 and other in r.json()["detail"], r.text
+        assert admin.get(f"/v1/libraries/{lib}").json() == before
+        assert not [e for e in admin.get(f"/v1/libraries/{lib}/events").json()["items"] if e["kind"] == "imported"]
+        foreign = LibraryFile.decode(data)
+        foreign.provenance["deployment"] = "dep_elsewhere"
+        r = me.post(f"/v1/libraries/{lib}/import", content=foreign.encode())
+        assert r.status_code == 200, r.text
+    assert admin.get(f"/v1/libraries/{lib}").json()["size"] == before["size"] + 1
