@@ -68,6 +68,16 @@ class InvalidRequest(APIError):
     status = 422
 
 
+class RateLimited(APIError):
+    """429: this key sent more submissions than the library allows; retried after Retry-After
+    for idempotent calls (a submission carries its Idempotency-Key), then raised.
+
+    retry_after: seconds until the server accepts this key's next submission, or None."""
+
+    status = 429
+    retry_after: float | None = None
+
+
 class ServerError(APIError):
     """5xx: retried for idempotent calls before it is raised.
 
@@ -86,12 +96,13 @@ _BY_STATUS: dict[int, type[APIError]] = {
     409: Conflict,
     413: PayloadTooLarge,
     422: InvalidRequest,
+    429: RateLimited,
 }
 
 
 def error_for(status: int, detail: Any, method: str, path: str, retry_after: str | None = None) -> APIError:
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else APIError)
     error = cls(status, detail, method, path)
-    if isinstance(error, ServerError) and retry_after is not None and retry_after.strip().isdigit():
+    if isinstance(error, ServerError | RateLimited) and retry_after is not None and retry_after.strip().isdigit():
         error.retry_after = float(retry_after)
     return error

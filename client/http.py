@@ -24,7 +24,7 @@ import numpy as np
 
 from assetbridge.schemas import Encoding, Matrix, Tensor, Vector
 
-from .errors import APIError, ServerError, ServerUnreachable, error_for
+from .errors import APIError, RateLimited, ServerError, ServerUnreachable, error_for
 
 DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=2.0)
 # A Retry-After hint longer than this is not waited out within one call: the caller decides.
@@ -116,7 +116,9 @@ class _Routes:
         lam: float = 0.4,
         tau: float = 0.7,
         merge_rule: str = "paper",
+        admission: dict | None = None,
     ):
+        """admission: the library's checks on submitted assets (schemas.Admission fields), all off by default."""
         body = {
             "name": name,
             "feature_space": feature_space,
@@ -126,6 +128,7 @@ class _Routes:
             "lam": lam,
             "tau": tau,
             "merge_rule": merge_rule,
+            "admission": admission or {},
         }
         return self._execute(Call("POST", "/v1/libraries", json=body))
 
@@ -235,6 +238,32 @@ class _Routes:
         body = {"sources": list(sources)}
         return self._execute(Call("POST", f"/v1/libraries/{name}/merge", json=body, headers=headers, retry=True))
 
+    def contributions(self, name: str, key_id: str):
+        """What one key contributed to this library (its own assets, mixed ones, merges, imports)."""
+        return self._execute(Call("GET", f"/v1/libraries/{name}/contributions", params={"key_id": key_id}, retry=True))
+
+    def remove_contributions(self, name: str, key_id: str):
+        """Delete the assets the key added that hold nothing else; returns what is left and `removed`."""
+        return self._execute(Call("DELETE", f"/v1/libraries/{name}/contributions", params={"key_id": key_id}))
+
+    def create_snapshot(self, name: str):
+        """Keep a point-in-time copy of the library on the server."""
+        return self._execute(Call("POST", f"/v1/libraries/{name}/snapshots"))
+
+    def list_snapshots(self, name: str):
+        """The library's snapshots, newest first."""
+        return self._execute(Call("GET", f"/v1/libraries/{name}/snapshots", retry=True))
+
+    def get_snapshot(self, name: str, snapshot_id: str):
+        return self._execute(Call("GET", f"/v1/libraries/{name}/snapshots/{snapshot_id}", retry=True))
+
+    def restore_snapshot(self, name: str, snapshot_id: str):
+        """Put the library back as the snapshot holds it (atomic; the version moves forward)."""
+        return self._execute(Call("POST", f"/v1/libraries/{name}/snapshots/{snapshot_id}/restore"))
+
+    def delete_snapshot(self, name: str, snapshot_id: str):
+        return self._execute(Call("DELETE", f"/v1/libraries/{name}/snapshots/{snapshot_id}", parse=_no_content))
+
     def events(self, name: str, cursor: str | None = None, limit: int = 100):
         return self._execute(Call("GET", f"/v1/libraries/{name}/events", params=_page(cursor, limit), retry=True))
 
@@ -342,7 +371,7 @@ class AssetBridgeClient(_Routes, _Base):
                 if last:
                     raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
                 error = exc
-            except ServerError as exc:
+            except (ServerError, RateLimited) as exc:
                 if last:
                     raise
                 error = exc
@@ -386,7 +415,7 @@ class AsyncAssetBridgeClient(_Routes, _Base):
                 if last:
                     raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
                 error = exc
-            except ServerError as exc:
+            except (ServerError, RateLimited) as exc:
                 if last:
                     raise
                 error = exc

@@ -8,6 +8,9 @@ from .library import (
     ID_PATTERN,
     LIBRARY_NAME_PATTERN,
     NAMES_LIBRARY,
+    Admission,
+    Contributions,
+    ContributionsRemoved,
     EventOut,
     ImportResult,
     LibraryCreate,
@@ -18,10 +21,14 @@ from .library import (
     MergeRequest,
     MergeResult,
     Page,
+    SnapshotOut,
 )
 from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
 
 __all__ = [
+    "Admission",
+    "Contributions",
+    "ContributionsRemoved",
     "ENCODINGS",
     "ID_PATTERN",
     "LIBRARY_NAME_PATTERN",
@@ -50,6 +57,7 @@ __all__ = [
     "Moments",
     "Page",
     "Role",
+    "SnapshotOut",
     "SourceStats",
     "SpecMismatch",
     "SubmitResponse",

@@ -37,6 +37,33 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+Bound = Annotated[float | None, Field(gt=0, le=1e12, allow_inf_nan=False)]
+
+
+class Admission(Strict):
+    """What one key may add to this library. Every check is off when null; a refused asset is a
+    422 naming the check, recorded in the library's events."""
+
+    submit_rate_per_minute: Annotated[int | None, Field(ge=1, le=1_000_000)] = Field(
+        None,
+        description="submissions per agent key per minute (refused ones count); null: the server's default "
+        "(ASSETBRIDGE_SUBMIT_RATE_PER_MINUTE). Admin keys are not limited",
+    )
+    max_prompt_norm: Bound = Field(None, description="largest Frobenius norm of a submitted prompt")
+    max_source_w2: Bound = Field(
+        None, description="largest W2 distance of a submitted asset's statistics from the library's source statistics"
+    )
+    min_uncertainty: Annotated[float | None, Field(ge=0, le=1e12, allow_inf_nan=False)] = None
+    max_uncertainty: Annotated[float | None, Field(ge=0, le=1e12, allow_inf_nan=False)] = None
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Admission:
+        lo, hi = self.min_uncertainty, self.max_uncertainty
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError("min_uncertainty is above max_uncertainty")
+        return self
+
+
 class LibraryCreate(Strict):
     name: LibraryRef
     feature_space: Annotated[str, StringConstraints(min_length=1, max_length=256)] = Field(
@@ -48,23 +75,26 @@ class LibraryCreate(Strict):
     lam: Lam = 0.4
     tau: Tau = 0.7
     merge_rule: MergeRule = "paper"
+    admission: Admission = Field(default_factory=Admission)
 
     def to_spec(self) -> LibrarySpec:
         return LibrarySpec.from_mapping(self)
 
 
 class LibraryUpdate(Strict):
-    """PATCH body: any of the mutable settings. Lowering k_max merges nearest pairs."""
+    """PATCH body: any of the mutable settings. Lowering k_max merges nearest pairs; admission
+    replaces the whole set of checks (give every check you want on)."""
 
     k_max: KMax | None = None
     lam: Lam | None = None
     tau: Tau | None = None
     merge_rule: MergeRule | None = None
+    admission: Admission | None = None
 
     @model_validator(mode="after")
     def _something_to_change(self) -> LibraryUpdate:
         if not self.model_fields_set:
-            raise ValueError("give at least one of k_max, lam, tau, merge_rule")
+            raise ValueError("give at least one of k_max, lam, tau, merge_rule, admission")
         for name in self.model_fields_set:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} may not be null")
@@ -80,6 +110,7 @@ class LibraryOut(BaseModel):
     lam: float
     tau: float
     merge_rule: MergeRule
+    admission: Admission
     size: int
     version: int
     submissions: int
@@ -88,6 +119,41 @@ class LibraryOut(BaseModel):
 
     def to_spec(self) -> LibrarySpec:
         return LibrarySpec.from_mapping(self)
+
+
+class Contributions(BaseModel):
+    """What one key contributed to one library (from the assets and the events)."""
+
+    library: str
+    key_id: str
+    submissions: int = Field(description="submissions it made that were accepted")
+    refused: int = Field(description="submissions refused by an admission check")
+    own: list[str] = Field(description="assets it added that hold nothing else: DELETE .../contributions removes them")
+    mixed: list[str] = Field(
+        description="assets it added or merged into that now mix other contributions; they stay (delete one by id)"
+    )
+    merges: int = Field(description="library merges it ran")
+    imports: int = Field(description="files it imported")
+
+
+class ContributionsRemoved(Contributions):
+    removed: int = Field(description="assets deleted by this call")
+
+
+SnapshotReason = Literal["manual", "before_merge", "before_import", "before_k_max", "before_restore"]
+
+
+class SnapshotOut(BaseModel):
+    """A point-in-time copy of a library (its assets, source statistics and settings)."""
+
+    id: str
+    library: str
+    version: int = Field(description="the library's version when the snapshot was taken")
+    size: int
+    submissions: int
+    reason: SnapshotReason = Field(description="manual, or the change it was taken before (kept under a retention)")
+    actor: str
+    created_at: datetime
 
 
 class MergeRequest(Strict):
@@ -125,6 +191,11 @@ class EventOut(BaseModel):
         "asset_deleted",
         "imported",
         "merged_from",
+        "asset_refused",
+        "contributions_removed",
+        "snapshot_taken",
+        "snapshot_deleted",
+        "restored",
     ]
     actor: str
     detail: dict

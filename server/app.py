@@ -21,9 +21,9 @@ from assetbridge.schemas import SpecMismatch
 
 from .auth import Authenticator
 from .db import open_database
-from .errors import ServiceError, Unprocessable
+from .errors import RateLimited, ServiceError, Unprocessable
 from .metrics import Metrics
-from .routes import assets, bridge, health, keys, libraries, sharing
+from .routes import assets, bridge, health, keys, libraries, sharing, snapshots
 from .schema_version import ensure_schema
 from .service import LibraryService
 from .settings import Settings, settings_from_env
@@ -51,12 +51,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Shared test-time-adaptation assets: libraries, bridges, budget merges.",
     )
     app.state.settings = settings
-    app.state.service = LibraryService(db, idempotency_ttl=settings.idempotency_ttl_seconds)
+    app.state.service = LibraryService(
+        db,
+        idempotency_ttl=settings.idempotency_ttl_seconds,
+        submit_rate_per_minute=settings.submit_rate_per_minute,
+        snapshot_retention=settings.snapshot_retention,
+    )
     app.state.metrics = Metrics()
     app.state.authenticator = Authenticator(
         db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
     )
-    for module in (libraries, assets, bridge, sharing, keys, health):
+    for module in (libraries, assets, bridge, sharing, snapshots, keys, health):
         app.include_router(module.router)
     _install_error_handlers(app, settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
@@ -73,6 +78,8 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
                 {"detail": [{"loc": list(exc.loc), "msg": exc.detail, "type": exc.kind}]}, status_code=422
             )
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if isinstance(exc, RateLimited):
+            headers = {"Retry-After": str(exc.retry_after)}
         return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(SpecMismatch)

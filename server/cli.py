@@ -1,4 +1,4 @@
-"""The `assetbridge` command: serve, db, keys, demo.
+"""The `assetbridge` command: serve, db, keys, snapshots, demo.
 
 Subcommands import what they need lazily, so `assetbridge --help` works with
 only the core installed.
@@ -55,6 +55,21 @@ def main(argv: list[str] | None = None) -> int:
     create.add_argument("--database-url", default=None)
     create.set_defaults(run=_keys_create)
 
+    snapshots = commands.add_parser("snapshots", help="a library's snapshots on a running server (admin key)")
+    snap_commands = snapshots.add_subparsers(dest="snapshots_command", required=True)
+    for name, helptext, takes_id in (
+        ("create", "keep a point-in-time copy of LIBRARY", False),
+        ("list", "list LIBRARY's snapshots, newest first", False),
+        ("restore", "put LIBRARY back as snapshot ID holds it", True),
+        ("delete", "delete snapshot ID of LIBRARY", True),
+    ):
+        sub = snap_commands.add_parser(name, help=helptext)
+        sub.add_argument("library")
+        if takes_id:
+            sub.add_argument("snapshot_id")
+        _remote_options(sub)
+        sub.set_defaults(run=_snapshots)
+
     demo = commands.add_parser(
         "demo", help="run the fleet demo on DigitNav-C (see `assetbridge demo --help`)", add_help=False
     )
@@ -63,6 +78,43 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     return int(args.run(args) or 0)
+
+
+def _remote_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--server", default=None, help="the server's URL (default $ASSETBRIDGE_URL or http://127.0.0.1:8000)"
+    )
+    parser.add_argument("--key", default=None, help="an admin API key (default $ASSETBRIDGE_API_KEY)")
+
+
+def _remote_client(args: argparse.Namespace):
+    from assetbridge.client import AssetBridgeClient
+
+    url = args.server or os.environ.get("ASSETBRIDGE_URL") or "http://127.0.0.1:8000"
+    return AssetBridgeClient(url, args.key or os.environ.get("ASSETBRIDGE_API_KEY"), retries=2)
+
+
+def _snapshots(args: argparse.Namespace) -> int:
+    import json
+
+    from assetbridge.client import AssetBridgeError
+
+    try:
+        with _remote_client(args) as client:
+            if args.snapshots_command == "create":
+                out = client.create_snapshot(args.library)
+            elif args.snapshots_command == "list":
+                out = client.list_snapshots(args.library)
+            elif args.snapshots_command == "restore":
+                out = client.restore_snapshot(args.library, args.snapshot_id)
+            else:
+                client.delete_snapshot(args.library, args.snapshot_id)
+                out = {"deleted": args.snapshot_id}
+    except AssetBridgeError as exc:
+        print(f"assetbridge: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(out, indent=2, default=str))
+    return 0
 
 
 def _database_url(args: argparse.Namespace) -> str:

@@ -35,6 +35,16 @@ class PayloadTooLarge(ServiceError):
     status = 413
 
 
+class RateLimited(ServiceError):
+    """A 429: this key sent more than the library allows; Retry-After says when to try again."""
+
+    status = 429
+
+    def __init__(self, detail: str, retry_after: int) -> None:
+        super().__init__(detail)
+        self.retry_after = retry_after
+
+
 class Unprocessable(ServiceError):
     """A 422 for a request that parsed but cannot be applied (file does not fit, key reused)."""
 
@@ -57,10 +67,11 @@ def documented(*statuses: int) -> dict[int | str, dict]:
         404: "no such library, asset or key",
         409: "the name is taken, or this file was already imported (?force=true to import it again)",
         413: "request body over the limit",
-        422: "a field is malformed or does not fit the library (the location names it)",
+        422: "a field is malformed, does not fit the library, or fails one of its admission checks (the location names it)",
+        429: "this key made more submissions than the library allows per minute; retry after Retry-After seconds",
         503: "the database is unreachable; retry after Retry-After seconds",
     }
     return {s: {"model": ErrorBody, "description": meaning[s]} for s in statuses}
 
 
-ERRORS = documented(400, 401, 403, 404, 409, 413, 422, 503)
+ERRORS = documented(400, 401, 403, 404, 409, 413, 422, 429, 503)

@@ -13,6 +13,7 @@ import numpy as np
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
@@ -65,6 +66,7 @@ class LibraryRow(Base):
     next_seq: Mapped[int] = mapped_column(BigInteger, default=1)
     source_stats: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     source_layers: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    admission: Mapped[dict | None] = mapped_column(JSON, nullable=True)  # schemas.Admission, null: all off
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -99,6 +101,8 @@ class AssetRow(Base):
     uncertainty: Mapped[float] = mapped_column(Float)
     count: Mapped[int] = mapped_column(BigInteger, default=1)
     agent_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    contributor: Mapped[str | None] = mapped_column(String(64), nullable=True)  # the key that added it
+    mixed: Mapped[bool] = mapped_column(Boolean, default=False)  # something else was merged into it since
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -154,7 +158,10 @@ class EventRow(Base):
     """The audit trail. Keeps the library's name, not a foreign key: deletions stay on record."""
 
     __tablename__ = "events"
-    __table_args__ = (Index("ix_events_library_id", "library", "id"),)
+    __table_args__ = (
+        Index("ix_events_library_id", "library", "id"),
+        Index("ix_events_library_actor_created", "library", "actor", "created_at"),  # rate limits, contributions
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     library: Mapped[str] = mapped_column(String(64))
@@ -187,4 +194,24 @@ class DeploymentRow(Base):
 
     slot: Mapped[int] = mapped_column(Integer, primary_key=True)  # always 1: a second insert fails, so workers agree
     id: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class SnapshotRow(Base):
+    """A point-in-time copy of one library: its assets and source statistics as a library file
+    (bit-for-bit), its settings, and who contributed each asset."""
+
+    __tablename__ = "snapshots"
+    __table_args__ = (Index("ix_snapshots_library_created", "library_id", "created_at"),)
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    library_id: Mapped[int] = mapped_column(ForeignKey("libraries.id", ondelete="CASCADE"))
+    version: Mapped[int] = mapped_column(BigInteger)  # the library's version when it was taken
+    submissions: Mapped[int] = mapped_column(BigInteger)
+    size: Mapped[int] = mapped_column(Integer)
+    reason: Mapped[str] = mapped_column(String(32))  # manual, or before_merge / before_import / ...
+    actor: Mapped[str] = mapped_column(String(64))
+    settings: Mapped[dict] = mapped_column(JSON)  # k_max, lam, tau, merge_rule, admission
+    contributors: Mapped[dict] = mapped_column(JSON)  # asset id -> [contributor key, mixed]
+    data: Mapped[bytes] = mapped_column(LargeBinary)  # schemas.library_file encoding
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import threading
 import uuid
 from collections import OrderedDict
@@ -18,17 +19,19 @@ from dataclasses import dataclass
 from datetime import timedelta
 
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Asset, Library, heaviest_first, merge_into, nearest_asset, new_asset_id
+from assetbridge.core import Asset, Library, heaviest_first, merge_into, nearest_asset, new_asset_id, stats_w2
 from assetbridge.schemas import (
+    Admission,
     AssetOut,
     AssetPage,
     AssetSubmission,
     BridgeRequest,
     BridgeResponse,
+    Contributions,
     Encoding,
     EventOut,
     LibraryCreate,
@@ -37,6 +40,7 @@ from assetbridge.schemas import (
     Matrix,
     MergeResult,
     Page,
+    SnapshotOut,
     SourceStats,
     SubmitResponse,
     Vector,
@@ -46,8 +50,8 @@ from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 from . import storage
 from .auth import Principal
 from .db import Database
-from .errors import Conflict, NotFound, Unprocessable
-from .models import AssetRow, DeploymentRow, EventRow, IdempotencyRow, ImportRow, LibraryRow, utcnow
+from .errors import Conflict, NotFound, RateLimited, Unprocessable
+from .models import AssetRow, DeploymentRow, EventRow, IdempotencyRow, ImportRow, LibraryRow, SnapshotRow, utcnow
 
 
 @dataclass
@@ -82,15 +86,64 @@ class BridgeCache:
                 self._items.popitem(last=False)
 
 
+RATE_WINDOW = timedelta(minutes=1)
+SUBMISSION_EVENTS = ("asset_added", "asset_merged", "asset_refused")
+
+
+def admission_refusal(row: LibraryRow, body: AssetSubmission) -> tuple[str, str] | None:
+    """(check, message) for the first admission check the submission fails, None if it passes."""
+    checks = row.admission or {}
+    bound = checks.get("max_prompt_norm")
+    if bound is not None:
+        norm = float(np.linalg.norm(body.prompt.array))
+        if not norm <= bound:
+            return "max_prompt_norm", f"the prompt's norm {norm:.4g} is above this library's bound {bound:.4g}"
+    bound = checks.get("max_source_w2")
+    if bound is not None:
+        source = row.source_matrix()
+        if source is None:
+            return (
+                "max_source_w2",
+                "this library checks W2 to its source statistics but has none; an admin must PUT them",
+            )
+        w2 = float(stats_w2(body.stats(), source[-1]))
+        if not w2 <= bound:
+            return (
+                "max_source_w2",
+                f"the statistics lie {w2:.4g} (W2) from the source's, beyond this library's radius {bound:.4g}",
+            )
+    lo, hi = checks.get("min_uncertainty"), checks.get("max_uncertainty")
+    u = float(body.uncertainty)
+    if lo is not None and not u >= lo:
+        return "min_uncertainty", f"uncertainty {u:.4g} is below this library's minimum {lo:.4g}"
+    if hi is not None and not u <= hi:
+        return "max_uncertainty", f"uncertainty {u:.4g} is above this library's maximum {hi:.4g}"
+    return None
+
+
 def library_out(row: LibraryRow, size: int) -> LibraryOut:
     return LibraryOut(
         name=row.name,
         **row.spec().as_dict(),
+        admission=Admission.model_validate(row.admission or {}),
         size=size,
         version=row.version,
         submissions=row.submissions,
         created_at=row.created_at,
         updated_at=row.updated_at,
+    )
+
+
+def snapshot_out(snap: SnapshotRow, library: str) -> SnapshotOut:
+    return SnapshotOut(
+        id=snap.id,
+        library=library,
+        version=snap.version,
+        size=snap.size,
+        submissions=snap.submissions,
+        reason=snap.reason,  # type: ignore[arg-type]
+        actor=snap.actor,
+        created_at=snap.created_at,
     )
 
 
@@ -138,8 +191,16 @@ def _hash(kind: str, payload: bytes) -> str:
 
 
 class LibraryService:
-    def __init__(self, db: Database, idempotency_ttl: float = 86_400.0) -> None:
+    def __init__(
+        self,
+        db: Database,
+        idempotency_ttl: float = 86_400.0,
+        submit_rate_per_minute: int = 600,
+        snapshot_retention: int = 10,
+    ) -> None:
         self.db = db
+        self.snapshot_retention = snapshot_retention
+        self.submit_rate_per_minute = submit_rate_per_minute
         self.cache = BridgeCache()
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
@@ -212,6 +273,7 @@ class LibraryService:
                     lam=spec.lam,
                     tau=spec.tau,
                     merge_rule=spec.merge_rule,
+                    admission=body.admission.model_dump(exclude_none=True) or None,
                     version=1,
                     submissions=0,
                     next_seq=1,
@@ -249,10 +311,13 @@ class LibraryService:
 
     def update_library(self, name: str, body: LibraryUpdate, actor: Principal) -> LibraryOut:
         changes = {k: getattr(body, k) for k in body.model_fields_set}
+        if "admission" in changes:
+            changes["admission"] = changes["admission"].model_dump(exclude_none=True) or None
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             merges = 0
             if "k_max" in changes and changes["k_max"] < storage.library_size(session, row.id):
+                self._snapshot(session, row, actor, "before_k_max")
                 merges = self._shrink(session, row, changes["k_max"])
             for key, value in changes.items():
                 setattr(row, key, value)
@@ -276,6 +341,7 @@ class LibraryService:
             if asset is not None and asset.count != r.count:
                 r.set_tensors(asset.prompt, asset.stats)
                 r.uncertainty, r.count, r.updated_at = asset.uncertainty, asset.count, now
+                r.mixed = True
         return merges
 
     def delete_library(self, name: str, actor: Principal) -> None:
@@ -325,20 +391,50 @@ class LibraryService:
             replay = self._replay(session, row, idempotency_key, request_hash)
             if replay is not None:
                 return replay, None
-            incoming = Asset(
-                id=new_asset_id(),
-                prompt=body.prompt.array,
-                stats=body.stats(),
-                uncertainty=float(body.uncertainty),
-                count=1,
-                agent_id=body.agent_id,
+            if actor.role == "agent":
+                self._check_rate(session, row, actor)
+            refusal = admission_refusal(row, body)
+            if refusal is None:
+                incoming = Asset(
+                    id=new_asset_id(),
+                    prompt=body.prompt.array,
+                    stats=body.stats(),
+                    uncertainty=float(body.uncertainty),
+                    count=1,
+                    agent_id=body.agent_id,
+                )
+                outcome = self._submit_locked(session, row, incoming, actor, keep_id=True)
+                response = SubmitResponse(
+                    action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version
+                ).model_dump(mode="json")
+                self._remember(session, row, idempotency_key, request_hash, response)
+                return response, outcome.action
+            # a refused asset changes nothing but the record of the refusal, committed before the 422
+            storage.record_event(session, name, "asset_refused", actor.key_id, check=refusal[0], agent_id=body.agent_id)
+        raise Unprocessable(refusal[1], ("body",), f"admission.{refusal[0]}")
+
+    def _check_rate(self, session: Session, row: LibraryRow, actor: Principal) -> None:
+        """429 once this key's submissions to this library (refused ones included) in the last
+        minute reach the limit; Retry-After is when the oldest of them leaves the window."""
+        limit = (row.admission or {}).get("submit_rate_per_minute") or self.submit_rate_per_minute
+        now = utcnow()
+        count, oldest = session.execute(
+            select(func.count(EventRow.id), func.min(EventRow.created_at)).where(
+                EventRow.library == row.name,
+                EventRow.actor == actor.key_id,
+                EventRow.kind.in_(SUBMISSION_EVENTS),
+                EventRow.created_at > now - RATE_WINDOW,
             )
-            outcome = self._submit_locked(session, row, incoming, actor, keep_id=True)
-            response = SubmitResponse(
-                action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version
-            ).model_dump(mode="json")
-            self._remember(session, row, idempotency_key, request_hash, response)
-            return response, outcome.action
+        ).one()
+        if count >= limit:
+            if oldest.tzinfo is None:  # SQLite hands back naive UTC
+                oldest = oldest.replace(tzinfo=now.tzinfo)
+            wait = max(1, math.ceil((oldest + RATE_WINDOW - now).total_seconds()))
+            raise RateLimited(
+                f"key {actor.key_id} made {count} submissions to {row.name!r} in the last minute; "
+                f"this library allows {limit} per key per minute",
+                retry_after=wait,
+            )
 
     def _submit_locked(
         self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool
@@ -356,6 +452,7 @@ class LibraryService:
                 uncertainty=incoming.uncertainty,
                 count=incoming.count,
                 agent_id=incoming.agent_id,
+                contributor=actor.key_id,
                 created_at=now,
                 updated_at=now,
             )
@@ -369,6 +466,7 @@ class LibraryService:
             merged = merge_into(asset.to_core(), incoming, row.merge_rule)  # type: ignore[arg-type]
             asset.set_tensors(merged.prompt, merged.stats)
             asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
+            asset.mixed = True
             action = "merged"
         version = row.touch()
         size = len(stats) + (action == "added")
@@ -417,6 +515,55 @@ class LibraryService:
             storage.record_event(
                 session, name, "asset_deleted", actor.key_id, asset_id=asset_id, count=asset.count, version=version
             )
+
+    # ---- contributions -----------------------------------------------------------
+
+    def contributions(self, name: str, key_id: str) -> Contributions:
+        with self.db.read() as session:
+            return self._contributions(session, storage.get_library(session, name), key_id)
+
+    def _contributions(self, session: Session, row: LibraryRow, key_id: str) -> Contributions:
+        added = session.execute(
+            select(AssetRow.id, AssetRow.mixed)
+            .where(AssetRow.library_id == row.id, AssetRow.contributor == key_id)
+            .order_by(AssetRow.seq)
+        ).all()
+        mine = EventRow.library == row.name, EventRow.actor == key_id
+        kinds = dict(session.execute(select(EventRow.kind, func.count()).where(*mine).group_by(EventRow.kind)).all())
+        merged_into = {
+            d.get("asset_id")
+            for d in session.scalars(select(EventRow.detail).where(*mine, EventRow.kind == "asset_merged"))
+        }
+        present = set(
+            session.scalars(select(AssetRow.id).where(AssetRow.library_id == row.id, AssetRow.id.in_(merged_into)))
+        )
+        own = [a for a, mixed in added if not mixed]
+        mixed = [a for a, m in added if m] + sorted(present - {a for a, _ in added})
+        return Contributions(
+            library=row.name,
+            key_id=key_id,
+            submissions=kinds.get("asset_added", 0) + kinds.get("asset_merged", 0),
+            refused=kinds.get("asset_refused", 0),
+            own=own,
+            mixed=mixed,
+            merges=kinds.get("merged_from", 0),
+            imports=kinds.get("imported", 0),
+        )
+
+    def remove_contributions(self, name: str, key_id: str, actor: Principal) -> tuple[Contributions, int]:
+        """Delete the assets this key added that hold nothing else; mixed ones stay. Returns
+        (what is left of its contributions, how many assets were removed)."""
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            own = self._contributions(session, row, key_id).own
+            if own:
+                storage.delete_assets(session, own)
+                version = row.touch()
+                storage.record_event(
+                    session, name, "contributions_removed", actor.key_id, key_id=key_id, assets=own, version=version
+                )
+                session.flush()
+            return self._contributions(session, row, key_id), len(own)
 
     # ---- bridges -----------------------------------------------------------------
 
@@ -496,6 +643,7 @@ class LibraryService:
                 incoming.check_fits(row.spec())
             except LibraryFileError as exc:
                 raise Unprocessable(str(exc), ("body",), "library_file") from None
+            self._snapshot(session, row, actor, "before_import")
             tally = self._absorb(session, row, incoming.to_library().assets, actor)
             if incoming.source_stats is not None and row.source_stats is None:
                 row.source_stats, row.source_layers = (
@@ -555,6 +703,7 @@ class LibraryService:
                             ("body", "sources"),
                         )
                 assets.extend(r.to_core() for r in storage.asset_rows(session, other.id))
+            self._snapshot(session, row, actor, "before_merge")
             tally = self._absorb(session, row, assets, actor)
             storage.record_event(
                 session, name, "merged_from", actor.key_id, sources=unique, version=row.version, **tally
@@ -569,6 +718,127 @@ class LibraryService:
         for asset in heaviest_first(assets):
             tally[self._submit_locked(session, row, asset, actor, keep_id=True).action] += 1
         return tally
+
+    # ---- snapshots ---------------------------------------------------------------
+
+    def _snapshot(self, session: Session, row: LibraryRow, actor: Principal, reason: str) -> SnapshotRow | None:
+        """Keep a copy of the library as it is now (the caller holds its lock). Automatic ones
+        (any reason but manual) are kept under the retention; none are taken when it is 0."""
+        if reason != "manual" and self.snapshot_retention == 0:
+            return None
+        rows = storage.asset_rows(session, row.id)
+        library = Library(
+            spec=row.spec(),
+            assets=[r.to_core() for r in rows],
+            source_stats=row.source_matrix(),
+            version=row.version,
+            submissions=row.submissions,
+        )
+        snap = SnapshotRow(
+            id=f"snp_{uuid.uuid4().hex[:20]}",
+            library_id=row.id,
+            version=row.version,
+            submissions=row.submissions,
+            size=len(rows),
+            reason=reason,
+            actor=actor.key_id,
+            settings={
+                "k_max": row.k_max,
+                "lam": row.lam,
+                "tau": row.tau,
+                "merge_rule": row.merge_rule,
+                "admission": row.admission,
+            },
+            contributors={r.id: [r.contributor, r.mixed] for r in rows},
+            data=LibraryFile.from_library(library, {"library": row.name, "version": row.version}).encode(),
+            created_at=utcnow(),
+        )
+        session.add(snap)
+        session.flush()
+        if reason != "manual":
+            automatic = session.scalars(
+                select(SnapshotRow.id)
+                .where(SnapshotRow.library_id == row.id, SnapshotRow.reason != "manual")
+                .order_by(SnapshotRow.created_at.desc(), SnapshotRow.id)
+                .offset(self.snapshot_retention)
+            ).all()
+            if automatic:
+                session.execute(delete(SnapshotRow).where(SnapshotRow.id.in_(automatic)))
+        storage.record_event(
+            session, row.name, "snapshot_taken", actor.key_id, snapshot=snap.id, reason=reason, version=row.version
+        )
+        return snap
+
+    def create_snapshot(self, name: str, actor: Principal) -> SnapshotOut:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            return snapshot_out(self._snapshot(session, row, actor, "manual"), name)  # type: ignore[arg-type]
+
+    def list_snapshots(self, name: str) -> list[SnapshotOut]:
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            query = select(SnapshotRow).where(SnapshotRow.library_id == row.id)
+            snaps = session.scalars(query.order_by(SnapshotRow.created_at.desc(), SnapshotRow.id)).all()
+            return [snapshot_out(s, name) for s in snaps]
+
+    def get_snapshot(self, name: str, snapshot_id: str) -> SnapshotOut:
+        with self.db.read() as session:
+            return snapshot_out(self._find_snapshot(session, storage.get_library(session, name), snapshot_id), name)
+
+    def _find_snapshot(self, session: Session, row: LibraryRow, snapshot_id: str) -> SnapshotRow:
+        snap = session.get(SnapshotRow, snapshot_id)
+        if snap is None or snap.library_id != row.id:
+            raise NotFound(f"snapshot {snapshot_id!r} not found in library {row.name!r}")
+        return snap
+
+    def delete_snapshot(self, name: str, snapshot_id: str, actor: Principal) -> None:
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            session.delete(self._find_snapshot(session, row, snapshot_id))
+            storage.record_event(session, name, "snapshot_deleted", actor.key_id, snapshot=snapshot_id)
+
+    def restore_snapshot(self, name: str, snapshot_id: str, actor: Principal) -> LibraryOut:
+        """Replace the library's assets, source statistics and settings by the snapshot's, in one
+        transaction under the library's lock; the version moves forward. The state it replaces is
+        kept as a before_restore snapshot (under the retention), so a restore can be undone."""
+        with self.db.write() as session:
+            row = storage.get_library(session, name, lock=True)
+            snap = self._find_snapshot(session, row, snapshot_id)
+            # read it all first: the before_restore snapshot's retention may drop this very one
+            saved, contributors, settings = LibraryFile.decode(snap.data), dict(snap.contributors), dict(snap.settings)
+            taken = {"snapshot": snap.id, "snapshot_version": snap.version}
+            submissions, size = snap.submissions, snap.size
+            self._snapshot(session, row, actor, "before_restore")
+            storage.delete_assets(session, [r.id for r in storage.asset_rows(session, row.id)])
+            session.flush()
+            now = utcnow()
+            for asset in saved.to_library().assets:
+                contributor, mixed = contributors.get(asset.id, [None, False])
+                restored = AssetRow(
+                    id=asset.id if session.get(AssetRow, asset.id) is None else new_asset_id(),
+                    library_id=row.id,
+                    seq=row.next_seq,
+                    uncertainty=asset.uncertainty,
+                    count=asset.count,
+                    agent_id=asset.agent_id,
+                    contributor=contributor,
+                    mixed=bool(mixed),
+                    created_at=now,
+                    updated_at=now,
+                )
+                restored.set_tensors(asset.prompt, asset.stats)
+                row.next_seq += 1
+                session.add(restored)
+            for field in ("k_max", "lam", "tau", "merge_rule", "admission"):
+                setattr(row, field, settings.get(field))
+            source = saved.source_stats
+            row.source_stats = None if source is None else source.astype("<f4").tobytes()
+            row.source_layers = None if source is None else source.shape[0]
+            row.submissions = submissions
+            version = row.touch()
+            storage.record_event(session, name, "restored", actor.key_id, version=version, **taken)
+            session.flush()
+            return library_out(row, size)
 
     # ---- events ------------------------------------------------------------------
 

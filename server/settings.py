@@ -33,6 +33,16 @@ class Settings(BaseSettings):
         gt=0,
         description="how long an Idempotency-Key's answer is kept for replays; older ones are swept on the library's next write",
     )
+    submit_rate_per_minute: int = Field(
+        600,
+        ge=1,
+        description="default submissions per agent key per library per minute (a library's admission setting overrides it); more get 429",
+    )
+    snapshot_retention: int = Field(
+        10,
+        ge=0,
+        description="automatic snapshots (before merge, import, lowering k_max, restore) kept per library; 0: none are taken",
+    )
 
 
 @lru_cache(maxsize=1)

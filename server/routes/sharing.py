@@ -8,7 +8,16 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from assetbridge.schemas import EventOut, LibraryName, MergeRequest, MergeResult, Page
+from assetbridge.schemas import (
+    ID_PATTERN,
+    Contributions,
+    ContributionsRemoved,
+    EventOut,
+    LibraryName,
+    MergeRequest,
+    MergeResult,
+    Page,
+)
 
 from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
 from ..errors import ERRORS, PayloadTooLarge
@@ -18,6 +27,9 @@ router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ER
 Force = Annotated[
     bool, Query(description="import a file this library has already imported (same sha256); its assets count twice")
 ]
+
+
+KeyIdQuery = Annotated[str, Query(pattern=ID_PATTERN, min_length=1, max_length=64, description="the key's id")]
 
 
 def _answer(response: dict, replayed: bool) -> JSONResponse:
@@ -79,3 +91,22 @@ def events(
 ) -> Page[EventOut]:
     key.authorize("admin", name)
     return service.events(name, cursor, limit)
+
+
+@router.get("/contributions", response_model=Contributions)
+def contributions(name: LibraryName, key_id: KeyIdQuery, service: ServiceDep, key: CurrentKey) -> Contributions:
+    """Everything one key contributed to this library: its own assets, the assets it mixed into,
+    the merges and imports it ran, its refused submissions."""
+    key.authorize("admin", name)
+    return service.contributions(name, key_id)
+
+
+@router.delete("/contributions", response_model=ContributionsRemoved)
+def remove_contributions(
+    name: LibraryName, key_id: KeyIdQuery, service: ServiceDep, key: CurrentKey
+) -> ContributionsRemoved:
+    """Delete the assets this key added that hold nothing else. Assets it merged with others'
+    stay (their mix cannot be undone exactly); they are listed under `mixed` for review."""
+    key.authorize("admin", name)
+    left, removed = service.remove_contributions(name, key_id, key)
+    return ContributionsRemoved(**left.model_dump(), removed=removed)

@@ -22,8 +22,9 @@ def keys(admin, lib_name, rng):
     asset = admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng)).json()["asset"]["id"]
     doomed = admin.post("/v1/keys", json={"role": "agent"}).json()["id"]
     export = admin.get(f"/v1/libraries/{lib_name}/export").content
+    snapshot = admin.post(f"/v1/libraries/{lib_name}/snapshots").json()["id"]
     return {"lib": lib_name, "other": other, "agent": agent, "scoped": scoped, "asset": asset, "doomed": doomed,
-            "export": export}  # fmt: skip
+            "export": export, "snapshot": snapshot}  # fmt: skip
 
 
 # The intended table: who may call what. "public" needs no key; "agent" is any key whose scope
@@ -46,9 +47,16 @@ MATRIX = [
     ("POST", "/v1/libraries/{name}/import", "admin"),
     ("POST", "/v1/libraries/{name}/merge", "admin"),
     ("GET", "/v1/libraries/{name}/events", "admin"),
+    ("GET", "/v1/libraries/{name}/contributions", "admin"),
+    ("POST", "/v1/libraries/{name}/snapshots", "admin"),
+    ("GET", "/v1/libraries/{name}/snapshots", "admin"),
+    ("GET", "/v1/libraries/{name}/snapshots/{snapshot_id}", "admin"),
+    ("POST", "/v1/libraries/{name}/snapshots/{snapshot_id}/restore", "admin"),
     ("POST", "/v1/keys", "admin"),
     ("GET", "/v1/keys", "admin"),
     ("DELETE", "/v1/keys/{key_id}", "admin"),
+    ("DELETE", "/v1/libraries/{name}/contributions", "admin"),
+    ("DELETE", "/v1/libraries/{name}/snapshots/{snapshot_id}", "admin"),
     ("DELETE", "/v1/libraries/{name}/assets/{asset_id}", "admin"),
     ("DELETE", "/v1/libraries/{name}", "admin"),
 ]
@@ -71,6 +79,8 @@ def request_args(method: str, template: str, keys: dict, rng) -> dict:
         },
         ("POST", "/v1/libraries/{name}/merge"): {"json": {"sources": [keys["other"]]}},
         ("POST", "/v1/keys"): {"json": {"role": "agent"}},
+        ("GET", "/v1/libraries/{name}/contributions"): {"params": {"key_id": keys["agent"]["id"]}},
+        ("DELETE", "/v1/libraries/{name}/contributions"): {"params": {"key_id": keys["agent"]["id"]}},
     }
     return bodies.get((method, template), {})
 
@@ -92,7 +102,9 @@ def test_auth_matrix(server, keys, rng):
         server.client() as admin,
     ):
         for method, template, access in MATRIX:
-            path = template.format(name=keys["lib"], asset_id=keys["asset"], key_id=keys["doomed"])
+            path = template.format(
+                name=keys["lib"], asset_id=keys["asset"], key_id=keys["doomed"], snapshot_id=keys["snapshot"]
+            )
             call = (method, path)
             if access == "public":
                 for who in (anon, wrong, agent, scoped, admin):
@@ -242,7 +254,9 @@ def test_scoped_admin_and_agent_keys_on_every_route_and_every_library_field(serv
         for method, template, access in MATRIX:
             if access == "public":
                 continue
-            path = template.format(name=lib, asset_id=keys["asset"], key_id=keys["doomed"])
+            path = template.format(
+                name=lib, asset_id=keys["asset"], key_id=keys["doomed"], snapshot_id=keys["snapshot"]
+            )
             args = request_args(method, template, keys, rng)
             if template == "/v1/libraries/{name}/merge":  # sources in the scoped admin's scope
                 args = {"json": {"sources": [lib]}} if method == "POST" else args
