@@ -40,7 +40,12 @@ SUITES = [
     ("tests/client/test_libraries.py", "offline bridging and the spool across one restart"),
     ("tests/server/test_load.py", "32 agents, 60 s, two server processes over one PostgreSQL"),
     ("tests/server/test_concurrency.py", "concurrent writers, one and two server processes"),
-    ("tests/server/test_auth.py", "the auth matrix: every route x five roles"),
+    (
+        "tests/server/test_auth.py",
+        "the auth matrix: every route x five roles; scoped keys on every route and library field",
+    ),
+    ("tests/server/test_poisoning.py", "rate limits, admission checks, a key's contributions, a flooding key"),
+    ("tests/server/test_snapshots.py", "restores bit for bit, atomic under concurrent writers"),
     ("tests/server/test_security.py", "names, logs, constant-time keys, pickle, body limits"),
     ("tests/core/test_numerical_robustness.py", "identical assets, u = 0, lambda = 0, 1e-8 / 1e8 scaling"),
     ("tests/core/test_bridge.py", "the solver against quadprog and enumeration (hypothesis)"),

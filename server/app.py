@@ -6,6 +6,7 @@ and is answered by the service layer (service.py) over storage and core.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from contextlib import asynccontextmanager
@@ -67,6 +68,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(DocsPolicyMiddleware)
+    app.add_middleware(
+        DeadlineMiddleware, seconds=settings.request_deadline_seconds, retry_after=settings.retry_after_seconds
+    )
     return app
 
 
@@ -127,6 +131,61 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
         if exc.connection_invalidated:
             return _unavailable(request, exc)
         raise exc
+
+
+class DeadlineMiddleware:
+    """503 with Retry-After for an API request not answered within the deadline.
+
+    A database that accepts connections and never answers holds a request's thread; the
+    request is answered 503 at the deadline while its work goes on in the background (its
+    late answer is dropped), so /healthz and requests that need no database keep answering.
+    Its outcome is unknown to the caller: writes that may be retried carry an Idempotency-Key.
+    """
+
+    def __init__(self, app, seconds: float, retry_after: int) -> None:
+        self.app = app
+        self.seconds = seconds
+        self.retry_after = retry_after
+
+    async def __call__(self, scope, receive, send):
+        path = scope["path"] if scope["type"] == "http" else ""
+        if not (path.startswith("/v1/") or path == "/readyz") or path.endswith(IMPORT_SUFFIX):
+            return await self.app(scope, receive, send)  # imports stream large bodies: their own limits
+        state = {"started": False, "late": False}
+
+        async def tracked_send(message):
+            if state["late"]:
+                return
+            state["started"] = True
+            await send(message)
+
+        task = asyncio.ensure_future(self.app(scope, receive, tracked_send))
+        done, _ = await asyncio.wait({task}, timeout=self.seconds)
+        if task in done:
+            return task.result()
+        if state["started"]:  # the answer is on its way: let it finish
+            return await task
+        state["late"] = True
+        task.add_done_callback(_drop_result)
+        log.warning("%s %s: no answer within %.0f s; answered 503", scope["method"], scope["path"], self.seconds)
+        body = f'{{"detail":"no answer within {self.seconds:g} s (the database may be hung); retry later"}}'.encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 503,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"retry-after", str(self.retry_after).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+def _drop_result(task: asyncio.Future) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.info("a request answered 503 at its deadline later failed: %r", task.exception())
 
 
 class BodyLimitMiddleware:

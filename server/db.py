@@ -60,6 +60,17 @@ class Database:
             self.write_engine.dispose()
 
 
+def _timeouts(settings: Settings, url) -> dict:
+    """Server-side bounds on a statement and on waiting for a lock: a slow or locked database
+    answers an error (503) instead of holding a request. Added to the URL's own `options`."""
+    ms = settings.db_statement_timeout_ms
+    if not ms:
+        return {}
+    given = url.query.get("options") or ""
+    given = " ".join(given) if isinstance(given, tuple) else given
+    return {"options": f"{given} -c statement_timeout={ms} -c lock_timeout={ms}".strip()}
+
+
 def open_database(settings: Settings) -> Database:
     url = make_url(settings.database_url)
     if url.get_backend_name() == "sqlite":
@@ -71,7 +82,7 @@ def open_database(settings: Settings) -> Database:
             "max_overflow": settings.db_pool_size,
             # A connection the database dropped (restart, failover) is noticed at checkout, not by a request.
             "pool_pre_ping": True,
-            "connect_args": {"connect_timeout": settings.db_connect_timeout_seconds},
+            "connect_args": {"connect_timeout": settings.db_connect_timeout_seconds, **_timeouts(settings, url)},
         }
         # Reads see one snapshot (a library's version and its assets agree);
         # writes stay READ COMMITTED behind their row lock.

@@ -16,7 +16,7 @@ import threading
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 import numpy as np
 from sqlalchemy import delete, func, select
@@ -201,6 +201,9 @@ class LibraryService:
         self.db = db
         self.snapshot_retention = snapshot_retention
         self.submit_rate_per_minute = submit_rate_per_minute
+        # (library, key) -> when its window frees: a key refused once is refused again without a
+        # database round trip until then (per process; the window itself is counted in the database)
+        self._limited: dict[tuple[str, str], datetime] = {}
         self.cache = BridgeCache()
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
@@ -313,6 +316,8 @@ class LibraryService:
         changes = {k: getattr(body, k) for k in body.model_fields_set}
         if "admission" in changes:
             changes["admission"] = changes["admission"].model_dump(exclude_none=True) or None
+            # a new limit applies at once here; other worker processes refuse until their window frees (<= 1 min)
+            self._limited = {k: t for k, t in self._limited.items() if k[0] != name}
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             merges = 0
@@ -385,6 +390,8 @@ class LibraryService:
     ) -> tuple[dict, str | None]:
         """Returns (response JSON, action or None for a replay)."""
         request_hash = submission_hash(body) if idempotency_key else ""
+        if actor.role == "agent":
+            self._still_limited(name, actor)
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             body.check_spec(row.spec())
@@ -413,6 +420,19 @@ class LibraryService:
             storage.record_event(session, name, "asset_refused", actor.key_id, check=refusal[0], agent_id=body.agent_id)
         raise Unprocessable(refusal[1], ("body",), f"admission.{refusal[0]}")
 
+    def _still_limited(self, name: str, actor: Principal) -> None:
+        until = self._limited.get((name, actor.key_id))
+        if until is None:
+            return
+        now = utcnow()
+        if until <= now:
+            self._limited.pop((name, actor.key_id), None)
+            return
+        raise RateLimited(
+            f"key {actor.key_id} is over this library's submission limit for {name!r}; retry after the window frees",
+            retry_after=max(1, math.ceil((until - now).total_seconds())),
+        )
+
     def _check_rate(self, session: Session, row: LibraryRow, actor: Principal) -> None:
         """429 once this key's submissions to this library (refused ones included) in the last
         minute reach the limit; Retry-After is when the oldest of them leaves the window."""
@@ -429,6 +449,9 @@ class LibraryService:
         if count >= limit:
             if oldest.tzinfo is None:  # SQLite hands back naive UTC
                 oldest = oldest.replace(tzinfo=now.tzinfo)
+            self._limited[(row.name, actor.key_id)] = oldest + RATE_WINDOW
+            if len(self._limited) > 10_000:  # forget the expired ones
+                self._limited = {k: t for k, t in self._limited.items() if t > now}
             wait = max(1, math.ceil((oldest + RATE_WINDOW - now).total_seconds()))
             raise RateLimited(
                 f"key {actor.key_id} made {count} submissions to {row.name!r} in the last minute; "

@@ -27,6 +27,14 @@ class Settings(BaseSettings):
     auth_cache_seconds: float = Field(
         2.0, ge=0, description="per-process cache of key lookups; a revoked key may work this long on other processes"
     )
+    request_deadline_seconds: float = Field(
+        15.0,
+        gt=0,
+        description="an API request not answered within this long gets 503 with Retry-After (a hung database); imports excepted",
+    )
+    db_statement_timeout_ms: int = Field(
+        30_000, ge=0, description="PostgreSQL statement_timeout and lock_timeout of every connection (0: none)"
+    )
     retry_after_seconds: int = Field(2, ge=1, description="Retry-After sent with 503 when the database is unreachable")
     idempotency_ttl_seconds: float = Field(
         86_400.0,

@@ -10,6 +10,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import BridgeRequest, BridgeResponse, LibraryName
 
@@ -41,8 +42,7 @@ async def bridge(
 ) -> Response:
     key.authorize("bridge", name)
     body = parse_body(await request.body())
-    # On the event loop: one indexed query and a few small matrix products,
-    # cheaper than the thread-pool hop a plain function would take.
-    answer = service.bridge(name, body)
+    # Off the event loop: its one query must not stall the worker when the database hangs.
+    answer = await run_in_threadpool(service.bridge, name, body)
     metrics.bridges.labels(method=body.method, empty=str(answer.empty).lower()).inc()
     return Response(answer.model_dump_json(), media_type="application/json")

@@ -229,3 +229,70 @@ def test_postgres_outage_answers_503_then_recovers_without_losing_anything(mode,
 def _sdk_asset():
     rng = np.random.default_rng(7)
     return rng.normal(size=(2, 8)), rng.normal(size=8), rng.uniform(0.5, 1.5, size=8), 0.5
+
+
+def _pause(postgres, sig) -> None:
+    """Send sig to the postmaster and every backend (SIGSTOP: it accepts connections, never answers)."""
+    import os
+    import subprocess
+
+    master = int((postgres.data / "postmaster.pid").read_text().split()[0])
+    children = subprocess.run(["pgrep", "-P", str(master)], capture_output=True, text=True).stdout.split()
+    for pid in [master, *map(int, children)]:
+        os.kill(pid, sig)
+
+
+@pytest.mark.slow
+def test_a_hung_database_answers_503_within_the_deadline_while_healthz_answers(private_postgres, figures):
+    """PostgreSQL paused with SIGSTOP: every API request that needs it gets 503 + Retry-After at the
+    request deadline, /healthz keeps answering at once, and service resumes when it wakes."""
+    import signal
+
+    from live import LiveServer
+
+    from assetbridge.server.settings import Settings
+
+    deadline = 2.0
+    settings = Settings(database_url=private_postgres.url, admin_key=ADMIN_KEY, request_deadline_seconds=deadline)
+    live = LiveServer(settings).start()
+    query = {"mean": [0.0] * 8, "std": [1.0] * 8}
+    calls = [
+        ("GET", "/v1/libraries/hang", None),
+        ("POST", "/v1/libraries/hang/bridge", query),
+        ("POST", "/v1/libraries/hang/assets", asset_body(np.random.default_rng(0))),
+        ("GET", "/readyz", None),
+    ]
+    try:
+        with live.client() as admin:
+            make_library(admin, "hang")
+            assert admin.post("/v1/libraries/hang/bridge", json=query).status_code == 200
+        _pause(private_postgres, signal.SIGSTOP)
+        answers, alive = [], []
+        try:
+            with live.client() as client:
+                for method, path, body in calls:
+                    began = time.monotonic()
+                    r = client.request(method, path, json=body)
+                    answers.append((path, r.status_code, r.headers.get("retry-after"), time.monotonic() - began))
+                    began = time.monotonic()
+                    alive.append((client.get("/healthz").status_code, time.monotonic() - began))
+        finally:
+            _pause(private_postgres, signal.SIGCONT)
+        with live.client() as admin:
+            give_up = time.monotonic() + 30
+            while admin.get("/v1/libraries/hang").status_code != 200 and time.monotonic() < give_up:
+                time.sleep(0.2)
+            back = admin.post("/v1/libraries/hang/bridge", json=query).status_code
+    finally:
+        live.stop()
+    for path, status, retry_after, seconds in answers:
+        assert status == 503 and retry_after and retry_after.isdigit(), (path, status)
+        assert seconds < deadline + 8, (path, seconds)  # bounded by the deadline, not by the database
+    assert all(status == 200 for status, _ in alive)
+    assert back == 200
+    figures(
+        "hung_database",
+        deadline_s=deadline,
+        answered_s={path: round(s, 2) for path, _, _, s in answers},
+        healthz_s_max=round(max(s for _, s in alive), 3),
+    )

@@ -141,3 +141,79 @@ def test_a_keys_contributions_are_listed_and_its_unmixed_assets_removed(server, 
     again = admin.delete(f"/v1/libraries/{lib_name}/contributions", params={"key_id": bad["id"]}).json()
     assert again["removed"] == 0 and admin.get(f"/v1/libraries/{lib_name}").json()["version"] == after["version"]
     assert admin.get(f"/v1/libraries/{lib_name}/contributions", params={"key_id": "no such"}).status_code == 422
+
+
+@pytest.mark.slow
+def test_a_flooding_key_changes_at_most_its_rate_and_others_keep_bridging(tmp_path, rng, figures):
+    """One agent key submits as fast as two threads can send while other agents bridge: it lands
+    at most its per-minute limit. The others' bridge latency, quiet and under the flood, is
+    recorded (RELIABILITY.md), not asserted."""
+    import threading
+    import time
+
+    from live import ServerProcess
+    from scale import scaled
+
+    limit, seconds = 30, scaled(4.0, 15.0)
+    server = ServerProcess(f"sqlite:///{tmp_path}/flood.db").start()
+    try:
+        with server.client() as admin:
+            make_library(admin, "f", k_max=64, admission={"submit_rate_per_minute": limit})
+            for _ in range(16):
+                admin.post("/v1/libraries/f/assets", json=asset_body(rng))
+            flooder = agent_key(admin, "f")
+            reader = agent_key(admin, "f")
+        query = {"mean": [0.0] * 8, "std": [1.0] * 8}
+
+        def bridge_latencies(stop: threading.Event, out: list) -> None:
+            with server.client(reader["key"]) as c:
+                while not stop.is_set():
+                    began = time.perf_counter()
+                    assert c.post("/v1/libraries/f/bridge", json=query).status_code == 200
+                    out.append(time.perf_counter() - began)
+
+        def phase(flood: bool) -> tuple[list, dict]:
+            stop, latencies, statuses = threading.Event(), [], {}
+            bodies = [asset_body(np.random.default_rng(i)) for i in range(64)]
+
+            def flood_loop() -> None:
+                with server.client(flooder["key"]) as c:
+                    i = 0
+                    while not stop.is_set():
+                        status = c.post("/v1/libraries/f/assets", json=bodies[i % 64]).status_code
+                        statuses[status] = statuses.get(status, 0) + 1
+                        i += 1
+
+            threads = [threading.Thread(target=bridge_latencies, args=(stop, latencies)) for _ in range(2)]
+            threads += [threading.Thread(target=flood_loop) for _ in range(2 if flood else 0)]
+            for t in threads:
+                t.start()
+            time.sleep(seconds)
+            stop.set()
+            for t in threads:
+                t.join()
+            return latencies, statuses
+
+        quiet, _ = phase(flood=False)
+        loud, statuses = phase(flood=True)
+        with server.client() as admin:
+            seen = admin.get("/v1/libraries/f/contributions", params={"key_id": flooder["id"]}).json()
+    finally:
+        server.stop()
+    assert seen["submissions"] <= limit and statuses.get(201, 0) == seen["submissions"] <= limit
+    assert statuses.get(429, 0) > 0 and set(statuses) <= {201, 429}
+
+    def p99(xs):
+        return float(np.percentile(np.asarray(xs) * 1000, 99))
+
+    figures(
+        "flood",
+        limit_per_minute=limit,
+        seconds=seconds,
+        flood_requests=sum(statuses.values()),
+        accepted=statuses.get(201, 0),
+        refused_429=statuses.get(429, 0),
+        bridge_p99_ms_quiet=round(p99(quiet), 2),
+        bridge_p99_ms_flood=round(p99(loud), 2),
+        bridge_p99_ratio=round(p99(loud) / p99(quiet), 2),
+    )

@@ -150,3 +150,19 @@ def test_serve_speaks_https_with_a_given_certificate(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_postgres_connections_carry_statement_and_lock_timeouts_and_keep_the_urls_options(database_url):
+    if database_url.startswith("sqlite"):
+        pytest.skip("PostgreSQL settings")
+    db = open_database(Settings(database_url=database_url, db_statement_timeout_ms=1234))
+    try:
+        with db.read() as session:
+            shown = [
+                session.execute(sa.text(f"show {name}")).scalar_one() for name in ("statement_timeout", "lock_timeout")
+            ]
+            path = session.execute(sa.text("show search_path")).scalar_one()
+    finally:
+        db.dispose()
+    assert shown == ["1234ms", "1234ms"]
+    assert "t_" in path  # the test URL's own options (its schema) survive

@@ -1,0 +1,96 @@
+"""Gate probe for BabyAI-C: candidate family x severity -> source SR, oracle prompt / token-map SR, share of the gap.
+
+Used to choose the benchmark's families (reports/babyai_gate_probe.md). Only the frozen
+policy and the supervised oracles run, never a method, so the choice tunes no method.
+
+    .venv/bin/python benchmarks/babyai_gate_probe.py val:blur:4 test:dark:5 ...
+    .venv/bin/python benchmarks/babyai_gate_probe.py --render
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+
+def probe(task) -> dict:
+    split, family, severity, visits, episodes = task
+    from assetbridge.babyai import bench
+
+    bench.SPLIT_DOMAINS[split] = ((family, severity),)
+    config = replace(bench.BenchConfig(), visits=visits, episodes_per_visit=episodes)
+    start = time.perf_counter()
+    names = list(bench.domains(split, config))
+    fits = [bench.fit_domain(split, n, config, kind) for n in names for kind in ("prompt", "token_map")]
+    source = bench.run_method("source", split, config)["rows"]
+    out = {"split": split, "domain": f"{family}-{severity}", "episodes": len(source)}
+    out["source"] = 100.0 * sum(r["success"] for r in source) / len(source)
+    for kind in ("prompt", "token_map"):
+        rows = bench.run_oracle(split, fits, config, kind)["rows"]
+        out[kind] = 100.0 * sum(r["success"] for r in rows) / len(rows)
+    out["seconds"] = time.perf_counter() - start
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("candidates", nargs="*", help="split:family:severity")
+    parser.add_argument("--visits", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=15)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--clean", type=float, required="--render" not in sys.argv, help="clean SR, the top of the gap")
+    parser.add_argument("--out", type=Path, default=Path("reports/babyai_gate_probe.jsonl"))
+    parser.add_argument("--render", action="store_true")
+    args = parser.parse_args(argv)
+    if args.render:
+        render(args.out, args.out.with_suffix(".md"))
+        return 0
+    tasks = []
+    for c in args.candidates:
+        split, family, severity = c.split(":")
+        tasks.append((split, family, int(severity), args.visits, args.episodes))
+    with mp.get_context("spawn").Pool(args.workers) as pool, args.out.open("a") as out:
+        for r in pool.imap_unordered(probe, tasks):
+            gap = args.clean - r["source"]
+            r["clean"] = args.clean
+            best = max(r["prompt"], r["token_map"])
+            r["share"] = (best - r["source"]) / gap if gap > 0 else float("nan")
+            r["gate_a"], r["gate_b"] = 40 <= r["source"] <= 65, r["share"] >= 0.5
+            out.write(json.dumps(r) + "\n")
+            out.flush()
+            print(
+                f"{r['split']:5s} {r['domain']:16s} source {r['source']:5.1f} prompt {r['prompt']:5.1f} "
+                f"token map {r['token_map']:5.1f} share {r['share']:+.2f} (a) {'yes' if r['gate_a'] else 'NO'} "
+                f"(b) {'yes' if r['gate_b'] else 'NO'} [{r['episodes']} eps, {r['seconds']:.0f} s]",
+                flush=True,
+            )
+    return 0
+
+
+def render(source: Path, out: Path) -> None:
+    rows = [json.loads(line) for line in source.read_text().splitlines()]
+    lines = [
+        "# BabyAI-C: which families pass the gate",
+        "",
+        "Made by `benchmarks/babyai_gate_probe.py` (2 domains per candidate on the split it would join; 3 visits of 15 "
+        "new layouts each: 90 episodes). (a) the frozen policy's SR is 40-65%; (b) the better oracle (a prompt or a token "
+        "map fitted on 60 labelled bot episodes of other layouts of each domain) recovers at least half of the gap to clean.",
+        "",
+        "| split | family-severity | source SR | oracle prompt SR | oracle token map SR | share of the gap | (a) | (b) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['split']} | {r['domain']} | {r['source']:.1f} | {r['prompt']:.1f} | {r['token_map']:.1f} | "
+            f"{r['share']:+.2f} | {'yes' if r['gate_a'] else 'NO'} | {'yes' if r['gate_b'] else 'NO'} |"
+        )
+    out.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

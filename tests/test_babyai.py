@@ -1,0 +1,158 @@
+"""BabyAI-C: the level wrapper, the shifts and their public contract, the bot, the policy, the runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from assetbridge.babyai.env import ACTIONS, EVAL_SEEDS, bot_demo, encode_mission, make_env, quiet_reset, tiles
+from assetbridge.babyai.policy import TILES, BabyAINet
+from assetbridge.babyai.run import episode_seeds, labelled_steps, run_domains
+from assetbridge.babyai.shifts import FAMILIES, Domain, checked
+from assetbridge.babyai.train import Trajectory, _labelled, checkpoint_path, demos, fit, load_policy, observation_at
+from assetbridge.client import SourceAgent
+
+SHIPPED = checkpoint_path("GoToLocal").exists()
+
+
+def test_the_view_is_an_rgb_egocentric_image_and_a_mission():
+    env = make_env("GoToLocal")
+    obs, _ = quiet_reset(env, 3)
+    assert obs["image"].shape == (56, 56, 3) and obs["image"].dtype == np.uint8
+    ids = encode_mission(obs["mission"])
+    assert ids.dtype == np.int64 and len(ids) >= 4
+    assert tiles(obs["image"]).shape == (TILES, 192)
+    with pytest.raises(ValueError, match="outside the vocabulary"):
+        encode_mission("go to the pink elephant")
+    with pytest.raises(ValueError, match="unknown level"):
+        make_env("GoToTheMoon")
+
+
+def test_episodes_are_reproducible_per_seed_and_new_per_seed():
+    a, b, c = bot_demo("GoToLocal", 11), bot_demo("GoToLocal", 11), bot_demo("GoToLocal", 12)
+    assert a.mission == b.mission and np.array_equal(a.views, b.views) and np.array_equal(a.actions, b.actions)
+    assert not (a.mission == c.mission and a.views.shape == c.views.shape and np.array_equal(a.views, c.views))
+
+
+def test_the_bot_demonstrations_replay_to_success():
+    for seed in range(20):
+        demo = bot_demo("GoToLocal", seed)
+        env = make_env("GoToLocal")
+        quiet_reset(env, seed)
+        reward, done = 0.0, False
+        for a in demo.actions:
+            assert not done
+            _, reward, terminated, truncated, _ = env.step(int(a))
+            done = terminated or truncated
+        assert demo.success and done and reward > 0, seed
+        assert set(demo.actions.tolist()) <= set(range(len(ACTIONS)))
+
+
+@pytest.mark.parametrize("family", [f for f in FAMILIES if f != "clean"])
+def test_every_shift_changes_the_view_is_deterministic_and_leaves_the_grid_alone(family):
+    env = make_env("GoToLocal")
+    obs, _ = quiet_reset(env, 5)
+    grid_before = env.unwrapped.grid.encode().copy()
+    domain = Domain(family, 4, seed=7)
+    out = domain(obs["image"], np.random.default_rng(0))
+    again = domain(obs["image"], np.random.default_rng(0))
+    assert out.shape == obs["image"].shape and out.dtype == np.uint8
+    assert not np.array_equal(out, obs["image"]) and np.array_equal(out, again)
+    assert np.array_equal(env.unwrapped.grid.encode(), grid_before), "a shift acts on the view only"
+
+
+def test_the_fixed_parts_of_a_domain_come_from_its_seed():
+    view = bot_demo("GoToLocal", 2).views[0]
+    rng = np.random.default_rng(0)
+    a, b = Domain("warp", 3, seed=1)(view, rng), Domain("warp", 3, seed=1)(view, rng)
+    assert np.array_equal(a, b)
+    assert any(not np.array_equal(a, Domain("warp", 3, seed=s)(view, rng)) for s in range(2, 6))
+
+
+def test_the_public_shift_api_accepts_a_user_callable_and_rejects_a_broken_one():
+    def fog(image, rng):
+        return (0.5 * image + 100).astype(np.uint8)
+
+    agent = SourceAgent(BabyAINetPolicy())
+    rows = run_domains(agent, {"fog": fog}, visits=1, episodes_per_visit=2)
+    assert len(rows) == 2 and {r["domain"] for r in rows} == {"fog"}
+    assert set(rows[0]) >= {"success", "spl", "steps", "reference", "ms", "covered"}
+
+    with pytest.raises(ValueError, match="uint8"):
+        run_domains(agent, {"float": lambda image, rng: image / 255.0}, visits=1, episodes_per_visit=1)
+    with pytest.raises(ValueError, match="shape"):
+        run_domains(agent, {"crop": lambda image, rng: image[:28]}, visits=1, episodes_per_visit=1)
+    with pytest.raises(TypeError, match="numpy array"):
+        run_domains(agent, {"list": lambda image, rng: image.tolist()}, visits=1, episodes_per_visit=1)
+    with pytest.raises(TypeError, match="callable"):
+        checked("not a function")
+
+
+def BabyAINetPolicy():
+    from assetbridge.babyai.policy import policy
+
+    torch.manual_seed(0)
+    return policy(BabyAINet())
+
+
+def test_the_policy_overfits_a_tiny_set_of_demonstrations():
+    torch.manual_seed(0)
+    data = demos("GoToLocal", range(6))
+    samples = _labelled(data)
+    net = BabyAINet()
+    fit(
+        net,
+        samples,
+        epochs=150,
+        lr=3e-3,
+        batch_size=len(samples),
+        rng=np.random.default_rng(0),
+        log=lambda _: None,
+        tag="t",
+    )
+    with torch.no_grad():
+        from assetbridge.babyai.policy import batch
+
+        scores = net(*batch([observation_at(t, k) for t, k in samples]))
+    accuracy = float((scores.argmax(1) == torch.tensor([t.labels[k] for t, k in samples])).float().mean())
+    assert accuracy >= 0.95, accuracy
+
+
+def test_the_wrapped_policy_exposes_tile_statistics_and_takes_both_asset_kinds():
+    from assetbridge.babyai.policy import policy
+
+    torch.manual_seed(0)
+    net = BabyAINet()
+    traj = Trajectory(
+        encode_mission("go to the red ball"),
+        views=[np.zeros((49, 192), np.uint8)] * 3,
+        taken=[2, 0, 1],
+        labels=[2, 0, 1],
+    )
+    o = observation_at(traj, 2)
+    for kind in ("prompt", "token_map"):
+        p = policy(net, kind)
+        out = p(o)
+        assert out.logits.shape == (len(ACTIONS),) and len(out.layers) == 4 and out.layers[0].shape == (TILES, 64)
+        zero = p(o, torch.zeros(4, 64)).logits
+        if kind == "token_map":  # the identity
+            assert torch.allclose(zero, out.logits, atol=1e-5)
+        moved = p(o, torch.randn(4, 64)).logits
+        assert not torch.allclose(moved, out.logits)
+
+
+def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
+    seeds = episode_seeds("GoToLocal/blur-4-0/0", 0, 50)
+    assert min(seeds) >= EVAL_SEEDS and len(set(seeds)) == 50
+    assert seeds == episode_seeds("GoToLocal/blur-4-0/0", 0, 50) and seeds != episode_seeds(
+        "GoToLocal/blur-4-0/0", 1, 50
+    )
+    steps = labelled_steps("GoToLocal", Domain("blur", 2, 1), [3])
+    assert steps and all(0 <= a < len(ACTIONS) for _, a in steps)
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no shipped BabyAI checkpoint")
+def test_the_shipped_policy_is_good_when_clean():
+    rows = run_domains(SourceAgent(load_policy()), {"clean": Domain()}, visits=1, episodes_per_visit=40, seed=1)
+    assert sum(r["success"] for r in rows) / len(rows) >= 0.75
