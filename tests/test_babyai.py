@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from assetbridge.babyai.env import ACTIONS, EVAL_SEEDS, bot_demo, encode_mission, make_env, quiet_reset, tiles
+from assetbridge.babyai.env import ACTIONS, EVAL_SEEDS, LEVEL, bot_demo, encode_mission, make_env, quiet_reset, tiles
 from assetbridge.babyai.policy import TILES, BabyAINet
 from assetbridge.babyai.run import episode_seeds, labelled_steps, run_domains
 from assetbridge.babyai.shifts import FAMILIES, Domain, checked
 from assetbridge.babyai.train import Trajectory, _labelled, checkpoint_path, demos, fit, load_policy, observation_at
 from assetbridge.client import SourceAgent
 
-SHIPPED = checkpoint_path("GoToLocal").exists()
+SHIPPED = checkpoint_path(LEVEL).exists()
 
 
 def test_the_view_is_an_rgb_egocentric_image_and_a_mission():

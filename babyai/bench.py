@@ -1,0 +1,404 @@
+"""The BabyAI-C benchmark: gates, methods, sharing protocols; writes reports/babyai.md.
+
+    python -m assetbridge.babyai.bench [--quick] [--workers 2] [--from-cache]
+
+Every method walks the same streams through `run.run_domains` (paired episodes). A stream
+visits each domain of a split several times, each visit a batch of new layouts. Settings of
+our options are chosen on the val families only; the test families are run once.
+Results are cached per task in reports/.runs-babyai.jsonl, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
+from assetbridge.core import LibrarySpec
+from assetbridge.digitnav.bench import FIT_LR, GATES
+from assetbridge.digitnav.methods import BRIDGE_ONLY, OURS, PAPER, WINDOW, FixedPromptAgent
+
+from .env import FIT_SEEDS, LEVEL
+from .policy import DIM
+from .run import episode_seeds, labelled_steps, run_domains
+from .shifts import Domain
+from .train import load_policy
+
+# Families x severities per split, each gated (reports/babyai.md): disjoint families.
+SPLIT_DOMAINS = {
+    "val": (("contrast", 4), ("blur", 4)),
+    "test": (("dark", 5), ("pixelate", 3)),
+}
+SPLITS = tuple(SPLIT_DOMAINS)
+SPEC = {
+    kind: LibrarySpec(
+        dim=DIM, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space=f"babyai-{LEVEL.lower()}@shipped/{kind}"
+    )
+    for kind in ("prompt", "token_map")
+}
+# Our default, the paper's settings, the fits' learning rates and the candidate abstention gates are
+# DigitNav-C's, chosen there on val: nothing below is tuned on BabyAI except the sharing gate (on val).
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    level: str = LEVEL
+    seed: int = 0
+    domains_per_family: int = 2
+    visits: int = 6  # visits per domain
+    episodes_per_visit: int = 10
+    fit_episodes: int = 60  # labelled (bot) episodes per domain for the oracle and shared assets
+    heldout_episodes: int = 20
+    fit_epochs: int = 20
+    costly_visits: int = 1  # visits walked by the paper's IDEA (50 AdamW steps per uncovered step)
+    asset: str = "prompt"
+
+
+def domains(split: str, config: BenchConfig) -> dict[str, Domain]:
+    """The split's domains by name (family-severity-k); seeds depend on the split and config.seed only."""
+    out = {}
+    for family, severity in SPLIT_DOMAINS[split]:
+        for k in range(config.domains_per_family):
+            seed = zlib.crc32(f"babyai/{split}/{family}/{config.seed}/{k}".encode()) % 100_000
+            out[f"{family}-{severity}-{k}"] = Domain(family, severity, seed)
+    return out
+
+
+@lru_cache(maxsize=4)
+def source_statistics(level: str, window: int | None) -> np.ndarray:
+    """Gamma_S per layer from 128 clean bot episodes on training seeds (None: pooled; W: per window)."""
+    from assetbridge.client.adapt import source_stats
+
+    from .run import labelled_steps
+
+    clean = Domain()
+    trajectories = [[o for o, _ in labelled_steps(level, clean, [s])] for s in range(50_000, 50_128)]
+    return source_stats(load_policy(level), trajectories, window=window)
+
+
+@lru_cache(maxsize=2)
+def neutral_stats(level: str) -> np.ndarray:
+    from assetbridge.client.fitted import address
+
+    steps = labelled_steps(level, Domain(), list(range(60_000, 60_080)))
+    return address(load_policy(level, "token_map"), [o for o, _ in steps], WINDOW)
+
+
+def fresh_library(level: str, kind: str) -> LocalLibrary:
+    """A library with the windowed source statistics; a token-map library also holds the identity."""
+    library = LocalLibrary(SPEC[kind])
+    library.set_source_stats(source_statistics(level, WINDOW))
+    if kind == "token_map":
+        library.submit(np.zeros((4, DIM), np.float32), neutral_stats(level), 0.0, agent_id="neutral")
+    return library
+
+
+def make_agent(
+    name: str, config: BenchConfig, library: LocalLibrary | None = None, agent_config: AgentConfig | None = None
+):
+    level = config.level
+    if name == "source":
+        return SourceAgent(load_policy(level))
+    if name == "tent":
+        policy = load_policy(level)
+        return TentAgent(policy, [policy.net.fusion], lr=1e-3)
+    if name == "ours":
+        kind = "token_map"
+        library = library if library is not None else fresh_library(level, kind)
+        cfg = replace(agent_config or OURS, seed=config.seed)
+        return IdeaAgent(
+            load_policy(level, kind),
+            library,
+            source_statistics(level, WINDOW),
+            cfg,
+            name=name,
+            neutral_prompt=np.zeros((4, DIM)),
+        )
+    if name == "idea-paper":
+        return IdeaAgent(
+            load_policy(level),
+            LocalLibrary(SPEC["prompt"]),
+            source_statistics(level, None),
+            replace(PAPER, bridge_method="paper", seed=config.seed),
+            name=name,
+        )
+    raise KeyError(f"unknown method {name!r}")
+
+
+METHODS = {
+    "source": "Source (no adaptation)",
+    "tent": "Tent (LayerNorm, per step)",
+    "idea-paper": "IDEA, paper settings (clip bridge)",
+    "ours": "Ours: token-map assets, windowed, gated, neutral start, entropy+KL",
+}
+
+
+def _walk(agent, split: str, config: BenchConfig, visits: int | None = None, on_visit=None) -> list[dict]:
+    torch.set_num_threads(1)
+    return run_domains(
+        agent,
+        domains(split, config),
+        config.level,
+        visits=visits or config.visits,
+        episodes_per_visit=config.episodes_per_visit,
+        seed=config.seed,
+        on_visit=on_visit,
+    )
+
+
+def run_method(name: str, split: str, config: BenchConfig) -> dict:
+    torch.manual_seed(config.seed)
+    agent = make_agent(name, config)
+    start = time.perf_counter()
+    rows = _walk(agent, split, config, config.costly_visits if name == "idea-paper" else None)
+    return {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
+
+
+def run_clean(config: BenchConfig) -> dict:
+    """The frozen policy on clean episodes: the top of every gate's gap."""
+    torch.set_num_threads(1)
+    episodes = max(config.episodes_per_visit, 50 if config.visits > 1 else 5)
+    rows = run_domains(
+        SourceAgent(load_policy(config.level)), {"clean": Domain()}, config.level, 4, episodes, config.seed
+    )
+    return {"kind": "clean", "rows": rows}
+
+
+def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> dict:
+    """The labelled asset of one domain: fitted on the bot's episodes (fit seeds, never evaluated), judged on held-out ones."""
+    from assetbridge.client.fitted import fit_labelled_asset
+
+    torch.set_num_threads(1)
+    domain = domains(split, config)[name]
+    seeds = episode_seeds(
+        f"fit/{config.level}/{split}/{name}/{config.seed}", 0, config.fit_episodes + config.heldout_episodes, FIT_SEEDS
+    )
+    steps_train = labelled_steps(config.level, domain, seeds[: config.fit_episodes], seed=1)
+    steps_held = labelled_steps(config.level, domain, seeds[config.fit_episodes :], seed=2)
+    start = time.perf_counter()
+    fitted = fit_labelled_asset(
+        load_policy(config.level, kind), steps_train, steps_held, 4, WINDOW, epochs=config.fit_epochs, lr=FIT_LR[kind]
+    )
+    return {
+        "kind": "fit",
+        "split": split,
+        "domain": name,
+        "asset": kind,
+        "prompt": fitted.prompt.tolist(),
+        "stats": fitted.stats.tolist(),
+        "uncertainty": fitted.uncertainty,
+        "heldout": asdict(fitted.heldout),
+        "shareable": fitted.shareable,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def run_oracle(split: str, fits: list[dict], config: BenchConfig, kind: str) -> dict:
+    assets = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == kind}
+    agent = FixedPromptAgent(assets, kind, policy=load_policy(config.level, kind))
+    rows = _walk(agent, split, config, on_visit=agent.enter)
+    return {"kind": "main", "method": f"oracle-{kind}", "split": split, "rows": rows}
+
+
+def labelled_library(fits: list[dict], split: str, config: BenchConfig, leave_out: str | None = None) -> LocalLibrary:
+    library = fresh_library(config.level, "token_map")
+    for f in fits:
+        if f["asset"] != "token_map" or f["split"] != split or not f["shareable"]:
+            continue
+        if leave_out is not None and f["domain"].split("-")[0] == leave_out:
+            continue
+        library.submit(
+            np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled"
+        )
+    return library
+
+
+def run_shared(split: str, fits: list[dict], config: BenchConfig, gate) -> dict:
+    """A fresh agent, no optimisation, bridging from the library of labelled assets of the split's domains."""
+    agent = make_agent("ours", config, labelled_library(fits, split, config), replace(BRIDGE_ONLY, gate=gate))
+    return {"kind": "shared", "protocol": "labelled", "split": split, "gate": gate, "rows": _walk(agent, split, config)}
+
+
+def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
+    """A library built by an unsupervised agent on other episodes of the split (visits shifted by a seed),
+    then bridged by a fresh agent with no optimisation."""
+    library = fresh_library(config.level, "token_map")
+    builder = make_agent("ours", replace(config, seed=config.seed + 1000), library)
+    _walk(builder, split, replace(config, seed=config.seed + 1000), visits=2)
+    agent = make_agent("ours", config, library, BRIDGE_ONLY)
+    rows = _walk(agent, split, config)
+    return {
+        "kind": "shared",
+        "protocol": "unsupervised",
+        "split": split,
+        "gate": OURS.gate,
+        "rows": rows,
+        "library_size": library.library.size,
+    }
+
+
+def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
+    """N agents with our default share one library on a live server (taking the stream's visits in
+    turn) against the same agents each alone; then a late joiner starting from the fleet's library
+    against a fresh agent and the frozen policy, on later rounds of the same domains."""
+    import tempfile
+
+    from assetbridge.client import AssetBridgeClient, RemoteLibrary
+    from assetbridge.core import split_stats
+    from assetbridge.server.embedded import thread_server
+    from assetbridge.server.settings import Settings
+
+    torch.set_num_threads(1)
+    spec = SPEC["token_map"]
+    named = domains(split, config)
+    out: dict = {"kind": "fleet", "split": split, "agents": agents, "fleet": [], "alone": []}
+
+    def walk(agent, name, round_, visits=1):
+        return run_domains(
+            agent, {name: named[name]}, config.level, visits, config.episodes_per_visit, config.seed, first_round=round_
+        )
+
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
+        AssetBridgeClient(url, api_key="bench") as client,
+    ):
+        client.create_library("fleet", spec.feature_space, spec.dim, spec.prompt_len, k_max=spec.k_max, lam=spec.lam)
+        client.put_source_stats("fleet", source_statistics(config.level, WINDOW))
+        client.submit_asset(
+            "fleet", np.zeros((4, DIM), np.float32), *split_stats(neutral_stats(config.level)), 0.0, agent_id="neutral"
+        )
+
+        def member(library, k):
+            return make_agent("ours", replace(config, seed=config.seed + k), library)
+
+        fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
+        alone = [member(fresh_library(config.level, "token_map"), k) for k in range(agents)]
+        turn = 0
+        for round_ in range(config.visits):
+            for name in named:
+                out["fleet"] += walk(fleet[turn % agents], name, round_)
+                out["alone"] += walk(alone[turn % agents], name, round_)
+                turn += 1
+        out["library_size"] = client.get_library("fleet")["size"]
+        late_rounds = max(1, config.visits // 3)
+        late = member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents)
+        out["late"] = [r for name in named for r in walk(late, name, 100, late_rounds)]
+    fresh = member(fresh_library(config.level, "token_map"), agents)
+    out["fresh"] = [r for name in named for r in walk(fresh, name, 100, late_rounds)]
+    source = SourceAgent(load_policy(config.level))
+    out["late_source"] = [r for name in named for r in walk(source, name, 100, late_rounds)]
+    return out
+
+
+# ---- orchestration ---------------------------------------------------------------------
+
+
+def _call(task):
+    fn, args = task
+    return globals()[fn](*args)
+
+
+def _key(task) -> str:
+    fn, args = task
+    parts = [fn] + [a if isinstance(a, str | int | float) or a is None else "" for a in args if not isinstance(a, list)]
+    cfg = next(a for a in args if isinstance(a, BenchConfig))
+    return json.dumps([parts, asdict(cfg)], default=str)
+
+
+def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None) -> list[dict]:
+    done: dict[str, dict] = {}
+    if cache is not None and cache.exists():
+        for line in cache.read_text().splitlines():
+            entry = json.loads(line)
+            done[entry["key"]] = entry["result"]
+
+    def execute(tasks):
+        todo = [t for t in tasks if _key(t) not in done]
+        results = [done[_key(t)] for t in tasks if _key(t) in done]
+        if todo:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for task, result in zip(todo, pool.imap(_call, todo), strict=True):
+                    done[_key(task)] = result
+                    results.append(result)
+                    if cache is not None:
+                        with cache.open("a") as f:
+                            f.write(json.dumps({"key": _key(task), "result": result}) + "\n")
+                    if progress is not None:
+                        progress(task)
+        return results
+
+    fits = [
+        r
+        for r in execute(
+            [
+                ("fit_domain", (s, n, config, k))
+                for s in SPLITS
+                for n in domains(s, config)
+                for k in ("prompt", "token_map")
+            ]
+        )
+    ]
+    tasks = [("run_method", (m, s, config)) for m in METHODS for s in SPLITS]
+    tasks += [("run_clean", (config,))]
+    tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
+    tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
+    tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
+    tasks += [("run_fleet", ("test", config))]
+    return fits + execute(tasks)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="the BabyAI-C benchmark (writes reports/babyai.md)")
+    parser.add_argument("--quick", action="store_true", help="a tiny run (one domain per family, few episodes)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("reports"))
+    parser.add_argument("--no-cache", action="store_true")
+    args = parser.parse_args(argv)
+    config = BenchConfig()
+    if args.quick:
+        config = replace(
+            config,
+            domains_per_family=1,
+            visits=1,
+            episodes_per_visit=3,
+            fit_episodes=4,
+            heldout_episodes=2,
+            fit_epochs=2,
+        )
+    args.out.mkdir(parents=True, exist_ok=True)
+    cache = None if args.no_cache or args.quick else args.out / ".runs-babyai.jsonl"
+    start = time.perf_counter()
+    results = run_all(
+        config,
+        args.workers,
+        cache,
+        progress=lambda t: print(f"done {t[0]} {[a for a in t[1] if isinstance(a, str)]}", flush=True),
+    )
+    from .report import write_report
+
+    payload = {
+        "config": asdict(config),
+        "results": results,
+        "seconds": time.perf_counter() - start,
+        "argv": sys.argv[1:],
+    }
+    name = "babyai-quick" if args.quick else "babyai"
+    (args.out / f"{name}.json").write_text(json.dumps(payload))
+    write_report(payload, args.out / f"{name}.md")
+    print(f"wrote {args.out / (name + '.md')} in {payload['seconds']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,143 @@
+"""The BabyAI-C policy: an ordinary nn.Module shaped like DUET's fusion, wrapped by HookedPolicy.
+
+Per step the fused sequence holds the 49 tile tokens of the egocentric view (a patch
+embedding of each 8 x 8 RGB tile plus its position), then HISTORY memory tokens (the
+agent's last actions, each with its age; an episode's first steps see "none"), then
+one query token per action. The mission is encoded separately (word embeddings and
+one self-attention layer) and reaches the tokens twice: a FiLM modulation of every tile
+token (grounding "purple box" is a per-tile question) and cross-attention in each of the
+M = 4 fusion layers (nn.TransformerDecoderLayer, as DigitNav-C v2). The head scores the
+action tokens; they are the candidates.
+
+`policy()` wraps the network as a user wraps DUET (docs/duet.md): the prompt is appended
+to the input of the first fusion layer and stripped after the last; the statistics pool
+over the 49 fused tile tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from assetbridge.client import HookedPolicy
+
+from .env import ACTIONS, MAX_MISSION, TILE, VIEW, VOCAB
+
+DIM, LAYERS, HEADS = 64, 4, 4
+TILES = VIEW * VIEW
+HISTORY = 4  # memory tokens: the last actions taken
+PIXELS = TILE * TILE * 3
+
+
+@dataclass
+class Observation:
+    """What the agent sees at one step (tensors without a batch dimension)."""
+
+    view: torch.Tensor  # (49, 192) tiles of the current view, as the domain renders it
+    history: torch.Tensor  # (H,) long: the last actions taken, oldest first, 0 <= H <= HISTORY
+    mission: torch.Tensor  # (K,) long word ids
+
+    @property
+    def rows(self) -> int:
+        return TILES + HISTORY + len(ACTIONS)
+
+
+class BabyAINet(nn.Module):
+    """Batched forward: view (B, 49, 192), history (B, HISTORY) action ids (len(ACTIONS) = none),
+    mission (B, K) word ids with mission_valid (B, K). Returns one score per action (B, A)."""
+
+    def __init__(self, dim: int = DIM, layers: int = LAYERS, heads: int = HEADS) -> None:
+        super().__init__()
+        self.patch = nn.Sequential(nn.Linear(PIXELS, 128), nn.GELU(), nn.Linear(128, dim), nn.LayerNorm(dim))
+        self.position = nn.Parameter(torch.zeros(TILES, dim))
+        self.word = nn.Embedding(len(VOCAB), dim, padding_idx=0)
+        self.word_position = nn.Parameter(torch.zeros(MAX_MISSION, dim))
+        self.text = nn.TransformerEncoderLayer(dim, heads, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
+        self.film = nn.Linear(dim, 2 * dim)
+        self.action = nn.Embedding(len(ACTIONS) + 1, dim)  # the last index: no action yet
+        self.age = nn.Embedding(HISTORY, dim)
+        self.query = nn.Parameter(torch.randn(len(ACTIONS), dim) * 0.02)
+        self.fusion = nn.ModuleList(
+            nn.TransformerDecoderLayer(dim, heads, 2 * dim, dropout=0.0, batch_first=True, norm_first=True)
+            for _ in range(layers)
+        )
+        self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+
+    def forward(self, view, history, mission, mission_valid) -> torch.Tensor:
+        b = view.shape[0]
+        words = self.word(mission) + self.word_position[: mission.shape[1]]
+        text = self.text(words, src_key_padding_mask=~mission_valid)
+        weights = mission_valid.float()[..., None]
+        pooled = (text * weights).sum(1) / weights.sum(1).clamp(min=1)
+        gamma, beta = self.film(pooled).chunk(2, dim=-1)
+        tiles = self.patch(view) + self.position
+        tiles = tiles * (1 + gamma[:, None]) + beta[:, None]
+        memory = self.action(history) + self.age.weight.flip(0)
+        x = torch.cat([tiles, memory, self.query.expand(b, -1, -1)], dim=1)
+        for layer in self.fusion:
+            x = layer(x, text, memory_key_padding_mask=~mission_valid)
+        return self.head(x[:, -len(ACTIONS) :]).squeeze(-1)
+
+
+def batch(observations: list[Observation]):
+    """Padded inputs for BabyAINet.forward; history right-aligned (the latest action last)."""
+    b = len(observations)
+    k = max(int(o.mission.shape[0]) for o in observations)
+    history = torch.full((b, HISTORY), len(ACTIONS), dtype=torch.long)
+    mission = torch.zeros(b, k, dtype=torch.long)
+    for i, o in enumerate(observations):
+        h = int(o.history.shape[0])
+        if h:
+            history[i, HISTORY - h :] = o.history
+        mission[i, : o.mission.shape[0]] = o.mission
+    view = torch.stack([o.view for o in observations])
+    return view, history, mission, mission != 0
+
+
+def _run(net: BabyAINet, o: Observation) -> torch.Tensor:
+    return net(*batch([o]))
+
+
+ACTION_ROWS = torch.arange(TILES + HISTORY, TILES + HISTORY + len(ACTIONS))
+
+
+def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
+    """The frozen network as an assetbridge Policy, through the public adapter."""
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+
+    def strip_full(scores, _o):
+        return scores[0]
+
+    # The head reads the last three rows of the last fusion layer; HookedPolicy strips the
+    # prompt after that layer, so the head sees the original rows only.
+    wrapped = HookedPolicy(
+        net,
+        run=_run,
+        logits=strip_full,
+        inject="fusion.0",
+        watch=[f"fusion.{i}" for i in range(LAYERS)],
+        strip=f"fusion.{LAYERS - 1}",
+        candidate_rows=lambda o: ACTION_ROWS,
+        stat_rows=lambda o: torch.arange(TILES),
+        dim=DIM,
+        asset=asset,
+    )
+    wrapped.net = net  # Tent adapts the network's LayerNorms
+    return wrapped
+
+
+def checkpoint_tensors(net: BabyAINet) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+
+
+def load_net(tensors: dict[str, np.ndarray]) -> BabyAINet:
+    net = BabyAINet()
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in tensors.items()})
+    return net.eval()

@@ -1,0 +1,226 @@
+"""reports/babyai.md from a benchmark payload: the gate table, the main table, the sharing table, a plot."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_difference
+
+from .bench import GATES, METHODS, SPLIT_DOMAINS, SPLITS, WINDOW
+
+
+def _sr(rows):
+    return bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
+
+
+def _fmt(ci, signed=False):
+    m, lo, hi = ci[:3]
+    f = "{:+.1f}" if signed else "{:.1f}"
+    return f"{f.format(m)} [{f.format(lo)}, {f.format(hi)}]"
+
+
+def _mean(rows, key):
+    return sum(r[key] for r in rows) / max(len(rows), 1)
+
+
+def choose_gate(results) -> float | None:
+    """The gate with the best SR of the training-free labelled library on the val split."""
+    scores = {}
+    for r in results:
+        if r["kind"] == "shared" and r["protocol"] == "labelled" and r["split"] == "val":
+            scores[r["gate"]] = _mean(r["rows"], "success")
+    return max(GATES, key=lambda g: scores.get(g, -1))
+
+
+def write_report(payload: dict, path: Path) -> None:
+    results = payload["results"]
+    config = payload["config"]
+    main = {(r["method"], r["split"]): r["rows"] for r in results if r["kind"] == "main"}
+    clean = next((r["rows"] for r in results if r["kind"] == "clean"), [])
+    clean_sr = _mean(clean, "success") * 100 if clean else float("nan")
+    fits = [r for r in results if r["kind"] == "fit"]
+    lines = [
+        "# BabyAI-C: shared adaptation on an established benchmark",
+        "",
+        f"Level **{config['level']}** (BabyAI, Chevalier-Boisvert et al., ICLR 2019, via Farama's minigrid 3.2): one room, "
+        "a mission naming a colour and a type among distractors, a 7 x 7-tile egocentric RGB view (56 x 56 px). "
+        "Every episode is a new layout (a new seed); every domain is a visual shift of the whole view.",
+        "",
+        f"Made by `{' '.join(['python -m assetbridge.babyai.bench', *payload.get('argv', [])])}` in "
+        f"{payload['seconds'] / 60:.1f} min ({config['domains_per_family']} domains per family, {config['visits']} visits each, "
+        f"{config['episodes_per_visit']} episodes per visit; 95% bootstrap intervals over visits; every method on the same episodes).",
+        "",
+        f"Clean SR of the frozen policy: **{clean_sr:.1f}** on {len(clean)} episodes.",
+        "",
+        "## Gates",
+        "",
+        "A family x severity passes if (a) the frozen policy's SR falls to 40-65% and (b) an oracle asset fitted on "
+        f"labelled (bot) episodes of other layouts of the domain recovers at least half of the gap to clean ({clean_sr:.1f}).",
+        "",
+        "| split | family | source SR | oracle prompt SR | share | oracle token map SR | share | (a) | (b) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for split in SPLITS:
+        src = main.get(("source", split), [])
+        for family, severity in SPLIT_DOMAINS[split]:
+            name = f"{family}-{severity}"
+
+            def of(rows, name=name):
+                return [r for r in rows if r["domain"].rsplit("-", 1)[0] == name]
+
+            s = _mean(of(src), "success") * 100
+            gap = clean_sr - s
+            cells, best = [], -1.0
+            for kind in ("prompt", "token_map"):
+                o = _mean(of(main.get((f"oracle-{kind}", split), [])), "success") * 100
+                share = (o - s) / gap if gap > 0 else float("nan")
+                best = max(best, share)
+                cells += [f"{o:.1f}", f"{share:+.2f}"]
+            lines.append(
+                f"| {split} | {name} | {s:.1f} | {' | '.join(cells)} | {'yes' if 40 <= s <= 65 else 'NO'} | {'yes' if best >= 0.5 else 'NO'} |"
+            )
+    lines += [
+        "",
+        "## Main results",
+        "",
+        "| method | "
+        + " | ".join(f"{s} SR | Δ vs source" for s in SPLITS)
+        + " | SPL (test) | length (test) | ms/episode (test) | coverage % (test) | episodes (test) |",
+        "|---|" + "---|---|" * len(SPLITS) + "---|---|---|---|---|",
+    ]
+    labels = {
+        **METHODS,
+        "oracle-prompt": "Oracle prompt per domain (labelled, knows the domain)",
+        "oracle-token_map": "Oracle token map per domain",
+    }
+    for method, label in labels.items():
+        cells = []
+        for split in SPLITS:
+            rows = main.get((method, split))
+            if not rows:
+                cells += ["-", "-"]
+                continue
+            cells.append(_fmt(_sr(rows)))
+            src = main.get(("source", split), [])
+            cells.append("-" if method == "source" else _fmt(paired_difference(rows, src), signed=True))
+        t = main.get((method, "test"), [])
+        steps = max(sum(r["steps"] for r in t), 1)
+        cells += [
+            f"{100 * _mean(t, 'spl'):.1f}",
+            f"{_mean(t, 'steps'):.1f}",
+            f"{_mean(t, 'ms'):.0f}",
+            f"{100 * sum(r['covered'] for r in t) / steps:.0f}",
+            str(len(t)),
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    gate = choose_gate(results)
+    lines += [
+        "",
+        f"The paper's IDEA walks {config['costly_visits']} visit(s) per domain (50 AdamW steps on every uncovered step); "
+        "its differences are paired on those episodes only.",
+        "",
+        "## Sharing, training-free",
+        "",
+        f"A fresh agent that never optimises bridges from a token-map library (window {WINDOW}, abstention gate chosen on val: **{gate}**). "
+        "Labelled: the assets were fitted on the bot's episodes of other layouts of the split's domains (shared only if they beat "
+        "the frozen policy on held-out episodes). Unsupervised: the library an unsupervised agent built on other episodes.",
+        "",
+        "| split | library | SR | Δ vs source | share of the oracle's gain |",
+        "|---|---|---|---|---|",
+    ]
+    for r in results:
+        if r["kind"] != "shared" or r["gate"] != gate and r["protocol"] == "labelled":
+            continue
+        src = main.get(("source", r["split"]), [])
+        oracle = main.get(("oracle-token_map", r["split"]), [])
+        ratio = gain_ratio(r["rows"], oracle, src) if oracle else (float("nan"),) * 3
+        lines.append(
+            f"| {r['split']} | {r['protocol']} | {_fmt(_sr(r['rows']))} | {_fmt(paired_difference(r['rows'], src), signed=True)} | {_fmt(ratio)} |"
+        )
+    fleet = next((r for r in results if r["kind"] == "fleet"), None)
+    if fleet is not None:
+        opt = lambda rows: sum(r["optimised"] for r in rows)  # noqa: E731
+        pd = lambda a, b: _fmt(paired_difference(fleet[a], fleet[b]), signed=True)  # noqa: E731
+        lines += [
+            "",
+            "## Fleet: one shared library on a live server vs each agent alone",
+            "",
+            f"{fleet['agents']} agents with our default take the {fleet['split']} stream's visits in turn, sharing one library "
+            "over HTTP (a real server on loopback); the same agents, each with its own library, walk the same episodes.",
+            "",
+            "| who | SR | Δ (paired) | optimisation steps | episodes |",
+            "|---|---|---|---|---|",
+            f"| fleet (shared library) | {_fmt(_sr(fleet['fleet']))} | {pd('fleet', 'alone')} vs alone "
+            f"| {opt(fleet['fleet'])} | {len(fleet['fleet'])} |",
+            f"| each alone | {_fmt(_sr(fleet['alone']))} | - | {opt(fleet['alone'])} | {len(fleet['alone'])} |",
+            f"| late joiner (fleet's library, size {fleet['library_size']}) | {_fmt(_sr(fleet['late']))} | "
+            f"{pd('late', 'fresh')} vs fresh | {opt(fleet['late'])} | {len(fleet['late'])} |",
+            f"| fresh agent, same episodes | {_fmt(_sr(fleet['fresh']))} | {pd('fresh', 'late_source')} vs source "
+            f"| {opt(fleet['fresh'])} | {len(fleet['fresh'])} |",
+            f"| frozen policy, same episodes | {_fmt(_sr(fleet['late_source']))} | - | 0 | {len(fleet['late_source'])} |",
+        ]
+    lines += [
+        "",
+        "## Per family (SR)",
+        "",
+        "| method | " + " | ".join(f"{f}-{s}" for sp in SPLITS for f, s in SPLIT_DOMAINS[sp]) + " |",
+    ]
+    lines.append("|---|" + "---|" * sum(len(SPLIT_DOMAINS[s]) for s in SPLITS))
+    for method, label in labels.items():
+        cells = []
+        for split in SPLITS:
+            rows = main.get((method, split), [])
+            by = defaultdict(list)
+            for r in rows:
+                by[r["domain"].rsplit("-", 1)[0]].append(r["success"])
+            cells += [
+                f"{100 * sum(by[f'{f}-{s}']) / len(by[f'{f}-{s}']):.1f}" if by[f"{f}-{s}"] else "-"
+                for f, s in SPLIT_DOMAINS[split]
+            ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Labelled fits",
+        "",
+        "| split | domain | asset | held-out accuracy (frozen -> fitted) | shared |",
+        "|---|---|---|---|---|",
+    ]
+    for f in fits:
+        h, shared = f["heldout"], "yes" if f["shareable"] else "no"
+        lines.append(
+            f"| {f['split']} | {f['domain']} | {f['asset']} | {h['plain_accuracy']:.3f} -> {h['accuracy']:.3f} | {shared} |"
+        )
+    path.write_text("\n".join(lines) + "\n")
+    _plot(main, path.with_name(path.stem + "_sr_difference.png"))
+
+
+def _plot(main, out: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return
+    methods = [m for m in ("tent", "idea-paper", "ours", "oracle-prompt", "oracle-token_map") if (m, "test") in main]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for i, split in enumerate(SPLITS):
+        src = main.get(("source", split), [])
+        diffs = [paired_difference(main[(m, split)], src) if (m, split) in main else (0, 0, 0, 0) for m in methods]
+        xs = [j + 0.35 * i for j in range(len(methods))]
+        ax.bar(xs, [d[0] for d in diffs], width=0.35, label=split)
+        ax.errorbar(
+            xs,
+            [d[0] for d in diffs],
+            yerr=[[d[0] - d[1] for d in diffs], [d[2] - d[0] for d in diffs]],
+            fmt="none",
+            ecolor="k",
+        )
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks([j + 0.175 for j in range(len(methods))], methods, rotation=15)
+    ax.set_ylabel("SR - source SR (paired, 95%)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

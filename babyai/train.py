@@ -1,0 +1,271 @@
+"""Train the BabyAI-C policy by imitation of the BabyAI bot (seeded, CPU), then DAgger rounds.
+
+    python -m assetbridge.babyai.train [--level GoToLocal] [--out PATH]
+
+Behaviour cloning on the bot's demonstrations, then rounds of DAgger (Ross et al.,
+2011): the policy drives, the bot (`BabyAIBot.replan(action_taken)`) labels every state
+the policy reaches, and the labels join the training set. Demonstrations are cheap, the
+compounding errors of pure cloning are not. Training seeds are below `env.EVAL_SEEDS`;
+no evaluation or labelled-fit episode uses one. The checkpoint is safetensors; the project
+ships the one this script made (babyai/checkpoints/<level>.safetensors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file, save_file
+
+from assetbridge.client import HookedPolicy
+
+from .env import ACTIONS, EVAL_SEEDS, LEVEL, bot_demo, encode_mission, make_env, quiet_reset, tiles
+from .policy import HISTORY, BabyAINet, Observation, batch, checkpoint_tensors, load_net, policy
+
+CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+TRAIN_SEEDS = 0  # training episodes use seeds from here up (below EVAL_SEEDS)
+VALIDATION = 500  # layouts measuring each training phase (training range, never evaluated)
+
+
+@dataclass
+class Trajectory:
+    """The views an agent saw (uint8 tiles), the actions it took, and the bot's label per step."""
+
+    mission: np.ndarray
+    views: list[np.ndarray] = field(default_factory=list)  # (49, 192) uint8 each
+    taken: list[int] = field(default_factory=list)
+    labels: list[int] = field(default_factory=list)
+
+
+def uint8_tiles(view: np.ndarray) -> np.ndarray:
+    return (tiles(view) * 255 + 0.5).astype(np.uint8)
+
+
+def observation_at(traj: Trajectory, t: int) -> Observation:
+    return Observation(
+        view=torch.from_numpy(traj.views[t]).float() / 255,
+        history=torch.tensor(traj.taken[max(0, t - HISTORY) : t], dtype=torch.long),
+        mission=torch.from_numpy(traj.mission),
+    )
+
+
+def demos(level: str, seeds: range) -> list[Trajectory]:
+    env = make_env(level)
+    out = []
+    for seed in seeds:
+        d = bot_demo(level, seed, env)
+        t = Trajectory(encode_mission(d.mission))
+        t.views = [uint8_tiles(v) for v in d.views]
+        t.taken = d.actions.tolist()
+        t.labels = d.actions.tolist()
+        out.append(t)
+    return out
+
+
+def rollouts(
+    net: BabyAINet, level: str, seeds, label: bool = False, corrupt=None, rng_seed: int = 0, parallel: int = 64
+):
+    """The network drives `parallel` episodes at a time (batched forward, greedy actions).
+    label: the bot follows along and labels each state. corrupt: a shift of the RGB view.
+    Returns (trajectories, successes, episode lengths)."""
+    from minigrid.utils.baby_ai_bot import BabyAIBot
+
+    seeds = list(seeds)
+    trajectories, successes, lengths = [], [], []
+    rng = np.random.default_rng(rng_seed)
+    for lo in range(0, len(seeds), parallel):
+        group = seeds[lo : lo + parallel]
+        envs = [make_env(level) for _ in group]
+        obs = [quiet_reset(e, s)[0] for e, s in zip(envs, group, strict=True)]
+        bots = [BabyAIBot(e.unwrapped) if label else None for e in envs]
+        trajs = [Trajectory(encode_mission(o["mission"])) for o in obs]
+        alive = list(range(len(group)))
+        done_success = [False] * len(group)
+        last_action: list[int | None] = [None] * len(group)
+        while alive:
+            for i in alive:
+                view = obs[i]["image"] if corrupt is None else corrupt(obs[i]["image"], rng)
+                trajs[i].views.append(uint8_tiles(view))
+                if label:
+                    trajs[i].labels.append(int(bots[i].replan(last_action[i])))
+            with torch.no_grad():
+                scores = net(*batch([observation_at(trajs[i], len(trajs[i].views) - 1) for i in alive]))
+            actions = scores.argmax(1).tolist()
+            still = []
+            for i, a in zip(alive, actions, strict=True):
+                trajs[i].taken.append(a)
+                last_action[i] = a
+                obs[i], reward, terminated, truncated, _ = envs[i].step(a)
+                if terminated or truncated:
+                    done_success[i] = reward > 0
+                else:
+                    still.append(i)
+            alive = still
+        trajectories += trajs
+        successes += done_success
+        lengths += [len(t.taken) for t in trajs]
+    return trajectories, successes, lengths
+
+
+def _labelled(trajectories: list[Trajectory]) -> list[tuple[Trajectory, int]]:
+    # the bot may answer `done` (6) when it thinks the mission is accomplished; such states are dropped
+    return [(t, i) for t in trajectories for i, y in enumerate(t.labels) if y < len(ACTIONS)]
+
+
+def fit(net: BabyAINet, samples, epochs: int, lr: float, batch_size: int, rng, log, tag: str) -> None:
+    optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=0.01)
+    steps = max(1, epochs * (len(samples) // batch_size))
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps, pct_start=0.15)
+    net.train()
+    start = time.perf_counter()
+    for epoch in range(epochs):
+        order = rng.permutation(len(samples))
+        correct = total = 0
+        for i in range(len(samples) // batch_size):
+            chosen = [samples[j] for j in order[i * batch_size : (i + 1) * batch_size]]
+            inputs = batch([observation_at(t, k) for t, k in chosen])
+            targets = torch.tensor([t.labels[k] for t, k in chosen])
+            scores = net(*inputs)
+            loss = torch.nn.functional.cross_entropy(scores, targets)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            correct += int((scores.argmax(1) == targets).sum())
+            total += len(targets)
+        log(
+            f"{tag} epoch {epoch + 1}/{epochs}: action accuracy {correct / max(total, 1):.3f} ({time.perf_counter() - start:.0f} s)"
+        )
+    net.eval()
+
+
+def train(
+    level: str = LEVEL,
+    seed: int = 0,
+    demo_episodes: int = 8000,
+    dagger_rounds: int = 3,
+    dagger_episodes: int = 2000,
+    epochs: int = 6,
+    dagger_epochs: int = 3,
+    lr: float = 1.5e-3,
+    batch_size: int = 128,
+    log=print,
+    on_phase=None,
+) -> tuple[BabyAINet, dict]:
+    """Behaviour cloning, then DAgger; returns the network and a training record.
+
+    After cloning and after each round the policy is measured on `VALIDATION` fresh training-range
+    layouts; the best of these phases is returned (later rounds can be worse: their aggregated
+    states, off the bot's path, hold labels that depend on the bot's memory of the room).
+    on_phase(net, record), if given, runs after each phase (e.g. to save)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    data = demos(level, range(TRAIN_SEEDS, TRAIN_SEEDS + demo_episodes))
+    log(
+        f"{demo_episodes} bot demonstrations, {sum(len(t.taken) for t in data)} steps ({time.perf_counter() - start:.0f} s)"
+    )
+    net = BabyAINet()
+    fit(net, _labelled(data), epochs, lr, batch_size, rng, log, "cloning")
+    record = {"level": level, "seed": seed, "demos": demo_episodes, "rounds": [], "validation": []}
+    next_seed = TRAIN_SEEDS + demo_episodes
+    best: dict = {}
+
+    def validate(phase: str) -> None:
+        nonlocal next_seed
+        _, success, _ = rollouts(net, level, range(next_seed, next_seed + VALIDATION))
+        next_seed += VALIDATION
+        sr = 100 * float(np.mean(success))
+        record["validation"].append({"phase": phase, "sr": sr})
+        log(f"{phase}: validation SR {sr:.1f} on {VALIDATION} new training-range layouts")
+        if not best or sr > best["sr"]:
+            best.update(sr=sr, phase=phase, state={k: v.clone() for k, v in net.state_dict().items()})
+        if on_phase:
+            on_phase(net, record)
+
+    validate("cloning")
+    for r in range(dagger_rounds):
+        seeds = range(next_seed, next_seed + dagger_episodes)
+        next_seed += dagger_episodes
+        new, success, _ = rollouts(net, level, seeds, label=True, rng_seed=seed + r)
+        sr = 100 * float(np.mean(success))
+        data += new
+        log(
+            f"DAgger round {r + 1}/{dagger_rounds}: the policy's SR while collecting {sr:.1f}; {len(_labelled(data))} labelled steps"
+        )
+        record["rounds"].append({"collect_sr": sr, "samples": len(_labelled(data))})
+        fit(net, _labelled(data), dagger_epochs, lr / 2, batch_size, rng, log, f"round {r + 1}")
+        validate(f"round {r + 1}")
+    net.load_state_dict(best["state"])
+    record["selected"] = best["phase"]
+    log(f"kept the policy after {best['phase']} (validation SR {best['sr']:.1f})")
+    record["seconds"] = time.perf_counter() - start
+    return net, record
+
+
+def clean_sr(net: BabyAINet, level: str, episodes: int = 500) -> float:
+    _, success, _ = rollouts(net, level, range(EVAL_SEEDS, EVAL_SEEDS + episodes))
+    return 100 * float(np.mean(success))
+
+
+def checkpoint_path(level: str) -> Path:
+    return CHECKPOINTS / f"{level}.safetensors"
+
+
+def load_policy(level: str = LEVEL, asset: str = "prompt", path: Path | None = None) -> HookedPolicy:
+    """The frozen policy from the shipped checkpoint, wrapped by HookedPolicy (each call its own copy)."""
+    path = path or checkpoint_path(level)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no BabyAI checkpoint at {path}; train one with python -m assetbridge.babyai.train --level {level}"
+        )
+    return policy(load_net(load_file(str(path))), asset)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="train the BabyAI-C policy by imitation of the bot, then DAgger")
+    parser.add_argument("--level", default=LEVEL)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--demos", type=int, default=8000)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--dagger-episodes", type=int, default=1000)
+    parser.add_argument("--epochs", type=int, default=4)
+    parser.add_argument("--dagger-epochs", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    out = args.out or checkpoint_path(args.level)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_suffix(".partial.safetensors")
+
+    def save_partial(net, record):  # a cut-off run keeps its last finished phase
+        save_file(checkpoint_tensors(net), str(partial), metadata={"rounds": str(len(record["rounds"]))})
+
+    net, record = train(
+        args.level,
+        args.seed,
+        args.demos,
+        args.rounds,
+        args.dagger_episodes,
+        args.epochs,
+        args.dagger_epochs,
+        on_phase=save_partial,
+    )
+    sr = clean_sr(net, args.level)
+    save_file(
+        checkpoint_tensors(net),
+        str(out),
+        metadata={"clean_sr": f"{sr:.1f}", "seconds": f"{record['seconds']:.0f}", "selected": record["selected"]},
+    )
+    partial.unlink(missing_ok=True)
+    print(f"clean SR {sr:.1f} on 500 evaluation seeds; trained in {record['seconds']:.0f} s; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
