@@ -383,8 +383,13 @@ def _call(task):
     return globals()[fn](*args)
 
 
-def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None = None) -> list[dict]:
+def run_all(
+    config: BenchConfig, workers: int, progress=None, cache: Path | None = None, tally: dict | None = None
+) -> list[dict]:
+    """tally, if given, receives how many tasks came from the cache and how many ran now."""
     done: dict[str, dict] = {}
+    tally = tally if tally is not None else {}
+    tally.update(cached=0, ran=0)
 
     def key(task) -> str:
         fn, args = task
@@ -404,6 +409,8 @@ def run_all(config: BenchConfig, workers: int, progress=None, cache: Path | None
 
     def execute(tasks):
         todo = [t for t in tasks if key(t) not in done]
+        tally["cached"] += len(tasks) - len(todo)
+        tally["ran"] += len(todo)
         if workers > 1 and len(todo) > 1:
             # spawn, not fork: a forked child inherits locks held by threads it does not have
             # (torch's pools, a test server's threads) and can hang on its first torch call
@@ -523,7 +530,8 @@ def main(argv=None) -> int:
         bar.set_postfix_str(f"{task[0]} {task[1][:2]}")
         bar.update(1)
 
-    results = run_all(config, args.workers, tick, cache)
+    tally: dict = {}
+    results = run_all(config, args.workers, tick, cache, tally)
     bar.close()
     command = argv if argv is not None else sys.argv[1:]
     data = {
@@ -532,6 +540,7 @@ def main(argv=None) -> int:
         "gate": choose_gate(results),
         "seconds": time.perf_counter() - started,
         "argv": command,
+        "tasks": tally,
     }
     raw.write_text(json.dumps(data))
     print(f"wrote {write_report(args.out, data)} and its plots")
