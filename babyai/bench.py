@@ -34,10 +34,13 @@ from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
 
-# Families x severities per split, each gated (reports/babyai.md): disjoint families.
+# Families x severities per split, chosen by the gate alone (benchmarks/babyai_gate_probe.py,
+# reports/babyai_gate_probe.md: only the frozen policy and the oracles ran): on val, the first
+# probed severity of a val family passing both gates; on test, those of the first two test families.
+# Disjoint families; contrast and noise (val) and warp-3 (test) failed a gate.
 SPLIT_DOMAINS = {
-    "val": (("contrast", 4), ("blur", 4)),
-    "test": (("dark", 5), ("pixelate", 3)),
+    "val": (("blur", 4),),
+    "test": (("dark", 4), ("pixelate", 4)),
 }
 SPLITS = tuple(SPLIT_DOMAINS)
 SPEC = {

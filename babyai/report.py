@@ -33,6 +33,62 @@ def choose_gate(results) -> float | None:
     return max(GATES, key=lambda g: scores.get(g, -1))
 
 
+def _training(level: str) -> str:
+    """What the shipped checkpoint's metadata says about its training."""
+    from safetensors import safe_open
+
+    from .train import checkpoint_path
+
+    path = checkpoint_path(level)
+    if not path.exists():
+        return ""
+    with safe_open(str(path), "np") as f:
+        meta = f.metadata() or {}
+    return (
+        f"The shipped policy (`python -m assetbridge.babyai.train`, seeded) trained in {float(meta.get('seconds', 'nan')) / 60:.0f} min "
+        f"on one CPU thread and scored {meta.get('clean_sr', '?')}% clean on 500 evaluation layouts; the phase kept by "
+        f"validation SR: {meta.get('selected', '?')}."
+    )
+
+
+def _goals(results, main, config, clean_sr, seconds) -> list[str]:
+    def verdict(ok):
+        return "met" if ok else "**NOT met**"
+
+    out = []
+    ours, source, tent = (main.get((m, "test"), []) for m in ("ours", "source", "tent"))
+    if ours and source:
+        d = paired_difference(ours, source)
+        t = paired_difference(ours, tent) if tent else (float("nan"),) * 3
+        ok = d[0] >= 3 and d[1] > 0 and t[1] > 0
+        out.append(
+            f"- Unsupervised online adaptation, our default, on the test families: {_fmt(d, True)} SR against the frozen "
+            f"policy and {_fmt(t, True)} against Tent (goal: at least +3 and above Tent, intervals excluding zero): {verdict(ok)}."
+        )
+    gate = choose_gate(results)
+    for r in results:
+        if r["kind"] != "shared" or r["split"] != "test" or (r["protocol"] == "labelled" and r["gate"] != gate):
+            continue
+        if r["protocol"] == "labelled" and main.get(("oracle-token_map", "test")):
+            ratio = gain_ratio(r["rows"], main[("oracle-token_map", "test")], source)
+            out.append(
+                f"- Sharing, training-free, labelled library: {_fmt(paired_difference(r['rows'], source), True)} SR, "
+                f"{_fmt(ratio)} of the oracle's gain (goal: at least half): {verdict(ratio[0] >= 0.5)}."
+            )
+        elif r["protocol"] == "unsupervised":
+            d = paired_difference(r["rows"], source)
+            out.append(
+                f"- Sharing from a library built by unsupervised agents: {_fmt(d, True)} SR (goal: +2): {verdict(d[0] >= 2)}."
+            )
+    out.append(
+        f"- The frozen policy clean: {clean_sr:.1f}% on {config['level']} (goal: at least 85%): {verdict(clean_sr >= 85)}."
+    )
+    out.append(
+        f"- This run took {seconds / 60:.1f} min (goal: at most 60 min on 2 cores, resumable): {verdict(seconds <= 3600)}."
+    )
+    return out
+
+
 def write_report(payload: dict, path: Path) -> None:
     results = payload["results"]
     config = payload["config"]
@@ -51,7 +107,11 @@ def write_report(payload: dict, path: Path) -> None:
         f"{payload['seconds'] / 60:.1f} min ({config['domains_per_family']} domains per family, {config['visits']} visits each, "
         f"{config['episodes_per_visit']} episodes per visit; 95% bootstrap intervals over visits; every method on the same episodes).",
         "",
-        f"Clean SR of the frozen policy: **{clean_sr:.1f}** on {len(clean)} episodes.",
+        f"Clean SR of the frozen policy: **{clean_sr:.1f}** on {len(clean)} episodes. {_training(config['level'])}",
+        "",
+        "## Goals",
+        "",
+        *_goals(results, main, config, clean_sr, payload["seconds"]),
         "",
         "## Gates",
         "",

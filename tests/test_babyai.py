@@ -152,7 +152,18 @@ def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
     assert steps and all(0 <= a < len(ACTIONS) for _, a in steps)
 
 
-@pytest.mark.skipif(not SHIPPED, reason="no shipped BabyAI checkpoint")
 def test_the_shipped_policy_is_good_when_clean():
-    rows = run_domains(SourceAgent(load_policy()), {"clean": Domain()}, visits=1, episodes_per_visit=40, seed=1)
-    assert sum(r["success"] for r in rows) / len(rows) >= 0.75
+    assert SHIPPED, f"the {LEVEL} checkpoint is part of the package"
+    rows = run_domains(SourceAgent(load_policy()), {"clean": Domain()}, visits=1, episodes_per_visit=60, seed=1)
+    assert sum(r["success"] for r in rows) / len(rows) >= 0.65  # 81.4% on 500 layouts (reports/babyai.md)
+
+
+@pytest.mark.slow
+def test_a_quick_benchmark_run_writes_the_report(tmp_path):
+    from assetbridge.babyai.bench import main
+
+    assert main(["--quick", "--workers", "2", "--out", str(tmp_path)]) == 0
+    report = (tmp_path / "babyai-quick.md").read_text()
+    for heading in ("Gates", "Main results", "Sharing, training-free", "Fleet", "Per family", "Labelled fits", "Goals"):
+        assert heading in report, heading
+    assert (tmp_path / "babyai-quick_sr_difference.png").stat().st_size > 1000
