@@ -8,6 +8,7 @@ from .bridge import (
     bridge_weights,
     center_stats,
     evaluate_bridge,
+    retrieval_weights,
     solve_bridge,
 )
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, nearest_asset

@@ -159,3 +159,10 @@ def test_a_non_finite_target_is_refused_by_every_bridge_method(method, bad):
         Library(lib.spec).bridge(target, method)  # empty library: refused too, not "empty"
     with pytest.raises(ValueError, match="finite"):
         solve_bridge(lib.stats_matrix(), target, np.full(3, 0.5), 0.4, method)
+
+
+def test_star_import_of_core_gives_every_name_it_lists():
+    import assetbridge.core as core
+
+    missing = [name for name in core.__all__ if not hasattr(core, name)]
+    assert missing == []
