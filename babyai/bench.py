@@ -367,7 +367,15 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--no-cache", action="store_true")
+    parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/babyai.json")
     args = parser.parse_args(argv)
+    if args.render_only:
+        from .report import write_report
+
+        payload = json.loads((args.out / "babyai.json").read_text())
+        write_report(payload, args.out / "babyai.md")
+        print(f"wrote {args.out / 'babyai.md'}")
+        return 0
     config = BenchConfig()
     if args.quick:
         config = replace(

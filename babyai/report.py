@@ -14,9 +14,9 @@ def _sr(rows):
     return bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
 
 
-def _fmt(ci, signed=False):
+def _fmt(ci, signed=False, digits=1):
     m, lo, hi = ci[:3]
-    f = "{:+.1f}" if signed else "{:.1f}"
+    f = f"{{:+.{digits}f}}" if signed else f"{{:.{digits}f}}"
     return f"{f.format(m)} [{f.format(lo)}, {f.format(hi)}]"
 
 
@@ -73,7 +73,7 @@ def _goals(results, main, config, clean_sr, seconds) -> list[str]:
             ratio = gain_ratio(r["rows"], main[("oracle-token_map", "test")], source)
             out.append(
                 f"- Sharing, training-free, labelled library: {_fmt(paired_difference(r['rows'], source), True)} SR, "
-                f"{_fmt(ratio)} of the oracle's gain (goal: at least half): {verdict(ratio[0] >= 0.5)}."
+                f"{_fmt(ratio, digits=2)} of the oracle's gain (goal: at least half): {verdict(ratio[0] >= 0.5)}."
             )
         elif r["protocol"] == "unsupervised":
             d = paired_difference(r["rows"], source)
@@ -112,6 +112,19 @@ def write_report(payload: dict, path: Path) -> None:
         "## Goals",
         "",
         *_goals(results, main, config, clean_sr, payload["seconds"]),
+        "",
+        "## How to read it",
+        "",
+        "- **The level.** The issue asked for GoToLocal (a 6 x 6 floor, 7 distractors). The same recipe trained there reached "
+        "about 50% clean SR (bot imitation, then DAgger; the policy remembers only its last 4 actions, and out of view the "
+        "bot's labels depend on its memory of the room). GoToLocalS6N3 (a 4 x 4 floor, 3 distractors) still needs the "
+        "mission's colour and type, and the policy reaches 81% there: below the 85% goal.",
+        "- **Families were chosen by the gate alone** ([babyai_gate_probe.md](babyai_gate_probe.md): only the frozen policy "
+        "and the oracles ran, on 90 episodes per candidate). In this run's own episodes pixelate-4 misses gate (b) (0.46).",
+        "- **Nothing was tuned on BabyAI** but the sharing gate (on val): our default's settings, the paper's settings, "
+        "the fits' learning rates and the candidate gates are DigitNav-C's.",
+        "- **Labelled assets** are fitted on the bot's demonstrations of layouts no evaluation uses (seeds from "
+        "`env.FIT_SEEDS` up) and shared only if they beat the frozen policy on held-out demonstrations.",
         "",
         "## Gates",
         "",
@@ -196,7 +209,8 @@ def write_report(payload: dict, path: Path) -> None:
         oracle = main.get(("oracle-token_map", r["split"]), [])
         ratio = gain_ratio(r["rows"], oracle, src) if oracle else (float("nan"),) * 3
         lines.append(
-            f"| {r['split']} | {r['protocol']} | {_fmt(_sr(r['rows']))} | {_fmt(paired_difference(r['rows'], src), signed=True)} | {_fmt(ratio)} |"
+            f"| {r['split']} | {r['protocol']} | {_fmt(_sr(r['rows']))} | "
+            f"{_fmt(paired_difference(r['rows'], src), signed=True)} | {_fmt(ratio, digits=2)} |"
         )
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
