@@ -134,6 +134,29 @@ def library_out(row: LibraryRow, size: int) -> LibraryOut:
     )
 
 
+def _insert_asset(
+    session: Session, row: LibraryRow, asset: Asset, keep_id: bool, contributor: str | None, mixed: bool, now
+) -> AssetRow:
+    """A new asset row at the end of the library (its id kept if asked and free). The caller holds the lock."""
+    asset_id = asset.id if keep_id and session.get(AssetRow, asset.id) is None else new_asset_id()
+    added = AssetRow(
+        id=asset_id,
+        library_id=row.id,
+        seq=row.next_seq,
+        uncertainty=asset.uncertainty,
+        count=asset.count,
+        agent_id=asset.agent_id,
+        contributor=contributor,
+        mixed=mixed,
+        created_at=now,
+        updated_at=now,
+    )
+    added.set_tensors(asset.prompt, asset.stats)
+    row.next_seq += 1
+    session.add(added)
+    return added
+
+
 def snapshot_out(snap: SnapshotRow, library: str) -> SnapshotOut:
     return SnapshotOut(
         id=snap.id,
@@ -467,21 +490,7 @@ class LibraryService:
         now = utcnow()
         row.submissions += incoming.count
         if len(stats) < row.k_max:
-            asset_id = incoming.id if keep_id and session.get(AssetRow, incoming.id) is None else new_asset_id()
-            asset = AssetRow(
-                id=asset_id,
-                library_id=row.id,
-                seq=row.next_seq,
-                uncertainty=incoming.uncertainty,
-                count=incoming.count,
-                agent_id=incoming.agent_id,
-                contributor=actor.key_id,
-                created_at=now,
-                updated_at=now,
-            )
-            asset.set_tensors(incoming.prompt, incoming.stats)
-            row.next_seq += 1
-            session.add(asset)
+            asset = _insert_asset(session, row, incoming, keep_id, actor.key_id, mixed=False, now=now)
             action = "added"
         else:
             matrix = np.stack([np.frombuffer(s, dtype="<f4") for _, s in stats])
@@ -837,21 +846,7 @@ class LibraryService:
             now = utcnow()
             for asset in saved.to_library().assets:
                 contributor, mixed = contributors.get(asset.id, [None, False])
-                restored = AssetRow(
-                    id=asset.id if session.get(AssetRow, asset.id) is None else new_asset_id(),
-                    library_id=row.id,
-                    seq=row.next_seq,
-                    uncertainty=asset.uncertainty,
-                    count=asset.count,
-                    agent_id=asset.agent_id,
-                    contributor=contributor,
-                    mixed=bool(mixed),
-                    created_at=now,
-                    updated_at=now,
-                )
-                restored.set_tensors(asset.prompt, asset.stats)
-                row.next_seq += 1
-                session.add(restored)
+                _insert_asset(session, row, asset, True, contributor, mixed=bool(mixed), now=now)
             for field in ("k_max", "lam", "tau", "merge_rule", "admission"):
                 setattr(row, field, settings.get(field))
             source = saved.source_stats
