@@ -206,8 +206,12 @@ def write_report(out: Path, data: dict) -> Path:
             broken = sum(1 for _k, agent, ref in audit if ref and not agent)
             lines.append(f"| {method(name).label} | {split} | {fixed} | {broken} |")
     grad = next((r["rows"] for r in results if r["kind"] == "gradient"), [])
-    if grad:
-        lines += ["", "## Gradient check (val_unseen, at the neutral prompt)", ""]
+    lines += ["", "## Gradient check (val_unseen, at the neutral prompt)", ""]
+    if not grad:
+        lines.append(
+            "No visit of this run holds a full window of 8 expert steps (a --quick run's visits are too short)."
+        )
+    else:
         lines += [
             "Cosine between each unsupervised objective's gradient and the supervised cross-entropy's, per window of 8 "
             "expert steps.",
