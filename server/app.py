@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import re
 import time
 from contextlib import asynccontextmanager
 
@@ -68,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(DocsPolicyMiddleware)
+    app.add_middleware(SubmissionGate)
     app.add_middleware(
         DeadlineMiddleware, seconds=settings.request_deadline_seconds, retry_after=settings.retry_after_seconds
     )
@@ -131,6 +133,47 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
         if exc.connection_invalidated:
             return _unavailable(request, exc)
         raise exc
+
+
+class SubmissionGate:
+    """429 for a submission from a key this process already refused, before its body is read:
+    a flooding agent costs a header lookup, not a JSON parse and a transaction."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "POST":
+            match = _SUBMIT_PATH.match(scope["path"])
+            if match:
+                state = scope["app"].state
+                principal = state.authenticator.cached(
+                    dict(scope["headers"]).get(b"authorization", b"").decode("latin-1")
+                )
+                if principal is not None and principal.role == "agent":
+                    wait = state.service.limited_for(match.group(1), principal.key_id)
+                    if wait is not None:
+                        body = (
+                            f'{{"detail":"key {principal.key_id} is over the submission limit of library '
+                            f'{match.group(1)}; retry after {wait} s"}}'
+                        ).encode()
+                        await send(
+                            {
+                                "type": "http.response.start",
+                                "status": 429,
+                                "headers": [
+                                    (b"content-type", b"application/json"),
+                                    (b"content-length", str(len(body)).encode()),
+                                    (b"retry-after", str(wait).encode()),
+                                ],
+                            }
+                        )
+                        await send({"type": "http.response.body", "body": body})
+                        return
+        await self.app(scope, receive, send)
+
+
+_SUBMIT_PATH = re.compile(r"^/v1/libraries/([A-Za-z0-9][A-Za-z0-9._-]{0,63})/assets$")
 
 
 class DeadlineMiddleware:

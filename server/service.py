@@ -443,18 +443,25 @@ class LibraryService:
             storage.record_event(session, name, "asset_refused", actor.key_id, check=refusal[0], agent_id=body.agent_id)
         raise Unprocessable(refusal[1], ("body",), f"admission.{refusal[0]}")
 
-    def _still_limited(self, name: str, actor: Principal) -> None:
-        until = self._limited.get((name, actor.key_id))
+    def limited_for(self, name: str, key_id: str) -> int | None:
+        """Seconds until this key may submit to this library again, if this process has refused
+        it and its window has not freed (no database access: the request gate asks this first)."""
+        until = self._limited.get((name, key_id))
         if until is None:
-            return
+            return None
         now = utcnow()
         if until <= now:
-            self._limited.pop((name, actor.key_id), None)
-            return
-        raise RateLimited(
-            f"key {actor.key_id} is over this library's submission limit for {name!r}; retry after the window frees",
-            retry_after=max(1, math.ceil((until - now).total_seconds())),
-        )
+            self._limited.pop((name, key_id), None)
+            return None
+        return max(1, math.ceil((until - now).total_seconds()))
+
+    def _still_limited(self, name: str, actor: Principal) -> None:
+        wait = self.limited_for(name, actor.key_id)
+        if wait is not None:
+            raise RateLimited(
+                f"key {actor.key_id} is over this library's submission limit for {name!r}; retry after the window frees",
+                retry_after=wait,
+            )
 
     def _check_rate(self, session: Session, row: LibraryRow, actor: Principal) -> None:
         """429 once this key's submissions to this library (refused ones included) in the last

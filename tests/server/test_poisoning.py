@@ -30,6 +30,11 @@ def test_a_library_refuses_a_flooding_key_with_429_and_retry_after(server, admin
         assert r.status_code == 429 and lib_name in r.json()["detail"] and "3 per key per minute" in r.json()["detail"]
         assert 1 <= int(r.headers["Retry-After"]) <= 60
         assert state(admin, lib_name) == before  # a refused flood changes nothing
+        # once refused, the key is refused before its body is read: even a body that is not JSON gets 429
+        junk = bad.post(
+            f"/v1/libraries/{lib_name}/assets", content=b"not json", headers={"Content-Type": "application/json"}
+        )
+        assert junk.status_code == 429 and junk.headers["Retry-After"].isdigit()
         # the limit is per key: another agent and the admin still submit
         assert good.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng)).status_code == 201
         for _ in range(4):
