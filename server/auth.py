@@ -25,12 +25,11 @@ from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from assetbridge.schemas import NAMES_LIBRARY
+from assetbridge.schemas import NAMES_LIBRARY, Role
 
 from .errors import Forbidden, Unauthorized
 from .models import ApiKeyRow
 
-Role = Literal["admin", "agent"]
 Action = Literal["read", "bridge", "submit", "admin"]
 AGENT_ACTIONS: frozenset[str] = frozenset({"read", "bridge", "submit"})
 KEY_PREFIX = "ab_"
