@@ -7,6 +7,7 @@ and is answered by the service layer (service.py) over storage and core.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import re
 import time
@@ -143,34 +144,30 @@ class SubmissionGate:
         self.app = app
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] == "http" and scope["method"] == "POST":
-            match = _SUBMIT_PATH.match(scope["path"])
-            if match:
-                state = scope["app"].state
-                principal = state.authenticator.cached(
-                    dict(scope["headers"]).get(b"authorization", b"").decode("latin-1")
-                )
-                if principal is not None and principal.role == "agent":
-                    wait = state.service.limited_for(match.group(1), principal.key_id)
-                    if wait is not None:
-                        body = (
-                            f'{{"detail":"key {principal.key_id} is over the submission limit of library '
-                            f'{match.group(1)}; retry after {wait} s"}}'
-                        ).encode()
-                        await send(
-                            {
-                                "type": "http.response.start",
-                                "status": 429,
-                                "headers": [
-                                    (b"content-type", b"application/json"),
-                                    (b"content-length", str(len(body)).encode()),
-                                    (b"retry-after", str(wait).encode()),
-                                ],
-                            }
-                        )
-                        await send({"type": "http.response.body", "body": body})
-                        return
-        await self.app(scope, receive, send)
+        refusal = self._refusal(scope)
+        if refusal is None:
+            return await self.app(scope, receive, send)
+        detail, wait = refusal
+        await _send_error(send, 429, detail, retry_after=wait)
+
+    @staticmethod
+    def _refusal(scope) -> tuple[str, int] | None:
+        if scope["type"] != "http" or scope["method"] != "POST":
+            return None
+        match = _SUBMIT_PATH.match(scope["path"])
+        if match is None:
+            return None
+        state = scope["app"].state
+        principal = state.authenticator.cached(dict(scope["headers"]).get(b"authorization", b"").decode("latin-1"))
+        if principal is None or principal.role != "agent":
+            return None
+        wait = state.service.limited_for(match.group(1), principal.key_id)
+        if wait is None:
+            return None
+        return (
+            f"key {principal.key_id} is over the submission limit of library {match.group(1)}; retry after {wait} s",
+            wait,
+        )
 
 
 _SUBMIT_PATH = re.compile(r"^/v1/libraries/([A-Za-z0-9][A-Za-z0-9._-]{0,63})/assets$")
@@ -211,19 +208,9 @@ class DeadlineMiddleware:
         state["late"] = True
         task.add_done_callback(_drop_result)
         log.warning("%s %s: no answer within %.0f s; answered 503", scope["method"], scope["path"], self.seconds)
-        body = f'{{"detail":"no answer within {self.seconds:g} s (the database may be hung); retry later"}}'.encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 503,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                    (b"retry-after", str(self.retry_after).encode()),
-                ],
-            }
+        await _send_error(
+            send, 503, f"no answer within {self.seconds:g} s (the database may be hung); retry later", self.retry_after
         )
-        await send({"type": "http.response.body", "body": body})
 
 
 def _drop_result(task: asyncio.Future) -> None:
@@ -272,14 +259,16 @@ class BodyLimitMiddleware:
 
 
 async def _too_large(send, limit: int) -> None:
-    body = f'{{"detail":"request body exceeds the limit of {limit} bytes"}}'.encode()
-    await send(
-        {
-            "type": "http.response.start",
-            "status": 413,
-            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
-        }
-    )
+    await _send_error(send, 413, f"request body exceeds the limit of {limit} bytes")
+
+
+async def _send_error(send, status: int, detail: str, retry_after: int | None = None) -> None:
+    """A {"detail": ...} answer sent straight from a middleware (the app never sees the request)."""
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if retry_after is not None:
+        headers.append((b"retry-after", str(retry_after).encode()))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
 
 
