@@ -1,6 +1,8 @@
 """The agent side: HTTP clients, the library interface (local / remote / cached), the
 policy adapter, the adaptation pieces and the IDEA step loop. No fastapi, no sqlalchemy."""
 
+from assetbridge.core import Bridge
+
 from .agent import AgentConfig, IdeaAgent, SourceAgent, StepResult, StepTrace, TentAgent
 from .errors import (
     APIError,
@@ -16,8 +18,8 @@ from .errors import (
     ServerUnreachable,
     Unauthorized,
 )
-from .http import AssetBridgeClient, AsyncAssetBridgeClient, BridgeResult
-from .library import AssetLibrary, Bridge, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
+from .http import AssetBridgeClient, AsyncAssetBridgeClient
+from .library import AssetLibrary, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
 from .policy import HookedPolicy, Policy, PolicyOutput
 
 __all__ = [
@@ -29,7 +31,6 @@ __all__ = [
     "AsyncAssetBridgeClient",
     "BadRequest",
     "Bridge",
-    "BridgeResult",
     "CachedRemoteLibrary",
     "Conflict",
     "Forbidden",

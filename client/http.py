@@ -22,31 +22,14 @@ from typing import Any
 import httpx
 import numpy as np
 
-from assetbridge.schemas import Encoding, Matrix, Tensor, Vector
+from assetbridge.core import Bridge, split_stats, stack_stats
+from assetbridge.schemas import BridgeResponse, Encoding, Matrix, Tensor, Vector
 
 from .errors import APIError, RateLimited, ServerError, ServerUnreachable, error_for
 
 DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=2.0)
 # A Retry-After hint longer than this is not waited out within one call: the caller decides.
 MAX_RETRY_AFTER = 30.0
-
-
-@dataclass(frozen=True)
-class BridgeResult:
-    """A bridge answer with decoded tensors. prompt: (L, C); mean, std: (C,)."""
-
-    empty: bool
-    weights: dict[str, float]
-    prompt: np.ndarray | None
-    mean: np.ndarray | None
-    std: np.ndarray | None
-    residual: float | None
-    objective: float | None
-    library_version: int
-
-    @property
-    def stats(self) -> np.ndarray | None:
-        return None if self.mean is None else np.concatenate([self.mean, self.std])
 
 
 @dataclass
@@ -78,18 +61,9 @@ def decode_asset(item: dict) -> dict:
     return item
 
 
-def parse_bridge(response: httpx.Response) -> BridgeResult:
-    body = response.json()
-    return BridgeResult(
-        empty=body["empty"],
-        weights=body["weights"],
-        prompt=decode_tensor(body.get("prompt")),
-        mean=decode_tensor(body.get("mean")),
-        std=decode_tensor(body.get("std")),
-        residual=body.get("residual"),
-        objective=body.get("objective"),
-        library_version=body["library_version"],
-    )
+def parse_bridge(response: httpx.Response) -> Bridge:
+    """The answer, validated by the wire schema, as core.Bridge (served_by "remote")."""
+    return BridgeResponse.model_validate_json(response.content).to_bridge()
 
 
 def _no_content(_response: httpx.Response) -> None:
@@ -155,7 +129,7 @@ class _Routes:
 
         def parse(r: httpx.Response) -> np.ndarray:
             layers = r.json()["layers"]
-            return np.stack([np.concatenate([decode_tensor(x["mean"]), decode_tensor(x["std"])]) for x in layers])
+            return np.stack([stack_stats(decode_tensor(x["mean"]), decode_tensor(x["std"])) for x in layers])
 
         return self._execute(
             Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
@@ -284,9 +258,7 @@ class _Routes:
 
     def _layers(self, layers) -> list[dict]:
         if isinstance(layers, np.ndarray) or hasattr(layers, "detach"):
-            matrix = Matrix(layers).array
-            half = matrix.shape[1] // 2
-            pairs = [(row[:half], row[half:]) for row in matrix]
+            pairs = [split_stats(row) for row in Matrix(layers).array]
         else:
             pairs = list(layers)
         return [{"mean": tensor(m, self.encoding, 1), "std": tensor(s, self.encoding, 1)} for m, s in pairs]
@@ -432,4 +404,4 @@ class AsyncAssetBridgeClient(_Routes, _Base):
         await self.aclose()
 
 
-__all__ = ["APIError", "AssetBridgeClient", "AsyncAssetBridgeClient", "BridgeResult"]
+__all__ = ["APIError", "AssetBridgeClient", "AsyncAssetBridgeClient"]

@@ -23,37 +23,20 @@ import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from assetbridge.core import Asset, Library, LibrarySpec
+from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats
 from assetbridge.schemas import Matrix, Vector
 from assetbridge.schemas.library_file import LibraryFile
 
 from .errors import APIError, AssetBridgeError, NotFound, ServerError, ServerUnreachable
-from .http import AssetBridgeClient, BridgeResult
+from .http import AssetBridgeClient
 
 log = logging.getLogger("assetbridge.client")
-
-ServedBy = Literal["local", "remote", "cache", "none"]
-
-
-@dataclass(frozen=True)
-class Bridge:
-    """A bridge as the step loop sees it. prompt: (L, C) float32; stats: (2C,)."""
-
-    empty: bool
-    weights: dict[str, float]
-    prompt: np.ndarray | None
-    stats: np.ndarray | None
-    residual: float | None
-    objective: float | None
-    version: int
-    served_by: ServedBy
-    network_s: float = 0.0
 
 
 class AssetLibrary(Protocol):
@@ -66,32 +49,9 @@ class AssetLibrary(Protocol):
     def source_stats(self) -> np.ndarray | None: ...
 
 
-def _from_core(library: Library, stats: np.ndarray, method: str, served_by: ServedBy) -> Bridge:
+def _bridged(library: Library, stats: np.ndarray, method: str, served_by: ServedBy) -> Bridge:
     answer = library.bridge(stats, method)  # type: ignore[arg-type]
-    return Bridge(
-        empty=answer.empty,
-        weights=answer.weight_map(),
-        prompt=answer.prompt,
-        stats=answer.stats,
-        residual=answer.residual,
-        objective=answer.objective,
-        version=answer.version,
-        served_by=served_by if not answer.empty else "none",
-    )
-
-
-def _from_remote(answer: BridgeResult, network_s: float) -> Bridge:
-    return Bridge(
-        empty=answer.empty,
-        weights=answer.weights,
-        prompt=answer.prompt,
-        stats=answer.stats,
-        residual=answer.residual,
-        objective=answer.objective,
-        version=answer.library_version,
-        served_by="remote" if not answer.empty else "none",
-        network_s=network_s,
-    )
+    return answer if answer.empty else replace(answer, served_by=served_by)
 
 
 class LocalLibrary:
@@ -107,7 +67,7 @@ class LocalLibrary:
 
     def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
         with self._lock:
-            return _from_core(self.library, stats, method, "local")
+            return _bridged(self.library, stats, method, "local")
 
     def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
         with self._lock:
@@ -143,14 +103,12 @@ class RemoteLibrary:
         self.spec = _spec_of(info)
 
     def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
-        half = self.spec.dim
         start = time.perf_counter()
-        answer = self.client.bridge(self.name, stats[:half], stats[half:], method, timeout=self.bridge_timeout)
-        return _from_remote(answer, time.perf_counter() - start)
+        answer = self.client.bridge(self.name, *split_stats(stats), method, timeout=self.bridge_timeout)
+        return replace(answer, network_s=time.perf_counter() - start)
 
     def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
-        half = self.spec.dim
-        return self.client.submit_asset(self.name, prompt, stats[:half], stats[half:], uncertainty, agent_id)["action"]
+        return self.client.submit_asset(self.name, prompt, *split_stats(stats), uncertainty, agent_id)["action"]
 
     def source_stats(self) -> np.ndarray | None:
         try:
@@ -206,18 +164,17 @@ class CachedRemoteLibrary:
     def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
         if time.monotonic() >= self._down_until:
             start = time.perf_counter()
-            half = self.spec.dim
             future = self._executor.submit(
-                self.client.bridge, self.name, stats[:half], stats[half:], method, self.bridge_timeout
+                self.client.bridge, self.name, *split_stats(stats), method, self.bridge_timeout
             )
             try:
-                return _from_remote(future.result(timeout=self.bridge_timeout), time.perf_counter() - start)
+                return replace(future.result(timeout=self.bridge_timeout), network_s=time.perf_counter() - start)
             except (FutureTimeout, ServerUnreachable, ServerError) as exc:
                 self._mark_down(exc)
         with self._copy_lock:
             if self._copy is None:
-                return Bridge(True, {}, None, None, None, None, 0, "none")
-            return _from_core(self._copy, stats, method, "cache")
+                return Bridge.nothing(0)
+            return _bridged(self._copy, stats, method, "cache")
 
     def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
         """Spool the submission (durable at once) and return "queued"; delivery is in the background."""
@@ -231,8 +188,8 @@ class CachedRemoteLibrary:
             "key": uuid.uuid4().hex,
             "created": time.time(),
             "prompt": Matrix(prompt).encode("b64"),
-            "mean": Vector(stats[: self.spec.dim]).encode("b64"),
-            "std": Vector(stats[self.spec.dim :]).encode("b64"),
+            "mean": Vector(split_stats(stats)[0]).encode("b64"),
+            "std": Vector(split_stats(stats)[1]).encode("b64"),
             "uncertainty": float(uncertainty),
             "agent_id": agent_id,
         }

@@ -1,6 +1,6 @@
 """The capacity budget: where a new asset goes when the library is full.
 
-SPEC "Merging under the budget" (paper Eq. 9): below K_max a submission is
+docs/method.md, "The budget" (paper Eq. 9): below K_max a submission is
 inserted; at K_max it is averaged into its nearest asset by W2. ``paper``
 averages half/half; ``count_weighted`` weights each side by the submissions it
 already carries, so an asset merged 40 times is not dragged half-way by the
@@ -17,6 +17,18 @@ from .distance import pairwise_w2, stats_w2
 
 MergeRule = Literal["paper", "count_weighted"]
 MERGE_RULES: tuple[str, ...] = ("paper", "count_weighted")
+
+
+def merge_target(stats, k_max: int, incoming) -> int | None:
+    """The budget rule for one submission into a library whose statistics are stats (K, 2C).
+
+    None while K < k_max: the submission is inserted. At the budget, the index of
+    its nearest asset (W2), into which it is averaged (core.library.merge_into).
+    The server and core.Library both decide here.
+    """
+    if len(stats) < k_max:
+        return None
+    return nearest_asset(stats, incoming)
 
 
 def nearest_asset(stats, query) -> int:

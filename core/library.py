@@ -16,16 +16,8 @@ from typing import Literal
 
 import numpy as np
 
-from .bridge import (
-    SOLVED_METHODS,
-    BridgeMethod,
-    bridge_weights,
-    center_stats,
-    check_finite_target,
-    evaluate_bridge,
-    retrieval_weights,
-)
-from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, nearest_asset
+from .bridge import BridgeMethod, Hull, check_finite_target
+from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, merge_target
 
 
 @dataclass(frozen=True)
@@ -61,8 +53,18 @@ class LibrarySpec:
     def as_dict(self) -> dict:
         return {name: getattr(self, name) for name in SPEC_FIELDS}
 
+    def mismatch(self, other: LibrarySpec) -> str | None:
+        """The first field that keeps other's assets out of this library, None if they fit.
+
+        Assets move between libraries (merges, imports) only within one feature
+        space and one shape; they are never reshaped. k_max, lam, tau and the merge
+        rule are the receiving library's own.
+        """
+        return next((name for name in SHARED_FIELDS if getattr(self, name) != getattr(other, name)), None)
+
 
 SPEC_FIELDS = ("dim", "prompt_len", "k_max", "lam", "tau", "feature_space", "merge_rule")
+SHARED_FIELDS = ("feature_space", "dim", "prompt_len")
 
 
 @dataclass
@@ -87,32 +89,56 @@ class SubmitOutcome:
     version: int
 
 
-@dataclass(frozen=True)
-class LibraryBridge:
-    """A bridge answer. weights: (K,) aligned with asset_ids; prompt: (L, C); stats: (2C,)."""
+ServedBy = Literal["local", "remote", "cache", "none"]
 
-    empty: bool
-    asset_ids: tuple[str, ...]
-    weights: np.ndarray
+
+@dataclass(frozen=True)
+class Bridge:
+    """A bridge answer, the one type from core through the wire to the client's step loop.
+
+    weights: by asset id, in library order, every asset present (zeros included);
+    empty (no weights) when the library has no assets, and then every tensor is None.
+    prompt: P_b = sum_j w_j P_j, (L, C) float32; stats: Gamma_b = A w, (2C,);
+    residual: W2(Gamma_t, Gamma_b); objective: J (docs/method.md, "The bridge");
+    version: the library version it was computed on. served_by says who computed
+    it: "local" (core in this process), "remote" (the server), "cache" (the
+    client's synced copy) or "none" (empty); network_s is the time the client
+    spent on the network for it.
+    """
+
+    weights: dict[str, float]
     prompt: np.ndarray | None
     stats: np.ndarray | None
     residual: float | None
     objective: float | None
     version: int
+    served_by: ServedBy = "local"
+    network_s: float = 0.0
 
-    def weight_map(self) -> dict[str, float]:
-        return {aid: float(w) for aid, w in zip(self.asset_ids, self.weights, strict=True)}
+    @property
+    def empty(self) -> bool:
+        return not self.weights
+
+    @property
+    def asset_ids(self) -> tuple[str, ...]:
+        return tuple(self.weights)
+
+    @property
+    def weight_vector(self) -> np.ndarray:
+        """(K,) float64, in asset_ids order."""
+        return np.fromiter(self.weights.values(), dtype=np.float64, count=len(self.weights))
+
+    @classmethod
+    def nothing(cls, version: int) -> Bridge:
+        """The answer of an empty library."""
+        return cls({}, None, None, None, None, version, "none")
 
 
 @dataclass
 class _Cache:
     version: int
-    stats: np.ndarray  # (K, 2C) float64
-    centered: np.ndarray  # (K, 2C): stats minus their mean
-    shift: np.ndarray  # (2C,): that mean
-    gram: np.ndarray  # (K, K) of the centered stats
+    hull: Hull
     prompts: np.ndarray  # (K, L*C) float64
-    uncertainty: np.ndarray  # (K,)
     ids: tuple[str, ...]
 
 
@@ -159,7 +185,8 @@ class Library:
         asset_id: str | None = None,
         agent_id: str | None = None,
     ) -> SubmitOutcome:
-        """Insert below the budget, else average into the nearest asset (SPEC "Merging").
+        """Insert below the budget, else average into the nearest asset (core.budget.merge_target;
+        docs/method.md, "The budget").
 
         prompt: (L, C); stats: (2C,). count > 1 for assets that already carry
         several submissions (imports, library merges).
@@ -173,10 +200,10 @@ class Library:
             agent_id=agent_id,
         )
         self.submissions += incoming.count
-        if self.size < self.spec.k_max:
+        k = merge_target(self.stats_matrix(), self.spec.k_max, incoming.stats)
+        if k is None:
             self.assets.append(incoming)
             return SubmitOutcome("added", incoming, self._bump())
-        k = nearest_asset(self.stats_matrix(), incoming.stats)
         self.assets[k] = merge_into(self.assets[k], incoming, self.spec.merge_rule)
         return SubmitOutcome("merged", self.assets[k], self._bump())
 
@@ -218,26 +245,17 @@ class Library:
 
     # ---- bridges ---------------------------------------------------------------
 
-    def bridge(self, target, method: BridgeMethod = "exact") -> LibraryBridge:
-        """Bridge for target statistics (2C,). K = 0 answers empty=True; a non-finite target is a ValueError."""
+    def bridge(self, target, method: BridgeMethod = "exact") -> Bridge:
+        """Bridge for target statistics (2C,). K = 0 answers an empty Bridge; a non-finite target is a ValueError."""
         target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
-        check_finite_target(target)
         if not self.assets:
-            return LibraryBridge(True, (), np.zeros(0), None, None, None, None, self.version)
+            check_finite_target(target)
+            return Bridge.nothing(self.version)
         cache = self._cached()
-        if method in SOLVED_METHODS:
-            weights, rounds = bridge_weights(
-                cache.gram, cache.centered @ (target - cache.shift), cache.uncertainty, self.spec.lam, method
-            )
-        else:
-            weights, rounds = retrieval_weights(np.linalg.norm(cache.stats - target, axis=1), method), 0
-
-        solution = evaluate_bridge(cache.stats, target, cache.uncertainty, self.spec.lam, weights, rounds)
-        prompt = (weights @ cache.prompts).reshape(self.spec.prompt_len, self.spec.dim)
-        return LibraryBridge(
-            empty=False,
-            asset_ids=cache.ids,
-            weights=weights,
+        solution = cache.hull.solve(target, self.spec.lam, method)
+        prompt = (solution.weights @ cache.prompts).reshape(self.spec.prompt_len, self.spec.dim)
+        return Bridge(
+            weights=dict(zip(cache.ids, solution.weights.tolist(), strict=True)),
             prompt=prompt.astype(np.float32),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
@@ -247,16 +265,10 @@ class Library:
 
     def _cached(self) -> _Cache:
         if self._cache is None or self._cache.version != self.version:
-            stats = self.stats_matrix().astype(np.float64)
-            centered, shift = center_stats(stats)
             self._cache = _Cache(
                 version=self.version,
-                stats=stats,
-                centered=centered,
-                shift=shift,
-                gram=centered @ centered.T,
+                hull=Hull.of(self.stats_matrix(), [a.uncertainty for a in self.assets]),
                 prompts=np.stack([a.prompt.reshape(-1) for a in self.assets]).astype(np.float64),
-                uncertainty=np.array([a.uncertainty for a in self.assets], dtype=np.float64),
                 ids=tuple(a.id for a in self.assets),
             )
         return self._cache

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from pydantic import BaseModel, Field
 
-from assetbridge.core import BridgeMethod, LibraryBridge, LibrarySpec
+from assetbridge.core import Bridge, BridgeMethod, LibrarySpec, ServedBy, split_stats, stack_stats
 
 from .asset import Moments, check_width
 from .tensor import Encoding, Matrix, Vector
@@ -27,8 +29,12 @@ class BridgeRequest(Moments):
 
 
 class BridgeResponse(BaseModel):
-    """weights by asset id; prompt P_b = sum w_j P_j (L, C); mean/std of Gamma_b = A w;
-    residual = W2(Gamma_t, Gamma_b); objective = J. All null but the version when empty."""
+    """core.Bridge on the wire: weights by asset id; prompt P_b (L, C); mean/std of Gamma_b = A w;
+    residual = W2(Gamma_t, Gamma_b); objective = J. All null but the version when empty.
+
+    Its fields are core.Bridge's (stats split into mean and std, version named
+    library_version, served_by and network_s left to the receiver), checked in
+    tests/schemas/test_wire.py."""
 
     empty: bool
     weights: dict[str, float]
@@ -40,17 +46,32 @@ class BridgeResponse(BaseModel):
     library_version: int
 
     @classmethod
-    def from_bridge(cls, bridge: LibraryBridge, encoding: Encoding) -> BridgeResponse:
-        if bridge.empty:
+    def from_bridge(cls, bridge: Bridge, encoding: Encoding) -> BridgeResponse:
+        if bridge.empty or bridge.prompt is None or bridge.stats is None:
             return cls(empty=True, weights={}, library_version=bridge.version)
-        half = bridge.stats.shape[0] // 2
+        mean, std = split_stats(bridge.stats)
         return cls(
             empty=False,
-            weights=bridge.weight_map(),
+            weights=bridge.weights,
             prompt=Matrix(bridge.prompt, encoding),
-            mean=Vector(bridge.stats[:half], encoding),
-            std=Vector(bridge.stats[half:], encoding),
+            mean=Vector(mean, encoding),
+            std=Vector(std, encoding),
             residual=bridge.residual,
             objective=bridge.objective,
             library_version=bridge.version,
+        )
+
+    def to_bridge(self, served_by: ServedBy = "remote", network_s: float = 0.0) -> Bridge:
+        """The answer as core.Bridge (float32 tensors); an empty one is served by "none"."""
+        if self.empty or self.prompt is None or self.mean is None or self.std is None:
+            return replace(Bridge.nothing(self.library_version), network_s=network_s)
+        return Bridge(
+            weights=self.weights,
+            prompt=self.prompt.array,
+            stats=stack_stats(self.mean.array, self.std.array),
+            residual=self.residual,
+            objective=self.objective,
+            version=self.library_version,
+            served_by=served_by,
+            network_s=network_s,
         )

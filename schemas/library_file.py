@@ -202,12 +202,11 @@ class LibraryFile:
 
     def check_fits(self, spec: LibrarySpec) -> None:
         """The target library must share the feature space and shapes; never reshaped."""
-        mine = self.spec
-        for name in ("feature_space", "dim", "prompt_len"):
-            if getattr(mine, name) != getattr(spec, name):
-                raise LibraryFileError(
-                    f"file {name} {getattr(mine, name)!r} does not match the library's {getattr(spec, name)!r}"
-                )
+        name = spec.mismatch(self.spec)
+        if name is not None:
+            raise LibraryFileError(
+                f"file {name} {getattr(self.spec, name)!r} does not match the library's {getattr(spec, name)!r}"
+            )
 
 
 def _read_metadata(data: bytes) -> dict[str, str]:

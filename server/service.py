@@ -23,7 +23,16 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Asset, Library, heaviest_first, merge_into, nearest_asset, new_asset_id, stats_w2
+from assetbridge.core import (
+    Asset,
+    Library,
+    heaviest_first,
+    merge_into,
+    merge_target,
+    new_asset_id,
+    split_stats,
+    stats_w2,
+)
 from assetbridge.schemas import (
     Admission,
     AssetOut,
@@ -180,11 +189,10 @@ def asset_out(row: AssetRow, tensors: bool = False, encoding: Encoding = "b64") 
         updated_at=row.updated_at,
     )
     if tensors:
-        stats = row.stats_array()
-        half = stats.shape[0] // 2
+        mean, std = split_stats(row.stats_array())
         out.prompt = Matrix(row.prompt_array(), encoding)
-        out.mean = Vector(stats[:half], encoding)
-        out.std = Vector(stats[half:], encoding)
+        out.mean = Vector(mean, encoding)
+        out.std = Vector(std, encoding)
     return out
 
 
@@ -318,17 +326,13 @@ class LibraryService:
     def list_libraries(self, principal: Principal, cursor: str | None, limit: int) -> Page[LibraryOut]:
         after = storage.decode_cursor(cursor)
         with self.db.read() as session:
-            query = select(LibraryRow).order_by(LibraryRow.name).limit(limit + 1)
-            if after is not None:
-                query = query.where(LibraryRow.name > after)
+            query = select(LibraryRow)
             if principal.libraries is not None:
                 query = query.where(LibraryRow.name.in_(sorted(principal.libraries)))
-            rows = list(session.scalars(query))
-            more = len(rows) > limit
-            rows = rows[:limit]
+            rows, next_cursor = storage.keyset_page(session, query, LibraryRow.name, after, limit)
             sizes = storage.library_sizes(session, [r.id for r in rows])
             items = [library_out(r, sizes[r.id]) for r in rows]
-        return Page[LibraryOut](items=items, next_cursor=storage.encode_cursor(rows[-1].name) if more else None)
+        return Page[LibraryOut](items=items, next_cursor=next_cursor)
 
     def get_library(self, name: str) -> LibraryOut:
         with self.db.read() as session:
@@ -398,10 +402,10 @@ class LibraryService:
             matrix = row.source_matrix()
         if matrix is None:
             raise NotFound(f"library {name!r} has no source statistics")
-        half = matrix.shape[1] // 2
         return {
             "layers": [
-                {"mean": Vector(m[:half]).encode(encoding), "std": Vector(m[half:]).encode(encoding)} for m in matrix
+                {"mean": Vector(mean).encode(encoding), "std": Vector(std).encode(encoding)}
+                for mean, std in (split_stats(m) for m in matrix)
             ],
             "library_version": row.version,
         }
@@ -492,17 +496,19 @@ class LibraryService:
     def _submit_locked(
         self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool
     ) -> Outcome:
-        """Insert below the budget, else merge into the nearest asset. The caller holds the library lock."""
+        """Insert below the budget, else merge into the nearest asset (core.budget.merge_target,
+        core.library.merge_into: the rules core.Library.submit follows). The caller holds the library lock."""
         stats = storage.asset_stats(session, row.id)
         now = utcnow()
         row.submissions += incoming.count
-        if len(stats) < row.k_max:
+        matrix = np.frombuffer(b"".join(s for _, s in stats), dtype="<f4").reshape(len(stats), 2 * row.dim)
+        k = merge_target(matrix, row.k_max, incoming.stats)
+        if k is None:
             asset = _insert_asset(session, row, incoming, keep_id, actor.key_id, mixed=False, now=now)
             action = "added"
         else:
-            matrix = np.stack([np.frombuffer(s, dtype="<f4") for _, s in stats])
-            asset = session.get(AssetRow, stats[nearest_asset(matrix, incoming.stats)][0])
-            merged = merge_into(asset.to_core(), incoming, row.merge_rule)  # type: ignore[arg-type]
+            asset = session.get_one(AssetRow, stats[k][0])
+            merged = merge_into(asset.to_core(), incoming, row.spec().merge_rule)
             asset.set_tensors(merged.prompt, merged.stats)
             asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
             asset.mixed = True
@@ -526,15 +532,11 @@ class LibraryService:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
             row = storage.get_library(session, name)
-            query = select(AssetRow).where(AssetRow.library_id == row.id).order_by(AssetRow.seq).limit(limit + 1)
-            if after is not None:
-                query = query.where(AssetRow.seq > after)
-            rows = list(session.scalars(query))
-        more = len(rows) > limit
-        rows = rows[:limit]
+            query = select(AssetRow).where(AssetRow.library_id == row.id)
+            rows, next_cursor = storage.keyset_page(session, query, AssetRow.seq, after, limit)
         return AssetPage(
             items=[asset_out(r, tensors, encoding) for r in rows],
-            next_cursor=storage.encode_cursor(rows[-1].seq) if more else None,
+            next_cursor=next_cursor,
             library_version=row.version,
             library_submissions=row.submissions,
         )
@@ -735,12 +737,12 @@ class LibraryService:
                 if source == name:
                     raise Unprocessable("a library cannot be merged into itself", ("body", "sources"))
                 other = storage.get_library(session, source)
-                for field in ("feature_space", "dim", "prompt_len"):
-                    if getattr(other, field) != getattr(spec, field):
-                        raise Unprocessable(
-                            f"library {source!r} has {field} {getattr(other, field)!r}, {name!r} has {getattr(spec, field)!r}",
-                            ("body", "sources"),
-                        )
+                field = spec.mismatch(other.spec())
+                if field is not None:
+                    raise Unprocessable(
+                        f"library {source!r} has {field} {getattr(other, field)!r}, {name!r} has {getattr(spec, field)!r}",
+                        ("body", "sources"),
+                    )
                 assets.extend(r.to_core() for r in storage.asset_rows(session, other.id))
             self._snapshot(session, row, actor, "before_merge")
             tally = self._absorb(session, row, assets, actor)
@@ -870,20 +872,16 @@ class LibraryService:
     def events(self, name: str, cursor: str | None, limit: int) -> Page[EventOut]:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
-            query = select(EventRow).where(EventRow.library == name).order_by(EventRow.id).limit(limit + 1)
-            if after is not None:
-                query = query.where(EventRow.id > after)
-            rows = list(session.scalars(query))
+            query = select(EventRow).where(EventRow.library == name)
+            rows, next_cursor = storage.keyset_page(session, query, EventRow.id, after, limit)
             if (
                 not rows
                 and after is None
                 and session.scalars(select(LibraryRow.id).where(LibraryRow.name == name)).first() is None
             ):
                 raise NotFound(f"library {name!r} has no events and does not exist")
-        more = len(rows) > limit
-        rows = rows[:limit]
         items = [
             EventOut(id=r.id, library=r.library, kind=r.kind, actor=r.actor, detail=r.detail, created_at=r.created_at)  # type: ignore[arg-type]
             for r in rows
         ]
-        return Page[EventOut](items=items, next_cursor=storage.encode_cursor(rows[-1].id) if more else None)
+        return Page[EventOut](items=items, next_cursor=next_cursor)

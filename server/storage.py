@@ -5,9 +5,9 @@ from __future__ import annotations
 import base64
 import binascii
 
-from sqlalchemy import Engine, delete, func, select
+from sqlalchemy import Engine, Select, delete, func, select
 from sqlalchemy.exc import DBAPIError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from assetbridge.core import Library
 
@@ -111,8 +111,23 @@ def delete_assets(session: Session, ids: list[str]) -> None:
         session.execute(delete(AssetRow).where(AssetRow.id.in_(ids)))
 
 
-# ---- cursors -------------------------------------------------------------------
-# Opaque to clients: base64url of the last key of the previous page.
+# ---- pages and cursors -----------------------------------------------------------
+# Keyset pagination; a cursor is opaque to clients: base64url of the last key of the previous page.
+
+
+def keyset_page(
+    session: Session, query: Select, key: InstrumentedAttribute, after, limit: int
+) -> tuple[list, str | None]:
+    """At most limit rows of query after the key value `after` (None: from the start), in key
+    order, and the cursor of the next page (None on the last one)."""
+    query = query.order_by(key).limit(limit + 1)
+    if after is not None:
+        query = query.where(key > after)
+    rows = list(session.scalars(query))
+    if len(rows) <= limit:
+        return rows, None
+    rows = rows[:limit]
+    return rows, encode_cursor(getattr(rows[-1], key.key))
 
 
 def encode_cursor(value: str | int) -> str:

@@ -89,12 +89,14 @@ def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
     target = stack_stats(rng.normal(size=6), rng.uniform(0.5, 1.5, size=6))
     bridge = lib.bridge(target)
     direct = solve_bridge(lib.stats_matrix(), target, [a.uncertainty for a in lib.assets], lib.spec.lam)
-    np.testing.assert_allclose(bridge.weights, direct.weights, atol=1e-12)
-    expected_prompt = sum(w * a.prompt.astype(np.float64) for w, a in zip(bridge.weights, lib.assets, strict=True))
+    np.testing.assert_allclose(bridge.weight_vector, direct.weights, atol=1e-12)
+    expected_prompt = sum(
+        w * a.prompt.astype(np.float64) for w, a in zip(bridge.weight_vector, lib.assets, strict=True)
+    )
     np.testing.assert_allclose(bridge.prompt, expected_prompt, rtol=1e-6, atol=1e-6)
     assert bridge.objective == pytest.approx(direct.objective)
     assert bridge.version == lib.version
-    assert set(bridge.weight_map()) == {a.id for a in lib.assets}
+    assert set(bridge.weights) == {a.id for a in lib.assets}
 
 
 def test_bridge_cache_follows_the_version():
@@ -103,7 +105,7 @@ def test_bridge_cache_follows_the_version():
     lib.submit(*random_asset(rng))
     target = random_asset(rng)[1]
     first = lib.bridge(target)
-    assert first.weights.tolist() == [1.0]
+    assert first.weight_vector.tolist() == [1.0]
     lib.submit(*random_asset(rng))
     second = lib.bridge(target)
     assert len(second.weights) == 2 and second.version == first.version + 1
@@ -111,7 +113,7 @@ def test_bridge_cache_follows_the_version():
 
 def test_empty_library_answers_no_bridge():
     bridge = Library(spec()).bridge(np.zeros(12))
-    assert bridge.empty and bridge.prompt is None and bridge.weights.size == 0
+    assert bridge.empty and bridge.prompt is None and bridge.weight_vector.size == 0
 
 
 def test_removing_an_asset_bumps_the_version():

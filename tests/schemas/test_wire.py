@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from pydantic import ValidationError
 
-from assetbridge.core import Library, LibrarySpec
+from assetbridge.core import Bridge, Library, LibrarySpec
 from assetbridge.schemas import (
     AssetSubmission,
     BridgeRequest,
@@ -213,3 +214,29 @@ def test_a_request_with_any_tensor_value_is_valid_or_a_validation_error(value):
         BridgeRequest.model_validate({"mean": value, "std": value})
     except ValidationError:
         pass
+
+
+def test_the_wire_bridge_carries_every_field_of_core_bridge_and_nothing_else():
+    """One answer type: BridgeResponse is core.Bridge with stats split into mean and std, the
+    version named library_version and `empty` spelt out; served_by and network_s are the receiver's."""
+    core_fields = {f.name for f in dataclasses.fields(Bridge)} | {"empty"}
+    renamed = {"stats": {"mean", "std"}, "version": {"library_version"}, "served_by": set(), "network_s": set()}
+    expected = set().union(*(renamed.get(name, {name}) for name in core_fields))
+    assert set(BridgeResponse.model_fields) == expected
+
+
+@pytest.mark.parametrize("encoding", ["b64", "list"])
+def test_a_bridge_survives_the_wire_round_trip(encoding):
+    lib = Library(LibrarySpec(dim=3, prompt_len=2, k_max=4))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        lib.submit(rng.normal(size=(2, 3)), np.r_[rng.normal(size=3), rng.uniform(0.5, 1, size=3)], 0.3)
+    sent = lib.bridge(np.r_[np.zeros(3), np.ones(3)])
+    received = BridgeResponse.model_validate_json(
+        BridgeResponse.from_bridge(sent, encoding).model_dump_json()
+    ).to_bridge()
+    assert received.weights == sent.weights and received.version == sent.version
+    assert np.array_equal(received.prompt, sent.prompt) and np.array_equal(received.stats, sent.stats)
+    assert (received.residual, received.objective, received.served_by) == (sent.residual, sent.objective, "remote")
+    empty = BridgeResponse.from_bridge(Library(LibrarySpec(dim=3, prompt_len=2)).bridge(np.ones(6)), encoding)
+    assert empty.to_bridge() == Bridge.nothing(0)
