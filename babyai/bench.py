@@ -25,24 +25,16 @@ import torch
 
 from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
-from assetbridge.digitnav.bench import FIT_LR, GATES
-from assetbridge.digitnav.methods import BRIDGE_ONLY, OURS, PAPER, WINDOW, FixedPromptAgent
+from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
 
 from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
+from .protocol import METHODS, SPLIT_DOMAINS, SPLITS
+from .report import write_report
 from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
 
-# Families x severities per split, chosen by the gate alone (benchmarks/babyai_gate_probe.py,
-# reports/babyai_gate_probe.md: only the frozen policy and the oracles ran): on val, the first
-# probed severity of a val family passing both gates; on test, those of the first two test families.
-# Disjoint families; contrast and noise (val) and warp-3 (test) failed a gate.
-SPLIT_DOMAINS = {
-    "val": (("blur", 4),),
-    "test": (("dark", 4), ("pixelate", 4)),
-}
-SPLITS = tuple(SPLIT_DOMAINS)
 SPEC = {
     kind: LibrarySpec(
         dim=DIM, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space=f"babyai-{LEVEL.lower()}@shipped/{kind}"
@@ -136,14 +128,6 @@ def make_agent(
             name=name,
         )
     raise KeyError(f"unknown method {name!r}")
-
-
-METHODS = {
-    "source": "Source (no adaptation)",
-    "tent": "Tent (LayerNorm, per step)",
-    "idea-paper": "IDEA, paper settings (clip bridge)",
-    "ours": "Ours: token-map assets, windowed, gated, neutral start, entropy+KL",
-}
 
 
 def _walk(agent, split: str, config: BenchConfig, visits: int | None = None, on_visit=None) -> list[dict]:
@@ -370,8 +354,6 @@ def main(argv=None) -> int:
     parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/babyai.json")
     args = parser.parse_args(argv)
     if args.render_only:
-        from .report import write_report
-
         payload = json.loads((args.out / "babyai.json").read_text())
         write_report(payload, args.out / "babyai.md")
         print(f"wrote {args.out / 'babyai.md'}")
@@ -396,7 +378,6 @@ def main(argv=None) -> int:
         cache,
         progress=lambda t: print(f"done {t[0]} {[a for a in t[1] if isinstance(a, str)]}", flush=True),
     )
-    from .report import write_report
 
     payload = {
         "config": asdict(config),

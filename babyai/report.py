@@ -5,9 +5,10 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_difference
 
-from .bench import GATES, METHODS, SPLIT_DOMAINS, SPLITS, WINDOW
+from .protocol import METHODS, SPLIT_DOMAINS, SPLITS
 
 
 def _sr(rows):

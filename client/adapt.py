@@ -26,6 +26,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from assetbridge.core import split_stats, stack_stats
+
 from .policy import Policy
 
 EPS = 1e-6
@@ -52,16 +54,16 @@ def stats_vector(tokens) -> np.ndarray:
     mean, std = feature_stats(tokens)
     if isinstance(mean, torch.Tensor):
         mean, std = mean.cpu().numpy(), std.cpu().numpy()
-    return np.concatenate([mean, std]).astype(np.float32)
+    return stack_stats(mean, std).astype(np.float32)
 
 
 def layer_discrepancies(layers: Sequence[torch.Tensor], source: torch.Tensor) -> torch.Tensor:
     """d^(l) = ||mu_S - mu_l|| + ||sigma_S - sigma_l|| for each layer; source: (M, 2C). Returns (M,)."""
-    dim = source.shape[1] // 2
     out = []
     for tokens, row in zip(layers, source, strict=True):
         mean, std = feature_stats(tokens)
-        out.append(torch.linalg.vector_norm(row[:dim] - mean) + torch.linalg.vector_norm(row[dim:] - std))
+        source_mean, source_std = split_stats(row)
+        out.append(torch.linalg.vector_norm(source_mean - mean) + torch.linalg.vector_norm(source_std - std))
     return torch.stack(out)
 
 

@@ -29,7 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
-from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats
+from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats, stack_stats
 from assetbridge.schemas import Matrix, Vector
 from assetbridge.schemas.library_file import LibraryFile
 
@@ -248,7 +248,7 @@ class CachedRemoteLibrary:
                 Asset(
                     a["id"],
                     a["prompt"],
-                    np.concatenate([a["mean"], a["std"]]),
+                    stack_stats(a["mean"], a["std"]),
                     a["uncertainty"],
                     a["count"],
                     a["agent_id"],

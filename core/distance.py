@@ -46,7 +46,9 @@ def stack_stats(mean, std) -> np.ndarray:
 
 
 def split_stats(stats) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of stack_stats: (..., 2C) -> ((..., C), (..., C))."""
-    stats = np.asarray(stats)
+    """Inverse of stack_stats: (..., 2C) -> ((..., C), (..., C)). Views, not copies; an array-like
+    with a shape (a torch tensor, say) is sliced as it is, so gradients flow through."""
+    if not hasattr(stats, "shape"):
+        stats = np.asarray(stats)
     half = stats.shape[-1] // 2
     return stats[..., :half], stats[..., half:]

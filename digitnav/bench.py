@@ -23,22 +23,20 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from .assets import fresh_library, labelled_steps, neutral_asset, source_statistics
 from .images import split_pools
-from .methods import BRIDGE_ONLY, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
+from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
-from .policy import observe
-from .stats import paired_difference
+from .report import write_report
+from .stats import summarise_rows
 from .train import load_policy
-from .world import SPLITS, StreamConfig, Visit, make_stream, training_episodes
+from .world import SPLITS, StreamConfig, Visit, make_stream
 
 LABELLED_HOUSES, HELDOUT_HOUSES = 6, 2  # per domain: labelled episodes on 6 houses, 2 held-out houses
-GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
-FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)
 
 
 @dataclass(frozen=True)
@@ -53,50 +51,6 @@ class BenchConfig:
 def visit_key(visit: Visit) -> str:
     d = visit.domain
     return f"{d.family}-{d.severity}-{d.seed}"
-
-
-@lru_cache(maxsize=4)
-def source_statistics(window: int | None = None) -> np.ndarray:
-    """Gamma_S per layer from 128 clean training trajectories (None: pooled, the paper; W: per window)."""
-    from assetbridge.client.adapt import source_stats
-
-    policy = load_policy()
-    episodes = training_episodes(split_pools(0), 128, seed=99)
-    return source_stats(policy, [_expert_observations(e) for e in episodes], window=window)
-
-
-def _expert_observations(episode):
-    return [observe(episode, n, t, list(episode.path[: t + 1])) for t, n in enumerate(episode.path)]
-
-
-def _labelled_steps(episodes):
-    return [
-        (observe(e, n, t, list(e.path[: t + 1])), e.right_action(t)) for e in episodes for t, n in enumerate(e.path)
-    ]
-
-
-@lru_cache(maxsize=1)
-def neutral_asset():
-    """The source asset of a token-map library: the identity (zeros), exactly neutral, at the windowed Gamma_S."""
-    from assetbridge.client.adapt import HeldOut
-    from assetbridge.client.fitted import FittedAsset, address
-
-    episodes = training_episodes(split_pools(0), 80, seed=98)
-    observations = [o for e in episodes for o in _expert_observations(e)]
-    stats = address(load_policy(asset="token_map"), observations, WINDOW)
-    return FittedAsset(np.zeros((4, SPEC.dim), np.float32), stats, 0.0, HeldOut(1.0, 1.0, 0.0, 0.0), [])
-
-
-def fresh_library(with_neutral: bool = True):
-    """A token-map library with the windowed source statistics (and the neutral asset)."""
-    from assetbridge.client import LocalLibrary
-
-    library = LocalLibrary(SPECS["token_map"])
-    library.set_source_stats(source_statistics(WINDOW))
-    if with_neutral:
-        n = neutral_asset()
-        library.submit(n.prompt, n.stats, n.uncertainty, agent_id="neutral")
-    return library
 
 
 # ---- one run: an agent walking a stream ------------------------------------------------
@@ -184,8 +138,8 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = 
     start = time.perf_counter()
     fitted = fit_labelled_asset(
         load_policy(asset=asset),
-        _labelled_steps(train),
-        _labelled_steps(held),
+        labelled_steps(train),
+        labelled_steps(held),
         SPEC.prompt_len,
         WINDOW,
         epochs=config.fit_epochs,
@@ -347,7 +301,7 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
     alpha = torch.full((policy.num_layers,), 1.0 / policy.num_layers, dtype=torch.float64)
     out = []
     for visit in stream(split, config)[:domains]:
-        steps = _labelled_steps(visit.episodes)
+        steps = labelled_steps(visit.episodes)
         for w in range(windows):
             chunk = steps[w * WINDOW : (w + 1) * WINDOW]
             if len(chunk) < WINDOW:
@@ -488,7 +442,6 @@ def main(argv=None) -> int:
         help="write the report from the runs finished so far (give the wall time they took)",
     )
     args = parser.parse_args(argv)
-    from .report import write_report
 
     raw = args.out / "digitnav.json"
     if args.render_only:
@@ -547,23 +500,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def summarise_rows(rows: list[dict]) -> dict:
-    n = max(len(rows), 1)
-    steps = max(sum(r["steps"] for r in rows), 1)
-    return {
-        "SR": 100 * sum(r["success"] for r in rows) / n,
-        "SPL": 100 * sum(r["spl"] for r in rows) / n,
-        "NE": sum(r["ne"] for r in rows) / n,
-        "OSR": 100 * sum(r["oracle"] for r in rows) / n,
-        "TL": sum(r["tl"] for r in rows) / n,
-        "ms": sum(r["ms"] for r in rows) / n,
-        "coverage": 100 * sum(r["covered"] for r in rows) / steps,
-        "optimised": sum(r["optimised"] for r in rows),
-        "episodes": len(rows),
-    }
-
-
-__all__ = ["BenchConfig", "main", "paired_difference", "summarise_rows"]
+__all__ = ["BenchConfig", "fresh_library", "main", "neutral_asset", "source_statistics", "summarise_rows"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -32,7 +32,7 @@ from assetbridge.client import SourceAgent
 from assetbridge.core import split_stats
 
 from .methods import SPEC_MAP as SPEC
-from .methods import method
+from .methods import WINDOW, method
 from .navigate import run_episode
 from .stats import paired_difference
 from .train import load_policy
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     from assetbridge.client import AssetBridgeClient
     from assetbridge.server.embedded import free_port
 
-    from .bench import WINDOW, neutral_asset, source_statistics
+    from .assets import neutral_asset, source_statistics
 
     torch.set_num_threads(1)
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="assetbridge-demo-"))
@@ -149,7 +149,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
     from assetbridge.client import AssetBridgeClient, RemoteLibrary
     from assetbridge.client.fitted import fit_labelled_asset, share
 
-    from .bench import WINDOW, _labelled_steps
+    from .assets import labelled_steps
     from .images import split_pools
     from .train import load_policy
     from .world import SPLIT_POOLS, episodes_in, make_house
@@ -172,7 +172,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
                 flush=True,
             )
             asset = fit_labelled_asset(
-                policy, _labelled_steps(train), _labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20, lr=1e-2
+                policy, labelled_steps(train), labelled_steps(held), SPEC.prompt_len, WINDOW, epochs=20, lr=1e-2
             )
             action = share(library, asset, agent_id="robot-1")
             out.append(
@@ -214,7 +214,7 @@ def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
 def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, domains) -> list[AgentRun]:
     from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
 
-    from .bench import WINDOW, fresh_library, neutral_asset, source_statistics
+    from .assets import fresh_library, neutral_asset, source_statistics
     from .images import split_pools
     from .world import SPLIT_POOLS, episodes_in, make_house
 

@@ -18,6 +18,8 @@ SPEC = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_spa
 SPEC_MAP = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped/token-map")
 SPECS = {"prompt": SPEC, "token_map": SPEC_MAP}
 WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, docs/method.md)
+GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
+FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)
 PAPER = AgentConfig()
 # Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
 # start, and the decision-aware objective; chosen on the val splits only.

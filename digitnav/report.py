@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .methods import MAIN_METHODS, method
-from .stats import bootstrap_mean, gain_ratio, paired_difference
+from .stats import bootstrap_mean, gain_ratio, paired_difference, summarise_rows
 from .world import SPLITS
 
 
@@ -40,7 +40,6 @@ def _resumed(data: dict) -> str:
 
 
 def write_report(out: Path, data: dict) -> Path:
-    from .bench import summarise_rows
 
     out.mkdir(parents=True, exist_ok=True)
     results, gate = data["results"], data["gate"]
@@ -317,7 +316,6 @@ def _findings(main, shared, gate, fits) -> list[str]:
 
 
 def _fleet(f: dict) -> list[str]:
-    from .bench import summarise_rows
 
     def cell(rows):
         t = summarise_rows(rows)

@@ -70,3 +70,20 @@ def gain_ratio(
     if not len(draws):
         return ratio, float("nan"), float("nan")
     return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
+
+
+def summarise_rows(rows: list[dict]) -> dict:
+    """The navigation metrics (SR, SPL, NE, OSR, TL in %, or per episode) and the adaptation counts of episode rows."""
+    n = max(len(rows), 1)
+    steps = max(sum(r["steps"] for r in rows), 1)
+    return {
+        "SR": 100 * sum(r["success"] for r in rows) / n,
+        "SPL": 100 * sum(r["spl"] for r in rows) / n,
+        "NE": sum(r["ne"] for r in rows) / n,
+        "OSR": 100 * sum(r["oracle"] for r in rows) / n,
+        "TL": sum(r["tl"] for r in rows) / n,
+        "ms": sum(r["ms"] for r in rows) / n,
+        "coverage": 100 * sum(r["covered"] for r in rows) / steps,
+        "optimised": sum(r["optimised"] for r in rows),
+        "episodes": len(rows),
+    }

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -43,6 +43,9 @@ from assetbridge.schemas import (
     Contributions,
     Encoding,
     EventOut,
+    KeyCreate,
+    KeyCreated,
+    KeyOut,
     LibraryCreate,
     LibraryOut,
     LibraryUpdate,
@@ -57,10 +60,20 @@ from assetbridge.schemas import (
 from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 
 from . import storage
-from .auth import Principal
+from .auth import Principal, create_key
 from .db import Database
 from .errors import Conflict, NotFound, RateLimited, Unprocessable
-from .models import AssetRow, DeploymentRow, EventRow, IdempotencyRow, ImportRow, LibraryRow, SnapshotRow, utcnow
+from .models import (
+    ApiKeyRow,
+    AssetRow,
+    DeploymentRow,
+    EventRow,
+    IdempotencyRow,
+    ImportRow,
+    LibraryRow,
+    SnapshotRow,
+    utcnow,
+)
 
 
 @dataclass
@@ -885,3 +898,45 @@ class LibraryService:
             for r in rows
         ]
         return Page[EventOut](items=items, next_cursor=next_cursor)
+
+    # ---- keys --------------------------------------------------------------------
+    # A key only ever manages keys within its own role and scope (auth.Principal.covers).
+
+    def create_key(self, body: KeyCreate) -> KeyCreated:
+        with self.db.write() as session:
+            row, secret = create_key(session, body.role, body.libraries)
+            return KeyCreated(**key_out(row).model_dump(), key=secret)
+
+    def list_keys(self, actor: Principal) -> list[KeyOut]:
+        """The keys this caller may manage, oldest first."""
+        with self.db.read() as session:
+            rows = session.scalars(select(ApiKeyRow).order_by(ApiKeyRow.created_at))
+            return [key_out(r) for r in rows if actor.covers(r.role, r.libraries)]  # type: ignore[arg-type]
+
+    def revoke_key(self, key_id: str, actor: Principal) -> None:
+        with self.db.write() as session:
+            row = session.get(ApiKeyRow, key_id)
+            if row is None or not actor.covers(row.role, row.libraries):  # type: ignore[arg-type]
+                raise NotFound(f"key {key_id!r} not found")  # a key outside the caller's scope is not revealed
+            session.delete(row)
+
+    # ---- health ------------------------------------------------------------------
+
+    def ping(self) -> None:
+        """One round trip to the database; raises (a 503 upstream) while it does not answer."""
+        with self.db.read() as session:
+            session.execute(text("select 1"))
+
+    def library_sizes(self) -> dict[str, int]:
+        """Assets per library, by name (the /metrics gauge)."""
+        with self.db.read() as session:
+            rows = session.execute(
+                select(LibraryRow.name, func.count(AssetRow.id))
+                .outerjoin(AssetRow, AssetRow.library_id == LibraryRow.id)
+                .group_by(LibraryRow.name)
+            )
+            return {name: n for name, n in rows}
+
+
+def key_out(row: ApiKeyRow) -> KeyOut:
+    return KeyOut(id=row.id, role=row.role, libraries=row.libraries, created_at=row.created_at)  # type: ignore[arg-type]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ["core", "schemas", "server", "client", "digitnav", "migrations", "tests", "benchmarks"]
+SOURCES = ["core", "schemas", "server", "client", "digitnav", "babyai", "migrations", "tests", "benchmarks"]
 
 
 def ruff(*args: str) -> subprocess.CompletedProcess:
