@@ -277,7 +277,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
                 out["fleet"] += walk(fleet[turn % agents], name, round_)
                 out["alone"] += walk(alone[turn % agents], name, round_)
                 turn += 1
-        out["library_size"] = client.get_library("fleet")["size"]
+        out["library_size"] = client.get_library("fleet").size
         late_rounds = max(1, config.visits // 3)
         late = member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents)
         out["late"] = [r for name in named for r in walk(late, name, 100, late_rounds)]

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))  # the tests package: its live server helper
 
 from assetbridge.client import AgentConfig, AssetBridgeClient, IdeaAgent, LocalLibrary, RemoteLibrary, SourceAgent  # noqa: E402
 from assetbridge.client.adapt import source_stats  # noqa: E402
@@ -85,7 +85,7 @@ def main() -> int:
         lib = seeded_library(spec, policy, source, obs)
         rows[label + ", local library"] = median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=tau)), obs)
 
-    from live import ServerProcess  # a real server on loopback
+    from tests.support.live import ServerProcess  # a real server on loopback
 
     with tempfile.TemporaryDirectory() as tmp:
         server = ServerProcess(f"sqlite:///{os.path.join(tmp, 'bench.db')}").start()

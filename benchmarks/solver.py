@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from reference_qp import objective, quadprog_weights  # noqa: E402
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests package: its reference solvers
 from assetbridge.core import Library, LibrarySpec, solve_bridge  # noqa: E402
+from tests.support.reference_qp import objective, quadprog_weights  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -34,7 +34,7 @@ EPS = 1e-6
 FisherMode = Literal["exact", "sampled", "argmax"]
 
 
-def feature_stats(tokens, eps: float = EPS):
+def feature_stats(tokens: Any, eps: float = EPS) -> tuple[Any, Any]:
     """(mean, std) over the rows of tokens (N, C): std = sqrt(unbiased var + eps).
 
     Works on torch tensors (differentiably) and numpy arrays. N < 2 has no variance.
@@ -47,7 +47,7 @@ def feature_stats(tokens, eps: float = EPS):
     return tokens.mean(axis=0), np.sqrt(tokens.var(axis=0, ddof=1) + eps)
 
 
-def stats_vector(tokens) -> np.ndarray:
+def stats_vector(tokens: Any) -> np.ndarray:
     """[mean; std] (2C,) float32 of tokens (N, C), detached."""
     if isinstance(tokens, torch.Tensor):
         tokens = tokens.detach()
@@ -102,8 +102,8 @@ def fisher_traces(
         action = int(torch.argmax(probs))
     else:
         raise ValueError(f"unknown Fisher mode {mode!r}; expected exact, sampled or argmax")
-    grads = torch.autograd.grad(logp[action], list(layer_tokens), retain_graph=True, allow_unused=True)
-    return torch.stack([_sq_norm(g, t) for g, t in zip(grads, layer_tokens, strict=True)]).detach()
+    single = torch.autograd.grad(logp[action], list(layer_tokens), retain_graph=True, allow_unused=True)
+    return torch.stack([_sq_norm(g, t) for g, t in zip(single, layer_tokens, strict=True)]).detach()
 
 
 def _batched_grads(logp: torch.Tensor, tokens: Sequence[torch.Tensor], eye: torch.Tensor) -> list[torch.Tensor]:
@@ -358,7 +358,9 @@ def fit_prompt(
     return Fitted(prompt.detach(), losses)
 
 
-def step_loss(policy: Policy, observation: Any, target: int | torch.Tensor, prompt: torch.Tensor | None):
+def step_loss(
+    policy: Policy, observation: Any, target: int | torch.Tensor, prompt: torch.Tensor | None
+) -> torch.Tensor:
     """Cross-entropy of the (prompted) policy's decision against a label or a soft target."""
     logp = torch.log_softmax(policy(observation, prompt).logits.double(), -1)
     if isinstance(target, torch.Tensor) and target.dim() == 1:

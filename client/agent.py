@@ -28,17 +28,19 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from assetbridge.core import stats_w2
+from assetbridge.core import Bridge, stats_w2
 
 from .adapt import (
     FisherMode,
     Objective,
+    Optimised,
     decay_alpha,
     entropy,
     fisher_traces,
@@ -50,7 +52,7 @@ from .adapt import (
 )
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy
+from .policy import Policy, PolicyOutput
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -115,7 +117,7 @@ class StepTrace:
     optimisation_s: float = 0.0
     total_s: float = 0.0
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -154,7 +156,9 @@ class TentAgent:
 
     name = "tent"
 
-    def __init__(self, policy: Policy, modules, lr: float = 1e-3, reset_each_episode: bool = False) -> None:
+    def __init__(
+        self, policy: Policy, modules: Iterable[torch.nn.Module], lr: float = 1e-3, reset_each_episode: bool = False
+    ) -> None:
         self.policy = policy
         self.params = [
             p
@@ -263,13 +267,14 @@ class IdeaAgent:
         trace.d0 = d0 = self._discrepancy([layers for _, layers in self._window])
 
         bridge = self._bridge(target, trace)  # 2.
-        usable = bridge is not None and not bridge.empty
-        if usable and cfg.gate is not None:
-            trace.gate = float(bridge.residual) / max(stats_w2(target, self.source[-1].numpy()), 1e-12)
-            usable = trace.gate <= cfg.gate
+        usable = bridge is not None and bridge.prompt is not None
+        if bridge is not None and usable and cfg.gate is not None:
+            gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source[-1].numpy())), 1e-12)
+            trace.gate = gate
+            usable = gate <= cfg.gate
             trace.abstained = not usable
         prompt_b = None
-        if usable:
+        if bridge is not None and usable:
             prompt_b = torch.as_tensor(bridge.prompt, dtype=torch.float64)
             with torch.no_grad():
                 bridged = self.policy(observation, prompt_b)  # 3.
@@ -310,12 +315,12 @@ class IdeaAgent:
         return self._finish(trace, adapted.logits, start)
 
     def _fresh_prompt(self) -> torch.Tensor:
-        if self.config.init == "neutral":
+        if self.config.init == "neutral" and self.neutral_prompt is not None:  # __init__ checked it is given
             return self.neutral_prompt
         init = torch.randn(self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64)
         return init * self.config.init_scale
 
-    def _optimise(self, observation: Any, init: torch.Tensor):
+    def _optimise(self, observation: Any, init: torch.Tensor) -> Optimised:
         cfg = self.config
         if cfg.window == 1 and cfg.objective == "discrepancy":  # the paper's step, exactly
             return optimise_prompt(
@@ -343,7 +348,7 @@ class IdeaAgent:
             cfg.kl_weight,
         )
 
-    def _prompted_window(self, current, prompt: torch.Tensor) -> list[list[torch.Tensor]]:
+    def _prompted_window(self, current: PolicyOutput, prompt: torch.Tensor) -> list[list[torch.Tensor]]:
         """Per-step prompted tokens of the window: the current step's given, earlier ones recomputed."""
         earlier = []
         with torch.no_grad():
@@ -351,7 +356,7 @@ class IdeaAgent:
                 earlier.append([t.double() for t in self.policy(o, prompt).layers])
         return [*earlier, [t.double() for t in current.layers]]
 
-    def _bridge(self, target: np.ndarray, trace: StepTrace):
+    def _bridge(self, target: np.ndarray, trace: StepTrace) -> Bridge | None:
         start = time.perf_counter()
         try:
             bridge = self.library.bridge(target, self.config.bridge_method)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .adapt import HeldOut, fit_prompt, heldout_check, neutral_targets, windowed_stats
+from .adapt import Fitted, HeldOut, fit_prompt, heldout_check, neutral_targets, windowed_stats
 from .library import AssetLibrary
 from .policy import Policy
 
@@ -96,6 +96,6 @@ def fit_neutral_asset(
     return _asset(fitted, address(policy, source_observations, window), check)
 
 
-def _asset(fitted, stats: np.ndarray, check: HeldOut) -> FittedAsset:
+def _asset(fitted: Fitted, stats: np.ndarray, check: HeldOut) -> FittedAsset:
     """The uncertainty of an asset fitted offline is its held-out cross-entropy."""
     return FittedAsset(fitted.prompt.float().numpy(), stats, float(check.loss), check, fitted.losses)

@@ -17,13 +17,32 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import httpx
 import numpy as np
+from pydantic import BaseModel, TypeAdapter
 
 from assetbridge.core import Bridge, split_stats, stack_stats
-from assetbridge.schemas import BridgeResponse, Encoding, Matrix, Tensor, Vector
+from assetbridge.schemas import (
+    AssetOut,
+    AssetPage,
+    BridgeResponse,
+    Contributions,
+    ContributionsRemoved,
+    Encoding,
+    EventOut,
+    KeyCreated,
+    KeyOut,
+    LibraryOut,
+    Matrix,
+    MergeResult,
+    Page,
+    SnapshotOut,
+    SubmitResponse,
+    Tensor,
+    Vector,
+)
 
 from .errors import APIError, RateLimited, ServerError, ServerUnreachable, error_for
 
@@ -32,33 +51,46 @@ DEFAULT_TIMEOUT = httpx.Timeout(10.0, connect=2.0)
 MAX_RETRY_AFTER = 30.0
 
 
+T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
+
+
+def _json(response: httpx.Response) -> Any:
+    return response.json()
+
+
 @dataclass
-class Call:
+class Call(Generic[T]):
+    """One request and how to read its answer (parse) into the route's type T."""
+
     method: str
     path: str
     params: dict[str, Any] | None = None
     json: Any = None
     content: bytes | None = None
     headers: dict[str, str] = field(default_factory=dict)
-    parse: Callable[[httpx.Response], Any] = lambda r: r.json()
+    parse: Callable[[httpx.Response], T] = _json
     retry: bool = False
     timeout: float | httpx.Timeout | None = None
 
 
-def tensor(value, encoding: Encoding, rank: int):
+def tensor(value: Any, encoding: Encoding, rank: int) -> Any:
     cls = Matrix if rank == 2 else Vector
     return cls(value).encode(encoding)
 
 
-def decode_tensor(value) -> np.ndarray | None:
-    return None if value is None else Tensor.decode(value).array
+def decode_tensor(value: Any) -> np.ndarray:
+    return Tensor.decode(value).array
 
 
-def decode_asset(item: dict) -> dict:
-    for name in ("prompt", "mean", "std"):
-        if name in item:
-            item[name] = decode_tensor(item[name])
-    return item
+def _model(cls: type[M]) -> Callable[[httpx.Response], M]:
+    """The answer validated as the server's response model (the same schemas the server sends)."""
+    return lambda response: cls.model_validate_json(response.content)
+
+
+def _models(cls: type[M]) -> Callable[[httpx.Response], list[M]]:
+    adapter = TypeAdapter(list[cls])  # type: ignore[valid-type]
+    return lambda response: adapter.validate_json(response.content)
 
 
 def parse_bridge(response: httpx.Response) -> Bridge:
@@ -75,7 +107,7 @@ class _Routes:
 
     encoding: Encoding
 
-    def _execute(self, call: Call) -> Any:  # pragma: no cover - provided by the clients
+    def _execute(self, call: Call[T]) -> T:  # pragma: no cover - provided by the clients
         raise NotImplementedError
 
     # ---- libraries ---------------------------------------------------------------
@@ -90,8 +122,8 @@ class _Routes:
         lam: float = 0.4,
         tau: float = 0.7,
         merge_rule: str = "paper",
-        admission: dict | None = None,
-    ):
+        admission: dict[str, Any] | None = None,
+    ) -> LibraryOut:
         """admission: the library's checks on submitted assets (schemas.Admission fields), all off by default."""
         body = {
             "name": name,
@@ -104,27 +136,28 @@ class _Routes:
             "merge_rule": merge_rule,
             "admission": admission or {},
         }
-        return self._execute(Call("POST", "/v1/libraries", json=body))
+        return self._execute(Call("POST", "/v1/libraries", json=body, parse=_model(LibraryOut)))
 
-    def get_library(self, name: str):
-        return self._execute(Call("GET", f"/v1/libraries/{name}", retry=True))
+    def get_library(self, name: str) -> LibraryOut:
+        return self._execute(Call("GET", f"/v1/libraries/{name}", retry=True, parse=_model(LibraryOut)))
 
-    def list_libraries(self, cursor: str | None = None, limit: int = 100):
-        return self._execute(Call("GET", "/v1/libraries", params=_page(cursor, limit), retry=True))
+    def list_libraries(self, cursor: str | None = None, limit: int = 100) -> Page[LibraryOut]:
+        call = Call("GET", "/v1/libraries", params=_page(cursor, limit), retry=True, parse=_model(Page[LibraryOut]))
+        return self._execute(call)
 
-    def update_library(self, name: str, **changes):
-        return self._execute(Call("PATCH", f"/v1/libraries/{name}", json=changes))
+    def update_library(self, name: str, **changes: Any) -> LibraryOut:
+        return self._execute(Call("PATCH", f"/v1/libraries/{name}", json=changes, parse=_model(LibraryOut)))
 
-    def delete_library(self, name: str):
+    def delete_library(self, name: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}", parse=_no_content))
 
-    def put_source_stats(self, name: str, layers):
+    def put_source_stats(self, name: str, layers: Any) -> dict[str, int]:
         """layers: (M, 2C) rows [mean; std], or a sequence of (mean, std) pairs."""
         return self._execute(
             Call("PUT", f"/v1/libraries/{name}/source-stats", json={"layers": self._layers(layers)}, retry=True)
         )
 
-    def get_source_stats(self, name: str):
+    def get_source_stats(self, name: str) -> np.ndarray:
         """(M, 2C) float32 rows [mean; std]."""
 
         def parse(r: httpx.Response) -> np.ndarray:
@@ -140,15 +173,15 @@ class _Routes:
     def submit_asset(
         self,
         name: str,
-        prompt,
-        mean,
-        std,
+        prompt: Any,
+        mean: Any,
+        std: Any,
         uncertainty: float,
         agent_id: str | None = None,
         idempotency_key: str | None = None,
-    ):
+    ) -> SubmitResponse:
         """Add or merge an asset (P*, [mean; std], u*). Retried safely: the key makes replays no-ops."""
-        body = {
+        body: dict[str, Any] = {
             "prompt": tensor(prompt, self.encoding, 2),
             "mean": tensor(mean, self.encoding, 1),
             "std": tensor(std, self.encoding, 1),
@@ -157,106 +190,112 @@ class _Routes:
         if agent_id is not None:
             body["agent_id"] = agent_id
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
-        return self._execute(Call("POST", f"/v1/libraries/{name}/assets", json=body, headers=headers, retry=True))
-
-    def list_assets(self, name: str, cursor: str | None = None, limit: int = 100, include_tensors: bool = False):
-        params = _page(cursor, limit)
-        if include_tensors:
-            params.update(include="tensors", encoding="b64")
-
-        def parse(r: httpx.Response) -> dict:
-            page = r.json()
-            page["items"] = [decode_asset(item) for item in page["items"]]
-            return page
-
-        return self._execute(Call("GET", f"/v1/libraries/{name}/assets", params=params, parse=parse, retry=True))
-
-    def get_asset(self, name: str, asset_id: str, include_tensors: bool = False):
-        params = {"include": "tensors", "encoding": "b64"} if include_tensors else None
         call = Call(
-            "GET",
-            f"/v1/libraries/{name}/assets/{asset_id}",
-            params=params,
-            parse=lambda r: decode_asset(r.json()),
-            retry=True,
+            "POST", f"/v1/libraries/{name}/assets", json=body, headers=headers, retry=True, parse=_model(SubmitResponse)
         )
         return self._execute(call)
 
-    def delete_asset(self, name: str, asset_id: str):
+    def list_assets(
+        self, name: str, cursor: str | None = None, limit: int = 100, include_tensors: bool = False
+    ) -> AssetPage:
+        """A page of assets; with include_tensors each carries prompt, mean and std (their .array: numpy)."""
+        params = _page(cursor, limit)
+        if include_tensors:
+            params.update(include="tensors", encoding="b64")
+        call = Call("GET", f"/v1/libraries/{name}/assets", params=params, parse=_model(AssetPage), retry=True)
+        return self._execute(call)
+
+    def get_asset(self, name: str, asset_id: str, include_tensors: bool = False) -> AssetOut:
+        params = {"include": "tensors", "encoding": "b64"} if include_tensors else None
+        path = f"/v1/libraries/{name}/assets/{asset_id}"
+        return self._execute(Call("GET", path, params=params, parse=_model(AssetOut), retry=True))
+
+    def delete_asset(self, name: str, asset_id: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}/assets/{asset_id}", parse=_no_content))
 
     # ---- bridge and sharing ----------------------------------------------------------
 
-    def bridge(self, name: str, mean, std, method: str = "exact", timeout: float | None = None):
+    def bridge(self, name: str, mean: Any, std: Any, method: str = "exact", timeout: float | None = None) -> Bridge:
         """The bridge for target statistics; never retried (the caller decides what a miss costs)."""
         body = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1), "method": method}
         return self._execute(
             Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout)
         )
 
-    def export_library(self, name: str):
+    def export_library(self, name: str) -> bytes:
         """The library as safetensors bytes."""
         return self._execute(Call("GET", f"/v1/libraries/{name}/export", parse=lambda r: r.content, retry=True))
 
-    def import_library(self, name: str, data: bytes, force: bool = False, idempotency_key: str | None = None):
+    def import_library(
+        self, name: str, data: bytes, force: bool = False, idempotency_key: str | None = None
+    ) -> MergeResult:
         """Import an exported file exactly once: retried safely under one Idempotency-Key; a file this
         library already imported is refused (409) unless force."""
         headers = {"Content-Type": "application/octet-stream", "Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         params = {"force": "true"} if force else None
-        call = Call("POST", f"/v1/libraries/{name}/import", params=params, content=data, headers=headers, retry=True)
+        path = f"/v1/libraries/{name}/import"
+        call = Call("POST", path, params=params, content=data, headers=headers, retry=True, parse=_model(MergeResult))
         return self._execute(call)
 
-    def merge_libraries(self, name: str, sources: Sequence[str], idempotency_key: str | None = None):
+    def merge_libraries(self, name: str, sources: Sequence[str], idempotency_key: str | None = None) -> MergeResult:
         """Merge the sources into this library once: retried safely under one Idempotency-Key."""
         headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         body = {"sources": list(sources)}
-        return self._execute(Call("POST", f"/v1/libraries/{name}/merge", json=body, headers=headers, retry=True))
+        call = Call(
+            "POST", f"/v1/libraries/{name}/merge", json=body, headers=headers, retry=True, parse=_model(MergeResult)
+        )
+        return self._execute(call)
 
-    def contributions(self, name: str, key_id: str):
+    def contributions(self, name: str, key_id: str) -> Contributions:
         """What one key contributed to this library (its own assets, mixed ones, merges, imports)."""
-        return self._execute(Call("GET", f"/v1/libraries/{name}/contributions", params={"key_id": key_id}, retry=True))
+        path, params = f"/v1/libraries/{name}/contributions", {"key_id": key_id}
+        return self._execute(Call("GET", path, params=params, retry=True, parse=_model(Contributions)))
 
-    def remove_contributions(self, name: str, key_id: str):
+    def remove_contributions(self, name: str, key_id: str) -> ContributionsRemoved:
         """Delete the assets the key added that hold nothing else; returns what is left and `removed`."""
-        return self._execute(Call("DELETE", f"/v1/libraries/{name}/contributions", params={"key_id": key_id}))
+        path, params = f"/v1/libraries/{name}/contributions", {"key_id": key_id}
+        return self._execute(Call("DELETE", path, params=params, parse=_model(ContributionsRemoved)))
 
-    def create_snapshot(self, name: str):
+    def create_snapshot(self, name: str) -> SnapshotOut:
         """Keep a point-in-time copy of the library on the server."""
-        return self._execute(Call("POST", f"/v1/libraries/{name}/snapshots"))
+        return self._execute(Call("POST", f"/v1/libraries/{name}/snapshots", parse=_model(SnapshotOut)))
 
-    def list_snapshots(self, name: str):
+    def list_snapshots(self, name: str) -> list[SnapshotOut]:
         """The library's snapshots, newest first."""
-        return self._execute(Call("GET", f"/v1/libraries/{name}/snapshots", retry=True))
+        return self._execute(Call("GET", f"/v1/libraries/{name}/snapshots", retry=True, parse=_models(SnapshotOut)))
 
-    def get_snapshot(self, name: str, snapshot_id: str):
-        return self._execute(Call("GET", f"/v1/libraries/{name}/snapshots/{snapshot_id}", retry=True))
+    def get_snapshot(self, name: str, snapshot_id: str) -> SnapshotOut:
+        path = f"/v1/libraries/{name}/snapshots/{snapshot_id}"
+        return self._execute(Call("GET", path, retry=True, parse=_model(SnapshotOut)))
 
-    def restore_snapshot(self, name: str, snapshot_id: str):
+    def restore_snapshot(self, name: str, snapshot_id: str) -> LibraryOut:
         """Put the library back as the snapshot holds it (atomic; the version moves forward)."""
-        return self._execute(Call("POST", f"/v1/libraries/{name}/snapshots/{snapshot_id}/restore"))
+        path = f"/v1/libraries/{name}/snapshots/{snapshot_id}/restore"
+        return self._execute(Call("POST", path, parse=_model(LibraryOut)))
 
-    def delete_snapshot(self, name: str, snapshot_id: str):
+    def delete_snapshot(self, name: str, snapshot_id: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}/snapshots/{snapshot_id}", parse=_no_content))
 
-    def events(self, name: str, cursor: str | None = None, limit: int = 100):
-        return self._execute(Call("GET", f"/v1/libraries/{name}/events", params=_page(cursor, limit), retry=True))
+    def events(self, name: str, cursor: str | None = None, limit: int = 100) -> Page[EventOut]:
+        path, params = f"/v1/libraries/{name}/events", _page(cursor, limit)
+        return self._execute(Call("GET", path, params=params, retry=True, parse=_model(Page[EventOut])))
 
     # ---- keys and health -----------------------------------------------------------
 
-    def create_key(self, role: str, libraries: Sequence[str] | None = None):
+    def create_key(self, role: str, libraries: Sequence[str] | None = None) -> KeyCreated:
         body = {"role": role, "libraries": list(libraries) if libraries is not None else None}
-        return self._execute(Call("POST", "/v1/keys", json=body))
+        return self._execute(Call("POST", "/v1/keys", json=body, parse=_model(KeyCreated)))
 
-    def list_keys(self):
-        return self._execute(Call("GET", "/v1/keys", retry=True))
+    def list_keys(self) -> list[KeyOut]:
+        return self._execute(Call("GET", "/v1/keys", retry=True, parse=_models(KeyOut)))
 
-    def delete_key(self, key_id: str):
+    def delete_key(self, key_id: str) -> None:
         return self._execute(Call("DELETE", f"/v1/keys/{key_id}", parse=_no_content))
 
-    def healthz(self):
+    def healthz(self) -> dict[str, str]:
         return self._execute(Call("GET", "/healthz"))
 
-    def _layers(self, layers) -> list[dict]:
+    def _layers(self, layers: Any) -> list[dict[str, Any]]:
         if isinstance(layers, np.ndarray) or hasattr(layers, "detach"):
             pairs = [split_stats(row) for row in Matrix(layers).array]
         else:
@@ -268,7 +307,7 @@ def _page(cursor: str | None, limit: int) -> dict[str, Any]:
     return {"limit": limit, **({"cursor": cursor} if cursor else {})}
 
 
-def _parse(call: Call, response: httpx.Response) -> Any:
+def _parse(call: Call[T], response: httpx.Response) -> T:
     if response.status_code >= 400:
         try:
             detail = response.json().get("detail", response.text)
@@ -295,7 +334,7 @@ class _Base:
         self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
 
-    def _attempts(self, call: Call) -> int:
+    def _attempts(self, call: Call[Any]) -> int:
         return 1 + (self.retries if call.retry else 0)
 
     def _delay(self, attempt: int, error: BaseException | None = None) -> float:
@@ -304,7 +343,7 @@ class _Base:
         hint = getattr(error, "retry_after", None)
         return max(delay, min(hint, MAX_RETRY_AFTER)) if hint else delay
 
-    def _request_args(self, call: Call) -> dict[str, Any]:
+    def _request_args(self, call: Call[Any]) -> dict[str, Any]:
         args: dict[str, Any] = {"params": call.params, "headers": call.headers or None}
         if call.json is not None:
             args["json"] = call.json
@@ -334,7 +373,8 @@ class AssetBridgeClient(_Routes, _Base):
         _Base.__init__(self, base_url, api_key, timeout, retries, backoff, encoding)
         self._http = httpx.Client(base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify)
 
-    def _execute(self, call: Call) -> Any:
+    def _execute(self, call: Call[T]) -> T:
+        error: BaseException
         for attempt in range(self._attempts(call)):
             last = attempt == self._attempts(call) - 1
             try:
@@ -356,12 +396,13 @@ class AssetBridgeClient(_Routes, _Base):
     def __enter__(self) -> AssetBridgeClient:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
 class AsyncAssetBridgeClient(_Routes, _Base):
-    """The same routes as AssetBridgeClient; every method returns a coroutine."""
+    """The same routes as AssetBridgeClient; every method returns a coroutine of the type the
+    sync client returns (statically the methods read as the sync ones: await them)."""
 
     def __init__(
         self,
@@ -378,7 +419,8 @@ class AsyncAssetBridgeClient(_Routes, _Base):
             base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify
         )
 
-    async def _execute(self, call: Call) -> Any:
+    async def _execute(self, call: Call[T]) -> T:  # type: ignore[override]  # see the class docstring
+        error: BaseException
         for attempt in range(self._attempts(call)):
             last = attempt == self._attempts(call) - 1
             try:
@@ -400,7 +442,7 @@ class AsyncAssetBridgeClient(_Routes, _Base):
     async def __aenter__(self) -> AsyncAssetBridgeClient:
         return self
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         await self.aclose()
 
 

@@ -25,11 +25,12 @@ from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats, stack_stats
+from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats
 from assetbridge.schemas import Matrix, Vector
 from assetbridge.schemas.library_file import LibraryFile
 
@@ -69,7 +70,7 @@ class LocalLibrary:
         with self._lock:
             return _bridged(self.library, stats, method, "local")
 
-    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
+    def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
         with self._lock:
             return self.library.submit(prompt, stats, uncertainty, agent_id=agent_id).action
 
@@ -80,14 +81,14 @@ class LocalLibrary:
         with self._lock:
             self.library.set_source_stats(layers)
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike[str]) -> None:
         """Write the library as the same safetensors file the server exports."""
         with self._lock:
             data = LibraryFile.from_library(self.library, {"saved_by": "LocalLibrary"}).encode()
         _atomic_write(Path(path), data)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> LocalLibrary:
+    def load(cls, path: str | os.PathLike[str]) -> LocalLibrary:
         """Read a library file (from save() or a server export); validated, never unpickled."""
         return cls(LibraryFile.decode(Path(path).read_bytes()).to_library())
 
@@ -107,8 +108,8 @@ class RemoteLibrary:
         answer = self.client.bridge(self.name, *split_stats(stats), method, timeout=self.bridge_timeout)
         return replace(answer, network_s=time.perf_counter() - start)
 
-    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
-        return self.client.submit_asset(self.name, prompt, *split_stats(stats), uncertainty, agent_id)["action"]
+    def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
+        return self.client.submit_asset(self.name, prompt, *split_stats(stats), uncertainty, agent_id).action
 
     def source_stats(self) -> np.ndarray | None:
         try:
@@ -130,7 +131,7 @@ class CachedRemoteLibrary:
         self,
         client: AssetBridgeClient,
         name: str,
-        spool_dir: str | os.PathLike,
+        spool_dir: str | os.PathLike[str],
         bridge_timeout: float = 0.05,
         retry_after: float = 1.0,
         sync_interval: float = 5.0,
@@ -176,7 +177,7 @@ class CachedRemoteLibrary:
                 return Bridge.nothing(0)
             return _bridged(self._copy, stats, method, "cache")
 
-    def submit(self, prompt, stats, uncertainty: float, agent_id: str | None = None) -> str:
+    def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
         """Spool the submission (durable at once) and return "queued"; delivery is in the background."""
         prompt, stats = np.asarray(prompt, dtype=np.float32), np.asarray(stats, dtype=np.float32)
         if prompt.shape != (self.spec.prompt_len, self.spec.dim) or stats.shape != (self.spec.stats_dim,):
@@ -226,17 +227,18 @@ class CachedRemoteLibrary:
             with self._copy_lock:
                 # The copy's own version moves with local submissions, so compare the server's version at
                 # the last sync, and re-download whenever local submissions were applied since.
-                if self._copy is not None and self._synced_version == info["version"] and not self._dirty:
+                if self._copy is not None and self._synced_version == info.version and not self._dirty:
                     return True
-            assets, cursor = [], None
+            assets: list[Asset] = []
+            cursor: str | None = None
             while True:
                 page = self.client.list_assets(self.name, cursor=cursor, limit=500, include_tensors=True)
-                assets += page["items"]
-                cursor = page["next_cursor"]
+                assets += [a.to_asset() for a in page.items]
+                cursor = page.next_cursor
                 if not cursor:
                     break
             try:
-                source = self.client.get_source_stats(self.name)
+                source: np.ndarray | None = self.client.get_source_stats(self.name)
             except NotFound:
                 source = None
         except (ServerUnreachable, ServerError) as exc:
@@ -244,24 +246,14 @@ class CachedRemoteLibrary:
             return False
         copy = Library(
             spec=_spec_of(info),
-            assets=[
-                Asset(
-                    a["id"],
-                    a["prompt"],
-                    stack_stats(a["mean"], a["std"]),
-                    a["uncertainty"],
-                    a["count"],
-                    a["agent_id"],
-                )
-                for a in assets
-            ],
+            assets=assets,
             source_stats=source,
-            version=info["version"],
-            submissions=info["submissions"],
+            version=info.version,
+            submissions=info.submissions,
         )
         with self._copy_lock:
             self._copy, self._source, self.spec = copy, source, copy.spec
-            self._synced_version, self._dirty = info["version"], False
+            self._synced_version, self._dirty = info.version, False
         return True
 
     def close(self, flush_timeout: float = 0.0) -> None:
@@ -326,7 +318,7 @@ class CachedRemoteLibrary:
         return delivered_any, False
 
 
-def _spec_of(info: dict) -> LibrarySpec:
+def _spec_of(info: Any) -> LibrarySpec:
     return LibrarySpec.from_mapping(info)
 
 

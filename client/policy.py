@@ -37,11 +37,15 @@ class Policy(Protocol):
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput: ...
 
 
-def _first_tensor(value):
+_PreHook = Callable[[torch.nn.Module, tuple[Any, ...], dict[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
+_Hook = Callable[[torch.nn.Module, Any, Any], Any]
+
+
+def _first_tensor(value: Any) -> Any:
     return value[0] if isinstance(value, tuple) else value
 
 
-def _replace_first(value, tensor):
+def _replace_first(value: Any, tensor: torch.Tensor) -> Any:
     return (tensor, *value[1:]) if isinstance(value, tuple) else tensor
 
 
@@ -101,7 +105,7 @@ class HookedPolicy:
         strip: str,
         candidate_rows: Callable[[Any], torch.Tensor],
         dim: int,
-        extend: Callable[[tuple, dict, int], tuple[tuple, dict]] | None = None,
+        extend: Callable[[tuple[Any, ...], dict[str, Any], int], tuple[tuple[Any, ...], dict[str, Any]]] | None = None,
         token_dim: int = 1,
         inject_arg: int | str = 0,
         stat_rows: Callable[[Any], torch.Tensor] | None = None,
@@ -146,8 +150,10 @@ class HookedPolicy:
                 h.remove()
         return PolicyOutput(self._logits(output, observation), captured)
 
-    def _injector(self, prompt: torch.Tensor):
-        def hook(_module, args, kwargs):
+    def _injector(self, prompt: torch.Tensor) -> _PreHook:
+        def hook(
+            _module: torch.nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]
+        ) -> tuple[tuple[Any, ...], dict[str, Any]]:
             where = self.inject_arg
             if isinstance(where, str):
                 kwargs = {**kwargs, where: append_rows(kwargs[where], prompt, self.token_dim)}
@@ -159,11 +165,13 @@ class HookedPolicy:
 
         return hook
 
-    def _mapper(self, asset: torch.Tensor, rows: torch.Tensor):
+    def _mapper(self, asset: torch.Tensor, rows: torch.Tensor) -> _PreHook:
         if asset.shape[0] != 4:
             raise ValueError(f"a token_map asset has 4 rows [a, b, u, w], got {asset.shape[0]}")
 
-        def hook(_module, args, kwargs):
+        def hook(
+            _module: torch.nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]
+        ) -> tuple[tuple[Any, ...], dict[str, Any]]:
             where = self.inject_arg
             x = kwargs[where] if isinstance(where, str) else args[where]
             mapped = token_map(x.index_select(self.token_dim, rows), asset.to(x.dtype))
@@ -174,8 +182,8 @@ class HookedPolicy:
 
         return hook
 
-    def _watcher(self, rows: torch.Tensor, captured: list[torch.Tensor]):
-        def hook(_module, _inputs, output):
+    def _watcher(self, rows: torch.Tensor, captured: list[torch.Tensor]) -> _Hook:
+        def hook(_module: torch.nn.Module, _inputs: Any, output: Any) -> Any:
             x = _first_tensor(output)
             # Route the candidate rows through a tensor of their own, so that the
             # logits depend on exactly the tokens handed to the step loop.
@@ -190,8 +198,8 @@ class HookedPolicy:
 
         return hook
 
-    def _stripper(self, length: int):
-        def hook(_module, _inputs, output):
+    def _stripper(self, length: int) -> _Hook:
+        def hook(_module: torch.nn.Module, _inputs: Any, output: Any) -> Any:
             x = _first_tensor(output)
             return _replace_first(output, x.narrow(self.token_dim, 0, x.shape[self.token_dim] - length))
 

@@ -1,6 +1,6 @@
 """The capacity budget: where a new asset goes when the library is full.
 
-docs/method.md, "The budget" (paper Eq. 9): below K_max a submission is
+docs/method.md, "The budget" (paper Eq. 13): below K_max a submission is
 inserted; at K_max it is averaged into its nearest asset by W2. ``paper``
 averages half/half; ``count_weighted`` weights each side by the submissions it
 already carries, so an asset merged 40 times is not dragged half-way by the
@@ -9,9 +9,11 @@ already carries, so an asset merged 40 times is not dragged half-way by the
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Iterable
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .distance import pairwise_w2, stats_w2
 
@@ -19,7 +21,7 @@ MergeRule = Literal["paper", "count_weighted"]
 MERGE_RULES: tuple[str, ...] = ("paper", "count_weighted")
 
 
-def merge_target(stats, k_max: int, incoming) -> int | None:
+def merge_target(stats: np.ndarray, k_max: int, incoming: ArrayLike) -> int | None:
     """The budget rule for one submission into a library whose statistics are stats (K, 2C).
 
     None while K < k_max: the submission is inserted. At the budget, the index of
@@ -31,12 +33,12 @@ def merge_target(stats, k_max: int, incoming) -> int | None:
     return nearest_asset(stats, incoming)
 
 
-def nearest_asset(stats, query) -> int:
+def nearest_asset(stats: ArrayLike, query: ArrayLike) -> int:
     """Index of the asset nearest to query in W2. stats: (K, 2C), query: (2C,)."""
     return int(np.argmin(stats_w2(stats, query)))
 
 
-def closest_pair(stats) -> tuple[int, int]:
+def closest_pair(stats: ArrayLike) -> tuple[int, int]:
     """(i, j), i < j: the two assets nearest to each other in W2. stats: (K, 2C), K >= 2."""
     dist = pairwise_w2(stats)
     dist[np.tril_indices(len(dist))] = np.inf
@@ -53,12 +55,20 @@ def keep_share(rule: MergeRule, kept_count: int, incoming_count: int) -> float:
     raise ValueError(f"unknown merge rule {rule!r}; expected one of {MERGE_RULES}")
 
 
-def blend(kept: np.ndarray, incoming: np.ndarray, share: float) -> np.ndarray:
+def blend(kept: ArrayLike, incoming: ArrayLike, share: float) -> np.ndarray:
     """share * kept + (1 - share) * incoming, computed in float64, returned in kept's dtype."""
     out = share * np.asarray(kept, dtype=np.float64) + (1.0 - share) * np.asarray(incoming, dtype=np.float64)
     return out.astype(np.asarray(kept).dtype, copy=False)
 
 
-def heaviest_first(assets):
+class _Counted(Protocol):
+    @property
+    def count(self) -> int: ...
+
+
+Counted = TypeVar("Counted", bound=_Counted)
+
+
+def heaviest_first(assets: Iterable[Counted]) -> list[Counted]:
     """The order in which a library absorbs another's assets: most submissions first, ties in their order."""
     return sorted(assets, key=lambda a: -a.count)

@@ -12,9 +12,10 @@ from __future__ import annotations
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .bridge import BridgeMethod, Hull, check_finite_target
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, merge_target
@@ -45,12 +46,13 @@ class LibrarySpec:
         return 2 * self.dim
 
     @classmethod
-    def from_mapping(cls, fields) -> LibrarySpec:
+    def from_mapping(cls, fields: Any) -> LibrarySpec:
         """The spec from any mapping or object carrying its fields (extra fields are ignored)."""
         get = fields.get if isinstance(fields, dict) else (lambda name: getattr(fields, name))
-        return cls(**{name: get(name) for name in SPEC_FIELDS})
+        values: dict[str, Any] = {name: get(name) for name in SPEC_FIELDS}
+        return cls(**values)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in SPEC_FIELDS}
 
     def mismatch(self, other: LibrarySpec) -> str | None:
@@ -177,8 +179,8 @@ class Library:
 
     def submit(
         self,
-        prompt,
-        stats,
+        prompt: ArrayLike,
+        stats: ArrayLike,
         uncertainty: float,
         *,
         count: int = 1,
@@ -225,7 +227,7 @@ class Library:
         self._bump()
         return merges
 
-    def update_spec(self, **changes) -> None:
+    def update_spec(self, **changes: Any) -> None:
         """Change lam, tau or merge_rule (k_max goes through set_k_max)."""
         k_max = changes.pop("k_max", None)
         self.spec = replace(self.spec, **changes)
@@ -234,7 +236,7 @@ class Library:
         else:
             self._bump()
 
-    def set_source_stats(self, layers) -> None:
+    def set_source_stats(self, layers: ArrayLike) -> None:
         """layers: (M, 2C)."""
         self.source_stats = np.asarray(layers, dtype=np.float32).reshape(-1, self.spec.stats_dim)
         self._bump()
@@ -245,7 +247,7 @@ class Library:
 
     # ---- bridges ---------------------------------------------------------------
 
-    def bridge(self, target, method: BridgeMethod = "exact") -> Bridge:
+    def bridge(self, target: ArrayLike, method: BridgeMethod = "exact") -> Bridge:
         """Bridge for target statistics (2C,). K = 0 answers an empty Bridge; a non-finite target is a ValueError."""
         target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
         if not self.assets:

@@ -282,7 +282,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
         for i, visit in enumerate(visits):  # interleaved: the fleet's agents walk in turn
             out["fleet"] += walk(fleet[i % agents], [visit])
             out["alone"] += walk(alone[i % agents], [visit])
-        out["library_size"] = client.get_library("fleet")["size"]
+        out["library_size"] = client.get_library("fleet").size
         out["late"] = walk(agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents), late_visits)
     out["fresh"] = walk(agent(fresh_library(), agents), late_visits)
     out["late_source"] = walk(method("source").make(None), late_visits)

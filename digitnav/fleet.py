@@ -116,10 +116,10 @@ def main(argv=None) -> int:
         )
         keys = [admin.create_key("agent", [LIBRARY]) for _ in range(args.agents + 1)]  # one per robot
         domains = _domains(args)
-        shared = _share_demonstrations(args, url, keys[0]["key"], domains)
-        runs = _run_fleet(args, url, [k["key"] for k in keys], data_dir, tqdm, domains)
-        info = admin.get_library(LIBRARY)
-        _tally_actions(admin, runs, [k["id"] for k in keys])
+        shared = _share_demonstrations(args, url, keys[0].key, domains)
+        runs = _run_fleet(args, url, [k.key for k in keys], data_dir, tqdm, domains)
+        info = admin.get_library(LIBRARY).model_dump()
+        _tally_actions(admin, runs, [k.id for k in keys])
         report = _write_report(args, runs, info, shared)
         _print_summary(runs, info, report, shared)
         admin.close()
@@ -199,14 +199,14 @@ def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
     cursor = None
     while True:
         page = admin.events(LIBRARY, cursor=cursor, limit=500)
-        for event in page["items"]:
-            run = by_key.get(event["actor"])
-            if run is not None and event["kind"] in ("asset_added", "asset_merged"):
-                if event["kind"] == "asset_added":
+        for event in page.items:
+            run = by_key.get(event.actor)
+            if run is not None and event.kind in ("asset_added", "asset_merged"):
+                if event.kind == "asset_added":
                     run.added += 1
                 else:
                     run.merged += 1
-        cursor = page["next_cursor"]
+        cursor = page.next_cursor
         if not cursor:
             return
 

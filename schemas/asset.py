@@ -8,12 +8,20 @@ library is known, and raises SpecMismatch naming the field.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_validator, model_serializer
+from pydantic import (
+    BaseModel,
+    Field,
+    SerializerFunctionWrapHandler,
+    StringConstraints,
+    ValidationInfo,
+    field_validator,
+    model_serializer,
+)
 
-from assetbridge.core import LibrarySpec, stack_stats
+from assetbridge.core import Asset, LibrarySpec, stack_stats
 
 from .errors import SpecMismatch
 from .library import Page, Strict
@@ -99,8 +107,15 @@ class AssetOut(BaseModel):
     mean: Vector | None = None
     std: Vector | None = None
 
+    def to_asset(self) -> Asset:
+        """The asset as core.Asset; it must have been read with its tensors (include=tensors)."""
+        if self.prompt is None or self.mean is None or self.std is None:
+            raise ValueError(f"asset {self.id} was read without its tensors (include=tensors)")
+        stats = stack_stats(self.mean.array, self.std.array)
+        return Asset(self.id, self.prompt.array, stats, self.uncertainty, self.count, self.agent_id)
+
     @model_serializer(mode="wrap")
-    def _omit_absent_tensors(self, handler):
+    def _omit_absent_tensors(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
         for name in ("prompt", "mean", "std"):
             if data.get(name) is None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
@@ -198,5 +198,5 @@ class EventOut(BaseModel):
         "restored",
     ]
     actor: str
-    detail: dict
+    detail: dict[str, Any]
     created_at: datetime

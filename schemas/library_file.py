@@ -1,6 +1,6 @@
 """The library file: one safetensors file that moves a library between deployments.
 
-SPEC "Sharing across deployments". Tensors:
+docs/method.md, "Sharing across deployments". Tensors:
     prompts      (K, L, C) float32
     stats        (K, 2C)   float32   rows [mean; std]
     uncertainty  (K,)      float64   (float64 so export -> import is bit for bit)
@@ -18,6 +18,7 @@ import json
 import re
 import struct
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError
@@ -54,14 +55,14 @@ class LibraryFile:
     uncertainty: np.ndarray  # (K,) float64
     counts: np.ndarray  # (K,) int64
     source_stats: np.ndarray | None = None  # (M, 2C) float32
-    provenance: dict = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
 
     @property
     def size(self) -> int:
         return len(self.asset_ids)
 
     @classmethod
-    def from_library(cls, library: Library, provenance: dict | None = None) -> LibraryFile:
+    def from_library(cls, library: Library, provenance: dict[str, Any] | None = None) -> LibraryFile:
         spec = library.spec
         k = library.size
         return cls(
@@ -102,7 +103,7 @@ class LibraryFile:
     # ---- bytes -----------------------------------------------------------------
 
     def encode(self) -> bytes:
-        tensors = {
+        tensors: dict[str, np.ndarray] = {
             "prompts": np.ascontiguousarray(self.prompts, dtype=np.float32),
             "stats": np.ascontiguousarray(self.stats, dtype=np.float32),
             "uncertainty": np.ascontiguousarray(self.uncertainty, dtype=np.float64),
@@ -229,7 +230,7 @@ def _read_metadata(data: bytes) -> dict[str, str]:
     return dict(metadata)
 
 
-def _refuse_duplicates(pairs: list[tuple[str, object]]) -> dict:
+def _refuse_duplicates(pairs: list[tuple[str, object]]) -> dict[str, object]:
     keys = [k for k, _ in pairs]
     if len(keys) != len(set(keys)):
         raise LibraryFileError(f"the header names {sorted({k for k in keys if keys.count(k) > 1})} more than once")

@@ -1,4 +1,4 @@
-"""Tensor fields on the wire (SPEC "Wire format for tensors").
+"""Tensor fields on the wire (docs/method.md, "Sharing across deployments").
 
 A tensor field accepts either a (nested) JSON list of numbers or
 ``{"dtype": "float32", "shape": [...], "b64": "..."}`` with little-endian raw
@@ -35,7 +35,7 @@ class Tensor:
     ndim: ClassVar[int | None] = None
     __slots__ = ("array", "encoding")
 
-    def __init__(self, array, encoding: Encoding = "b64") -> None:
+    def __init__(self, array: Any, encoding: Encoding = "b64") -> None:
         if hasattr(array, "detach"):  # a torch tensor, without importing torch
             array = array.detach().cpu().numpy()
         self.array = np.ascontiguousarray(np.asarray(array, dtype=np.float32))
@@ -47,7 +47,7 @@ class Tensor:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Tensor) and np.array_equal(self.array, other.array)
 
-    __hash__ = None  # mutable array inside
+    __hash__ = None  # type: ignore[assignment]  # mutable array inside: unhashable
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -130,7 +130,7 @@ class Matrix(Tensor):
     ndim = 2
 
 
-def _decode_list(value: list | tuple) -> np.ndarray:
+def _decode_list(value: list[Any] | tuple[Any, ...]) -> np.ndarray:
     try:
         array = np.asarray(value)
     except (ValueError, TypeError):
@@ -142,7 +142,7 @@ def _decode_list(value: list | tuple) -> np.ndarray:
         return array.astype(np.float32)
 
 
-def _decode_b64(value: dict) -> np.ndarray:
+def _decode_b64(value: dict[str, Any]) -> np.ndarray:
     if set(value) != {"dtype", "shape", "b64"}:
         raise ValueError(f"a base64 tensor has exactly the keys dtype, shape, b64; got {sorted(value)}")
     dtype_name, shape, payload = value["dtype"], value["shape"], value["b64"]

@@ -113,8 +113,15 @@ def _snapshots(args: argparse.Namespace) -> int:
     except AssetBridgeError as exc:
         print(f"assetbridge: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps(out, indent=2, default=str))
+    print(json.dumps(_plain(out), indent=2, default=str))
     return 0
+
+
+def _plain(value):
+    """A response model (or a list of them) as JSON-ready data."""
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value.model_dump(mode="json") if hasattr(value, "model_dump") else value
 
 
 def _database_url(args: argparse.Namespace) -> str:

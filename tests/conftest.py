@@ -12,7 +12,7 @@ settings.register_profile("thorough", deadline=None, max_examples=3000, suppress
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
-# ---- databases: see databases.py ------------------------------------------------
+# ---- databases: see support/stores.py ------------------------------------------------
 
 # ---- figures: what the reliability tests measured, for RELIABILITY.md ----------------
 import json  # noqa: E402
@@ -20,9 +20,10 @@ import platform  # noqa: E402
 import time  # noqa: E402
 
 import pytest  # noqa: E402
-from databases import database_url, postgres_url  # noqa: E402,F401  (fixtures)
-from live_fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)
-from private_postgres import private_postgres  # noqa: E402,F401  (fixture)
+
+from tests.support.fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)
+from tests.support.private_postgres import private_postgres  # noqa: E402,F401  (fixture)
+from tests.support.stores import database_url, postgres_url  # noqa: E402,F401  (fixtures)
 
 _FIGURES: dict[str, dict] = {}
 
@@ -40,7 +41,7 @@ def figures():
 def pytest_sessionfinish(session, exitstatus):
     out = os.environ.get("ASSETBRIDGE_FIGURES_OUT")
     if out and _FIGURES:
-        from scale import FULL
+        from tests.support.scale import FULL
 
         meta = {"full": FULL, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
         meta["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"

@@ -1,5 +1,6 @@
 """The code base stays lint-clean and formatted (ruff, configured in pyproject.toml)."""
 
+import importlib.util
 import shutil
 import subprocess
 import sys
@@ -25,4 +26,32 @@ def test_ruff_finds_nothing():
 
 def test_code_is_formatted():
     out = ruff("format", "--check")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_types_check_strictly_on_core_schemas_and_client(tmp_path):
+    """mypy, strict (pyproject.toml [tool.mypy]), on the layers users import. The layers live at
+    the top of the repository and install under the assetbridge namespace; a tree of links lays
+    them out that way for mypy."""
+    if importlib.util.find_spec("mypy") is None:
+        pytest.skip("mypy is not installed (it comes with the [dev] extra)")
+    tree = tmp_path / "assetbridge"
+    tree.mkdir()
+    for layer in ("core", "schemas", "client"):
+        (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mypy",
+            "--config-file",
+            str(ROOT / "pyproject.toml"),
+            "--cache-dir",
+            str(ROOT / ".mypy_cache"),
+        ]
+        + ["-p", "assetbridge.core", "-p", "assetbridge.schemas", "-p", "assetbridge.client"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stdout + out.stderr

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from tiny_policy import cast, frozen_policy, observation
 
 from assetbridge.client.adapt import (
     decay_alpha,
@@ -19,6 +18,7 @@ from assetbridge.client.adapt import (
     stats_vector,
     update_alpha,
 )
+from tests.support.tiny_policy import cast, frozen_policy, observation
 
 
 def test_feature_stats_are_mean_and_unbiased_std_plus_eps():

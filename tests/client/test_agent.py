@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from live import ADMIN_KEY, ServerProcess
-from tiny_policy import DIM, LAYERS, cast, frozen_policy, observation
 
 from assetbridge.client import (
     AgentConfig,
@@ -19,6 +17,8 @@ from assetbridge.client import (
 )
 from assetbridge.client.adapt import source_stats
 from assetbridge.core import LibrarySpec
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.tiny_policy import DIM, LAYERS, cast, frozen_policy, observation
 
 FAST = AgentConfig(steps=15, lr=3e-2)
 
@@ -162,4 +162,4 @@ def test_two_agents_over_an_in_process_server_share_assets(policy_and_source, se
         late = IdeaAgent(policy, RemoteLibrary(client, lib_name, bridge_timeout=5.0), source, FAST, agent_id="b")
         joined = late.step(shifted(300)).trace  # the late agent starts from the shared asset
         assert joined.bridge_served_by == "remote" and joined.covered and not joined.optimised
-        assert client.get_library(lib_name)["submissions"] == 1
+        assert client.get_library(lib_name).submissions == 1

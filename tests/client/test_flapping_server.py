@@ -16,12 +16,12 @@ import time
 
 import numpy as np
 import pytest
-from bodies import decode
-from live import ADMIN_KEY, ServerProcess
-from scale import scaled
 from threadpoolctl import threadpool_limits
 
 from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
+from tests.support.bodies import decode
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.scale import scaled
 
 AGENTS = 3
 K_MAX = 4096  # the schema's largest: no merge, so each landed asset can be matched to one submission

@@ -9,7 +9,6 @@ import time
 import numpy as np
 import pytest
 import torch
-from live import ADMIN_KEY, ServerProcess, free_port
 
 from assetbridge.client import (
     AssetBridgeClient,
@@ -21,6 +20,7 @@ from assetbridge.client import (
     ServerUnreachable,
     Unauthorized,
 )
+from tests.support.live import ADMIN_KEY, ServerProcess, free_port
 
 
 @pytest.fixture
@@ -31,34 +31,34 @@ def client(server):
 
 def test_every_route_round_trips(client, lib_name, rng):
     lib = client.create_library(lib_name, "tiny@1", dim=8, prompt_len=2, k_max=3)
-    assert lib["k_max"] == 3 and client.get_library(lib_name)["size"] == 0
-    assert lib_name in [x["name"] for x in client.list_libraries(limit=500)["items"]]
+    assert lib.k_max == 3 and client.get_library(lib_name).size == 0
+    assert lib_name in [x.name for x in client.list_libraries(limit=500).items]
     client.put_source_stats(lib_name, np.hstack([rng.normal(size=(2, 8)), np.ones((2, 8))]))
     np.testing.assert_array_equal(client.get_source_stats(lib_name)[:, 8:], np.ones((2, 8), np.float32))
     ids = []
     for i in range(4):
         prompt = torch.randn(2, 8) if i % 2 else rng.normal(size=(2, 8))  # torch and numpy both work
         out = client.submit_asset(lib_name, prompt, rng.normal(size=8), rng.uniform(0.5, 1, size=8), 0.3, agent_id="r1")
-        ids.append(out["asset"]["id"])
+        ids.append(out.asset.id)
     page = client.list_assets(lib_name, include_tensors=True)
-    assert len(page["items"]) == 3 and page["items"][0]["prompt"].shape == (2, 8)
-    asset = client.get_asset(lib_name, page["items"][0]["id"], include_tensors=True)
-    assert asset["mean"].dtype == np.float32
+    assert len(page.items) == 3 and page.items[0].prompt.array.shape == (2, 8)
+    asset = client.get_asset(lib_name, page.items[0].id, include_tensors=True)
+    assert asset.mean.array.dtype == np.float32
     bridge = client.bridge(lib_name, np.zeros(8), np.ones(8))
     assert not bridge.empty and bridge.prompt.shape == (2, 8) and abs(sum(bridge.weights.values()) - 1) < 1e-9
-    assert client.update_library(lib_name, tau=0.5)["tau"] == 0.5
+    assert client.update_library(lib_name, tau=0.5).tau == 0.5
     data = client.export_library(lib_name)
     client.create_library(lib_name + "-b", "tiny@1", dim=8, prompt_len=2)
-    assert client.import_library(lib_name + "-b", data)["added"] == 3
+    assert client.import_library(lib_name + "-b", data).added == 3
     client.create_library(lib_name + "-c", "tiny@1", dim=8, prompt_len=2)
-    assert client.merge_libraries(lib_name + "-c", [lib_name])["added"] == 3
-    kinds = [e["kind"] for e in client.events(lib_name)["items"]]
+    assert client.merge_libraries(lib_name + "-c", [lib_name]).added == 3
+    kinds = [e.kind for e in client.events(lib_name).items]
     assert kinds[0] == "library_created" and "asset_merged" in kinds
-    client.delete_asset(lib_name, page["items"][0]["id"])
+    client.delete_asset(lib_name, page.items[0].id)
     client.delete_library(lib_name + "-c")
     key = client.create_key("agent", [lib_name])
-    assert key["id"] in [k["id"] for k in client.list_keys()]
-    client.delete_key(key["id"])
+    assert key.id in [k.id for k in client.list_keys()]
+    client.delete_key(key.id)
     assert client.healthz() == {"status": "ok"}
 
 
@@ -74,7 +74,7 @@ def test_errors_are_typed_and_carry_the_servers_message(client, server, lib_name
     assert info.value.detail[0]["loc"] == ["body", "prompt"] and "prompt" in str(info.value)
     with AssetBridgeClient(server.url, api_key="ab_wrong") as stranger, pytest.raises(Unauthorized):
         stranger.get_library(lib_name)
-    agent_key = client.create_key("agent")["key"]
+    agent_key = client.create_key("agent").key
     with AssetBridgeClient(server.url, api_key=agent_key) as agent, pytest.raises(Forbidden):
         agent.delete_library(lib_name)
 
@@ -98,7 +98,7 @@ def test_submissions_retry_until_the_server_comes_up_and_land_once(tmp_path, rng
         server.start()
         thread.join(timeout=30)
         try:
-            assert result["out"]["action"] == "added"
+            assert result["out"].action == "added"
             with server.client() as admin:
                 assert admin.get("/v1/libraries/lib").json()["submissions"] == 1
         finally:
@@ -129,7 +129,7 @@ def test_async_client_mirrors_the_sync_one(server, lib_name, rng):
             return outs, bridge, await c.get_library(lib_name)
 
     outs, bridge, lib = asyncio.run(scenario())
-    assert [o["action"] for o in outs] == ["added"] * 5 and lib["submissions"] == 5
+    assert [o.action for o in outs] == ["added"] * 5 and lib.submissions == 5
     assert len(bridge.weights) == 5
 
 

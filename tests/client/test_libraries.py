@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 import pytest
-from live import ADMIN_KEY, ServerProcess
 
 from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
 from assetbridge.core import LibrarySpec
+from tests.support.live import ADMIN_KEY, ServerProcess
 
 
 def asset(rng, dim=8, length=2):
@@ -35,7 +35,7 @@ def test_local_library_saves_and_loads_the_server_file_format(tmp_path, server, 
     # the same file imports into a server library, and a server export loads locally
     with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as c:
         c.create_library(lib_name, "tiny@1", dim=8, prompt_len=2, k_max=4)
-        assert c.import_library(lib_name, path.read_bytes())["added"] == 4
+        assert c.import_library(lib_name, path.read_bytes()).added == 4
         exported = tmp_path / "export.safetensors"
         exported.write_bytes(c.export_library(lib_name))
     from_server = LocalLibrary.load(exported)

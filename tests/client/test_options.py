@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from tiny_policy import DIM, LAYERS, cast, frozen_policy, hooked, observation
 
 from assetbridge.client import AgentConfig, HookedPolicy, IdeaAgent, LocalLibrary
 from assetbridge.client.adapt import (
@@ -20,6 +19,7 @@ from assetbridge.client.adapt import (
 )
 from assetbridge.client.fitted import fit_labelled_asset, fit_neutral_asset, share
 from assetbridge.core import LibrarySpec, stats_w2
+from tests.support.tiny_policy import DIM, LAYERS, cast, frozen_policy, hooked, observation
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tiny_policy import FusionNet, cast, frozen_policy, observation
 
 from assetbridge.client import HookedPolicy
+from tests.support.tiny_policy import FusionNet, cast, frozen_policy, observation
 
 
 def test_without_prompt_the_adapter_changes_nothing():

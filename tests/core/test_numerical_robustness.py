@@ -12,9 +12,9 @@ import itertools
 
 import numpy as np
 import pytest
-from reference_qp import objective, reference_weights
 
 from assetbridge.core import solve_bridge
+from tests.support.reference_qp import objective, reference_weights
 
 C = 16
 SCALES = [1e-8, 1.0, 1e8]

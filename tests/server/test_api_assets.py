@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bodies import asset_body, b64, decode
+
+from tests.support.bodies import asset_body, b64, decode
 
 
 def state(client, name):
@@ -147,11 +148,11 @@ def test_idempotency_answers_expire_and_are_swept(tmp_path, rng):
     table holds at most a TTL's worth of keys per library."""
     import time
 
-    from bodies import make_library
-    from live import ADMIN_KEY, LiveServer
     from sqlalchemy import create_engine, text
 
     from assetbridge.server.settings import Settings
+    from tests.support.bodies import make_library
+    from tests.support.live import ADMIN_KEY, LiveServer
 
     url = f"sqlite:///{tmp_path}/ttl.db"
     live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, idempotency_ttl_seconds=1.0)).start()

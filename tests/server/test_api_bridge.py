@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bodies import asset_body, b64, decode
 
 from assetbridge.core import solve_bridge
+from tests.support.bodies import asset_body, b64, decode
 
 
 def stored(admin, library):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from bodies import asset_body, make_library
+
+from tests.support.bodies import asset_body, make_library
 
 
 def test_create_echoes_every_field_with_spec_defaults(admin, lib_name):

@@ -7,13 +7,13 @@ import struct
 
 import numpy as np
 import pytest
-from bodies import asset_body, make_library
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from safetensors.numpy import save
-from scale import scaled
 
 from assetbridge.schemas.library_file import LibraryFile
+from tests.support.bodies import asset_body, make_library
+from tests.support.scale import scaled
 
 
 def snapshot(client, name):

@@ -7,7 +7,8 @@ import uuid
 
 import pytest
 import sqlalchemy as sa
-from bodies import asset_body, make_library
+
+from tests.support.bodies import asset_body, make_library
 
 
 @pytest.fixture

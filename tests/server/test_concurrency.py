@@ -7,9 +7,10 @@ import threading
 import httpx
 import numpy as np
 import pytest
-from bodies import asset_body, make_library
-from databases import make_database_url
-from live import ADMIN_KEY, ServerProcess
+
+from tests.support.bodies import asset_body, make_library
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.stores import make_database_url
 
 WRITERS, EACH, K_MAX = 16, 25, 8
 

@@ -9,12 +9,12 @@ import time
 import httpx
 import numpy as np
 import pytest
-from bodies import asset_body, make_library
-from databases import make_database_url
-from live import ADMIN_KEY, ServerProcess
-from scale import scaled
 
 from assetbridge.client import AssetBridgeClient
+from tests.support.bodies import asset_body, make_library
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.scale import scaled
+from tests.support.stores import make_database_url
 
 WRITERS, K_MAX = 8, 6
 
@@ -248,9 +248,8 @@ def test_a_hung_database_answers_503_within_the_deadline_while_healthz_answers(p
     request deadline, /healthz keeps answering at once, and service resumes when it wakes."""
     import signal
 
-    from live import LiveServer
-
     from assetbridge.server.settings import Settings
+    from tests.support.live import LiveServer
 
     deadline = 2.0
     settings = Settings(database_url=private_postgres.url, admin_key=ADMIN_KEY, request_deadline_seconds=deadline)

@@ -14,10 +14,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from bodies import make_library
-from databases import make_database_url
-from live import ADMIN_KEY, ServerProcess
-from scale import scaled
+
+from tests.support.bodies import make_library
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.scale import scaled
+from tests.support.stores import make_database_url
 
 EXAMPLES = scaled(25, 500, env="ASSETBRIDGE_FUZZ_EXAMPLES")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"

@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from databases import make_database_url
-from live import ADMIN_KEY, ServerProcess
-from scale import scaled
 
 from assetbridge.client import AssetBridgeClient, AsyncAssetBridgeClient
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.scale import scaled
+from tests.support.stores import make_database_url
 
 AGENTS = scaled(8, 32, env="ASSETBRIDGE_LOAD_AGENTS")
 SECONDS = scaled(10.0, 60.0, env="ASSETBRIDGE_LOAD_SECONDS")
@@ -68,7 +68,7 @@ async def agent(i: int, url: str, key: str, run: Run, end: float) -> None:
                 if kind == "submit":
                     prompt = rng.normal(size=(LEN, DIM))
                     answer = await client.submit_asset("fleet", prompt, mean, std, float(rng.uniform(0, 1)), f"r{i}")
-                    run.acknowledged.append(answer["library_version"])
+                    run.acknowledged.append(answer.library_version)
                 else:
                     answer = await client.bridge("fleet", mean, std)
                     weights = np.array(list(answer.weights.values()))
@@ -93,15 +93,15 @@ async def checker(urls: list[str], run: Run, end: float) -> None:
                 run.errors.append(f"check: {exc.__class__.__name__}: {exc}"[:300])
             else:
                 run.checks += 1
-                items = page["items"]  # one page holds the whole library (K_MAX < 500), read in one snapshot
-                if not (lib["size"] <= K_MAX and len(items) <= K_MAX):
-                    run.violations.append(f"over budget: size {lib['size']}, listed {len(items)}")
-                if sum(a["count"] for a in items) != page["library_submissions"]:
-                    run.violations.append(f"counts {sum(a['count'] for a in items)} != {page['library_submissions']}")
-                if not lib["version"] >= page["library_version"] >= last_version:
-                    run.violations.append(f"versions out of order: {last_version}, {page['library_version']}, "
-                                          f"{lib['version']}")  # fmt: skip
-                last_version = lib["version"]
+                items = page.items  # one page holds the whole library (K_MAX < 500), read in one snapshot
+                if not (lib.size <= K_MAX and len(items) <= K_MAX):
+                    run.violations.append(f"over budget: size {lib.size}, listed {len(items)}")
+                if sum(a.count for a in items) != page.library_submissions:
+                    run.violations.append(f"counts {sum(a.count for a in items)} != {page.library_submissions}")
+                if not lib.version >= page.library_version >= last_version:
+                    run.violations.append(f"versions out of order: {last_version}, {page.library_version}, "
+                                          f"{lib.version}")  # fmt: skip
+                last_version = lib.version
             await asyncio.sleep(1.0)
     finally:
         for c in clients:
@@ -153,8 +153,8 @@ def audit_trail(client: AssetBridgeClient) -> list[dict]:
     events, cursor = [], None
     while True:
         page = client.events("fleet", cursor=cursor, limit=500)
-        events += page["items"]
-        cursor = page["next_cursor"]
+        events += [e.model_dump() for e in page.items]
+        cursor = page.next_cursor
         if not cursor:
             return events
 
@@ -174,11 +174,11 @@ def test_agents_under_load_see_no_errors_and_the_invariants_hold(request, tmp_pa
             rng = np.random.default_rng(10_000)
             for _ in range(K_MAX - 2):  # two short of the budget
                 admin.submit_asset("fleet", rng.normal(size=(LEN, DIM)), *agent_stats(rng, rng.normal(size=DIM)), 0.5)
-            prefilled = admin.get_library("fleet")["submissions"]
-            key = admin.create_key("agent", ["fleet"])["key"]
+            prefilled = admin.get_library("fleet").submissions
+            key = admin.create_key("agent", ["fleet"]).key
             run = asyncio.run(drive([s.url for s in servers], key, [s.proc.pid for s in servers]))
-            lib = admin.get_library("fleet")
-            assets = admin.list_assets("fleet", limit=500)["items"]
+            lib = admin.get_library("fleet").model_dump()
+            assets = [a.model_dump() for a in admin.list_assets("fleet", limit=500).items]
             events = audit_trail(admin)
     finally:
         for s in servers:

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bodies import DIM, LEN, b64, decode, make_library
 
 from assetbridge.client import LocalLibrary
 from assetbridge.core import Library, LibrarySpec, merge_libraries
 from assetbridge.schemas.library_file import LibraryFile
+from tests.support.bodies import DIM, LEN, b64, decode, make_library
 
 
 def stored(admin, name) -> list[tuple[bytes, bytes, float, int]]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bodies import asset_body, make_library
+
+from tests.support.bodies import asset_body, make_library
 
 
 def state(admin, name):
@@ -47,10 +48,9 @@ def test_a_library_refuses_a_flooding_key_with_429_and_retry_after(server, admin
 
 
 def test_the_server_default_rate_applies_where_a_library_sets_none(tmp_path, rng):
-    from live import ADMIN_KEY, LiveServer
-
     from assetbridge.client import AssetBridgeClient, RateLimited
     from assetbridge.server.settings import Settings
+    from tests.support.live import ADMIN_KEY, LiveServer
 
     live = LiveServer(
         Settings(database_url=f"sqlite:///{tmp_path}/rate.db", admin_key=ADMIN_KEY, submit_rate_per_minute=2)
@@ -156,8 +156,8 @@ def test_a_flooding_key_changes_at_most_its_rate_and_others_keep_bridging(tmp_pa
     import threading
     import time
 
-    from live import ServerProcess
-    from scale import scaled
+    from tests.support.live import ServerProcess
+    from tests.support.scale import scaled
 
     limit, seconds = 30, scaled(4.0, 15.0)
     server = ServerProcess(f"sqlite:///{tmp_path}/flood.db").start()

@@ -10,13 +10,13 @@ import pytest
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from live import LiveServer
 
 from assetbridge.server.app import create_app
 from assetbridge.server.db import open_database
 from assetbridge.server.models import Base
 from assetbridge.server.schema_version import SchemaMismatch, ensure_schema, head_revision
 from assetbridge.server.settings import Settings
+from tests.support.live import LiveServer
 
 
 def cli(*args, url=None):
@@ -123,7 +123,7 @@ def test_serve_speaks_https_with_a_given_certificate(tmp_path):
     assert half.returncode == 2 and "go together" in half.stderr
     import ssl
 
-    from live import free_port
+    from tests.support.live import free_port
 
     trusted = ssl.create_default_context(cafile=str(cert))
     port = free_port()

@@ -15,14 +15,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-from bodies import asset_body, make_library
-from live import ADMIN_KEY, ServerProcess
-from private_postgres import PrivatePostgres
 
 from assetbridge.server import auth
 from assetbridge.server.db import open_database
 from assetbridge.server.schema_version import ensure_schema
 from assetbridge.server.settings import Settings
+from tests.support.bodies import asset_body, make_library
+from tests.support.live import ADMIN_KEY, ServerProcess
+from tests.support.private_postgres import PrivatePostgres
 
 ROOT = Path(__file__).resolve().parents[2]
 PRODUCT = ["core", "schemas", "server", "client", "digitnav", "migrations"]

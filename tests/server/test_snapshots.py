@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 
-from bodies import asset_body, make_library
+from tests.support.bodies import asset_body, make_library
 
 
 def assets(admin, name):
@@ -75,9 +75,8 @@ def test_unknown_snapshots_are_404_and_change_nothing(admin, lib_name, rng):
 
 
 def test_automatic_snapshots_before_merge_import_and_a_k_max_cut_are_kept_under_the_retention(tmp_path, rng):
-    from live import ADMIN_KEY, LiveServer
-
     from assetbridge.server.settings import Settings
+    from tests.support.live import ADMIN_KEY, LiveServer
 
     live = LiveServer(Settings(database_url=f"sqlite:///{tmp_path}/s.db", admin_key=ADMIN_KEY, snapshot_retention=2))
     live.start()
@@ -162,7 +161,7 @@ def test_the_command_line_takes_lists_restores_and_deletes_snapshots(server, adm
     import subprocess
     import sys
 
-    from live import ADMIN_KEY
+    from tests.support.live import ADMIN_KEY
 
     def cli(*args):
         env = {**os.environ, "ASSETBRIDGE_URL": server.url, "ASSETBRIDGE_API_KEY": ADMIN_KEY}

@@ -6,11 +6,11 @@ import uuid
 
 import numpy as np
 import pytest
-from bodies import make_library
-from databases import make_database_url
-from live import ADMIN_KEY, LiveServer
 
 from assetbridge.server.settings import Settings
+from tests.support.bodies import make_library
+from tests.support.live import ADMIN_KEY, LiveServer
+from tests.support.stores import make_database_url
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])

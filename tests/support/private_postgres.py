@@ -18,9 +18,9 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from databases import IN_CI
 
 from assetbridge.server.embedded import free_port
+from tests.support.stores import IN_CI
 
 _DEBIAN_BINDIRS = sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True)
 

@@ -1,0 +1,1 @@
+"""Helpers shared by the tests: request bodies, database URLs, live servers, reference solvers, a tiny policy."""
