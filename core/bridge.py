@@ -4,9 +4,9 @@ Minimise over the simplex {w >= 0, sum(w) = 1}
 
     J(w) = ||A w - b||^2 + lam * sum_j u_j w_j^2
 
-with A = [Gamma_1 ... Gamma_K] (2C x K), b = Gamma_t (SPEC "The bridge";
-paper Eq. 6-8). With H = A^T A + lam diag(u) and g = A^T b, the
-equality-constrained minimiser is w = H^-1 (g - nu 1) (paper Eq. 8).
+with A = [Gamma_1 ... Gamma_K] (2C x K), b = Gamma_t (docs/method.md, "The
+bridge"; paper Eq. 10-11). With H = A^T A + lam diag(u) and g = A^T b, the
+equality-constrained minimiser is w = H^-1 (g - nu 1) (paper Eq. 12).
 
 Two methods:
 - ``paper``: that closed form on all K assets, negative weights clipped to zero
@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
@@ -62,7 +63,9 @@ class BridgeSolution:
     rounds: int
 
 
-def solve_bridge(stats, target, uncertainty, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
+def solve_bridge(
+    stats: ArrayLike, target: ArrayLike, uncertainty: ArrayLike, lam: float, method: BridgeMethod = "exact"
+) -> BridgeSolution:
     """Bridge weights of a library for one target.
 
     stats: (K, 2C) rows [mean; std]; target: (2C,); uncertainty: (K,) >= 0;
@@ -97,12 +100,12 @@ class Hull:
     uncertainty: np.ndarray
 
     @classmethod
-    def of(cls, stats, uncertainty) -> Hull:
+    def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
         stats = np.asarray(stats, dtype=np.float64)
         centered, shift = center_stats(stats)
         return cls(stats, centered, shift, centered @ centered.T, np.asarray(uncertainty, dtype=np.float64))
 
-    def solve(self, target, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
+    def solve(self, target: ArrayLike, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
         """The bridge for target statistics (2C,); a non-finite target is a ValueError."""
         target = np.asarray(target, dtype=np.float64)
         check_finite_target(target)
@@ -140,7 +143,7 @@ def retrieval_weights(
     raise ValueError(f"unknown bridge method {method!r}; expected one of {BRIDGE_METHODS}")
 
 
-def center_stats(stats: np.ndarray, target: np.ndarray | None = None):
+def center_stats(stats: np.ndarray, target: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Shift statistics by the library mean m: (A - m, b - m).
 
     On the simplex A w - b = (A - m 1^T) w - (b - m), so J is unchanged, but the
@@ -154,7 +157,9 @@ def center_stats(stats: np.ndarray, target: np.ndarray | None = None):
     return stats - shift, target - shift
 
 
-def evaluate_bridge(stats, target, uncertainty, lam: float, weights, rounds: int = 0) -> BridgeSolution:
+def evaluate_bridge(
+    stats: np.ndarray, target: np.ndarray, uncertainty: np.ndarray, lam: float, weights: np.ndarray, rounds: int = 0
+) -> BridgeSolution:
     """J, residual and induced statistics of given weights.
 
     The residual is formed directly (A w - b) rather than from the quadratic
@@ -167,7 +172,9 @@ def evaluate_bridge(stats, target, uncertainty, lam: float, weights, rounds: int
     return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
 
 
-def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exact") -> tuple[np.ndarray, int]:
+def bridge_weights(
+    gram: ArrayLike, g: ArrayLike, uncertainty: ArrayLike, lam: float, method: BridgeMethod = "exact"
+) -> tuple[np.ndarray, int]:
     """Simplex weights from the cached Gram matrix.
 
     gram: (K, K) = A_c^T A_c and g: (K,) = A_c^T (b - m), for A_c = A - m 1^T
@@ -177,7 +184,8 @@ def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exa
     """
     if method not in SOLVED_METHODS:
         raise ValueError(f"bridge_weights solves {SOLVED_METHODS}, not {method!r} (see retrieval_weights)")
-    k = len(g)
+    rhs = np.asarray(g, dtype=np.float64)
+    k = len(rhs)
     if k == 1:
         return np.ones(1), 0
     h = np.array(gram, dtype=np.float64)
@@ -187,12 +195,13 @@ def bridge_weights(gram, g, uncertainty, lam: float, method: BridgeMethod = "exa
     if not np.isfinite(scale) or scale <= 0:
         scale = 1.0
     h /= scale
-    g = np.asarray(g, dtype=np.float64) / scale
+    rhs = rhs / scale
+    regulariser = float(lam) * np.asarray(uncertainty, dtype=np.float64) / scale  # diag(lambda U), same units
 
     everything = np.arange(k)
     if method == "paper":
-        return _clip_to_simplex(_equality_minimiser(h, g, everything), everything, k), 1
-    return _active_set(h, g)
+        return _clip_to_simplex(_equality_minimiser(h, rhs, everything), everything, k), 1
+    return _active_set(h, rhs, regulariser)
 
 
 def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
@@ -205,7 +214,7 @@ def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray
     return w / total
 
 
-def _active_set(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int]:
+def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray) -> tuple[np.ndarray, int]:
     """Exact simplex minimiser; returns (weights, closed-form solves used).
 
     Phase 1 drops every negative weight at once and re-solves on the rest (the
@@ -236,7 +245,7 @@ def _active_set(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int]:
         multipliers = _multipliers(h, g, w, free)
         worst = int(np.argmin(multipliers))
         if multipliers[worst] >= -tol:
-            return _prefer_least_norm(h, g, w, free, multipliers, tol), rounds
+            return _prefer_least_norm(h, g, regulariser, w, free, multipliers, tol), rounds
         free[worst] = True
         while True:  # re-solve on the enlarged face; step back to feasibility if needed
             idx = np.flatnonzero(free)
@@ -270,12 +279,25 @@ def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) 
     return out
 
 
-def _prefer_least_norm(h, g, w, free, multipliers, tol) -> np.ndarray:
+def _prefer_least_norm(
+    h: np.ndarray,
+    g: np.ndarray,
+    regulariser: np.ndarray,
+    w: np.ndarray,
+    free: np.ndarray,
+    multipliers: np.ndarray,
+    tol: float,
+) -> np.ndarray:
     """Among tied minimisers, take the least-norm one.
 
     Assets outside the support with a zero multiplier (a duplicate of a chosen
     asset, say) can share weight without changing J; re-solve on the enlarged
     set with the least-norm solver and keep it if it stays feasible.
+
+    The least-norm solver treats eigenvalues far below H's scale as flat, which
+    they are not when lambda * U is all that separates assets the data cannot
+    tell apart (statistics near 1e8 and u near 1, say): J's resolution there is
+    the regulariser's, so a candidate that raises sum_j lambda u_j w_j^2 is no tie.
     """
     tied = np.isfinite(multipliers) & (np.abs(multipliers) <= 1e3 * tol)
     if not tied.any():
@@ -287,6 +309,8 @@ def _prefer_least_norm(h, g, w, free, multipliers, tol) -> np.ndarray:
     candidate = np.zeros(len(w))
     candidate[idx] = np.maximum(candidate_free, 0.0)
     candidate /= candidate.sum()
+    if regulariser @ (candidate * candidate) > regulariser @ (w * w) * (1 + 1e-9):
+        return w
     if _objective(h, g, candidate) <= _objective(h, g, w) + 1e3 * tol:
         return candidate
     return w

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_qp import objective, quadprog_weights, reference_weights
 
 from assetbridge.core import solve_bridge
+from tests.support.reference_qp import objective, quadprog_weights, reference_weights
 
 REL = 1e-9
 
@@ -191,3 +191,18 @@ def test_malformed_inputs_raise_clear_errors(args, message):
 def test_unknown_method_is_refused():
     with pytest.raises(ValueError, match="unknown bridge method"):
         solve_bridge(np.ones((2, 4)), np.ones(4), np.ones(2), 0.4, method="clip")
+
+
+def test_exact_keeps_the_regulariser_when_the_data_cannot_tell_assets_apart():
+    """Statistics near 1e8 with a constant coordinate and a duplicate pair: the target is matched
+    exactly along a flat face of the data fit, and only lambda * sum u w^2, 1e-16 of the data's
+    scale, chooses the point on it. exact must not trade that optimum for the least-norm point of
+    the face (a case hypothesis found in test_exact_is_never_worse_than_paper)."""
+    stats = np.array([[1e8, 2.6055519421166134e08], [1e8, 6.0082641300214656e07], [1e8, 2.2568716400200105e08],
+                      [1e8, 3.8737645129027098e08], [1e8, 2.6055519421166134e08]])  # fmt: skip
+    target = np.array([9.9999999999999985e07, 2.4505408414389628e08])
+    u = np.array([0.15242046339858373, 1.9306460541788275, 0.9499045138314708, 1.8618257228444661, 1.5516587072617167])
+    exact = solve_bridge(stats, target, u, 0.4, "exact")
+    paper = solve_bridge(stats, target, u, 0.4, "paper")
+    assert exact.objective <= paper.objective * (1 + 1e-9)
+    assert exact.weights[0] > exact.weights[4]  # of the duplicates, the more certain one carries more
