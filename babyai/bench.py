@@ -181,11 +181,7 @@ def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> dict:
         "split": split,
         "domain": name,
         "asset": kind,
-        "prompt": fitted.prompt.tolist(),
-        "stats": fitted.stats.tolist(),
-        "uncertainty": fitted.uncertainty,
-        "heldout": asdict(fitted.heldout),
-        "shareable": fitted.shareable,
+        **fitted.record(),
         "seconds": time.perf_counter() - start,
     }
 

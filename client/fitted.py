@@ -17,7 +17,7 @@ granularity the agents use online (adapt.windowed_stats).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -43,6 +43,16 @@ class FittedAsset:
     @property
     def shareable(self) -> bool:
         return self.heldout.helps
+
+    def record(self) -> dict[str, Any]:
+        """The asset and its held-out check as JSON-ready data (a benchmark's fit record)."""
+        return {
+            "prompt": self.prompt.tolist(),
+            "stats": self.stats.tolist(),
+            "uncertainty": self.uncertainty,
+            "heldout": asdict(self.heldout),
+            "shareable": self.shareable,
+        }
 
 
 def address(policy: Policy, observations: Sequence[Any], window: int) -> np.ndarray:

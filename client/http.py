@@ -337,6 +337,15 @@ class _Base:
     def _attempts(self, call: Call[Any]) -> int:
         return 1 + (self.retries if call.retry else 0)
 
+    def _retry_delay(self, call: Call[Any], attempt: int, error: Exception) -> float:
+        """The wait before the next attempt; on the last one, the error to raise (a network
+        error becomes ServerUnreachable). Shared by the sync and the async client."""
+        if attempt < self._attempts(call) - 1:
+            return self._delay(attempt, error)
+        if isinstance(error, httpx.TransportError):
+            raise ServerUnreachable(f"{call.method} {call.path}: {error.__class__.__name__}: {error}") from error
+        raise error
+
     def _delay(self, attempt: int, error: BaseException | None = None) -> float:
         """Jittered exponential backoff; at least the server's Retry-After hint, capped at MAX_RETRY_AFTER."""
         delay = self.backoff * (2**attempt) * (0.5 + random.random())
@@ -374,20 +383,12 @@ class AssetBridgeClient(_Routes, _Base):
         self._http = httpx.Client(base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify)
 
     def _execute(self, call: Call[T]) -> T:
-        error: BaseException
         for attempt in range(self._attempts(call)):
-            last = attempt == self._attempts(call) - 1
             try:
                 return _parse(call, self._http.request(call.method, call.path, **self._request_args(call)))
-            except httpx.TransportError as exc:
-                if last:
-                    raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
-                error = exc
-            except (ServerError, RateLimited) as exc:
-                if last:
-                    raise
-                error = exc
-            time.sleep(self._delay(attempt, error))
+            except (httpx.TransportError, ServerError, RateLimited) as exc:
+                delay = self._retry_delay(call, attempt, exc)
+            time.sleep(delay)
         raise AssertionError("unreachable")
 
     def close(self) -> None:
@@ -420,20 +421,12 @@ class AsyncAssetBridgeClient(_Routes, _Base):
         )
 
     async def _execute(self, call: Call[T]) -> T:  # type: ignore[override]  # see the class docstring
-        error: BaseException
         for attempt in range(self._attempts(call)):
-            last = attempt == self._attempts(call) - 1
             try:
                 return _parse(call, await self._http.request(call.method, call.path, **self._request_args(call)))
-            except httpx.TransportError as exc:
-                if last:
-                    raise ServerUnreachable(f"{call.method} {call.path}: {exc.__class__.__name__}: {exc}") from exc
-                error = exc
-            except (ServerError, RateLimited) as exc:
-                if last:
-                    raise
-                error = exc
-            await asyncio.sleep(self._delay(attempt, error))
+            except (httpx.TransportError, ServerError, RateLimited) as exc:
+                delay = self._retry_delay(call, attempt, exc)
+            await asyncio.sleep(delay)
         raise AssertionError("unreachable")
 
     async def aclose(self) -> None:

@@ -152,11 +152,7 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = 
         "domain": key,
         "control": control,
         "asset": asset,
-        "prompt": fitted.prompt.tolist(),
-        "stats": fitted.stats.tolist(),
-        "uncertainty": fitted.uncertainty,
-        "heldout": asdict(fitted.heldout),
-        "shareable": fitted.shareable,
+        **fitted.record(),
         "seconds": time.perf_counter() - start,
     }
 
