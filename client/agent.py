@@ -35,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from assetbridge.core import Bridge, stats_w2
+from assetbridge.core import Bridge, BridgeMethod, stats_w2
 
 from .adapt import (
     FisherMode,
@@ -68,7 +68,7 @@ class AgentConfig:
     weight_decay: float = 0.01
     fisher: FisherMode = "exact"
     weighting: Weighting = "fisher"  # fisher | decay (baseline) | uniform
-    bridge_method: str = "exact"  # exact | paper | nearest | dpcore
+    bridge_method: BridgeMethod = "exact"
     init_scale: float = 0.02  # std of the random prompt for the first asset
     adapt: bool = True  # False: use the library only, never optimise or submit
     keep_decision: float = 0.0  # > 0: KL to the unprompted decision during optimisation (not in the paper)

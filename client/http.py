@@ -23,7 +23,7 @@ import httpx
 import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
-from assetbridge.core import Bridge, split_stats, stack_stats
+from assetbridge.core import Bridge, BridgeMethod, split_stats, stack_stats
 from assetbridge.schemas import (
     AssetOut,
     AssetPage,
@@ -215,7 +215,9 @@ class _Routes:
 
     # ---- bridge and sharing ----------------------------------------------------------
 
-    def bridge(self, name: str, mean: Any, std: Any, method: str = "exact", timeout: float | None = None) -> Bridge:
+    def bridge(
+        self, name: str, mean: Any, std: Any, method: BridgeMethod = "exact", timeout: float | None = None
+    ) -> Bridge:
         """The bridge for target statistics; never retried (the caller decides what a miss costs)."""
         body = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1), "method": method}
         return self._execute(

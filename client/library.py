@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from assetbridge.core import Asset, Bridge, Library, LibrarySpec, ServedBy, split_stats
+from assetbridge.core import Asset, Bridge, BridgeMethod, Library, LibrarySpec, ServedBy, split_stats
 from assetbridge.schemas import Matrix, Vector
 from assetbridge.schemas.library_file import LibraryFile
 
@@ -43,15 +43,15 @@ log = logging.getLogger("assetbridge.client")
 class AssetLibrary(Protocol):
     spec: LibrarySpec
 
-    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge: ...
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge: ...
 
     def submit(self, prompt: np.ndarray, stats: np.ndarray, uncertainty: float, agent_id: str | None = None) -> str: ...
 
     def source_stats(self) -> np.ndarray | None: ...
 
 
-def _bridged(library: Library, stats: np.ndarray, method: str, served_by: ServedBy) -> Bridge:
-    answer = library.bridge(stats, method)  # type: ignore[arg-type]
+def _bridged(library: Library, stats: np.ndarray, method: BridgeMethod, served_by: ServedBy) -> Bridge:
+    answer = library.bridge(stats, method)
     return answer if answer.empty else replace(answer, served_by=served_by)
 
 
@@ -66,7 +66,7 @@ class LocalLibrary:
     def spec(self) -> LibrarySpec:
         return self.library.spec
 
-    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
         with self._lock:
             return _bridged(self.library, stats, method, "local")
 
@@ -103,7 +103,7 @@ class RemoteLibrary:
         info = client.get_library(name)
         self.spec = _spec_of(info)
 
-    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
         start = time.perf_counter()
         answer = self.client.bridge(self.name, *split_stats(stats), method, timeout=self.bridge_timeout)
         return replace(answer, network_s=time.perf_counter() - start)
@@ -162,7 +162,7 @@ class CachedRemoteLibrary:
 
     # ---- the interface -------------------------------------------------------------
 
-    def bridge(self, stats: np.ndarray, method: str = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
         if time.monotonic() >= self._down_until:
             start = time.perf_counter()
             future = self._executor.submit(
