@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from assetbridge.client import AssetBridgeClient
+from assetbridge.schemas import SubmitResponse
 from tests.support.bodies import asset_body, make_library
 from tests.support.live import ADMIN_KEY, ServerProcess
 from tests.support.scale import scaled
@@ -197,7 +198,7 @@ def test_postgres_outage_answers_503_then_recovers_without_losing_anything(mode,
             recovered_s = traffic.last_ok - back
             sdk_thread.join(timeout=60)
             time.sleep(1.0)  # and it keeps serving
-        assert len(sdk_result) == 1 and isinstance(sdk_result[0], dict), sdk_result
+        assert len(sdk_result) == 1 and isinstance(sdk_result[0], SubmitResponse), sdk_result
         assert ready.status_code == 503 and ready.headers["retry-after"].isdigit()
         assert alive.status_code == 200  # the process itself is fine: liveness stays green
         assert during.get(503, 0) > 0, during
