@@ -28,7 +28,7 @@ import torch
 
 from assetbridge.core import split_stats, stack_stats
 
-from .policy import Policy
+from .policy import Policy, policy_device
 
 EPS = 1e-6
 FisherMode = Literal["exact", "sampled", "argmax"]
@@ -97,7 +97,9 @@ def fisher_traces(
         grads = _batched_grads(logp, layer_tokens, torch.eye(n, dtype=logp.dtype, device=logp.device))
         return torch.stack([(probs * g.pow(2).flatten(1).sum(1)).sum() for g in grads]).detach()
     if mode == "sampled":
-        action = int(torch.multinomial(probs, 1, generator=generator))
+        action = int(
+            torch.multinomial(probs.cpu(), 1, generator=generator)
+        )  # the CPU generator: same draw on any device
     elif mode == "argmax":
         action = int(torch.argmax(probs))
     else:
@@ -122,13 +124,13 @@ def _batched_grads(logp: torch.Tensor, tokens: Sequence[torch.Tensor], eye: torc
             for m in range(len(tokens))
         )
     return [
-        g if g is not None else torch.zeros((eye.shape[0], *t.shape), dtype=t.dtype)
+        g if g is not None else torch.zeros((eye.shape[0], *t.shape), dtype=t.dtype, device=t.device)
         for g, t in zip(grads, tokens, strict=True)
     ]
 
 
 def _sq_norm(grad: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
-    return torch.zeros((), dtype=like.dtype) if grad is None else grad.pow(2).sum()
+    return torch.zeros((), dtype=like.dtype, device=like.device) if grad is None else grad.pow(2).sum()
 
 
 def update_alpha(alpha: torch.Tensor, traces: torch.Tensor, beta: float = 0.1) -> torch.Tensor:
@@ -140,8 +142,9 @@ def update_alpha(alpha: torch.Tensor, traces: torch.Tensor, beta: float = 0.1) -
 
 
 def decay_alpha(num_layers: int, rate: float = 0.5) -> torch.Tensor:
-    """Layer-decay weights (a baseline): the last layer weighs most, each earlier one `rate` times less."""
-    weights = torch.tensor([rate ** (num_layers - 1 - i) for i in range(num_layers)], dtype=torch.float64)
+    """Layer-decay weights (a baseline): the last layer weighs most, each earlier one `rate` times less.
+    On the CPU, like every piece of the agent's own state that it reads each step."""
+    weights = torch.tensor([rate ** (num_layers - 1 - i) for i in range(num_layers)], dtype=torch.float64, device="cpu")
     return weights / weights.sum()
 
 
@@ -339,13 +342,14 @@ def fit_prompt(
     """
     if len(observations) != len(targets) or not observations:
         raise ValueError(f"need as many targets as observations (got {len(observations)} and {len(targets)})")
-    generator = torch.Generator().manual_seed(seed)
-    start = torch.zeros(prompt_len, policy.dim, dtype=torch.float64) if init is None else init
-    prompt = start.detach().clone().double().requires_grad_(True)
+    generator = torch.Generator().manual_seed(seed)  # the minibatch order: drawn on the CPU, the same on every device
+    device = policy_device(policy)
+    start = torch.zeros(prompt_len, policy.dim, dtype=torch.float64, device=device) if init is None else init
+    prompt = start.detach().clone().to(device=device, dtype=torch.float64).requires_grad_(True)
     optimiser = torch.optim.AdamW([prompt], lr=lr, weight_decay=weight_decay)
     losses = []
     for _ in range(epochs):
-        order = torch.randperm(len(observations), generator=generator).tolist()
+        order = torch.randperm(len(observations), generator=generator, device="cpu").tolist()
         total = 0.0
         for i in range(0, len(order), batch_size):
             batch = order[i : i + batch_size]

@@ -52,7 +52,7 @@ from .adapt import (
 )
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy, PolicyOutput
+from .policy import Policy, PolicyOutput, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -220,21 +220,30 @@ class IdeaAgent:
         source = source if source is not None else library.source_stats()
         if source is None:
             raise ValueError("IdeaAgent needs source statistics: pass source= or put them in the library")
-        self.source = torch.as_tensor(np.asarray(source), dtype=torch.float64)
-        if self.source.shape != (policy.num_layers, 2 * policy.dim):
+        # Every tensor the agent makes lives on the policy's device (docs/method.md, "Devices
+        # and precision"): the source statistics and the neutral prompt there; alpha, read every
+        # step, on the CPU with the step's M discrepancies.
+        self.device = policy_device(policy)
+        self.source_stats = np.asarray(source, dtype=np.float64)
+        if self.source_stats.shape != (policy.num_layers, 2 * policy.dim):
             raise ValueError(
-                f"source statistics have shape {tuple(self.source.shape)}, expected {(policy.num_layers, 2 * policy.dim)}"
+                f"source statistics have shape {self.source_stats.shape}, expected {(policy.num_layers, 2 * policy.dim)}"
             )
+        self.source = torch.as_tensor(self.source_stats, dtype=torch.float64, device=self.device)
         if self.config.init == "neutral" and neutral_prompt is None:
             raise ValueError("AgentConfig(init='neutral') needs IdeaAgent(neutral_prompt=...)")
         self.neutral_prompt = (
-            None if neutral_prompt is None else torch.as_tensor(np.asarray(neutral_prompt), dtype=torch.float64)
+            None
+            if neutral_prompt is None
+            else torch.as_tensor(np.asarray(neutral_prompt), dtype=torch.float64, device=self.device)
         )
         m = policy.num_layers
         self.alpha = (
-            decay_alpha(m) if self.config.weighting == "decay" else torch.full((m,), 1.0 / m, dtype=torch.float64)
+            decay_alpha(m)
+            if self.config.weighting == "decay"
+            else torch.full((m,), 1.0 / m, dtype=torch.float64, device="cpu")
         )
-        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.generator = torch.Generator().manual_seed(self.config.seed)  # CPU: the same draws on every device
         self._step = 0
         self._window: deque[tuple[Any, list[torch.Tensor]]] = deque(maxlen=self.config.window)
         self._since_optimised = self.config.window  # the first uncovered step may optimise
@@ -269,13 +278,13 @@ class IdeaAgent:
         bridge = self._bridge(target, trace)  # 2.
         usable = bridge is not None and bridge.prompt is not None
         if bridge is not None and usable and cfg.gate is not None:
-            gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source[-1].numpy())), 1e-12)
+            gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source_stats[-1])), 1e-12)
             trace.gate = gate
             usable = gate <= cfg.gate
             trace.abstained = not usable
         prompt_b = None
         if bridge is not None and usable:
-            prompt_b = torch.as_tensor(bridge.prompt, dtype=torch.float64)
+            prompt_b = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
             with torch.no_grad():
                 bridged = self.policy(observation, prompt_b)  # 3.
             if cfg.gate is None:
@@ -294,7 +303,7 @@ class IdeaAgent:
 
         if cfg.weighting == "fisher":  # 4.
             traces = fisher_traces(plain.logits, plain.layers, cfg.fisher, self.generator)
-            self.alpha = update_alpha(self.alpha, traces.double(), cfg.beta)
+            self.alpha = update_alpha(self.alpha, traces.double().cpu(), cfg.beta)
             trace.alpha = self.alpha.tolist()
         opt_start = time.perf_counter()
         optimised = self._optimise(observation, init)
@@ -307,7 +316,7 @@ class IdeaAgent:
         net_start = time.perf_counter()
         try:
             trace.submitted = self.library.submit(
-                optimised.prompt.float().numpy(), target, trace.uncertainty, agent_id=self.agent_id
+                optimised.prompt.float().cpu().numpy(), target, trace.uncertainty, agent_id=self.agent_id
             )
         except AssetBridgeError as exc:  # a RemoteLibrary without spool: act anyway
             trace.submitted = f"failed: {exc.__class__.__name__}"
@@ -317,8 +326,9 @@ class IdeaAgent:
     def _fresh_prompt(self) -> torch.Tensor:
         if self.config.init == "neutral" and self.neutral_prompt is not None:  # __init__ checked it is given
             return self.neutral_prompt
-        init = torch.randn(self.library.spec.prompt_len, self.policy.dim, generator=self.generator, dtype=torch.float64)
-        return init * self.config.init_scale
+        shape = (self.library.spec.prompt_len, self.policy.dim)
+        init = torch.randn(shape, generator=self.generator, dtype=torch.float64, device="cpu")
+        return (init * self.config.init_scale).to(self.device)
 
     def _optimise(self, observation: Any, init: torch.Tensor) -> Optimised:
         cfg = self.config
@@ -328,7 +338,7 @@ class IdeaAgent:
                 observation,
                 init,
                 self.source,
-                self.alpha,
+                self.alpha.to(self.device),
                 cfg.steps,
                 cfg.lr,
                 cfg.weight_decay,
@@ -340,7 +350,7 @@ class IdeaAgent:
             observations,
             init,
             self.source,
-            self.alpha,
+            self.alpha.to(self.device),
             cfg.objective,
             cfg.steps,
             cfg.lr,
@@ -376,7 +386,7 @@ class IdeaAgent:
         pooled = [torch.cat(per_step) for per_step in zip(*layers_per_step, strict=True)]
         with torch.no_grad():
             per_layer = layer_discrepancies(pooled, self.source)
-        return float(torch.dot(self.alpha, per_layer))
+        return float(torch.dot(self.alpha, per_layer.cpu()))  # the one sync this needs
 
     @staticmethod
     def _finish(trace: StepTrace, logits: torch.Tensor, start: float) -> StepResult:

@@ -108,4 +108,4 @@ def fit_neutral_asset(
 
 def _asset(fitted: Fitted, stats: np.ndarray, check: HeldOut) -> FittedAsset:
     """The uncertainty of an asset fitted offline is its held-out cross-entropy."""
-    return FittedAsset(fitted.prompt.float().numpy(), stats, float(check.loss), check, fitted.losses)
+    return FittedAsset(fitted.prompt.float().cpu().numpy(), stats, float(check.loss), check, fitted.losses)

@@ -31,6 +31,10 @@ class PolicyOutput:
 
 
 class Policy(Protocol):
+    """What the step loop calls. A policy on an accelerator may also say where it computes
+    (a `device` attribute; HookedPolicy reads it from its model): the agent then makes every
+    tensor of its own there (see policy_device)."""
+
     num_layers: int  # M
     dim: int  # C
 
@@ -39,6 +43,12 @@ class Policy(Protocol):
 
 _PreHook = Callable[[torch.nn.Module, tuple[Any, ...], dict[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
 _Hook = Callable[[torch.nn.Module, Any, Any], Any]
+
+
+def policy_device(policy: Any) -> torch.device:
+    """Where the policy computes: its `device` attribute, else the CPU."""
+    device = getattr(policy, "device", None)
+    return torch.device(device) if device is not None else torch.device("cpu")
 
 
 def _first_tensor(value: Any) -> Any:
@@ -50,12 +60,13 @@ def _replace_first(value: Any, tensor: torch.Tensor) -> Any:
 
 
 def append_rows(x: torch.Tensor, prompt: torch.Tensor, token_dim: int) -> torch.Tensor:
-    """x (..., T, C) with the prompt (L, C) appended along token_dim, broadcast over the batch."""
+    """x (..., T, C) with the prompt (L, C) appended along token_dim, broadcast over the batch.
+    The prompt takes x's dtype (a float64 prompt into a bfloat16 policy) and device."""
     shape = list(x.shape)
     shape[token_dim] = prompt.shape[0]
     view = [1] * x.dim()
     view[token_dim], view[-1] = prompt.shape[0], prompt.shape[1]
-    return torch.cat([x, prompt.to(x.dtype).reshape(view).expand(shape)], dim=token_dim)
+    return torch.cat([x, prompt.to(device=x.device, dtype=x.dtype).reshape(view).expand(shape)], dim=token_dim)
 
 
 ASSET_KINDS = ("prompt", "token_map")
@@ -130,10 +141,18 @@ class HookedPolicy:
         self.token_dim = token_dim
         self.inject_arg = inject_arg
 
+    @property
+    def device(self) -> torch.device:
+        """The device of the model's first parameter (or buffer); the CPU for a model with neither."""
+        for tensor in (*self.model.parameters(), *self.model.buffers()):
+            return tensor.device
+        return torch.device("cpu")
+
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput:
-        rows = torch.as_tensor(self._rows(observation), dtype=torch.long)
+        device = self.device
+        rows = torch.as_tensor(self._rows(observation), dtype=torch.long, device=device)
         if self._exclude is not None:
-            excluded = torch.as_tensor(self._exclude(observation), dtype=torch.long)
+            excluded = torch.as_tensor(self._exclude(observation), dtype=torch.long, device=device)
             rows = rows[~torch.isin(rows, excluded)]
         captured: list[torch.Tensor] = []
         handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
