@@ -5,12 +5,10 @@ from .bridge import (
     BRIDGE_METHODS,
     BridgeMethod,
     BridgeSolution,
-    Hull,
     bridge_weights,
     center_stats,
     evaluate_bridge,
     retrieval_weights,
-    solve_bridge,
 )
 from .budget import (
     MERGE_RULES,
@@ -23,6 +21,7 @@ from .budget import (
     nearest_asset,
 )
 from .distance import gaussian_w2, pairwise_w2, split_stats, stack_stats, stats_w2
+from .hull import Hull, solve_bridge
 from .library import (
     Asset,
     Bridge,

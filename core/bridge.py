@@ -63,60 +63,6 @@ class BridgeSolution:
     rounds: int
 
 
-def solve_bridge(
-    stats: ArrayLike, target: ArrayLike, uncertainty: ArrayLike, lam: float, method: BridgeMethod = "exact"
-) -> BridgeSolution:
-    """Bridge weights of a library for one target.
-
-    stats: (K, 2C) rows [mean; std]; target: (2C,); uncertainty: (K,) >= 0;
-    lam >= 0. K must be at least 1 (an empty library has no bridge).
-    """
-    stats = np.asarray(stats, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    uncertainty = np.asarray(uncertainty, dtype=np.float64)
-    if stats.ndim != 2 or stats.shape[0] == 0:
-        raise ValueError(f"stats must be (K, 2C) with K >= 1, got shape {stats.shape}")
-    if target.shape != (stats.shape[1],):
-        raise ValueError(f"target must have shape ({stats.shape[1]},), got {target.shape}")
-    if uncertainty.shape != (stats.shape[0],):
-        raise ValueError(f"uncertainty must have shape ({stats.shape[0]},), got {uncertainty.shape}")
-    return Hull.of(stats, uncertainty).solve(target, lam, method)
-
-
-@dataclass(frozen=True)
-class Hull:
-    """A library's statistics prepared for bridges, computed once per library version.
-
-    stats: (K, 2C) float64; centered, shift: stats minus their mean, and that
-    mean (center_stats); gram: (K, K) of the centered rows; uncertainty: (K,).
-    Every bridge, one-off (solve_bridge) or cached (core.Library), is answered
-    by ``solve``: the one place that dispatches on the method.
-    """
-
-    stats: np.ndarray
-    centered: np.ndarray
-    shift: np.ndarray
-    gram: np.ndarray
-    uncertainty: np.ndarray
-
-    @classmethod
-    def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
-        stats = np.asarray(stats, dtype=np.float64)
-        centered, shift = center_stats(stats)
-        return cls(stats, centered, shift, centered @ centered.T, np.asarray(uncertainty, dtype=np.float64))
-
-    def solve(self, target: ArrayLike, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
-        """The bridge for target statistics (2C,); a non-finite target is a ValueError."""
-        target = np.asarray(target, dtype=np.float64)
-        check_finite_target(target)
-        if method in SOLVED_METHODS:
-            g = self.centered @ (target - self.shift)
-            weights, rounds = bridge_weights(self.gram, g, self.uncertainty, lam, method)
-        else:
-            weights, rounds = retrieval_weights(np.linalg.norm(self.stats - target, axis=1), method), 0
-        return evaluate_bridge(self.stats, target, self.uncertainty, lam, weights, rounds)
-
-
 def check_finite_target(target: np.ndarray) -> None:
     """Refuse NaN / Inf targets: they have no bridge (the solver would fail deep inside, and
     retrieval would silently pick asset 0)."""

@@ -15,7 +15,7 @@ from typing import Literal, Protocol, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .distance import pairwise_w2, stats_w2
+from .distance import pairwise_w2
 
 MergeRule = Literal["paper", "count_weighted"]
 MERGE_RULES: tuple[str, ...] = ("paper", "count_weighted")
@@ -34,8 +34,16 @@ def merge_target(stats: np.ndarray, k_max: int, incoming: ArrayLike) -> int | No
 
 
 def nearest_asset(stats: ArrayLike, query: ArrayLike) -> int:
-    """Index of the asset nearest to query in W2. stats: (K, 2C), query: (2C,)."""
-    return int(np.argmin(stats_w2(stats, query)))
+    """Index of the asset nearest to query in W2. stats: (K, 2C), query: (2C,).
+
+    Exact (float64), in blocks of rows, so a large library needs no K x 2C float64 copy."""
+    stats = np.asarray(stats)
+    query = np.asarray(query, dtype=np.float64)
+    squared = np.empty(len(stats))
+    for start in range(0, len(stats), 256):
+        diff = stats[start : start + 256].astype(np.float64) - query
+        squared[start : start + 256] = np.einsum("ij,ij->i", diff, diff)
+    return int(np.argmin(squared))
 
 
 def closest_pair(stats: ArrayLike) -> tuple[int, int]:

@@ -17,8 +17,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .bridge import BridgeMethod, Hull, check_finite_target
+from .bridge import BridgeMethod, check_finite_target
 from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, merge_target
+from .hull import Hull
 
 
 @dataclass(frozen=True)
@@ -136,14 +137,6 @@ class Bridge:
         return cls({}, None, None, None, None, version, "none")
 
 
-@dataclass
-class _Cache:
-    version: int
-    hull: Hull
-    prompts: np.ndarray  # (K, L*C) float64
-    ids: tuple[str, ...]
-
-
 def new_asset_id() -> str:
     return uuid.uuid4().hex
 
@@ -157,7 +150,9 @@ class Library:
     source_stats: np.ndarray | None = None  # (M, 2C)
     version: int = 0
     submissions: int = 0
-    _cache: _Cache | None = field(default=None, repr=False, compare=False)
+    # the statistics prepared for bridges (core.hull), kept current by every change below
+    _hull: Hull | None = field(default=None, repr=False, compare=False)
+    _hull_version: int = field(default=-1, repr=False, compare=False)
 
     @property
     def size(self) -> int:
@@ -202,16 +197,26 @@ class Library:
             agent_id=agent_id,
         )
         self.submissions += incoming.count
-        k = merge_target(self.stats_matrix(), self.spec.k_max, incoming.stats)
+        hull = self._hull if self._hull_version == self.version else None
+        # the hull's rows are the statistics matrix, without stacking K arrays again
+        stats = hull.stats if hull is not None else self.stats_matrix()
+        k = merge_target(stats, self.spec.k_max, incoming.stats)
         if k is None:
             self.assets.append(incoming)
+            if hull is not None:
+                hull.append(incoming.stats, incoming.uncertainty, limit=self.spec.k_max)
             return SubmitOutcome("added", incoming, self._bump())
-        self.assets[k] = merge_into(self.assets[k], incoming, self.spec.merge_rule)
-        return SubmitOutcome("merged", self.assets[k], self._bump())
+        self.assets[k] = merged = merge_into(self.assets[k], incoming, self.spec.merge_rule)
+        if hull is not None:
+            hull.replace(k, merged.stats, merged.uncertainty)
+        return SubmitOutcome("merged", merged, self._bump())
 
     def remove(self, asset_id: str) -> Asset:
         asset = self.get(asset_id)
-        self.assets.remove(asset)
+        index = self.assets.index(asset)
+        del self.assets[index]
+        if self._hull is not None and self._hull_version == self.version:
+            self._hull.delete(index)
         self._bump()
         return asset
 
@@ -224,6 +229,8 @@ class Library:
             absorbed = self.assets.pop(j)
             self.assets[i] = merge_into(self.assets[i], absorbed, self.spec.merge_rule)
             merges += 1
+        if merges:
+            self._hull = None  # rebuilt at the next bridge
         self._bump()
         return merges
 
@@ -242,7 +249,11 @@ class Library:
         self._bump()
 
     def _bump(self) -> int:
+        """The next version; a hull that was current and has seen the change stays current."""
+        current = self._hull is not None and self._hull_version == self.version
         self.version += 1
+        if current:
+            self._hull_version = self.version
         return self.version
 
     # ---- bridges ---------------------------------------------------------------
@@ -253,27 +264,25 @@ class Library:
         if not self.assets:
             check_finite_target(target)
             return Bridge.nothing(self.version)
-        cache = self._cached()
-        solution = cache.hull.solve(target, self.spec.lam, method)
-        prompt = (solution.weights @ cache.prompts).reshape(self.spec.prompt_len, self.spec.dim)
+        solution = self.hull().solve(target, self.spec.lam, method)
+        prompt = np.zeros(self.spec.prompt_len * self.spec.dim)
+        for j in np.flatnonzero(solution.weights):  # P_b from the support only
+            prompt += solution.weights[j] * self.assets[j].prompt.reshape(-1).astype(np.float64)
         return Bridge(
-            weights=dict(zip(cache.ids, solution.weights.tolist(), strict=True)),
-            prompt=prompt.astype(np.float32),
+            weights=dict(zip([a.id for a in self.assets], solution.weights.tolist(), strict=True)),
+            prompt=prompt.reshape(self.spec.prompt_len, self.spec.dim).astype(np.float32),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
             objective=solution.objective,
             version=self.version,
         )
 
-    def _cached(self) -> _Cache:
-        if self._cache is None or self._cache.version != self.version:
-            self._cache = _Cache(
-                version=self.version,
-                hull=Hull.of(self.stats_matrix(), [a.uncertainty for a in self.assets]),
-                prompts=np.stack([a.prompt.reshape(-1) for a in self.assets]).astype(np.float64),
-                ids=tuple(a.id for a in self.assets),
-            )
-        return self._cache
+    def hull(self) -> Hull:
+        """The statistics prepared for bridges at this version (built once, then kept current)."""
+        if self._hull is None or self._hull_version != self.version:
+            self._hull = Hull.of(self.stats_matrix(), [a.uncertainty for a in self.assets])
+            self._hull_version = self.version
+        return self._hull
 
 
 def merge_into(kept: Asset, incoming: Asset, rule: MergeRule) -> Asset:

@@ -624,7 +624,11 @@ class LibraryService:
     def bridge(self, name: str, body: BridgeRequest) -> BridgeResponse:
         library = self.cached_library(name)
         body.check_spec(library.spec)
-        return BridgeResponse.from_bridge(library.bridge(body.stats(), body.method), body.answer_encoding)
+        try:
+            answer = library.bridge(body.stats(), body.method)
+        except ValueError as exc:  # a method this library's size does not offer (the paper's above 1,024)
+            raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
+        return BridgeResponse.from_bridge(answer, body.answer_encoding)
 
     def cached_library(self, name: str) -> Library:
         """The library as core.Library, from the cache when its version is current.

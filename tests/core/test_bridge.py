@@ -76,7 +76,9 @@ def test_exact_is_never_worse_than_paper(lib):
     paper = solve_bridge(*lib, method="paper")
     w = paper.weights
     assert np.all(np.isfinite(w)) and np.all(w >= 0) and abs(w.sum() - 1) < 1e-12
-    assert exact.objective <= paper.objective * (1 + REL) + 1e-300
+    # J of targets inside the hull can sit below what float64 statistics resolve (as in
+    # assert_matches_reference); ties broken towards least norm then differ by rounding only
+    assert exact.objective <= paper.objective * (1 + REL) + 1e-14 * scale_of(lib[0], lib[1])
 
 
 def realistic_library(k, c, seed):

@@ -5,12 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from assetbridge.core import solve_bridge
-from tests.support.bodies import asset_body, b64, decode
+from assetbridge.core import Library, LibrarySpec, solve_bridge
+from assetbridge.schemas.library_file import LibraryFile
+from tests.support.bodies import asset_body, b64, decode, make_library
 
 
-def stored(admin, library):
-    items = admin.get(f"/v1/libraries/{library}/assets", params={"include": "tensors"}).json()["items"]
+def stored(admin, library, limit=100):
+    items, cursor = [], None
+    while True:
+        params = {"include": "tensors", "limit": limit, **({"cursor": cursor} if cursor else {})}
+        page = admin.get(f"/v1/libraries/{library}/assets", params=params).json()
+        items += page["items"]
+        cursor = page["next_cursor"]
+        if not cursor:
+            break
     stats = np.stack([np.r_[decode(a["mean"]), decode(a["std"])] for a in items]).astype(np.float64)
     prompts = np.stack([decode(a["prompt"]) for a in items]).astype(np.float64)
     return [a["id"] for a in items], stats, prompts, np.array([a["uncertainty"] for a in items])
@@ -62,3 +70,26 @@ def test_bad_bridge_requests_are_422(admin, library):
     ]:
         r = admin.post(f"/v1/libraries/{library}/bridge", json=body)
         assert r.status_code == 422 and field in map(str, r.json()["detail"][0]["loc"]), r.text
+
+
+def test_a_large_library_bridges_exactly_and_refuses_the_papers_huge_solve(admin, lib_name, rng):
+    """1,100 assets arrive in one import; exact answers on a working set (equal to the full
+    solve), the paper's K x K closed form is refused with a 422 naming `method`."""
+    k = 1100
+    make_library(admin, lib_name, dim=4, prompt_len=2, k_max=k)
+    source = Library(LibrarySpec(dim=4, prompt_len=2, k_max=k, feature_space="test@1"))
+    for _ in range(k):
+        source.submit(rng.normal(size=(2, 4)), np.r_[rng.normal(size=4), rng.uniform(0.5, 1.5, size=4)], 0.5)
+    data = LibraryFile.from_library(source, {"library": "elsewhere"}).encode()
+    assert admin.post(f"/v1/libraries/{lib_name}/import", content=data).status_code == 200
+    mean, std = rng.normal(size=4) * 0.1, np.ones(4)
+    body = {"mean": b64(mean), "std": b64(std)}
+    r = admin.post(f"/v1/libraries/{lib_name}/bridge", json=body)
+    assert r.status_code == 200, r.text
+    ids, stats, _, u = stored(admin, lib_name, limit=500)
+    target = np.r_[mean.astype(np.float32), std.astype(np.float32)].astype(np.float64)
+    assert r.json()["objective"] == pytest.approx(solve_bridge(stats, target, u, 0.4).objective, rel=1e-9)
+    before = admin.get(f"/v1/libraries/{lib_name}").json()
+    refused = admin.post(f"/v1/libraries/{lib_name}/bridge", json={**body, "method": "paper"})
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "method"], refused.text
+    assert admin.get(f"/v1/libraries/{lib_name}").json() == before

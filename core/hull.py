@@ -1,0 +1,253 @@
+"""A library's statistics prepared for bridges, kept current change by change, and the one
+place that answers a bridge (``Hull.solve``; docs/method.md, "The bridge").
+
+The statistics are held centred on a fixed point m (the library's mean when the hull was
+built): on the simplex A w - b = (A - m 1^T) w - (b - m), so J is unchanged, and the Gram
+matrix loses the large common component of statistics that all sit near the source's.
+Submissions, merges and deletions update the rows (and, for libraries up to GRAM_MAX_K
+assets, the Gram matrix) in O(K C) each; nothing is rebuilt.
+
+``exact`` solves small libraries whole (the active set of core.bridge over the cached Gram
+matrix). A larger library is solved on a working set: the WORKING_SET assets nearest the
+target, then the optimality (KKT) conditions are checked on every asset, which costs one
+product of the statistics with the residual, O(K C); violators join the set and it is solved
+again until none remains. The answer is the whole problem's optimum, ties broken towards the
+least-norm point as the full solve does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .bridge import (
+    SOLVED_METHODS,
+    BridgeMethod,
+    BridgeSolution,
+    bridge_weights,
+    check_finite_target,
+    retrieval_weights,
+)
+
+WORKING_SET = 64  # assets in a first working set
+FULL_SOLVE_MAX_K = 128  # up to this size exact solves the whole library at once
+GRAM_MAX_K = 512  # up to this size the hull keeps the K x K Gram matrix
+PAPER_MAX_K = 1024  # the paper's closed form is a K x K solve over every asset; refused above this
+
+
+def solve_bridge(
+    stats: ArrayLike, target: ArrayLike, uncertainty: ArrayLike, lam: float, method: BridgeMethod = "exact"
+) -> BridgeSolution:
+    """Bridge weights of a library for one target.
+
+    stats: (K, 2C) rows [mean; std]; target: (2C,); uncertainty: (K,) >= 0;
+    lam >= 0. K must be at least 1 (an empty library has no bridge).
+    """
+    stats = np.asarray(stats, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    uncertainty = np.asarray(uncertainty, dtype=np.float64)
+    if stats.ndim != 2 or stats.shape[0] == 0:
+        raise ValueError(f"stats must be (K, 2C) with K >= 1, got shape {stats.shape}")
+    if target.shape != (stats.shape[1],):
+        raise ValueError(f"target must have shape ({stats.shape[1]},), got {target.shape}")
+    if uncertainty.shape != (stats.shape[0],):
+        raise ValueError(f"uncertainty must have shape ({stats.shape[0]},), got {uncertainty.shape}")
+    return Hull.of(stats, uncertainty).solve(target, lam, method)
+
+
+class Hull:
+    """The statistics (K, 2C) float64 as given, a fixed centre m, the squared norms of the centred rows, the
+    uncertainties and, up to GRAM_MAX_K assets, the Gram matrix of the centred rows (A - m)."""
+
+    def __init__(
+        self, width: int, shift: np.ndarray | None = None, capacity: int = 8, dtype: type = np.float64
+    ) -> None:
+        self.width = width
+        self.shift = np.zeros(width) if shift is None else np.asarray(shift, dtype=np.float64).copy()
+        self.size = 0
+        # float32 statistics (a library's) are kept as float32: exact, and half the memory traffic of
+        # the two O(K C) products a large bridge makes; everything else is float64
+        self._rows: np.ndarray = np.empty((capacity, width), dtype=dtype)
+        self._norms = np.empty(capacity)
+        self._u = np.empty(capacity)
+        self._gram: np.ndarray | None = np.empty((min(capacity, GRAM_MAX_K),) * 2)
+
+    @classmethod
+    def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
+        """A hull of these statistics (K, 2C), centred on their mean; float32 statistics stay float32."""
+        given = np.asarray(stats)
+        dtype = np.float32 if given.dtype == np.float32 else np.float64
+        stats = given.astype(np.float64)
+        k = len(stats)
+        hull = cls(stats.shape[1], stats.mean(axis=0) if k else None, max(8, k), dtype)
+        hull.size = k
+        hull._rows[:k] = stats
+        centered = stats - hull.shift
+        hull._norms[:k] = np.einsum("ij,ij->i", centered, centered)
+        hull._u[:k] = np.asarray(uncertainty, dtype=np.float64)
+        if hull._gram is not None and k <= GRAM_MAX_K:
+            hull._gram[:k, :k] = centered @ centered.T
+        else:
+            hull._gram = None
+        return hull
+
+    # ---- views -----------------------------------------------------------------------
+
+    @property
+    def stats(self) -> np.ndarray:
+        """(K, 2C) in the dtype kept."""
+        return self._rows[: self.size]
+
+    def _exact_rows(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return self._rows[: self.size][idx].astype(np.float64)
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        return self._u[: self.size]
+
+    @property
+    def gram(self) -> np.ndarray | None:
+        """(K, K) of the centred rows, when kept."""
+        return None if self._gram is None else self._gram[: self.size, : self.size]
+
+    def nbytes(self) -> int:
+        """Memory held, in bytes."""
+        held = self._rows.nbytes + self._norms.nbytes + self._u.nbytes
+        return held + (0 if self._gram is None else self._gram.nbytes)
+
+    # ---- changes: O(K C) each ------------------------------------------------------------
+
+    def append(self, stats: ArrayLike, uncertainty: float, limit: int | None = None) -> None:
+        """Add a row at the end; the buffers grow by doubling, never beyond limit (the library's k_max)."""
+        if self.size == 0:
+            self.shift = np.asarray(stats, dtype=np.float64).copy()  # a first asset: centre on it
+        if self.size == self._rows.shape[0]:
+            grown = 2 * self.size
+            self._grow(max(self.size + 1, min(grown, limit) if limit else grown))
+        self.size += 1
+        if self._gram is not None and self.size > self._gram.shape[0]:
+            self._gram = None  # beyond GRAM_MAX_K: the working set computes what it needs
+        self._set(self.size - 1, stats, uncertainty)
+
+    def replace(self, index: int, stats: ArrayLike, uncertainty: float) -> None:
+        self._set(index, stats, uncertainty)
+
+    def delete(self, index: int) -> None:
+        k = self.size
+        self._rows[index : k - 1] = self._rows[index + 1 : k]
+        self._norms[index : k - 1] = self._norms[index + 1 : k]
+        self._u[index : k - 1] = self._u[index + 1 : k]
+        if self._gram is not None:
+            kept = np.r_[0:index, index + 1 : k]
+            self._gram[: k - 1, : k - 1] = self._gram[np.ix_(kept, kept)]
+        self.size -= 1
+
+    def _set(self, index: int, stats: ArrayLike, uncertainty: float) -> None:
+        row = np.asarray(stats, dtype=np.float64)
+        self._rows[index] = row
+        self._norms[index] = (row - self.shift) @ (row - self.shift)
+        self._u[index] = uncertainty
+        if self._gram is not None:
+            products = (self._exact_rows() - self.shift) @ (row - self.shift)
+            self._gram[index, : self.size] = products
+            self._gram[: self.size, index] = products
+
+    def _rebuild_gram(self) -> None:
+        gram = np.empty((min(self._rows.shape[0], GRAM_MAX_K),) * 2)
+        centered = self._exact_rows() - self.shift
+        gram[: self.size, : self.size] = centered @ centered.T
+        self._gram = gram
+
+    def _grow(self, capacity: int) -> None:
+        k = self.size
+        rows, norms, u = np.empty((capacity, self.width), self._rows.dtype), np.empty(capacity), np.empty(capacity)
+        rows[:k], norms[:k], u[:k] = self._rows[:k], self._norms[:k], self._u[:k]
+        self._rows, self._norms, self._u = rows, norms, u
+        side = min(capacity, GRAM_MAX_K)
+        if self._gram is not None and side > self._gram.shape[0]:
+            gram = np.empty((side, side))
+            gram[:k, :k] = self._gram[:k, :k]
+            self._gram = gram
+
+    # ---- the bridge --------------------------------------------------------------------
+
+    def solve(self, target: ArrayLike, lam: float, method: BridgeMethod = "exact") -> BridgeSolution:
+        """The bridge for target statistics (2C,); a non-finite target is a ValueError."""
+        target = np.asarray(target, dtype=np.float64)
+        check_finite_target(target)
+        k = self.size
+        if method not in SOLVED_METHODS:
+            distances = np.linalg.norm(self._exact_rows() - target, axis=1)
+            return self._evaluate(target, lam, retrieval_weights(distances, method), 0)
+        if method == "paper" and k > PAPER_MAX_K:
+            raise ValueError(
+                f"the paper's closed form solves all {k} assets at once; it is offered up to {PAPER_MAX_K} "
+                "(use exact, which solves any size on a working set)"
+            )
+        if self._gram is None and k <= GRAM_MAX_K:  # shrunk back below the size that keeps one
+            self._rebuild_gram()
+        if method == "paper" or k <= FULL_SOLVE_MAX_K:
+            centered = self._exact_rows() - self.shift
+            gram = self.gram if self.gram is not None else centered @ centered.T
+            weights, rounds = bridge_weights(gram, centered @ (target - self.shift), self.uncertainty, lam, method)
+            return self._evaluate(target, lam, weights, rounds)
+        weights, rounds = self._working_set(target, lam)
+        return self._evaluate(target, lam, weights, rounds)
+
+    def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int]:
+        rows, u, k = self.stats, self.uncertainty, self.size
+        b = target - self.shift
+        # the nearest assets in W2 first: ||a_j - t||^2 = ||c_j||^2 - 2 c_j.(t - m) + ||t - m||^2 for the
+        # centred c_j = a_j - m, and c_j.(t - m) = a_j.(t - m) - m.(t - m): one product of the statistics
+        distances = self._norms[:k] - 2.0 * (rows @ b.astype(rows.dtype))
+        idx = np.sort(np.argpartition(distances, WORKING_SET)[:WORKING_SET])
+        chosen = np.zeros(k, dtype=bool)
+        chosen[idx] = True
+        sub = self._exact_rows(idx) - self.shift
+        gram = self._gram[np.ix_(idx, idx)] if self._gram is not None else sub @ sub.T
+        projections = sub @ b
+        # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises);
+        # float32 rows make the O(K C) product exact to about 1e-7 of its terms, hence the tolerance
+        scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
+        noise = 1e-10 if rows.dtype == np.float64 else 1e-6
+        rounds, ties_added = 0, False
+        while True:
+            sub_w, used = bridge_weights(gram, projections, u[idx], lam, "exact")
+            rounds += used
+            weights = np.zeros(k)
+            weights[idx] = sub_w
+            positive = sub_w > 0
+            residual = sub_w[positive] @ sub[positive] - b  # A w - b, centred
+            # the KKT conditions on every asset: O(K C). A constant offset (centring) does not matter.
+            gradient = (2.0 * (rows @ residual.astype(rows.dtype)) + 2.0 * lam * u * weights) / scale
+            level = float(np.mean(gradient[idx[positive]]))
+            tol = noise * max(1.0, float(np.max(np.abs(gradient))))
+            gap = gradient - level
+            entering = np.flatnonzero(~chosen & (gap < -tol))
+            if len(entering):
+                entering = entering[np.argsort(gap[entering])[: WORKING_SET // 2]]
+            elif not ties_added:  # let assets that tie share weight, as the full solve does
+                entering = np.flatnonzero(~chosen & (np.abs(gap) <= tol))
+                ties_added = True
+            if not len(entering):
+                return weights, rounds
+            # grow the set and its Gram matrix by the new rows only
+            new = self._exact_rows(entering) - self.shift
+            cross = new @ sub.T
+            gram = np.block([[gram, cross.T], [cross, new @ new.T]])
+            projections = np.concatenate([projections, new @ b])
+            sub = np.vstack([sub, new])
+            idx = np.concatenate([idx, entering])
+            chosen[entering] = True
+
+    def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
+        """J, residual and induced statistics, the residual formed directly (A w - b)."""
+        if self.size <= FULL_SOLVE_MAX_K:
+            mixed = weights @ self._exact_rows()
+        else:  # the support only: O(support x C)
+            support = np.flatnonzero(weights)
+            mixed = weights[support] @ self._exact_rows(support)
+        diff = mixed - target
+        sq_residual = float(diff @ diff)
+        objective = sq_residual + float(lam) * float(np.dot(self.uncertainty, weights * weights))
+        return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
