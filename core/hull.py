@@ -71,6 +71,9 @@ class Hull:
         self._norms = np.empty(capacity)
         self._u = np.empty(capacity)
         self._gram: np.ndarray | None = np.empty((min(capacity, GRAM_MAX_K),) * 2)
+        # the whole library centred on its current mean, for solves over every asset: made on
+        # demand after a change, so a library and a fresh copy of it answer bit for bit alike
+        self._whole: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
@@ -133,6 +136,7 @@ class Hull:
         self._set(index, stats, uncertainty)
 
     def delete(self, index: int) -> None:
+        self._whole = None
         k = self.size
         self._rows[index : k - 1] = self._rows[index + 1 : k]
         self._norms[index : k - 1] = self._norms[index + 1 : k]
@@ -143,6 +147,7 @@ class Hull:
         self.size -= 1
 
     def _set(self, index: int, stats: ArrayLike, uncertainty: float) -> None:
+        self._whole = None
         row = np.asarray(stats, dtype=np.float64)
         self._rows[index] = row
         self._norms[index] = (row - self.shift) @ (row - self.shift)
@@ -184,15 +189,23 @@ class Hull:
                 f"the paper's closed form solves all {k} assets at once; it is offered up to {PAPER_MAX_K} "
                 "(use exact, which solves any size on a working set)"
             )
+        if method == "paper" or k <= FULL_SOLVE_MAX_K:
+            shift, centered, gram = self._whole_library()
+            weights, rounds = bridge_weights(gram, centered @ (target - shift), self.uncertainty, lam, method)
+            return self._evaluate(target, lam, weights, rounds)
         if self._gram is None and k <= GRAM_MAX_K:  # shrunk back below the size that keeps one
             self._rebuild_gram()
-        if method == "paper" or k <= FULL_SOLVE_MAX_K:
-            centered = self._exact_rows() - self.shift
-            gram = self.gram if self.gram is not None else centered @ centered.T
-            weights, rounds = bridge_weights(gram, centered @ (target - self.shift), self.uncertainty, lam, method)
-            return self._evaluate(target, lam, weights, rounds)
         weights, rounds = self._working_set(target, lam)
         return self._evaluate(target, lam, weights, rounds)
+
+    def _whole_library(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        whole = self._whole
+        if whole is None or len(whole[1]) != self.size:
+            exact = self._exact_rows()
+            shift = exact.mean(axis=0)
+            centered = exact - shift
+            whole = self._whole = (shift, centered, centered @ centered.T)
+        return whole
 
     def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int]:
         rows, u, k = self.stats, self.uncertainty, self.size

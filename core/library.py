@@ -197,18 +197,14 @@ class Library:
             agent_id=agent_id,
         )
         self.submissions += incoming.count
-        hull = self._hull if self._hull_version == self.version else None
-        # the hull's rows are the statistics matrix, without stacking K arrays again
-        stats = hull.stats if hull is not None else self.stats_matrix()
-        k = merge_target(stats, self.spec.k_max, incoming.stats)
+        hull = self.hull()  # its rows are the statistics matrix, kept current: nothing to stack per submission
+        k = merge_target(hull.stats, self.spec.k_max, incoming.stats)
         if k is None:
             self.assets.append(incoming)
-            if hull is not None:
-                hull.append(incoming.stats, incoming.uncertainty, limit=self.spec.k_max)
+            hull.append(incoming.stats, incoming.uncertainty, limit=self.spec.k_max)
             return SubmitOutcome("added", incoming, self._bump())
         self.assets[k] = merged = merge_into(self.assets[k], incoming, self.spec.merge_rule)
-        if hull is not None:
-            hull.replace(k, merged.stats, merged.uncertainty)
+        hull.replace(k, merged.stats, merged.uncertainty)
         return SubmitOutcome("merged", merged, self._bump())
 
     def remove(self, asset_id: str) -> Asset:

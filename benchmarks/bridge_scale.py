@@ -1,0 +1,188 @@
+"""Bridge cost against library size: the working-set exact solve, the full solve, the paper's clip.
+
+    ./dev bench bridge_scale          # writes the "Bridge cost vs library size" section of BENCHMARKS.md
+                                      # and reports/bridge_scale.png
+
+Libraries of K assets at C = 768 (DUET's width), float32 statistics as a library stores
+them: environments near one source, shifted along shared directions. For each K, 20
+targets (half outside the hull, half near one asset), one BLAS thread:
+- cached: core.Library.bridge with its hull current (what a server process answers);
+- after a submission: a merge into the library, then the bridge (the hull is updated, not rebuilt);
+- full exact: the active set over the whole Gram matrix (core.bridge.bridge_weights), and the
+  paper's clipped closed form over all K, where they run in reasonable time (K <= 1,024);
+- J of the working-set answer against the full solve's, and memory against the float32 footprint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from assetbridge.core import Library, LibrarySpec  # noqa: E402
+from assetbridge.core.bridge import bridge_weights, evaluate_bridge  # noqa: E402
+from benchmarks.solver import write_section  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+C, L = 768, 4
+SIZES = (32, 128, 256, 512, 1024, 2048, 4096)
+FULL_MAX_K = 1024
+
+
+def environments(k: int, rng: np.random.Generator) -> np.ndarray:
+    base_mean, base_std = rng.normal(size=C), rng.uniform(0.5, 1.5, size=C)
+    directions = rng.normal(size=(8, C))
+    means = base_mean + 0.3 * rng.dirichlet(np.full(8, 0.3), size=k) @ directions + 0.1 * rng.normal(size=(k, C))
+    stds = base_std * rng.uniform(0.8, 1.2, size=(k, C))
+    return np.hstack([means, stds]).astype(np.float32)
+
+
+def targets(stats: np.ndarray, rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    out = []
+    for i in range(n):
+        if i % 2:  # near one environment of the library
+            out.append(stats[rng.integers(len(stats))].astype(np.float64) + 0.02 * rng.normal(size=2 * C))
+        else:  # a new environment, outside the hull
+            out.append(stats.mean(axis=0).astype(np.float64) + 0.15 * rng.normal(size=2 * C))
+    return out
+
+
+def full_solve(stats: np.ndarray, target: np.ndarray, u: np.ndarray, lam: float, method: str):
+    exact = stats.astype(np.float64)
+    centered = exact - exact.mean(axis=0)
+    weights, _ = bridge_weights(centered @ centered.T, centered @ (target - exact.mean(axis=0)), u, lam, method)  # type: ignore[arg-type]
+    return evaluate_bridge(exact, target, u, lam, weights)
+
+
+def timed(fn) -> tuple[float, object]:
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
+def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> dict:
+    stats = environments(k + 16, rng)
+    u = rng.uniform(0.2, 2.0, size=k + 16)
+    library = Library(LibrarySpec(dim=C, prompt_len=L, k_max=k, lam=lam))
+    prompts = rng.normal(size=(k + 16, L, C)).astype(np.float32)
+    fill_start = time.perf_counter()
+    for i in range(k):
+        library.submit(prompts[i], stats[i], float(u[i]))
+    fill_s = time.perf_counter() - fill_start
+    goals = targets(stats[:k], rng, n_targets)
+    build_s, _ = timed(lambda: library.bridge(goals[0]))  # the hull, built once
+    cached = [timed(lambda t=t: library.bridge(t))[0] for t in goals]
+    after = []
+    for i, t in enumerate(goals[:8]):  # merges: the library is at its budget
+        library.submit(prompts[k + i], stats[k + i], float(u[k + i]))
+        after.append(timed(lambda t=t: library.bridge(t))[0])
+    row = {
+        "k": k,
+        "fill_per_submission_ms": 1e3 * fill_s / k,
+        "build_ms": 1e3 * build_s,
+        "cached_p50_ms": 1e3 * statistics.median(cached),
+        "cached_p99_ms": 1e3 * float(np.quantile(cached, 0.99)),
+        "after_submit_p50_ms": 1e3 * statistics.median(after),
+    }
+    hull = library.hull()
+    footprint = k * (L * C + 2 * C + 2) * 4
+    assets = sum(a.prompt.nbytes + a.stats.nbytes + 16 for a in library.assets)
+    row["memory_x_float32"] = (assets + hull.nbytes()) / footprint
+    if k <= FULL_MAX_K:
+        current = library.stats_matrix()
+        uu = np.array([a.uncertainty for a in library.assets])
+        full, paper, gaps = [], [], []
+        for t in goals[: max(4, n_targets // 4)]:
+            seconds, answer = timed(lambda t=t: full_solve(current, t, uu, lam, "exact"))
+            full.append(seconds)
+            paper.append(timed(lambda t=t: full_solve(current, t, uu, lam, "paper"))[0])
+            mine = library.bridge(t).objective
+            gaps.append(abs(mine - answer.objective) / answer.objective)  # type: ignore[attr-defined]
+        row.update(full_p50_ms=1e3 * statistics.median(full), paper_p50_ms=1e3 * statistics.median(paper))
+        row["worst_relative_J_gap"] = max(gaps)
+    return row
+
+
+def render(rows: list[dict], args) -> str:
+    lines = [
+        "## Bridge cost vs library size",
+        "",
+        f"Command: `./dev bench bridge_scale` (targets={args.targets}, lambda={args.lam}, seed={args.seed}, one BLAS "
+        f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
+        "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
+        "bridge; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
+        "answer against the full solve; `memory`: assets plus hull over the float32 footprint K (L C + 2C + 2) x 4 bytes.",
+        "",
+        "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | full exact p50 (ms) | paper p50 (ms) "
+        "| J gap | memory x float32 | fill (ms / submission) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        full = f"{r['full_p50_ms']:.1f}" if "full_p50_ms" in r else "not run"
+        paper = f"{r['paper_p50_ms']:.1f}" if "paper_p50_ms" in r else "refused"
+        gap = f"{r['worst_relative_J_gap']:.1e}" if "worst_relative_J_gap" in r else "-"
+        lines.append(
+            f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | {full} | "
+            f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} |"
+        )
+    lines += ["", "![bridge p50 against K](reports/bridge_scale.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    ks = [r["k"] for r in rows]
+    ax.plot(ks, [r["cached_p50_ms"] for r in rows], "o-", label="exact, cached (working set above K = 128)")
+    ax.plot(ks, [r["after_submit_p50_ms"] for r in rows], "s--", label="exact, first bridge after a submission")
+    full = [r for r in rows if "full_p50_ms" in r]
+    ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")
+    ax.plot([r["k"] for r in full], [r["paper_p50_ms"] for r in full], "v:", label="paper's clip, whole library")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("assets in the library (K), C = 768")
+    ax.set_ylabel("bridge p50 (ms), one BLAS thread")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--targets", type=int, default=20)
+    parser.add_argument("--lam", type=float, default=0.4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sizes", type=int, nargs="*", default=list(SIZES))
+    parser.add_argument("--no-write", action="store_true", help="print only")
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    with threadpool_limits(1):
+        for k in args.sizes:
+            print(f"K={k} ...", flush=True)
+            rows.append(bench_size(k, args.targets, args.lam, rng))
+            print(rows[-1], flush=True)
+    text = render(rows, args)
+    print(text)
+    if not args.no_write:
+        write_section(text, "bridge_scale")
+        plot(rows, ROOT / "reports" / "bridge_scale.png")
+        print("wrote BENCHMARKS.md and reports/bridge_scale.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
