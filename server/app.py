@@ -10,6 +10,7 @@ import asyncio
 import json
 import logging
 import re
+import sys
 import time
 from contextlib import asynccontextmanager
 
@@ -36,9 +37,16 @@ log = logging.getLogger("assetbridge.server")
 IMPORT_SUFFIX = "/import"
 
 
+SWITCH_INTERVAL_S = 0.0005
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; migrates an empty database, refuses one at another schema revision."""
     settings = settings or settings_from_env()
+    # Bridges and database calls run in worker threads; at the interpreter's default 5 ms switch
+    # interval a thread waiting for the GIL (the event loop, or a finished solve) waits up to 5 ms
+    # per hand-off. 0.5 ms keeps the hand-offs short (BENCHMARKS.md, "Reading the server table").
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     db = open_database(settings)
     ensure_schema(db.write_engine, settings.database_url)
 
@@ -59,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         idempotency_ttl=settings.idempotency_ttl_seconds,
         submit_rate_per_minute=settings.submit_rate_per_minute,
         snapshot_retention=settings.snapshot_retention,
+        bridge_freshness=settings.bridge_freshness_seconds,
     )
     app.state.metrics = Metrics()
     app.state.authenticator = Authenticator(

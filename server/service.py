@@ -13,13 +13,14 @@ import hashlib
 import json
 import math
 import threading
+import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from sqlalchemy import delete, func, select, text
+from sqlalchemy import delete, event, func, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -85,12 +86,37 @@ class Outcome:
 
 
 class BridgeCache:
-    """core.Library per library id, valid for one version; least recently used evicted."""
+    """core.Library per library id, valid for one version; least recently used evicted.
+
+    It also remembers, per library name, when its version was last confirmed against the
+    database, so that a bridge within the freshness window needs no query at all (the bridge
+    route then answers without leaving the event loop). This process's writes forget the name
+    at commit (LibraryRow.touch marks it; see `forget_committed`)."""
 
     def __init__(self, capacity: int = 256) -> None:
         self._items: OrderedDict[int, Library] = OrderedDict()
+        self._confirmed: dict[str, tuple[int, float]] = {}  # name -> (library id, monotonic time)
         self._lock = threading.Lock()
         self.capacity = capacity
+
+    def fresh(self, name: str, within: float) -> Library | None:
+        """The cached library of this name if its version was confirmed less than `within` seconds ago."""
+        with self._lock:
+            confirmed = self._confirmed.get(name)
+            if confirmed is None or time.monotonic() - confirmed[1] >= within:
+                return None
+            return self._items.get(confirmed[0])
+
+    def confirm(self, name: str, library_id: int) -> None:
+        with self._lock:
+            self._confirmed[name] = (library_id, time.monotonic())
+            if len(self._confirmed) > 4 * self.capacity:
+                self._confirmed.clear()
+
+    def forget(self, names) -> None:
+        with self._lock:
+            for name in names:
+                self._confirmed.pop(name, None)
 
     def get(self, library_id: int, version: int) -> Library | None:
         with self._lock:
@@ -106,6 +132,18 @@ class BridgeCache:
             self._items.move_to_end(library_id)
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
+
+
+def forget_committed(cache: BridgeCache):
+    """A session hook: after a commit, the libraries whose version it moved (LibraryRow.touch) or
+    that it deleted are no longer fresh in this process's bridge cache."""
+
+    def after_commit(session: Session) -> None:
+        names = session.info.pop("changed_libraries", None)
+        if names:
+            cache.forget(names)
+
+    return after_commit
 
 
 RATE_WINDOW = timedelta(minutes=1)
@@ -241,14 +279,17 @@ class LibraryService:
         idempotency_ttl: float = 86_400.0,
         submit_rate_per_minute: int = 600,
         snapshot_retention: int = 10,
+        bridge_freshness: float = 0.0,
     ) -> None:
         self.db = db
+        self.bridge_freshness = bridge_freshness
         self.snapshot_retention = snapshot_retention
         self.submit_rate_per_minute = submit_rate_per_minute
         # (library, key) -> when its window frees: a key refused once is refused again without a
         # database round trip until then (per process; the window itself is counted in the database)
         self._limited: dict[tuple[str, str], datetime] = {}
         self.cache = BridgeCache()
+        event.listen(db.writer, "after_commit", forget_committed(self.cache))
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
 
@@ -395,6 +436,7 @@ class LibraryService:
             storage.record_event(
                 session, name, "library_deleted", actor.key_id, version=row.version, submissions=row.submissions
             )
+            session.info.setdefault("changed_libraries", set()).add(name)
             session.delete(row)
 
     def put_source_stats(self, name: str, body: SourceStats, actor: Principal) -> dict:
@@ -622,7 +664,14 @@ class LibraryService:
     # ---- bridges -----------------------------------------------------------------
 
     def bridge(self, name: str, body: BridgeRequest) -> BridgeResponse:
-        library = self.cached_library(name)
+        return self.answer(self.cached_library(name), body)
+
+    def fresh_library(self, name: str) -> Library | None:
+        """The cached library if its version was confirmed within the freshness window: no query."""
+        return self.cache.fresh(name, self.bridge_freshness) if self.bridge_freshness > 0 else None
+
+    def answer(self, library: Library, body: BridgeRequest) -> BridgeResponse:
+        """The bridge of one request on a library read at some version (the answer names it)."""
         body.check_spec(library.spec)
         try:
             answer = library.bridge(body.stats(), body.method)
@@ -645,6 +694,7 @@ class LibraryService:
                 row = storage.get_library(session, name)
                 library = storage.load_library(session, row)
             self.cache.put(row.id, library)
+        self.cache.confirm(name, found[0])
         return library
 
     # ---- sharing -----------------------------------------------------------------

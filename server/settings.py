@@ -46,6 +46,14 @@ class Settings(BaseSettings):
         ge=1,
         description="default submissions per agent key per library per minute (a library's admission setting overrides it); more get 429",
     )
+    bridge_freshness_seconds: float = Field(
+        0.25,
+        ge=0,
+        le=60,
+        description="a bridge is answered from this process's cached library without asking the database for its "
+        "version when that was checked this recently (this process's own writes always invalidate it; another "
+        "worker's show within this long); 0: check on every bridge",
+    )
     snapshot_retention: int = Field(
         10,
         ge=0,

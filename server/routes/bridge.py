@@ -17,6 +17,8 @@ from assetbridge.schemas import BridgeRequest, BridgeResponse, LibraryName
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
 
+INLINE_SOLVE_MAX_K = 128  # libraries up to this size are solved on the event loop (core.hull.FULL_SOLVE_MAX_K)
+
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"], responses=ERRORS)
 
 _BODY_SCHEMA = {
@@ -42,7 +44,12 @@ async def bridge(
 ) -> Response:
     key.authorize("bridge", name)
     body = parse_body(await request.body())
-    # Off the event loop: its one query must not stall the worker when the database hangs.
-    answer = await run_in_threadpool(service.bridge, name, body)
+    library = service.fresh_library(name)  # confirmed within the freshness window: no query
+    if library is None:  # its one query runs off the event loop: a hung database must not stall the worker
+        library = await run_in_threadpool(service.cached_library, name)
+    if library.size <= INLINE_SOLVE_MAX_K:  # about a millisecond: cheaper here than a thread hand-off
+        answer = service.answer(library, body)
+    else:  # a large library's solve would hold up every other request of this worker
+        answer = await run_in_threadpool(service.answer, library, body)
     metrics.bridges.labels(method=body.method, empty=str(answer.empty).lower()).inc()
     return Response(answer.model_dump_json(), media_type="application/json")

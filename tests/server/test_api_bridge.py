@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from assetbridge.core import Library, LibrarySpec, solve_bridge
 from assetbridge.schemas.library_file import LibraryFile
 from tests.support.bodies import asset_body, b64, decode, make_library
+from tests.support.live import ServerProcess
+from tests.support.stores import make_database_url
 
 
 def stored(admin, library, limit=100):
@@ -93,3 +97,29 @@ def test_a_large_library_bridges_exactly_and_refuses_the_papers_huge_solve(admin
     refused = admin.post(f"/v1/libraries/{lib_name}/bridge", json={**body, "method": "paper"})
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "method"], refused.text
     assert admin.get(f"/v1/libraries/{lib_name}").json() == before
+
+
+def test_a_workers_own_writes_show_at_once_and_anothers_within_the_freshness_window(request, tmp_path, rng):
+    """Two server processes on one PostgreSQL. A bridge within BRIDGE_FRESHNESS_SECONDS (0.25)
+    of the last version check is answered without asking the database; a write invalidates that
+    at once in the process that made it, and shows in the other within the window."""
+    url = make_database_url("postgresql", tmp_path, request)
+    a, b = ServerProcess(url).start(), ServerProcess(url).start()
+    try:
+        with a.client() as on_a, b.client() as on_b:
+            make_library(on_a, "fresh")
+            on_a.post("/v1/libraries/fresh/assets", json=asset_body(rng))
+            query = {"mean": b64(rng.normal(size=8)), "std": b64(np.ones(8))}
+            for side in (on_a, on_b):  # both cache it, version confirmed just now
+                assert side.post("/v1/libraries/fresh/bridge", json=query).status_code == 200
+            added = on_a.post("/v1/libraries/fresh/assets", json=asset_body(rng)).json()["library_version"]
+            assert on_a.post("/v1/libraries/fresh/bridge", json=query).json()["library_version"] == added
+            start = time.monotonic()
+            while on_b.post("/v1/libraries/fresh/bridge", json=query).json()["library_version"] != added:
+                assert time.monotonic() - start < 3.0, "the other worker never saw the write"
+                time.sleep(0.02)
+            assert on_a.delete("/v1/libraries/fresh").status_code == 204
+            assert on_a.post("/v1/libraries/fresh/bridge", json=query).status_code == 404  # at once, here
+    finally:
+        a.stop()
+        b.stop()
