@@ -27,6 +27,7 @@ from assetbridge.core import Bridge, BridgeMethod, split_stats, stack_stats
 from assetbridge.schemas import (
     AssetOut,
     AssetPage,
+    BridgeBatchResponse,
     BridgeResponse,
     Contributions,
     ContributionsRemoved,
@@ -96,6 +97,10 @@ def _models(cls: type[M]) -> Callable[[httpx.Response], list[M]]:
 def parse_bridge(response: httpx.Response) -> Bridge:
     """The answer, validated by the wire schema, as core.Bridge (served_by "remote")."""
     return BridgeResponse.model_validate_json(response.content).to_bridge()
+
+
+def _parse_bridges(response: httpx.Response) -> list[Bridge]:
+    return [answer.to_bridge() for answer in BridgeBatchResponse.model_validate_json(response.content).answers]
 
 
 def _no_content(_response: httpx.Response) -> None:
@@ -223,6 +228,15 @@ class _Routes:
         return self._execute(
             Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout)
         )
+
+    def bridges(
+        self, name: str, targets: Any, method: BridgeMethod = "exact", timeout: float | None = None
+    ) -> list[Bridge]:
+        """Bridges for several targets on one library version, in one request (up to 64):
+        targets are rows [mean; std] of an (n, 2C) array, or (mean, std) pairs. Never retried."""
+        body = {"targets": self._layers(targets), "method": method}
+        call = Call("POST", f"/v1/libraries/{name}/bridges", json=body, parse=_parse_bridges, timeout=timeout)
+        return self._execute(call)
 
     def export_library(self, name: str) -> bytes:
         """The library as safetensors bytes."""

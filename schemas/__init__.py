@@ -1,7 +1,7 @@
 """The wire contract: what crosses the network, and its validation."""
 
 from .asset import AssetOut, AssetPage, AssetSubmission, Moments, SourceStats, SubmitResponse
-from .bridge import BridgeRequest, BridgeResponse
+from .bridge import MAX_BATCH, BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse
 from .errors import ErrorBody, ErrorItem, SpecMismatch
 from .keys import KeyCreate, KeyCreated, KeyOut, Role
 from .library import (
@@ -26,6 +26,7 @@ from .library import (
 from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
 
 __all__ = [
+    "MAX_BATCH",
     "Admission",
     "Contributions",
     "ContributionsRemoved",
@@ -35,6 +36,8 @@ __all__ = [
     "AssetOut",
     "AssetPage",
     "AssetSubmission",
+    "BridgeBatchRequest",
+    "BridgeBatchResponse",
     "BridgeRequest",
     "BridgeResponse",
     "Encoding",

@@ -9,6 +9,7 @@ from pydantic import BaseModel, Field
 from assetbridge.core import Bridge, BridgeMethod, LibrarySpec, ServedBy, split_stats, stack_stats
 
 from .asset import Moments, check_width
+from .library import Strict
 from .tensor import Encoding, Matrix, Vector
 
 
@@ -75,3 +76,32 @@ class BridgeResponse(BaseModel):
             served_by=served_by,
             network_s=network_s,
         )
+
+
+MAX_BATCH = 64  # targets in one batch bridge
+
+
+class BridgeBatchRequest(Strict):
+    """Several targets bridged on one library version in one request (a gateway serving several
+    robots, or an agent bridging several windows): each target is [mean; std] of its own."""
+
+    targets: list[Moments] = Field(min_length=1, max_length=MAX_BATCH)
+    method: BridgeMethod = "exact"
+    encoding: Encoding | None = Field(
+        default=None, description="encoding of the tensors in the answers; default: the one the first `mean` came in"
+    )
+
+    @property
+    def answer_encoding(self) -> Encoding:
+        return self.encoding or self.targets[0].mean.encoding
+
+    def check_spec(self, spec: LibrarySpec) -> None:
+        for i, target in enumerate(self.targets):
+            check_width(target.mean, spec.dim, ("body", "targets", i, "mean"))
+
+
+class BridgeBatchResponse(BaseModel):
+    """One answer per target, in order, all computed on the same library version."""
+
+    answers: list[BridgeResponse]
+    library_version: int

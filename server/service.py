@@ -39,6 +39,8 @@ from assetbridge.schemas import (
     AssetOut,
     AssetPage,
     AssetSubmission,
+    BridgeBatchRequest,
+    BridgeBatchResponse,
     BridgeRequest,
     BridgeResponse,
     Contributions,
@@ -669,6 +671,18 @@ class LibraryService:
     def fresh_library(self, name: str) -> Library | None:
         """The cached library if its version was confirmed within the freshness window: no query."""
         return self.cache.fresh(name, self.bridge_freshness) if self.bridge_freshness > 0 else None
+
+    def answer_batch(self, library: Library, body: BridgeBatchRequest) -> BridgeBatchResponse:
+        """Every target of a batch on the one library version read."""
+        body.check_spec(library.spec)
+        answers = []
+        for target in body.targets:
+            try:
+                answer = library.bridge(target.stats(), body.method)
+            except ValueError as exc:
+                raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
+            answers.append(BridgeResponse.from_bridge(answer, body.answer_encoding))
+        return BridgeBatchResponse(answers=answers, library_version=library.version)
 
     def answer(self, library: Library, body: BridgeRequest) -> BridgeResponse:
         """The bridge of one request on a library read at some version (the answer names it)."""

@@ -7,35 +7,48 @@ validate afterwards), and answers with pydantic's own JSON encoding.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 from fastapi import APIRouter, Request, Response
 from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from assetbridge.schemas import BridgeRequest, BridgeResponse, LibraryName
+from assetbridge.schemas import BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse, LibraryName
 
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
 
+Body = TypeVar("Body", bound=BaseModel)
 INLINE_SOLVE_MAX_K = 128  # libraries up to this size are solved on the event loop (core.hull.FULL_SOLVE_MAX_K)
 
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"], responses=ERRORS)
 
-_BODY_SCHEMA = {
-    "required": True,
-    "content": {
-        "application/json": {"schema": BridgeRequest.model_json_schema(ref_template="#/components/schemas/{model}")}
-    },
-}
+
+def _body_schema(model: type[BaseModel]) -> dict:
+    schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    return {"required": True, "content": {"application/json": {"schema": schema}}}
 
 
-def parse_body(raw: bytes) -> BridgeRequest:
+_BODY_SCHEMA = _body_schema(BridgeRequest)
+
+
+def parse_body(raw: bytes, model: type[Body] = BridgeRequest) -> Body:  # type: ignore[assignment]
     try:
-        return BridgeRequest.model_validate_json(raw)
+        return model.model_validate_json(raw)
     except ValidationError as exc:
         raise RequestValidationError(
             [{"loc": ("body", *e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors(include_input=False)]
         ) from None
+
+
+async def _library(service, name: str):
+    """The library to bridge on: from the cache within the freshness window, else after its one
+    query, which runs off the event loop (a hung database must not stall the worker)."""
+    library = service.fresh_library(name)
+    if library is None:
+        library = await run_in_threadpool(service.cached_library, name)
+    return library
 
 
 @router.post("/bridge", response_model=BridgeResponse, openapi_extra={"requestBody": _BODY_SCHEMA})
@@ -44,12 +57,31 @@ async def bridge(
 ) -> Response:
     key.authorize("bridge", name)
     body = parse_body(await request.body())
-    library = service.fresh_library(name)  # confirmed within the freshness window: no query
-    if library is None:  # its one query runs off the event loop: a hung database must not stall the worker
-        library = await run_in_threadpool(service.cached_library, name)
+    library = await _library(service, name)
     if library.size <= INLINE_SOLVE_MAX_K:  # about a millisecond: cheaper here than a thread hand-off
         answer = service.answer(library, body)
     else:  # a large library's solve would hold up every other request of this worker
         answer = await run_in_threadpool(service.answer, library, body)
     metrics.bridges.labels(method=body.method, empty=str(answer.empty).lower()).inc()
+    return Response(answer.model_dump_json(), media_type="application/json")
+
+
+@router.post(
+    "/bridges",
+    response_model=BridgeBatchResponse,
+    openapi_extra={"requestBody": _body_schema(BridgeBatchRequest)},
+)
+async def bridges(
+    name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
+) -> Response:
+    """Up to 64 targets on one library version in one request (MAX_BATCH)."""
+    key.authorize("bridge", name)
+    body = parse_body(await request.body(), BridgeBatchRequest)
+    library = await _library(service, name)
+    if library.size * len(body.targets) <= INLINE_SOLVE_MAX_K:
+        answer = service.answer_batch(library, body)
+    else:
+        answer = await run_in_threadpool(service.answer_batch, library, body)
+    for one in answer.answers:
+        metrics.bridges.labels(method=body.method, empty=str(one.empty).lower()).inc()
     return Response(answer.model_dump_json(), media_type="application/json")

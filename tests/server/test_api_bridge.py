@@ -123,3 +123,49 @@ def test_a_workers_own_writes_show_at_once_and_anothers_within_the_freshness_win
     finally:
         a.stop()
         b.stop()
+
+
+def test_a_batch_of_targets_gets_the_answers_each_would_get_alone(admin, library, rng):
+    for _ in range(4):
+        admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    targets = [{"mean": b64(rng.normal(size=8)), "std": b64(rng.uniform(0.5, 1.5, size=8))} for _ in range(5)]
+    r = admin.post(f"/v1/libraries/{library}/bridges", json={"targets": targets})
+    assert r.status_code == 200, r.text
+    batch = r.json()
+    assert len(batch["answers"]) == 5
+    for target, answer in zip(targets, batch["answers"], strict=True):
+        alone = admin.post(f"/v1/libraries/{library}/bridge", json=target).json()
+        assert answer == alone and answer["library_version"] == batch["library_version"]
+
+
+@pytest.mark.parametrize(
+    "change, loc",
+    [
+        (lambda t: [], ["body", "targets"]),
+        (lambda t: t * 13, ["body", "targets"]),  # 65 targets, over MAX_BATCH
+        (lambda t: [t[0], t[1], {**t[2], "mean": [0.0] * 7, "std": [1.0] * 7}], ["body", "targets", 2, "mean"]),
+        (lambda t: [t[0], {**t[1], "std": [-1.0] * 8}], ["body", "targets", 1, "std"]),
+    ],
+    ids=["none", "too-many", "wrong-width", "negative-std"],
+)
+def test_a_bad_batch_is_refused_naming_the_target(admin, library, rng, change, loc):
+    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    targets = [{"mean": [0.0] * 8, "std": [1.0] * 8} for _ in range(5)]
+    r = admin.post(f"/v1/libraries/{library}/bridges", json={"targets": change(targets)})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][: len(loc)] == loc, r.json()
+
+
+def test_the_client_bridges_a_batch(server, library, rng):
+    from assetbridge.client import AssetBridgeClient
+    from tests.support.live import ADMIN_KEY
+
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as client:
+        assert all(b.empty for b in client.bridges(library, np.ones((2, 16))))  # an empty library
+        for _ in range(3):
+            client.submit_asset(library, rng.normal(size=(2, 8)), rng.normal(size=8), np.ones(8), 0.3)
+        rows = np.hstack([rng.normal(size=(4, 8)), rng.uniform(0.5, 1.5, size=(4, 8))])
+        batch = client.bridges(library, rows)
+        for row, answer in zip(rows, batch, strict=True):
+            alone = client.bridge(library, row[:8], row[8:])
+            assert answer.weights == alone.weights and answer.version == alone.version and answer.served_by == "remote"
