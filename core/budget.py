@@ -15,8 +15,6 @@ from typing import Literal, Protocol, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .distance import pairwise_w2
-
 MergeRule = Literal["paper", "count_weighted"]
 MERGE_RULES: tuple[str, ...] = ("paper", "count_weighted")
 
@@ -48,10 +46,46 @@ def nearest_asset(stats: ArrayLike, query: ArrayLike) -> int:
 
 def closest_pair(stats: ArrayLike) -> tuple[int, int]:
     """(i, j), i < j: the two assets nearest to each other in W2. stats: (K, 2C), K >= 2."""
-    dist = pairwise_w2(stats)
-    dist[np.tril_indices(len(dist))] = np.inf
-    flat = int(np.argmin(dist))
-    return divmod(flat, len(dist))
+    return PairDistances(stats).closest()
+
+
+class PairDistances:
+    """Squared W2 distances between a library's assets, kept current while pairs merge (the
+    k_max cut): K x K float64, from the Gram matrix of the centred statistics, so no K x K x 2C
+    array is ever made; a merge updates one row in O(K C) and the next pair costs O(K^2).
+
+    Slots keep the assets' order; an absorbed slot leaves the search. closest() returns the
+    first pair (i, j), i < j, in row-major order among the nearest, as argmin over the upper
+    triangle does."""
+
+    def __init__(self, stats: ArrayLike) -> None:
+        stats = np.asarray(stats, dtype=np.float64)
+        self.shift = stats.mean(axis=0)
+        self.centered = stats - self.shift
+        norms = np.einsum("ij,ij->i", self.centered, self.centered)
+        self.squared = norms[:, None] + norms[None, :] - 2.0 * (self.centered @ self.centered.T)
+        np.maximum(self.squared, 0.0, out=self.squared)  # rounding can dip below zero
+        self.squared[np.tril_indices(len(stats))] = np.inf
+        self.alive = np.ones(len(stats), dtype=bool)
+
+    def closest(self) -> tuple[int, int]:
+        flat = int(np.argmin(self.squared))
+        i, j = divmod(flat, len(self.squared))
+        return i, j
+
+    def merge(self, kept: int, absorbed: int, stats: ArrayLike) -> None:
+        """Slot `kept` now holds these statistics; slot `absorbed` is gone."""
+        self.alive[absorbed] = False
+        self.squared[absorbed, :] = np.inf
+        self.squared[:, absorbed] = np.inf
+        row = np.asarray(stats, dtype=np.float64) - self.shift
+        self.centered[kept] = row
+        diff = self.centered - row
+        distances = np.einsum("ij,ij->i", diff, diff)
+        distances[~self.alive] = np.inf
+        distances[kept] = np.inf
+        self.squared[kept, kept + 1 :] = distances[kept + 1 :]
+        self.squared[:kept, kept] = distances[:kept]
 
 
 def keep_share(rule: MergeRule, kept_count: int, incoming_count: int) -> float:

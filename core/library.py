@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .bridge import BridgeMethod, check_finite_target
-from .budget import MERGE_RULES, MergeRule, blend, closest_pair, heaviest_first, keep_share, merge_target
+from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
 
@@ -220,11 +220,17 @@ class Library:
         """Change the budget; a lower one merges nearest pairs until it holds. Returns merges done."""
         self.spec = replace(self.spec, k_max=k_max)
         merges = 0
-        while self.size > k_max:
-            i, j = closest_pair(self.stats_matrix())
-            absorbed = self.assets.pop(j)
-            self.assets[i] = merge_into(self.assets[i], absorbed, self.spec.merge_rule)
-            merges += 1
+        if self.size > k_max:
+            pairs = PairDistances(self.stats_matrix())
+            slots: list[Asset | None] = list(self.assets)
+            while self.size - merges > k_max:
+                i, j = pairs.closest()
+                kept, absorbed = slots[i], slots[j]
+                assert kept is not None and absorbed is not None  # dead slots never win: their distances are inf
+                slots[i], slots[j] = merge_into(kept, absorbed, self.spec.merge_rule), None
+                pairs.merge(i, j, slots[i].stats)  # type: ignore[union-attr]
+                merges += 1
+            self.assets = [a for a in slots if a is not None]
         if merges:
             self._hull = None  # rebuilt at the next bridge
         self._bump()

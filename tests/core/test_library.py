@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from assetbridge.core import Library, LibrarySpec, gaussian_w2, merge_libraries, solve_bridge, stack_stats
+from assetbridge.core import Library, LibrarySpec, gaussian_w2, merge_into, merge_libraries, solve_bridge, stack_stats
 
 
 def spec(**kw):
@@ -168,3 +168,39 @@ def test_star_import_of_core_gives_every_name_it_lists():
 
     missing = [name for name in core.__all__ if not hasattr(core, name)]
     assert missing == []
+
+
+def _cut_by_brute_force(library: Library, k_max: int) -> list:
+    """The k_max rule spelt out: merge the closest pair (W2, first in row-major order), repeat."""
+    assets = list(library.assets)
+    while len(assets) > k_max:
+        stats = np.stack([a.stats for a in assets]).astype(np.float64)
+        dist = np.array([[np.sum((x - y) ** 2) for y in stats] for x in stats])
+        dist[np.tril_indices(len(assets))] = np.inf
+        i, j = divmod(int(np.argmin(dist)), len(assets))
+        absorbed = assets.pop(j)
+        assets[i] = merge_into(assets[i], absorbed, library.spec.merge_rule)
+    return assets
+
+
+@pytest.mark.parametrize("rule", ["paper", "count_weighted"])
+def test_lowering_k_max_merges_the_closest_pairs_in_turn(rule):
+    rng = np.random.default_rng(12)
+    lib = Library(spec(k_max=40, merge_rule=rule))
+    for _ in range(40):
+        lib.submit(*random_asset(rng))
+    expected = _cut_by_brute_force(lib, 9)
+    assert lib.set_k_max(9) == 31
+    assert [(a.id, a.count) for a in lib.assets] == [(a.id, a.count) for a in expected]
+    np.testing.assert_allclose(lib.stats_matrix(), np.stack([a.stats for a in expected]), rtol=1e-6)
+
+
+def test_lowering_k_max_on_a_large_library_needs_no_k_by_k_by_2c_array():
+    """3,000 assets of width 64: a K x K x 2C array would be 4.6 GB; the cut keeps K x K only."""
+    rng = np.random.default_rng(13)
+    big = LibrarySpec(dim=32, prompt_len=1, k_max=3000)
+    lib = Library(big)
+    for row in rng.normal(size=(3000, 64)):
+        lib.submit(rng.normal(size=(1, 32)), row, 0.5)
+    assert lib.set_k_max(2990) == 10 and lib.size == 2990
+    assert sum(a.count for a in lib.assets) == 3000
