@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from assetbridge.client import AgentConfig, HookedPolicy, IdeaAgent, LocalLibrary, TentAgent
+from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, TentAgent
 from assetbridge.client.adapt import source_stats
 from assetbridge.client.fitted import fit_labelled_asset, fit_neutral_asset
 from assetbridge.core import LibrarySpec
-from tests.support.tiny_policy import DIM, LAYERS, FusionNet, observation
+from tests.support.tiny_policy import DIM, LAYERS, FusionNet, hooked, observation
 
 
 class StrictNet(FusionNet):
@@ -39,18 +39,7 @@ def strict_policy(dtype: torch.dtype):
         assert args[0].dtype == dtype and args[0].device.type == "cpu", (args[0].dtype, args[0].device)
 
     net.layers[0].register_forward_pre_hook(check_injected)  # after the prompt is appended
-    last = f"layers.{LAYERS - 1}"
-    return HookedPolicy(
-        net,
-        run=lambda model, o: model(o["candidates"], o["instruction"]),
-        logits=lambda output, o: output,
-        inject="layers.0",
-        watch=[f"layers.{i}" for i in range(LAYERS)],
-        strip=last,
-        # the robot's own code says which rows are candidates, as CPU indices (the client moves them)
-        candidate_rows=lambda o: torch.arange(1, 1 + o["candidates"].shape[0], device="cpu"),
-        dim=DIM,
-    )
+    return hooked(net)
 
 
 def obs(seed: int, dtype: torch.dtype, shift: float = 0.0) -> dict:

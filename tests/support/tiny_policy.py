@@ -49,7 +49,8 @@ def hooked(net: FusionNet) -> HookedPolicy:
         inject="layers.0",
         watch=[f"layers.{i}" for i in range(len(net.layers))],
         strip=last,
-        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
+        # CPU indices, as a robot's own code makes them (the client moves them to the policy's device)
+        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0], device="cpu"),
         dim=net.visual.out_features,
     )
 
