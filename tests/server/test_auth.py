@@ -38,6 +38,7 @@ MATRIX = [
     ("GET", "/v1/libraries/{name}", "agent"),
     ("GET", "/v1/libraries/{name}/source-stats", "agent"),
     ("POST", "/v1/libraries/{name}/bridge", "agent"),
+    ("POST", "/v1/libraries/{name}/bridges", "agent"),
     ("POST", "/v1/libraries/{name}/assets", "agent"),
     ("GET", "/v1/libraries/{name}/assets", "agent"),
     ("GET", "/v1/libraries/{name}/assets/{asset_id}", "agent"),
@@ -68,6 +69,7 @@ def request_args(method: str, template: str, keys: dict, rng) -> dict:
     q = {"mean": [0.0] * 8, "std": [1.0] * 8}
     bodies = {
         ("POST", "/v1/libraries/{name}/bridge"): {"json": q},
+        ("POST", "/v1/libraries/{name}/bridges"): {"json": {"targets": [q, q]}},
         ("POST", "/v1/libraries/{name}/assets"): {"json": asset_body(rng)},
         ("POST", "/v1/libraries"): {
             "json": {"name": f"zz-{uuid.uuid4().hex[:8]}", "feature_space": "test@1", "dim": 8, "prompt_len": 2}

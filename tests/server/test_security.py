@@ -55,6 +55,7 @@ NAMED_ROUTES = [
     ("GET", "/v1/libraries/{name}/assets/0123abcd"),
     ("DELETE", "/v1/libraries/{name}/assets/0123abcd"),
     ("POST", "/v1/libraries/{name}/bridge"),
+    ("POST", "/v1/libraries/{name}/bridges"),
     ("GET", "/v1/libraries/{name}/export"),
     ("POST", "/v1/libraries/{name}/import"),
     ("POST", "/v1/libraries/{name}/merge"),
