@@ -144,9 +144,10 @@ class HookedPolicy:
     @property
     def device(self) -> torch.device:
         """The device of the model's first parameter (or buffer); the CPU for a model with neither."""
-        for tensor in (*self.model.parameters(), *self.model.buffers()):
-            return tensor.device
-        return torch.device("cpu")
+        first = next(self.model.parameters(), None)  # not a tuple of them all: this runs every forward
+        if first is None:
+            first = next(self.model.buffers(), None)
+        return torch.device("cpu") if first is None else first.device
 
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput:
         device = self.device
