@@ -144,7 +144,7 @@ class HookedPolicy:
     @property
     def device(self) -> torch.device:
         """The device of the model's first parameter (or buffer); the CPU for a model with neither."""
-        first = next(self.model.parameters(), None)  # not a tuple of them all: this runs every forward
+        first: torch.Tensor | None = next(self.model.parameters(), None)  # not all of them: this runs every forward
         if first is None:
             first = next(self.model.buffers(), None)
         return torch.device("cpu") if first is None else first.device
