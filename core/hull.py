@@ -56,8 +56,9 @@ def solve_bridge(
 
 
 class Hull:
-    """The statistics (K, 2C) float64 as given, a fixed centre m, the squared norms of the centred rows, the
-    uncertainties and, up to GRAM_MAX_K assets, the Gram matrix of the centred rows (A - m)."""
+    """The statistics (K, 2C) as given, a fixed centre m, the squared norms of the centred rows, the
+    uncertainties and, for a working set on up to GRAM_MAX_K assets, the Gram matrix of the centred
+    rows (A - m): made the first time such a solve needs it, then kept current."""
 
     def __init__(
         self, width: int, shift: np.ndarray | None = None, capacity: int = 8, dtype: type = np.float64
@@ -70,7 +71,7 @@ class Hull:
         self._rows: np.ndarray = np.empty((capacity, width), dtype=dtype)
         self._norms = np.empty(capacity)
         self._u = np.empty(capacity)
-        self._gram: np.ndarray | None = np.empty((min(capacity, GRAM_MAX_K),) * 2)
+        self._gram: np.ndarray | None = None
         # the whole library centred on its current mean, for solves over every asset: made on
         # demand after a change, so a library and a fresh copy of it answer bit for bit alike
         self._whole: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -88,10 +89,6 @@ class Hull:
         centered = stats - hull.shift
         hull._norms[:k] = np.einsum("ij,ij->i", centered, centered)
         hull._u[:k] = np.asarray(uncertainty, dtype=np.float64)
-        if hull._gram is not None and k <= GRAM_MAX_K:
-            hull._gram[:k, :k] = centered @ centered.T
-        else:
-            hull._gram = None
         return hull
 
     # ---- views -----------------------------------------------------------------------
@@ -193,7 +190,7 @@ class Hull:
             shift, centered, gram = self._whole_library()
             weights, rounds = bridge_weights(gram, centered @ (target - shift), self.uncertainty, lam, method)
             return self._evaluate(target, lam, weights, rounds)
-        if self._gram is None and k <= GRAM_MAX_K:  # shrunk back below the size that keeps one
+        if self._gram is None and k <= GRAM_MAX_K:  # the first working set of this size: O(K^2 C) once
             self._rebuild_gram()
         weights, rounds = self._working_set(target, lam)
         return self._evaluate(target, lam, weights, rounds)

@@ -26,6 +26,7 @@ from sqlalchemy.orm import Session
 
 from assetbridge.core import (
     Asset,
+    BridgeMethod,
     Library,
     heaviest_first,
     merge_into,
@@ -181,6 +182,14 @@ def admission_refusal(row: LibraryRow, body: AssetSubmission) -> tuple[str, str]
     if hi is not None and not u <= hi:
         return "max_uncertainty", f"uncertainty {u:.4g} is above this library's maximum {hi:.4g}"
     return None
+
+
+def _bridge_out(library: Library, stats: np.ndarray, method: BridgeMethod, encoding: Encoding) -> BridgeResponse:
+    try:
+        answer = library.bridge(stats, method)
+    except ValueError as exc:  # a method this library's size does not offer (the paper's above 1,024)
+        raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
+    return BridgeResponse.from_bridge(answer, encoding)
 
 
 def library_out(row: LibraryRow, size: int) -> LibraryOut:
@@ -675,23 +684,13 @@ class LibraryService:
     def answer_batch(self, library: Library, body: BridgeBatchRequest) -> BridgeBatchResponse:
         """Every target of a batch on the one library version read."""
         body.check_spec(library.spec)
-        answers = []
-        for target in body.targets:
-            try:
-                answer = library.bridge(target.stats(), body.method)
-            except ValueError as exc:
-                raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
-            answers.append(BridgeResponse.from_bridge(answer, body.answer_encoding))
+        answers = [_bridge_out(library, t.stats(), body.method, body.answer_encoding) for t in body.targets]
         return BridgeBatchResponse(answers=answers, library_version=library.version)
 
     def answer(self, library: Library, body: BridgeRequest) -> BridgeResponse:
         """The bridge of one request on a library read at some version (the answer names it)."""
         body.check_spec(library.spec)
-        try:
-            answer = library.bridge(body.stats(), body.method)
-        except ValueError as exc:  # a method this library's size does not offer (the paper's above 1,024)
-            raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
-        return BridgeResponse.from_bridge(answer, body.answer_encoding)
+        return _bridge_out(library, body.stats(), body.method, body.answer_encoding)
 
     def cached_library(self, name: str) -> Library:
         """The library as core.Library, from the cache when its version is current.

@@ -131,20 +131,23 @@ def assert_current(lib: Library) -> None:
         np.testing.assert_allclose(kept.gram, c @ c.T, rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("k_max", [5, GRAM_MAX_K + 40])
+@pytest.mark.parametrize("k_max", [5, 300, GRAM_MAX_K + 40])
 def test_submissions_merges_and_deletions_update_the_hull_in_place(k_max):
     rng = np.random.default_rng(k_max)
     lib = Library(spec(k_max, "count_weighted"))
     for a in environments(rng, 3, 12):
         lib.submit(rng.normal(size=(2, 6)), a, float(rng.uniform()))
     first = lib.hull()
-    for a in environments(rng, k_max + 20, 12):  # past the budget: merges
+    target = lib.assets[0].stats.astype(np.float64) + 0.05
+    for i, a in enumerate(environments(rng, k_max + 20, 12)):  # past the budget: merges
         lib.submit(rng.normal(size=(2, 6)), a, float(rng.uniform()))
+        if i == FULL_SOLVE_MAX_K + 10:
+            lib.bridge(target)  # a first working set: from here on the hull keeps a Gram matrix (K <= 512)
     lib.remove(lib.assets[1].id)
     lib.remove(lib.assets[-1].id)
     assert lib.hull() is first  # never rebuilt
+    assert (first.gram is not None) == (FULL_SOLVE_MAX_K < k_max <= GRAM_MAX_K)
     assert_current(lib)
-    target = lib.assets[0].stats.astype(np.float64) + 0.05
     direct = solve_bridge(lib.stats_matrix(), target, [a.uncertainty for a in lib.assets], lib.spec.lam)
     assert lib.bridge(target).objective == pytest.approx(direct.objective, rel=REL, abs=1e-14)
 
