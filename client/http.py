@@ -32,13 +32,13 @@ from assetbridge.schemas import (
     Contributions,
     ContributionsRemoved,
     Encoding,
-    EventOut,
+    EventPage,
     KeyCreated,
     KeyOut,
     LibraryOut,
+    LibraryPage,
     Matrix,
     MergeResult,
-    Page,
     SnapshotOut,
     SubmitResponse,
     Tensor,
@@ -146,8 +146,8 @@ class _Routes:
     def get_library(self, name: str) -> LibraryOut:
         return self._execute(Call("GET", f"/v1/libraries/{name}", retry=True, parse=_model(LibraryOut)))
 
-    def list_libraries(self, cursor: str | None = None, limit: int = 100) -> Page[LibraryOut]:
-        call = Call("GET", "/v1/libraries", params=_page(cursor, limit), retry=True, parse=_model(Page[LibraryOut]))
+    def list_libraries(self, cursor: str | None = None, limit: int = 100) -> LibraryPage:
+        call = Call("GET", "/v1/libraries", params=_page(cursor, limit), retry=True, parse=_model(LibraryPage))
         return self._execute(call)
 
     def update_library(self, name: str, **changes: Any) -> LibraryOut:
@@ -292,9 +292,9 @@ class _Routes:
     def delete_snapshot(self, name: str, snapshot_id: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}/snapshots/{snapshot_id}", parse=_no_content))
 
-    def events(self, name: str, cursor: str | None = None, limit: int = 100) -> Page[EventOut]:
+    def events(self, name: str, cursor: str | None = None, limit: int = 100) -> EventPage:
         path, params = f"/v1/libraries/{name}/events", _page(cursor, limit)
-        return self._execute(Call("GET", path, params=params, retry=True, parse=_model(Page[EventOut])))
+        return self._execute(Call("GET", path, params=params, retry=True, parse=_model(EventPage)))
 
     # ---- keys and health -----------------------------------------------------------
 

@@ -200,3 +200,11 @@ class EventOut(BaseModel):
     actor: str
     detail: dict[str, Any]
     created_at: datetime
+
+
+class LibraryPage(Page[LibraryOut]):
+    """A page of libraries (GET /v1/libraries)."""
+
+
+class EventPage(Page[EventOut]):
+    """A page of a library's audit trail (GET /v1/libraries/{name}/events)."""

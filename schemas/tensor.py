@@ -14,10 +14,10 @@ from __future__ import annotations
 import base64
 import binascii
 import math
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import GetCoreSchemaHandler, GetJsonSchemaHandler
+from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, GetJsonSchemaHandler
 from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import core_schema
 
@@ -87,8 +87,12 @@ class Tensor:
 
     @classmethod
     def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        # The ref makes the OpenAPI document name each tensor kind once (components/schemas/Vector,
+        # Matrix) and point to it from every field, which client generators need (an inline anyOf
+        # in every field makes openapi-python-client drop the operations that carry tensors).
         return core_schema.no_info_plain_validator_function(
             cls.decode,
+            ref=f"assetbridge.{cls.__name__}",
             serialization=core_schema.plain_serializer_function_ser_schema(lambda t: t.encode(), when_used="always"),
         )
 
@@ -100,22 +104,21 @@ class Tensor:
         for _ in range(cls.ndim or 1):
             nested = {"type": "array", "items": nested}
         return {
-            "anyOf": [
-                nested,
-                {
-                    "type": "object",
-                    "title": "B64Tensor",
-                    "required": ["dtype", "shape", "b64"],
-                    "additionalProperties": False,
-                    "properties": {
-                        "dtype": {"type": "string", "enum": list(WIRE_DTYPES)},
-                        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-                        "b64": {"type": "string", "description": "little-endian raw bytes, base64"},
-                    },
-                },
-            ],
+            # generate_inner (not handler(), which inlines) so B64Tensor is a component of its own.
+            "anyOf": [nested, handler.generate_json_schema.generate_inner(B64Tensor.__pydantic_core_schema__)],
+            "title": cls.__name__,
             "description": f"{cls.ndim}-D float tensor: a JSON list or base64 raw little-endian bytes",
         }
+
+
+class B64Tensor(BaseModel):
+    """The base64 encoding of a tensor, as the OpenAPI document names it (Tensor.decode parses it)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dtype: Literal["float32", "float64"]
+    shape: list[Annotated[int, Field(ge=0)]]
+    b64: str = Field(description="little-endian raw bytes, base64")
 
 
 class Vector(Tensor):

@@ -16,8 +16,10 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
+from pydantic.json_schema import models_json_schema
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
@@ -60,6 +62,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="assetbridge",
         version="0.1.0",
         summary="Shared test-time-adaptation assets: libraries, bridges, budget merges.",
+        # operationId = the route function's name (unique across routes: tests/server/test_openapi.py),
+        # so generated clients get short method names (submit_asset, not submit_asset_v1_libraries_..._post).
+        generate_unique_id_function=lambda route: route.name,
     )
     app.state.settings = settings
     app.state.service = LibraryService(
@@ -75,6 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     for module in (libraries, assets, bridge, sharing, snapshots, keys, health):
         app.include_router(module.router)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     _install_error_handlers(app, settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
@@ -84,6 +90,35 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         DeadlineMiddleware, seconds=settings.request_deadline_seconds, retry_after=settings.retry_after_seconds
     )
     return app
+
+
+def _openapi(app: FastAPI) -> dict:
+    """FastAPI's document plus the request bodies the bridge routes parse themselves, as named
+    components (every reused schema is a component: tests/server/test_openapi.py)."""
+    if app.openapi_schema is None:
+        document = get_openapi(
+            title=app.title,
+            version=app.version,
+            summary=app.summary,
+            routes=app.routes,
+            separate_input_output_schemas=True,
+        )
+        _, definitions = models_json_schema(
+            [(model, "validation") for model in bridge.BODY_MODELS], ref_template="#/components/schemas/{model}"
+        )
+        components = document.setdefault("components", {})
+        for name, schema in definitions.get("$defs", {}).items():
+            components.setdefault("schemas", {}).setdefault(name, schema)
+        components["securitySchemes"] = {
+            "apiKey": {"type": "http", "scheme": "bearer", "description": "an API key: Authorization: Bearer <key>"}
+        }
+        document["security"] = [{"apiKey": []}]
+        for path in document["paths"].values():
+            for operation in path.values():
+                if "health" in operation.get("tags", ()):  # /healthz, /readyz, /metrics answer anyone
+                    operation["security"] = []
+        app.openapi_schema = document
+    return app.openapi_schema
 
 
 def _install_error_handlers(app: FastAPI, settings: Settings) -> None:

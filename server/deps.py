@@ -32,7 +32,8 @@ async def get_metrics(request: Request) -> Metrics:
 
 async def current_key(
     request: Request,
-    authorization: Annotated[str | None, Header(description="Bearer <API key>")] = None,
+    # Out of each operation's parameters: the document declares one bearer scheme instead (app._openapi).
+    authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> Principal:
     authenticator = request.app.state.authenticator
     principal = authenticator.cached(authorization)

@@ -47,15 +47,16 @@ from assetbridge.schemas import (
     Contributions,
     Encoding,
     EventOut,
+    EventPage,
     KeyCreate,
     KeyCreated,
     KeyOut,
     LibraryCreate,
     LibraryOut,
+    LibraryPage,
     LibraryUpdate,
     Matrix,
     MergeResult,
-    Page,
     SnapshotOut,
     SourceStats,
     SubmitResponse,
@@ -388,7 +389,7 @@ class LibraryService:
         except IntegrityError:  # a concurrent create won the race on the unique name
             raise Conflict(f"library {body.name!r} already exists") from None
 
-    def list_libraries(self, principal: Principal, cursor: str | None, limit: int) -> Page[LibraryOut]:
+    def list_libraries(self, principal: Principal, cursor: str | None, limit: int) -> LibraryPage:
         after = storage.decode_cursor(cursor)
         with self.db.read() as session:
             query = select(LibraryRow)
@@ -397,7 +398,7 @@ class LibraryService:
             rows, next_cursor = storage.keyset_page(session, query, LibraryRow.name, after, limit)
             sizes = storage.library_sizes(session, [r.id for r in rows])
             items = [library_out(r, sizes[r.id]) for r in rows]
-        return Page[LibraryOut](items=items, next_cursor=next_cursor)
+        return LibraryPage(items=items, next_cursor=next_cursor)
 
     def get_library(self, name: str) -> LibraryOut:
         with self.db.read() as session:
@@ -949,7 +950,7 @@ class LibraryService:
 
     # ---- events ------------------------------------------------------------------
 
-    def events(self, name: str, cursor: str | None, limit: int) -> Page[EventOut]:
+    def events(self, name: str, cursor: str | None, limit: int) -> EventPage:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
             query = select(EventRow).where(EventRow.library == name)
@@ -964,7 +965,7 @@ class LibraryService:
             EventOut(id=r.id, library=r.library, kind=r.kind, actor=r.actor, detail=r.detail, created_at=r.created_at)  # type: ignore[arg-type]
             for r in rows
         ]
-        return Page[EventOut](items=items, next_cursor=next_cursor)
+        return EventPage(items=items, next_cursor=next_cursor)
 
     # ---- keys --------------------------------------------------------------------
     # A key only ever manages keys within its own role and scope (auth.Principal.covers).

@@ -25,8 +25,13 @@ INLINE_SOLVE_MAX_K = 128  # libraries up to this size are solved on the event lo
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"], responses=ERRORS)
 
 
+# The routes read their bodies themselves, so FastAPI does not see these models: the app adds
+# them to the document's components (app._openapi) and the routes point to them by name.
+BODY_MODELS: tuple[type[BaseModel], ...] = (BridgeRequest, BridgeBatchRequest)
+
+
 def _body_schema(model: type[BaseModel]) -> dict:
-    schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    schema = {"$ref": f"#/components/schemas/{model.__name__}"}
     return {"required": True, "content": {"application/json": {"schema": schema}}}
 
 
@@ -71,7 +76,7 @@ async def bridge(
     response_model=BridgeBatchResponse,
     openapi_extra={"requestBody": _body_schema(BridgeBatchRequest)},
 )
-async def bridges(
+async def bridge_batch(
     name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
 ) -> Response:
     """Up to 64 targets on one library version in one request (MAX_BATCH)."""

@@ -21,7 +21,7 @@ KeyId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated)
-def create(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
+def create_key(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
     key.authorize("admin")
     key.require_covers(body.role, body.libraries)  # the clearer refusal: what a key may manage
     key.authorize("admin", body=body)
@@ -35,7 +35,7 @@ def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
-def revoke(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
+def revoke_key(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
     key.authorize("admin")
     service.revoke_key(key_id, key)
     request.app.state.authenticator.forget()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryUpdate, Page, SourceStats
+from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryPage, LibraryUpdate, SourceStats
 
 from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, ServiceDep
 from ..errors import ERRORS
@@ -18,8 +18,8 @@ def create_library(body: LibraryCreate, service: ServiceDep, key: CurrentKey) ->
     return service.create_library(body, key)
 
 
-@router.get("", response_model=Page[LibraryOut])
-def list_libraries(service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> Page[LibraryOut]:
+@router.get("", response_model=LibraryPage)
+def list_libraries(service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100) -> LibraryPage:
     key.authorize("read")
     return service.list_libraries(key, cursor, limit)
 

@@ -12,11 +12,10 @@ from assetbridge.schemas import (
     ID_PATTERN,
     Contributions,
     ContributionsRemoved,
-    EventOut,
+    EventPage,
     LibraryName,
     MergeRequest,
     MergeResult,
-    Page,
 )
 
 from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
@@ -85,16 +84,16 @@ def merge_libraries(
     return _answer(*service.merge(name, body.sources, key, idempotency_key))
 
 
-@router.get("/events", response_model=Page[EventOut])
-def events(
+@router.get("/events", response_model=EventPage)
+def list_events(
     name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100
-) -> Page[EventOut]:
+) -> EventPage:
     key.authorize("admin", name)
     return service.events(name, cursor, limit)
 
 
 @router.get("/contributions", response_model=Contributions)
-def contributions(name: LibraryName, key_id: KeyIdQuery, service: ServiceDep, key: CurrentKey) -> Contributions:
+def get_contributions(name: LibraryName, key_id: KeyIdQuery, service: ServiceDep, key: CurrentKey) -> Contributions:
     """Everything one key contributed to this library: its own assets, the assets it mixed into,
     the merges and imports it ran, its refused submissions."""
     key.authorize("admin", name)
