@@ -15,8 +15,9 @@ import random
 import ssl
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime
 from typing import Any, Generic, TypeVar
 
 import httpx
@@ -53,6 +54,7 @@ MAX_RETRY_AFTER = 30.0
 
 
 T = TypeVar("T")
+Progress = Callable[[int, int | None], None]
 M = TypeVar("M", bound=BaseModel)
 
 
@@ -73,6 +75,7 @@ class Call(Generic[T]):
     parse: Callable[[httpx.Response], T] = _json
     retry: bool = False
     timeout: float | httpx.Timeout | None = None
+    progress: Progress | None = None  # transfers: called with (bytes done, bytes in all or None)
 
 
 def tensor(value: Any, encoding: Encoding, rank: int) -> Any:
@@ -238,19 +241,35 @@ class _Routes:
         call = Call("POST", f"/v1/libraries/{name}/bridges", json=body, parse=_parse_bridges, timeout=timeout)
         return self._execute(call)
 
-    def export_library(self, name: str) -> bytes:
-        """The library as safetensors bytes."""
-        return self._execute(Call("GET", f"/v1/libraries/{name}/export", parse=lambda r: r.content, retry=True))
+    def export_library(self, name: str, progress: Progress | None = None) -> bytes:
+        """The library as safetensors bytes. progress(done, total) is called as bytes arrive (sync client)."""
+        call = Call("GET", f"/v1/libraries/{name}/export", parse=lambda r: r.content, retry=True, progress=progress)
+        return self._execute(call)
 
     def import_library(
-        self, name: str, data: bytes, force: bool = False, idempotency_key: str | None = None
+        self,
+        name: str,
+        data: bytes,
+        force: bool = False,
+        idempotency_key: str | None = None,
+        progress: Progress | None = None,
     ) -> MergeResult:
-        """Import an exported file exactly once: retried safely under one Idempotency-Key; a file this
-        library already imported is refused (409) unless force."""
+        """Import an exported file exactly once: retried safely under one Idempotency-Key; a file (or
+        another export of the same source version) this library already imported is refused (409)
+        unless force. progress(done, total) is called as bytes leave (sync client)."""
         headers = {"Content-Type": "application/octet-stream", "Idempotency-Key": idempotency_key or uuid.uuid4().hex}
         params = {"force": "true"} if force else None
         path = f"/v1/libraries/{name}/import"
-        call = Call("POST", path, params=params, content=data, headers=headers, retry=True, parse=_model(MergeResult))
+        call = Call(
+            "POST",
+            path,
+            params=params,
+            content=data,
+            headers=headers,
+            retry=True,
+            parse=_model(MergeResult),
+            progress=progress,
+        )
         return self._execute(call)
 
     def merge_libraries(self, name: str, sources: Sequence[str], idempotency_key: str | None = None) -> MergeResult:
@@ -292,8 +311,26 @@ class _Routes:
     def delete_snapshot(self, name: str, snapshot_id: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}/snapshots/{snapshot_id}", parse=_no_content))
 
-    def events(self, name: str, cursor: str | None = None, limit: int = 100) -> EventPage:
+    def events(
+        self,
+        name: str,
+        cursor: str | None = None,
+        limit: int = 100,
+        kinds: Sequence[str] | None = None,
+        actor: str | None = None,
+        since: datetime | None = None,
+        after: int | None = None,
+    ) -> EventPage:
+        """A page of the audit trail, oldest first; kinds, actor, since (time) and after (an event id) filter it."""
         path, params = f"/v1/libraries/{name}/events", _page(cursor, limit)
+        if kinds:
+            params["kind"] = list(kinds)
+        if actor is not None:
+            params["actor"] = actor
+        if since is not None:
+            params["since"] = since.isoformat()
+        if after is not None:
+            params["after"] = after
         return self._execute(Call("GET", path, params=params, retry=True, parse=_model(EventPage)))
 
     # ---- keys and health -----------------------------------------------------------
@@ -331,6 +368,13 @@ def _parse(call: Call[T], response: httpx.Response) -> T:
             detail = response.text
         raise error_for(response.status_code, detail, call.method, call.path, response.headers.get("retry-after"))
     return call.parse(response)
+
+
+def _counted(data: bytes, report: Progress, chunk: int = 1 << 16) -> Iterator[bytes]:
+    report(0, len(data))
+    for start in range(0, len(data), chunk):
+        yield data[start : start + chunk]
+        report(min(start + chunk, len(data)), len(data))
 
 
 class _Base:
@@ -401,11 +445,33 @@ class AssetBridgeClient(_Routes, _Base):
     def _execute(self, call: Call[T]) -> T:
         for attempt in range(self._attempts(call)):
             try:
-                return _parse(call, self._http.request(call.method, call.path, **self._request_args(call)))
+                return _parse(call, self._send(call))
             except (httpx.TransportError, ServerError, RateLimited) as exc:
                 delay = self._retry_delay(call, attempt, exc)
             time.sleep(delay)
         raise AssertionError("unreachable")
+
+    def _send(self, call: Call[Any]) -> httpx.Response:
+        args = self._request_args(call)
+        if call.progress is None:
+            return self._http.request(call.method, call.path, **args)
+        report = call.progress
+        if call.content is not None:  # an upload: the body in chunks, counted as they are sent
+            data = call.content
+            args["content"] = _counted(data, report)
+            args["headers"] = {**(args["headers"] or {}), "Content-Length": str(len(data))}
+            return self._http.request(call.method, call.path, **args)
+        with self._http.stream(call.method, call.path, **args) as response:  # a download
+            total = int(response.headers["content-length"]) if "content-length" in response.headers else None
+            chunks, done = [], 0
+            for chunk in response.iter_bytes():
+                chunks.append(chunk)
+                done += len(chunk)
+                report(done, total)
+            headers = [(k, v) for k, v in response.headers.items() if k.lower() != "content-encoding"]  # decoded
+            return httpx.Response(
+                response.status_code, headers=headers, content=b"".join(chunks), request=response.request
+            )
 
     def close(self) -> None:
         self._http.close()

@@ -178,25 +178,28 @@ class Page(BaseModel, Generic[Item]):
     next_cursor: str | None = None
 
 
+EventKind = Literal[
+    "library_created",
+    "library_updated",
+    "library_deleted",
+    "source_stats_set",
+    "asset_added",
+    "asset_merged",
+    "asset_deleted",
+    "imported",
+    "merged_from",
+    "asset_refused",
+    "contributions_removed",
+    "snapshot_taken",
+    "snapshot_deleted",
+    "restored",
+]
+
+
 class EventOut(BaseModel):
     id: int
     library: str
-    kind: Literal[
-        "library_created",
-        "library_updated",
-        "library_deleted",
-        "source_stats_set",
-        "asset_added",
-        "asset_merged",
-        "asset_deleted",
-        "imported",
-        "merged_from",
-        "asset_refused",
-        "contributions_removed",
-        "snapshot_taken",
-        "snapshot_deleted",
-        "restored",
-    ]
+    kind: EventKind
     actor: str
     detail: dict[str, Any]
     created_at: datetime

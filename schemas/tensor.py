@@ -14,7 +14,7 @@ from __future__ import annotations
 import base64
 import binascii
 import math
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, cast
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, GetJsonSchemaHandler
@@ -104,8 +104,12 @@ class Tensor:
         for _ in range(cls.ndim or 1):
             nested = {"type": "array", "items": nested}
         return {
-            # generate_inner (not handler(), which inlines) so B64Tensor is a component of its own.
-            "anyOf": [nested, handler.generate_json_schema.generate_inner(B64Tensor.__pydantic_core_schema__)],
+            # The generator's generate_inner (handler() would inline it), so B64Tensor is a component of
+            # its own; pydantic's handler type does not declare the generator it carries.
+            "anyOf": [
+                nested,
+                cast(Any, handler).generate_json_schema.generate_inner(B64Tensor.__pydantic_core_schema__),
+            ],
             "title": cls.__name__,
             "description": f"{cls.ndim}-D float tensor: a JSON list or base64 raw little-endian bytes",
         }

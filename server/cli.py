@@ -1,4 +1,5 @@
-"""The `assetbridge` command: serve, db, keys, snapshots, demo.
+"""The `assetbridge` command: serve, db, keys, snapshots, demo, and the fleet commands over
+REST (remote, libraries, library, events: assetbridge.client.cli; docs/cli.md).
 
 Subcommands import what they need lazily, so `assetbridge --help` works with
 only the core installed.
@@ -11,6 +12,11 @@ import os
 import sys
 
 DEFAULT_DATABASE = "sqlite:///./assetbridge.db"
+
+try:  # the fleet commands need httpx (the [cli] extra); without it the others still work
+    from assetbridge.client import cli as fleet
+except ImportError:  # pragma: no cover - depends on the install
+    fleet = None  # type: ignore[assignment]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,11 +55,19 @@ def main(argv: list[str] | None = None) -> int:
 
     keys = commands.add_parser("keys", help="API keys")
     key_commands = keys.add_subparsers(dest="keys_command", required=True)
-    create = key_commands.add_parser("create", help="create a key and print its secret (shown once)")
+    create = key_commands.add_parser(
+        "create",
+        help="create a key and print its secret (shown once): over REST, or straight in the database "
+        "with --database-url (the first admin key)",
+    )
     create.add_argument("--role", choices=["admin", "agent"], required=True)
     create.add_argument("--libraries", default=None, help="comma-separated scope (default: all libraries)")
-    create.add_argument("--database-url", default=None)
+    create.add_argument("--database-url", default=None, help="write the key into this database, not over REST")
+    create.add_argument("-r", "--remote", default=None, help="a remote's name (default: $ASSETBRIDGE_URL)")
+    create.add_argument("--json", action="store_true", help="print JSON for scripts")
     create.set_defaults(run=_keys_create)
+    if fleet is not None:
+        fleet.add_key_commands(key_commands)
 
     snapshots = commands.add_parser("snapshots", help="a library's snapshots on a running server (admin key)")
     snap_commands = snapshots.add_subparsers(dest="snapshots_command", required=True)
@@ -64,11 +78,14 @@ def main(argv: list[str] | None = None) -> int:
         ("delete", "delete snapshot ID of LIBRARY", True),
     ):
         sub = snap_commands.add_parser(name, help=helptext)
-        sub.add_argument("library")
+        sub.add_argument("library", metavar="[REMOTE:]LIBRARY")
         if takes_id:
             sub.add_argument("snapshot_id")
         _remote_options(sub)
         sub.set_defaults(run=_snapshots)
+
+    if fleet is not None:
+        fleet.add_commands(commands)
 
     demo = commands.add_parser(
         "demo", help="run the fleet demo on DigitNav-C (see `assetbridge demo --help`)", add_help=False
@@ -77,44 +94,48 @@ def main(argv: list[str] | None = None) -> int:
     demo.set_defaults(run=_run_demo)
 
     args = parser.parse_args(argv)
-    return int(args.run(args) or 0)
+    handler = args.run
+    if getattr(handler, "__module__", "") == getattr(fleet, "__name__", None):
+        return fleet.run(args, handler)
+    return int(handler(args) or 0)
 
 
 def _remote_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--server", default=None, help="the server's URL (default $ASSETBRIDGE_URL or http://127.0.0.1:8000)"
     )
-    parser.add_argument("--key", default=None, help="an admin API key (default $ASSETBRIDGE_API_KEY)")
-
-
-def _remote_client(args: argparse.Namespace):
-    from assetbridge.client import AssetBridgeClient
-
-    url = args.server or os.environ.get("ASSETBRIDGE_URL") or "http://127.0.0.1:8000"
-    return AssetBridgeClient(url, args.key or os.environ.get("ASSETBRIDGE_API_KEY"), retries=2)
+    parser.add_argument("--key", default=None, help="an admin API key (default $ASSETBRIDGE_KEY)")
 
 
 def _snapshots(args: argparse.Namespace) -> int:
-    import json
+    if fleet is None:
+        return _needs_cli()
+    from assetbridge.client.remotes import Remote
 
-    from assetbridge.client import AssetBridgeError
-
-    try:
-        with _remote_client(args) as client:
+    def command(args: argparse.Namespace):
+        ref = fleet.Remotes().library(args.library)
+        remote = ref.remote
+        if args.server or args.key:  # the older flags name the server directly
+            remote = Remote("given", args.server or remote.url)
+        with fleet.client_for(remote, key=args.key) as client:
             if args.snapshots_command == "create":
-                out = client.create_snapshot(args.library)
+                out = client.create_snapshot(ref.library)
             elif args.snapshots_command == "list":
-                out = client.list_snapshots(args.library)
+                out = client.list_snapshots(ref.library)
             elif args.snapshots_command == "restore":
-                out = client.restore_snapshot(args.library, args.snapshot_id)
+                out = client.restore_snapshot(ref.library, args.snapshot_id)
             else:
-                client.delete_snapshot(args.library, args.snapshot_id)
+                client.delete_snapshot(ref.library, args.snapshot_id)
                 out = {"deleted": args.snapshot_id}
-    except AssetBridgeError as exc:
-        print(f"assetbridge: {exc}", file=sys.stderr)
-        return 1
-    print(json.dumps(_plain(out), indent=2, default=str))
-    return 0
+        return "", _plain(out)
+
+    args.json = True  # snapshots print JSON, as they always have
+    return fleet.run(args, command)
+
+
+def _needs_cli() -> int:
+    print("assetbridge: this command needs the [cli] extra: pip install 'assetbridge[cli]'", file=sys.stderr)
+    return 2
 
 
 def _plain(value):
@@ -190,6 +211,10 @@ def _db(args: argparse.Namespace) -> int:
 
 
 def _keys_create(args: argparse.Namespace) -> int:
+    if args.database_url is None and (args.remote is not None or not os.environ.get("ASSETBRIDGE_DATABASE_URL")):
+        if fleet is None:
+            return _needs_cli()
+        return fleet.run(args, fleet.keys_create)
     from .auth import create_key
     from .db import open_database
     from .schema_version import ensure_schema

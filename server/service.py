@@ -17,10 +17,10 @@ import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
-from sqlalchemy import delete, event, func, select, text
+from sqlalchemy import Select, delete, event, func, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -268,6 +268,16 @@ def submission_hash(body: AssetSubmission) -> str:
     return digest.hexdigest()
 
 
+def _exported_source(provenance: dict) -> tuple[str, str, int] | None:
+    """(deployment, library, version) a file was exported from, when its provenance names all three."""
+    deployment, library, version = (
+        _text(provenance.get("deployment")),
+        _text(provenance.get("library")),
+        _integer(provenance.get("version")),
+    )
+    return (deployment, library, version) if deployment and library and version is not None else None
+
+
 def _text(value) -> str | None:
     return None if value is None else str(value)[:64]
 
@@ -282,6 +292,28 @@ def _integer(value) -> int | None:
 def _hash(kind: str, payload: bytes) -> str:
     """The request hash an Idempotency-Key is bound to: the operation and its body."""
     return hashlib.sha256(kind.encode() + b"\0" + payload).hexdigest()
+
+
+@dataclass(frozen=True)
+class EventFilter:
+    """Which events of a library to list (GET .../events): None is no filter."""
+
+    kinds: list[str] | None = None
+    actor: str | None = None
+    since: datetime | None = None
+    after: int | None = None  # an event id
+
+    def apply(self, query: Select) -> Select:
+        if self.kinds:
+            query = query.where(EventRow.kind.in_(self.kinds))
+        if self.actor is not None:
+            query = query.where(EventRow.actor == self.actor)
+        if self.since is not None:
+            since = self.since if self.since.tzinfo else self.since.replace(tzinfo=UTC)  # naive: UTC
+            query = query.where(EventRow.created_at >= since.astimezone(UTC))
+        if self.after is not None:
+            query = query.where(EventRow.id > self.after)
+        return query
 
 
 class LibraryService:
@@ -726,6 +758,37 @@ class LibraryService:
         }
         return LibraryFile.from_library(library, provenance).encode()
 
+    @staticmethod
+    def _refuse_second_import(
+        session: Session, row: LibraryRow, checksum: str, source: tuple[str, str, int] | None
+    ) -> None:
+        """409 (its message says "already imported") for a file, or a source version, this
+        library has imported before."""
+        earlier = session.scalars(
+            select(ImportRow)
+            .where(ImportRow.library_id == row.id, ImportRow.checksum == checksum)
+            .order_by(ImportRow.id)
+        ).first()
+        what = f"this file (sha256 {checksum[:16]}...)"
+        if earlier is None and source is not None:
+            deployment, library, version = source
+            earlier = session.scalars(
+                select(ImportRow)
+                .where(
+                    ImportRow.library_id == row.id,
+                    ImportRow.deployment == deployment,
+                    ImportRow.exported_library == library,
+                    ImportRow.exported_version == version,
+                )
+                .order_by(ImportRow.id)
+            ).first()
+            what = f"version {version} of library {library!r} of deployment {deployment}"
+        if earlier is not None:
+            raise Conflict(
+                f"{what} was already imported into {row.name!r} at {earlier.created_at.isoformat()} by key "
+                f"{earlier.actor}; importing it again would count its assets twice. Add ?force=true to import it anyway"
+            )
+
     def import_file(
         self, name: str, data: bytes, actor: Principal, idempotency_key: str | None = None, force: bool = False
     ) -> tuple[dict, bool]:
@@ -743,24 +806,17 @@ class LibraryService:
         if exported_from and exported_from != name and _text(origin.get("deployment")) == self.deployment_id():
             # a file of this deployment's own library is a merge by another route: the same rights
             actor.authorize("admin", exported_from)
-        request_hash = _hash("import", checksum.encode())
+        # A file names its source (deployment, library, version); two exports of one version are
+        # the same assets under different export times, so they are one import (a re-run copy).
+        source = _exported_source(origin)
+        request_hash = _hash("import", (repr(source) if source else checksum).encode())
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             replay = self._replay(session, row, idempotency_key, request_hash)
             if replay is not None:
                 return replay, True
             if not force:
-                earlier = session.scalars(
-                    select(ImportRow)
-                    .where(ImportRow.library_id == row.id, ImportRow.checksum == checksum)
-                    .order_by(ImportRow.id)
-                ).first()
-                if earlier is not None:
-                    raise Conflict(
-                        f"this file (sha256 {checksum[:16]}...) was already imported into {name!r} at "
-                        f"{earlier.created_at.isoformat()} by key {earlier.actor}; importing it again would count its "
-                        "assets twice. Add ?force=true to import it anyway"
-                    )
+                self._refuse_second_import(session, row, checksum, source)
             try:
                 incoming.check_fits(row.spec())
             except LibraryFileError as exc:
@@ -950,10 +1006,12 @@ class LibraryService:
 
     # ---- events ------------------------------------------------------------------
 
-    def events(self, name: str, cursor: str | None, limit: int) -> EventPage:
+    def events(self, name: str, cursor: str | None, limit: int, where: EventFilter | None = None) -> EventPage:
         after = storage.decode_cursor(cursor, int)
         with self.db.read() as session:
             query = select(EventRow).where(EventRow.library == name)
+            if where is not None:
+                query = where.apply(query)
             rows, next_cursor = storage.keyset_page(session, query, EventRow.id, after, limit)
             if (
                 not rows

@@ -148,6 +148,8 @@ def test_layers_depend_one_way():
     # to a server through the client; `assetbridge demo` imports the demo inside that command.
     exceptions = {
         ("assetbridge.server.cli", "assetbridge.client"),
+        ("assetbridge.server.cli", "assetbridge.client.cli"),  # the fleet commands
+        ("assetbridge.server.cli", "assetbridge.client.remotes"),
         ("assetbridge.server.cli", "assetbridge.digitnav.fleet"),
     }
     for module, targets in graph.items():

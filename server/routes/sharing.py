@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
@@ -12,6 +13,7 @@ from assetbridge.schemas import (
     ID_PATTERN,
     Contributions,
     ContributionsRemoved,
+    EventKind,
     EventPage,
     LibraryName,
     MergeRequest,
@@ -20,6 +22,7 @@ from assetbridge.schemas import (
 
 from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
 from ..errors import ERRORS, PayloadTooLarge
+from ..service import EventFilter
 
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ERRORS)
 
@@ -86,10 +89,21 @@ def merge_libraries(
 
 @router.get("/events", response_model=EventPage)
 def list_events(
-    name: LibraryName, service: ServiceDep, key: CurrentKey, cursor: Cursor = None, limit: Limit = 100
+    name: LibraryName,
+    service: ServiceDep,
+    key: CurrentKey,
+    cursor: Cursor = None,
+    limit: Limit = 100,
+    kind: Annotated[list[EventKind] | None, Query(description="only these kinds (repeat the parameter)")] = None,
+    actor: Annotated[str | None, Query(pattern=ID_PATTERN, max_length=64, description="only this key id")] = None,
+    since: Annotated[datetime | None, Query(description="only events at or after this time (ISO 8601)")] = None,
+    after: Annotated[
+        int | None, Query(ge=0, description="only events after this event id (to follow the trail)")
+    ] = None,
 ) -> EventPage:
+    """The audit trail in order, oldest first, filtered by kind, actor and time."""
     key.authorize("admin", name)
-    return service.events(name, cursor, limit)
+    return service.events(name, cursor, limit, EventFilter(kinds=kind, actor=actor, since=since, after=after))
 
 
 @router.get("/contributions", response_model=Contributions)

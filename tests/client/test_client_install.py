@@ -38,5 +38,8 @@ def test_client_imports_and_works_with_server_libraries_blocked():
 def test_client_extra_names_no_server_dependency():
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     names = " ".join(extras["client"]).lower()
-    assert "httpx" in names and "torch" in names
+    assert "assetbridge[cli]" in names and "torch" in names
+    cli = " ".join(extras["cli"]).lower()  # the HTTP client and the fleet CLI: no torch, no server
+    assert "httpx" in cli and "torch" not in cli
+    names += " " + cli
     assert not any(s in names for s in ("fastapi", "sqlalchemy", "alembic", "uvicorn", "psycopg"))

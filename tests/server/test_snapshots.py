@@ -185,4 +185,4 @@ def test_the_command_line_takes_lists_restores_and_deletes_snapshots(server, adm
     assert assets(admin, lib_name) == saved
     assert cli("delete", lib_name, snap["id"]).returncode == 0
     missing = cli("restore", lib_name, snap["id"])
-    assert missing.returncode == 1 and "not found" in missing.stderr
+    assert missing.returncode == 6 and "not found" in missing.stderr  # EXIT["not_found"] (docs/cli.md)
