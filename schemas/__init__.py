@@ -3,6 +3,7 @@
 from .asset import AssetOut, AssetPage, AssetSubmission, Moments, SourceStats, SubmitResponse
 from .bridge import MAX_BATCH, BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse
 from .errors import ErrorBody, ErrorItem, SpecMismatch
+from .insight import Activity, ActivityBucket, AssetDetail, AssetMap, MapPoint, Neighbour
 from .keys import KeyCreate, KeyCreated, KeyOut, Role
 from .library import (
     ID_PATTERN,
@@ -29,6 +30,12 @@ from .library import (
 from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
 
 __all__ = [
+    "Activity",
+    "ActivityBucket",
+    "AssetDetail",
+    "AssetMap",
+    "MapPoint",
+    "Neighbour",
     "MAX_BATCH",
     "Admission",
     "Contributions",

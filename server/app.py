@@ -29,7 +29,7 @@ from .auth import Authenticator
 from .db import open_database
 from .errors import RateLimited, ServiceError, Unprocessable
 from .metrics import Metrics
-from .routes import assets, bridge, health, keys, libraries, sharing, snapshots
+from .routes import assets, bridge, health, insight, keys, libraries, sharing, snapshots
 from .schema_version import ensure_schema
 from .service import LibraryService
 from .settings import Settings, settings_from_env
@@ -53,8 +53,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ensure_schema(db.write_engine, settings.database_url)
 
     @asynccontextmanager
-    async def lifespan(_app: FastAPI):
+    async def lifespan(app: FastAPI):
+        counts = app.state.service.bridge_counts
+        counts.start()
         yield
+        counts.stop()
         db.dispose()
 
     app = FastAPIOffline(  # FastAPI whose /docs and /redoc load their scripts from this server
@@ -78,7 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.authenticator = Authenticator(
         db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
     )
-    for module in (libraries, assets, bridge, sharing, snapshots, keys, health):
+    for module in (libraries, assets, bridge, sharing, snapshots, insight, keys, health):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     _install_error_handlers(app, settings)

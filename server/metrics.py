@@ -25,7 +25,7 @@ class Metrics:
             registry=self.registry,
         )
         self.bridges = Counter(
-            "assetbridge_bridges_total", "bridges answered", ["method", "empty"], registry=self.registry
+            "assetbridge_bridges_total", "bridges answered", ["library", "method", "empty"], registry=self.registry
         )
         self.submissions = Counter(
             "assetbridge_submissions_total", "asset submissions", ["action"], registry=self.registry

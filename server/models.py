@@ -219,3 +219,15 @@ class SnapshotRow(Base):
     contributors: Mapped[dict] = mapped_column(JSON)  # asset id -> [contributor key, mixed]
     data: Mapped[bytes] = mapped_column(LargeBinary)  # schemas.library_file encoding
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class BridgeCountRow(Base):
+    """Bridges answered per library and minute, for the console's activity view. Each worker
+    counts in memory and adds its counts here every few seconds (server/insight.py), so the
+    hot path never writes; the library is kept by name, like the events."""
+
+    __tablename__ = "bridge_counts"
+
+    library: Mapped[str] = mapped_column(String(64), primary_key=True)
+    minute: Mapped[datetime] = mapped_column(primary_key=True)
+    bridges: Mapped[int] = mapped_column(BigInteger)

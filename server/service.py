@@ -36,7 +36,10 @@ from assetbridge.core import (
     stats_w2,
 )
 from assetbridge.schemas import (
+    Activity,
     Admission,
+    AssetDetail,
+    AssetMap,
     AssetOut,
     AssetPage,
     AssetSubmission,
@@ -64,7 +67,7 @@ from assetbridge.schemas import (
 )
 from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 
-from . import storage
+from . import insight, storage
 from .auth import Principal, create_key
 from .db import Database
 from .errors import Conflict, NotFound, RateLimited, Unprocessable
@@ -336,6 +339,7 @@ class LibraryService:
         event.listen(db.writer, "after_commit", forget_committed(self.cache))
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
+        self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -896,6 +900,35 @@ class LibraryService:
         for asset in heaviest_first(assets):
             tally[self._submit_locked(session, row, asset, actor, keep_id=True).action] += 1
         return tally
+
+    # ---- the console's views (server/insight.py) -------------------------------------
+
+    def asset_map(self, name: str, distances: bool) -> AssetMap:
+        return insight.asset_map(name, self.cached_library(name), distances)
+
+    def asset_detail(self, name: str, asset_id: str, neighbours: int, principal: Principal) -> AssetDetail:
+        """An asset's provenance; the contributing key and the events only for admin keys."""
+        with self.db.read() as session:
+            library_row = storage.get_library(session, name)
+            row = storage.get_asset(session, library_row, asset_id)
+            library = self.cached_library(name)
+            if all(a.id != asset_id for a in library.assets):  # the cache moved on meanwhile: read this version
+                library = storage.load_library(session, library_row)
+            detail = insight.asset_detail(session, name, library, row, asset_out(row), neighbours)
+        if principal.role != "admin":
+            detail.contributor, detail.events = None, []
+        return detail
+
+    def activity(self, name: str, since: datetime | None, bucket_seconds: int) -> Activity:
+        """since None: the last 24 hours."""
+        now = utcnow()
+        try:
+            self.bridge_counts.flush()  # this worker's latest bridges; other workers' within a few seconds
+        except Exception:  # the database may be down: the query below says so
+            pass
+        with self.db.read() as session:
+            storage.get_library(session, name)
+            return insight.activity(session, name, since or now - timedelta(days=1), bucket_seconds, now)
 
     # ---- snapshots ---------------------------------------------------------------
 

@@ -67,7 +67,8 @@ async def bridge(
         answer = service.answer(library, body)
     else:  # a large library's solve would hold up every other request of this worker
         answer = await run_in_threadpool(service.answer, library, body)
-    metrics.bridges.labels(method=body.method, empty=str(answer.empty).lower()).inc()
+    metrics.bridges.labels(library=name, method=body.method, empty=str(answer.empty).lower()).inc()
+    service.bridge_counts.count(name)
     return Response(answer.model_dump_json(), media_type="application/json")
 
 
@@ -88,5 +89,6 @@ async def bridge_batch(
     else:
         answer = await run_in_threadpool(service.answer_batch, library, body)
     for one in answer.answers:
-        metrics.bridges.labels(method=body.method, empty=str(one.empty).lower()).inc()
+        metrics.bridges.labels(library=name, method=body.method, empty=str(one.empty).lower()).inc()
+    service.bridge_counts.count(name, len(answer.answers))
     return Response(answer.model_dump_json(), media_type="application/json")
