@@ -4,7 +4,7 @@ from .asset import AssetOut, AssetPage, AssetSubmission, Moments, SourceStats, S
 from .bridge import MAX_BATCH, BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse
 from .errors import ErrorBody, ErrorItem, SpecMismatch
 from .insight import Activity, ActivityBucket, AssetDetail, AssetMap, MapPoint, Neighbour
-from .keys import KeyCreate, KeyCreated, KeyOut, Role
+from .keys import KeyCreate, KeyCreated, KeyOut, KeySelf, Role
 from .library import (
     ID_PATTERN,
     LIBRARY_NAME_PATTERN,
@@ -60,6 +60,7 @@ __all__ = [
     "KeyCreate",
     "KeyCreated",
     "KeyOut",
+    "KeySelf",
     "LibraryCreate",
     "LibraryName",
     "LibraryRef",

@@ -28,3 +28,11 @@ class KeyOut(BaseModel):
 
 class KeyCreated(KeyOut):
     key: str = Field(description="the secret; shown only in this answer")
+
+
+class KeySelf(BaseModel):
+    """The key a request came with (GET /v1/keys/me)."""
+
+    id: str
+    role: Role
+    libraries: list[str] | None = Field(description="its scope; null: every library")

@@ -13,11 +13,13 @@ import re
 import sys
 import time
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic.json_schema import models_json_schema
 from sqlalchemy.exc import DBAPIError, OperationalError
@@ -84,6 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (libraries, assets, bridge, sharing, snapshots, insight, keys, health):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    _mount_console(app)
     _install_error_handlers(app, settings)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
@@ -93,6 +96,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         DeadlineMiddleware, seconds=settings.request_deadline_seconds, retry_after=settings.retry_after_seconds
     )
     return app
+
+
+CONSOLE = Path(__file__).with_name("console")
+# The console's policy: its own scripts and styles only, calls only to this server, no frames, no
+# plugins, no inline script or style (the page builds its DOM from text, never from HTML).
+CONSOLE_POLICY = (
+    b"default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; img-src 'self' data:; "
+    b"frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+)
+
+
+def _mount_console(app: FastAPI) -> None:
+    """The operators' console at /console/: static ES modules, no build step, relative URLs."""
+
+    @app.get("/console", include_in_schema=False)
+    async def _console_root() -> RedirectResponse:
+        return RedirectResponse("console/", status_code=307)  # relative: works behind a path prefix
+
+    app.mount("/console", StaticFiles(directory=CONSOLE, html=True), name="console")
 
 
 def _openapi(app: FastAPI) -> dict:
@@ -328,22 +350,25 @@ DOCS_POLICY = (
 
 
 class DocsPolicyMiddleware:
-    """A Content-Security-Policy header on /docs and /redoc (and their static files)."""
+    """Content-Security-Policy headers: the console's strict one on /console, the docs' on /docs
+    and /redoc (and their static files); nosniff on both."""
 
     def __init__(self, app) -> None:
         self.app = app
 
     async def __call__(self, scope, receive, send):
         path = scope.get("path", "") if scope["type"] == "http" else ""
-        if not (path.startswith("/docs") or path.startswith("/redoc") or path.startswith("/static-offline-docs")):
+        if path.startswith("/console"):
+            policy = CONSOLE_POLICY
+        elif path.startswith("/docs") or path.startswith("/redoc") or path.startswith("/static-offline-docs"):
+            policy = DOCS_POLICY
+        else:
             return await self.app(scope, receive, send)
 
         async def with_policy(message):
             if message["type"] == "http.response.start":
-                message = {
-                    **message,
-                    "headers": [*message.get("headers", []), (b"content-security-policy", DOCS_POLICY)],
-                }
+                extra = [(b"content-security-policy", policy), (b"x-content-type-options", b"nosniff")]
+                message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
         await self.app(scope, receive, with_policy)

@@ -11,7 +11,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Request, Response, status
 
-from assetbridge.schemas import ID_PATTERN, KeyCreate, KeyCreated, KeyOut
+from assetbridge.schemas import ID_PATTERN, KeyCreate, KeyCreated, KeyOut, KeySelf
 
 from ..deps import CurrentKey, ServiceDep
 from ..errors import ERRORS
@@ -26,6 +26,12 @@ def create_key(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCrea
     key.require_covers(body.role, body.libraries)  # the clearer refusal: what a key may manage
     key.authorize("admin", body=body)
     return service.create_key(body)
+
+
+@router.get("/me", response_model=KeySelf)
+async def who_am_i(key: CurrentKey) -> KeySelf:
+    """The calling key: its id, role and scope (the console shows who is signed in)."""
+    return KeySelf(id=key.key_id, role=key.role, libraries=sorted(key.libraries) if key.libraries is not None else None)
 
 
 @router.get("", response_model=list[KeyOut])

@@ -57,6 +57,7 @@ MATRIX = [
     ("GET", "/v1/libraries/{name}/snapshots", "admin"),
     ("GET", "/v1/libraries/{name}/snapshots/{snapshot_id}", "admin"),
     ("POST", "/v1/libraries/{name}/snapshots/{snapshot_id}/restore", "admin"),
+    ("GET", "/v1/keys/me", "agent"),
     ("POST", "/v1/keys", "admin"),
     ("GET", "/v1/keys", "admin"),
     ("DELETE", "/v1/keys/{key_id}", "admin"),
@@ -275,6 +276,8 @@ def test_scoped_admin_and_agent_keys_on_every_route_and_every_library_field(serv
                 expected = {g_lib: "ok", a_other: "ok", a_lib: "ok"}  # each sees only its own (checked below)
             elif template == "/v1/libraries":  # creating a library outside the scope
                 expected = {g_lib: 403, a_other: 403, a_lib: 403}
+            elif template == "/v1/keys/me":  # every key may ask who it is
+                expected = {g_lib: "ok", a_other: "ok", a_lib: "ok"}
             elif template == "/v1/keys" and method == "GET":
                 expected = {g_lib: 403, a_other: "ok", a_lib: "ok"}  # each lists only keys it covers
             elif template == "/v1/keys":  # an unscoped key: more than any scoped key holds
