@@ -320,9 +320,13 @@ class _Routes:
         actor: str | None = None,
         since: datetime | None = None,
         after: int | None = None,
+        newest_first: bool = False,
     ) -> EventPage:
-        """A page of the audit trail, oldest first; kinds, actor, since (time) and after (an event id) filter it."""
+        """A page of the audit trail, oldest first (or newest first); kinds, actor, since (time) and
+        after (an event id) filter it."""
         path, params = f"/v1/libraries/{name}/events", _page(cursor, limit)
+        if newest_first:
+            params["order"] = "newest"
         if kinds:
             params["kind"] = list(kinds)
         if actor is not None:

@@ -43,24 +43,33 @@ SUBMISSION_KINDS = ("asset_added", "asset_merged", "asset_refused")
 FLUSH_SECONDS = 5.0
 
 
-def principal_axes(rows: np.ndarray, k: int = 2, iterations: int = 30, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def principal_axes(
+    rows: np.ndarray, k: int = 2, iterations: int = 30, tolerance: float = 1e-4, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """The k leading principal axes of centred rows (n, d) and the variance along each.
 
-    Subspace iteration on rows^T rows with a few extra vectors, then Rayleigh-Ritz; axes come
-    with a fixed sign (the largest coordinate positive) so the picture does not flip between calls."""
+    Subspace iteration on rows^T rows with a few extra vectors, stopped once the leading
+    variances move by less than tolerance (relative), then Rayleigh-Ritz; axes come with a
+    fixed sign (the largest coordinate positive) so the picture does not flip between calls."""
     n, d = rows.shape
-    width = min(d, n, k + 4)
+    width = min(d, n, k + 8)
     if width == 0:
         return np.zeros((d, k)), np.zeros(k)
-    q = np.linalg.qr(np.random.default_rng(seed).standard_normal((d, width)))[0]
+    q = np.linalg.qr(np.random.default_rng(seed).standard_normal((d, width)))[0].astype(rows.dtype)
+    previous = None
     for _ in range(iterations):
-        q = np.linalg.qr(rows.T @ (rows @ q))[0]
-    small = (rows @ q).T @ (rows @ q)
-    values, vectors = np.linalg.eigh(small)
+        z = rows.T @ (rows @ q)
+        norms = np.linalg.norm(z, axis=0)[:k]
+        q = np.linalg.qr(z)[0]
+        if previous is not None and np.all(np.abs(norms - previous) <= tolerance * np.maximum(previous, 1e-300)):
+            break
+        previous = norms
+    projected_q = (rows @ q).astype(np.float64)
+    values, vectors = np.linalg.eigh(projected_q.T @ projected_q)
     order = np.argsort(values)[::-1][:k]
-    axes = q @ vectors[:, order]
+    axes = q.astype(np.float64) @ vectors[:, order]
     for j in range(axes.shape[1]):
-        projected = rows @ axes[:, j]
+        projected = rows @ axes[:, j].astype(rows.dtype)
         if projected.size and projected[np.argmax(np.abs(projected))] < 0:
             axes[:, j] = -axes[:, j]
     variance = np.maximum(values[order], 0.0) / max(n - 1, 1)
@@ -82,7 +91,8 @@ def asset_map(name: str, library: Library, distances: bool) -> AssetMap:
     stats = library.stats_matrix().astype(np.float64)
     mean = stats.mean(axis=0) if k else np.zeros(library.spec.stats_dim)
     centred = stats - mean
-    axes, variance = principal_axes(centred)
+    # float32 for the iteration (the picture needs no more; the stored statistics are float32)
+    axes, variance = principal_axes(centred.astype(np.float32))
     coords = centred @ axes if k else np.zeros((0, 2))
     total = float(np.sum(centred * centred)) / max(k - 1, 1)
     explained = [float(v / total) if total > 0 else 0.0 for v in variance]

@@ -214,6 +214,13 @@ def _insert_asset(
 ) -> AssetRow:
     """A new asset row at the end of the library (its id kept if asked and free). The caller holds the lock."""
     asset_id = asset.id if keep_id and session.get(AssetRow, asset.id) is None else new_asset_id()
+    added = _asset_row(row, asset, asset_id, contributor, mixed, now)
+    session.add(added)
+    return added
+
+
+def _asset_row(row: LibraryRow, asset: Asset, asset_id: str, contributor: str | None, mixed: bool, now) -> AssetRow:
+    """The row of a new asset at the end of the library (not yet added to the session)."""
     added = AssetRow(
         id=asset_id,
         library_id=row.id,
@@ -228,7 +235,6 @@ def _insert_asset(
     )
     added.set_tensors(asset.prompt, asset.stats)
     row.next_seq += 1
-    session.add(added)
     return added
 
 
@@ -305,6 +311,7 @@ class EventFilter:
     actor: str | None = None
     since: datetime | None = None
     after: int | None = None  # an event id
+    newest_first: bool = False
 
     def apply(self, query: Select) -> Select:
         if self.kinds:
@@ -340,6 +347,8 @@ class LibraryService:
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
+        self._maps: OrderedDict[tuple[str, bool], tuple[Library, AssetMap]] = OrderedDict()
+        self._maps_lock = threading.Lock()
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -895,16 +904,78 @@ class LibraryService:
             return response, False
 
     def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
-        """Submit assets heaviest first (stable), each carrying its count, under row's budget."""
+        """Submit assets heaviest first (stable), each carrying its count, under row's budget.
+
+        The decisions and events of _submit_locked one asset at a time (core.budget.merge_target,
+        core.library.merge_into; tests/server/test_parity.py), made in one pass: the statistics
+        are read once and kept current in memory, ids are checked in one query, rows are written
+        by one flush. An import of K assets costs O(K) row writes, not K reads of the library."""
+        incoming = heaviest_first(assets)
+        stored = storage.asset_stats(session, row.id)
+        ids = [asset_id for asset_id, _ in stored]
+        matrix = np.empty((len(stored) + len(incoming), 2 * row.dim), dtype=np.float32)
+        if stored:
+            matrix[: len(stored)] = np.frombuffer(b"".join(s for _, s in stored), dtype="<f4").reshape(len(stored), -1)
+        size = len(stored)
+        taken = storage.taken_asset_ids(session, [a.id for a in incoming])
+        added_here: dict[str, AssetRow] = {}
+        rule = row.spec().merge_rule
         tally = {"added": 0, "merged": 0}
-        for asset in heaviest_first(assets):
-            tally[self._submit_locked(session, row, asset, actor, keep_id=True).action] += 1
+        with session.no_autoflush:
+            for asset in incoming:
+                now = utcnow()
+                row.submissions += asset.count
+                k = merge_target(matrix[:size], row.k_max, asset.stats)
+                if k is None:
+                    target = _asset_row(
+                        row, asset, asset.id if asset.id not in taken else new_asset_id(), actor.key_id, False, now
+                    )
+                    session.add(target)
+                    taken.add(target.id)
+                    added_here[target.id] = target
+                    ids.append(target.id)
+                    matrix[size] = target.stats_array()
+                    size += 1
+                    action = "added"
+                else:
+                    target = added_here.get(ids[k]) or session.get_one(AssetRow, ids[k])
+                    merged = merge_into(target.to_core(), asset, rule)
+                    target.set_tensors(merged.prompt, merged.stats)
+                    target.uncertainty, target.count, target.updated_at = merged.uncertainty, merged.count, now
+                    target.mixed = True
+                    matrix[k] = target.stats_array()
+                    action = "merged"
+                storage.record_event(
+                    session,
+                    row.name,
+                    f"asset_{action}",
+                    actor.key_id,
+                    asset_id=target.id,
+                    count=target.count,
+                    size=size,
+                    version=row.touch(),
+                )
+                tally[action] += 1
+        session.flush()
         return tally
 
     # ---- the console's views (server/insight.py) -------------------------------------
 
     def asset_map(self, name: str, distances: bool) -> AssetMap:
-        return insight.asset_map(name, self.cached_library(name), distances)
+        """The map of the library's current version (kept for the last few libraries drawn)."""
+        library = self.cached_library(name)
+        key = (name, distances)
+        with self._maps_lock:
+            kept = self._maps.get(key)
+            if kept is not None and kept[0] is library:
+                self._maps.move_to_end(key)
+                return kept[1]
+        drawn = insight.asset_map(name, library, distances)
+        with self._maps_lock:
+            self._maps[key] = (library, drawn)
+            while len(self._maps) > 16:
+                self._maps.popitem(last=False)
+        return drawn
 
     def asset_detail(self, name: str, asset_id: str, neighbours: int, principal: Principal) -> AssetDetail:
         """An asset's provenance; the contributing key and the events only for admin keys."""
@@ -1045,7 +1116,8 @@ class LibraryService:
             query = select(EventRow).where(EventRow.library == name)
             if where is not None:
                 query = where.apply(query)
-            rows, next_cursor = storage.keyset_page(session, query, EventRow.id, after, limit)
+            descending = where is not None and where.newest_first
+            rows, next_cursor = storage.keyset_page(session, query, EventRow.id, after, limit, descending)
             if (
                 not rows
                 and after is None

@@ -84,6 +84,15 @@ def asset_stats(session: Session, library_id: int) -> list[tuple[str, bytes]]:
     return [(aid, stats) for aid, stats in session.execute(query)]
 
 
+def taken_asset_ids(session: Session, ids: list[str]) -> set[str]:
+    """Which of these ids some asset (of any library) already has."""
+    taken: set[str] = set()
+    for start in range(0, len(ids), 500):
+        chunk = ids[start : start + 500]
+        taken.update(session.scalars(select(AssetRow.id).where(AssetRow.id.in_(chunk))))
+    return taken
+
+
 def get_asset(session: Session, library: LibraryRow, asset_id: str) -> AssetRow:
     row = session.get(AssetRow, asset_id)
     if row is None or row.library_id != library.id:
@@ -116,13 +125,13 @@ def delete_assets(session: Session, ids: list[str]) -> None:
 
 
 def keyset_page(
-    session: Session, query: Select, key: InstrumentedAttribute, after, limit: int
+    session: Session, query: Select, key: InstrumentedAttribute, after, limit: int, descending: bool = False
 ) -> tuple[list, str | None]:
     """At most limit rows of query after the key value `after` (None: from the start), in key
-    order, and the cursor of the next page (None on the last one)."""
-    query = query.order_by(key).limit(limit + 1)
+    order (descending: newest first), and the cursor of the next page (None on the last one)."""
+    query = query.order_by(key.desc() if descending else key).limit(limit + 1)
     if after is not None:
-        query = query.where(key > after)
+        query = query.where(key < after if descending else key > after)
     rows = list(session.scalars(query))
     if len(rows) <= limit:
         return rows, None

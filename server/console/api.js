@@ -59,13 +59,13 @@ export async function call(method, path, { params, json, body, headers = {}, raw
 
 export const get = (path, params) => call("GET", path, { params });
 
-// Every item of a cursor-paginated list.
-export async function all(path, params = {}, field = "items") {
+// Every item of a cursor-paginated list (pages of `limit`: the asset list takes 5,000 without tensors).
+export async function all(path, params = {}, limit = 500) {
   const items = [];
   let cursor;
   do {
-    const page = await get(path, { ...params, limit: 500, cursor });
-    items.push(...page[field]);
+    const page = await get(path, { ...params, limit, cursor });
+    items.push(...page.items);
     cursor = page.next_cursor;
   } while (cursor);
   return items;

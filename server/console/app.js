@@ -205,7 +205,7 @@ function settingsForm(info) {
 const PAGE = 50;
 
 async function assetsTab(body, info, params, base) {
-  const assets = await all(`${lib(info.name)}/assets`);
+  const assets = await all(`${lib(info.name)}/assets`, {}, 5000);
   const sort = params.get("sort") || "updated_at";
   const dir = params.get("dir") || "desc";
   const agent = params.get("agent") || "";
@@ -303,7 +303,7 @@ function detailText(detail) {
 // ---- bridge explorer -----------------------------------------------------------------------
 
 async function bridgeTab(body, info, params, base) {
-  const assets = await all(`${lib(info.name)}/assets`);
+  const assets = await all(`${lib(info.name)}/assets`, {}, 5000);
   const chosen = params.get("asset") || "";
   const picker = h("select", { id: "bridge-asset", onchange: (e) => go(`${base}/bridge`, { asset: e.target.value }) },
     h("option", { value: "" }, "— paste statistics below —"),
@@ -366,7 +366,7 @@ async function activityTab(body, info, params, base) {
   const chartSince = { minute: 2 * 3600e3, hour: 48 * 3600e3, day: 60 * 86400e3 }[interval] || 48 * 3600e3;
   const [activity, events] = await Promise.all([
     get(`${lib(info.name)}/activity`, { interval, since: new Date(Date.now() - chartSince).toISOString() }),
-    get(`${lib(info.name)}/events`, { kind: kinds, actor: actor || undefined, since: since || undefined, limit: 500 }),
+    get(`${lib(info.name)}/events`, { kind: kinds, actor: actor || undefined, since: since || undefined, limit: 500, order: "newest" }),
   ]);
   const state = { interval, kind: kinds, actor, since };
   const to = (changes) => go(`${base}/activity`, { ...state, ...changes });
@@ -379,7 +379,7 @@ async function activityTab(body, info, params, base) {
       h("span", { class: "legend" }, h("span", { class: "added" }), "added", h("span", { class: "merged" }), "merged",
         h("span", { class: "refused" }), "refused", h("span", { class: "bridges" }), "bridges")),
     activityChart(activity),
-    h("h2", {}, "Audit trail"),
+    h("h2", {}, "Audit trail (newest first)"),
     h("form", { class: "row", id: "event-filters", onsubmit: (e) => {
       e.preventDefault();
       to({ kind: [...kindBox.selectedOptions].map((o) => o.value), actor: e.target.querySelector("#actor-filter").value,
@@ -393,7 +393,7 @@ async function activityTab(body, info, params, base) {
       { label: "kind", value: (e) => e.kind }, { label: "actor", value: (e) => e.actor },
       { label: "detail", value: (e) => h("code", { class: "wrap" }, detailText(e.detail)) },
     ], events.items, { id: "events" }),
-    events.next_cursor ? h("p", { class: "muted" }, "The first 500 matching events; narrow the filters to see others.") : null);
+    events.next_cursor ? h("p", { class: "muted" }, "The newest 500 matching events; narrow the filters to see older ones.") : null);
 }
 
 function activityChart(activity) {

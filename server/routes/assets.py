@@ -9,13 +9,17 @@ from fastapi.responses import JSONResponse
 
 from assetbridge.schemas import ID_PATTERN, AssetOut, AssetPage, AssetSubmission, LibraryName, SubmitResponse
 
-from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, Limit, MetricsDep, ServiceDep
-from ..errors import ERRORS
+from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, MetricsDep, ServiceDep
+from ..errors import ERRORS, Unprocessable
 
 router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"], responses=ERRORS)
 
 AssetId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 Include = Annotated[Literal["tensors"] | None, Query(description="include=tensors adds prompt, mean and std")]
+MAX_PAGE_WITH_TENSORS = 500
+AssetLimit = Annotated[
+    int, Query(ge=1, le=5000, description=f"page size: up to 5,000, or {MAX_PAGE_WITH_TENSORS} with include=tensors")
+]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SubmitResponse)
@@ -43,11 +47,17 @@ def list_assets(
     service: ServiceDep,
     key: CurrentKey,
     cursor: Cursor = None,
-    limit: Limit = 100,
+    limit: AssetLimit = 100,
     include: Include = None,
     encoding: EncodingQuery = "b64",
 ) -> AssetPage:
     key.authorize("read", name)
+    if include == "tensors" and limit > MAX_PAGE_WITH_TENSORS:
+        raise Unprocessable(
+            f"at most {MAX_PAGE_WITH_TENSORS} assets per page with include=tensors",
+            ("query", "limit"),
+            "less_than_equal",
+        )
     return service.list_assets(name, cursor, limit, include == "tensors", encoding)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
@@ -100,10 +100,14 @@ def list_events(
     after: Annotated[
         int | None, Query(ge=0, description="only events after this event id (to follow the trail)")
     ] = None,
+    order: Annotated[
+        Literal["oldest", "newest"], Query(description="oldest first (default) or newest first")
+    ] = "oldest",
 ) -> EventPage:
-    """The audit trail in order, oldest first, filtered by kind, actor and time."""
+    """The audit trail, oldest or newest first, filtered by kind, actor and time."""
     key.authorize("admin", name)
-    return service.events(name, cursor, limit, EventFilter(kinds=kind, actor=actor, since=since, after=after))
+    where = EventFilter(kinds=kind, actor=actor, since=since, after=after, newest_first=order == "newest")
+    return service.events(name, cursor, limit, where)
 
 
 @router.get("/contributions", response_model=Contributions)

@@ -118,3 +118,26 @@ def test_activity_counts_submissions_and_bridges(server, admin, lib_name, rng):
     with server.client(None) as anon:
         text = anon.get("/metrics").text
     assert f'assetbridge_bridges_total{{empty="false",library="{lib_name}",method="exact"}} 5.0' in text
+
+
+def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
+    make_library(admin, lib_name, k_max=40)
+    for _ in range(30):
+        admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng))
+    oldest = admin.get(f"/v1/libraries/{lib_name}/events", params={"limit": 500}).json()["items"]
+    newest, cursor = [], None
+    while True:
+        params = {"limit": 7, "order": "newest", **({"cursor": cursor} if cursor else {})}
+        page = admin.get(f"/v1/libraries/{lib_name}/events", params=params).json()
+        newest += page["items"]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+    assert [e["id"] for e in newest] == [e["id"] for e in reversed(oldest)]
+    bad = admin.get(f"/v1/libraries/{lib_name}/events", params={"order": "sideways"})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "order"]
+    page = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json()
+    assert len(page["items"]) == 30 and page["next_cursor"] is None
+    refused = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 501, "include": "tensors"})
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["query", "limit"]
+    assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5001}).status_code == 422

@@ -73,7 +73,10 @@ def visit(driver, url: str, timeout: float = 10.0) -> None:
         driver.execute_script("if (document.body) delete document.body.dataset.view")
     except Exception:  # no page yet
         pass
-    driver.get(url)
+    if driver.current_url == url:  # the same hash draws nothing anew: reload
+        driver.refresh()
+    else:
+        driver.get(url)
     fragment = url.partition("#")[2]
     wait_for(driver, lambda d: rendered(d) == "#" + fragment, timeout, f"{url} to render")
 
