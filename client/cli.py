@@ -344,21 +344,24 @@ def _library_export(args: argparse.Namespace) -> tuple[str, Any]:
     return human, info
 
 
-def file_summary(data: bytes) -> dict[str, Any]:
+def file_summary(data: bytes, check: bool = False) -> dict[str, Any]:
+    """What a library file holds, from its header (check: decode and validate it all first)."""
     from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 
     try:
-        parsed = LibraryFile.decode(data)
+        if check:
+            LibraryFile.decode(data)
+        spec, size, provenance = LibraryFile.peek(data)
     except LibraryFileError as exc:
         raise CommandError(f"not a library file: {exc}", "invalid") from None
     return {
         "sha256": hashlib.sha256(data).hexdigest(),
         "bytes": len(data),
-        "size": parsed.size,
-        "version": parsed.provenance.get("version"),
-        "library": parsed.provenance.get("library"),
-        "deployment": parsed.provenance.get("deployment"),
-        "spec": parsed.spec.as_dict(),
+        "size": size,
+        "version": provenance.get("version"),
+        "library": provenance.get("library"),
+        "deployment": provenance.get("deployment"),
+        "spec": spec.as_dict(),
     }
 
 
@@ -384,7 +387,7 @@ def _ensure_library(client: AssetBridgeClient, ref: LibraryRef, spec: dict[str, 
 def _library_import(args: argparse.Namespace) -> tuple[str, Any]:
     ref = Remotes().library(args.ref)
     data = _read_file(args.file)
-    info = file_summary(data)
+    info = file_summary(data, check=True)  # a local file: say what is wrong with it before sending it
     with client_for(ref.remote) as client:
         _, created = _ensure_library(client, ref, info["spec"], args.create)
         result = upload(client, ref.library, data, str(ref), force=args.force)

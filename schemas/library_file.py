@@ -125,6 +125,19 @@ class LibraryFile:
             "provenance": json.dumps(self.provenance, sort_keys=True, default=str),
         }
 
+    @staticmethod
+    def peek(data: bytes) -> tuple[LibrarySpec, int, dict[str, Any]]:
+        """(spec, number of assets, provenance) from the file's header alone: no tensor is read
+        and nothing is checked beyond the header (decode does that; the server decodes on import)."""
+        metadata = _read_metadata(data)
+        try:
+            spec = LibrarySpec(**json.loads(metadata["spec"]))
+            size = len(json.loads(metadata["asset_ids"]))
+            provenance = json.loads(metadata.get("provenance", "{}"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LibraryFileError(f"bad metadata: {exc}") from None
+        return spec, size, provenance if isinstance(provenance, dict) else {}
+
     @classmethod
     def decode(cls, data: bytes) -> LibraryFile:
         """Parse and validate a library file; raise LibraryFileError saying what is wrong."""

@@ -1,10 +1,11 @@
 """What the console shows beyond the CRUD routes: the asset map, an asset's provenance, activity.
 
-The map is classical MDS on the W2 distances between the assets' statistics. For diagonal
-Gaussians W2 is the Euclidean distance between [mean; std] rows (core.distance), and classical
-MDS on Euclidean distances is PCA of the centred rows, so the map is the rows' projection on
-their two leading principal axes (computed by subspace iteration: O(K C) per step, no K x K or
-2C x 2C matrix). The source statistics are projected on the same axes.
+The map and the neighbours read the statistics without the prompts (storage.summary). The map
+is classical MDS on the W2 distances between the assets' statistics. For diagonal Gaussians W2
+is the Euclidean distance between [mean; std] rows (core.distance), and classical MDS on
+Euclidean distances is PCA of the centred rows, so the map is the rows' projection on their two
+leading principal axes (computed by subspace iteration: O(K C) per step, no K x K or 2C x 2C
+matrix). The source statistics are projected on the same axes.
 
 Bridges per library and minute are counted in memory by each worker (BridgeCounter) and added
 to the bridge_counts table every few seconds, so a bridge never waits on a write.
@@ -22,7 +23,6 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Library
 from assetbridge.schemas import (
     Activity,
     ActivityBucket,
@@ -37,6 +37,7 @@ from assetbridge.schemas.insight import MAP_DISTANCES_MAX_K, MAX_BUCKETS
 from .db import Database
 from .errors import Unprocessable
 from .models import BridgeCountRow, EventRow
+from .storage import Summary
 
 log = logging.getLogger("assetbridge.server")
 SUBMISSION_KINDS = ("asset_added", "asset_merged", "asset_refused")
@@ -79,7 +80,7 @@ def principal_axes(
     return axes, variance
 
 
-def asset_map(name: str, library: Library, distances: bool) -> AssetMap:
+def asset_map(name: str, library: Summary, distances: bool) -> AssetMap:
     k = library.size
     if distances and k > MAP_DISTANCES_MAX_K:
         raise Unprocessable(
@@ -88,8 +89,8 @@ def asset_map(name: str, library: Library, distances: bool) -> AssetMap:
             ("query", "distances"),
             "too_large",
         )
-    stats = library.stats_matrix().astype(np.float64)
-    mean = stats.mean(axis=0) if k else np.zeros(library.spec.stats_dim)
+    stats = library.stats.astype(np.float64)
+    mean = stats.mean(axis=0) if k else np.zeros(stats.shape[1])
     centred = stats - mean
     # float32 for the iteration (the picture needs no more; the stored statistics are float32)
     axes, variance = principal_axes(centred.astype(np.float32))
@@ -109,10 +110,10 @@ def asset_map(name: str, library: Library, distances: bool) -> AssetMap:
     return AssetMap(
         library=name,
         version=library.version,
-        ids=[a.id for a in library.assets],
-        agent_ids=[a.agent_id for a in library.assets],
-        counts=[a.count for a in library.assets],
-        uncertainty=[a.uncertainty for a in library.assets],
+        ids=library.ids,
+        agent_ids=library.agent_ids,
+        counts=library.counts,
+        uncertainty=library.uncertainty,
         x=coords[:, 0].tolist(),
         y=coords[:, 1].tolist(),
         explained=explained,
@@ -121,18 +122,18 @@ def asset_map(name: str, library: Library, distances: bool) -> AssetMap:
     )
 
 
-def neighbours(library: Library, asset_id: str, count: int) -> tuple[list[Neighbour], float | None]:
-    """The count nearest assets to asset_id in W2 (row blocks: O(K C)), and its W2 from the source."""
-    stats = library.stats_matrix()
-    index = next(i for i, a in enumerate(library.assets) if a.id == asset_id)
-    row = stats[index].astype(np.float64)
-    w2 = np.sqrt(np.maximum(np.sum((stats.astype(np.float64) - row) ** 2, axis=1), 0.0))
+def neighbours(library: Summary, asset_id: str, count: int) -> tuple[list[Neighbour], float | None]:
+    """The count nearest assets to asset_id in W2 (O(K C)), and its W2 from the source."""
+    index = library.ids.index(asset_id)
+    row = library.stats[index].astype(np.float64)
+    w2 = np.empty(library.size)
+    for start in range(0, library.size, 512):  # row blocks: no K x 2C float64 copy
+        diff = library.stats[start : start + 512].astype(np.float64) - row
+        w2[start : start + 512] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     w2[index] = np.inf
     nearest = np.argsort(w2, kind="stable")[: min(count, max(library.size - 1, 0))]
     found = [
-        Neighbour(
-            id=library.assets[i].id, w2=float(w2[i]), count=library.assets[i].count, agent_id=library.assets[i].agent_id
-        )
+        Neighbour(id=library.ids[i], w2=float(w2[i]), count=library.counts[i], agent_id=library.agent_ids[i])
         for i in nearest
     ]
     source_w2 = None
@@ -155,7 +156,7 @@ def asset_events(session: Session, name: str, asset_id: str, limit: int = 100) -
     ]
 
 
-def asset_detail(session: Session, name: str, library: Library, row, asset_out, count: int) -> AssetDetail:
+def asset_detail(session: Session, name: str, library: Summary, row, asset_out, count: int) -> AssetDetail:
     found, source_w2 = neighbours(library, row.id, count)
     return AssetDetail(
         asset=asset_out,

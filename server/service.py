@@ -22,7 +22,7 @@ from datetime import UTC, datetime, timedelta
 import numpy as np
 from sqlalchemy import Select, delete, event, func, select, text
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from assetbridge.core import (
     Asset,
@@ -347,7 +347,7 @@ class LibraryService:
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
-        self._maps: OrderedDict[tuple[str, bool], tuple[Library, AssetMap]] = OrderedDict()
+        self._maps: OrderedDict[tuple[str, bool], tuple[tuple[int, int], AssetMap]] = OrderedDict()
         self._maps_lock = threading.Lock()
 
     def deployment_id(self) -> str:
@@ -645,6 +645,8 @@ class LibraryService:
         with self.db.read() as session:
             row = storage.get_library(session, name)
             query = select(AssetRow).where(AssetRow.library_id == row.id)
+            if not tensors:  # the metadata only: a page of 5,000 assets would otherwise read every prompt
+                query = query.options(defer(AssetRow.prompt), defer(AssetRow.stats))
             rows, next_cursor = storage.keyset_page(session, query, AssetRow.seq, after, limit)
         return AssetPage(
             items=[asset_out(r, tensors, encoding) for r in rows],
@@ -963,16 +965,18 @@ class LibraryService:
 
     def asset_map(self, name: str, distances: bool) -> AssetMap:
         """The map of the library's current version (kept for the last few libraries drawn)."""
-        library = self.cached_library(name)
-        key = (name, distances)
-        with self._maps_lock:
-            kept = self._maps.get(key)
-            if kept is not None and kept[0] is library:
-                self._maps.move_to_end(key)
-                return kept[1]
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            key, current = (name, distances), (row.id, row.version)
+            with self._maps_lock:
+                kept = self._maps.get(key)
+                if kept is not None and kept[0] == current:
+                    self._maps.move_to_end(key)
+                    return kept[1]
+            library = storage.summary(session, row)
         drawn = insight.asset_map(name, library, distances)
         with self._maps_lock:
-            self._maps[key] = (library, drawn)
+            self._maps[key] = (current, drawn)
             while len(self._maps) > 16:
                 self._maps.popitem(last=False)
         return drawn
@@ -982,9 +986,7 @@ class LibraryService:
         with self.db.read() as session:
             library_row = storage.get_library(session, name)
             row = storage.get_asset(session, library_row, asset_id)
-            library = self.cached_library(name)
-            if all(a.id != asset_id for a in library.assets):  # the cache moved on meanwhile: read this version
-                library = storage.load_library(session, library_row)
+            library = storage.summary(session, library_row)
             detail = insight.asset_detail(session, name, library, row, asset_out(row), neighbours)
         if principal.role != "admin":
             detail.contributor, detail.events = None, []

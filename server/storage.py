@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import base64
 import binascii
+from dataclasses import dataclass
 
+import numpy as np
 from sqlalchemy import Engine, Select, delete, func, select
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import InstrumentedAttribute, Session
@@ -82,6 +84,42 @@ def asset_stats(session: Session, library_id: int) -> list[tuple[str, bytes]]:
     """(id, stats bytes) in insertion order, without loading prompts."""
     query = select(AssetRow.id, AssetRow.stats).where(AssetRow.library_id == library_id).order_by(AssetRow.seq)
     return [(aid, stats) for aid, stats in session.execute(query)]
+
+
+@dataclass(frozen=True)
+class Summary:
+    """A library without its prompts: what the console's map and neighbours need."""
+
+    version: int
+    ids: list[str]
+    stats: np.ndarray  # (K, 2C) float32
+    counts: list[int]
+    uncertainty: list[float]
+    agent_ids: list[str | None]
+    source_stats: np.ndarray | None  # (M, 2C)
+
+    @property
+    def size(self) -> int:
+        return len(self.ids)
+
+
+def summary(session: Session, row: LibraryRow) -> Summary:
+    query = (
+        select(AssetRow.id, AssetRow.stats, AssetRow.count, AssetRow.uncertainty, AssetRow.agent_id)
+        .where(AssetRow.library_id == row.id)
+        .order_by(AssetRow.seq)
+    )
+    found = session.execute(query).all()
+    stats = np.frombuffer(b"".join(r.stats for r in found), dtype="<f4").reshape(len(found), 2 * row.dim)
+    return Summary(
+        version=row.version,
+        ids=[r.id for r in found],
+        stats=stats,
+        counts=[r.count for r in found],
+        uncertainty=[r.uncertainty for r in found],
+        agent_ids=[r.agent_id for r in found],
+        source_stats=row.source_matrix(),
+    )
 
 
 def taken_asset_ids(session: Session, ids: list[str]) -> set[str]:

@@ -10,7 +10,20 @@ import pytest
 from assetbridge.core import Library, LibrarySpec, pairwise_w2
 from assetbridge.server.errors import Unprocessable
 from assetbridge.server.insight import asset_map, principal_axes
+from assetbridge.server.storage import Summary
 from tests.support.bodies import DIM, asset_body, decode, make_library
+
+
+def summary_of(library: Library) -> Summary:
+    return Summary(
+        version=library.version,
+        ids=[a.id for a in library.assets],
+        stats=library.stats_matrix(),
+        counts=[a.count for a in library.assets],
+        uncertainty=[a.uncertainty for a in library.assets],
+        agent_ids=[a.agent_id for a in library.assets],
+        source_stats=library.source_stats,
+    )
 
 
 def _stats(admin, name) -> tuple[list[str], np.ndarray]:
@@ -51,7 +64,7 @@ def test_principal_axes_handle_tiny_and_flat_libraries():
     assert axes.shape == (6, 2) and np.all(variance == 0)
     axes, variance = principal_axes(np.zeros((0, 6)))
     assert axes.shape == (6, 2)
-    empty = asset_map("x", Library(LibrarySpec(dim=3, prompt_len=1)), distances=True)
+    empty = asset_map("x", summary_of(Library(LibrarySpec(dim=3, prompt_len=1))), distances=True)
     assert empty.ids == [] and empty.distances == []
 
 
@@ -62,9 +75,9 @@ def test_the_distance_matrix_is_refused_for_large_libraries():
     for _ in range(1025):
         library.submit(rng.normal(size=(1, 2)), np.r_[rng.normal(size=2), rng.uniform(0.5, 1, size=2)], 0.1)
     with pytest.raises(Unprocessable) as refused:
-        asset_map("big", library, distances=True)
+        asset_map("big", summary_of(library), distances=True)
     assert refused.value.loc == ("query", "distances")
-    assert len(asset_map("big", library, distances=False).x) == 1025
+    assert len(asset_map("big", summary_of(library), distances=False).x) == 1025
 
 
 def test_an_assets_detail_names_its_neighbours_contributor_and_events(server, admin, lib_name, rng):
