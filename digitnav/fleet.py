@@ -123,7 +123,7 @@ def main(argv=None) -> int:
         report = _write_report(args, runs, info, shared)
         _print_summary(runs, info, report, shared)
         admin.close()
-        print(f"\nserver: {url}   docs: {url}/docs   admin key: {admin_key}")
+        print(f"\nserver: {url}   console: {url}/console/   docs: {url}/docs   admin key: {admin_key}")
         print(f"library: curl -H 'Authorization: Bearer {admin_key}' {url}/v1/libraries/{LIBRARY}")
         if not args.no_wait and sys.stdin.isatty():
             print("the server keeps running for you to look around; press Ctrl-C to stop it")
