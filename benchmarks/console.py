@@ -105,6 +105,7 @@ def time_pages(driver, url: str, repeats: int) -> dict[str, dict[str, float]]:
         "bridge explorer": f"#/library/fleet-4096/bridge?asset={first}",
         "activity": "#/library/fleet-4096/activity",
         "export / import / merge": "#/library/fleet-4096/transfer",
+        "snapshots": "#/library/fleet-4096/snapshots",
     }
     out = {}
     for name, view in views.items():
@@ -133,6 +134,7 @@ def screenshots(driver, url: str) -> list[str]:
         "bridge": f"#/library/camera-5/bridge?asset={first}",
         "activity": "#/library/camera-5/activity?interval=minute",
         "transfer": "#/library/camera-5/transfer",
+        "snapshots": "#/library/camera-5/snapshots",
         "keys": "#/keys",
     }
     written = []

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
-from sqlalchemy import Select, delete, event, func, select, text
+from sqlalchemy import Select, delete, event, func, insert, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
@@ -910,8 +910,9 @@ class LibraryService:
 
         The decisions and events of _submit_locked one asset at a time (core.budget.merge_target,
         core.library.merge_into; tests/server/test_parity.py), made in one pass: the statistics
-        are read once and kept current in memory, ids are checked in one query, rows are written
-        by one flush. An import of K assets costs O(K) row writes, not K reads of the library."""
+        are read once and kept current in memory, ids are checked in one query, and the new
+        assets and the events are written by one bulk INSERT each. An import of K assets costs
+        O(K) row writes, not K reads of the library."""
         incoming = heaviest_first(assets)
         stored = storage.asset_stats(session, row.id)
         ids = [asset_id for asset_id, _ in stored]
@@ -920,7 +921,8 @@ class LibraryService:
             matrix[: len(stored)] = np.frombuffer(b"".join(s for _, s in stored), dtype="<f4").reshape(len(stored), -1)
         size = len(stored)
         taken = storage.taken_asset_ids(session, [a.id for a in incoming])
-        added_here: dict[str, AssetRow] = {}
+        added_here: dict[str, AssetRow] = {}  # new rows, kept out of the session until the bulk insert
+        events: list[dict] = []
         rule = row.spec().merge_rule
         tally = {"added": 0, "merged": 0}
         with session.no_autoflush:
@@ -932,7 +934,6 @@ class LibraryService:
                     target = _asset_row(
                         row, asset, asset.id if asset.id not in taken else new_asset_id(), actor.key_id, False, now
                     )
-                    session.add(target)
                     taken.add(target.id)
                     added_here[target.id] = target
                     ids.append(target.id)
@@ -947,18 +948,23 @@ class LibraryService:
                     target.mixed = True
                     matrix[k] = target.stats_array()
                     action = "merged"
-                storage.record_event(
-                    session,
-                    row.name,
-                    f"asset_{action}",
-                    actor.key_id,
-                    asset_id=target.id,
-                    count=target.count,
-                    size=size,
-                    version=row.touch(),
+                detail = {"asset_id": target.id, "count": target.count, "size": size, "version": row.touch()}
+                events.append(
+                    {
+                        "library": row.name,
+                        "kind": f"asset_{action}",
+                        "actor": actor.key_id,
+                        "detail": detail,
+                        "created_at": now,
+                    }
                 )
                 tally[action] += 1
-        session.flush()
+        session.flush()  # the merges into stored assets
+        if added_here:
+            columns = [c.key for c in AssetRow.__table__.columns]
+            session.execute(insert(AssetRow), [{c: getattr(r, c) for c in columns} for r in added_here.values()])
+        if events:
+            session.execute(insert(EventRow), events)
         return tally
 
     # ---- the console's views (server/insight.py) -------------------------------------

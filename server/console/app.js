@@ -303,11 +303,8 @@ function detailText(detail) {
 // ---- bridge explorer -----------------------------------------------------------------------
 
 async function bridgeTab(body, info, params, base) {
-  const assets = await all(`${lib(info.name)}/assets`, {}, 5000);
   const chosen = params.get("asset") || "";
-  const picker = h("select", { id: "bridge-asset", onchange: (e) => go(`${base}/bridge`, { asset: e.target.value }) },
-    h("option", { value: "" }, "— paste statistics below —"),
-    assets.map((a) => h("option", { value: a.id, selected: a.id === chosen ? true : null }, `${a.id.slice(0, 12)} (count ${a.count}, ${a.agent_id ?? "no agent"})`)));
+  const picker = h("input", { type: "text", id: "bridge-asset", value: chosen, size: 40, placeholder: "an asset id (or pick one on the map)" });
   const pasted = h("textarea", { id: "bridge-target", placeholder: '{"mean": [...], "std": [...]} (C numbers each)' });
   const out = h("div", { id: "bridge-result" });
   const run = async () => {
@@ -320,13 +317,14 @@ async function bridgeTab(body, info, params, base) {
     try {
       const [exact, paper] = await Promise.all(["exact", "paper"].map((method) =>
         call("POST", `${lib(info.name)}/bridge`, { json: { mean: target.mean, std: target.std, method, encoding: "list" } })));
-      showBridge(out, assets, exact, paper);
+      await showBridge(out, info, exact, paper);
     } catch (error) {
       banner(error.message);
     }
   };
   mount(body, h("div", { class: "card" },
-    h("div", { class: "row" }, h("label", { for: "bridge-asset" }, "target: an asset's statistics"), picker),
+    h("form", { class: "row", onsubmit: (e) => { e.preventDefault(); go(`${base}/bridge`, { asset: picker.value.trim() }); } },
+      h("label", { for: "bridge-asset" }, "target: an asset's statistics"), picker, h("button", { type: "submit", class: "plain" }, "Use")),
     pasted, h("div", { class: "row" }, h("button", { id: "bridge-run", onclick: run }, "Bridge (exact and paper)"))), out);
   if (chosen) {
     const a = await get(`${lib(info.name)}/assets/${encodeURIComponent(chosen)}`, { include: "tensors", encoding: "list" });
@@ -335,10 +333,15 @@ async function bridgeTab(body, info, params, base) {
   }
 }
 
-function showBridge(out, assets, exact, paper) {
+const SHOWN_WEIGHTS = 20;
+
+async function showBridge(out, info, exact, paper) {
   const ids = [...new Set([...Object.keys(exact.weights), ...Object.keys(paper.weights)])];
   ids.sort((a, b) => (exact.weights[b] || 0) - (exact.weights[a] || 0));
-  const agentOf = Object.fromEntries(assets.map((a) => [a.id, a.agent_id]));
+  const shown = ids.slice(0, SHOWN_WEIGHTS);
+  // the agents behind the heaviest weights, one small read each (a library may hold thousands)
+  const assets = await Promise.all(shown.map((id) => get(`${lib(info.name)}/assets/${encodeURIComponent(id)}`).catch(() => null)));
+  const agentOf = Object.fromEntries(assets.filter(Boolean).map((a) => [a.id, a.agent_id]));
   mount(out, h("div", { class: "card" },
     h("div", { class: "grid" },
       [["exact", exact], ["paper", paper]].map(([label, b]) => h("div", { class: "stat" },
@@ -349,7 +352,8 @@ function showBridge(out, assets, exact, paper) {
       { label: "agent", value: (id) => h("span", { class: "agent wrap" }, agentOf[id] ?? "") },
       { label: "exact weight", num: true, value: (id) => num(exact.weights[id] || 0) },
       { label: "paper weight", num: true, value: (id) => num(paper.weights[id] || 0) },
-    ], ids, { id: "weights" })));
+    ], shown, { id: "weights" }),
+    ids.length > shown.length ? h("p", { class: "muted" }, `${ids.length - shown.length} more assets with smaller weights.`) : null));
 }
 
 // ---- activity ----------------------------------------------------------------------------
