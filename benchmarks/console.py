@@ -81,21 +81,15 @@ def seed_camera(admin: httpx.Client, rng) -> None:
         ).raise_for_status()
 
 
-def sign_in(driver, url: str) -> None:
-    browser.visit(driver, url + "/console/#/libraries")
-    driver.execute_script("sessionStorage.clear()")
-    driver.refresh()
-    browser.settle(driver)
-    driver.find_element("id", "key").send_keys(KEY)
-    driver.find_element("css selector", "#signin button").click()
-    browser.wait_for(driver, lambda d: d.find_elements("id", "signed-in"))
-    browser.settle(driver)
+def first_asset(url: str, library: str) -> str:
+    page = httpx.get(
+        f"{url}/v1/libraries/{library}/assets", params={"limit": 1}, headers={"Authorization": f"Bearer {KEY}"}
+    )
+    return page.json()["items"][0]["id"]
 
 
 def time_pages(driver, url: str, repeats: int) -> dict[str, dict[str, float]]:
-    first = httpx.get(
-        f"{url}/v1/libraries/fleet-4096/assets", params={"limit": 1}, headers={"Authorization": f"Bearer {KEY}"}
-    ).json()["items"][0]["id"]
+    first = first_asset(url, "fleet-4096")
     views = {
         "libraries": "#/libraries",
         "overview": "#/library/fleet-4096",
@@ -123,9 +117,7 @@ def time_pages(driver, url: str, repeats: int) -> dict[str, dict[str, float]]:
 
 def screenshots(driver, url: str) -> list[str]:
     SHOTS.mkdir(parents=True, exist_ok=True)
-    first = httpx.get(
-        f"{url}/v1/libraries/camera-5/assets", params={"limit": 1}, headers={"Authorization": f"Bearer {KEY}"}
-    ).json()["items"][0]["id"]
+    first = first_asset(url, "camera-5")
     pages = {
         "libraries": "#/libraries",
         "overview": "#/library/camera-5",
@@ -203,7 +195,7 @@ def main() -> int:
                 seed_camera(admin, rng)
             print(f"library file: {len(data) / 2**20:.1f} MiB for {args.k} assets")
             driver = browser.chromium(1360, 900)
-            sign_in(driver, url_a)
+            browser.sign_in(driver, url_a, KEY)
             shots = screenshots(driver, url_a)
             print(f"screenshots: {', '.join(shots)} in {SHOTS.relative_to(ROOT)}")
             pages = time_pages(driver, url_a, args.repeats)
@@ -238,6 +230,16 @@ def main() -> int:
         f"`assetbridge library copy a:fleet-4096 b:NEW --create` from that server to one on PostgreSQL, a new process "
         f"each time (Python's start included): {', '.join(f'{t:.2f}' for t in copies)} s "
         f"(median {statistics.median(copies):.2f} s; goal: under 5 s).",
+        "",
+        "Reading it. The worst visit of a page is its first after the library changed: the map then "
+        "projects the 4,096 x 1,536 statistics anew (subspace iteration, about 0.2 s, then kept per "
+        "version), and the bridge explorer's first bridge loads the whole library (72 MB of prompts) "
+        "into the worker's bridge cache, the cold load BENCHMARKS.md's bridge tables measure. The assets "
+        "page reads all 4,096 assets' metadata in one request and sorts them in the page: about 100-200 ms "
+        "of it is the server building 4,096 response models (pydantic, about 40 us each). The copy's "
+        "time is export (about 0.5 s), 72 MB over loopback twice, and PostgreSQL writing 4,096 rows "
+        "of 12 KB and their events (about 2-3 s, one bulk INSERT each); this machine is shared, so runs "
+        "vary by a second.",
         "",
     ]
     text = "\n".join(lines) + "\n"

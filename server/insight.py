@@ -149,11 +149,18 @@ def asset_events(session: Session, name: str, asset_id: str, limit: int = 100) -
         .order_by(EventRow.id.desc())
         .limit(limit)
     )
-    rows = list(session.scalars(query))[::-1]
-    return [
-        EventOut(id=r.id, library=r.library, kind=r.kind, actor=r.actor, detail=r.detail, created_at=r.created_at)  # type: ignore[arg-type]
-        for r in rows
-    ]
+    return [event_out(r) for r in list(session.scalars(query))[::-1]]
+
+
+def event_out(row: EventRow) -> EventOut:
+    return EventOut(
+        id=row.id,
+        library=row.library,
+        kind=row.kind,
+        actor=row.actor,
+        detail=row.detail,
+        created_at=row.created_at,  # type: ignore[arg-type]
+    )
 
 
 def asset_detail(session: Session, name: str, library: Summary, row, asset_out, count: int) -> AssetDetail:

@@ -49,7 +49,6 @@ from assetbridge.schemas import (
     BridgeResponse,
     Contributions,
     Encoding,
-    EventOut,
     EventPage,
     KeyCreate,
     KeyCreated,
@@ -1132,11 +1131,7 @@ class LibraryService:
                 and session.scalars(select(LibraryRow.id).where(LibraryRow.name == name)).first() is None
             ):
                 raise NotFound(f"library {name!r} has no events and does not exist")
-        items = [
-            EventOut(id=r.id, library=r.library, kind=r.kind, actor=r.actor, detail=r.detail, created_at=r.created_at)  # type: ignore[arg-type]
-            for r in rows
-        ]
-        return EventPage(items=items, next_cursor=next_cursor)
+        return EventPage(items=[insight.event_out(r) for r in rows], next_cursor=next_cursor)
 
     # ---- keys --------------------------------------------------------------------
     # A key only ever manages keys within its own role and scope (auth.Principal.covers).

@@ -73,15 +73,7 @@ def api(site, key: str = ADMIN_KEY):
 
 
 def sign_in(driver, site, key: str) -> None:
-    base = site["server"].url + "/console/"
-    browser.visit(driver, base + "#/libraries")
-    driver.execute_script("sessionStorage.clear()")
-    driver.refresh()
-    browser.settle(driver)
-    driver.find_element("id", "key").send_keys(key)
-    driver.find_element("css selector", "#signin button").click()
-    browser.wait_for(driver, lambda d: d.find_elements("id", "signed-in"), what="sign-in")
-    browser.settle(driver)
+    browser.sign_in(driver, site["server"].url, key)
 
 
 def text(driver, element_id: str) -> str:

@@ -91,3 +91,15 @@ def settle(driver, timeout: float = 10.0) -> str:
         driver, lambda d: rendered(d) == d.execute_script("return location.hash || '#'"), timeout, "the view to render"
     )
     return rendered(driver)
+
+
+def sign_in(driver, server_url: str, key: str) -> None:
+    """Opens the console with no key kept, signs in with this one, and waits for the first page."""
+    visit(driver, server_url + "/console/#/libraries")
+    driver.execute_script("sessionStorage.clear()")
+    driver.refresh()
+    settle(driver)
+    driver.find_element("id", "key").send_keys(key)
+    driver.find_element("css selector", "#signin button").click()
+    wait_for(driver, lambda d: d.find_elements("id", "signed-in"), what="sign-in")
+    settle(driver)
