@@ -347,7 +347,8 @@ class LibraryService:
         self._deployment: str | None = None
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
         self._maps: OrderedDict[tuple[str, bool], tuple[tuple[int, int], AssetMap]] = OrderedDict()
-        self._maps_lock = threading.Lock()
+        self._pages: OrderedDict[tuple[int, int, str | None, int], bytes] = OrderedDict()
+        self._maps_lock = threading.Lock()  # guards _maps and _pages
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -653,6 +654,28 @@ class LibraryService:
             library_version=row.version,
             library_submissions=row.submissions,
         )
+
+    def asset_page_json(self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding) -> bytes:
+        """A page of list_assets as JSON. Metadata-only pages are kept per library version (the
+        console reads all of a library's assets on every visit; a version's page never changes)."""
+        if tensors:
+            return self.list_assets(name, cursor, limit, tensors, encoding).model_dump_json().encode()
+        with self.db.read() as session:
+            row = storage.get_library(session, name)
+            key = (row.id, row.version, cursor, limit)
+        with self._maps_lock:
+            kept = self._pages.get(key)
+            if kept is not None:
+                self._pages.move_to_end(key)
+                return kept
+        page = self.list_assets(name, cursor, limit, tensors, encoding)
+        data = page.model_dump_json().encode()
+        if page.library_version == key[1]:  # not changed in between: safe to keep under this version
+            with self._maps_lock:
+                self._pages[key] = data
+                while len(self._pages) > 32:
+                    self._pages.popitem(last=False)
+        return data
 
     def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:
         with self.db.read() as session:

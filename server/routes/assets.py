@@ -58,10 +58,9 @@ def list_assets(
             ("query", "limit"),
             "less_than_equal",
         )
-    page = service.list_assets(name, cursor, limit, include == "tensors", encoding)
-    # Already the response model: sent as pydantic encodes it (FastAPI would validate a page of
-    # 5,000 assets a second time).
-    return Response(page.model_dump_json(), media_type="application/json")  # type: ignore[return-value]
+    # An AssetPage as pydantic encodes it (FastAPI would validate a page of 5,000 assets a second time).
+    page = service.asset_page_json(name, cursor, limit, include == "tensors", encoding)
+    return Response(page, media_type="application/json")  # type: ignore[return-value]
 
 
 @router.get("/{asset_id}", response_model=AssetOut)

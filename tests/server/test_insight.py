@@ -151,6 +151,10 @@ def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "order"]
     page = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json()
     assert len(page["items"]) == 30 and page["next_cursor"] is None
+    assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json() == page  # kept per version
+    admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng))
+    again = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json()
+    assert len(again["items"]) == 31 and again["library_version"] == page["library_version"] + 1
     refused = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 501, "include": "tensors"})
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["query", "limit"]
     assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5001}).status_code == 422
