@@ -348,7 +348,8 @@ class LibraryService:
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
         self._maps: OrderedDict[tuple[str, bool], tuple[tuple[int, int], AssetMap]] = OrderedDict()
         self._pages: OrderedDict[tuple[int, int, str | None, int], bytes] = OrderedDict()
-        self._maps_lock = threading.Lock()  # guards _maps and _pages
+        self._summaries: OrderedDict[tuple[int, int], storage.Summary] = OrderedDict()
+        self._maps_lock = threading.Lock()  # guards _maps, _pages and _summaries
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -1001,7 +1002,7 @@ class LibraryService:
                 if kept is not None and kept[0] == current:
                     self._maps.move_to_end(key)
                     return kept[1]
-            library = storage.summary(session, row)
+            library = self._summary(session, row)
         drawn = insight.asset_map(name, library, distances)
         with self._maps_lock:
             self._maps[key] = (current, drawn)
@@ -1009,12 +1010,27 @@ class LibraryService:
                 self._maps.popitem(last=False)
         return drawn
 
+    def _summary(self, session: Session, row: LibraryRow) -> storage.Summary:
+        """The library's statistics without prompts, kept for the last few versions read."""
+        key = (row.id, row.version)
+        with self._maps_lock:
+            kept = self._summaries.get(key)
+            if kept is not None:
+                self._summaries.move_to_end(key)
+                return kept
+        summary = storage.summary(session, row)
+        with self._maps_lock:
+            self._summaries[key] = summary
+            while len(self._summaries) > 4:
+                self._summaries.popitem(last=False)
+        return summary
+
     def asset_detail(self, name: str, asset_id: str, neighbours: int, principal: Principal) -> AssetDetail:
         """An asset's provenance; the contributing key and the events only for admin keys."""
         with self.db.read() as session:
             library_row = storage.get_library(session, name)
             row = storage.get_asset(session, library_row, asset_id)
-            library = storage.summary(session, library_row)
+            library = self._summary(session, library_row)
             detail = insight.asset_detail(session, name, library, row, asset_out(row), neighbours)
         if principal.role != "admin":
             detail.contributor, detail.events = None, []
