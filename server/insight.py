@@ -145,7 +145,7 @@ def neighbours(library: Summary, asset_id: str, count: int) -> tuple[list[Neighb
 def asset_events(session: Session, name: str, asset_id: str, limit: int = 100) -> list[EventOut]:
     query = (
         select(EventRow)
-        .where(EventRow.library == name, EventRow.detail["asset_id"].as_string() == asset_id)
+        .where(EventRow.library == name, EventRow.asset_id == asset_id)
         .order_by(EventRow.id.desc())
         .limit(limit)
     )

@@ -165,6 +165,7 @@ class EventRow(Base):
     __table_args__ = (
         Index("ix_events_library_id", "library", "id"),
         Index("ix_events_library_actor_created", "library", "actor", "created_at"),  # rate limits, contributions
+        Index("ix_events_library_asset", "library", "asset_id"),  # an asset's history (the console)
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -172,6 +173,7 @@ class EventRow(Base):
     kind: Mapped[str] = mapped_column(String(32))
     actor: Mapped[str] = mapped_column(String(64))
     detail: Mapped[dict] = mapped_column(JSON)
+    asset_id: Mapped[str | None] = mapped_column(String(64), nullable=True)  # detail's asset_id, indexed
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

@@ -978,6 +978,7 @@ class LibraryService:
                         "kind": f"asset_{action}",
                         "actor": actor.key_id,
                         "detail": detail,
+                        "asset_id": target.id,
                         "created_at": now,
                     }
                 )

@@ -150,7 +150,10 @@ def load_library(session: Session, row: LibraryRow) -> Library:
 
 
 def record_event(session: Session, library: str, kind: str, actor: str, **detail) -> None:
-    session.add(EventRow(library=library, kind=kind, actor=actor, detail=detail, created_at=utcnow()))
+    asset_id = detail.get("asset_id")
+    session.add(
+        EventRow(library=library, kind=kind, actor=actor, detail=detail, asset_id=asset_id, created_at=utcnow())
+    )
 
 
 def delete_assets(session: Session, ids: list[str]) -> None:

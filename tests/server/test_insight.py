@@ -158,3 +158,44 @@ def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
     refused = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 501, "include": "tensors"})
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["query", "limit"]
     assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5001}).status_code == 422
+
+
+def test_migration_0004_gives_old_events_their_asset(database_url):
+    """A database at revision 0003 holding events: after the upgrade each names its asset."""
+    import sqlalchemy
+    from alembic import command
+
+    from assetbridge.server.schema_version import alembic_config, upgrade
+
+    engine = sqlalchemy.create_engine(database_url)
+    with engine.begin() as conn:
+        config = alembic_config(database_url)
+        config.attributes["connection"] = conn
+        command.upgrade(config, "0003")
+        events = sqlalchemy.table(
+            "events",
+            sqlalchemy.column("library"),
+            sqlalchemy.column("kind"),
+            sqlalchemy.column("actor"),
+            sqlalchemy.column("detail", sqlalchemy.JSON),
+            sqlalchemy.column("created_at", sqlalchemy.DateTime(timezone=True)),
+        )
+        now = datetime.now(UTC)
+        conn.execute(
+            sqlalchemy.insert(events),
+            [
+                {
+                    "library": "old",
+                    "kind": "asset_added",
+                    "actor": "k",
+                    "detail": {"asset_id": "a1"},
+                    "created_at": now,
+                },
+                {"library": "old", "kind": "library_created", "actor": "k", "detail": {}, "created_at": now},
+            ],
+        )
+    upgrade(engine, database_url)
+    with engine.connect() as conn:
+        rows = conn.execute(sqlalchemy.text("select kind, asset_id from events order by id")).all()
+    engine.dispose()
+    assert [tuple(r) for r in rows] == [("asset_added", "a1"), ("library_created", None)]
