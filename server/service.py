@@ -346,6 +346,8 @@ class LibraryService:
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
+        self._loading: dict[int, threading.Lock] = {}  # library id -> its load gate (see _load_once)
+        self._loading_lock = threading.Lock()
         self._maps: OrderedDict[tuple[str, bool], tuple[tuple[int, int], AssetMap]] = OrderedDict()
         self._pages: OrderedDict[tuple[int, int, str | None, int], bytes] = OrderedDict()
         self._summaries: OrderedDict[tuple[int, int], storage.Summary] = OrderedDict()
@@ -774,12 +776,26 @@ class LibraryService:
             raise NotFound(f"library {name!r} not found")
         library = self.cache.get(*found)
         if library is None:
+            library = self._load_once(name, found)
+        self.cache.confirm(name, found[0])
+        return library
+
+    def _load_once(self, name: str, found: tuple[int, int]) -> Library:
+        """Load a library into the cache, once however many requests miss at the same moment (after
+        a change, every bridge in flight on this worker would otherwise read the whole library);
+        the hull is prepared before the waiters are let in."""
+        with self._loading_lock:
+            gate = self._loading.setdefault(found[0], threading.Lock())
+        with gate:
+            library = self.cache.get(*found)
+            if library is not None:  # another request loaded it while this one waited
+                return library
             with self.db.read() as session:
                 row = storage.get_library(session, name)
                 library = storage.load_library(session, row)
+            library.hull()
             self.cache.put(row.id, library)
-        self.cache.confirm(name, found[0])
-        return library
+            return library
 
     # ---- sharing -----------------------------------------------------------------
 

@@ -111,3 +111,47 @@ def test_several_workers_start_on_one_empty_database_and_serve(tmp_path):
             assert lib["size"] == 4 and lib["submissions"] == 12
     finally:
         server.stop()
+
+
+def test_bridges_that_miss_the_cache_together_load_the_library_once(database_url):
+    """After a change, every bridge in flight on a worker misses its cache at once: one of them
+    reads the library, the others wait for it (a K = 4,096 library is 72 MB of prompts)."""
+    import sqlalchemy
+
+    from assetbridge.schemas import AssetSubmission, LibraryCreate
+    from assetbridge.server.auth import Principal
+    from assetbridge.server.db import open_database
+    from assetbridge.server.schema_version import ensure_schema
+    from assetbridge.server.service import LibraryService
+    from assetbridge.server.settings import Settings
+
+    db = open_database(Settings(database_url=database_url))
+    ensure_schema(db.write_engine, database_url)
+    service = LibraryService(db)
+    admin = Principal("test", "admin", None)
+    service.create_library(LibraryCreate(name="herd", feature_space="test@1", dim=8, prompt_len=2, k_max=64), admin)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        service.submit("herd", AssetSubmission.model_validate(asset_body(rng)), None, admin)
+    loads = []
+
+    def count(conn, cursor, statement, parameters, context, executemany):
+        if "FROM assets" in statement and "assets.prompt" in statement:
+            loads.append(statement)
+
+    sqlalchemy.event.listen(db.read_engine, "before_cursor_execute", count)
+    start = threading.Barrier(8)
+    seen = []
+
+    def bridge() -> None:
+        start.wait()
+        seen.append(service.cached_library("herd").version)
+
+    threads = [threading.Thread(target=bridge) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    db.dispose()
+    assert len(seen) == 8 and len(set(seen)) == 1
+    assert len(loads) == 1, loads
