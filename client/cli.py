@@ -201,9 +201,10 @@ def client_for(remote: Remote, key: str | None = None) -> AssetBridgeClient:
     return AssetBridgeClient(remote.url, key or remote.key(), retries=2, timeout=httpx.Timeout(120.0, connect=3.0))
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
+    """A response model (or a list of them) as JSON-ready data."""
     if isinstance(value, list):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     return value.model_dump(mode="json") if hasattr(value, "model_dump") else value
 
 
@@ -307,7 +308,7 @@ def _libraries_list(args: argparse.Namespace) -> tuple[str, Any]:
         items = [lib for lib in all_libraries(client) if not args.search or args.search in lib.name]
     rows = [[i.name, i.size, i.k_max, i.version, i.submissions, _when(i.updated_at)] for i in items]
     human = _table(rows, ["NAME", "SIZE", "K_MAX", "VERSION", "SUBMISSIONS", "UPDATED"]) if rows else "no libraries"
-    return human, _plain(items)
+    return human, plain(items)
 
 
 def _library_show(args: argparse.Namespace) -> tuple[str, Any]:
@@ -330,7 +331,7 @@ def _library_show(args: argparse.Namespace) -> tuple[str, Any]:
         "  recent events:" if recent else "  no events",
         *[f"    {_when(e.created_at)}  {e.kind:<16} {e.actor}" for e in recent],
     ]
-    return "\n".join(lines), {"library": _plain(library), "recent_events": _plain(recent)}
+    return "\n".join(lines), {"library": plain(library), "recent_events": plain(recent)}
 
 
 def _library_export(args: argparse.Namespace) -> tuple[str, Any]:
@@ -393,7 +394,7 @@ def _library_import(args: argparse.Namespace) -> tuple[str, Any]:
         result = upload(client, ref.library, data, str(ref), force=args.force)
     made = " (created)" if created else ""
     human = f"{ref}{made}: {result.added} added, {result.merged} merged; now version {result.library_version}"
-    return human, {"created": created, **_plain(result), "sha256": info["sha256"]}
+    return human, {"created": created, **plain(result), "sha256": info["sha256"]}
 
 
 def copy_key(info: dict[str, Any], target: LibraryRef) -> str:
@@ -457,7 +458,7 @@ def _library_copy(args: argparse.Namespace) -> tuple[str, Any]:
         f"copied {source} (version {info['version']}) into {target}{' (created)' if created else ''}: "
         f"{result.added} added, {result.merged} merged; now version {result.library_version}"
     )
-    return human, {"already_copied": False, "created": created, **_plain(result), "source": info}
+    return human, {"already_copied": False, "created": created, **plain(result), "source": info}
 
 
 def _library_merge(args: argparse.Namespace) -> tuple[str, Any]:
@@ -465,7 +466,7 @@ def _library_merge(args: argparse.Namespace) -> tuple[str, Any]:
     with client_for(ref.remote) as client:
         result = client.merge_libraries(ref.library, args.sources)
     human = f"{ref}: {result.added} added, {result.merged} merged from {', '.join(args.sources)}; now version {result.library_version}"
-    return human, _plain(result)
+    return human, plain(result)
 
 
 # ---- events ------------------------------------------------------------------------
@@ -495,7 +496,7 @@ def _events(args: argparse.Namespace) -> tuple[str, Any] | None:
             time.sleep(args.interval)
     rows = [[e.id, _when(e.created_at), e.kind, e.actor, _detail(e.detail)] for e in seen]
     human = _table(rows, ["ID", "TIME", "KIND", "ACTOR", "DETAIL"]) if rows else "no events"
-    return human, _plain(seen)
+    return human, plain(seen)
 
 
 def _detail(detail: dict[str, Any]) -> str:
@@ -505,7 +506,7 @@ def _detail(detail: dict[str, Any]) -> str:
 
 def _print_event(event: Any, as_json: bool) -> None:
     if as_json:
-        print(json.dumps(_plain(event), default=str), flush=True)
+        print(json.dumps(plain(event), default=str), flush=True)
     else:
         print(
             f"{event.id}  {_when(event.created_at)}  {event.kind:<16} {event.actor}  {_detail(event.detail)}",
@@ -520,7 +521,7 @@ def keys_create(args: argparse.Namespace) -> tuple[str, Any]:
     with client_for(Remotes().get(args.remote)) as client:
         created = client.create_key(args.role, args.libraries.split(",") if args.libraries else None)
     scope = ",".join(created.libraries) if created.libraries else "all libraries"
-    return f"{created.key}\n(key {created.id}, role {created.role}, {scope}; the secret is shown only now)", _plain(
+    return f"{created.key}\n(key {created.id}, role {created.role}, {scope}; the secret is shown only now)", plain(
         created
     )
 
@@ -529,7 +530,7 @@ def _keys_list(args: argparse.Namespace) -> tuple[str, Any]:
     with client_for(Remotes().get(args.remote)) as client:
         keys = client.list_keys()
     rows = [[k.id, k.role, ",".join(k.libraries) if k.libraries else "*", _when(k.created_at)] for k in keys]
-    return _table(rows, ["ID", "ROLE", "LIBRARIES", "CREATED"]) if rows else "no keys", _plain(keys)
+    return _table(rows, ["ID", "ROLE", "LIBRARIES", "CREATED"]) if rows else "no keys", plain(keys)
 
 
 def _keys_revoke(args: argparse.Namespace) -> tuple[str, Any]:

@@ -127,7 +127,7 @@ def _snapshots(args: argparse.Namespace) -> int:
             else:
                 client.delete_snapshot(ref.library, args.snapshot_id)
                 out = {"deleted": args.snapshot_id}
-        return "", _plain(out)
+        return "", fleet.plain(out)
 
     args.json = True  # snapshots print JSON, as they always have
     return fleet.run(args, command)
@@ -136,13 +136,6 @@ def _snapshots(args: argparse.Namespace) -> int:
 def _needs_cli() -> int:
     print("assetbridge: this command needs the [cli] extra: pip install 'assetbridge[cli]'", file=sys.stderr)
     return 2
-
-
-def _plain(value):
-    """A response model (or a list of them) as JSON-ready data."""
-    if isinstance(value, list):
-        return [_plain(v) for v in value]
-    return value.model_dump(mode="json") if hasattr(value, "model_dump") else value
 
 
 def _database_url(args: argparse.Namespace) -> str:

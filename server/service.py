@@ -91,6 +91,29 @@ class Outcome:
     asset: AssetRow
 
 
+class Kept:
+    """A few values by key, least recently used dropped first, safe across threads. The console's
+    views key them by (library id, version, ...): what one version of a library holds never changes."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._items[key] = value
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+
 class BridgeCache:
     """core.Library per library id, valid for one version; least recently used evicted.
 
@@ -348,10 +371,9 @@ class LibraryService:
         self.bridge_counts = insight.BridgeCounter(db)  # started and stopped by the app's lifespan
         self._loading: dict[int, threading.Lock] = {}  # library id -> its load gate (see _load_once)
         self._loading_lock = threading.Lock()
-        self._maps: OrderedDict[tuple[str, bool], tuple[tuple[int, int], AssetMap]] = OrderedDict()
-        self._pages: OrderedDict[tuple[int, int, str | None, int], bytes] = OrderedDict()
-        self._summaries: OrderedDict[tuple[int, int], storage.Summary] = OrderedDict()
-        self._maps_lock = threading.Lock()  # guards _maps, _pages and _summaries
+        # the console's views, per library version: (id, version, distances) -> AssetMap,
+        # (id, version, cursor, limit) -> asset page JSON, (id, version) -> storage.Summary
+        self._maps, self._pages, self._summaries = Kept(16), Kept(32), Kept(4)
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -666,18 +688,13 @@ class LibraryService:
         with self.db.read() as session:
             row = storage.get_library(session, name)
             key = (row.id, row.version, cursor, limit)
-        with self._maps_lock:
-            kept = self._pages.get(key)
-            if kept is not None:
-                self._pages.move_to_end(key)
-                return kept
+        kept = self._pages.get(key)
+        if kept is not None:
+            return kept
         page = self.list_assets(name, cursor, limit, tensors, encoding)
         data = page.model_dump_json().encode()
         if page.library_version == key[1]:  # not changed in between: safe to keep under this version
-            with self._maps_lock:
-                self._pages[key] = data
-                while len(self._pages) > 32:
-                    self._pages.popitem(last=False)
+            self._pages.put(key, data)
         return data
 
     def get_asset(self, name: str, asset_id: str, tensors: bool, encoding: Encoding) -> AssetOut:
@@ -1010,36 +1027,25 @@ class LibraryService:
     # ---- the console's views (server/insight.py) -------------------------------------
 
     def asset_map(self, name: str, distances: bool) -> AssetMap:
-        """The map of the library's current version (kept for the last few libraries drawn)."""
+        """The map of the library's current version (kept for the last few drawn)."""
         with self.db.read() as session:
             row = storage.get_library(session, name)
-            key, current = (name, distances), (row.id, row.version)
-            with self._maps_lock:
-                kept = self._maps.get(key)
-                if kept is not None and kept[0] == current:
-                    self._maps.move_to_end(key)
-                    return kept[1]
+            key = (row.id, row.version, distances)
+            drawn = self._maps.get(key)
+            if drawn is not None:
+                return drawn
             library = self._summary(session, row)
         drawn = insight.asset_map(name, library, distances)
-        with self._maps_lock:
-            self._maps[key] = (current, drawn)
-            while len(self._maps) > 16:
-                self._maps.popitem(last=False)
+        self._maps.put(key, drawn)
         return drawn
 
     def _summary(self, session: Session, row: LibraryRow) -> storage.Summary:
         """The library's statistics without prompts, kept for the last few versions read."""
         key = (row.id, row.version)
-        with self._maps_lock:
-            kept = self._summaries.get(key)
-            if kept is not None:
-                self._summaries.move_to_end(key)
-                return kept
-        summary = storage.summary(session, row)
-        with self._maps_lock:
-            self._summaries[key] = summary
-            while len(self._summaries) > 4:
-                self._summaries.popitem(last=False)
+        summary = self._summaries.get(key)
+        if summary is None:
+            summary = storage.summary(session, row)
+            self._summaries.put(key, summary)
         return summary
 
     def asset_detail(self, name: str, asset_id: str, neighbours: int, principal: Principal) -> AssetDetail:
