@@ -29,18 +29,20 @@ from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER
 
 from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
-from .protocol import METHODS, SPLIT_DOMAINS, SPLITS
+from .protocol import LEVEL_DOMAINS, METHODS, SPLITS, split_domains
 from .report import write_report
 from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
 
-SPEC = {
-    kind: LibrarySpec(
-        dim=DIM, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space=f"babyai-{LEVEL.lower()}@shipped/{kind}"
+
+def spec(level: str, kind: str) -> LibrarySpec:
+    """The library of `kind` assets (prompt or token_map) for the shipped policy of `level`."""
+    return LibrarySpec(
+        dim=DIM, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space=f"babyai-{level.lower()}@shipped/{kind}"
     )
-    for kind in ("prompt", "token_map")
-}
+
+
 # Our default, the paper's settings, the fits' learning rates and the candidate abstention gates are
 # DigitNav-C's, chosen there on val: nothing below is tuned on BabyAI except the sharing gate (on val).
 
@@ -52,7 +54,7 @@ class BenchConfig:
     domains_per_family: int = 2
     visits: int = 6  # visits per domain
     episodes_per_visit: int = 10
-    fit_episodes: int = 60  # labelled (bot) episodes per domain for the oracle and shared assets
+    fit_episodes: int = 60  # labelled (expert) episodes per domain for the oracle and shared assets
     heldout_episodes: int = 20
     fit_epochs: int = 20
     costly_visits: int = 1  # visits walked by the paper's IDEA (50 AdamW steps per uncovered step)
@@ -62,7 +64,7 @@ class BenchConfig:
 def domains(split: str, config: BenchConfig) -> dict[str, Domain]:
     """The split's domains by name (family-severity-k); seeds depend on the split and config.seed only."""
     out = {}
-    for family, severity in SPLIT_DOMAINS[split]:
+    for family, severity in split_domains(config.level)[split]:
         for k in range(config.domains_per_family):
             seed = zlib.crc32(f"babyai/{split}/{family}/{config.seed}/{k}".encode()) % 100_000
             out[f"{family}-{severity}-{k}"] = Domain(family, severity, seed)
@@ -71,7 +73,7 @@ def domains(split: str, config: BenchConfig) -> dict[str, Domain]:
 
 @lru_cache(maxsize=4)
 def source_statistics(level: str, window: int | None) -> np.ndarray:
-    """Gamma_S per layer from 128 clean bot episodes on training seeds (None: pooled; W: per window)."""
+    """Gamma_S per layer from 128 clean expert episodes on training seeds (None: pooled; W: per window)."""
     from assetbridge.client.adapt import source_stats
 
     from .run import labelled_steps
@@ -91,7 +93,7 @@ def neutral_stats(level: str) -> np.ndarray:
 
 def fresh_library(level: str, kind: str) -> LocalLibrary:
     """A library with the windowed source statistics; a token-map library also holds the identity."""
-    library = LocalLibrary(SPEC[kind])
+    library = LocalLibrary(spec(level, kind))
     library.set_source_stats(source_statistics(level, WINDOW))
     if kind == "token_map":
         library.submit(np.zeros((4, DIM), np.float32), neutral_stats(level), 0.0, agent_id="neutral")
@@ -122,7 +124,7 @@ def make_agent(
     if name == "idea-paper":
         return IdeaAgent(
             load_policy(level),
-            LocalLibrary(SPEC["prompt"]),
+            LocalLibrary(spec(level, "prompt")),
             source_statistics(level, None),
             replace(PAPER, bridge_method="paper", seed=config.seed),
             name=name,
@@ -162,7 +164,7 @@ def run_clean(config: BenchConfig) -> dict:
 
 
 def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> dict:
-    """The labelled asset of one domain: fitted on the bot's episodes (fit seeds, never evaluated), judged on held-out ones."""
+    """The labelled asset of one domain: fitted on the expert's episodes (fit seeds, never evaluated), judged on held-out ones."""
     from assetbridge.client.fitted import fit_labelled_asset
 
     torch.set_num_threads(1)
@@ -242,7 +244,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
     from assetbridge.server.settings import Settings
 
     torch.set_num_threads(1)
-    spec = SPEC["token_map"]
+    library_spec = spec(config.level, "token_map")
     named = domains(split, config)
     out: dict = {"kind": "fleet", "split": split, "agents": agents, "fleet": [], "alone": []}
 
@@ -256,7 +258,14 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
         thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
         AssetBridgeClient(url, api_key="bench") as client,
     ):
-        client.create_library("fleet", spec.feature_space, spec.dim, spec.prompt_len, k_max=spec.k_max, lam=spec.lam)
+        client.create_library(
+            "fleet",
+            library_spec.feature_space,
+            library_spec.dim,
+            library_spec.prompt_len,
+            k_max=library_spec.k_max,
+            lam=library_spec.lam,
+        )
         client.put_source_stats("fleet", source_statistics(config.level, WINDOW))
         client.submit_asset(
             "fleet", np.zeros((4, DIM), np.float32), *split_stats(neutral_stats(config.level)), 0.0, agent_id="neutral"
@@ -341,20 +350,27 @@ def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None
     return fits + execute(tasks)
 
 
+def report_name(level: str) -> str:
+    """reports/<name>.md: babyai for the main level, babyai-<level> for the others."""
+    return "babyai" if level == LEVEL else f"babyai-{level.lower()}"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="the BabyAI-C benchmark (writes reports/babyai.md)")
     parser.add_argument("--quick", action="store_true", help="a tiny run (one domain per family, few episodes)")
+    parser.add_argument("--level", default=LEVEL, choices=sorted(LEVEL_DOMAINS), help=f"the level (default {LEVEL})")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--no-cache", action="store_true")
     parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/babyai.json")
     args = parser.parse_args(argv)
     if args.render_only:
-        payload = json.loads((args.out / "babyai.json").read_text())
-        write_report(payload, args.out / "babyai.md")
-        print(f"wrote {args.out / 'babyai.md'}")
+        name = report_name(args.level)
+        payload = json.loads((args.out / f"{name}.json").read_text())
+        write_report(payload, args.out / f"{name}.md")
+        print(f"wrote {args.out / (name + '.md')}")
         return 0
-    config = BenchConfig()
+    config = BenchConfig(level=args.level)
     if args.quick:
         config = replace(
             config,
@@ -366,7 +382,7 @@ def main(argv=None) -> int:
             fit_epochs=2,
         )
     args.out.mkdir(parents=True, exist_ok=True)
-    cache = None if args.no_cache or args.quick else args.out / ".runs-babyai.jsonl"
+    cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"
     start = time.perf_counter()
     results = run_all(
         config,
@@ -381,7 +397,7 @@ def main(argv=None) -> int:
         "seconds": time.perf_counter() - start,
         "argv": sys.argv[1:],
     }
-    name = "babyai-quick" if args.quick else "babyai"
+    name = report_name(args.level) + ("-quick" if args.quick else "")
     (args.out / f"{name}.json").write_text(json.dumps(payload))
     write_report(payload, args.out / f"{name}.md")
     print(f"wrote {args.out / (name + '.md')} in {payload['seconds']:.0f} s")

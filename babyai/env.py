@@ -17,15 +17,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# The benchmark's level: one room (4 x 4 floor) with the target and 3 distractors, so the
-# mission's colour and type decide the goal while the view holds most of the room (the full
-# GoToLocal, 6 x 6 floor and 7 distractors, needs memory this policy lacks: reports/babyai.md).
-LEVEL = "GoToLocalS6N3"
+# The benchmark's main level: one room (6 x 6 floor) with the target among 7 distractors, so the
+# mission's colour and type decide the goal. MULTI_ROOM: four rooms behind closed doors, longer
+# horizons, the target mostly out of view at first (reports/babyai-gotoobjmazes4r2.md).
+LEVEL = "GoToLocal"
+MULTI_ROOM = "GoToObjMazeS4R2"
 LEVELS = {
     "GoToLocal": "BabyAI-GoToLocal-v0",
     "GoToLocalS7N4": "BabyAI-GoToLocalS7N4-v0",
     "GoToLocalS6N3": "BabyAI-GoToLocalS6N3-v0",
     "GoTo": "BabyAI-GoTo-v0",
+    "GoToObjMazeS4R2": "BabyAI-GoToObjMazeS4R2-v0",
 }
 TILE = 8  # pixels per grid tile in the rendered view
 VIEW = 7  # tiles per side of the egocentric view
@@ -103,6 +105,7 @@ class Demo:
     views: np.ndarray  # (T, 56, 56, 3) uint8, the clean views before each action
     actions: np.ndarray  # (T,) int64 into ACTIONS
     success: bool
+    target_tiles: np.ndarray | None = None  # (T, 49) bool: view tiles holding a visible target (expert demos)
 
     @property
     def steps(self) -> int:

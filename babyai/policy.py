@@ -47,7 +47,8 @@ class Observation:
 
 class BabyAINet(nn.Module):
     """Batched forward: view (B, 49, 192), history (B, HISTORY) action ids (len(ACTIONS) = none),
-    mission (B, K) word ids with mission_valid (B, K). Returns one score per action (B, A)."""
+    mission (B, K) word ids with mission_valid (B, K). Returns one score per action (B, A), and with
+    target_logits=True also a (B, 49) logit per tile of holding the mission's target (training)."""
 
     def __init__(self, dim: int = DIM, layers: int = LAYERS, heads: int = HEADS) -> None:
         super().__init__()
@@ -65,10 +66,13 @@ class BabyAINet(nn.Module):
             for _ in range(layers)
         )
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
+        # Training only: which fused tile tokens hold the mission's target (an auxiliary loss that
+        # grounds the mission in the view); the policy's actions never read it.
+        self.target = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
 
-    def forward(self, view, history, mission, mission_valid) -> torch.Tensor:
+    def forward(self, view, history, mission, mission_valid, target_logits: bool = False):
         b = view.shape[0]
         words = self.word(mission) + self.word_position[: mission.shape[1]]
         text = self.text(words, src_key_padding_mask=~mission_valid)
@@ -81,7 +85,10 @@ class BabyAINet(nn.Module):
         x = torch.cat([tiles, memory, self.query.expand(b, -1, -1)], dim=1)
         for layer in self.fusion:
             x = layer(x, text, memory_key_padding_mask=~mission_valid)
-        return self.head(x[:, -len(ACTIONS) :]).squeeze(-1)
+        scores = self.head(x[:, -len(ACTIONS) :]).squeeze(-1)
+        if target_logits:
+            return scores, self.target(x[:, :TILES]).squeeze(-1)
+        return scores
 
 
 def batch(observations: list[Observation]):

@@ -1,17 +1,31 @@
-"""BabyAI-C's protocol: the domains of each split and the methods compared. Read by the
-runner (bench) and the report alike."""
+"""BabyAI-C's protocol: the domains of each split per level and the methods compared. Read by
+the runner (bench), the gate probe and the report alike."""
 
 from __future__ import annotations
 
-# Families x severities per split, chosen by the gate alone (benchmarks/babyai_gate_probe.py,
+# Families x severities per split and level, chosen by the gate alone (benchmarks/babyai_gate_probe.py,
 # reports/babyai_gate_probe.md: only the frozen policy and the oracles ran): on val, the first
 # probed severity of a val family passing both gates; on test, those of the first two test families.
-# Disjoint families; contrast and noise (val) and warp-3 (test) failed a gate.
-SPLIT_DOMAINS = {
-    "val": (("blur", 4),),
-    "test": (("dark", 4), ("pixelate", 4)),
+# Val and test families are disjoint.
+LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
+    "GoToLocal": {
+        "val": (("blur", 4),),
+        "test": (("dark", 4), ("pixelate", 4)),
+    },
+    "GoToObjMazeS4R2": {
+        "val": (("blur", 4),),
+        "test": (("dark", 4), ("pixelate", 4)),
+    },
 }
-SPLITS = tuple(SPLIT_DOMAINS)
+SPLITS = ("val", "test")
+
+
+def split_domains(level: str) -> dict[str, tuple[tuple[str, int], ...]]:
+    """The (family, severity) pairs of each split on `level`; a clear error for a level without a protocol."""
+    if level not in LEVEL_DOMAINS:
+        raise ValueError(f"no BabyAI-C protocol for level {level!r}; levels with one: {sorted(LEVEL_DOMAINS)}")
+    return LEVEL_DOMAINS[level]
+
 
 METHODS = {
     "source": "Source (no adaptation)",

@@ -8,7 +8,7 @@ from pathlib import Path
 from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_difference
 
-from .protocol import METHODS, SPLIT_DOMAINS, SPLITS
+from .protocol import METHODS, SPLITS, split_domains
 
 
 def _sr(rows):
@@ -34,6 +34,18 @@ def choose_gate(results) -> float | None:
     return max(GATES, key=lambda g: scores.get(g, -1))
 
 
+LEVEL_TEXT = {
+    "GoToLocal": "one room (6 x 6 floor), a mission naming a colour and a type among 7 distractors",
+    "GoToObjMazeS4R2": "four small rooms (2 x 2 floors) joined by closed doors, a mission naming the colour and type "
+    "of one of two objects; the agent opens doors (toggle) and often starts out of sight of the target",
+}
+LEVEL_NOTES = {
+    "GoToLocal": "The issue's level. The policy sees the current view and its last 4 actions, no more.",
+    "GoToObjMazeS4R2": "The multi-room level: longer horizons, doors to open, the target mostly out of view at the "
+    "start. Its policy has the same shape and memory as GoToLocal's (the last 4 actions).",
+}
+
+
 def _training(level: str) -> str:
     """What the shipped checkpoint's metadata says about its training."""
     from safetensors import safe_open
@@ -47,7 +59,7 @@ def _training(level: str) -> str:
         meta = f.metadata() or {}
     return (
         f"The shipped policy (`python -m assetbridge.babyai.train`, seeded) trained in {float(meta.get('seconds', 'nan')) / 60:.0f} min "
-        f"on one CPU thread and scored {meta.get('clean_sr', '?')}% clean on 500 evaluation layouts; the phase kept by "
+        f"on {meta.get('threads', 'one')} CPU thread(s) and scored {meta.get('clean_sr', '?')}% clean on 500 evaluation layouts; the phase kept by "
         f"validation SR: {meta.get('selected', '?')}."
     )
 
@@ -97,11 +109,13 @@ def write_report(payload: dict, path: Path) -> None:
     clean = next((r["rows"] for r in results if r["kind"] == "clean"), [])
     clean_sr = _mean(clean, "success") * 100 if clean else float("nan")
     fits = [r for r in results if r["kind"] == "fit"]
+    domains = split_domains(config["level"])
+    probe = path.stem.replace("babyai", "babyai_gate_probe", 1).removesuffix("-quick")
     lines = [
         "# BabyAI-C: shared adaptation on an established benchmark",
         "",
-        f"Level **{config['level']}** (BabyAI, Chevalier-Boisvert et al., ICLR 2019, via Farama's minigrid 3.2): one room, "
-        "a mission naming a colour and a type among distractors, a 7 x 7-tile egocentric RGB view (56 x 56 px). "
+        f"Level **{config['level']}** (BabyAI, Chevalier-Boisvert et al., ICLR 2019, via Farama's minigrid 3.2): "
+        f"{LEVEL_TEXT.get(config['level'], 'a BabyAI level')}, a 7 x 7-tile egocentric RGB view (56 x 56 px). "
         "Every episode is a new layout (a new seed); every domain is a visual shift of the whole view.",
         "",
         f"Made by `{' '.join(['python -m assetbridge.babyai.bench', *payload.get('argv', [])])}` in "
@@ -116,28 +130,31 @@ def write_report(payload: dict, path: Path) -> None:
         "",
         "## How to read it",
         "",
-        "- **The level.** The issue asked for GoToLocal (a 6 x 6 floor, 7 distractors). The same recipe trained there reached "
-        "about 50% clean SR (bot imitation, then DAgger; the policy remembers only its last 4 actions, and out of view the "
-        "bot's labels depend on its memory of the room). GoToLocalS6N3 (a 4 x 4 floor, 3 distractors) still needs the "
-        "mission's colour and type, and the policy reaches 81% there: below the 85% goal.",
-        "- **Families were chosen by the gate alone** ([babyai_gate_probe.md](babyai_gate_probe.md): only the frozen policy "
-        "and the oracles ran, on 90 episodes per candidate). In this run's own episodes pixelate-4 misses gate (b) (0.46).",
+        f"- **The level and the policy.** {LEVEL_NOTES.get(config['level'], '')}",
+        "- **The expert.** The policy imitates a reactive expert (`assetbridge.babyai.expert`): the shortest path to "
+        "the target when the target is in view, a fixed search that the last three actions decide when it is not. The "
+        "BabyAI bot plans from its memory of the whole episode, which this policy (the view and its last 4 actions) "
+        "cannot see: imitating it reached about 50% clean SR on GoToLocal. Training adds a per-tile loss on which view "
+        "tiles hold the mission's target (from the grid, training only). SPL still uses the bot's path length.",
+        f"- **Families were chosen by the gate alone** ([{probe}.md]({probe}.md): only the frozen policy "
+        "and the oracles ran, on 90 episodes per candidate); the table under Gates recomputes the gate on this run's own "
+        "episodes.",
         "- **Nothing was tuned on BabyAI** but the sharing gate (on val): our default's settings, the paper's settings, "
         "the fits' learning rates and the candidate gates are DigitNav-C's.",
-        "- **Labelled assets** are fitted on the bot's demonstrations of layouts no evaluation uses (seeds from "
+        "- **Labelled assets** are fitted on the expert's demonstrations of layouts no evaluation uses (seeds from "
         "`env.FIT_SEEDS` up) and shared only if they beat the frozen policy on held-out demonstrations.",
         "",
         "## Gates",
         "",
         "A family x severity passes if (a) the frozen policy's SR falls to 40-65% and (b) an oracle asset fitted on "
-        f"labelled (bot) episodes of other layouts of the domain recovers at least half of the gap to clean ({clean_sr:.1f}).",
+        f"labelled (expert) episodes of other layouts of the domain recovers at least half of the gap to clean ({clean_sr:.1f}).",
         "",
         "| split | family | source SR | oracle prompt SR | share | oracle token map SR | share | (a) | (b) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for split in SPLITS:
         src = main.get(("source", split), [])
-        for family, severity in SPLIT_DOMAINS[split]:
+        for family, severity in domains[split]:
             name = f"{family}-{severity}"
 
             def of(rows, name=name):
@@ -239,9 +256,9 @@ def write_report(payload: dict, path: Path) -> None:
         "",
         "## Per family (SR)",
         "",
-        "| method | " + " | ".join(f"{f}-{s}" for sp in SPLITS for f, s in SPLIT_DOMAINS[sp]) + " |",
+        "| method | " + " | ".join(f"{f}-{s}" for sp in SPLITS for f, s in domains[sp]) + " |",
     ]
-    lines.append("|---|" + "---|" * sum(len(SPLIT_DOMAINS[s]) for s in SPLITS))
+    lines.append("|---|" + "---|" * sum(len(domains[s]) for s in SPLITS))
     for method, label in labels.items():
         cells = []
         for split in SPLITS:
@@ -251,7 +268,7 @@ def write_report(payload: dict, path: Path) -> None:
                 by[r["domain"].rsplit("-", 1)[0]].append(r["success"])
             cells += [
                 f"{100 * sum(by[f'{f}-{s}']) / len(by[f'{f}-{s}']):.1f}" if by[f"{f}-{s}"] else "-"
-                for f, s in SPLIT_DOMAINS[split]
+                for f, s in domains[split]
             ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [

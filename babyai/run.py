@@ -139,12 +139,15 @@ def run_domains(
 def labelled_steps(
     level: str, corrupt: Corruption, seeds: Sequence[int], seed: int = 0
 ) -> list[tuple[Observation, int]]:
-    """The bot's demonstrations on `seeds`, seen through the domain: (observation, the bot's action) in order."""
+    """The expert's demonstrations on `seeds` (`expert.expert_demo`), seen through the domain:
+    (observation, the expert's action) in order."""
+    from .expert import expert_demo
+
     env = make_env(level)
     rng = np.random.default_rng(seed)
     out = []
     for s in seeds:
-        demo = bot_demo(level, s, env)
+        demo = expert_demo(level, s, env)
         mission = encode_mission(demo.mission)
         for t, view in enumerate(demo.views):
             out.append((observation(corrupt(view, rng), demo.actions[:t].tolist(), mission), int(demo.actions[t])))

@@ -1,10 +1,12 @@
-"""Train the BabyAI-C policy by imitation of the BabyAI bot (seeded, CPU), then DAgger rounds.
+"""Train the BabyAI-C policy by imitation of the reactive expert (seeded, CPU), then DAgger rounds.
 
     python -m assetbridge.babyai.train [--level GoToLocal] [--out PATH]
 
-Behaviour cloning on the bot's demonstrations, then rounds of DAgger (Ross et al.,
-2011): the policy drives, the bot (`BabyAIBot.replan(action_taken)`) labels every state
-the policy reaches, and the labels join the training set. Demonstrations are cheap, the
+Behaviour cloning on the demonstrations of `expert` (a planner whose every action the
+policy's inputs determine: the BabyAI bot's depend on its memory of the episode), then
+rounds of DAgger (Ross et al., 2011): the policy drives, the expert labels every state the
+policy reaches, and the labels join the training set. Beside the action loss, a per-tile
+loss teaches which view tiles hold the mission's target. Demonstrations are cheap, the
 compounding errors of pure cloning are not. Training seeds are below `env.EVAL_SEEDS`;
 no evaluation or labelled-fit episode uses one. The checkpoint is safetensors; the project
 ships the one this script made (babyai/checkpoints/<level>.safetensors).
@@ -23,7 +25,8 @@ from safetensors.numpy import load_file, save_file
 
 from assetbridge.client import HookedPolicy
 
-from .env import ACTIONS, EVAL_SEEDS, LEVEL, bot_demo, encode_mission, make_env, quiet_reset, tiles
+from .env import ACTIONS, EVAL_SEEDS, LEVEL, encode_mission, make_env, quiet_reset, tiles
+from .expert import expert_action, expert_demo, target_tiles
 from .policy import HISTORY, BabyAINet, Observation, batch, checkpoint_tensors, load_net, policy
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
@@ -33,12 +36,13 @@ VALIDATION = 500  # layouts measuring each training phase (training range, never
 
 @dataclass
 class Trajectory:
-    """The views an agent saw (uint8 tiles), the actions it took, and the bot's label per step."""
+    """The views an agent saw (uint8 tiles), the actions it took, and the expert's label per step."""
 
     mission: np.ndarray
     views: list[np.ndarray] = field(default_factory=list)  # (49, 192) uint8 each
     taken: list[int] = field(default_factory=list)
     labels: list[int] = field(default_factory=list)
+    targets: list[np.ndarray] = field(default_factory=list)  # (49,) bool per step: tiles holding a visible target
 
 
 def uint8_tiles(view: np.ndarray) -> np.ndarray:
@@ -57,11 +61,12 @@ def demos(level: str, seeds: range) -> list[Trajectory]:
     env = make_env(level)
     out = []
     for seed in seeds:
-        d = bot_demo(level, seed, env)
+        d = expert_demo(level, seed, env)
         t = Trajectory(encode_mission(d.mission))
         t.views = [uint8_tiles(v) for v in d.views]
         t.taken = d.actions.tolist()
         t.labels = d.actions.tolist()
+        t.targets = list(d.target_tiles)
         out.append(t)
     return out
 
@@ -70,10 +75,8 @@ def rollouts(
     net: BabyAINet, level: str, seeds, label: bool = False, corrupt=None, rng_seed: int = 0, parallel: int = 64
 ):
     """The network drives `parallel` episodes at a time (batched forward, greedy actions).
-    label: the bot follows along and labels each state. corrupt: a shift of the RGB view.
+    label: the reactive expert labels each state the network reaches. corrupt: a shift of the RGB view.
     Returns (trajectories, successes, episode lengths)."""
-    from minigrid.utils.baby_ai_bot import BabyAIBot
-
     seeds = list(seeds)
     trajectories, successes, lengths = [], [], []
     rng = np.random.default_rng(rng_seed)
@@ -81,24 +84,22 @@ def rollouts(
         group = seeds[lo : lo + parallel]
         envs = [make_env(level) for _ in group]
         obs = [quiet_reset(e, s)[0] for e, s in zip(envs, group, strict=True)]
-        bots = [BabyAIBot(e.unwrapped) if label else None for e in envs]
         trajs = [Trajectory(encode_mission(o["mission"])) for o in obs]
         alive = list(range(len(group)))
         done_success = [False] * len(group)
-        last_action: list[int | None] = [None] * len(group)
         while alive:
             for i in alive:
                 view = obs[i]["image"] if corrupt is None else corrupt(obs[i]["image"], rng)
                 trajs[i].views.append(uint8_tiles(view))
                 if label:
-                    trajs[i].labels.append(int(bots[i].replan(last_action[i])))
+                    trajs[i].labels.append(expert_action(envs[i], trajs[i].taken))
+                    trajs[i].targets.append(target_tiles(envs[i]))
             with torch.no_grad():
                 scores = net(*batch([observation_at(trajs[i], len(trajs[i].views) - 1) for i in alive]))
             actions = scores.argmax(1).tolist()
             still = []
             for i, a in zip(alive, actions, strict=True):
                 trajs[i].taken.append(a)
-                last_action[i] = a
                 obs[i], reward, terminated, truncated, _ = envs[i].step(a)
                 if terminated or truncated:
                     done_success[i] = reward > 0
@@ -112,11 +113,18 @@ def rollouts(
 
 
 def _labelled(trajectories: list[Trajectory]) -> list[tuple[Trajectory, int]]:
-    # the bot may answer `done` (6) when it thinks the mission is accomplished; such states are dropped
+    # a label outside ACTIONS (minigrid's `done`) is dropped; the expert never gives one
     return [(t, i) for t in trajectories for i, y in enumerate(t.labels) if y < len(ACTIONS)]
 
 
+AUX_WEIGHT = 0.5  # the target-tile loss beside the action loss
+TARGET_POS_WEIGHT = 10.0  # a target holds about one tile in 49
+
+
 def fit(net: BabyAINet, samples, epochs: int, lr: float, batch_size: int, rng, log, tag: str) -> None:
+    """Cross-entropy on the expert's actions plus AUX_WEIGHT x a per-tile binary loss on which
+    tiles hold the mission's target (grounding the mission in the view is what the policy learns
+    slowest from actions alone)."""
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=0.01)
     steps = max(1, epochs * (len(samples) // batch_size))
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -129,8 +137,12 @@ def fit(net: BabyAINet, samples, epochs: int, lr: float, batch_size: int, rng, l
             chosen = [samples[j] for j in order[i * batch_size : (i + 1) * batch_size]]
             inputs = batch([observation_at(t, k) for t, k in chosen])
             targets = torch.tensor([t.labels[k] for t, k in chosen])
-            scores = net(*inputs)
+            tiles_true = torch.from_numpy(np.stack([t.targets[k] for t, k in chosen])).float()
+            scores, tile_logits = net(*inputs, target_logits=True)
             loss = torch.nn.functional.cross_entropy(scores, targets)
+            loss = loss + AUX_WEIGHT * torch.nn.functional.binary_cross_entropy_with_logits(
+                tile_logits, tiles_true, pos_weight=torch.tensor(TARGET_POS_WEIGHT)
+            )
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -151,7 +163,7 @@ def train(
     dagger_episodes: int = 2000,
     epochs: int = 6,
     dagger_epochs: int = 3,
-    lr: float = 1.5e-3,
+    lr: float = 3e-3,
     batch_size: int = 128,
     log=print,
     on_phase=None,
@@ -159,15 +171,14 @@ def train(
     """Behaviour cloning, then DAgger; returns the network and a training record.
 
     After cloning and after each round the policy is measured on `VALIDATION` fresh training-range
-    layouts; the best of these phases is returned (later rounds can be worse: their aggregated
-    states, off the bot's path, hold labels that depend on the bot's memory of the room).
+    layouts; the best of these phases is returned (a later round can be worse).
     on_phase(net, record), if given, runs after each phase (e.g. to save)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
     data = demos(level, range(TRAIN_SEEDS, TRAIN_SEEDS + demo_episodes))
     log(
-        f"{demo_episodes} bot demonstrations, {sum(len(t.taken) for t in data)} steps ({time.perf_counter() - start:.0f} s)"
+        f"{demo_episodes} expert demonstrations, {sum(len(t.taken) for t in data)} steps ({time.perf_counter() - start:.0f} s)"
     )
     net = BabyAINet()
     fit(net, _labelled(data), epochs, lr, batch_size, rng, log, "cloning")
@@ -227,13 +238,13 @@ def load_policy(level: str = LEVEL, asset: str = "prompt", path: Path | None = N
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="train the BabyAI-C policy by imitation of the bot, then DAgger")
+    parser = argparse.ArgumentParser(description="train the BabyAI-C policy by imitation of the expert, then DAgger")
     parser.add_argument("--level", default=LEVEL)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--demos", type=int, default=8000)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--dagger-episodes", type=int, default=1000)
-    parser.add_argument("--epochs", type=int, default=4)
+    parser.add_argument("--epochs", type=int, default=6)
     parser.add_argument("--dagger-epochs", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
@@ -260,7 +271,12 @@ def main(argv=None) -> int:
     save_file(
         checkpoint_tensors(net),
         str(out),
-        metadata={"clean_sr": f"{sr:.1f}", "seconds": f"{record['seconds']:.0f}", "selected": record["selected"]},
+        metadata={
+            "clean_sr": f"{sr:.1f}",
+            "seconds": f"{record['seconds']:.0f}",
+            "selected": record["selected"],
+            "threads": str(args.threads),
+        },
     )
     partial.unlink(missing_ok=True)
     print(f"clean SR {sr:.1f} on 500 evaluation seeds; trained in {record['seconds']:.0f} s; wrote {out}")

@@ -4,6 +4,7 @@ Used to choose the benchmark's families (reports/babyai_gate_probe.md). Only the
 policy and the supervised oracles run, never a method, so the choice tunes no method.
 
     .venv/bin/python benchmarks/babyai_gate_probe.py val:blur:4 test:dark:5 ...
+    .venv/bin/python benchmarks/babyai_gate_probe.py --scan val:blur:3 ...   # gate (a) only
     .venv/bin/python benchmarks/babyai_gate_probe.py --render
 """
 
@@ -18,17 +19,29 @@ from dataclasses import replace
 from pathlib import Path
 
 
-def probe(task) -> dict:
-    split, family, severity, visits, episodes = task
-    from assetbridge.babyai import bench
+def _setup(task):
+    level, split, family, severity, visits, episodes = task
+    from assetbridge.babyai import bench, protocol
 
-    bench.SPLIT_DOMAINS[split] = ((family, severity),)
-    config = replace(bench.BenchConfig(), visits=visits, episodes_per_visit=episodes)
+    protocol.LEVEL_DOMAINS[level] = {**protocol.split_domains(level), split: ((family, severity),)}
+    return bench, replace(bench.BenchConfig(level=level), visits=visits, episodes_per_visit=episodes)
+
+
+def scan(task) -> tuple[str, str, float]:
+    """Gate (a) alone: the frozen policy's SR on one candidate (no fits, no oracle)."""
+    bench, config = _setup(task)
+    rows = bench.run_method("source", task[1], config)["rows"]
+    return task[1], f"{task[2]}-{task[3]}", 100.0 * sum(r["success"] for r in rows) / len(rows)
+
+
+def probe(task) -> dict:
+    level, split, family, severity, visits, episodes = task
+    bench, config = _setup(task)
     start = time.perf_counter()
     names = list(bench.domains(split, config))
     fits = [bench.fit_domain(split, n, config, kind) for n in names for kind in ("prompt", "token_map")]
     source = bench.run_method("source", split, config)["rows"]
-    out = {"split": split, "domain": f"{family}-{severity}", "episodes": len(source)}
+    out = {"level": level, "split": split, "domain": f"{family}-{severity}", "episodes": len(source)}
     out["source"] = 100.0 * sum(r["success"] for r in source) / len(source)
     for kind in ("prompt", "token_map"):
         rows = bench.run_oracle(split, fits, config, kind)["rows"]
@@ -40,20 +53,36 @@ def probe(task) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("candidates", nargs="*", help="split:family:severity")
+    parser.add_argument("--level", default=None, help="the level (default: the benchmark's main level)")
     parser.add_argument("--visits", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=15)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--clean", type=float, required="--render" not in sys.argv, help="clean SR, the top of the gap")
-    parser.add_argument("--out", type=Path, default=Path("reports/babyai_gate_probe.jsonl"))
+    parser.add_argument(
+        "--clean", type=float, required=not {"--render", "--scan"} & set(sys.argv), help="clean SR, the top of the gap"
+    )
+    parser.add_argument("--out", type=Path, default=None, help="default reports/babyai_gate_probe[-level].jsonl")
     parser.add_argument("--render", action="store_true")
+    parser.add_argument(
+        "--scan", action="store_true", help="print only the frozen policy's SR per candidate (gate a), write nothing"
+    )
     args = parser.parse_args(argv)
+    from assetbridge.babyai.bench import report_name
+    from assetbridge.babyai.env import LEVEL
+
+    level = args.level or LEVEL
+    args.out = args.out or Path("reports") / f"{report_name(level).replace('babyai', 'babyai_gate_probe')}.jsonl"
     if args.render:
         render(args.out, args.out.with_suffix(".md"))
         return 0
     tasks = []
     for c in args.candidates:
         split, family, severity = c.split(":")
-        tasks.append((split, family, int(severity), args.visits, args.episodes))
+        tasks.append((level, split, family, int(severity), args.visits, args.episodes))
+    if args.scan:
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for split, domain, sr in pool.imap(scan, tasks):
+                print(f"{split:5s} {domain:16s} source {sr:5.1f} (a) {'yes' if 40 <= sr <= 65 else 'NO'}", flush=True)
+        return 0
     with mp.get_context("spawn").Pool(args.workers) as pool, args.out.open("a") as out:
         for r in pool.imap_unordered(probe, tasks):
             gap = args.clean - r["source"]
@@ -74,12 +103,13 @@ def main(argv=None) -> int:
 
 def render(source: Path, out: Path) -> None:
     rows = [json.loads(line) for line in source.read_text().splitlines()]
+    levels = sorted({r["level"] for r in rows})
     lines = [
-        "# BabyAI-C: which families pass the gate",
+        f"# BabyAI-C: which families pass the gate on {', '.join(levels)}",
         "",
         "Made by `benchmarks/babyai_gate_probe.py` (2 domains per candidate on the split it would join; 3 visits of 15 "
         "new layouts each: 90 episodes). (a) the frozen policy's SR is 40-65%; (b) the better oracle (a prompt or a token "
-        "map fitted on 60 labelled bot episodes of other layouts of each domain) recovers at least half of the gap to clean.",
+        "map fitted on 60 labelled expert episodes of other layouts of each domain) recovers at least half of the gap to clean.",
         "",
         "| split | family-severity | source SR | oracle prompt SR | oracle token map SR | share of the gap | (a) | (b) |",
         "|---|---|---|---|---|---|---|---|",

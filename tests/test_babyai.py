@@ -1,4 +1,4 @@
-"""BabyAI-C: the level wrapper, the shifts and their public contract, the bot, the policy, the runs."""
+"""BabyAI-C: the level wrapper, the shifts and their public contract, the bot and the expert, the policy, the runs."""
 
 from __future__ import annotations
 
@@ -47,6 +47,61 @@ def test_the_bot_demonstrations_replay_to_success():
             done = terminated or truncated
         assert demo.success and done and reward > 0, seed
         assert set(demo.actions.tolist()) <= set(range(len(ACTIONS)))
+
+
+@pytest.mark.parametrize(("level", "floor"), [("GoToLocal", 0.95), ("GoToObjMazeS4R2", 0.75)])
+def test_the_reactive_expert_solves_the_levels_and_replays(level, floor):
+    from assetbridge.babyai.expert import expert_demo
+
+    env = make_env(level)
+    results = [expert_demo(level, seed, env) for seed in range(40)]
+    assert np.mean([d.success for d in results]) >= floor
+    again = expert_demo(level, 7, env)
+    assert np.array_equal(again.actions, results[7].actions) and np.array_equal(again.views, results[7].views)
+    for d in results[:10]:
+        assert d.target_tiles is not None and d.target_tiles.shape == (d.steps, TILES)
+        quiet_reset(env, d.seed)
+        reward = 0.0
+        for a in d.actions:
+            _, reward, terminated, truncated, _ = env.step(int(a))
+        assert (reward > 0) == d.success
+
+
+def test_target_tiles_mark_where_the_mission_target_is_drawn():
+    from assetbridge.babyai.expert import expert_demo, target_tiles, visible_targets
+
+    env = make_env("GoToLocal")
+    seen = unseen = 0
+    for seed in range(30):
+        obs, _ = quiet_reset(env, seed)
+        mask = target_tiles(env)
+        assert mask.any() == bool(visible_targets(env))
+        if mask.any():
+            seen += 1
+            view = tiles(obs["image"])
+            floor = view[~mask].min(axis=1).max()  # a drawn object has saturated colour pixels
+            assert all(view[i].max() > 0.4 for i in np.flatnonzero(mask)), (seed, floor)
+            u = env.unwrapped
+            (x, y), (vx, vy) = visible_targets(env)[0], u.relative_coords(*visible_targets(env)[0])
+            assert mask[vy * 7 + vx] and u.grid.get(x, y).type in u.instrs.desc.type
+        else:
+            unseen += 1
+    assert seen and unseen  # both cases occur on GoToLocal's first layouts
+    assert expert_demo("GoToLocal", 3).target_tiles[-1].any(), "an episode ends facing a visible target"
+
+
+def test_every_level_has_a_protocol_and_an_unknown_one_is_refused():
+    from assetbridge.babyai.env import LEVELS
+    from assetbridge.babyai.protocol import LEVEL_DOMAINS, split_domains
+
+    assert LEVEL in LEVEL_DOMAINS and set(LEVEL_DOMAINS) <= set(LEVELS)
+    for level in LEVEL_DOMAINS:
+        domains = split_domains(level)
+        assert not {f for f, _ in domains["val"]} & {f for f, _ in domains["test"]}, (
+            "val and test families are disjoint"
+        )
+    with pytest.raises(ValueError, match="no BabyAI-C protocol"):
+        split_domains("GoToTheMoon")
 
 
 @pytest.mark.parametrize("family", [f for f in FAMILIES if f != "clean"])
@@ -155,7 +210,7 @@ def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
 def test_the_shipped_policy_is_good_when_clean():
     assert SHIPPED, f"the {LEVEL} checkpoint is part of the package"
     rows = run_domains(SourceAgent(load_policy()), {"clean": Domain()}, visits=1, episodes_per_visit=60, seed=1)
-    assert sum(r["success"] for r in rows) / len(rows) >= 0.65  # 81.4% on 500 layouts (reports/babyai.md)
+    assert sum(r["success"] for r in rows) / len(rows) >= 0.85  # 97.0% on 500 layouts (reports/babyai.md)
 
 
 @pytest.mark.slow
