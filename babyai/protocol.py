@@ -8,9 +8,13 @@ from __future__ import annotations
 # probed severity of a val family passing both gates; on test, those of the first two test families.
 # Val and test families are disjoint.
 LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
+    # GoToLocal (reports/babyai_gate_probe.md): no candidate passed both gates. Val: blur-4, the only
+    # val candidate in (a)'s band (its oracle recovers 0.17 of the gap); contrast 1-5 fall below 22%,
+    # noise stays above 65%. Test: dark-3 (b passes, (a) misses at 67.8) and pixelate-4 ((a) passes,
+    # the oracle recovers 0.16); pixelate-2 and warp-2 missed both.
     "GoToLocal": {
         "val": (("blur", 4),),
-        "test": (("dark", 4), ("pixelate", 4)),
+        "test": (("dark", 3), ("pixelate", 4)),
     },
     "GoToObjMazeS4R2": {
         "val": (("blur", 4),),
