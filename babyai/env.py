@@ -19,7 +19,7 @@ import numpy as np
 
 # The benchmark's main level: one room (6 x 6 floor) with the target among 7 distractors, so the
 # mission's colour and type decide the goal. MULTI_ROOM: four rooms behind closed doors, longer
-# horizons, the target mostly out of view at first (reports/babyai-gotoobjmazes4r2.md).
+# horizons, the target mostly out of view at first (the expert solves 87.5%; no shipped policy yet).
 LEVEL = "GoToLocal"
 MULTI_ROOM = "GoToObjMazeS4R2"
 LEVELS = {

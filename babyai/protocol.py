@@ -16,6 +16,8 @@ LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
         "val": (("blur", 4),),
         "test": (("dark", 3), ("pixelate", 4)),
     },
+    # GoToObjMazeS4R2, the multi-room level: NOT gated yet (no shipped policy for it yet; train one with
+    # python -m assetbridge.babyai.train --level GoToObjMazeS4R2, then probe); these are placeholders.
     "GoToObjMazeS4R2": {
         "val": (("blur", 4),),
         "test": (("dark", 4), ("pixelate", 4)),

@@ -74,9 +74,16 @@ def _goals(results, main, config, clean_sr, seconds) -> list[str]:
         d = paired_difference(ours, source)
         t = paired_difference(ours, tent) if tent else (float("nan"),) * 3
         ok = d[0] >= 3 and d[1] > 0 and t[1] > 0
+        val = main.get(("ours", "val")), main.get(("source", "val"))
+        caveat = ""
+        if ok and all(val):
+            v = paired_difference(*val)
+            if v[0] < 3:
+                caveat = f", on test only: on val the same default gave {_fmt(v, True)}, so the gain is unconfirmed"
         out.append(
             f"- Unsupervised online adaptation, our default, on the test families: {_fmt(d, True)} SR against the frozen "
-            f"policy and {_fmt(t, True)} against Tent (goal: at least +3 and above Tent, intervals excluding zero): {verdict(ok)}."
+            f"policy and {_fmt(t, True)} against Tent (goal: at least +3 and above Tent, intervals excluding zero): "
+            f"{verdict(ok)}{caveat}."
         )
     gate = choose_gate(results)
     for r in results:
@@ -99,6 +106,24 @@ def _goals(results, main, config, clean_sr, seconds) -> list[str]:
     out.append(
         f"- This run took {seconds / 60:.1f} min (goal: at most 60 min on 2 cores, resumable): {verdict(seconds <= 3600)}."
     )
+    return out
+
+
+def _splits_note(main, config) -> list[str]:
+    """Where val and test disagree for an unsupervised method, say so: a gain on one split and one seed."""
+    out = []
+    for method in ("ours", "tent"):
+        deltas = {}
+        for split in SPLITS:
+            rows, source = main.get((method, split)), main.get(("source", split))
+            if rows and source:
+                deltas[split] = paired_difference(rows, source)
+        if len(deltas) == 2 and (deltas["val"][0] > 0) != (deltas["test"][0] > 0):
+            out.append(
+                f"- **Val and test disagree** for {METHODS[method].split(':')[0]}: {_fmt(deltas['val'], True)} on val, "
+                f"{_fmt(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
+                "a gain on one split that the other does not show is unconfirmed until a fresh seed repeats it."
+            )
     return out
 
 
@@ -139,6 +164,7 @@ def write_report(payload: dict, path: Path) -> None:
         f"- **Families were chosen by the gate alone** ([{probe}.md]({probe}.md): only the frozen policy "
         "and the oracles ran, on 90 episodes per candidate); the table under Gates recomputes the gate on this run's own "
         "episodes.",
+        *_splits_note(main, config),
         "- **Nothing was tuned on BabyAI** but the sharing gate (on val): our default's settings, the paper's settings, "
         "the fits' learning rates and the candidate gates are DigitNav-C's.",
         "- **Labelled assets** are fitted on the expert's demonstrations of layouts no evaluation uses (seeds from "
@@ -214,7 +240,7 @@ def write_report(payload: dict, path: Path) -> None:
         "## Sharing, training-free",
         "",
         f"A fresh agent that never optimises bridges from a token-map library (window {WINDOW}, abstention gate chosen on val: **{gate}**). "
-        "Labelled: the assets were fitted on the bot's episodes of other layouts of the split's domains (shared only if they beat "
+        "Labelled: the assets were fitted on the expert's episodes of other layouts of the split's domains (shared only if they beat "
         "the frozen policy on held-out episodes). Unsupervised: the library an unsupervised agent built on other episodes.",
         "",
         "| split | library | SR | Δ vs source | share of the oracle's gain |",
