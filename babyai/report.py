@@ -64,7 +64,7 @@ def _training(level: str) -> str:
     )
 
 
-def _goals(results, main, config, clean_sr, seconds) -> list[str]:
+def _goals(results, main, config, clean_sr, seconds, path: Path) -> list[str]:
     def verdict(ok):
         return "met" if ok else "**NOT met**"
 
@@ -80,6 +80,8 @@ def _goals(results, main, config, clean_sr, seconds) -> list[str]:
             v = paired_difference(*val)
             if v[0] < 3:
                 caveat = f", on test only: on val the same default gave {_fmt(v, True)}, so the gain is unconfirmed"
+                if (path.parent / "babyai_seed_check.md").exists():
+                    caveat += " (fresh seeds: [babyai_seed_check.md](babyai_seed_check.md))"
         out.append(
             f"- Unsupervised online adaptation, our default, on the test families: {_fmt(d, True)} SR against the frozen "
             f"policy and {_fmt(t, True)} against Tent (goal: at least +3 and above Tent, intervals excluding zero): "
@@ -151,7 +153,7 @@ def write_report(payload: dict, path: Path) -> None:
         "",
         "## Goals",
         "",
-        *_goals(results, main, config, clean_sr, payload["seconds"]),
+        *_goals(results, main, config, clean_sr, payload["seconds"], path),
         "",
         "## How to read it",
         "",

@@ -1,0 +1,65 @@
+"""Fresh-seed check of BabyAI-C's unsupervised result: our default against the frozen policy on new streams.
+
+The main run (reports/babyai.md, seed 0) found our default +9.6 SR on the test families and -2.5 on val.
+This walks the same methods on the streams of other seeds (new domains of the same families, new layouts)
+and writes reports/babyai_seed_check.md. Nothing is chosen here.
+
+    .venv/bin/python benchmarks/babyai_seed_check.py --seeds 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+
+def walk(task) -> tuple[str, str, int, list[dict]]:
+    method, split, seed = task
+    from assetbridge.babyai import bench
+
+    config = replace(bench.BenchConfig(), seed=seed)
+    return method, split, seed, bench.run_method(method, split, config)["rows"]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("reports/babyai_seed_check.md"))
+    args = parser.parse_args(argv)
+    from assetbridge.digitnav.stats import paired_difference
+
+    start = time.perf_counter()
+    tasks = [(m, s, seed) for seed in args.seeds for s in ("val", "test") for m in ("source", "ours")]
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
+    minutes = (time.perf_counter() - start) / 60
+    lines = [
+        "# Fresh-seed check of BabyAI-C's unsupervised result (GoToLocal)",
+        "",
+        f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))}` ({minutes:.1f} min, "
+        f"{args.workers} workers). Our default against the frozen policy, paired episodes, 95% bootstrap over visits; "
+        "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai.md).",
+        "",
+        "| seed | split | frozen SR | ours SR | Δ SR (ours - frozen) | episodes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for seed in args.seeds:
+        for split in ("val", "test"):
+            src, ours = rows[("source", split, seed)], rows[("ours", split, seed)]
+            d = paired_difference(ours, src)
+            sr = [100 * sum(r["success"] for r in x) / len(x) for x in (src, ours)]
+            lines.append(
+                f"| {seed} | {split} | {sr[0]:.1f} | {sr[1]:.1f} | {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | {len(src)} |"
+            )
+    args.out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
