@@ -9,7 +9,8 @@ view shows:
 
 - **a target is visible** (a cell matching the mission inside the agent's field of view, walls
   and closed doors occluding as minigrid renders them): the first action of a shortest path,
-  over (cell, heading) states, to a state facing that target, opening closed doors on the way;
+  over (cell, heading) states, to a state facing that target, through open cells only (a closed
+  door right ahead is opened first; one further along blocks the path, and the search rule takes over);
 - **no target is visible**: a fixed search that the last actions determine. Walk forward until
   the cell ahead is blocked, then turn left; after three left turns in a row (a look around
   that saw nothing) walk forward again. A closed door ahead is opened (`toggle`), an open one
@@ -69,7 +70,8 @@ def target_tiles(env) -> np.ndarray:
 
 def _path_action(env, targets: list[tuple[int, int]]) -> int | None:
     """First action of a shortest (cell, heading) path to a state facing one of `targets`;
-    a closed door ahead costs one toggle. Ties go to forward, then left, then right."""
+    a closed door right ahead is opened (toggle); closed doors further along block. Ties go to forward,
+    then left, then right."""
     u = env.unwrapped
     grid = u.grid
     goal = set(targets)
