@@ -6,8 +6,9 @@ One `assetbridge serve` worker on loopback. Bridges against a full library at
 the default shapes (K = 32, C = 768, L = 4), with tensors as base64 float32 or
 as JSON lists, side by side with GET /healthz on the same server as the
 ceiling; then asset submissions into one library (K_max = 32, so most merge)
-on SQLite and on PostgreSQL. wrk drives the load (one thread; 1 and 8
-connections) so the client costs little of the machine's CPU.
+on SQLite and on PostgreSQL by 1 to 64 concurrent writers, with the library's
+invariants read back after each. wrk drives the load (one thread) so the
+client costs little of the machine's CPU.
 """
 
 from __future__ import annotations
@@ -94,11 +95,63 @@ def wrk(url: str, connections: int, seconds: int, body_file: Path | None, method
         re.search(r"Non-2xx or 3xx responses: (\d+)", text).group(1) if "Non-2xx" in text else 0
     )
     return {
+        "requests": int(re.search(r"(\d+) requests in", text).group(1)),
         "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", text).group(1)),
         "p50": _ms(re.search(r"50%\s+([\d.]+\w+)", text).group(1)),
         "p99": _ms(re.search(r"99%\s+([\d.]+\w+)", text).group(1)),
         "errors": errors,
     }
+
+
+WRITERS = (1, 4, 16, 64)
+
+
+def submission_sweep(url: str, work: Path, seconds: int) -> dict[int, dict]:
+    """Submissions/s into one fresh library per writer count (K_max = K, so all but the first K
+    merge), each followed by the invariants read back through the API."""
+    out = {}
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {KEY}"}, timeout=60) as c:
+        for writers in WRITERS:
+            name = f"submit-{writers}"
+            c.post(
+                "/v1/libraries",
+                json={"name": name, "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K},
+            ).raise_for_status()
+            result = wrk(f"{url}/v1/libraries/{name}/assets", writers, seconds, work / "submit.json")
+            result["invariants"] = submission_invariants(c, name, result, writers)
+            out[writers] = result
+    return out
+
+
+def submission_invariants(c: httpx.Client, name: str, result: dict, writers: int) -> str:
+    """'ok', or what broke: size within the budget, counts adding up to the submissions, one
+    event per submission with strictly increasing versions, and every answered request committed."""
+    lib = c.get(f"/v1/libraries/{name}").json()
+    assets = c.get(f"/v1/libraries/{name}/assets", params={"limit": 500}).json()["items"]
+    events, cursor = [], None
+    while True:
+        params = {"limit": 500, "kind": ["asset_added", "asset_merged"], **({"cursor": cursor} if cursor else {})}
+        page = c.get(f"/v1/libraries/{name}/events", params=params).json()
+        events += page["items"]
+        cursor = page["next_cursor"]
+        if not cursor:
+            break
+    answered = result["requests"] - result["errors"]
+    versions = [e["detail"]["version"] for e in events]
+    problems = [
+        f"size {lib['size']} > k_max {K}" if lib["size"] > K else "",
+        f"counts {sum(a['count'] for a in assets)} != submissions {lib['submissions']}"
+        if sum(a["count"] for a in assets) != lib["submissions"]
+        else "",
+        f"{len(events)} events for {lib['submissions']} submissions" if len(events) != lib["submissions"] else "",
+        "versions not strictly increasing" if versions != sorted(set(versions)) else "",
+        # wrk stops with up to one request per connection in flight: committed, not counted
+        f"{lib['submissions']} committed for {answered} answered"
+        if not answered <= lib["submissions"] <= answered + writers
+        else "",
+        "an event past the budget" if any(e["detail"]["size"] > K for e in events) else "",
+    ]
+    return "; ".join(p for p in problems if p) or "ok"
 
 
 def _ms(value: str) -> float:
@@ -150,12 +203,7 @@ def main() -> int:
                 )
                 for enc in ("b64", "list")
             }
-        httpx.post(
-            f"{server.url}/v1/libraries",
-            headers={"Authorization": f"Bearer {KEY}"},
-            json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K},
-        ).raise_for_status()
-        submits["SQLite"] = wrk(f"{server.url}/v1/libraries/submit/assets", 8, args.seconds, work / "submit.json")
+        submits["SQLite"] = submission_sweep(server.url, work, args.seconds)
     finally:
         server.stop()
     schema = f"bench_{uuid.uuid4().hex[:8]}"
@@ -167,14 +215,7 @@ def main() -> int:
     try:
         server = Server(f"{POSTGRES_URL}?options=-csearch_path%3D{schema}")
         try:
-            httpx.post(
-                f"{server.url}/v1/libraries",
-                headers={"Authorization": f"Bearer {KEY}"},
-                json={"name": "submit", "feature_space": "bench", "dim": DIM, "prompt_len": LEN, "k_max": K},
-            ).raise_for_status()
-            submits["PostgreSQL"] = wrk(
-                f"{server.url}/v1/libraries/submit/assets", 8, args.seconds, work / "submit.json"
-            )
+            submits["PostgreSQL"] = submission_sweep(server.url, work, args.seconds)
         finally:
             server.stop()
     finally:
@@ -229,13 +270,27 @@ def render(rows, submits, sizes, response_sizes, args) -> str:
     )
     lines += [
         "",
-        "Asset submissions into one library (K_max = 32, base64 tensors, 8 connections):",
+        f"Asset submissions into one library (K_max = {K}, base64 tensors; a fresh library per row, so all but the "
+        f"first {K} merge), by concurrent writers (wrk connections). Concurrent submissions to one library are "
+        "applied together, one transaction under its lock (group commit); invariants read back after each row: "
+        "size within the budget, counts adding up, one event per submission in version order, every answered "
+        "request committed.",
         "",
-        "| database | submissions/s | p50 (ms) | p99 (ms) | errors |",
-        "|---|---|---|---|---|",
+        "| database | writers | submissions/s | p50 (ms) | p99 (ms) | errors | invariants |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for db, r in submits.items():
-        lines.append(f"| {db} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['errors']} |")
+    for db, sweep in submits.items():
+        for writers, r in sweep.items():
+            lines.append(
+                f"| {db} | {writers} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['errors']} | {r['invariants']} |"
+            )
+    best = {db: max(r["rps"] for r in sweep.values()) for db, sweep in submits.items()}
+    lines += [
+        "",
+        "Goal: 500 or more submissions/s into one library: "
+        + ", ".join(f"{db} {rps:.0f}/s ({'met' if rps >= 500 else 'NOT met'})" for db, rps in best.items())
+        + ".",
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -16,7 +16,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -28,6 +28,7 @@ from assetbridge.core import (
     Asset,
     BridgeMethod,
     Library,
+    LibrarySpec,
     heaviest_first,
     merge_into,
     merge_target,
@@ -61,6 +62,7 @@ from assetbridge.schemas import (
     MergeResult,
     SnapshotOut,
     SourceStats,
+    SpecMismatch,
     SubmitResponse,
     Vector,
 )
@@ -69,7 +71,8 @@ from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 from . import insight, storage
 from .auth import Principal, create_key
 from .db import Database
-from .errors import Conflict, NotFound, RateLimited, Unprocessable
+from .errors import Conflict, NotFound, RateLimited, ServiceError, Unprocessable
+from .group_commit import GroupCommit, Ticket
 from .models import (
     ApiKeyRow,
     AssetRow,
@@ -84,11 +87,70 @@ from .models import (
 
 
 @dataclass
-class Outcome:
-    """What a submission did: for metrics and the response."""
+class Submission:
+    """One asset submission waiting for its library's next group commit."""
 
-    action: str
-    asset: AssetRow
+    body: AssetSubmission
+    idempotency_key: str | None
+    request_hash: str
+    actor: Principal
+
+
+class HeldStats:
+    """A library's asset statistics (K, 2C) float32 in insertion order, with their ids, as of one
+    version: what the budget rule reads. Kept between group commits, so that a submission to a
+    large library costs O(C) to record instead of a read of all K assets' statistics."""
+
+    def __init__(self, key: tuple, ids: list[str], matrix: np.ndarray) -> None:
+        self.key = key  # (created_at, version) of the library row it matches
+        self.ids = ids
+        self._rows = matrix
+        self.size = len(ids)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return self._rows[: self.size]
+
+    def append(self, asset_id: str, stats: np.ndarray) -> None:
+        if self.size == len(self._rows):  # grow by doubling: appends cost O(C) amortised
+            grown = np.empty((max(8, 2 * len(self._rows)), self._rows.shape[1]), dtype=np.float32)
+            grown[: self.size] = self._rows[: self.size]
+            self._rows = grown
+        self._rows[self.size] = stats
+        self.ids.append(asset_id)
+        self.size += 1
+
+
+@dataclass
+class _Batch:
+    """What one group commit keeps in memory while it applies its submissions in order."""
+
+    spec: LibrarySpec
+    held: HeldStats
+    stored: dict[str, IdempotencyRow]  # the batch's idempotency keys already stored
+    answered: dict[str, tuple[str, dict]] = field(default_factory=dict)  # key -> (request hash, answer) here
+    windows: dict[str, list] = field(default_factory=dict)  # agent key -> [count, oldest] of its rate window
+    added: dict[str, AssetRow] = field(default_factory=dict)  # new rows, kept out of the session for one INSERT
+    events: list[dict] = field(default_factory=list)
+
+    def event(self, row: LibraryRow, kind: str, actor: Principal, now: datetime, **detail) -> None:
+        self.events.append(
+            {
+                "library": row.name,
+                "kind": kind,
+                "actor": actor.key_id,
+                "detail": detail,
+                "asset_id": detail.get("asset_id"),
+                "created_at": now,
+            }
+        )
+        window = self.windows.get(actor.key_id)
+        if window is not None:  # this key's later submissions in the batch see this one
+            window[0] += 1
+            window[1] = window[1] or now
+
+
+HELD_LIBRARIES = 8  # libraries whose statistics a process keeps between group commits (K x 2C float32 each)
 
 
 class Kept:
@@ -365,6 +427,9 @@ class LibraryService:
         # database round trip until then (per process; the window itself is counted in the database)
         self._limited: dict[tuple[str, str], datetime] = {}
         self.cache = BridgeCache()
+        self._commits = GroupCommit(self._commit_submissions)
+        self._held: OrderedDict[int, HeldStats] = OrderedDict()  # library id -> its statistics (_take_held)
+        self._held_lock = threading.Lock()
         event.listen(db.writer, "after_commit", forget_committed(self.cache))
         self.idempotency_ttl = timedelta(seconds=idempotency_ttl)
         self._deployment: str | None = None
@@ -398,14 +463,8 @@ class LibraryService:
         422 if it came with another body. Every keyed write first sweeps the library's expired answers."""
         if not key:
             return None
-        session.execute(
-            delete(IdempotencyRow).where(
-                IdempotencyRow.library_id == row.id, IdempotencyRow.created_at < utcnow() - self.idempotency_ttl
-            )
-        )
-        previous = session.scalars(
-            select(IdempotencyRow).where(IdempotencyRow.library_id == row.id, IdempotencyRow.key == key)
-        ).first()
+        self._sweep_answers(session, row)
+        previous = next(iter(storage.idempotency_answers(session, row.id, [key])), None)
         if previous is None:
             return None
         if previous.request_hash != request_hash:
@@ -415,6 +474,13 @@ class LibraryService:
                 "idempotency_conflict",
             )
         return previous.response
+
+    def _sweep_answers(self, session: Session, row: LibraryRow) -> None:
+        session.execute(
+            delete(IdempotencyRow).where(
+                IdempotencyRow.library_id == row.id, IdempotencyRow.created_at < utcnow() - self.idempotency_ttl
+            )
+        )
 
     @staticmethod
     def _remember(session: Session, row: LibraryRow, key: str | None, request_hash: str, response: dict) -> None:
@@ -552,37 +618,157 @@ class LibraryService:
     def submit(
         self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
     ) -> tuple[dict, str | None]:
-        """Returns (response JSON, action or None for a replay)."""
+        """Returns (response JSON, action or None for a replay).
+
+        Concurrent submissions to one library are applied together, in one transaction under the
+        library's lock (group commit, `_commit_submissions`); each is answered only after the
+        commit that holds it, and each is decided as if alone, in the order they queued."""
         request_hash = submission_hash(body) if idempotency_key else ""
         if actor.role == "agent":
             self._still_limited(name, actor)
+        return self._commits.submit(name, Submission(body, idempotency_key, request_hash, actor))
+
+    def _commit_submissions(self, name: str, tickets: list[Ticket]) -> None:
+        """Apply queued submissions to one library in one transaction, then settle their tickets.
+        If the transaction fails as a whole, each submission is tried again alone, so one that
+        breaks it cannot take the others down with it."""
+        try:
+            outcomes = self._apply_submissions(name, [ticket.payload for ticket in tickets])
+        except Exception as exc:
+            if len(tickets) == 1:
+                tickets[0].fail(exc)
+                return
+            for ticket in tickets:
+                self._commit_submissions(name, [ticket])
+            return
+        for ticket, outcome in zip(tickets, outcomes, strict=True):
+            if isinstance(outcome, BaseException):
+                ticket.fail(outcome)
+            else:
+                ticket.resolve(outcome)
+
+    def _apply_submissions(self, name: str, items: list[Submission]) -> list[tuple[dict, str | None] | Exception]:
+        """Each submission's answer, or the error it gets; all written by one commit.
+
+        The decisions and events are those of one submission at a time (core.budget.merge_target,
+        core.library.merge_into; tests/server/test_parity.py): the statistics come from memory
+        (HeldStats) or one read, the idempotency keys from one query, the
+        rate windows from one query per key, and the new assets and events go in one INSERT each."""
+        outcomes: list[tuple[dict, str | None] | Exception] = []
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
-            body.check_spec(row.spec())
-            replay = self._replay(session, row, idempotency_key, request_hash)
+            keys = [item.idempotency_key for item in items if item.idempotency_key]
+            if keys:
+                self._sweep_answers(session, row)
+            batch = _Batch(
+                spec=row.spec(),
+                held=self._take_held(session, row),
+                stored={answer.key: answer for answer in storage.idempotency_answers(session, row.id, keys)},
+            )
+            with session.no_autoflush:
+                for item in items:
+                    try:
+                        outcomes.append(self._apply_one(session, row, batch, item))
+                    except (ServiceError, SpecMismatch) as exc:  # raised before the item changed anything
+                        outcomes.append(exc)
+            session.flush()  # the merges into stored assets
+            if batch.added:
+                columns = [c.key for c in AssetRow.__table__.columns]
+                session.execute(insert(AssetRow), [{c: getattr(r, c) for c in columns} for r in batch.added.values()])
+            if batch.events:
+                session.execute(insert(EventRow), batch.events)
+            batch.held.key = (row.created_at, row.version)
+        self._keep_held(row.id, batch.held)  # only after the commit: a rolled-back batch leaves nothing held
+        return outcomes
+
+    def _apply_one(
+        self, session: Session, row: LibraryRow, batch: _Batch, item: Submission
+    ) -> tuple[dict, str | None] | Exception:
+        body, actor, key = item.body, item.actor, item.idempotency_key
+        body.check_spec(batch.spec)
+        if key:
+            replay = self._batched_replay(batch, key, item.request_hash)
             if replay is not None:
                 return replay, None
-            if actor.role == "agent":
-                self._check_rate(session, row, actor)
-            refusal = admission_refusal(row, body)
-            if refusal is None:
-                incoming = Asset(
-                    id=new_asset_id(),
-                    prompt=body.prompt.array,
-                    stats=body.stats(),
-                    uncertainty=float(body.uncertainty),
-                    count=1,
-                    agent_id=body.agent_id,
-                )
-                outcome = self._submit_locked(session, row, incoming, actor, keep_id=True)
-                response = SubmitResponse(
-                    action=outcome.action, asset=asset_out(outcome.asset), library_version=row.version
-                ).model_dump(mode="json")
-                self._remember(session, row, idempotency_key, request_hash, response)
-                return response, outcome.action
-            # a refused asset changes nothing but the record of the refusal, committed before the 422
-            storage.record_event(session, name, "asset_refused", actor.key_id, check=refusal[0], agent_id=body.agent_id)
-        raise Unprocessable(refusal[1], ("body",), f"admission.{refusal[0]}")
+        if actor.role == "agent":
+            self._check_rate(session, row, actor, batch.windows)
+        now = utcnow()
+        refusal = admission_refusal(row, body)
+        if refusal is not None:  # changes nothing but the record of the refusal, committed before the 422
+            batch.event(row, "asset_refused", actor, now, check=refusal[0], agent_id=body.agent_id)
+            return Unprocessable(refusal[1], ("body",), f"admission.{refusal[0]}")
+        incoming = Asset(
+            id=new_asset_id(),  # 122 random bits; a clash would fail the batch, whose retry draws new ids
+            prompt=body.prompt.array,
+            stats=body.stats(),
+            uncertainty=float(body.uncertainty),
+            count=1,
+            agent_id=body.agent_id,
+        )
+        held = batch.held
+        row.submissions += incoming.count
+        k = merge_target(held.matrix, row.k_max, incoming.stats)
+        if k is None:  # below the budget: a new asset at the end
+            asset = _asset_row(row, incoming, incoming.id, actor.key_id, mixed=False, now=now)
+            batch.added[asset.id] = asset
+            held.append(asset.id, np.frombuffer(asset.stats, dtype="<f4"))
+            action = "added"
+        else:  # at the budget: averaged into the nearest asset
+            asset = batch.added.get(held.ids[k]) or session.get_one(AssetRow, held.ids[k])
+            merged = merge_into(asset.to_core(), incoming, batch.spec.merge_rule)
+            asset.set_tensors(merged.prompt, merged.stats)
+            asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
+            asset.mixed = True
+            held.matrix[k] = np.frombuffer(asset.stats, dtype="<f4")
+            action = "merged"
+        version = row.touch()
+        batch.event(
+            row, f"asset_{action}", actor, now, asset_id=asset.id, count=asset.count, size=held.size, version=version
+        )
+        response = SubmitResponse(action=action, asset=asset_out(asset), library_version=version).model_dump(
+            mode="json"
+        )
+        if key:
+            self._remember(session, row, key, item.request_hash, response)
+            batch.answered[key] = (item.request_hash, response)
+        return response, action
+
+    @staticmethod
+    def _batched_replay(batch: _Batch, key: str, request_hash: str) -> dict | None:
+        """_replay for a submission in a batch: the keys stored before it, and those answered earlier in it."""
+        if key in batch.answered:
+            stored_hash, response = batch.answered[key]
+        elif key in batch.stored:
+            stored_hash, response = batch.stored[key].request_hash, batch.stored[key].response
+        else:
+            return None
+        if stored_hash != request_hash:
+            raise Unprocessable(
+                "this Idempotency-Key was used with a different body",
+                ("header", "Idempotency-Key"),
+                "idempotency_conflict",
+            )
+        return response
+
+    def _take_held(self, session: Session, row: LibraryRow) -> HeldStats:
+        """This library's statistics as of its current version: from memory if this process wrote
+        that version last, else read. The caller owns them until _keep_held."""
+        with self._held_lock:
+            held = self._held.pop(row.id, None)
+        if held is not None and held.key == (row.created_at, row.version):
+            return held
+        stored = storage.asset_stats(session, row.id)
+        matrix = np.empty((max(8, len(stored)), 2 * row.dim), dtype=np.float32)
+        if stored:
+            matrix[: len(stored)] = np.frombuffer(b"".join(s for _, s in stored), dtype="<f4").reshape(len(stored), -1)
+        return HeldStats((row.created_at, row.version), [asset_id for asset_id, _ in stored], matrix)
+
+    def _keep_held(self, library_id: int, held: HeldStats) -> None:
+        with self._held_lock:
+            self._held[library_id] = held
+            self._held.move_to_end(library_id)
+            while len(self._held) > HELD_LIBRARIES:
+                self._held.popitem(last=False)
 
     def limited_for(self, name: str, key_id: str) -> int | None:
         """Seconds until this key may submit to this library again, if this process has refused
@@ -604,22 +790,27 @@ class LibraryService:
                 retry_after=wait,
             )
 
-    def _check_rate(self, session: Session, row: LibraryRow, actor: Principal) -> None:
+    def _check_rate(self, session: Session, row: LibraryRow, actor: Principal, windows: dict[str, list]) -> None:
         """429 once this key's submissions to this library (refused ones included) in the last
-        minute reach the limit; Retry-After is when the oldest of them leaves the window."""
+        minute reach the limit; Retry-After is when the oldest of them leaves the window.
+        windows holds each key's [count, oldest] for the batch: read once, then counted in memory."""
         limit = (row.admission or {}).get("submit_rate_per_minute") or self.submit_rate_per_minute
         now = utcnow()
-        count, oldest = session.execute(
-            select(func.count(EventRow.id), func.min(EventRow.created_at)).where(
-                EventRow.library == row.name,
-                EventRow.actor == actor.key_id,
-                EventRow.kind.in_(SUBMISSION_EVENTS),
-                EventRow.created_at > now - RATE_WINDOW,
-            )
-        ).one()
-        if count >= limit:
-            if oldest.tzinfo is None:  # SQLite hands back naive UTC
+        window = windows.get(actor.key_id)
+        if window is None:
+            count, oldest = session.execute(
+                select(func.count(EventRow.id), func.min(EventRow.created_at)).where(
+                    EventRow.library == row.name,
+                    EventRow.actor == actor.key_id,
+                    EventRow.kind.in_(SUBMISSION_EVENTS),
+                    EventRow.created_at > now - RATE_WINDOW,
+                )
+            ).one()
+            if oldest is not None and oldest.tzinfo is None:  # SQLite hands back naive UTC
                 oldest = oldest.replace(tzinfo=now.tzinfo)
+            window = windows[actor.key_id] = [count, oldest]
+        count, oldest = window
+        if count >= limit:
             self._limited[(row.name, actor.key_id)] = oldest + RATE_WINDOW
             if len(self._limited) > 10_000:  # forget the expired ones
                 self._limited = {k: t for k, t in self._limited.items() if t > now}
@@ -629,41 +820,6 @@ class LibraryService:
                 f"this library allows {limit} per key per minute",
                 retry_after=wait,
             )
-
-    def _submit_locked(
-        self, session: Session, row: LibraryRow, incoming: Asset, actor: Principal, *, keep_id: bool
-    ) -> Outcome:
-        """Insert below the budget, else merge into the nearest asset (core.budget.merge_target,
-        core.library.merge_into: the rules core.Library.submit follows). The caller holds the library lock."""
-        stats = storage.asset_stats(session, row.id)
-        now = utcnow()
-        row.submissions += incoming.count
-        matrix = np.frombuffer(b"".join(s for _, s in stats), dtype="<f4").reshape(len(stats), 2 * row.dim)
-        k = merge_target(matrix, row.k_max, incoming.stats)
-        if k is None:
-            asset = _insert_asset(session, row, incoming, keep_id, actor.key_id, mixed=False, now=now)
-            action = "added"
-        else:
-            asset = session.get_one(AssetRow, stats[k][0])
-            merged = merge_into(asset.to_core(), incoming, row.spec().merge_rule)
-            asset.set_tensors(merged.prompt, merged.stats)
-            asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
-            asset.mixed = True
-            action = "merged"
-        version = row.touch()
-        size = len(stats) + (action == "added")
-        storage.record_event(
-            session,
-            row.name,
-            f"asset_{action}",
-            actor.key_id,
-            asset_id=asset.id,
-            count=asset.count,
-            size=size,
-            version=version,
-        )
-        session.flush()
-        return Outcome(action, asset)
 
     def list_assets(self, name: str, cursor: str | None, limit: int, tensors: bool, encoding: Encoding) -> AssetPage:
         after = storage.decode_cursor(cursor, int)
@@ -964,7 +1120,7 @@ class LibraryService:
     def _absorb(self, session: Session, row: LibraryRow, assets: list[Asset], actor: Principal) -> dict[str, int]:
         """Submit assets heaviest first (stable), each carrying its count, under row's budget.
 
-        The decisions and events of _submit_locked one asset at a time (core.budget.merge_target,
+        The decisions and events of _apply_one one asset at a time (core.budget.merge_target,
         core.library.merge_into; tests/server/test_parity.py), made in one pass: the statistics
         are read once and kept current in memory, ids are checked in one query, and the new
         assets and the events are written by one bulk INSERT each. An import of K assets costs
@@ -1166,8 +1322,8 @@ class LibraryService:
             for asset in saved.to_library().assets:
                 contributor, mixed = contributors.get(asset.id, [None, False])
                 _insert_asset(session, row, asset, True, contributor, mixed=bool(mixed), now=now)
-            for field in ("k_max", "lam", "tau", "merge_rule", "admission"):
-                setattr(row, field, settings.get(field))
+            for setting in ("k_max", "lam", "tau", "merge_rule", "admission"):
+                setattr(row, setting, settings.get(setting))
             source = saved.source_stats
             row.source_stats = None if source is None else source.astype("<f4").tobytes()
             row.source_layers = None if source is None else source.shape[0]

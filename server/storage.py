@@ -14,7 +14,7 @@ from sqlalchemy.orm import InstrumentedAttribute, Session
 from assetbridge.core import Library
 
 from .errors import BadRequest, NotFound
-from .models import AssetRow, EventRow, LibraryRow, utcnow
+from .models import AssetRow, EventRow, IdempotencyRow, LibraryRow, utcnow
 
 
 def get_library(session: Session, name: str, *, lock: bool = False) -> LibraryRow:
@@ -120,6 +120,16 @@ def summary(session: Session, row: LibraryRow) -> Summary:
         agent_ids=[r.agent_id for r in found],
         source_stats=row.source_matrix(),
     )
+
+
+def idempotency_answers(session: Session, library_id: int, keys: list[str]) -> list[IdempotencyRow]:
+    """The stored answers of a library for these Idempotency-Keys (those it has)."""
+    found: list[IdempotencyRow] = []
+    for start in range(0, len(keys), 500):
+        chunk = keys[start : start + 500]
+        query = select(IdempotencyRow).where(IdempotencyRow.library_id == library_id, IdempotencyRow.key.in_(chunk))
+        found.extend(session.scalars(query))
+    return found
 
 
 def taken_asset_ids(session: Session, ids: list[str]) -> set[str]:

@@ -1,0 +1,225 @@
+"""Group commit: concurrent submissions to one library applied in one transaction, each decided as if alone."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from assetbridge.schemas import Admission, AssetSubmission, LibraryCreate, LibraryUpdate, SpecMismatch
+from assetbridge.server.auth import Principal
+from assetbridge.server.db import open_database
+from assetbridge.server.errors import RateLimited, ServiceError
+from assetbridge.server.group_commit import GroupCommit, Ticket
+from assetbridge.server.schema_version import ensure_schema
+from assetbridge.server.service import LibraryService, Submission, submission_hash
+from assetbridge.server.settings import Settings
+from tests.support.bodies import asset_body
+
+ADMIN = Principal("admin-key", "admin", None)
+AGENT = Principal("agent-key", "agent", None)
+entered = threading.Event()  # set by a test's apply when a batch starts
+
+
+# ---- the combiner itself ------------------------------------------------------------
+
+
+def _queue_behind_a_held_leader(commit: GroupCommit, release: threading.Event, waiting: int) -> list:
+    """One leader whose first batch blocks until release; `waiting` more callers queue behind it.
+    The apply under test sets `entered` when it starts."""
+    results: list = [None] * (waiting + 1)
+
+    def call(i: int) -> None:
+        try:
+            results[i] = commit.submit("lib", i)
+        except Exception as exc:  # the test reads errors from the results
+            results[i] = exc
+
+    leader = threading.Thread(target=call, args=(0,))
+    leader.start()
+    assert entered.wait(10)  # the leader is inside apply
+    others = [threading.Thread(target=call, args=(i,)) for i in range(1, waiting + 1)]
+    for t in others:
+        t.start()
+    while len(commit._queues["lib"]) < waiting:
+        time.sleep(0.001)
+    release.set()
+    for t in [leader, *others]:
+        t.join(10)
+    return results
+
+
+def test_waiting_callers_go_in_one_batch_and_each_gets_its_own_answer():
+    release, sizes = threading.Event(), []
+    entered.clear()
+
+    def apply(key: str, tickets: list[Ticket]) -> None:
+        entered.set()
+        release.wait(10)
+        sizes.append(len(tickets))
+        for t in tickets:
+            t.resolve(t.payload * 10)
+
+    commit = GroupCommit(apply)
+    results = _queue_behind_a_held_leader(commit, release, waiting=6)
+    assert results == [i * 10 for i in range(7)]
+    assert sizes == [1, 6] and commit.batches == 2 and commit.items == 7
+    assert commit._queues == {}  # nothing left behind
+
+
+def test_batches_are_capped_and_the_lead_passes_on_in_order():
+    release, batches = threading.Event(), []
+    entered.clear()
+
+    def apply(key: str, tickets: list[Ticket]) -> None:
+        entered.set()
+        release.wait(10)
+        batches.append([t.payload for t in tickets])
+        for t in tickets:
+            t.resolve(t.payload)
+
+    commit = GroupCommit(apply, max_batch=2)
+    results = _queue_behind_a_held_leader(commit, release, waiting=5)
+    assert results == list(range(6))
+    assert [len(b) for b in batches] == [1, 2, 2, 1]
+    assert sorted(sum(batches, [])) == list(range(6))
+
+
+def test_a_failing_batch_fails_only_its_own_callers():
+    release, calls = threading.Event(), []
+    entered.clear()
+
+    def apply(key: str, tickets: list[Ticket]) -> None:
+        entered.set()
+        release.wait(10)
+        calls.append(len(tickets))
+        if len(calls) == 1:
+            raise OSError("the database went away")
+        for t in tickets:
+            t.resolve("ok")
+
+    commit = GroupCommit(apply)
+    results = _queue_behind_a_held_leader(commit, release, waiting=3)
+    assert isinstance(results[0], OSError)
+    assert results[1:] == ["ok"] * 3
+
+
+def test_an_apply_that_settles_nothing_is_an_error_not_a_hang():
+    commit = GroupCommit(lambda key, tickets: None)
+    with pytest.raises(RuntimeError, match="without settling"):
+        commit.submit("lib", 1)
+    with pytest.raises(ValueError, match="max_batch"):
+        GroupCommit(lambda key, tickets: None, max_batch=0)
+
+
+# ---- the service's batches: the same decisions as one at a time ----------------------
+
+
+@pytest.fixture
+def service(database_url):
+    db = open_database(Settings(database_url=database_url))
+    ensure_schema(db.write_engine, database_url)
+    yield LibraryService(db)
+    db.dispose()
+
+
+def _library(service: LibraryService, name: str, k_max: int = 4) -> None:
+    service.create_library(LibraryCreate(name=name, feature_space="test@1", dim=8, prompt_len=2, k_max=k_max), ADMIN)
+    service.update_library(
+        name, LibraryUpdate(admission=Admission(max_prompt_norm=50.0, submit_rate_per_minute=3)), ADMIN
+    )
+
+
+def _mixed_submissions() -> list[tuple[dict, str | None, Principal]]:
+    """Bodies that add, merge, replay, conflict, mismatch, get refused and get rate limited."""
+    rng = np.random.default_rng(7)
+    plain = [asset_body(rng) for _ in range(8)]
+    huge = asset_body(rng, prompt=(np.ones((2, 8)) * 100).tolist())
+    wrong = asset_body(rng, prompt=np.zeros((3, 8)).tolist())
+    return [
+        (plain[0], None, ADMIN),
+        (plain[1], "key-a", ADMIN),
+        (plain[1], "key-a", ADMIN),  # replay of the one before, in the same batch
+        (plain[2], "key-a", ADMIN),  # the same key with another body: conflict
+        (wrong, None, ADMIN),  # spec mismatch
+        (huge, None, ADMIN),  # refused by admission (prompt norm), recorded
+        (plain[3], None, ADMIN),
+        (plain[4], None, ADMIN),  # the library is full (k_max 4): merges from here on
+        (plain[5], None, AGENT),
+        (plain[6], None, AGENT),
+        (huge, None, AGENT),  # refused, and counts towards the agent's rate
+        (plain[7], None, AGENT),  # the fourth in a minute: 429
+        (plain[0], None, ADMIN),
+    ]
+
+
+def _described(outcome, library: str) -> tuple:
+    if isinstance(outcome, ServiceError | SpecMismatch):
+        return (type(outcome).__name__, str(outcome).replace(repr(library), "LIBRARY"))
+    response, action = outcome
+    asset = response["asset"]
+    return (action, response["library_version"], asset["count"], round(asset["uncertainty"], 9))
+
+
+def _state(service: LibraryService, name: str) -> tuple:
+    page = service.list_assets(name, None, 100, True, "b64")
+    assets = [(a.count, a.uncertainty, a.prompt.array.tobytes(), a.mean.array.tobytes()) for a in page.items]
+    events = service.events(name, None, 500).items
+    library = service.get_library(name)
+    return assets, [e.kind for e in events], library.size, library.submissions, library.version
+
+
+def test_a_batch_decides_each_submission_as_if_it_came_alone(service):
+    """The same mixed sequence into two equal libraries: one submission per commit, and all in one batch."""
+    _library(service, "alone")
+    _library(service, "together")
+    items = _mixed_submissions()
+    alone = []
+    for body, key, actor in items:
+        try:
+            alone.append(service.submit("alone", AssetSubmission.model_validate(body), key, actor))
+        except (ServiceError, SpecMismatch) as exc:
+            alone.append(exc)
+    tickets = []
+    for body, key, actor in items:
+        submission = AssetSubmission.model_validate(body)
+        tickets.append(Ticket(Submission(submission, key, submission_hash(submission) if key else "", actor)))
+    service._commit_submissions("together", tickets)
+    together = []
+    for ticket in tickets:
+        try:
+            together.append(ticket.outcome())
+        except (ServiceError, SpecMismatch) as exc:
+            together.append(exc)
+    assert [_described(o, "together") for o in together] == [_described(o, "alone") for o in alone]
+    assert isinstance(alone[11], RateLimited)
+    assert [o[1] for o in alone if isinstance(o, tuple)].count("merged") >= 3
+    assert _state(service, "together") == _state(service, "alone")
+
+
+def test_statistics_held_between_batches_follow_other_writers(database_url, service):
+    """A second process (another service on the same database) fills the library: the first one's
+    held statistics are stale and its next submission must merge, not add past k_max."""
+    other_db = open_database(Settings(database_url=database_url))
+    other = LibraryService(other_db)
+    try:
+        service.create_library(
+            LibraryCreate(name="shared", feature_space="test@1", dim=8, prompt_len=2, k_max=3), ADMIN
+        )
+        rng = np.random.default_rng(3)
+
+        def submit(svc: LibraryService) -> str:
+            return svc.submit("shared", AssetSubmission.model_validate(asset_body(rng)), None, ADMIN)[1]
+
+        assert [submit(service), submit(service)] == ["added", "added"]  # this process holds 2 assets
+        assert submit(other) == "added"  # the library is full now
+        assert submit(service) == "merged"
+        service.delete_asset("shared", service.list_assets("shared", None, 10, False, "b64").items[0].id, ADMIN)
+        assert submit(other) == "added"  # back to the budget after the delete
+        assert submit(service) == "merged"
+        library = service.get_library("shared")
+        assert library.size == 3 and library.submissions == 6
+    finally:
+        other_db.dispose()
