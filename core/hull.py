@@ -115,6 +115,15 @@ class Hull:
         held = self._rows.nbytes + self._norms.nbytes + self._u.nbytes
         return held + (0 if self._gram is None else self._gram.nbytes)
 
+    def copy(self) -> Hull:
+        """An independent copy: one may change while bridges run on the other."""
+        other = Hull(self.width, self.shift, 0, self._rows.dtype)
+        other.size = self.size
+        other._rows, other._norms, other._u = self._rows.copy(), self._norms.copy(), self._u.copy()
+        other._gram = None if self._gram is None else self._gram.copy()
+        other._whole = self._whole  # replaced after a change, never written in place
+        return other
+
     # ---- changes: O(K C) each ------------------------------------------------------------
 
     def append(self, stats: ArrayLike, uncertainty: float, limit: int | None = None) -> None:

@@ -207,6 +207,27 @@ class Library:
         hull.replace(k, merged.stats, merged.uncertainty)
         return SubmitOutcome("merged", merged, self._bump())
 
+    def applied(self, changes: Iterable[tuple[int | None, Asset]]) -> Library:
+        """A copy with changes decided elsewhere applied in order, each one submission: (None, asset)
+        appends, (k, asset) writes over asset k (the server's group commit makes the decisions of
+        `submit` itself). The hull is copied and kept current, O(K C) once and O(C) per change, so
+        bridges running on this library are untouched and the copy needs no rebuild."""
+        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1)
+        if self._hull is not None and self._hull_version == self.version:
+            copy._hull, copy._hull_version = self._hull.copy(), self.version
+        for index, asset in changes:
+            if index is None:
+                copy.assets.append(asset)
+                if copy._hull is not None:
+                    copy._hull.append(asset.stats, asset.uncertainty, limit=self.spec.k_max)
+            else:
+                copy.assets[index] = asset
+                if copy._hull is not None:
+                    copy._hull.replace(index, asset.stats, asset.uncertainty)
+            copy.submissions += 1
+            copy._bump()
+        return copy
+
     def remove(self, asset_id: str) -> Asset:
         asset = self.get(asset_id)
         index = self.assets.index(asset)

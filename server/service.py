@@ -131,6 +131,7 @@ class _Batch:
     answered: dict[str, tuple[str, dict]] = field(default_factory=dict)  # key -> (request hash, answer) here
     windows: dict[str, list] = field(default_factory=dict)  # agent key -> [count, oldest] of its rate window
     added: dict[str, AssetRow] = field(default_factory=dict)  # new rows, kept out of the session for one INSERT
+    changes: list[tuple[int | None, Asset]] = field(default_factory=list)  # (None: added | merged into k, asset)
     events: list[dict] = field(default_factory=list)
 
     def event(self, row: LibraryRow, kind: str, actor: Principal, now: datetime, **detail) -> None:
@@ -657,6 +658,7 @@ class LibraryService:
         outcomes: list[tuple[dict, str | None] | Exception] = []
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
+            before = row.version
             keys = [item.idempotency_key for item in items if item.idempotency_key]
             if keys:
                 self._sweep_answers(session, row)
@@ -679,7 +681,15 @@ class LibraryService:
                 session.execute(insert(EventRow), batch.events)
             batch.held.key = (row.created_at, row.version)
         self._keep_held(row.id, batch.held)  # only after the commit: a rolled-back batch leaves nothing held
+        self._carry_into_cache(row.id, before, row.version, batch.changes)
         return outcomes
+
+    def _carry_into_cache(self, library_id: int, before: int, after: int, changes: list) -> None:
+        """This process's committed submissions, applied to its cached library (a copy, see
+        core.Library.applied), so the next bridge needs no reload: a K = 4,096 library is 72 MB."""
+        cached = self.cache.get(library_id, before)
+        if cached is not None and changes and before + len(changes) == after:
+            self.cache.put(library_id, cached.applied(changes))
 
     def _apply_one(
         self, session: Session, row: LibraryRow, batch: _Batch, item: Submission
@@ -712,6 +722,7 @@ class LibraryService:
             asset = _asset_row(row, incoming, incoming.id, actor.key_id, mixed=False, now=now)
             batch.added[asset.id] = asset
             held.append(asset.id, np.frombuffer(asset.stats, dtype="<f4"))
+            batch.changes.append((None, asset.to_core()))
             action = "added"
         else:  # at the budget: averaged into the nearest asset
             asset = batch.added.get(held.ids[k]) or session.get_one(AssetRow, held.ids[k])
@@ -720,6 +731,7 @@ class LibraryService:
             asset.uncertainty, asset.count, asset.updated_at = merged.uncertainty, merged.count, now
             asset.mixed = True
             held.matrix[k] = np.frombuffer(asset.stats, dtype="<f4")
+            batch.changes.append((k, asset.to_core()))
             action = "merged"
         version = row.touch()
         batch.event(

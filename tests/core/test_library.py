@@ -204,3 +204,41 @@ def test_lowering_k_max_on_a_large_library_needs_no_k_by_k_by_2c_array():
         lib.submit(rng.normal(size=(1, 32)), row, 0.5)
     assert lib.set_k_max(2990) == 10 and lib.size == 2990
     assert sum(a.count for a in lib.assets) == 3000
+
+
+@pytest.mark.parametrize("warm", [True, False])
+def test_changes_applied_to_a_copy_match_the_same_submissions_and_leave_the_original(warm):
+    """Library.applied (the server carries its committed submissions into its cache this way) gives
+    the library that submitting them would, hull included, and never touches the one it copies."""
+    rng = np.random.default_rng(11)
+    seed = Library(spec(k_max=5))
+    for _ in range(3):
+        seed.submit(*random_asset(rng))
+    lib = Library(seed.spec, assets=list(seed.assets), version=seed.version, submissions=seed.submissions)  # as loaded
+    target = random_asset(rng)[1]
+    if warm:
+        lib.bridge(target)  # the hull exists and is current: the copy keeps it current
+    before = (lib.version, lib.submissions, [a.stats.copy() for a in lib.assets])
+    twin = Library(lib.spec, assets=list(lib.assets), version=lib.version, submissions=lib.submissions)
+    changes = []
+    for _ in range(6):  # two added, then four merged
+        outcome = twin.submit(*random_asset(rng))
+        index = None if outcome.action == "added" else twin.assets.index(outcome.asset)
+        changes.append((index, outcome.asset))
+    copy = lib.applied(changes)
+    assert [i is None for i, _ in changes] == [True, True, False, False, False, False]
+    assert (copy.version, copy.submissions, copy.size) == (twin.version, twin.submissions, twin.size)
+    assert [a.id for a in copy.assets] == [a.id for a in twin.assets]
+    assert (copy._hull is not None) == warm
+    assert np.array_equal(copy.hull().stats, twin.hull().stats)
+    assert np.array_equal(copy.hull().uncertainty, twin.hull().uncertainty)
+    a, b = copy.bridge(target), twin.bridge(target)
+    assert a.weights.keys() == b.weights.keys()
+    np.testing.assert_allclose(a.weight_vector, b.weight_vector, atol=1e-9)
+    assert a.objective == pytest.approx(b.objective, rel=1e-9)
+    assert lib.version == before[0] and lib.submissions == before[1] and lib.size == 3
+    assert all(np.array_equal(x.stats, y) for x, y in zip(lib.assets, before[2], strict=True))
+    assert np.array_equal(
+        lib.hull().stats, np.stack(before[2])
+    )  # its hull too (the merges wrote rows 0-4 of the copy's)
+    assert len(lib.bridge(target).weights) == 3

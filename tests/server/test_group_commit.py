@@ -223,3 +223,47 @@ def test_statistics_held_between_batches_follow_other_writers(database_url, serv
         assert library.size == 3 and library.submissions == 6
     finally:
         other_db.dispose()
+
+
+def test_this_processs_submissions_reach_its_bridge_cache_without_a_reload(service):
+    """After a submission the cached library is carried forward (core.Library.applied), not read
+    again: the next bridge finds the new version in the cache, equal to a fresh load."""
+    import sqlalchemy
+
+    from assetbridge.server import storage
+
+    service.create_library(LibraryCreate(name="warm", feature_space="test@1", dim=8, prompt_len=2, k_max=5), ADMIN)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        service.submit("warm", AssetSubmission.model_validate(asset_body(rng)), None, ADMIN)
+    old = service.cached_library("warm")
+    target = np.concatenate([rng.normal(size=8), rng.uniform(0.5, 1.5, size=8)])
+    old.bridge(target)
+    version = old.version
+    loads = []
+
+    def count(conn, cursor, statement, parameters, context, executemany):
+        if "FROM assets" in statement and "assets.prompt" in statement:
+            loads.append(statement)
+
+    sqlalchemy.event.listen(service.db.read_engine, "before_cursor_execute", count)
+    actions = [
+        service.submit("warm", AssetSubmission.model_validate(asset_body(rng)), key, ADMIN)[1]
+        for key in (None, "k1", None, None, "k2")
+    ]
+    carried = service.cached_library("warm")
+    sqlalchemy.event.remove(service.db.read_engine, "before_cursor_execute", count)
+    assert actions == ["added", "added", "merged", "merged", "merged"]
+    assert loads == []  # no read of the assets: the cache was carried forward
+    assert old.version == version and old.size == 3  # bridges running on the old copy saw nothing change
+    with service.db.read() as session:
+        fresh = storage.load_library(session, storage.get_library(session, "warm"))
+    assert (carried.version, carried.submissions, carried.size) == (fresh.version, fresh.submissions, 5)
+    assert carried.version == version + 5
+    for a, b in zip(carried.assets, fresh.assets, strict=True):
+        assert (a.id, a.count, a.uncertainty, a.agent_id) == (b.id, b.count, b.uncertainty, b.agent_id)
+        assert np.array_equal(a.prompt, b.prompt) and np.array_equal(a.stats, b.stats)
+    x, y = carried.bridge(target), fresh.bridge(target)
+    assert x.weights.keys() == y.weights.keys()
+    np.testing.assert_allclose(x.weight_vector, y.weight_vector, atol=1e-9)
+    np.testing.assert_allclose(x.prompt, y.prompt, atol=1e-6)
