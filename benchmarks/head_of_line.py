@@ -6,7 +6,8 @@ One `assetbridge serve` worker on SQLite holds a library of K = 4,096 assets at 
 (imported in one request) and a small one (K = 32). Two clients bridge the large library
 back to back for the whole run; meanwhile a probe client times GET /healthz and bridges on
 the small library, one request at a time. The same probe runs first with the large library
-idle, as the baseline; the ratios are from one run.
+idle, as the baseline; the ratios are from one run. Before that, the fill rate: a library with
+k_max = 4,096 filled from empty through the API, against submissions into a small one.
 """
 
 from __future__ import annotations
@@ -68,6 +69,40 @@ def probe(client: httpx.Client, seconds: float, query: dict) -> dict:
     }
 
 
+def fill(url: str, name: str, k_max: int, submissions: int, writers: int, rng) -> dict:
+    """`submissions` assets from `writers` concurrent clients into a new library of this k_max."""
+    headers = {"Authorization": f"Bearer {KEY}"}
+    httpx.post(
+        f"{url}/v1/libraries",
+        headers=headers,
+        json={"name": name, "feature_space": "hol@1", "dim": C, "prompt_len": L, "k_max": k_max},
+    ).raise_for_status()
+    bodies = [
+        {
+            "prompt": b64(rng.normal(scale=0.02, size=(L, C))),
+            "mean": b64(row[:C]),
+            "std": b64(row[C:]),
+            "uncertainty": float(rng.uniform(0.2, 2)),
+        }
+        for row in environments(min(submissions, 512), rng)
+    ]
+
+    def writer(i: int) -> None:
+        with httpx.Client(base_url=url, headers=headers, timeout=120) as c:
+            for j in range(i, submissions, writers):
+                c.post(f"/v1/libraries/{name}/assets", json=bodies[j % len(bodies)]).raise_for_status()
+
+    start = time.perf_counter()
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(writers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seconds = time.perf_counter() - start
+    size = httpx.get(f"{url}/v1/libraries/{name}", headers=headers).json()["size"]
+    return {"rate": submissions / seconds, "size": size, "seconds": seconds}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10)
@@ -81,6 +116,10 @@ def main() -> int:
         proc = spawn_server(f"sqlite:///{tmp}/hol.db", port, KEY, 1, 60)
         url = f"http://127.0.0.1:{port}"
         try:
+            fills = {
+                "small": fill(url, "fill-small", 32, 512, 4, rng),  # full after 32: the rest merge
+                "large": fill(url, "fill-large", args.k, args.k, 4, rng),  # empty to k_max
+            }
             with httpx.Client(base_url=url, headers=headers, timeout=120) as admin:
                 for name, k in (("big", args.k), ("small", 32)):
                     spec = {"name": name, "feature_space": "hol@1", "dim": C, "prompt_len": L, "k_max": k}
@@ -133,6 +172,14 @@ def main() -> int:
             f"| {label} | {a[key + '_p50_ms']:.2f} | {a[key + '_p99_ms']:.2f} | {b[key + '_p50_ms']:.2f} | "
             f"{b[key + '_p99_ms']:.2f} | {b[key + '_p99_ms'] / a[key + '_p99_ms']:.1f} |"
         )
+    small, large = fills["small"], fills["large"]
+    lines += [
+        "",
+        f"Filling through the API (4 concurrent clients, one submission per request): a library with k_max = {args.k} "
+        f"from empty to {large['size']} assets at {large['rate']:.0f} submissions/s ({large['seconds']:.1f} s); "
+        f"512 submissions into one with k_max = 32 (full after 32, then merges) at {small['rate']:.0f}/s: "
+        f"**{large['rate'] / small['rate']:.2f}x** the small library's rate.",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:

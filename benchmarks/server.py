@@ -123,6 +123,31 @@ def submission_sweep(url: str, work: Path, seconds: int) -> dict[int, dict]:
     return out
 
 
+def plot_submissions(submits: dict[str, dict[int, dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for (db, sweep), style in zip(submits.items(), ("o-", "s--"), strict=False):
+        writers = list(sweep)
+        left.plot(writers, [sweep[w]["rps"] for w in writers], style, label=db)
+        right.plot(writers, [sweep[w]["p99"] for w in writers], style, label=db)
+    left.axhline(500, color="grey", lw=0.8, ls=":", label="goal 500/s")
+    for ax, label in ((left, "submissions / s"), (right, "p99 (ms)")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("concurrent writers")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    right.set_yscale("log")
+    left.legend()
+    fig.suptitle(f"Submissions into one library (K_max = {K}, C = {DIM}), one worker (one run)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def submission_invariants(c: httpx.Client, name: str, result: dict, writers: int) -> str:
     """'ok', or what broke: size within the budget, counts adding up to the submissions, one
     event per submission with strictly increasing versions, and every answered request committed."""
@@ -227,6 +252,7 @@ def main() -> int:
     text = render(rows, submits, sizes, response_sizes, args)
     print(text)
     if not args.no_write:
+        plot_submissions(submits, ROOT / "reports" / "submissions.png")
         sys.path.insert(0, str(ROOT / "benchmarks"))
         from solver import write_section
 
@@ -286,6 +312,8 @@ def render(rows, submits, sizes, response_sizes, args) -> str:
             )
     best = {db: max(r["rps"] for r in sweep.values()) for db, sweep in submits.items()}
     lines += [
+        "",
+        "![submissions/s and p99 against concurrent writers](reports/submissions.png)",
         "",
         "Goal: 500 or more submissions/s into one library: "
         + ", ".join(f"{db} {rps:.0f}/s ({'met' if rps >= 500 else 'NOT met'})" for db, rps in best.items())

@@ -3,8 +3,9 @@
     ./dev bench workers          # needs wrk; rewrites the "Workers" section of BENCHMARKS.md
 
 The same library as the server benchmark (K = 32, C = 768, L = 4, base64 tensors) on SQLite,
-served by 1 and then 2 worker processes; wrk (one thread) drives 8 and 32 connections of
-bridges, and GET /healthz as the ceiling of each setting. Ratios from one run.
+served by 1 and then 2 worker processes; wrk (one thread) drives 1 to 256 concurrent agents
+(one keep-alive connection each, bridging back to back) and GET /healthz as the ceiling of each
+setting. Ratios from one run; the cost curve is drawn to reports/workers.png.
 """
 
 from __future__ import annotations
@@ -24,6 +25,32 @@ from assetbridge.server.embedded import free_port, spawn_server, stop_process  #
 from benchmarks.server import DIM, KEY, b64, fill_library, wrk  # noqa: E402
 from benchmarks.solver import write_section  # noqa: E402
 
+AGENTS = (1, 4, 16, 64, 256)
+
+
+def plot(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for workers, style in ((1, "o-"), (2, "s--")):
+        mine = [(c, b) for w, c, _, b in rows if w == workers]
+        left.plot([c for c, _ in mine], [b["rps"] for _, b in mine], style, label=f"{workers} worker(s)")
+        right.plot([c for c, _ in mine], [b["p99"] for _, b in mine], style, label=f"{workers} worker(s)")
+    for ax, label in ((left, "bridges / s"), (right, "bridge p99 (ms)")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("concurrent agents (connections)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    right.set_yscale("log")
+    left.legend()
+    fig.suptitle("Bridges on one K = 32 library, SQLite, 2-core machine (one run)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -41,7 +68,7 @@ def main() -> int:
             url = f"http://127.0.0.1:{port}"
             try:
                 fill_library(url, "lib", rng)
-                for connections in (8, 32):
+                for connections in AGENTS:
                     health = wrk(f"{url}/healthz", connections, args.seconds, None, "GET")
                     bridge = wrk(f"{url}/v1/libraries/lib/bridge", connections, args.seconds, body)
                     rows.append((workers, connections, health, bridge))
@@ -56,7 +83,7 @@ def main() -> int:
         f"{platform.python_version()}; SQLite; K = 32, C = 768, L = 4; wrk with one thread on the same machine, "
         f"{args.seconds} s per cell).",
         "",
-        "| workers | connections | /healthz req/s | bridge req/s | bridge p50 (ms) | bridge p99 (ms) | bridge vs 1 worker | errors |",
+        "| workers | agents | /healthz req/s | bridge req/s | bridge p50 (ms) | bridge p99 (ms) | bridge vs 1 worker | errors |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for workers, connections, health, bridge in rows:
@@ -64,21 +91,26 @@ def main() -> int:
             f"| {workers} | {connections} | {health['rps']:.0f} | {bridge['rps']:.0f} | {bridge['p50']:.2f} | "
             f"{bridge['p99']:.2f} | {bridge['rps'] / one[connections]:.2f}x | {bridge['errors'] + health['errors']} |"
         )
+    two = {c: b["rps"] / one[c] for w, c, _, b in rows if w == 2}
     lines += [
         "",
-        "Reading it. One worker is one Python process: its event loop, the bridge solve and the "
-        "JSON work share one core, and wrk takes little of the other, so a second worker takes the "
-        "idle core: about 2x bridges per second, and the tail (p99) falls because requests no longer "
-        "queue behind each other on one loop (two runs gave 2.0-2.1x and 2.4-2.5x; this machine is "
-        "shared and its speed varies between runs, so compare rows of one run only). With more cores "
-        "than workers + the load generator, the limit would be the database's version check, which "
-        "each worker makes at most every BRIDGE_FRESHNESS_SECONDS per library (no shared lock on the "
-        "bridge path): workers scale until the cores run out.",
+        "![bridges/s and p99 against concurrent agents, 1 and 2 workers](reports/workers.png)",
+        "",
+        f"Reading it. Two workers give {min(two.values()):.2f}-{max(two.values()):.2f}x one worker's bridges per "
+        "second across the agent counts. One worker is one Python process: its event loop, the solve and the "
+        "JSON work share one core, and wrk takes little of the other, so a second worker takes the idle core; "
+        "with one agent there is nothing to overlap. Past the point where the cores are busy, more agents only "
+        "queue: throughput stays flat and p99 grows with the queue (each agent here bridges back to back; a "
+        "real agent bridges once per window). With more cores than workers + the load generator, the limit "
+        "would be the database's version check, which each worker makes at most every "
+        "BRIDGE_FRESHNESS_SECONDS per library (no shared lock on the bridge path). This machine is shared and "
+        "its speed varies between runs: compare rows of one run only.",
         "",
     ]
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
+        plot(rows, Path(__file__).resolve().parents[1] / "reports" / "workers.png")
         write_section(text, "workers")
     return 0
 
