@@ -123,26 +123,28 @@ def submission_sweep(url: str, work: Path, seconds: int) -> dict[int, dict]:
     return out
 
 
-def plot_submissions(submits: dict[str, dict[int, dict]], path: Path) -> None:
+def plot_load_curve(series: dict, x_label: str, rate_label: str, title: str, path: Path, goal=None) -> None:
+    """Throughput and p99 against concurrency, one line per series: {label: {x: wrk result}}."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
-    for (db, sweep), style in zip(submits.items(), ("o-", "s--"), strict=False):
-        writers = list(sweep)
-        left.plot(writers, [sweep[w]["rps"] for w in writers], style, label=db)
-        right.plot(writers, [sweep[w]["p99"] for w in writers], style, label=db)
-    left.axhline(500, color="grey", lw=0.8, ls=":", label="goal 500/s")
-    for ax, label in ((left, "submissions / s"), (right, "p99 (ms)")):
+    for (label, points), style in zip(series.items(), ("o-", "s--", "^:"), strict=False):
+        xs = list(points)
+        left.plot(xs, [points[x]["rps"] for x in xs], style, label=label)
+        right.plot(xs, [points[x]["p99"] for x in xs], style, label=label)
+    if goal is not None:
+        left.axhline(goal, color="grey", lw=0.8, ls=":", label=f"goal {goal}/s")
+    for ax, label in ((left, rate_label), (right, "p99 (ms)")):
         ax.set_xscale("log", base=2)
-        ax.set_xlabel("concurrent writers")
+        ax.set_xlabel(x_label)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     right.set_yscale("log")
     left.legend()
-    fig.suptitle(f"Submissions into one library (K_max = {K}, C = {DIM}), one worker (one run)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -252,7 +254,14 @@ def main() -> int:
     text = render(rows, submits, sizes, response_sizes, args)
     print(text)
     if not args.no_write:
-        plot_submissions(submits, ROOT / "reports" / "submissions.png")
+        plot_load_curve(
+            submits,
+            "concurrent writers",
+            "submissions / s",
+            f"Submissions into one library (K_max = {K}, C = {DIM}), one worker (one run)",
+            ROOT / "reports" / "submissions.png",
+            goal=500,
+        )
         sys.path.insert(0, str(ROOT / "benchmarks"))
         from solver import write_section
 

@@ -22,34 +22,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from assetbridge.server.embedded import free_port, spawn_server, stop_process  # noqa: E402
-from benchmarks.server import DIM, KEY, b64, fill_library, wrk  # noqa: E402
+from benchmarks.server import DIM, KEY, b64, fill_library, plot_load_curve, wrk  # noqa: E402
 from benchmarks.solver import write_section  # noqa: E402
 
 AGENTS = (1, 4, 16, 64, 256)
-
-
-def plot(rows, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
-    for workers, style in ((1, "o-"), (2, "s--")):
-        mine = [(c, b) for w, c, _, b in rows if w == workers]
-        left.plot([c for c, _ in mine], [b["rps"] for _, b in mine], style, label=f"{workers} worker(s)")
-        right.plot([c for c, _ in mine], [b["p99"] for _, b in mine], style, label=f"{workers} worker(s)")
-    for ax, label in ((left, "bridges / s"), (right, "bridge p99 (ms)")):
-        ax.set_xscale("log", base=2)
-        ax.set_xlabel("concurrent agents (connections)")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    right.set_yscale("log")
-    left.legend()
-    fig.suptitle("Bridges on one K = 32 library, SQLite, 2-core machine (one run)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def main() -> int:
@@ -110,7 +86,14 @@ def main() -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
-        plot(rows, Path(__file__).resolve().parents[1] / "reports" / "workers.png")
+        curves = {f"{w} worker{'s' if w > 1 else ''}": {c: b for w_, c, _, b in rows if w_ == w} for w in (1, 2)}
+        plot_load_curve(
+            curves,
+            "concurrent agents (connections)",
+            "bridges / s",
+            "Bridges on one K = 32 library, SQLite, 2-core machine (one run)",
+            Path(__file__).resolve().parents[1] / "reports" / "workers.png",
+        )
         write_section(text, "workers")
     return 0
 
