@@ -29,7 +29,7 @@ from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER
 
 from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
-from .protocol import LEVEL_DOMAINS, METHODS, SPLITS, split_domains
+from .protocol import LEVEL_DOMAINS, LEVEL_RUN, METHODS, SPLITS, split_domains
 from .report import write_report
 from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
@@ -57,8 +57,13 @@ class BenchConfig:
     fit_episodes: int = 60  # labelled (expert) episodes per domain for the oracle and shared assets
     heldout_episodes: int = 20
     fit_epochs: int = 20
-    costly_visits: int = 1  # visits walked by the paper's IDEA (50 AdamW steps per uncovered step)
+    costly_visits: int = 1  # visits walked by the paper's IDEA (50 AdamW steps per uncovered step); 0: not run
     asset: str = "prompt"
+
+    @classmethod
+    def for_level(cls, level: str, **changes) -> BenchConfig:
+        """The run settings of a level (protocol.LEVEL_RUN over the defaults), then `changes`."""
+        return cls(level=level, **{**LEVEL_RUN.get(level, {}), **changes})
 
 
 def domains(split: str, config: BenchConfig) -> dict[str, Domain]:
@@ -341,7 +346,8 @@ def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None
             ]
         )
     ]
-    tasks = [("run_method", (m, s, config)) for m in METHODS for s in SPLITS]
+    methods = [m for m in METHODS if m != "idea-paper" or config.costly_visits > 0]
+    tasks = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
     tasks += [("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
     tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
@@ -370,7 +376,7 @@ def main(argv=None) -> int:
         write_report(payload, args.out / f"{name}.md")
         print(f"wrote {args.out / (name + '.md')}")
         return 0
-    config = BenchConfig(level=args.level)
+    config = BenchConfig.for_level(args.level)
     if args.quick:
         config = replace(
             config,

@@ -25,6 +25,15 @@ LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
 }
 SPLITS = ("val", "test")
 
+# Run settings (bench.BenchConfig fields) that differ by level. The multi-room level's episodes
+# are about 3.6x longer than GoToLocal's (27 expert steps against 7.5), so it walks fewer episodes
+# per visit and fits on fewer labelled episodes, and the paper's IDEA (50 AdamW steps on every
+# uncovered step: 28 s per GoToLocal episode) is not run there (costly_visits 0); its result on
+# GoToLocal stands for it.
+LEVEL_RUN: dict[str, dict[str, int]] = {
+    "GoToObjMazeS4R2": {"episodes_per_visit": 6, "fit_episodes": 40, "costly_visits": 0},
+}
+
 
 def split_domains(level: str) -> dict[str, tuple[tuple[str, int], ...]]:
     """The (family, severity) pairs of each split on `level`; a clear error for a level without a protocol."""

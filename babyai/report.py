@@ -236,8 +236,13 @@ def write_report(payload: dict, path: Path) -> None:
     gate = choose_gate(results)
     lines += [
         "",
-        f"The paper's IDEA walks {config['costly_visits']} visit(s) per domain (50 AdamW steps on every uncovered step); "
-        "its differences are paired on those episodes only.",
+        (
+            f"The paper's IDEA walks {config['costly_visits']} visit(s) per domain (50 AdamW steps on every uncovered step); "
+            "its differences are paired on those episodes only."
+            if config.get("costly_visits", 1)
+            else "The paper's IDEA is not run on this level (protocol.LEVEL_RUN: 50 AdamW steps on every uncovered step "
+            "would take hours on 2 cores at this episode length); see the GoToLocal report."
+        ),
         "",
         "## Sharing, training-free",
         "",

@@ -24,7 +24,7 @@ def _setup(task):
     from assetbridge.babyai import bench, protocol
 
     protocol.LEVEL_DOMAINS[level] = {**protocol.split_domains(level), split: ((family, severity),)}
-    return bench, replace(bench.BenchConfig(level=level), visits=visits, episodes_per_visit=episodes)
+    return bench, replace(bench.BenchConfig.for_level(level), visits=visits, episodes_per_visit=episodes)
 
 
 def scan(task) -> tuple[str, str, float]:
@@ -41,7 +41,13 @@ def probe(task) -> dict:
     names = list(bench.domains(split, config))
     fits = [bench.fit_domain(split, n, config, kind) for n in names for kind in ("prompt", "token_map")]
     source = bench.run_method("source", split, config)["rows"]
-    out = {"level": level, "split": split, "domain": f"{family}-{severity}", "episodes": len(source)}
+    out = {
+        "level": level,
+        "split": split,
+        "domain": f"{family}-{severity}",
+        "episodes": len(source),
+        "fit_episodes": config.fit_episodes,
+    }
     out["source"] = 100.0 * sum(r["success"] for r in source) / len(source)
     for kind in ("prompt", "token_map"):
         rows = bench.run_oracle(split, fits, config, kind)["rows"]
@@ -109,7 +115,8 @@ def render(source: Path, out: Path) -> None:
         "",
         "Made by `benchmarks/babyai_gate_probe.py` (2 domains per candidate on the split it would join; 3 visits of 15 "
         "new layouts each: 90 episodes). (a) the frozen policy's SR is 40-65%; (b) the better oracle (a prompt or a token "
-        "map fitted on 60 labelled expert episodes of other layouts of each domain) recovers at least half of the gap to clean.",
+        f"map fitted on {'/'.join(sorted({str(r.get('fit_episodes', 60)) for r in rows}))} labelled expert episodes of other "
+        "layouts of each domain) recovers at least half of the gap to clean.",
         "",
         "| split | family-severity | source SR | oracle prompt SR | oracle token map SR | share of the gap | (a) | (b) |",
         "|---|---|---|---|---|---|---|---|",

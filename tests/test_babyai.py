@@ -104,6 +104,17 @@ def test_every_level_has_a_protocol_and_an_unknown_one_is_refused():
         split_domains("GoToTheMoon")
 
 
+def test_a_levels_run_settings_override_the_defaults_and_can_drop_the_costly_method():
+    from assetbridge.babyai.bench import BenchConfig
+    from assetbridge.babyai.protocol import LEVEL_RUN
+
+    assert BenchConfig.for_level(LEVEL) == BenchConfig(level=LEVEL)
+    for level, settings in LEVEL_RUN.items():
+        config = BenchConfig.for_level(level, seed=3)
+        assert config.level == level and config.seed == 3
+        assert all(getattr(config, name) == value for name, value in settings.items())
+
+
 @pytest.mark.parametrize("family", [f for f in FAMILIES if f != "clean"])
 def test_every_shift_changes_the_view_is_deterministic_and_leaves_the_grid_alone(family):
     env = make_env("GoToLocal")
