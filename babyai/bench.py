@@ -310,7 +310,8 @@ def _key(task) -> str:
     fn, args = task
     parts = [fn] + [a if isinstance(a, str | int | float) or a is None else "" for a in args if not isinstance(a, list)]
     cfg = next(a for a in args if isinstance(a, BenchConfig))
-    return json.dumps([parts, asdict(cfg)], default=str)
+    # the level's families too: a changed protocol must not resume from the old families' results
+    return json.dumps([parts, asdict(cfg), split_domains(cfg.level)], default=str)
 
 
 def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None) -> list[dict]:

@@ -8,19 +8,21 @@ from __future__ import annotations
 # probed severity of a val family passing both gates; on test, those of the first two test families.
 # Val and test families are disjoint.
 LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
-    # GoToLocal (reports/babyai_gate_probe.md): no candidate passed both gates. Val: blur-4, the only
-    # val candidate in (a)'s band (its oracle recovers 0.17 of the gap); contrast 1-5 fall below 22%,
-    # noise stays above 65%. Test: dark-3 (b passes, (a) misses at 67.8) and pixelate-4 ((a) passes,
-    # the oracle recovers 0.16); pixelate-2 and warp-2 missed both.
+    # GoToLocal (reports/babyai_gate_probe.md, reports/babyai_gate_scan.md). Only intensity shifts pass
+    # (b): a token map (per-channel scale and shift plus a rank-one term) can undo a change of gain or
+    # offset of the view, not a blur, a pixelation, a warp or a colour change. Val: contrast-2 (the
+    # oracles recover 1.02 of the gap). Test: dark-4 (0.81) and brightness-2 (0.94). brightness was
+    # scanned among the val families; with one test family passing, it moved to test (the gate uses
+    # only the frozen policy and the oracles, and a brightness domain has no seeded parts).
     "GoToLocal": {
-        "val": (("blur", 4),),
-        "test": (("dark", 3), ("pixelate", 4)),
+        "val": (("contrast", 2),),
+        "test": (("dark", 4), ("brightness", 2)),
     },
     # GoToObjMazeS4R2, the multi-room level: NOT gated yet (no shipped policy for it yet; train one with
     # python -m assetbridge.babyai.train --level GoToObjMazeS4R2, then probe); these are placeholders.
     "GoToObjMazeS4R2": {
-        "val": (("blur", 4),),
-        "test": (("dark", 4), ("pixelate", 4)),
+        "val": (("contrast", 2),),
+        "test": (("dark", 4), ("brightness", 2)),
     },
 }
 SPLITS = ("val", "test")

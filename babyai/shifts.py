@@ -113,12 +113,12 @@ class Domain:
         elif self.family == "noise":
             x = x + rng.normal(scale=[0.15, 0.25, 0.35, 0.5, 0.7][s], size=x.shape)
         elif self.family == "contrast":
-            c = [0.5, 0.35, 0.25, 0.15, 0.08][s]
+            c = [0.8, 0.7, 0.6, 0.5, 0.35][s]
             x = (x - x.mean()) * c + 0.5
         elif self.family == "brightness":
             x = x + [0.2, 0.3, 0.4, 0.5, 0.6][s]
         elif self.family == "dark":
-            x = x * [0.5, 0.35, 0.25, 0.15, 0.08][s]
+            x = x * [0.5, 0.35, 0.25, 0.22, 0.18][s]
         elif self.family == "colour_cast":
             tint = fixed.dirichlet(np.ones(3))
             mix = [0.3, 0.45, 0.6, 0.7, 0.8][s]

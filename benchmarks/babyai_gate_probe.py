@@ -116,7 +116,9 @@ def render(source: Path, out: Path) -> None:
         "Made by `benchmarks/babyai_gate_probe.py` (2 domains per candidate on the split it would join; 3 visits of 15 "
         "new layouts each: 90 episodes). (a) the frozen policy's SR is 40-65%; (b) the better oracle (a prompt or a token "
         f"map fitted on {'/'.join(sorted({str(r.get('fit_episodes', 60)) for r in rows}))} labelled expert episodes of other "
-        "layouts of each domain) recovers at least half of the gap to clean.",
+        "layouts of each domain) recovers at least half of the gap to clean. Severities are those of "
+        "babyai/shifts.py (contrast and dark were given finer steps after the first rows; the rows of the other "
+        "families hold for the current tables).",
         "",
         "| split | family-severity | source SR | oracle prompt SR | oracle token map SR | share of the gap | (a) | (b) |",
         "|---|---|---|---|---|---|---|---|",
