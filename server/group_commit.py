@@ -1,33 +1,36 @@
 """Group commit: concurrent writes to one key applied together, in one transaction.
 
-A caller queues its item under a key (a library's name) and waits. The first caller to find
-no batch running for that key leads: it takes up to `max_batch` queued items (its own first)
-and hands them to `apply(key, tickets)`, which commits them in one transaction and then
-resolves or fails every ticket. If more items queued meanwhile, the leader passes the lead to
-the oldest of them and returns its own answer. So at most one thread writes a key at a time,
-a burst of N writers costs a few commits instead of N, and no caller is answered before the
-commit that holds its write.
+A request queues its item under a key (a library's name) on the event loop and awaits it. The
+first item to find no batch running for its key starts one drain for that key: it takes up to
+`max_batch` queued items in order, hands them to `apply(key, tickets)` in a worker thread (which
+commits them in one transaction and settles every ticket), answers them, and goes on while more
+have queued meanwhile. So at most one batch per key runs at a time, a burst of N writers costs a
+few commits instead of N, no request is answered before the commit that holds its write, and the
+waiting costs no thread: only the batch itself leaves the event loop.
 """
 
 from __future__ import annotations
 
-import threading
+import asyncio
 from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from starlette.concurrency import run_in_threadpool
+
 
 class Ticket:
-    """One queued item and, once its batch has committed, its result or its error."""
+    """One queued item and, once its batch has committed, its result or its error. apply (in a
+    worker thread) settles it; the drain then answers its waiter on the event loop."""
 
-    __slots__ = ("payload", "_result", "_error", "_settled", "_wake")
+    __slots__ = ("payload", "_result", "_error", "_settled", "_waiter")
 
-    def __init__(self, payload: Any) -> None:
+    def __init__(self, payload: Any, waiter: asyncio.Future | None = None) -> None:
         self.payload = payload
         self._result: Any = None
         self._error: BaseException | None = None
         self._settled = False
-        self._wake = threading.Event()
+        self._waiter = waiter
 
     @property
     def settled(self) -> bool:
@@ -44,57 +47,69 @@ class Ticket:
             raise self._error
         return self._result
 
+    def _answer(self) -> None:
+        waiter = self._waiter
+        if waiter is None or waiter.done():  # the caller went away: its write stands, nobody to tell
+            return
+        if not self._settled:  # its batch was cancelled (the server is stopping): it may or may not have landed
+            waiter.set_exception(RuntimeError("group commit: the server stopped while this item was being applied"))
+        elif self._error is not None:
+            waiter.set_exception(self._error)
+        else:
+            waiter.set_result(self._result)
+
 
 class GroupCommit:
-    """Per key, a queue of waiting items and at most one batch being applied."""
+    """Per (event loop, key): the items waiting and at most one drain applying them."""
 
     def __init__(self, apply: Callable[[str, list[Ticket]], None], max_batch: int = 64) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be at least 1, got {max_batch}")
         self.apply = apply
         self.max_batch = max_batch
-        self._lock = threading.Lock()
-        self._queues: dict[str, deque[Ticket]] = {}  # a key has a queue exactly while a batch of it runs
-        self.batches = 0  # how many batches were applied (for tests and the metrics)
+        self._queues: dict[tuple[int, str], deque[Ticket]] = {}  # present exactly while its drain runs
+        self._drains: set[asyncio.Task] = set()  # strong references: the loop keeps only weak ones
+        self.batches = 0  # how many batches were applied, and how many items (tests, benchmarks)
         self.items = 0
 
-    def submit(self, key: str, payload: Any) -> Any:
-        """Queue payload under key, wait for the commit that holds it; its result, or raise its error."""
-        ticket = Ticket(payload)
-        with self._lock:
-            queue = self._queues.get(key)
-            leading = queue is None
-            if queue is None:
-                queue = self._queues[key] = deque()
-            queue.append(ticket)
-        if not leading:
-            ticket._wake.wait()
-            if ticket.settled:
-                return ticket.outcome()
-            # else the previous leader handed this thread the lead; its ticket heads the queue
-        self._lead(key, queue)
-        return ticket.outcome()
+    async def submit(self, key: str, payload: Any) -> Any:
+        """Queue payload under key and wait for the commit that holds it; its result, or raise its error."""
+        loop = asyncio.get_running_loop()
+        ticket = Ticket(payload, loop.create_future())
+        slot = (id(loop), key)
+        queue = self._queues.get(slot)
+        if queue is None:
+            queue = self._queues[slot] = deque()
+            drain = loop.create_task(self._drain(slot, queue))
+            self._drains.add(drain)
+            drain.add_done_callback(self._drains.discard)
+        queue.append(ticket)
+        assert ticket._waiter is not None
+        return await ticket._waiter
 
-    def _lead(self, key: str, queue: deque[Ticket]) -> None:
-        with self._lock:
-            batch = [queue.popleft() for _ in range(min(len(queue), self.max_batch))]
+    async def _drain(self, slot: tuple[int, str], queue: deque[Ticket]) -> None:
+        try:
+            while queue:
+                batch = [queue.popleft() for _ in range(min(len(queue), self.max_batch))]
+                try:
+                    await run_in_threadpool(self._apply, slot[1], batch)
+                finally:
+                    self.batches += 1
+                    self.items += len(batch)
+                    for ticket in batch:
+                        ticket._answer()
+        finally:
+            del self._queues[slot]  # no await since the loop's last check: nothing queued in between
+            for ticket in queue:  # only if the drain itself was cancelled (the loop is closing)
+                ticket._answer()
+
+    def _apply(self, key: str, batch: list[Ticket]) -> None:
         try:
             self.apply(key, batch)
         except BaseException as exc:  # apply broke before settling all: the rest get its error
             for ticket in batch:
                 if not ticket.settled:
                     ticket.fail(exc)
-        finally:
-            for ticket in batch:
-                if not ticket.settled:
-                    ticket.fail(RuntimeError("group commit: apply returned without settling this item"))
-            with self._lock:
-                self.batches += 1
-                self.items += len(batch)
-                successor = queue[0] if queue else None
-                if successor is None:
-                    del self._queues[key]
-            for ticket in batch:
-                ticket._wake.set()
-            if successor is not None:
-                successor._wake.set()  # not settled: it wakes as the next leader
+        for ticket in batch:
+            if not ticket.settled:
+                ticket.fail(RuntimeError("group commit: apply returned without settling this item"))

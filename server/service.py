@@ -619,15 +619,26 @@ class LibraryService:
     def submit(
         self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
     ) -> tuple[dict, str | None]:
-        """Returns (response JSON, action or None for a replay).
+        """Returns (response JSON, action or None for a replay): one submission in its own transaction.
+        The HTTP route goes through submit_async, which commits concurrent submissions together."""
+        ticket = Ticket(self._submission(name, body, idempotency_key, actor))
+        self._commit_submissions(name, [ticket])
+        return ticket.outcome()
 
-        Concurrent submissions to one library are applied together, in one transaction under the
-        library's lock (group commit, `_commit_submissions`); each is answered only after the
-        commit that holds it, and each is decided as if alone, in the order they queued."""
-        request_hash = submission_hash(body) if idempotency_key else ""
+    async def submit_async(
+        self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
+    ) -> tuple[dict, str | None]:
+        """submit, group-committed: concurrent submissions to one library are applied together, in
+        one transaction under the library's lock (`_commit_submissions`); each is decided as if it
+        came alone, in the order they queued, and answered only after the commit that holds it."""
+        return await self._commits.submit(name, self._submission(name, body, idempotency_key, actor))
+
+    def _submission(
+        self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
+    ) -> Submission:
         if actor.role == "agent":
             self._still_limited(name, actor)
-        return self._commits.submit(name, Submission(body, idempotency_key, request_hash, actor))
+        return Submission(body, idempotency_key, submission_hash(body) if idempotency_key else "", actor)
 
     def _commit_submissions(self, name: str, tickets: list[Ticket]) -> None:
         """Apply queued submissions to one library in one transaction, then settle their tickets.

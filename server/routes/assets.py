@@ -23,7 +23,7 @@ AssetLimit = Annotated[
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SubmitResponse)
-def submit_asset(
+async def submit_asset(
     name: LibraryName,
     body: AssetSubmission,
     service: ServiceDep,
@@ -31,8 +31,10 @@ def submit_asset(
     key: CurrentKey,
     idempotency_key: IdempotencyKey = None,
 ) -> JSONResponse:
+    """Add below the budget or merge into the nearest asset. Concurrent submissions to one library
+    are committed together (server/group_commit.py); each answer follows its commit."""
     key.authorize("submit", name, body)
-    response, action = service.submit(name, body, idempotency_key, key)
+    response, action = await service.submit_async(name, body, idempotency_key, key)
     if action is not None:
         metrics.submissions.labels(action=action).inc()
         if action == "merged":

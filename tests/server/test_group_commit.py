@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -26,34 +26,31 @@ entered = threading.Event()  # set by a test's apply when a batch starts
 # ---- the combiner itself ------------------------------------------------------------
 
 
-def _queue_behind_a_held_leader(commit: GroupCommit, release: threading.Event, waiting: int) -> list:
-    """One leader whose first batch blocks until release; `waiting` more callers queue behind it.
-    The apply under test sets `entered` when it starts."""
-    results: list = [None] * (waiting + 1)
+def _queue_behind_a_held_batch(commit: GroupCommit, release: threading.Event, waiting: int) -> list:
+    """One submission whose batch blocks until release; `waiting` more queue behind it meanwhile.
+    The apply under test sets `entered` when a batch starts."""
 
-    def call(i: int) -> None:
-        try:
-            results[i] = commit.submit("lib", i)
-        except Exception as exc:  # the test reads errors from the results
-            results[i] = exc
+    async def scenario() -> list:
+        async def call(i: int):
+            try:
+                return await commit.submit("lib", i)
+            except Exception as exc:  # the test reads errors from the results
+                return exc
 
-    leader = threading.Thread(target=call, args=(0,))
-    leader.start()
-    assert entered.wait(10)  # the leader is inside apply
-    others = [threading.Thread(target=call, args=(i,)) for i in range(1, waiting + 1)]
-    for t in others:
-        t.start()
-    while len(commit._queues["lib"]) < waiting:
-        time.sleep(0.001)
-    release.set()
-    for t in [leader, *others]:
-        t.join(10)
-    return results
+        first = asyncio.create_task(call(0))
+        while not entered.is_set():  # the first batch is inside apply, in a worker thread
+            await asyncio.sleep(0.001)
+        others = [asyncio.create_task(call(i)) for i in range(1, waiting + 1)]
+        await asyncio.sleep(0.01)  # all of them queued
+        release.set()
+        return list(await asyncio.wait_for(asyncio.gather(first, *others), 10))
+
+    entered.clear()
+    return asyncio.run(scenario())
 
 
 def test_waiting_callers_go_in_one_batch_and_each_gets_its_own_answer():
     release, sizes = threading.Event(), []
-    entered.clear()
 
     def apply(key: str, tickets: list[Ticket]) -> None:
         entered.set()
@@ -63,15 +60,14 @@ def test_waiting_callers_go_in_one_batch_and_each_gets_its_own_answer():
             t.resolve(t.payload * 10)
 
     commit = GroupCommit(apply)
-    results = _queue_behind_a_held_leader(commit, release, waiting=6)
+    results = _queue_behind_a_held_batch(commit, release, waiting=6)
     assert results == [i * 10 for i in range(7)]
     assert sizes == [1, 6] and commit.batches == 2 and commit.items == 7
     assert commit._queues == {}  # nothing left behind
 
 
-def test_batches_are_capped_and_the_lead_passes_on_in_order():
+def test_batches_are_capped_and_applied_in_queue_order():
     release, batches = threading.Event(), []
-    entered.clear()
 
     def apply(key: str, tickets: list[Ticket]) -> None:
         entered.set()
@@ -81,15 +77,13 @@ def test_batches_are_capped_and_the_lead_passes_on_in_order():
             t.resolve(t.payload)
 
     commit = GroupCommit(apply, max_batch=2)
-    results = _queue_behind_a_held_leader(commit, release, waiting=5)
+    results = _queue_behind_a_held_batch(commit, release, waiting=5)
     assert results == list(range(6))
-    assert [len(b) for b in batches] == [1, 2, 2, 1]
-    assert sorted(sum(batches, [])) == list(range(6))
+    assert batches == [[0], [1, 2], [3, 4], [5]]
 
 
 def test_a_failing_batch_fails_only_its_own_callers():
     release, calls = threading.Event(), []
-    entered.clear()
 
     def apply(key: str, tickets: list[Ticket]) -> None:
         entered.set()
@@ -101,7 +95,7 @@ def test_a_failing_batch_fails_only_its_own_callers():
             t.resolve("ok")
 
     commit = GroupCommit(apply)
-    results = _queue_behind_a_held_leader(commit, release, waiting=3)
+    results = _queue_behind_a_held_batch(commit, release, waiting=3)
     assert isinstance(results[0], OSError)
     assert results[1:] == ["ok"] * 3
 
@@ -109,7 +103,7 @@ def test_a_failing_batch_fails_only_its_own_callers():
 def test_an_apply_that_settles_nothing_is_an_error_not_a_hang():
     commit = GroupCommit(lambda key, tickets: None)
     with pytest.raises(RuntimeError, match="without settling"):
-        commit.submit("lib", 1)
+        asyncio.run(commit.submit("lib", 1))
     with pytest.raises(ValueError, match="max_batch"):
         GroupCommit(lambda key, tickets: None, max_batch=0)
 
