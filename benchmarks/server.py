@@ -23,6 +23,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 import uuid
 from pathlib import Path
 
@@ -153,7 +154,11 @@ def plot_load_curve(series: dict, x_label: str, rate_label: str, title: str, pat
 def submission_invariants(c: httpx.Client, name: str, result: dict, writers: int) -> str:
     """'ok', or what broke: size within the budget, counts adding up to the submissions, one
     event per submission with strictly increasing versions, and every answered request committed."""
-    lib = c.get(f"/v1/libraries/{name}").json()
+    # wrk stops with requests in flight: wait until the last batch has committed, then read
+    lib, previous = c.get(f"/v1/libraries/{name}").json(), None
+    while previous is None or lib["version"] != previous["version"]:
+        time.sleep(0.5)
+        previous, lib = lib, c.get(f"/v1/libraries/{name}").json()
     assets = c.get(f"/v1/libraries/{name}/assets", params={"limit": 500}).json()["items"]
     events, cursor = [], None
     while True:
