@@ -1,8 +1,8 @@
 """Fresh-seed check of BabyAI-C's unsupervised result: our default against the frozen policy on new streams.
 
-The main run (reports/babyai.md, seed 0) found our default +9.6 SR on the test families and -2.5 on val.
-This walks the same methods on the streams of other seeds (new domains of the same families, new layouts)
-and writes reports/babyai_seed_check.md. Nothing is chosen here.
+The main run (reports/babyai.md) is seed 0. This walks the same two methods on the streams of other seeds
+(new domains of the same families, new layouts) and writes reports/babyai_seed_check.md, so that a
+difference the main run shows can be told from the spread between streams. Nothing is chosen here.
 
     .venv/bin/python benchmarks/babyai_seed_check.py --seeds 1 2
 """
