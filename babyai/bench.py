@@ -219,6 +219,22 @@ def run_shared(split: str, fits: list[dict], config: BenchConfig, gate) -> dict:
     return {"kind": "shared", "protocol": "labelled", "split": split, "gate": gate, "rows": _walk(agent, split, config)}
 
 
+def run_shared_online(split: str, fits: list[dict], config: BenchConfig) -> dict:
+    """The labelled library again, with online adaptation on (our default): the agent bridges where
+    the library covers its window and optimises (adding what it learns) where it does not."""
+    library = labelled_library(fits, split, config)
+    agent = make_agent("ours", config, library)
+    rows = _walk(agent, split, config)
+    return {
+        "kind": "shared",
+        "protocol": "labelled + online",
+        "split": split,
+        "gate": OURS.gate,
+        "rows": rows,
+        "library_size": library.library.size,
+    }
+
+
 def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
     """A library built by an unsupervised agent on other episodes of the split (visits shifted by a seed),
     then bridged by a fresh agent with no optimisation."""
@@ -352,6 +368,7 @@ def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None
     tasks += [("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
     tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
+    tasks += [("run_shared_online", (s, fits, config)) for s in SPLITS]
     tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
     tasks += [("run_fleet", ("test", config))]
     return fits + execute(tasks)

@@ -248,7 +248,9 @@ def write_report(payload: dict, path: Path) -> None:
         "",
         f"A fresh agent that never optimises bridges from a token-map library (window {WINDOW}, abstention gate chosen on val: **{gate}**). "
         "Labelled: the assets were fitted on the expert's episodes of other layouts of the split's domains (shared only if they beat "
-        "the frozen policy on held-out episodes). Unsupervised: the library an unsupervised agent built on other episodes.",
+        "the frozen policy on held-out episodes). Unsupervised: the library an unsupervised agent built on other episodes. "
+        "Labelled + online: the labelled library with online adaptation on (our default: it optimises and adds where the "
+        "library does not cover its window), the transfer with and without online adaptation side by side.",
         "",
         "| split | library | SR | Δ vs source | share of the oracle's gain |",
         "|---|---|---|---|---|",
