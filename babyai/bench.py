@@ -330,7 +330,12 @@ def _key(task) -> str:
     return json.dumps([parts, asdict(cfg), split_domains(cfg.level)], default=str)
 
 
-def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None) -> list[dict]:
+def run_all(
+    config: BenchConfig, workers: int, cache: Path | None, progress=None, tally: dict | None = None
+) -> list[dict]:
+    """tally, if given, receives how many tasks came from the cache and how many ran now."""
+    tally = tally if tally is not None else {}
+    tally.update(cached=0, ran=0)
     done: dict[str, dict] = {}
     if cache is not None and cache.exists():
         for line in cache.read_text().splitlines():
@@ -340,6 +345,8 @@ def run_all(config: BenchConfig, workers: int, cache: Path | None, progress=None
     def execute(tasks):
         todo = [t for t in tasks if _key(t) not in done]
         results = [done[_key(t)] for t in tasks if _key(t) in done]
+        tally["cached"] += len(results)
+        tally["ran"] += len(todo)
         if todo:
             with mp.get_context("spawn").Pool(workers) as pool:
                 for task, result in zip(todo, pool.imap(_call, todo), strict=True):
@@ -408,17 +415,20 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"
     start = time.perf_counter()
+    tally: dict = {}
     results = run_all(
         config,
         args.workers,
         cache,
         progress=lambda t: print(f"done {t[0]} {[a for a in t[1] if isinstance(a, str)]}", flush=True),
+        tally=tally,
     )
 
     payload = {
         "config": asdict(config),
         "results": results,
         "seconds": time.perf_counter() - start,
+        "tasks": tally,
         "argv": sys.argv[1:],
     }
     name = report_name(args.level) + ("-quick" if args.quick else "")

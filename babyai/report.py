@@ -64,7 +64,17 @@ def _training(level: str) -> str:
     )
 
 
-def _goals(results, main, config, clean_sr, seconds, path: Path) -> list[str]:
+def _resumed(payload: dict) -> str:
+    tasks = payload.get("tasks") or {}
+    if not tasks.get("cached"):
+        return ""
+    return (
+        f", for the {tasks['ran']} tasks this invocation ran; it resumed {tasks['cached']} tasks finished by an "
+        "earlier invocation, whose time is not counted"
+    )
+
+
+def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool = False) -> list[str]:
     def verdict(ok):
         return "met" if ok else "**NOT met**"
 
@@ -107,6 +117,9 @@ def _goals(results, main, config, clean_sr, seconds, path: Path) -> list[str]:
     )
     out.append(
         f"- This run took {seconds / 60:.1f} min (goal: at most 60 min on 2 cores, resumable): {verdict(seconds <= 3600)}."
+        if not resumed
+        else f"- Run time (goal: at most 60 min on 2 cores, resumable): not measured by this invocation, which "
+        f"resumed from the cache ({seconds / 60:.1f} min for what it ran)."
     )
     return out
 
@@ -146,14 +159,14 @@ def write_report(payload: dict, path: Path) -> None:
         "Every episode is a new layout (a new seed); every domain is a visual shift of the whole view.",
         "",
         f"Made by `{' '.join(['python -m assetbridge.babyai.bench', *payload.get('argv', [])])}` in "
-        f"{payload['seconds'] / 60:.1f} min ({config['domains_per_family']} domains per family, {config['visits']} visits each, "
+        f"{payload['seconds'] / 60:.1f} min{_resumed(payload)} ({config['domains_per_family']} domains per family, {config['visits']} visits each, "
         f"{config['episodes_per_visit']} episodes per visit; 95% bootstrap intervals over visits; every method on the same episodes).",
         "",
         f"Clean SR of the frozen policy: **{clean_sr:.1f}** on {len(clean)} episodes. {_training(config['level'])}",
         "",
         "## Goals",
         "",
-        *_goals(results, main, config, clean_sr, payload["seconds"], path),
+        *_goals(results, main, config, clean_sr, payload["seconds"], path, bool(_resumed(payload))),
         "",
         "## How to read it",
         "",
