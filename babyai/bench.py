@@ -213,26 +213,31 @@ def labelled_library(fits: list[dict], split: str, config: BenchConfig, leave_ou
     return library
 
 
+def _shared(protocol: str, split: str, gate, agent, config: BenchConfig, library: LocalLibrary) -> dict:
+    """A sharing protocol's row: the agent walks the split's stream bridging from (and maybe adding to) library."""
+    rows = _walk(agent, split, config)
+    return {
+        "kind": "shared",
+        "protocol": protocol,
+        "split": split,
+        "gate": gate,
+        "rows": rows,
+        "library_size": library.library.size,
+    }
+
+
 def run_shared(split: str, fits: list[dict], config: BenchConfig, gate) -> dict:
     """A fresh agent, no optimisation, bridging from the library of labelled assets of the split's domains."""
-    agent = make_agent("ours", config, labelled_library(fits, split, config), replace(BRIDGE_ONLY, gate=gate))
-    return {"kind": "shared", "protocol": "labelled", "split": split, "gate": gate, "rows": _walk(agent, split, config)}
+    library = labelled_library(fits, split, config)
+    agent = make_agent("ours", config, library, replace(BRIDGE_ONLY, gate=gate))
+    return _shared("labelled", split, gate, agent, config, library)
 
 
 def run_shared_online(split: str, fits: list[dict], config: BenchConfig) -> dict:
     """The labelled library again, with online adaptation on (our default): the agent bridges where
     the library covers its window and optimises (adding what it learns) where it does not."""
     library = labelled_library(fits, split, config)
-    agent = make_agent("ours", config, library)
-    rows = _walk(agent, split, config)
-    return {
-        "kind": "shared",
-        "protocol": "labelled + online",
-        "split": split,
-        "gate": OURS.gate,
-        "rows": rows,
-        "library_size": library.library.size,
-    }
+    return _shared("labelled + online", split, OURS.gate, make_agent("ours", config, library), config, library)
 
 
 def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
@@ -242,15 +247,7 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
     builder = make_agent("ours", replace(config, seed=config.seed + 1000), library)
     _walk(builder, split, replace(config, seed=config.seed + 1000), visits=2)
     agent = make_agent("ours", config, library, BRIDGE_ONLY)
-    rows = _walk(agent, split, config)
-    return {
-        "kind": "shared",
-        "protocol": "unsupervised",
-        "split": split,
-        "gate": OURS.gate,
-        "rows": rows,
-        "library_size": library.library.size,
-    }
+    return _shared("unsupervised", split, OURS.gate, agent, config, library)
 
 
 def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:

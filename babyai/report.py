@@ -6,6 +6,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from assetbridge.digitnav.methods import GATES, WINDOW
+from assetbridge.digitnav.report import resumed_note
 from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_difference
 
 from .protocol import METHODS, SPLITS, split_domains
@@ -61,16 +62,6 @@ def _training(level: str) -> str:
         f"The shipped policy (`python -m assetbridge.babyai.train`, seeded) trained in {float(meta.get('seconds', 'nan')) / 60:.0f} min "
         f"on {meta.get('threads', 'one')} CPU thread(s) and scored {meta.get('clean_sr', '?')}% clean on 500 evaluation layouts; the phase kept by "
         f"validation SR: {meta.get('selected', '?')}."
-    )
-
-
-def _resumed(payload: dict) -> str:
-    tasks = payload.get("tasks") or {}
-    if not tasks.get("cached"):
-        return ""
-    return (
-        f", for the {tasks['ran']} tasks this invocation ran; it resumed {tasks['cached']} tasks finished by an "
-        "earlier invocation, whose time is not counted"
     )
 
 
@@ -159,14 +150,15 @@ def write_report(payload: dict, path: Path) -> None:
         "Every episode is a new layout (a new seed); every domain is a visual shift of the whole view.",
         "",
         f"Made by `{' '.join(['python -m assetbridge.babyai.bench', *payload.get('argv', [])])}` in "
-        f"{payload['seconds'] / 60:.1f} min{_resumed(payload)} ({config['domains_per_family']} domains per family, {config['visits']} visits each, "
+        f"{payload['seconds'] / 60:.1f} min{resumed_note(payload)} ({config['domains_per_family']} domains per family, "
+        f"{config['visits']} visits each, "
         f"{config['episodes_per_visit']} episodes per visit; 95% bootstrap intervals over visits; every method on the same episodes).",
         "",
         f"Clean SR of the frozen policy: **{clean_sr:.1f}** on {len(clean)} episodes. {_training(config['level'])}",
         "",
         "## Goals",
         "",
-        *_goals(results, main, config, clean_sr, payload["seconds"], path, bool(_resumed(payload))),
+        *_goals(results, main, config, clean_sr, payload["seconds"], path, bool(resumed_note(payload))),
         "",
         "## How to read it",
         "",

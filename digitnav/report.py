@@ -29,7 +29,8 @@ def _headline(rows):
     return [r for r in rows if not r.get("control")]
 
 
-def _resumed(data: dict) -> str:
+def resumed_note(data: dict) -> str:
+    """', for the N tasks this invocation ran; it resumed M ...' when a run took tasks from its cache, else ''."""
     tasks = data.get("tasks") or {}
     if not tasks.get("cached"):
         return ""
@@ -57,7 +58,7 @@ def write_report(out: Path, data: dict) -> Path:
         "# DigitNav-C v2 results",
         "",
         f"Command: `python -m assetbridge.digitnav.bench {' '.join(data['argv'])}`".rstrip()
-        + f" ({data['seconds'] / 60:.1f} min on {platform.machine()}, 2 CPU cores{_resumed(data)}). Stream seed {cfg['seed']}: each split has "
+        + f" ({data['seconds'] / 60:.1f} min on {platform.machine()}, 2 CPU cores{resumed_note(data)}). Stream seed {cfg['seed']}: each split has "
         f"{st['domains_per_family']} domains per corruption family, each visited {st['visits']} times with a new house, "
         f"{st['episodes_per_visit']} episodes per visit. The costly paper-family methods (50 AdamW steps per uncovered step) "
         f"walk the first {cfg['costly_visits']} rounds only, and every comparison with them is paired on those episodes.",
