@@ -124,11 +124,17 @@ def _splits_note(main, config) -> list[str]:
             rows, source = main.get((method, split)), main.get(("source", split))
             if rows and source:
                 deltas[split] = paired_difference(rows, source)
-        if len(deltas) == 2 and (deltas["val"][0] > 0) != (deltas["test"][0] > 0):
+
+        def side(d) -> int:  # which side of zero the interval lies on, 0 if it holds zero
+            return 1 if d[1] > 0 else -1 if d[2] < 0 else 0
+
+        if len(deltas) == 2 and (
+            (deltas["val"][0] > 0) != (deltas["test"][0] > 0) or side(deltas["val"]) != side(deltas["test"])
+        ):
             out.append(
                 f"- **Val and test disagree** for {METHODS[method].split(':')[0]}: {_fmt(deltas['val'], True)} on val, "
                 f"{_fmt(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
-                "a gain on one split that the other does not show is unconfirmed until a fresh seed repeats it."
+                "a difference on one split that the other does not show is unconfirmed until a fresh seed repeats it."
             )
     return out
 

@@ -36,7 +36,7 @@ def resumed_note(data: dict) -> str:
         return ""
     return (
         f", for the {tasks['ran']} tasks this invocation ran; it resumed {tasks['cached']} tasks finished by an "
-        "earlier, interrupted invocation, whose time is not counted"
+        "earlier invocation (interrupted, or run before these tasks were added), whose time is not counted"
     )
 
 
