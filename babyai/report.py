@@ -115,7 +115,7 @@ def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool =
     return out
 
 
-def _splits_note(main, config) -> list[str]:
+def _splits_note(main, config, path: Path) -> list[str]:
     """Where val and test disagree for an unsupervised method, say so: a gain on one split and one seed."""
     out = []
     for method in ("ours", "tent"):
@@ -134,7 +134,12 @@ def _splits_note(main, config) -> list[str]:
             out.append(
                 f"- **Val and test disagree** for {METHODS[method].split(':')[0]}: {_fmt(deltas['val'], True)} on val, "
                 f"{_fmt(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
-                "a difference on one split that the other does not show is unconfirmed until a fresh seed repeats it."
+                "a difference on one split that the other does not show is unconfirmed until a fresh seed repeats it"
+                + (
+                    " (fresh seeds of ours: [babyai_seed_check.md](babyai_seed_check.md))."
+                    if method == "ours" and (path.parent / "babyai_seed_check.md").exists()
+                    else "."
+                )
             )
     return out
 
@@ -177,7 +182,7 @@ def write_report(payload: dict, path: Path) -> None:
         f"- **Families were chosen by the gate alone** ([{probe}.md]({probe}.md): only the frozen policy "
         "and the oracles ran, on 90 episodes per candidate); the table under Gates recomputes the gate on this run's own "
         "episodes.",
-        *_splits_note(main, config),
+        *_splits_note(main, config, path),
         "- **Nothing was tuned on BabyAI** but the sharing gate (on val): our default's settings, the paper's settings, "
         "the fits' learning rates and the candidate gates are DigitNav-C's.",
         "- **Labelled assets** are fitted on the expert's demonstrations of layouts no evaluation uses (seeds from "

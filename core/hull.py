@@ -117,7 +117,7 @@ class Hull:
 
     def copy(self) -> Hull:
         """An independent copy: one may change while bridges run on the other."""
-        other = Hull(self.width, self.shift, 0, self._rows.dtype)
+        other = Hull(self.width, self.shift, 0, self._rows.dtype.type)
         other.size = self.size
         other._rows, other._norms, other._u = self._rows.copy(), self._norms.copy(), self._u.copy()
         other._gram = None if self._gram is None else self._gram.copy()
