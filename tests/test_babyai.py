@@ -224,6 +224,17 @@ def test_the_shipped_policy_is_good_when_clean():
     assert sum(r["success"] for r in rows) / len(rows) >= 0.85  # 97.0% on 500 layouts (reports/babyai.md)
 
 
+def test_the_shipped_multi_room_policy_solves_most_clean_episodes():
+    from assetbridge.babyai.env import MULTI_ROOM
+
+    assert checkpoint_path(MULTI_ROOM).exists(), f"the {MULTI_ROOM} checkpoint is part of the package"
+    rows = run_domains(
+        SourceAgent(load_policy(MULTI_ROOM)), {"clean": Domain()}, MULTI_ROOM, visits=1, episodes_per_visit=40, seed=1
+    )
+    # 82.6% on 500 layouts (the checkpoint's metadata); the expert it imitates solves 87.5%
+    assert sum(r["success"] for r in rows) / len(rows) >= 0.65
+
+
 @pytest.mark.slow
 def test_a_quick_benchmark_run_writes_the_report(tmp_path):
     from assetbridge.babyai.bench import main
