@@ -19,7 +19,7 @@ LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
         "test": (("dark", 4), ("brightness", 2)),
     },
     # GoToObjMazeS4R2, the multi-room level: NOT gated yet. Its policy is shipped (82.6% clean on 500 layouts;
-    # reports/babyai_gate_scan-gotoobjmazes4r2.md has gate (a) for these families); the probe (b) and a run
+    # reports/babyai_gate_scan-gotoobjmazes4r2.md has gate (a) for some families); the probe (b) and a run
     # are still to do, so these are placeholders.
     "GoToObjMazeS4R2": {
         "val": (("contrast", 2),),

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     lines = [
         "# Fresh-seed check of BabyAI-C's unsupervised result (GoToLocal)",
         "",
-        f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))}` ({minutes:.1f} min, "
+        f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))} --workers {args.workers}` ({minutes:.1f} min, "
         f"{args.workers} workers). Our default against the frozen policy, paired episodes, 95% bootstrap over visits; "
         "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai.md).",
         "",
