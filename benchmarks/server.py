@@ -195,6 +195,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=int, default=8)
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument(
+        "--bridge-only", action="store_true", help="only the /healthz and bridge rows, printed (writes nothing)"
+    )
     args = parser.parse_args()
     if shutil.which("wrk") is None:
         print("benchmarks/server.py needs wrk: apt-get install wrk", file=sys.stderr)
@@ -224,6 +227,14 @@ def main() -> int:
             rows.append(("GET /healthz", c, wrk(server.url + "/healthz", c, args.seconds, None, "GET")))
             rows.append(("bridge, base64", c, wrk(bridge, c, args.seconds, work / "bridge_b64.json")))
             rows.append(("bridge, JSON lists", c, wrk(bridge, c, args.seconds, work / "bridge_list.json")))
+        if args.bridge_only:
+            for label, clients, row in rows:
+                healthz = next(r for lbl, c, r in rows if c == clients and lbl == "GET /healthz")
+                print(
+                    f"{label:20s} c={clients} {row['rps']:7.0f}/s p50 {row['p50']:.2f} p99 {row['p99']:.2f} "
+                    f"x{row['rps'] / healthz['rps']:.2f} errors {row['errors']}"
+                )
+            return 0
         with httpx.Client(headers={"Authorization": f"Bearer {KEY}"}) as c:
             response_sizes = {
                 enc: len(

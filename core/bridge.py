@@ -29,6 +29,7 @@ simplex point without NaN for any well-formed library; among tied minimisers
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
@@ -37,14 +38,13 @@ from numpy.typing import ArrayLike
 BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
 SOLVED_METHODS: tuple[str, ...] = ("exact", "paper")
-# DPCore-style weights: softmax(-d_j / (T * mean_j d_j)); T relative to the mean distance.
-DPCORE_TEMPERATURE = 0.1
-
 # Eigenvalues of the reduced Hessian below this fraction of the largest are
 # treated as exact zeros (flat directions of J).
-_RCOND = 1e-12
+RCOND = 1e-12
 # A fast KKT solve whose weights exceed this is taken as a singular system.
-_MAX_WEIGHT = 1e6
+MAX_WEIGHT = 1e6
+# DPCore-style weights: softmax(-d_j / (T * mean_j d_j)); T relative to the mean distance.
+DPCORE_TEMPERATURE = 0.1
 
 
 @dataclass(frozen=True)
@@ -119,13 +119,20 @@ def evaluate_bridge(
 
 
 def bridge_weights(
-    gram: ArrayLike, g: ArrayLike, uncertainty: ArrayLike, lam: float, method: BridgeMethod = "exact"
+    gram: ArrayLike,
+    g: ArrayLike,
+    uncertainty: ArrayLike,
+    lam: float,
+    method: BridgeMethod = "exact",
+    start: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
     """Simplex weights from the cached Gram matrix.
 
     gram: (K, K) = A_c^T A_c and g: (K,) = A_c^T (b - m), for A_c = A - m 1^T
     with any fixed shift m (see center_stats; m = 0 is the paper's form).
-    uncertainty: (K,).
+    uncertainty: (K,). start: (K,) bool, the face exact starts from (default every
+    asset; a guess at the support, such as a previous solve's, saves rounds, and the
+    answer is the same optimum).
     Returns (weights (K,), closed-form solves used).
     """
     if method not in SOLVED_METHODS:
@@ -146,8 +153,26 @@ def bridge_weights(
 
     everything = np.arange(k)
     if method == "paper":
-        return _clip_to_simplex(_equality_minimiser(h, rhs, everything), everything, k), 1
-    return _active_set(h, rhs, regulariser)
+        return _clip_to_simplex(equality_minimiser(h, rhs, everything), everything, k), 1
+    return _active_set(h, rhs, regulariser, np.ones(k, dtype=bool) if start is None else start)
+
+
+def _kernels() -> ModuleType:
+    """The compiled loops (core.active_set), imported on the first solve: importing numba takes
+    most of a second, which a process that never solves (a CLI call, say) should not pay."""
+    from . import active_set
+
+    return active_set
+
+
+def warm_up() -> None:
+    """Load (or compile, the first time on a machine) the compiled loops now rather than in the
+    first request that needs them: about a second from numba's disk cache."""
+    rng = np.random.default_rng(0)
+    stats = rng.normal(size=(3, 4))
+    gram = stats @ stats.T
+    for method in SOLVED_METHODS:
+        bridge_weights(gram, stats @ stats[0], np.ones(3), 0.1, method)  # type: ignore[arg-type]
 
 
 def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
@@ -160,69 +185,19 @@ def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray
     return w / total
 
 
-def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray) -> tuple[np.ndarray, int]:
+def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
     """Exact simplex minimiser; returns (weights, closed-form solves used).
 
-    Phase 1 drops every negative weight at once and re-solves on the rest (the
-    first round is the paper's solve); it usually lands on the optimal support
-    in two or three solves. Whatever it ends on is a feasible face minimiser,
-    from which phase 2, a textbook primal active-set loop, finishes with a
-    guarantee: add the most violated multiplier, or step to the first blocking
-    weight, until the KKT conditions hold.
+    The loop (core.active_set.active_set, compiled) ends on a KKT point; among tied
+    minimisers the least-norm one is then preferred here.
     """
-    k = len(g)
     grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(np.diag(h)))))
     tol = 1e-12 * grad_scale
-    free = np.ones(k, dtype=bool)
-    rounds = 0
-    while True:
-        idx = np.flatnonzero(free)
-        target = _equality_minimiser(h, g, idx)
-        rounds += 1
-        negative = target < -tol
-        if not negative.any():
-            break
-        free[idx[negative]] = False
-    w = np.zeros(k)
-    w[idx] = np.maximum(target, 0.0)
-    w /= w.sum()
-    free = w > 0
-    for _ in range(4 * k + 8):
-        multipliers = _multipliers(h, g, w, free)
-        worst = int(np.argmin(multipliers))
-        if multipliers[worst] >= -tol:
-            return _prefer_least_norm(h, g, regulariser, w, free, multipliers, tol), rounds
-        free[worst] = True
-        while True:  # re-solve on the enlarged face; step back to feasibility if needed
-            idx = np.flatnonzero(free)
-            target = _equality_minimiser(h, g, idx)
-            rounds += 1
-            if np.all(target >= -tol):
-                w = np.zeros(k)
-                w[idx] = np.maximum(target, 0.0)
-                w /= w.sum()
-                free = w > 0
-                break
-            step = w[idx] - target
-            blocking = step > 0
-            ratios = np.full(len(idx), np.inf)
-            ratios[blocking] = w[idx][blocking] / step[blocking]
-            first = int(np.argmin(ratios))
-            w[idx] = w[idx] + min(1.0, float(ratios[first])) * (target - w[idx])
-            w[idx[first]] = 0.0
-            w = np.maximum(w, 0.0)
-            w /= w.sum()
-            free = w > 0
-    return w, rounds  # iteration cap: still a feasible point; not reached in tests
-
-
-def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """KKT multipliers of w >= 0; +inf on the free set. Negative means: enter."""
-    grad = h @ w - g
-    level = float(np.mean(grad[free]))
-    out = grad - level
-    out[free] = np.inf
-    return out
+    kernels = _kernels()
+    w, free, multipliers, rounds = kernels.active_set(
+        np.ascontiguousarray(h), np.ascontiguousarray(g), tol, np.array(start, dtype=np.bool_)
+    )
+    return _prefer_least_norm(h, g, regulariser, w, free, multipliers, tol), int(rounds)
 
 
 def _prefer_least_norm(
@@ -249,7 +224,7 @@ def _prefer_least_norm(
     if not tied.any():
         return w
     idx = np.flatnonzero(free | tied)
-    candidate_free = _least_norm_minimiser(h[np.ix_(idx, idx)], g[idx])
+    candidate_free = least_norm_minimiser(h[np.ix_(idx, idx)], g[idx])
     if np.any(candidate_free < -tol):
         return w
     candidate = np.zeros(len(w))
@@ -267,7 +242,7 @@ def _objective(h: np.ndarray, g: np.ndarray, w: np.ndarray) -> float:
     return float(w @ h @ w - 2.0 * g @ w)
 
 
-def _equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.ndarray:
+def equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """argmin of w^T H w - 2 g^T w over sum(w) = 1 on the index set idx.
 
     Fast path: one LU solve of the (n+1) x (n+1) KKT system
@@ -288,14 +263,14 @@ def _equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.nda
     try:
         solution = np.linalg.solve(kkt, rhs)
     except np.linalg.LinAlgError:
-        return _least_norm_minimiser(sub_h, sub_g)
+        return least_norm_minimiser(sub_h, sub_g)
     w = solution[:n]
-    if not np.all(np.isfinite(w)) or np.max(np.abs(w)) > _MAX_WEIGHT:
-        return _least_norm_minimiser(sub_h, sub_g)
+    if not np.all(np.isfinite(w)) or np.max(np.abs(w)) > MAX_WEIGHT:
+        return least_norm_minimiser(sub_h, sub_g)
     return w
 
 
-def _least_norm_minimiser(h: np.ndarray, g: np.ndarray) -> np.ndarray:
+def least_norm_minimiser(h: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Least-norm argmin of w^T H w - 2 g^T w over sum(w) = 1, H PSD, possibly singular.
 
     Write w = 1/n + Z y with Z an orthonormal basis of {v : sum(v) = 0}. Since
@@ -313,7 +288,7 @@ def _least_norm_minimiser(h: np.ndarray, g: np.ndarray) -> np.ndarray:
     # Flat directions are judged against the scale of H itself: the reduced
     # matrix can be pure rounding noise (H = c 11^T for duplicates).
     top = max(float(np.max(vals)), float(np.max(np.abs(np.diag(h)))))
-    keep = vals > _RCOND * top
+    keep = vals > RCOND * top
     if top <= 0 or not keep.any():
         return w0
     coeff = (vecs[:, keep].T @ rhs) / vals[keep]

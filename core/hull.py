@@ -230,8 +230,9 @@ class Hull:
         scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
         noise = 1e-10 if rows.dtype == np.float64 else 1e-6
         rounds, ties_added = 0, False
+        start = np.ones(len(idx), dtype=bool)
         while True:
-            sub_w, used = bridge_weights(gram, projections, u[idx], lam, "exact")
+            sub_w, used = bridge_weights(gram, projections, u[idx], lam, "exact", start)
             rounds += used
             weights = np.zeros(k)
             weights[idx] = sub_w
@@ -258,6 +259,7 @@ class Hull:
             sub = np.vstack([sub, new])
             idx = np.concatenate([idx, entering])
             chosen[entering] = True
+            start = np.concatenate([sub_w > 0, np.ones(len(entering), dtype=bool)])  # warm: the support so far
 
     def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
         """J, residual and induced statistics, the residual formed directly (A w - b)."""

@@ -288,12 +288,12 @@ class Library:
             check_finite_target(target)
             return Bridge.nothing(self.version)
         solution = self.hull().solve(target, self.spec.lam, method)
-        prompt = np.zeros(self.spec.prompt_len * self.spec.dim)
-        for j in np.flatnonzero(solution.weights):  # P_b from the support only
-            prompt += solution.weights[j] * self.assets[j].prompt.reshape(-1).astype(np.float64)
+        support = np.flatnonzero(solution.weights)  # P_b from the support only, in one product
+        prompts = np.stack([self.assets[j].prompt for j in support]).astype(np.float64)
+        prompt = np.tensordot(solution.weights[support], prompts, axes=1)
         return Bridge(
             weights=dict(zip([a.id for a in self.assets], solution.weights.tolist(), strict=True)),
-            prompt=prompt.reshape(self.spec.prompt_len, self.spec.dim).astype(np.float32),
+            prompt=prompt.astype(np.float32),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
             objective=solution.objective,

@@ -25,6 +25,7 @@ from pydantic.json_schema import models_json_schema
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from assetbridge.core.bridge import warm_up
 from assetbridge.schemas import SpecMismatch
 
 from .auth import Authenticator
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         counts = app.state.service.bridge_counts
         counts.start()
+        warm_up()  # the compiled bridge loops, loaded before the first request rather than in it
         yield
         counts.stop()
         db.dispose()
@@ -88,6 +90,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     _mount_console(app)
     _install_error_handlers(app, settings)
+    app.add_middleware(bridge.BridgeFastPath)  # innermost: inside the metrics, body limit and deadline
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(DocsPolicyMiddleware)

@@ -27,6 +27,12 @@ class Metrics:
         self.bridges = Counter(
             "assetbridge_bridges_total", "bridges answered", ["library", "method", "empty"], registry=self.registry
         )
+        self.bridge_fast_path = Counter(
+            "assetbridge_bridge_fast_path_total",
+            "bridge requests at the fast path: answered there, or handed on to the route (a key to look up, an error)",
+            ["outcome"],
+            registry=self.registry,
+        )
         self.submissions = Counter(
             "assetbridge_submissions_total", "asset submissions", ["action"], registry=self.registry
         )

@@ -12,6 +12,15 @@ settings.register_profile("thorough", deadline=None, max_examples=3000, suppress
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
+def pytest_sessionstart(session) -> None:
+    """Compile the bridge's loops (core.active_set) once, before any test starts a server: on a
+    fresh clone numba compiles them in about ten seconds, which a server would otherwise spend in
+    its start-up (its warm-up) while a test waits for it to answer."""
+    from assetbridge.core.bridge import warm_up
+
+    warm_up()
+
+
 # ---- databases: see support/stores.py ------------------------------------------------
 
 # ---- figures: what the reliability tests measured, for RELIABILITY.md ----------------

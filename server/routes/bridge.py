@@ -7,6 +7,7 @@ validate afterwards), and answers with pydantic's own JSON encoding.
 
 from __future__ import annotations
 
+import re
 from typing import TypeVar
 
 from fastapi import APIRouter, Request, Response
@@ -15,7 +16,9 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse, LibraryName
+from assetbridge.schemas.library import LIBRARY_NAME_PATTERN
 
+from ..auth import Principal
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
 
@@ -60,16 +63,82 @@ async def _library(service, name: str):
 async def bridge(
     name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
 ) -> Response:
+    return await answer_bridge(service, metrics, name, key, await request.body())
+
+
+async def answer_bridge(service, metrics, name: str, key: Principal, raw: bytes) -> Response:
+    """One bridge request, authorised, parsed, solved and counted (the route above and BridgeFastPath)."""
     key.authorize("bridge", name)
-    body = parse_body(await request.body())
+    body = parse_body(raw)
     library = await _library(service, name)
-    if library.size <= INLINE_SOLVE_MAX_K:  # about a millisecond: cheaper here than a thread hand-off
+    if library.size <= INLINE_SOLVE_MAX_K:  # well under a millisecond: cheaper here than a thread hand-off
         answer = service.answer(library, body)
     else:  # a large library's solve would hold up every other request of this worker
         answer = await run_in_threadpool(service.answer, library, body)
     metrics.bridges.labels(library=name, method=body.method, empty=str(answer.empty).lower()).inc()
     service.bridge_counts.count(name)
     return Response(answer.model_dump_json(), media_type="application/json")
+
+
+BRIDGE_PATH = re.compile(r"^/v1/libraries/(" + LIBRARY_NAME_PATTERN.strip("^$") + r")/bridge$")
+
+
+class BridgeFastPath:
+    """POST /v1/libraries/{name}/bridge without FastAPI's routing and dependency resolution.
+
+    The service's hot path: FastAPI resolves four dependencies and walks the route table for
+    every request, which cost about a third of a cached bridge's time (BENCHMARKS.md). This
+    layer, just outside the app's router, answers a bridge whose key is in the
+    authenticator's cache with the route's own function (answer_bridge). Anything else (a key
+    to look up, any error) goes on to the FastAPI route with the body it has read, so every
+    refusal is the route's own: one implementation of the checks and of the error format,
+    and the route stays the operation the OpenAPI document describes.
+    """
+
+    def __init__(self, app) -> None:
+        self.app = app
+        # the FastAPI route, for scope["route"] (the metrics label requests by its path template)
+        self.route = next(r for r in router.routes if getattr(r, "path", "") == "/v1/libraries/{name}/bridge")
+
+    async def __call__(self, scope, receive, send):
+        matched = BRIDGE_PATH.match(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
+        if matched is None:
+            return await self.app(scope, receive, send)
+        raw, more = b"", True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return None
+            raw += message.get("body", b"")
+            more = message.get("more_body", False)
+        state = scope["app"].state
+        authorization = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
+        key = state.authenticator.cached(authorization)
+        response = None
+        if key is not None:
+            try:
+                response = await answer_bridge(state.service, state.metrics, matched.group(1), key, raw)
+            except Exception:  # noqa: BLE001 - the route answers it again, with its own error
+                response = None
+        if response is None:
+            state.metrics.bridge_fast_path.labels(outcome="handed_on").inc()
+            return await self.app(scope, _replay(raw), send)
+        state.metrics.bridge_fast_path.labels(outcome="answered").inc()
+        scope["route"] = self.route
+        return await response(scope, receive, send)
+
+
+def _replay(raw: bytes):
+    sent = False
+
+    async def receive():
+        nonlocal sent
+        if sent:
+            return {"type": "http.disconnect"}
+        sent = True
+        return {"type": "http.request", "body": raw, "more_body": False}
+
+    return receive
 
 
 @router.post(

@@ -208,3 +208,24 @@ def test_exact_keeps_the_regulariser_when_the_data_cannot_tell_assets_apart():
     paper = solve_bridge(stats, target, u, 0.4, "paper")
     assert exact.objective <= paper.objective * (1 + 1e-9)
     assert exact.weights[0] > exact.weights[4]  # of the duplicates, the more certain one carries more
+
+
+@settings(max_examples=max(200, settings().max_examples))
+@given(libraries(max_k=24), st.integers(0, 2**32 - 1))
+def test_exact_reaches_the_same_optimum_from_any_starting_face(lib, seed):
+    """bridge_weights(start=...) is a warm start (a previous support, say), never another answer:
+    from a random face, J is the cold solve's, on the degenerate libraries too (where the kept
+    Cholesky factor meets a singular face and the loop goes on with whole-face solves)."""
+    from assetbridge.core.bridge import bridge_weights, center_stats
+
+    stats, target, u, lam = lib
+    centered, b = center_stats(stats, target)
+    gram, g = centered @ centered.T, centered @ b
+    start = np.random.default_rng(seed).random(len(u)) < 0.5
+    start[np.random.default_rng(seed).integers(len(u))] = True  # a face has at least one asset
+    cold, _ = bridge_weights(gram, g, u, lam)
+    warm, _ = bridge_weights(gram, g, u, lam, start=start)
+    assert np.all(warm >= 0) and abs(warm.sum() - 1) < 1e-12
+    j_cold, j_warm = (objective(stats, target, u, lam, w) for w in (cold, warm))
+    tol = max(REL * j_cold, 1e-14 * scale_of(stats, target))
+    assert abs(j_warm - j_cold) <= tol, (j_warm, j_cold)
