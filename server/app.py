@@ -90,14 +90,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     _mount_console(app)
     _install_error_handlers(app, settings)
-    app.add_middleware(bridge.BridgeFastPath)  # innermost: inside the metrics, body limit and deadline
-    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
-    app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
-    app.add_middleware(DocsPolicyMiddleware)
+    # From the inside out (the last added is outermost): a request meets the metrics, then the
+    # body limit, then the bridge's fast path (which needs no database), then the deadline.
     app.add_middleware(SubmissionGate)
+    app.add_middleware(DocsPolicyMiddleware)
     app.add_middleware(
         DeadlineMiddleware, seconds=settings.request_deadline_seconds, retry_after=settings.retry_after_seconds
     )
+    app.add_middleware(bridge.BridgeFastPath)
+    app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     return app
 
 

@@ -63,14 +63,22 @@ async def _library(service, name: str):
 async def bridge(
     name: LibraryName, request: Request, service: ServiceDep, metrics: MetricsDep, key: CurrentKey
 ) -> Response:
-    return await answer_bridge(service, metrics, name, key, await request.body())
+    answer = await answer_bridge(service, metrics, name, key, await request.body())
+    assert answer is not None  # read from the database when not cached
+    return answer
 
 
-async def answer_bridge(service, metrics, name: str, key: Principal, raw: bytes) -> Response:
-    """One bridge request, authorised, parsed, solved and counted (the route above and BridgeFastPath)."""
+async def answer_bridge(
+    service, metrics, name: str, key: Principal, raw: bytes, cached_only: bool = False
+) -> Response | None:
+    """One bridge request, authorised, parsed, solved and counted (the route above and
+    BridgeFastPath). cached_only: answer only from the worker's cache within its freshness
+    window (None otherwise), so the answer needs no database."""
     key.authorize("bridge", name)
     body = parse_body(raw)
-    library = await _library(service, name)
+    library = service.fresh_library(name) if cached_only else await _library(service, name)
+    if library is None:
+        return None
     if library.size <= INLINE_SOLVE_MAX_K:  # well under a millisecond: cheaper here than a thread hand-off
         answer = service.answer(library, body)
     else:  # a large library's solve would hold up every other request of this worker
@@ -88,11 +96,13 @@ class BridgeFastPath:
 
     The service's hot path: FastAPI resolves four dependencies and walks the route table for
     every request, which cost about a third of a cached bridge's time (BENCHMARKS.md). This
-    layer, just outside the app's router, answers a bridge whose key is in the
-    authenticator's cache with the route's own function (answer_bridge). Anything else (a key
-    to look up, any error) goes on to the FastAPI route with the body it has read, so every
-    refusal is the route's own: one implementation of the checks and of the error format,
-    and the route stays the operation the OpenAPI document describes.
+    layer answers a bridge whose key is in the authenticator's cache and whose library is in
+    the worker's cache within its freshness window with the route's own function
+    (answer_bridge). Anything else (a key or a library version to look up, any error) goes on
+    to the FastAPI route with the body it has read, so every refusal is the route's own: one
+    implementation of the checks and of the error format, and the route stays the operation
+    the OpenAPI document describes. What it answers needs no database, so it sits outside the
+    request deadline (server/app.py DeadlineMiddleware, which guards requests that wait on one).
     """
 
     def __init__(self, app) -> None:
@@ -117,7 +127,7 @@ class BridgeFastPath:
         response = None
         if key is not None:
             try:
-                response = await answer_bridge(state.service, state.metrics, matched.group(1), key, raw)
+                response = await answer_bridge(state.service, state.metrics, matched.group(1), key, raw, True)
             except Exception:  # noqa: BLE001 - the route answers it again, with its own error
                 response = None
         if response is None:

@@ -10,8 +10,9 @@ import pytest
 
 from assetbridge.core import Library, LibrarySpec, solve_bridge
 from assetbridge.schemas.library_file import LibraryFile
+from assetbridge.server.settings import Settings
 from tests.support.bodies import asset_body, b64, decode, make_library
-from tests.support.live import ServerProcess
+from tests.support.live import ADMIN_KEY, LiveServer, ServerProcess
 from tests.support.stores import make_database_url
 
 
@@ -77,37 +78,46 @@ def test_bad_bridge_requests_are_422(admin, library):
         assert r.status_code == 422 and field in map(str, r.json()["detail"][0]["loc"]), r.text
 
 
-def fast_path_counts(server) -> dict[str, float]:
+def fast_path_counts(server) -> tuple[dict[str, float], str]:
     with server.client(None) as anon:
         text = anon.get("/metrics").text
     found = dict(re.findall(r'assetbridge_bridge_fast_path_total\{outcome="(\w+)"\} ([\d.e+]+)', text))
     return {outcome: float(found.get(outcome, 0)) for outcome in ("answered", "handed_on")}, text
 
 
-def test_bridges_take_the_fast_path_and_every_refusal_is_the_routes_own(server, admin, library, rng):
-    """server/routes/bridge.py BridgeFastPath: a bridge with a key in the cache is answered
-    there; a refusal (here a bad body and a key of another library's scope) and a key that
-    needs a lookup go on to the FastAPI route, whose answers they get; both count in the
-    request metrics under the route's template."""
-    admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
-    query = {"mean": [0.0] * 8, "std": [1.0] * 8}
-    before, _ = fast_path_counts(server)
-    assert admin.post(f"/v1/libraries/{library}/bridge", json=query).status_code == 200
-    bad = admin.post(f"/v1/libraries/{library}/bridge", json={**query, "method": "clip"})
-    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "method"], bad.text
-    agent = admin.post("/v1/keys", json={"role": "agent"}).json()["key"]
-    other = admin.post("/v1/keys", json={"role": "agent", "libraries": [library + "-x"]}).json()["key"]
-    with server.client(agent) as client:  # looked up once, then from the authenticator's cache
-        first, second = (client.post(f"/v1/libraries/{library}/bridge", json=query) for _ in range(2))
-    assert first.status_code == second.status_code == 200 and first.json() == second.json()
-    with server.client(other) as client:
-        for _ in range(2):
-            refused = client.post(f"/v1/libraries/{library}/bridge", json=query)
-            assert refused.status_code == 403, refused.text
-    after, text = fast_path_counts(server)
-    assert after["answered"] - before["answered"] == 2  # the admin's bridge and the agent's second
-    # the bad body, the two keys' first requests (looked up) and the scoped key's cached refusal
-    assert after["handed_on"] - before["handed_on"] == 4
+def test_bridges_take_the_fast_path_and_every_refusal_is_the_routes_own(tmp_path, rng):
+    """server/routes/bridge.py BridgeFastPath: a bridge whose key and library version are cached
+    is answered there; a refusal (a bad body, a key scoped to another library), a key that needs
+    a lookup and a library version to confirm go on to the FastAPI route, whose answers they get;
+    both count in the request metrics under the route's template. (A long freshness window here,
+    so a slow machine cannot turn a cached version into a lookup between two requests.)"""
+    url = f"sqlite:///{tmp_path / 'fast.db'}"
+    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, bridge_freshness_seconds=60)).start()
+    try:
+        with live.client() as admin:
+            make_library(admin, "fast")
+            admin.post("/v1/libraries/fast/assets", json=asset_body(rng))
+            agent = admin.post("/v1/keys", json={"role": "agent"}).json()["key"]
+            other = admin.post("/v1/keys", json={"role": "agent", "libraries": ["elsewhere"]}).json()["key"]
+            query = {"mean": [0.0] * 8, "std": [1.0] * 8}
+            before, _ = fast_path_counts(live)
+            assert admin.post("/v1/libraries/fast/bridge", json=query).status_code == 200  # confirms the version
+            assert admin.post("/v1/libraries/fast/bridge", json=query).status_code == 200
+            bad = admin.post("/v1/libraries/fast/bridge", json={**query, "method": "clip"})
+            assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "method"], bad.text
+        with live.client(agent) as client:  # looked up once, then from the authenticator's cache
+            first, second = (client.post("/v1/libraries/fast/bridge", json=query) for _ in range(2))
+        assert first.status_code == second.status_code == 200 and first.json() == second.json()
+        with live.client(other) as client:
+            for _ in range(2):
+                refused = client.post("/v1/libraries/fast/bridge", json=query)
+                assert refused.status_code == 403, refused.text
+        after, text = fast_path_counts(live)
+    finally:
+        live.stop()
+    assert after["answered"] - before["answered"] == 2  # the admin's second bridge and the agent's second
+    # the first bridge (version confirmed), the bad body, the keys' first requests and the cached refusal
+    assert after["handed_on"] - before["handed_on"] == 5
     assert 'route="/v1/libraries/{name}/bridge",status="200"' in text
     assert 'route="/v1/libraries/{name}/bridge",status="422"' in text
 
