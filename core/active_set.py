@@ -205,11 +205,13 @@ def _on_simplex(values: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.nd
 
 @njit(cache=True)
 def active_set(
-    h: np.ndarray, g: np.ndarray, tol: float, start: np.ndarray
+    h: np.ndarray, g: np.ndarray, tol: float, start: np.ndarray, factor: np.ndarray, members: np.ndarray, size: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Exact simplex minimiser of w^T H w - 2 g^T w (H and g normalised by the caller).
 
-    start: (K,) bool, the first face (every asset for a cold solve). Returns (weights,
+    start: (K,) bool, the first face (every asset for a cold solve); factor (K, K), members
+    (K,) and size: a Cholesky factor of H on members[:size] to begin with (size 0: none; the
+    caller factors a large first face with LAPACK, faster than bordering). Returns (weights,
     support mask, final multipliers, face solves used). Phase 1 drops every negative weight
     at once and re-solves on the rest (from every asset, its first round is the paper's
     solve); it usually lands on the optimal support in two or three solves. Whatever it ends
@@ -219,9 +221,8 @@ def active_set(
     """
     k = len(g)
     free = start.copy()
-    factor = np.zeros((k, k))
-    members = np.zeros(k, dtype=np.int64)
     state = np.zeros(2, dtype=np.int64)
+    state[0] = size
     state[1] = 1
     rounds = 0
     while True:

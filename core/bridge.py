@@ -43,6 +43,8 @@ SOLVED_METHODS: tuple[str, ...] = ("exact", "paper")
 RCOND = 1e-12
 # A fast KKT solve whose weights exceed this is taken as a singular system.
 MAX_WEIGHT = 1e6
+# A first face larger than this is factored by LAPACK before the compiled loop takes over.
+LAPACK_FACTOR_MIN = 64
 # DPCore-style weights: softmax(-d_j / (T * mean_j d_j)); T relative to the mean distance.
 DPCORE_TEMPERATURE = 0.1
 
@@ -194,8 +196,20 @@ def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray, start: np
     grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(np.diag(h)))))
     tol = 1e-12 * grad_scale
     kernels = _kernels()
+    k = len(g)
+    factor, members, size = np.zeros((k, k)), np.zeros(k, dtype=np.int64), 0
+    first = np.flatnonzero(start)
+    if len(first) > LAPACK_FACTOR_MIN:  # factor a large first face with LAPACK, faster than bordering
+        try:
+            chol = np.linalg.cholesky(h[np.ix_(first, first)])
+        except np.linalg.LinAlgError:  # not positive definite there: the loop finds its own way
+            chol = None
+        # the loop's own test of a pivot (core.active_set._factor_add): nearly singular is singular
+        if chol is not None and np.min(np.diag(chol)) ** 2 > 1e-10 * max(1.0, float(np.max(np.abs(np.diag(h))))):
+            factor[: len(first), : len(first)] = chol
+            members[: len(first)], size = first, len(first)
     w, free, multipliers, rounds = kernels.active_set(
-        np.ascontiguousarray(h), np.ascontiguousarray(g), tol, np.array(start, dtype=np.bool_)
+        np.ascontiguousarray(h), np.ascontiguousarray(g), tol, np.array(start, dtype=np.bool_), factor, members, size
     )
     return _prefer_least_norm(h, g, regulariser, w, free, multipliers, tol), int(rounds)
 
