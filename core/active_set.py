@@ -8,7 +8,7 @@ rotations to drop one), so a face solve costs O(m^2) in compiled code.
 
 A face on which H is (nearly) singular (duplicate assets, u = 0 with lam = 0) or whose
 weights blow up turns the factor off for the rest of that solve: each face is then solved
-whole by core.bridge.equality_minimiser (LU, or the least-norm solution), called back in
+whole by core.faces.equality_minimiser (LU, or the least-norm solution), called back in
 object mode. The kernels are plain loops over scalars, which numba compiles quickly.
 
 Compiled the first time on a machine and cached on disk (numba's cache: next to this file
@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, objmode
 
-from .bridge import MAX_WEIGHT, equality_minimiser
+from .faces import MAX_WEIGHT, equality_minimiser
 
 
 @njit(cache=True)
