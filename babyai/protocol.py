@@ -18,12 +18,13 @@ LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
         "val": (("contrast", 2),),
         "test": (("dark", 4), ("brightness", 2)),
     },
-    # GoToObjMazeS4R2, the multi-room level: NOT gated yet. Its policy is shipped (82.6% clean on 500 layouts;
-    # reports/babyai_gate_scan-gotoobjmazes4r2.md has gate (a) for some families); the probe (b) and a run
-    # are still to do, so these are placeholders.
+    # GoToObjMazeS4R2, the multi-room level (policy 82.6% clean on 500 layouts), gated in part
+    # (reports/babyai_gate_scan-gotoobjmazes4r2.md): test dark-2 passes both gates (57.8 -> oracle token
+    # map 75.6, 0.72 of the gap); no val family does yet (noise-3: 36.7, 0.31), so val is still a
+    # placeholder (contrast-2 leaves this policy at 20%) and the level has not been run.
     "GoToObjMazeS4R2": {
         "val": (("contrast", 2),),
-        "test": (("dark", 4), ("brightness", 2)),
+        "test": (("dark", 2),),
     },
 }
 SPLITS = ("val", "test")
