@@ -83,7 +83,7 @@ def _factor_solve(factor: np.ndarray, m: int, rhs: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _face_by_factor(
-    h: np.ndarray, g: np.ndarray, free: np.ndarray, factor: np.ndarray, members: np.ndarray, size: int
+    h: np.ndarray, g: np.ndarray, free: np.ndarray, factor: np.ndarray, members: np.ndarray, size: int, floor: float
 ) -> tuple[np.ndarray, int, bool]:
     """The equality minimiser on the face `free` from the factor, brought in line with the face
     by removals and borderings; (weights (K,), the factor's new size, ok)."""
@@ -104,12 +104,8 @@ def _face_by_factor(
             _factor_remove(factor, members, m, position)
             m -= 1
     inside = np.zeros(k, dtype=np.bool_)
-    top = 1.0
     for r in range(m):
         inside[members[r]] = True
-    for j in range(k):
-        top = max(top, abs(h[j, j]))
-    floor = 1e-10 * top
     for j in range(k):  # members that joined it
         if free[j] and not inside[j]:
             if not _factor_add(factor, members, m, h, j, floor):
@@ -136,7 +132,13 @@ def _face_by_factor(
 
 @njit(cache=True)
 def _face(
-    h: np.ndarray, g: np.ndarray, free: np.ndarray, factor: np.ndarray, members: np.ndarray, state: np.ndarray
+    h: np.ndarray,
+    g: np.ndarray,
+    free: np.ndarray,
+    factor: np.ndarray,
+    members: np.ndarray,
+    state: np.ndarray,
+    floor: float,
 ) -> np.ndarray:
     """The equality minimiser on the face `free`, as a (K,) vector (zero off the face).
 
@@ -144,7 +146,7 @@ def _face(
     solve turns it off for the rest of the solve, and faces are then solved whole.
     """
     if state[1] == 1:
-        out, state[0], ok = _face_by_factor(h, g, free, factor, members, state[0])
+        out, state[0], ok = _face_by_factor(h, g, free, factor, members, state[0], floor)
         if ok:
             return out
         state[1] = 0
@@ -205,10 +207,18 @@ def _on_simplex(values: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.nd
 
 @njit(cache=True)
 def active_set(
-    h: np.ndarray, g: np.ndarray, tol: float, start: np.ndarray, factor: np.ndarray, members: np.ndarray, size: int
+    h: np.ndarray,
+    g: np.ndarray,
+    tol: float,
+    floor: float,
+    start: np.ndarray,
+    factor: np.ndarray,
+    members: np.ndarray,
+    size: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Exact simplex minimiser of w^T H w - 2 g^T w (H and g normalised by the caller).
 
+    floor: a Cholesky pivot at or below it is taken as singular (core.faces.pivot_floor).
     start: (K,) bool, the first face (every asset for a cold solve); factor (K, K), members
     (K,) and size: a Cholesky factor of H on members[:size] to begin with (size 0: none; the
     caller factors a large first face with LAPACK, faster than bordering). Returns (weights,
@@ -226,7 +236,7 @@ def active_set(
     state[1] = 1
     rounds = 0
     while True:
-        target = _face(h, g, free, factor, members, state)
+        target = _face(h, g, free, factor, members, state, floor)
         rounds += 1
         dropped = False
         for j in range(k):
@@ -246,7 +256,7 @@ def active_set(
             return w, free, multipliers, rounds
         free[worst] = True
         while True:  # re-solve on the enlarged face; step back to feasibility if needed
-            target = _face(h, g, free, factor, members, state)
+            target = _face(h, g, free, factor, members, state, floor)
             rounds += 1
             feasible = True
             for j in range(k):

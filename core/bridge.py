@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .faces import equality_minimiser, least_norm_minimiser
+from .faces import equality_minimiser, least_norm_minimiser, pivot_floor
 
 BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
@@ -195,18 +195,25 @@ def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray, start: np
     kernels = _kernels()
     k = len(g)
     factor, members, size = np.zeros((k, k)), np.zeros(k, dtype=np.int64), 0
+    floor = pivot_floor(h)
     first = np.flatnonzero(start)
     if len(first) > LAPACK_FACTOR_MIN:  # factor a large first face with LAPACK, faster than bordering
         try:
             chol = np.linalg.cholesky(h[np.ix_(first, first)])
         except np.linalg.LinAlgError:  # not positive definite there: the loop finds its own way
             chol = None
-        # the loop's own test of a pivot (core.active_set._factor_add): nearly singular is singular
-        if chol is not None and np.min(np.diag(chol)) ** 2 > 1e-10 * max(1.0, float(np.max(np.abs(np.diag(h))))):
+        if chol is not None and np.min(np.diag(chol)) ** 2 > floor:  # the loop's own test of a pivot
             factor[: len(first), : len(first)] = chol
             members[: len(first)], size = first, len(first)
     w, free, multipliers, rounds = kernels.active_set(
-        np.ascontiguousarray(h), np.ascontiguousarray(g), tol, np.array(start, dtype=np.bool_), factor, members, size
+        np.ascontiguousarray(h),
+        np.ascontiguousarray(g),
+        tol,
+        floor,
+        np.array(start, dtype=np.bool_),
+        factor,
+        members,
+        size,
     )
     return _prefer_least_norm(h, g, regulariser, w, free, multipliers, tol), int(rounds)
 

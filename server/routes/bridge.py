@@ -114,13 +114,14 @@ class BridgeFastPath:
         matched = BRIDGE_PATH.match(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
         if matched is None:
             return await self.app(scope, receive, send)
-        raw, more = b"", True
+        chunks, more = [], True
         while more:
             message = await receive()
             if message["type"] != "http.request":  # the client went away
                 return None
-            raw += message.get("body", b"")
+            chunks.append(message.get("body", b""))
             more = message.get("more_body", False)
+        raw = b"".join(chunks)
         state = scope["app"].state
         authorization = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
         key = state.authenticator.cached(authorization)
