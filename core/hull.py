@@ -30,6 +30,7 @@ from .bridge import (
 )
 
 WORKING_SET = 64  # assets in a first working set
+ENTERING = WORKING_SET // 2  # the most violating assets that join the set per round
 FULL_SOLVE_MAX_K = 128  # up to this size exact solves the whole library at once
 GRAM_MAX_K = 512  # up to this size the hull keeps the K x K Gram matrix
 PAPER_MAX_K = 1024  # the paper's closed form is a K x K solve over every asset; refused above this
@@ -219,46 +220,63 @@ class Hull:
         # the nearest assets in W2 first: ||a_j - t||^2 = ||c_j||^2 - 2 c_j.(t - m) + ||t - m||^2 for the
         # centred c_j = a_j - m, and c_j.(t - m) = a_j.(t - m) - m.(t - m): one product of the statistics
         distances = self._norms[:k] - 2.0 * (rows @ b.astype(rows.dtype))
-        idx = np.sort(np.argpartition(distances, WORKING_SET)[:WORKING_SET])
-        chosen = np.zeros(k, dtype=bool)
-        chosen[idx] = True
-        sub = self._exact_rows(idx) - self.shift
-        gram = self._gram[np.ix_(idx, idx)] if self._gram is not None else sub @ sub.T
-        projections = sub @ b
+        ws = _WorkingSet(self, np.sort(np.argpartition(distances, WORKING_SET)[:WORKING_SET]), b)
         # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises);
         # float32 rows make the O(K C) product exact to about 1e-7 of its terms, hence the tolerance
         scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
         noise = 1e-10 if rows.dtype == np.float64 else 1e-6
+        lengths = np.sqrt(self._norms[:k])  # ||c_j||, for the screening bound below
         rounds, ties_added = 0, False
-        start = np.ones(len(idx), dtype=bool)
+        reference: tuple[np.ndarray, np.ndarray, float] | None = None  # (gradient, residual, tol) of a full pass
+        start = np.ones(ws.n, dtype=bool)
         while True:
-            sub_w, used = bridge_weights(gram, projections, u[idx], lam, "exact", start)
+            idx = ws.idx[: ws.n]
+            sub_w, used = bridge_weights(ws.gram[: ws.n, : ws.n], ws.projections[: ws.n], u[idx], lam, "exact", start)
             rounds += used
             weights = np.zeros(k)
             weights[idx] = sub_w
-            positive = sub_w > 0
-            residual = sub_w[positive] @ sub[positive] - b  # A w - b, centred
-            # the KKT conditions on every asset: O(K C). A constant offset (centring) does not matter.
-            gradient = (2.0 * (rows @ residual.astype(rows.dtype)) + 2.0 * lam * u * weights) / scale
-            level = float(np.mean(gradient[idx[positive]]))
-            tol = noise * max(1.0, float(np.max(np.abs(gradient))))
-            gap = gradient - level
-            entering = np.flatnonzero(~chosen & (gap < -tol))
-            if len(entering):
-                entering = entering[np.argsort(gap[entering])[: WORKING_SET // 2]]
+            residual = sub_w @ ws.rows[: ws.n] - b  # A w - b, centred
+            # The KKT conditions on every asset. A constant offset (centring) does not matter: what counts
+            # is each gradient's gap to the level of the support. Safe screening: since the last full pass
+            # at residual r0, an asset's centred gradient moved by at most 2 ||c_j|| ||r - r0|| / scale, so
+            # an asset whose gap then was above that (plus the tolerance) cannot violate now; only the
+            # others are computed, by their rows. A full pass, O(K C), when screening leaves many.
+            member = ws.chosen
+            candidates = None
+            if reference is not None:
+                old_gradient, old_residual, tol = reference
+                moved = residual - old_residual
+                support_gradient = (
+                    2.0 * (rows[idx] @ residual.astype(rows.dtype)) / scale + 2.0 * lam * u[idx] * sub_w / scale
+                )
+                level = float(np.mean(support_gradient[sub_w > 0]))
+                shift = 2.0 * float(self.shift @ moved) / scale
+                bound = old_gradient - level + shift - 2.0 * lengths * float(np.linalg.norm(moved)) / scale
+                candidates = np.flatnonzero(~member & (bound <= tol))
+                if len(candidates) > k // 4:
+                    candidates = None
+            if candidates is None:  # a full pass
+                plain = 2.0 * (rows @ residual.astype(rows.dtype)) / scale
+                gradient = plain + 2.0 * lam * u * weights / scale
+                level = float(np.mean(gradient[idx[sub_w > 0]]))
+                tol = noise * max(1.0, float(np.max(np.abs(gradient))))
+                reference = (plain, residual, tol)
+                candidates = np.flatnonzero(~member)
+                gap = gradient[candidates] - level
+            else:
+                gap = 2.0 * (rows[candidates] @ residual.astype(rows.dtype)) / scale - level
+            violating = gap < -tol
+            if violating.any():
+                order = np.argsort(gap[violating])[:ENTERING]
+                entering = candidates[violating][order]
             elif not ties_added:  # let assets that tie share weight, as the full solve does
-                entering = np.flatnonzero(~chosen & (np.abs(gap) <= tol))
+                entering = candidates[np.abs(gap) <= tol]
                 ties_added = True
+            else:
+                entering = candidates[:0]
             if not len(entering):
                 return weights, rounds
-            # grow the set and its Gram matrix by the new rows only
-            new = self._exact_rows(entering) - self.shift
-            cross = new @ sub.T
-            gram = np.block([[gram, cross.T], [cross, new @ new.T]])
-            projections = np.concatenate([projections, new @ b])
-            sub = np.vstack([sub, new])
-            idx = np.concatenate([idx, entering])
-            chosen[entering] = True
+            ws.add(entering)
             start = np.concatenate([sub_w > 0, np.ones(len(entering), dtype=bool)])  # warm: the support so far
 
     def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
@@ -272,3 +290,51 @@ class Hull:
         sq_residual = float(diff @ diff)
         objective = sq_residual + float(lam) * float(np.dot(self.uncertainty, weights * weights))
         return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
+
+
+class _WorkingSet:
+    """The assets of a working set, their centred float64 rows, Gram matrix and projections on the
+    target, in buffers that grow by doubling: a round adds its entering rows in place."""
+
+    def __init__(self, hull: Hull, idx: np.ndarray, b: np.ndarray) -> None:
+        self.hull, self.b, self.n = hull, b, 0
+        capacity = min(hull.size, 4 * len(idx))
+        self.idx = np.empty(capacity, dtype=np.int64)
+        self.rows = np.empty((capacity, hull.width))
+        self.gram = np.empty((capacity, capacity))
+        self.projections = np.empty(capacity)
+        self.chosen = np.zeros(hull.size, dtype=bool)
+        self.add(idx)
+
+    def add(self, entering: np.ndarray) -> None:
+        n, m = self.n, len(entering)
+        if n + m > len(self.idx):
+            self._grow(max(n + m, 2 * len(self.idx)))
+        new = self.rows[n : n + m]
+        new[:] = self.hull._rows[entering]
+        new -= self.hull.shift
+        if self.hull._gram is not None:
+            self.gram[: n + m, n : n + m] = self.hull._gram[np.ix_(np.r_[self.idx[:n], entering], entering)]
+        else:
+            self.gram[: n + m, n : n + m] = self.rows[: n + m] @ new.T
+        self.gram[n : n + m, :n] = self.gram[:n, n : n + m].T
+        self.projections[n : n + m] = new @ self.b
+        self.idx[n : n + m] = entering
+        self.chosen[entering] = True
+        self.n = n + m
+
+    def _grow(self, capacity: int) -> None:
+        n = self.n
+        idx, rows, gram, projections = (
+            np.empty(capacity, dtype=np.int64),
+            np.empty((capacity, self.hull.width)),
+            np.empty((capacity, capacity)),
+            np.empty(capacity),
+        )
+        idx[:n], rows[:n], gram[:n, :n], projections[:n] = (
+            self.idx[:n],
+            self.rows[:n],
+            self.gram[:n, :n],
+            self.projections[:n],
+        )
+        self.idx, self.rows, self.gram, self.projections = idx, rows, gram, projections
