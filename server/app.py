@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import re
 import sys
 import time
 from contextlib import asynccontextmanager
@@ -32,7 +31,7 @@ from .auth import Authenticator
 from .db import open_database
 from .errors import RateLimited, ServiceError, Unprocessable
 from .metrics import Metrics
-from .routes import assets, bridge, health, insight, keys, libraries, sharing, snapshots
+from .routes import assets, bridge, health, insight, keys, libraries, library_path, sharing, snapshots
 from .schema_version import ensure_schema
 from .service import LibraryService
 from .settings import Settings, settings_from_env
@@ -244,7 +243,7 @@ class SubmissionGate:
         )
 
 
-_SUBMIT_PATH = re.compile(r"^/v1/libraries/([A-Za-z0-9][A-Za-z0-9._-]{0,63})/assets$")
+_SUBMIT_PATH = library_path("assets")
 
 
 class DeadlineMiddleware:

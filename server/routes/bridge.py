@@ -7,7 +7,6 @@ validate afterwards), and answers with pydantic's own JSON encoding.
 
 from __future__ import annotations
 
-import re
 from typing import TypeVar
 
 from fastapi import APIRouter, Request, Response
@@ -16,11 +15,11 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse, LibraryName
-from assetbridge.schemas.library import LIBRARY_NAME_PATTERN
 
 from ..auth import Principal
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
+from . import library_path
 
 Body = TypeVar("Body", bound=BaseModel)
 INLINE_SOLVE_MAX_K = 128  # libraries up to this size are solved on the event loop (core.hull.FULL_SOLVE_MAX_K)
@@ -88,7 +87,7 @@ async def answer_bridge(
     return Response(answer.model_dump_json(), media_type="application/json")
 
 
-BRIDGE_PATH = re.compile(r"^/v1/libraries/(" + LIBRARY_NAME_PATTERN.strip("^$") + r")/bridge$")
+BRIDGE_PATH = library_path("bridge")
 
 
 class BridgeFastPath:
