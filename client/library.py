@@ -39,6 +39,23 @@ from .http import AssetBridgeClient
 
 log = logging.getLogger("assetbridge.client")
 
+_warming: threading.Thread | None = None
+_warming_lock = threading.Lock()
+
+
+def warm_up_solver() -> threading.Thread:
+    """Load the compiled bridge solver (about a second from numba's cache, ~10 s the first time on
+    a machine) in a background thread, once per process, so that a robot's first local bridge does
+    not stall its step loop; a bridge that comes sooner simply waits for the load. Returns the thread."""
+    global _warming
+    with _warming_lock:
+        if _warming is None:
+            from assetbridge.core.bridge import warm_up
+
+            _warming = threading.Thread(target=warm_up, name="assetbridge-solver-warm-up", daemon=True)
+            _warming.start()
+        return _warming
+
 
 class AssetLibrary(Protocol):
     spec: LibrarySpec
@@ -61,6 +78,7 @@ class LocalLibrary:
     def __init__(self, spec_or_library: LibrarySpec | Library) -> None:
         self.library = spec_or_library if isinstance(spec_or_library, Library) else Library(spec_or_library)
         self._lock = threading.Lock()
+        warm_up_solver()
 
     @property
     def spec(self) -> LibrarySpec:
@@ -155,6 +173,7 @@ class CachedRemoteLibrary:
         self._stop = threading.Event()
         self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="assetbridge-bridge")
         self.delivered = 0
+        warm_up_solver()  # its fallback bridges are solved here
         self.spec = spec or self._fetch_spec()
         self.sync()
         self._thread = threading.Thread(target=self._deliver_forever, name="assetbridge-delivery", daemon=True)

@@ -127,3 +127,28 @@ def test_refused_submissions_are_kept_aside_with_the_reason(process, tmp_path, r
     assert lib.delivered == 0
     lib.close()
     client.close()
+
+
+def test_a_local_library_loads_the_compiled_solver_in_the_background_once():
+    """A fresh process: making a LocalLibrary starts one warm-up thread (not one per library), and
+    the compiled loop is loaded once it ends, before any bridge asked for it."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\n"
+        "from assetbridge.client import library\n"
+        "from assetbridge.client.library import LocalLibrary, warm_up_solver\n"
+        "from assetbridge.core import LibrarySpec\n"
+        "assert 'assetbridge.core.active_set' not in sys.modules\n"
+        "first = LocalLibrary(LibrarySpec(dim=4, prompt_len=1, k_max=2))\n"
+        "thread = library._warming\n"
+        "assert thread is not None\n"
+        "LocalLibrary(LibrarySpec(dim=4, prompt_len=1, k_max=2))\n"
+        "assert warm_up_solver() is thread\n"
+        "thread.join(120)\n"
+        "assert not thread.is_alive() and 'assetbridge.core.active_set' in sys.modules\n"
+        "print('warmed')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0 and "warmed" in done.stdout, done.stderr
