@@ -13,18 +13,27 @@ object mode. The kernels are plain loops over scalars, which numba compiles quic
 
 Compiled the first time on a machine and cached on disk (numba's cache: next to this file
 when it is writable, else the user's cache directory); a new process loads them in about a
-second (core.bridge.warm_up, which the server runs at start-up).
+second (core.bridge.warm_up, which the server runs at start-up). The kernels release the GIL
+(nogil; the object-mode fallback takes it back), so a solve in a worker thread leaves the
+event loop and the other threads free while it runs.
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from numba import njit, objmode
+from numba.core.errors import NumbaWarning
+
+# said once, at compile time, of the fallback's object-mode block: that block takes the GIL back
+# while it runs (as it must, to call numpy), the rest of the loop runs without it
+warnings.filterwarnings("ignore", message="Code running in object mode won't allow parallel", category=NumbaWarning)
 
 from .faces import MAX_WEIGHT, equality_minimiser
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _factor_add(factor: np.ndarray, members: np.ndarray, m: int, h: np.ndarray, j: int, floor: float) -> bool:
     """Border the factor L of H on members[:m] with asset j (O(m^2)); False when H would be
     (nearly) singular there, which leaves the factor as it was."""
@@ -43,7 +52,7 @@ def _factor_add(factor: np.ndarray, members: np.ndarray, m: int, h: np.ndarray, 
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _factor_remove(factor: np.ndarray, members: np.ndarray, m: int, position: int) -> None:
     """Drop members[position] from the factor of size m (O(m^2)): shift the rows below it up,
     then rotate each column pair back to lower-triangular form (Givens)."""
@@ -64,7 +73,7 @@ def _factor_remove(factor: np.ndarray, members: np.ndarray, m: int, position: in
         factor[m - 1, r] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _factor_solve(factor: np.ndarray, m: int, rhs: np.ndarray) -> np.ndarray:
     """(L L^T)^-1 rhs on the first m members."""
     y = np.empty(m)
@@ -81,7 +90,7 @@ def _factor_solve(factor: np.ndarray, m: int, rhs: np.ndarray) -> np.ndarray:
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_by_factor(
     h: np.ndarray, g: np.ndarray, free: np.ndarray, factor: np.ndarray, members: np.ndarray, size: int, floor: float
 ) -> tuple[np.ndarray, int, bool]:
@@ -130,7 +139,7 @@ def _face_by_factor(
     return out, m, True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face(
     h: np.ndarray,
     g: np.ndarray,
@@ -167,7 +176,7 @@ def _face(
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) -> np.ndarray:
     """KKT multipliers of w >= 0; +inf on the free set. Negative means: enter."""
     k = len(g)
@@ -188,7 +197,7 @@ def _multipliers(h: np.ndarray, g: np.ndarray, w: np.ndarray, free: np.ndarray) 
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _on_simplex(values: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(weights: the face's values clipped at zero and renormalised, their support)."""
     k = len(values)
@@ -205,7 +214,7 @@ def _on_simplex(values: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.nd
     return w, support
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def active_set(
     h: np.ndarray,
     g: np.ndarray,
