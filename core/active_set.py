@@ -26,11 +26,11 @@ import numpy as np
 from numba import njit, objmode
 from numba.core.errors import NumbaWarning
 
+from .faces import MAX_WEIGHT, equality_minimiser
+
 # said once, at compile time, of the fallback's object-mode block: that block takes the GIL back
 # while it runs (as it must, to call numpy), the rest of the loop runs without it
 warnings.filterwarnings("ignore", message="Code running in object mode won't allow parallel", category=NumbaWarning)
-
-from .faces import MAX_WEIGHT, equality_minimiser
 
 
 @njit(cache=True, nogil=True)

@@ -21,6 +21,8 @@ from .bridge import BridgeMethod, check_finite_target
 from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
+STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (1.5 MB at C = 768)
+
 
 @dataclass(frozen=True)
 class LibrarySpec:
@@ -153,6 +155,9 @@ class Library:
     # the statistics prepared for bridges (core.hull), kept current by every change below
     _hull: Hull | None = field(default=None, repr=False, compare=False)
     _hull_version: int = field(default=-1, repr=False, compare=False)
+    # (version, (K, L, C) float32 prompts stacked) for a small library, made at its first bridge of
+    # a version: stacking the support's prompts anew was a tenth of a server's CPU per bridge
+    _stacked: tuple[int, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def size(self) -> int:
@@ -212,7 +217,7 @@ class Library:
         appends, (k, asset) writes over asset k (the server's group commit makes the decisions of
         `submit` itself). The hull is copied and kept current, O(K C) once and O(C) per change, so
         bridges running on this library are untouched and the copy needs no rebuild."""
-        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1)
+        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1, _stacked=None)
         if self._hull is not None and self._hull_version == self.version:
             copy._hull, copy._hull_version = self._hull.copy(), self.version
         for index, asset in changes:
@@ -289,8 +294,7 @@ class Library:
             return Bridge.nothing(self.version)
         solution = self.hull().solve(target, self.spec.lam, method)
         support = np.flatnonzero(solution.weights)  # P_b from the support only, in one product
-        prompts = np.stack([self.assets[j].prompt for j in support]).astype(np.float64)
-        prompt = np.tensordot(solution.weights[support], prompts, axes=1)
+        prompt = np.tensordot(solution.weights[support], self._prompts_of(support), axes=1)  # float64
         return Bridge(
             weights=dict(zip([a.id for a in self.assets], solution.weights.tolist(), strict=True)),
             prompt=prompt.astype(np.float32),
@@ -299,6 +303,16 @@ class Library:
             objective=solution.objective,
             version=self.version,
         )
+
+    def _prompts_of(self, support: np.ndarray) -> np.ndarray:
+        """(s, L, C) float32 prompts of these assets: from a stack kept per version up to
+        STACKED_PROMPTS_MAX_K assets, else stacked now (a large library's solve dominates anyway)."""
+        if self.size > STACKED_PROMPTS_MAX_K:
+            return np.stack([self.assets[j].prompt for j in support])
+        stacked = self._stacked
+        if stacked is None or stacked[0] != self.version:
+            stacked = self._stacked = (self.version, np.stack([a.prompt for a in self.assets]))
+        return stacked[1][support]
 
     def hull(self) -> Hull:
         """The statistics prepared for bridges at this version (built once, then kept current)."""

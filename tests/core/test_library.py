@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -79,6 +81,37 @@ def test_lowering_k_max_merges_nearest_pairs():
     assert survivor in ids and absorbed not in ids
     assert lib.set_k_max(2) == 2 and lib.size == 2
     assert sum(a.count for a in lib.assets) == 5
+
+
+@pytest.mark.parametrize("k_max", [8, 200])  # prompts stacked per version, and stacked per bridge
+def test_bridged_prompts_follow_every_change_of_the_library(k_max):
+    """The prompts a bridge mixes are the current assets' after submissions that add, merge and
+    delete, and in a copy made by applied(): no stale stack of an earlier version."""
+    lib = Library(spec(k_max=k_max))
+    rng = np.random.default_rng(7)
+    for _ in range(6):
+        lib.submit(*random_asset(rng))
+    target = stack_stats(rng.normal(size=6), rng.uniform(0.5, 1.5, size=6))
+
+    def mixed(library):
+        bridge = library.bridge(target)
+        return bridge.prompt, sum(
+            w * a.prompt.astype(np.float64) for w, a in zip(bridge.weight_vector, library.assets, strict=True)
+        )
+
+    lib.bridge(target)  # stacks this version's prompts
+    for change in range(12):
+        if change % 4 == 3:
+            lib.remove(lib.assets[int(rng.integers(lib.size))].id)
+        else:
+            prompt, stats, u = random_asset(rng)
+            lib.submit(prompt * 10, stats, u)  # merges too once the budget is reached (k_max = 8)
+        got, expected = mixed(lib)
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+    fresh = dataclasses.replace(lib.assets[1], id="fresh", prompt=(lib.assets[1].prompt * -3).astype(np.float32))
+    copy = lib.applied([(0, fresh)])
+    got, expected = mixed(copy)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
 
 
 def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
