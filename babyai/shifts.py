@@ -30,6 +30,7 @@ FAMILIES = (
     "hue_rotation",  # colours rotated around the grey axis by a fixed angle
     "pixelate",  # the view averaged over square blocks
     "warp",  # a fixed small rotation and shift of the image plane, like a knocked camera
+    "haze",  # mixed towards a light grey, like fog or a fogged lens (appended last: earlier indices seed domains)
 )
 
 
@@ -137,6 +138,8 @@ class Domain:
             angle = [3, 6, 9, 12, 16][s] * np.pi / 180 * fixed.choice([-1, 1])
             shift = [1, 2, 3, 4, 5][s] * fixed.choice([-1, 1], size=2)
             x = _warp(x, angle, shift)
+        elif self.family == "haze":
+            x = x + [0.08, 0.12, 0.16, 0.22, 0.3][s] * (0.75 - x)
         return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
