@@ -7,6 +7,7 @@ and is answered by the service layer (service.py) over storage and core.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import logging
 import sys
@@ -44,6 +45,15 @@ IMPORT_SUFFIX = "/import"
 SWITCH_INTERVAL_S = 0.0005
 
 
+def _telemetry(settings: Settings) -> dict:
+    """FastAPI's native OpenTelemetry off unless asked for: on, FastAPI asks for the global tracer
+    and meter providers on every request (environment lookups, 3% of a submission's CPU when none
+    is configured). FastAPI releases before the option have no such per-request work."""
+    if settings.opentelemetry or "telemetry" not in inspect.signature(FastAPI.__init__).parameters:
+        return {}
+    return {"telemetry": {"tracing": False, "metrics": False, "logs": False}}
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; migrates an empty database, refuses one at another schema revision."""
     settings = settings or settings_from_env()
@@ -71,6 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # operationId = the route function's name (unique across routes: tests/server/test_openapi.py),
         # so generated clients get short method names (submit_asset, not submit_asset_v1_libraries_..._post).
         generate_unique_id_function=lambda route: route.name,
+        **_telemetry(settings),
     )
     app.state.settings = settings
     app.state.service = LibraryService(

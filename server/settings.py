@@ -54,6 +54,11 @@ class Settings(BaseSettings):
         "version when that was checked this recently (this process's own writes always invalidate it; another "
         "worker's show within this long); 0: check on every bridge",
     )
+    opentelemetry: bool = Field(
+        False,
+        description="FastAPI's native OpenTelemetry spans and metrics (needs a provider configured in the process); "
+        "off, the server asks no tracer or meter provider per request (the Prometheus /metrics are always on)",
+    )
     snapshot_retention: int = Field(
         10,
         ge=0,

@@ -166,3 +166,20 @@ def test_postgres_connections_carry_statement_and_lock_timeouts_and_keep_the_url
         db.dispose()
     assert shown == ["1234ms", "1234ms"]
     assert "t_" in path  # the test URL's own options (its schema) survive
+
+
+def test_fastapis_opentelemetry_is_off_unless_the_setting_asks_for_it(tmp_path):
+    """Off by default (no provider lookups per request); ASSETBRIDGE_OPENTELEMETRY=true leaves
+    FastAPI's own defaults in force, as they were before the setting existed."""
+    import inspect
+
+    from fastapi import FastAPI
+
+    if "telemetry" not in inspect.signature(FastAPI.__init__).parameters:
+        pytest.skip("this FastAPI has no native telemetry")
+    url = f"sqlite:///{tmp_path / 'otel.db'}"
+    plain = create_app(Settings(database_url=url))
+    assert not plain._native_telemetry.enabled()
+    assert not any(plain._telemetry[part] for part in ("tracing", "metrics", "logs"))
+    traced = create_app(Settings(database_url=url, opentelemetry=True))
+    assert all(traced._telemetry[part] for part in ("tracing", "metrics", "logs"))
