@@ -35,6 +35,8 @@ from assetbridge.digitnav.policy import observe  # noqa: E402
 from assetbridge.digitnav.train import load_policy  # noqa: E402
 from assetbridge.digitnav.world import make_stream, training_episodes  # noqa: E402
 
+REUSE = 4  # AgentConfig.reuse of the amortised row: one decided step, then three prompted forwards
+
 
 def observations(count: int):
     pools = split_pools(0)
@@ -46,7 +48,8 @@ def observations(count: int):
     return out
 
 
-def median_ms(agent, obs, warmup: int = 3) -> tuple[float, list]:
+def median_ms(agent, obs, warmup: int = 3, mean: bool = False) -> tuple[float, list]:
+    """The median step (or, mean=True, the mean: a cycle of cheap and full steps, amortised)."""
     for o in obs[:warmup]:
         agent.step(o)
     traces, times = [], []
@@ -54,7 +57,7 @@ def median_ms(agent, obs, warmup: int = 3) -> tuple[float, list]:
         start = time.perf_counter()
         traces.append(agent.step(o).trace)
         times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times), traces
+    return 1e3 * (statistics.fmean(times) if mean else statistics.median(times)), traces
 
 
 def seeded_library(spec: LibrarySpec, policy, source, obs) -> LocalLibrary:
@@ -84,6 +87,10 @@ def main() -> int:
     for label, tau in (("covered step (bridge)", 1e9), ("optimised step (50 AdamW steps)", 0.0)):
         lib = seeded_library(spec, policy, source, obs)
         rows[label + ", local library"] = median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=tau)), obs)
+    lib = seeded_library(spec, policy, source, obs)
+    rows[f"covered step, its prompt reused for {REUSE} steps (reuse = {REUSE}; mean per step), local library"] = (
+        median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, reuse=REUSE)), obs, mean=True)
+    )
 
     from tests.support.live import ServerProcess  # a real server on loopback
 
@@ -107,7 +114,7 @@ def main() -> int:
     lines = [
         "## Agent step",
         "",
-        f"Command: `./dev bench agent_step` ({args.steps} timed steps per row, medians); one run on {platform.machine()}, "
+        f"Command: `./dev bench agent_step` ({args.steps} timed steps per row, medians unless the row says mean); one run on {platform.machine()}, "
         f"CPU, torch {torch.__version__}, one thread. DigitNav-C v2 policy through HookedPolicy "
         "(15-19 visual tokens a step): C = 64, M = 4 fusion layers, a prompt of L = 4 (the paper's step).",
         "",

@@ -21,7 +21,11 @@ AgentConfig's defaults are the paper's. The options beyond it (docs/method.md,
   with a gate the paper's d_p < tau d_0 test is not run;
 - objective "entropy-kl": windowed entropy anchored by KL(pi_0 || pi_P);
 - init "neutral": optimisation starts from a prompt fitted to change nothing
-  (IdeaAgent(neutral_prompt=...)), not from a random Gaussian one.
+  (IdeaAgent(neutral_prompt=...)), not from a random Gaussian one;
+- reuse R > 1: the prompt a step acted with (a covered bridge's, or a new one) acts for
+  the next R - 1 steps too, each one prompted forward and nothing else (no statistics, bridge
+  or coverage test; those steps add no rows to the window). For a robot that stays in one
+  environment for a while: a step then costs about one forward plus 1/R of a covered step.
 """
 
 from __future__ import annotations
@@ -79,10 +83,13 @@ class AgentConfig:
     objective: Objective = "discrepancy"  # discrepancy (paper) | entropy-kl
     kl_weight: float = 1.0  # weight of KL(pi_0 || pi_P) in the entropy-kl objective
     init: Literal["random", "neutral"] = "random"  # start of a new prompt when there is no bridge
+    reuse: int = 1  # R: the prompt a step acted with acts for the next R - 1 steps (one forward each)
 
     def __post_init__(self) -> None:
         if self.window < 1:
             raise ValueError(f"window must be >= 1, got {self.window}")
+        if self.reuse < 1:
+            raise ValueError(f"reuse must be >= 1, got {self.reuse}")
         if self.gate is not None and not self.gate > 0:
             raise ValueError(f"gate must be > 0 or None, got {self.gate}")
         if self.objective not in ("discrepancy", "entropy-kl"):
@@ -105,6 +112,7 @@ class StepTrace:
     d_star: float | None = None
     gate: float | None = None  # residual W2 / the window's W2 to the source (with AgentConfig.gate)
     abstained: bool = False  # the gate refused the bridge: acted unprompted
+    reused: bool = False  # acted with an earlier step's prompt (AgentConfig.reuse), nothing else computed
     bridge_weights: dict[str, float] = field(default_factory=dict)
     bridge_served_by: str | None = None
     library_version: int | None = None
@@ -247,6 +255,7 @@ class IdeaAgent:
         self._step = 0
         self._window: deque[tuple[Any, list[torch.Tensor]]] = deque(maxlen=self.config.window)
         self._since_optimised = self.config.window  # the first uncovered step may optimise
+        self._reused: tuple[torch.Tensor, int] | None = None  # (prompt, steps it may still act for)
 
     @property
     def tau(self) -> float:
@@ -259,10 +268,13 @@ class IdeaAgent:
         """Drop the window (call it when the robot is known to have moved to another environment)."""
         self._window.clear()
         self._since_optimised = self.config.window
+        self._reused = None
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
         cfg = self.config
+        if self._reused is not None:
+            return self._reuse_step(observation, start)
         plain = self.policy(observation, None)  # 1. no prompt, with grad for the Fisher traces
         trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
         trace.forward_s = time.perf_counter() - start
@@ -293,6 +305,8 @@ class IdeaAgent:
             else:
                 trace.covered = True  # the gate is the coverage test
             if trace.covered or not cfg.adapt or self._since_optimised < cfg.window:
+                if trace.covered:
+                    self._keep(prompt_b)
                 return self._finish(trace, bridged.logits, start)
             init = prompt_b
         else:
@@ -313,6 +327,7 @@ class IdeaAgent:
         with torch.no_grad():
             adapted = self.policy(observation, optimised.prompt)
         trace.uncertainty = entropy(adapted.logits)
+        self._keep(optimised.prompt)
         net_start = time.perf_counter()
         try:
             trace.submitted = self.library.submit(
@@ -322,6 +337,22 @@ class IdeaAgent:
             trace.submitted = f"failed: {exc.__class__.__name__}"
         trace.network_s += time.perf_counter() - net_start
         return self._finish(trace, adapted.logits, start)
+
+    def _keep(self, prompt: torch.Tensor) -> None:
+        if self.config.reuse > 1:
+            self._reused = (prompt.detach(), self.config.reuse - 1)
+
+    def _reuse_step(self, observation: Any, start: float) -> StepResult:
+        assert self._reused is not None
+        prompt, left = self._reused
+        self._reused = (prompt, left - 1) if left > 1 else None
+        with torch.no_grad():
+            out = self.policy(observation, prompt)
+        trace = StepTrace(self._step, 0, int(out.logits.shape[0]), covered=True, reused=True, alpha=self.alpha.tolist())
+        trace.forward_s = time.perf_counter() - start
+        self._step += 1
+        self._since_optimised += 1
+        return self._finish(trace, out.logits, start)
 
     def _fresh_prompt(self) -> torch.Tensor:
         if self.config.init == "neutral" and self.neutral_prompt is not None:  # __init__ checked it is given

@@ -270,3 +270,46 @@ def test_a_token_map_fitted_on_labels_moves_only_the_asset_and_bridges_like_a_pr
     lib.submit(np.zeros((4, DIM), np.float32), address + 5.0, 0.0)
     bridge = lib.bridge(address)
     assert np.allclose(bridge.prompt, sum(bridge.weights[a.id] * a.prompt for a in lib.library.assets))
+
+
+class _Counting:
+    """The policy, with a count of its forwards and of the prompts it was given."""
+
+    def __init__(self, policy):
+        self.policy, self.calls, self.prompts = policy, 0, []
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def __call__(self, observation, prompt):
+        self.calls += 1
+        self.prompts.append(prompt)
+        return self.policy(observation, prompt)
+
+
+def test_reuse_acts_with_the_last_prompt_for_r_steps_at_one_forward_each(setup):
+    """With reuse R, the prompt a covered (or optimised) step acted with acts for the next R - 1
+    steps: one prompted forward each, no statistics, no bridge, no submission; then the loop
+    decides anew. forget() ends a reuse early."""
+    _, policy, source = setup
+    lib = library(tau=1e9)  # every bridge covers
+    counted = _Counting(policy)
+    agent = IdeaAgent(counted, lib, source, AgentConfig(reuse=3, steps=2, lr=1e-2))
+    first = agent.step(shifted(0)).trace  # an empty library: optimised and submitted
+    assert first.optimised and not first.reused and lib.library.size == 1
+    acted = counted.prompts[-1]
+    traces, calls = [], []
+    for s in range(1, 7):
+        before = counted.calls
+        traces.append(agent.step(shifted(s)).trace)
+        calls.append(counted.calls - before)
+    assert [t.reused for t in traces] == [True, True, False, True, True, False]
+    assert calls == [1, 1, 2, 1, 1, 2]  # a decided step: unprompted (statistics) + bridged forward
+    assert all(t.bridge_weights == {} and t.d0 is None for t in traces if t.reused)
+    assert traces[2].covered and traces[2].bridge_weights and lib.library.size == 1  # nothing new submitted
+    assert counted.prompts[1] is acted or torch.equal(counted.prompts[1], acted)
+    agent.step(shifted(7))  # reusing traces[5]'s bridged prompt
+    agent.forget()
+    assert not agent.step(shifted(8)).trace.reused
+    with pytest.raises(ValueError, match="reuse"):
+        AgentConfig(reuse=0)
