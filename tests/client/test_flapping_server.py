@@ -104,7 +104,13 @@ def test_every_queued_asset_arrives_exactly_once_through_a_flapping_server(tmp_p
         for t in threads:
             t.start()
         flapper.start()
-        time.sleep(SECONDS)
+        # SECONDS at least, and on until the server has died twice: a restart includes the server's
+        # start-up (imports, the solver's load), which a loaded machine can stretch to several seconds
+        started = time.monotonic()
+        while time.monotonic() - started < SECONDS or (
+            flapper.kills < 2 and time.monotonic() - started < SECONDS + 120
+        ):
+            time.sleep(0.2)
         flapper.stop.set()
         flapper.join(timeout=60)
         stop.set()  # the server is up for good now; the agents flush their spools
