@@ -18,12 +18,13 @@ LEVEL_DOMAINS: dict[str, dict[str, tuple[tuple[str, int], ...]]] = {
         "val": (("contrast", 2),),
         "test": (("dark", 4), ("brightness", 2)),
     },
-    # GoToObjMazeS4R2, the multi-room level (policy 82.6% clean on 500 layouts), gated in part
-    # (reports/babyai_gate_scan-gotoobjmazes4r2.md): test dark-2 passes both gates (57.8 -> oracle token
-    # map 75.6, 0.72 of the gap); no val family does yet (noise-3: 36.7, 0.31), so val is still a
-    # placeholder (contrast-2 leaves this policy at 20%) and the level has not been run.
+    # GoToObjMazeS4R2, the multi-room level (policy 82.6% clean on 500 layouts; reports/
+    # babyai_gate_scan-gotoobjmazes4r2.md, 90 episodes per candidate). Test dark-2 passes both gates
+    # (57.8 -> oracle token map 75.6, 0.72 of the gap). Val haze-2 (a family added for this level: the
+    # intensity families' first steps already leave this policy at 20-35%) passes both (50.0 -> 88.9);
+    # haze-1 was too mild (77.8) and noise-3 failed (b) (36.7, 0.31).
     "GoToObjMazeS4R2": {
-        "val": (("contrast", 2),),
+        "val": (("haze", 2),),
         "test": (("dark", 2),),
     },
 }
