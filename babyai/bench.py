@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 import zlib
@@ -26,6 +25,7 @@ import torch
 from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
+from assetbridge.digitnav.pools import worker_pool
 
 from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
@@ -345,7 +345,7 @@ def run_all(
         tally["cached"] += len(results)
         tally["ran"] += len(todo)
         if todo:
-            with mp.get_context("spawn").Pool(workers) as pool:
+            with worker_pool(workers) as pool:
                 for task, result in zip(todo, pool.imap(_call, todo), strict=True):
                     done[_key(task)] = result
                     results.append(result)

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
 
 
 def _setup(task):
@@ -85,11 +86,11 @@ def main(argv=None) -> int:
         split, family, severity = c.split(":")
         tasks.append((level, split, family, int(severity), args.visits, args.episodes))
     if args.scan:
-        with mp.get_context("spawn").Pool(args.workers) as pool:
+        with worker_pool(args.workers) as pool:
             for split, domain, sr in pool.imap(scan, tasks):
                 print(f"{split:5s} {domain:16s} source {sr:5.1f} (a) {'yes' if 40 <= sr <= 65 else 'NO'}", flush=True)
         return 0
-    with mp.get_context("spawn").Pool(args.workers) as pool, args.out.open("a") as out:
+    with worker_pool(args.workers) as pool, args.out.open("a") as out:
         for r in pool.imap_unordered(probe, tasks):
             gap = args.clean - r["source"]
             r["clean"] = args.clean

@@ -10,11 +10,12 @@ difference the main run shows can be told from the spread between streams. Nothi
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
 
 
 def walk(task) -> tuple[str, str, int, list[dict]]:
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
 
     start = time.perf_counter()
     tasks = [(m, s, seed) for seed in args.seeds for s in ("val", "test") for m in ("source", "ours")]
-    with mp.get_context("spawn").Pool(args.workers) as pool:
+    with worker_pool(args.workers) as pool:
         rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
     lines = [

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
 
 
 def probe(task: tuple[str, str, int, int]) -> dict:
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
     for c in args.candidates:
         split, family, severity = c.split(":")
         tasks.append((split, family, int(severity), args.visits))
-    with mp.get_context("spawn").Pool(args.workers) as pool, args.out.open("a") as out:
+    with worker_pool(args.workers) as pool, args.out.open("a") as out:
         for r in pool.imap_unordered(probe, tasks):
             gap = args.clean - r["source"]
             r["share"] = (r["oracle"] - r["source"]) / gap if gap > 0 else float("nan")
