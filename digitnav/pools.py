@@ -25,5 +25,5 @@ def worker_pool(workers: int) -> Iterator[Pool]:
         with mp.get_context("spawn").Pool(workers) as pool:
             yield pool
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, previous)
+        if main:  # None: a handler not set from Python; the default stands in for it
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)

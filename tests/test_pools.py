@@ -32,6 +32,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_sigterm_to_the_parent_ends_the_workers_mid_task():
     parent = subprocess.Popen([sys.executable, "-c", SCRIPT], stdout=subprocess.PIPE, text=True)
+    workers: list[int] = []
     try:
         workers = [int(p) for p in parent.stdout.readline().split()]
         assert len(workers) == 2 and all(_alive(p) for p in workers)
@@ -44,6 +45,6 @@ def test_sigterm_to_the_parent_ends_the_workers_mid_task():
         assert not any(_alive(p) for p in workers), "a worker outlived its stopped parent"
     finally:
         parent.kill()
-        for pid in workers if "workers" in locals() else []:
+        for pid in workers:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
