@@ -96,12 +96,14 @@ def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool =
             ratio = gain_ratio(r["rows"], main[("oracle-token_map", "test")], source)
             out.append(
                 f"- Sharing, training-free, labelled library: {_fmt(paired_difference(r['rows'], source), True)} SR, "
-                f"{_fmt(ratio, digits=2)} of the oracle's gain (goal: at least half): {verdict(ratio[0] >= 0.5)}."
+                f"{_fmt(ratio, digits=2)} of the oracle's gain (goal: at least half, the gain's interval excluding zero): "
+                f"{verdict(ratio[0] >= 0.5 and paired_difference(r['rows'], source)[1] > 0)}."
             )
         elif r["protocol"] == "unsupervised":
             d = paired_difference(r["rows"], source)
             out.append(
-                f"- Sharing from a library built by unsupervised agents: {_fmt(d, True)} SR (goal: +2): {verdict(d[0] >= 2)}."
+                f"- Sharing from a library built by unsupervised agents: {_fmt(d, True)} SR (goal: at least +2, the "
+                f"interval excluding zero): {verdict(d[0] >= 2 and d[1] > 0)}."
             )
     out.append(
         f"- The frozen policy clean: {clean_sr:.1f}% on {config['level']} (goal: at least 85%): {verdict(clean_sr >= 85)}."
@@ -240,6 +242,9 @@ def write_report(payload: dict, path: Path) -> None:
             src = main.get(("source", split), [])
             cells.append("-" if method == "source" else _fmt(paired_difference(rows, src), signed=True))
         t = main.get((method, "test"), [])
+        if not t:  # not run on this level
+            lines.append(f"| {label} | " + " | ".join(cells + ["-"] * 4 + ["0"]) + " |")
+            continue
         steps = max(sum(r["steps"] for r in t), 1)
         cells += [
             f"{100 * _mean(t, 'spl'):.1f}",
