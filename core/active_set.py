@@ -34,6 +34,40 @@ warnings.filterwarnings("ignore", message="Code running in object mode won't all
 
 
 @njit(cache=True, nogil=True)
+def normalised(
+    gram: np.ndarray, g: np.ndarray, u: np.ndarray, lam: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """H = gram + lam diag(u) and g, both divided by H's mean diagonal so that the tolerances mean
+    the same at any data scale, with diag(lam u) in the same units; and the tolerances: the
+    multipliers' (1e-12 of the larger of 1, max |g| and max |diag H|) and the Cholesky pivot
+    floor: a pivot at or below 1e-10 of the larger of 1 and max |diag H| is taken as singular
+    (nearly singular is singular). One pass in compiled code: as a dozen numpy calls it was a
+    third of a small library's solve."""
+    k = g.shape[0]
+    h = np.empty((k, k))
+    trace = 0.0
+    for i in range(k):
+        for j in range(k):
+            h[i, j] = gram[i, j]
+        h[i, i] += lam * u[i]
+        trace += h[i, i]
+    scale = trace / k
+    if not np.isfinite(scale) or scale <= 0.0:
+        scale = 1.0
+    rhs = np.empty(k)
+    regulariser = np.empty(k)
+    diagonal, largest = 1.0, 1.0
+    for i in range(k):
+        for j in range(k):
+            h[i, j] /= scale
+        rhs[i] = g[i] / scale
+        regulariser[i] = lam * u[i] / scale
+        diagonal = max(diagonal, abs(h[i, i]))
+        largest = max(largest, abs(rhs[i]))
+    return h, rhs, regulariser, 1e-12 * max(largest, diagonal), 1e-10 * diagonal
+
+
+@njit(cache=True, nogil=True)
 def _factor_add(factor: np.ndarray, members: np.ndarray, m: int, h: np.ndarray, j: int, floor: float) -> bool:
     """Border the factor L of H on members[:m] with asset j (O(m^2)); False when H would be
     (nearly) singular there, which leaves the factor as it was."""
@@ -227,7 +261,7 @@ def active_set(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Exact simplex minimiser of w^T H w - 2 g^T w (H and g normalised by the caller).
 
-    floor: a Cholesky pivot at or below it is taken as singular (core.faces.pivot_floor).
+    floor: a Cholesky pivot at or below it is taken as singular (normalised above).
     start: (K,) bool, the first face (every asset for a cold solve); factor (K, K), members
     (K,) and size: a Cholesky factor of H on members[:size] to begin with (size 0: none; the
     caller factors a large first face with LAPACK, faster than bordering). Returns (weights,

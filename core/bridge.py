@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .faces import equality_minimiser, least_norm_minimiser, pivot_floor
+from .faces import equality_minimiser, least_norm_minimiser
 
 BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
@@ -140,20 +140,12 @@ def bridge_weights(
     k = len(rhs)
     if k == 1:
         return np.ones(1), 0
-    h = np.array(gram, dtype=np.float64)
-    h[np.diag_indices(k)] += float(lam) * np.asarray(uncertainty, dtype=np.float64)
-    # Normalise so the solver's tolerances mean the same at any data scale.
-    scale = np.trace(h) / k
-    if not np.isfinite(scale) or scale <= 0:
-        scale = 1.0
-    h /= scale
-    rhs = rhs / scale
-    regulariser = float(lam) * np.asarray(uncertainty, dtype=np.float64) / scale  # diag(lambda U), same units
-
-    everything = np.arange(k)
+    u = np.asarray(uncertainty, dtype=np.float64)
+    h, rhs, regulariser, tol, floor = _kernels().normalised(np.asarray(gram, dtype=np.float64), rhs, u, float(lam))
     if method == "paper":
+        everything = np.arange(k)
         return _clip_to_simplex(equality_minimiser(h, rhs, everything), everything, k), 1
-    return _active_set(h, rhs, regulariser, np.ones(k, dtype=bool) if start is None else start)
+    return _active_set(h, rhs, regulariser, np.ones(k, dtype=bool) if start is None else start, tol, floor)
 
 
 def _kernels() -> ModuleType:
@@ -172,6 +164,9 @@ def warm_up() -> None:
     gram = stats @ stats.T
     for method in SOLVED_METHODS:
         bridge_weights(gram, stats @ stats[0], np.ones(3), 0.1, method)  # type: ignore[arg-type]
+    held = np.zeros((4, 4))  # a working set's Gram matrix is a view into a larger buffer: compile that layout too
+    held[:3, :3] = gram
+    bridge_weights(held[:3, :3], stats @ stats[0], np.ones(3), 0.1)
 
 
 def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
@@ -184,18 +179,18 @@ def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray
     return w / total
 
 
-def _active_set(h: np.ndarray, g: np.ndarray, regulariser: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
+def _active_set(
+    h: np.ndarray, g: np.ndarray, regulariser: np.ndarray, start: np.ndarray, tol: float, floor: float
+) -> tuple[np.ndarray, int]:
     """Exact simplex minimiser; returns (weights, closed-form solves used).
 
     The loop (core.active_set.active_set, compiled) ends on a KKT point; among tied
-    minimisers the least-norm one is then preferred here.
+    minimisers the least-norm one is then preferred here. tol and floor: as
+    core.active_set.normalised makes them.
     """
-    grad_scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(np.diag(h)))))
-    tol = 1e-12 * grad_scale
     kernels = _kernels()
     k = len(g)
     factor, members, size = np.zeros((k, k)), np.zeros(k, dtype=np.int64), 0
-    floor = pivot_floor(h)
     first = np.flatnonzero(start)
     if len(first) > LAPACK_FACTOR_MIN:  # factor a large first face with LAPACK, faster than bordering
         try:

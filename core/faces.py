@@ -15,11 +15,6 @@ RCOND = 1e-12
 MAX_WEIGHT = 1e6
 
 
-def pivot_floor(h: np.ndarray) -> float:
-    """A Cholesky pivot of H at or below this is taken as singular: nearly singular is singular."""
-    return 1e-10 * max(1.0, float(np.max(np.abs(np.diag(h)))))
-
-
 def equality_minimiser(h: np.ndarray, g: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """argmin of w^T H w - 2 g^T w over sum(w) = 1 on the index set idx.
 

@@ -100,7 +100,7 @@ class Hull:
         return self._rows[: self.size]
 
     def _exact_rows(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
-        return self._rows[: self.size][idx].astype(np.float64)
+        return self._rows[: self.size][idx].astype(np.float64, copy=False)  # float64 rows: a view, never written
 
     @property
     def uncertainty(self) -> np.ndarray:

@@ -21,7 +21,7 @@ from .bridge import BridgeMethod, check_finite_target
 from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
-STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (1.5 MB at C = 768)
+STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (3 MB at C = 768)
 
 
 @dataclass(frozen=True)
@@ -293,26 +293,30 @@ class Library:
             check_finite_target(target)
             return Bridge.nothing(self.version)
         solution = self.hull().solve(target, self.spec.lam, method)
-        support = np.flatnonzero(solution.weights)  # P_b from the support only, in one product
-        prompt = np.tensordot(solution.weights[support], self._prompts_of(support), axes=1)  # float64
         return Bridge(
             weights=dict(zip([a.id for a in self.assets], solution.weights.tolist(), strict=True)),
-            prompt=prompt.astype(np.float32),
+            prompt=self._mixed_prompt(solution.weights),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
             objective=solution.objective,
             version=self.version,
         )
 
-    def _prompts_of(self, support: np.ndarray) -> np.ndarray:
-        """(s, L, C) float32 prompts of these assets: from a stack kept per version up to
-        STACKED_PROMPTS_MAX_K assets, else stacked now (a large library's solve dominates anyway)."""
+    def _mixed_prompt(self, weights: np.ndarray) -> np.ndarray:
+        """P_b = sum_j w_j P_j, summed in float64, as float32 (L, C). Up to STACKED_PROMPTS_MAX_K
+        assets, one product with a float64 stack of every prompt kept per version (gathering the
+        support's rows was a fresh allocation of up to a third of a megabyte per bridge, which cost
+        more than the product); a larger library sums its support's prompts only."""
+        shape = (self.spec.prompt_len, self.spec.dim)
         if self.size > STACKED_PROMPTS_MAX_K:
-            return np.stack([self.assets[j].prompt for j in support])
+            support = np.flatnonzero(weights)
+            prompts = np.stack([self.assets[j].prompt.reshape(-1) for j in support]).astype(np.float64)
+            return (weights[support] @ prompts).reshape(shape).astype(np.float32)
         stacked = self._stacked
         if stacked is None or stacked[0] != self.version:
-            stacked = self._stacked = (self.version, np.stack([a.prompt for a in self.assets]))
-        return stacked[1][support]
+            rows = np.stack([a.prompt.reshape(-1) for a in self.assets]).astype(np.float64)
+            stacked = self._stacked = (self.version, rows)
+        return (weights @ stacked[1]).reshape(shape).astype(np.float32)
 
     def hull(self) -> Hull:
         """The statistics prepared for bridges at this version (built once, then kept current)."""

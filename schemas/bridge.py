@@ -51,7 +51,9 @@ class BridgeResponse(BaseModel):
         if bridge.empty or bridge.prompt is None or bridge.stats is None:
             return cls(empty=True, weights={}, library_version=bridge.version)
         mean, std = split_stats(bridge.stats)
-        return cls(
+        # made from a bridge the library solved, so nothing to validate (validating decoded and checked
+        # every tensor again: a tenth of a cached bridge's time in the server)
+        return cls.model_construct(
             empty=False,
             weights=bridge.weights,
             prompt=Matrix(bridge.prompt, encoding),

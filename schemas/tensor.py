@@ -11,12 +11,12 @@ names the field).
 
 from __future__ import annotations
 
-import base64
 import binascii
 import math
 from typing import Annotated, Any, ClassVar, Literal, cast
 
 import numpy as np
+import pybase64
 from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, GetJsonSchemaHandler
 from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import core_schema
@@ -80,7 +80,7 @@ class Tensor:
         return {
             "dtype": "float32",
             "shape": list(self.array.shape),
-            "b64": base64.b64encode(self.array.astype("<f4", copy=False).tobytes()).decode("ascii"),
+            "b64": pybase64.b64encode_as_string(self.array.astype("<f4", copy=False).tobytes()),
         }
 
     # ---- pydantic hooks --------------------------------------------------------
@@ -163,7 +163,7 @@ def _decode_b64(value: dict[str, Any]) -> np.ndarray:
     if not isinstance(payload, str):
         raise ValueError("b64 must be a base64 string")
     try:
-        raw = base64.b64decode(payload, validate=True)
+        raw = pybase64.b64decode(payload, validate=True)
     except (binascii.Error, ValueError):
         raise ValueError("b64 is not valid base64") from None
     dtype = WIRE_DTYPES[dtype_name]
