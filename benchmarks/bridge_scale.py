@@ -94,7 +94,7 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
     hull = library.hull()
     footprint = k * (L * C + 2 * C + 2) * 4
     assets = sum(a.prompt.nbytes + a.stats.nbytes + 16 for a in library.assets)
-    row["memory_x_float32"] = (assets + hull.nbytes()) / footprint
+    row["memory_x_float32"] = (assets + hull.nbytes() + library.stacked_nbytes()) / footprint
     if k <= FULL_MAX_K:
         current = library.stats_matrix()
         uu = np.array([a.uncertainty for a in library.assets])
@@ -118,7 +118,7 @@ def render(rows: list[dict], args) -> str:
         f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
         "bridge; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
-        "answer against the full solve; `memory`: assets plus hull over the float32 footprint K (L C + 2C + 2) x 4 bytes.",
+        "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes.",
         "",
         "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | full exact p50 (ms) | paper p50 (ms) "
         "| J gap | memory x float32 | fill (ms / submission) |",

@@ -75,7 +75,8 @@ class Hull:
         self._gram: np.ndarray | None = None
         # the whole library centred on its current mean, for solves over every asset: made on
         # demand after a change, so a library and a fresh copy of it answer bit for bit alike
-        self._whole: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # (and the rows as float64, which the evaluation of its answer reuses)
+        self._whole: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
@@ -197,7 +198,7 @@ class Hull:
                 "(use exact, which solves any size on a working set)"
             )
         if method == "paper" or k <= FULL_SOLVE_MAX_K:
-            shift, centered, gram = self._whole_library()
+            shift, centered, gram, _ = self._whole_library()
             weights, rounds = bridge_weights(gram, centered @ (target - shift), self.uncertainty, lam, method)
             return self._evaluate(target, lam, weights, rounds)
         if self._gram is None and k <= GRAM_MAX_K:  # the first working set of this size: O(K^2 C) once
@@ -205,13 +206,13 @@ class Hull:
         weights, rounds = self._working_set(target, lam)
         return self._evaluate(target, lam, weights, rounds)
 
-    def _whole_library(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _whole_library(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         whole = self._whole
         if whole is None or len(whole[1]) != self.size:
-            exact = self._exact_rows()
+            exact = np.array(self.stats, dtype=np.float64)  # a copy: copies of this hull share the tuple
             shift = exact.mean(axis=0)
             centered = exact - shift
-            whole = self._whole = (shift, centered, centered @ centered.T)
+            whole = self._whole = (shift, centered, centered @ centered.T, exact)
         return whole
 
     def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int]:
@@ -281,7 +282,10 @@ class Hull:
 
     def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
         """J, residual and induced statistics, the residual formed directly (A w - b)."""
-        if self.size <= FULL_SOLVE_MAX_K:
+        whole = self._whole
+        if whole is not None and len(whole[3]) == self.size:  # a whole-library solve's float64 rows
+            mixed = weights @ whole[3]
+        elif self.size <= FULL_SOLVE_MAX_K:
             mixed = weights @ self._exact_rows()
         else:  # the support only: O(support x C)
             support = np.flatnonzero(weights)

@@ -21,7 +21,7 @@ from .bridge import BridgeMethod, check_finite_target
 from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
-STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (3 MB at C = 768)
+STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (1.5 MB at C = 768)
 
 
 @dataclass(frozen=True)
@@ -303,10 +303,11 @@ class Library:
         )
 
     def _mixed_prompt(self, weights: np.ndarray) -> np.ndarray:
-        """P_b = sum_j w_j P_j, summed in float64, as float32 (L, C). Up to STACKED_PROMPTS_MAX_K
-        assets, one product with a float64 stack of every prompt kept per version (gathering the
-        support's rows was a fresh allocation of up to a third of a megabyte per bridge, which cost
-        more than the product); a larger library sums its support's prompts only."""
+        """P_b = sum_j w_j P_j, float32 (L, C). Up to STACKED_PROMPTS_MAX_K assets, one float32
+        product with a stack of every prompt kept per version (gathering the support's rows was a
+        fresh allocation of up to a third of a megabyte per bridge, which cost more than the
+        product; summing in float32 costs a few units in the last place of the float32 answer); a
+        larger library sums its support's prompts only, in float64."""
         shape = (self.spec.prompt_len, self.spec.dim)
         if self.size > STACKED_PROMPTS_MAX_K:
             support = np.flatnonzero(weights)
@@ -314,9 +315,12 @@ class Library:
             return (weights[support] @ prompts).reshape(shape).astype(np.float32)
         stacked = self._stacked
         if stacked is None or stacked[0] != self.version:
-            rows = np.stack([a.prompt.reshape(-1) for a in self.assets]).astype(np.float64)
-            stacked = self._stacked = (self.version, rows)
-        return (weights @ stacked[1]).reshape(shape).astype(np.float32)
+            stacked = self._stacked = (self.version, np.stack([a.prompt.reshape(-1) for a in self.assets]))
+        return (weights.astype(np.float32) @ stacked[1]).reshape(shape)
+
+    def stacked_nbytes(self) -> int:
+        """Memory held by the stack of prompts (core.Library._mixed_prompt), in bytes."""
+        return 0 if self._stacked is None else self._stacked[1].nbytes
 
     def hull(self) -> Hull:
         """The statistics prepared for bridges at this version (built once, then kept current)."""
