@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
 
 
 def _call(task):
@@ -34,8 +34,7 @@ def main() -> int:
     start = time.perf_counter()
     config = bench.BenchConfig(seed=args.seed)
     split = "test_unseen"
-    ctx = get_context("spawn")
-    with ProcessPoolExecutor(2, mp_context=ctx) as pool:
+    with worker_pool(2) as pool:
         n = len(split_domains(split, config.stream, config.seed))
         fits = list(pool.map(_call, [("fit_domain", (split, i, config, "token_map")) for i in range(n)]))
         tasks = [

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from multiprocessing import get_context
 from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
 
 VARIANTS = {
     "ours (steps 10, lr 1e-2, kl 1)": {},
@@ -70,7 +70,7 @@ def main() -> int:
 
     start = time.perf_counter()
     tasks = [(label, split) for label in VARIANTS for split in VAL]
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+    with worker_pool(args.workers) as pool:
         results = list(pool.map(run, tasks))
     lines = [
         "# Choosing our unsupervised default on val (DigitNav-C v2)",

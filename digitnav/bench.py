@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -31,6 +29,7 @@ from .assets import fresh_library, labelled_steps, neutral_asset, source_statist
 from .images import split_pools
 from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
+from .pools import worker_pool
 from .report import write_report
 from .stats import summarise_rows
 from .train import load_policy
@@ -333,6 +332,11 @@ def _call(task):
     return globals()[fn](*args)
 
 
+def _call_keyed(task):
+    """(task, its result): a pool's results arrive as they finish, each naming its task."""
+    return task, _call(task)
+
+
 def run_all(
     config: BenchConfig, workers: int, progress=None, cache: Path | None = None, tally: dict | None = None
 ) -> list[dict]:
@@ -361,22 +365,22 @@ def run_all(
         todo = [t for t in tasks if key(t) not in done]
         tally["cached"] += len(tasks) - len(todo)
         tally["ran"] += len(todo)
+
+        def keep(results) -> None:
+            for t, r in results:  # cached as each finishes, so an interrupted run resumes from there
+                done[key(t)] = r
+                if cache is not None:
+                    with cache.open("a") as f:
+                        f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
+                progress and progress(t)
+
         if workers > 1 and len(todo) > 1:
-            # spawn, not fork: a forked child inherits locks held by threads it does not have
-            # (torch's pools, a test server's threads) and can hang on its first torch call
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-            futures = {pool.submit(_call, t): t for t in todo}
-            results = ((futures[f], f.result()) for f in as_completed(futures))
+            # spawn, not fork (a forked child inherits locks held by threads it does not have, such
+            # as torch's pools', and can hang on its first torch call); SIGTERM ends the workers too
+            with worker_pool(workers) as pool:
+                keep(pool.imap_unordered(_call_keyed, todo))
         else:
-            pool, results = None, ((t, _call(t)) for t in todo)
-        for t, r in results:  # cached as each finishes, so an interrupted run resumes from there
-            done[key(t)] = r
-            if cache is not None:
-                with cache.open("a") as f:
-                    f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
-            progress and progress(t)
-        if pool is not None:
-            pool.shutdown()
+            keep((t, _call(t)) for t in todo)
         return [done[key(t)] for t in tasks]
 
     from .world import split_domains
