@@ -229,3 +229,29 @@ def test_exact_reaches_the_same_optimum_from_any_starting_face(lib, seed):
     j_cold, j_warm = (objective(stats, target, u, lam, w) for w in (cold, warm))
     tol = max(REL * j_cold, 1e-14 * scale_of(stats, target))
     assert abs(j_warm - j_cold) <= tol, (j_warm, j_cold)
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "view"])
+def test_the_compiled_normalisation_is_the_documented_one(layout):
+    """H = gram + lam diag(u) and g over H's mean diagonal; tolerances 1e-12 and 1e-10 of the
+    larger of 1 and the largest entries (core.active_set.normalised), on a working set's view too."""
+    from assetbridge.core.active_set import normalised
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(7, 5)) * 40.0
+    gram, g, u, lam = a @ a.T, a @ rng.normal(size=5), rng.uniform(0, 2, size=7), 0.7
+    if layout == "view":
+        held = np.zeros((9, 9))
+        held[:7, :7] = gram
+        gram = held[:7, :7]
+    h, rhs, reg, tol, floor = normalised(gram, g, u, lam)
+    expected = gram + lam * np.diag(u)
+    scale = np.trace(expected) / 7
+    np.testing.assert_allclose(h, expected / scale, rtol=1e-14)
+    np.testing.assert_allclose(rhs, g / scale, rtol=1e-14)
+    np.testing.assert_allclose(reg, lam * u / scale, rtol=1e-14)
+    diagonal = max(1.0, np.max(np.abs(np.diag(h))))
+    assert tol == pytest.approx(1e-12 * max(diagonal, np.max(np.abs(rhs))), rel=1e-14)
+    assert floor == pytest.approx(1e-10 * diagonal, rel=1e-14)
+    zero = normalised(np.zeros((3, 3)), np.zeros(3), np.zeros(3), 0.0)  # no scale at all: left as given
+    assert np.all(zero[0] == 0) and zero[3] == 1e-12 and zero[4] == 1e-10
