@@ -6,7 +6,8 @@ record) and ``reset()`` (between episodes). IdeaAgent runs, at each step:
 1. forward without prompt: tokens Z^(l), logits, Gamma_t; d_0 = sum_l alpha_l d^(l);
 2. a bridge for Gamma_t from the library (empty library: random Gaussian prompt);
 3. forward with P_b: d_p; covered if d_p < tau * d_0 -> act with P_b;
-4. otherwise update alpha by the Fisher rule from step 1's tokens, optimise P
+4. otherwise update alpha by the Fisher rule from step 1's tokens (step 1 made again
+   with grad: the forward of a step that does not optimise builds no graph), optimise P
    from P_b for O AdamW steps, act with P*, and submit (P*, Gamma_t, u*).
 
 AgentConfig's defaults are the paper's. The options beyond it (docs/method.md,
@@ -275,7 +276,8 @@ class IdeaAgent:
         cfg = self.config
         if self._reused is not None:
             return self._reuse_step(observation, start)
-        plain = self.policy(observation, None)  # 1. no prompt, with grad for the Fisher traces
+        with torch.no_grad():  # 1. no prompt; no graph (a covered step needs none: 0.6 of a 2.6 ms forward)
+            plain = self.policy(observation, None)
         trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
         trace.forward_s = time.perf_counter() - start
         self._step += 1
@@ -315,7 +317,8 @@ class IdeaAgent:
                 return self._finish(trace, plain.logits, start)
             init = self._fresh_prompt()
 
-        if cfg.weighting == "fisher":  # 4.
+        if cfg.weighting == "fisher":  # 4. the same forward again, with grad, for the Fisher traces
+            plain = self.policy(observation, None)
             traces = fisher_traces(plain.logits, plain.layers, cfg.fisher, self.generator)
             self.alpha = update_alpha(self.alpha, traces.double().cpu(), cfg.beta)
             trace.alpha = self.alpha.tolist()

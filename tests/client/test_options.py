@@ -297,7 +297,7 @@ def test_reuse_acts_with_the_last_prompt_for_r_steps_at_one_forward_each(setup):
     agent = IdeaAgent(counted, lib, source, AgentConfig(reuse=3, steps=2, lr=1e-2))
     first = agent.step(shifted(0)).trace  # an empty library: optimised and submitted
     assert first.optimised and not first.reused and lib.library.size == 1
-    acted = counted.prompts[-1]
+    acted, first_reused = counted.prompts[-1], len(counted.prompts)
     traces, calls = [], []
     for s in range(1, 7):
         before = counted.calls
@@ -307,7 +307,8 @@ def test_reuse_acts_with_the_last_prompt_for_r_steps_at_one_forward_each(setup):
     assert calls == [1, 1, 2, 1, 1, 2]  # a decided step: unprompted (statistics) + bridged forward
     assert all(t.bridge_weights == {} and t.d0 is None for t in traces if t.reused)
     assert traces[2].covered and traces[2].bridge_weights and lib.library.size == 1  # nothing new submitted
-    assert counted.prompts[1] is acted or torch.equal(counted.prompts[1], acted)
+    reused = counted.prompts[first_reused]  # the first reused step's one forward: the prompt the first step acted with
+    assert reused is not None and torch.equal(reused, acted)
     agent.step(shifted(7))  # reusing traces[5]'s bridged prompt
     agent.forget()
     assert not agent.step(shifted(8)).trace.reused
