@@ -113,8 +113,9 @@ class Hull:
         return None if self._gram is None else self._gram[: self.size, : self.size]
 
     def nbytes(self) -> int:
-        """Memory held, in bytes."""
+        """Memory held, in bytes (the whole-library tuple of a small library's solves included)."""
         held = self._rows.nbytes + self._norms.nbytes + self._u.nbytes
+        held += 0 if self._whole is None else sum(part.nbytes for part in self._whole)
         return held + (0 if self._gram is None else self._gram.nbytes)
 
     def copy(self) -> Hull:
