@@ -140,11 +140,14 @@ def test_events_record_what_changed_and_who(admin, library, rng, server):
 def test_mutated_exports_posted_to_import_are_422_and_change_nothing(admin, filled, data):
     """A real export, truncated, with bytes flipped, or replaced by noise, sent through the live route."""
     original = admin.get(f"/v1/libraries/{filled}/export").content
+    # positions are drawn from a fixed range and taken modulo the length: the export's length varies
+    # a little between calls (its header), and a strategy whose bounds follow it is flaky to Hypothesis
+    anywhere = st.integers(0, 2**31)
     kind = data.draw(st.sampled_from(["truncate", "flip", "noise"]))
     if kind == "truncate":
-        body = original[: data.draw(st.integers(0, len(original) - 1))]
+        body = original[: data.draw(anywhere) % len(original)]
     elif kind == "flip":
-        position = data.draw(st.integers(8, len(original) - 1))
+        position = 8 + data.draw(anywhere) % (len(original) - 8)
         mutated = bytearray(original)
         mutated[position] ^= data.draw(st.integers(1, 255))
         body = bytes(mutated)
