@@ -167,6 +167,9 @@ def warm_up() -> None:
     held = np.zeros((4, 4))  # a working set's Gram matrix is a view into a larger buffer: compile that layout too
     held[:3, :3] = gram
     bridge_weights(held[:3, :3], stats @ stats[0], np.ones(3), 0.1)
+    from .screen import warm_up as warm_up_screen  # a large library's checks (core.screen)
+
+    warm_up_screen()
 
 
 def _clip_to_simplex(w_free: np.ndarray, free: np.ndarray, k: int) -> np.ndarray:
@@ -194,7 +197,7 @@ def _active_set(
     first = np.flatnonzero(start)
     if len(first) > LAPACK_FACTOR_MIN:  # factor a large first face with LAPACK, faster than bordering
         try:
-            chol = np.linalg.cholesky(h[np.ix_(first, first)])
+            chol = np.linalg.cholesky(h if len(first) == k else h[np.ix_(first, first)])
         except np.linalg.LinAlgError:  # not positive definite there: the loop finds its own way
             chol = None
         if chol is not None and np.min(np.diag(chol)) ** 2 > floor:  # the loop's own test of a pivot

@@ -28,12 +28,14 @@ from .bridge import (
     check_finite_target,
     retrieval_weights,
 )
+from .screen import Screen
 
 WORKING_SET = 64  # assets in a first working set
 ENTERING = WORKING_SET // 2  # the most violating assets that join the set per round
 FULL_SOLVE_MAX_K = 128  # up to this size exact solves the whole library at once
 GRAM_MAX_K = 512  # up to this size the hull keeps the K x K Gram matrix
 PAPER_MAX_K = 1024  # the paper's closed form is a K x K solve over every asset; refused above this
+TOLERANCE = 1e-10  # a KKT gap below this (in units of H's mean diagonal, relative to the gradients) is a tie
 
 
 def solve_bridge(
@@ -77,6 +79,9 @@ class Hull:
         # demand after a change, so a library and a fresh copy of it answer bit for bit alike
         # (and the rows as float64, which the evaluation of its answer reuses)
         self._whole: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        # int16 codes of the centred rows for the working set's checks (core.screen): made by the first
+        # working-set solve, then kept current
+        self._screen: Screen | None = None
 
     @classmethod
     def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
@@ -116,6 +121,7 @@ class Hull:
         """Memory held, in bytes (the whole-library tuple of a small library's solves included)."""
         held = self._rows.nbytes + self._norms.nbytes + self._u.nbytes
         held += 0 if self._whole is None else sum(part.nbytes for part in self._whole)
+        held += 0 if self._screen is None else self._screen.nbytes
         return held + (0 if self._gram is None else self._gram.nbytes)
 
     def copy(self) -> Hull:
@@ -125,6 +131,7 @@ class Hull:
         other._rows, other._norms, other._u = self._rows.copy(), self._norms.copy(), self._u.copy()
         other._gram = None if self._gram is None else self._gram.copy()
         other._whole = self._whole  # replaced after a change, never written in place
+        other._screen = None if self._screen is None else self._screen.copy()
         return other
 
     # ---- changes: O(K C) each ------------------------------------------------------------
@@ -150,6 +157,8 @@ class Hull:
         self._rows[index : k - 1] = self._rows[index + 1 : k]
         self._norms[index : k - 1] = self._norms[index + 1 : k]
         self._u[index : k - 1] = self._u[index + 1 : k]
+        if self._screen is not None:
+            self._screen.delete(index, k)
         if self._gram is not None:
             kept = np.r_[0:index, index + 1 : k]
             self._gram[: k - 1, : k - 1] = self._gram[np.ix_(kept, kept)]
@@ -157,10 +166,12 @@ class Hull:
 
     def _set(self, index: int, stats: ArrayLike, uncertainty: float) -> None:
         self._whole = None
-        row = np.asarray(stats, dtype=np.float64)
-        self._rows[index] = row
+        self._rows[index] = np.asarray(stats, dtype=np.float64)
+        row = self._rows[index].astype(np.float64)  # as kept (float32 statistics stay float32)
         self._norms[index] = (row - self.shift) @ (row - self.shift)
         self._u[index] = uncertainty
+        if self._screen is not None:
+            self._screen.set(index, row - self.shift)
         if self._gram is not None:
             products = (self._exact_rows() - self.shift) @ (row - self.shift)
             self._gram[index, : self.size] = products
@@ -177,6 +188,8 @@ class Hull:
         rows, norms, u = np.empty((capacity, self.width), self._rows.dtype), np.empty(capacity), np.empty(capacity)
         rows[:k], norms[:k], u[:k] = self._rows[:k], self._norms[:k], self._u[:k]
         self._rows, self._norms, self._u = rows, norms, u
+        if self._screen is not None:
+            self._screen = self._screen.grown(capacity, k)
         side = min(capacity, GRAM_MAX_K)
         if self._gram is not None and side > self._gram.shape[0]:
             gram = np.empty((side, side))
@@ -216,70 +229,59 @@ class Hull:
             whole = self._whole = (shift, centered, centered @ centered.T, exact)
         return whole
 
+    def _screened(self) -> Screen:
+        if self._screen is None:  # the first working set: O(K C) once, then kept current
+            self._screen = Screen.of(self._exact_rows() - self.shift, self._rows.shape[0])
+        return self._screen
+
     def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int]:
         rows, u, k = self.stats, self.uncertainty, self.size
+        screen = self._screened()
         b = target - self.shift
-        # the nearest assets in W2 first: ||a_j - t||^2 = ||c_j||^2 - 2 c_j.(t - m) + ||t - m||^2 for the
-        # centred c_j = a_j - m, and c_j.(t - m) = a_j.(t - m) - m.(t - m): one product of the statistics
-        distances = self._norms[:k] - 2.0 * (rows @ b.astype(rows.dtype))
-        ws = _WorkingSet(self, np.sort(np.argpartition(distances, WORKING_SET)[:WORKING_SET]), b)
-        # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises);
-        # float32 rows make the O(K C) product exact to about 1e-7 of its terms, hence the tolerance
+        # the nearest assets in W2 first: ||c_j - b||^2 = ||c_j||^2 - 2 c_j.b + ||b||^2 for the centred c_j and
+        # b; any first set gives the same answer, so the screen's estimates of c_j.b rank them
+        estimate = screen.estimates(b, k)
+        ws = _WorkingSet(self, np.sort(np.argpartition(self._norms[:k] - 2.0 * estimate, WORKING_SET)[:WORKING_SET]), b)
+        # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises)
         scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
-        noise = 1e-10 if rows.dtype == np.float64 else 1e-6
-        lengths = np.sqrt(self._norms[:k])  # ||c_j||, for the screening bound below
-        rounds, ties_added = 0, False
-        reference: tuple[np.ndarray, np.ndarray, float] | None = None  # (gradient, residual, tol) of a full pass
-        start = np.ones(ws.n, dtype=bool)
+        rounds, ties_added, pruning = 0, False, True
+        dropped = np.zeros(k, dtype=bool)
         while True:
-            idx = ws.idx[: ws.n]
-            sub_w, used = bridge_weights(ws.gram[: ws.n, : ws.n], ws.projections[: ws.n], u[idx], lam, "exact", start)
+            n, idx = ws.n, ws.idx[: ws.n]
+            sub_w, used = bridge_weights(ws.gram[:n, :n], ws.projections[:n], u[idx], lam)
             rounds += used
             weights = np.zeros(k)
             weights[idx] = sub_w
-            residual = sub_w @ ws.rows[: ws.n] - b  # A w - b, centred
-            # The KKT conditions on every asset. A constant offset (centring) does not matter: what counts
-            # is each gradient's gap to the level of the support. Safe screening: since the last full pass
-            # at residual r0, an asset's centred gradient moved by at most 2 ||c_j|| ||r - r0|| / scale, so
-            # an asset whose gap then was above that (plus the tolerance) cannot violate now; only the
-            # others are computed, by their rows. A full pass, O(K C), when screening leaves many.
-            member = ws.chosen
-            candidates = None
-            if reference is not None:
-                old_gradient, old_residual, tol = reference
-                moved = residual - old_residual
-                support_gradient = (
-                    2.0 * (rows[idx] @ residual.astype(rows.dtype)) / scale + 2.0 * lam * u[idx] * sub_w / scale
-                )
-                level = float(np.mean(support_gradient[sub_w > 0]))
-                shift = 2.0 * float(self.shift @ moved) / scale
-                bound = old_gradient - level + shift - 2.0 * lengths * float(np.linalg.norm(moved)) / scale
-                candidates = np.flatnonzero(~member & (bound <= tol))
-                if len(candidates) > k // 4:
-                    candidates = None
-            if candidates is None:  # a full pass
-                plain = 2.0 * (rows @ residual.astype(rows.dtype)) / scale
-                gradient = plain + 2.0 * lam * u * weights / scale
-                level = float(np.mean(gradient[idx[sub_w > 0]]))
-                tol = noise * max(1.0, float(np.max(np.abs(gradient))))
-                reference = (plain, residual, tol)
-                candidates = np.flatnonzero(~member)
-                gap = gradient[candidates] - level
-            else:
-                gap = 2.0 * (rows[candidates] @ residual.astype(rows.dtype)) / scale - level
-            violating = gap < -tol
-            if violating.any():
-                order = np.argsort(gap[violating])[:ENTERING]
-                entering = candidates[violating][order]
+            residual = sub_w @ ws.rows[:n] - b  # A w - b, centred
+            # The KKT conditions on every asset: each gradient's gap to the level of the support. On the
+            # working set the centred products are G w - p (exact, float64); off it, the screen's estimates,
+            # each within a bound of the exact product: an asset whose estimate is decided beyond its bound
+            # is decided, the others (within the bound of the tolerance) are computed from their rows.
+            on_set = 2.0 * (ws.gram[:n, :n] @ sub_w - ws.projections[:n] + lam * u[idx] * sub_w) / scale
+            level = float(np.mean(on_set[sub_w > 0]))
+            tol = TOLERANCE * max(1.0, float(np.max(np.abs(on_set))))
+            gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol)
+            if len(unsure):
+                exact = (rows[unsure].astype(np.float64) - self.shift) @ residual
+                gap[unsure] = 2.0 * exact / scale - level
+            violating = np.flatnonzero(gap < -tol)
+            if len(violating):
+                entering = violating[np.argsort(gap[violating])[:ENTERING]]
             elif not ties_added:  # let assets that tie share weight, as the full solve does
-                entering = candidates[np.abs(gap) <= tol]
+                entering = np.flatnonzero(np.abs(gap) <= tol)
                 ties_added = True
             else:
-                entering = candidates[:0]
+                entering = violating
             if not len(entering):
                 return weights, rounds
+            # the set keeps its support and takes the entering assets, and the next solve starts from all of
+            # them; once an asset dropped comes back, the set only grows from there (so the loop ends even
+            # where a violation is too small for the sub-solve to act on)
+            pruning = pruning and not dropped[entering].any()
+            if pruning:
+                dropped[idx[sub_w <= 0]] = True
+                ws.keep(sub_w > 0)
             ws.add(entering)
-            start = np.concatenate([sub_w > 0, np.ones(len(entering), dtype=bool)])  # warm: the support so far
 
     def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
         """J, residual and induced statistics, the residual formed directly (A w - b)."""
@@ -327,6 +329,18 @@ class _WorkingSet:
         self.idx[n : n + m] = entering
         self.chosen[entering] = True
         self.n = n + m
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep only the members where kept (n,) is True, in their order; the others may enter again."""
+        n = self.n
+        self.chosen[self.idx[:n][~kept]] = False
+        where = np.flatnonzero(kept)
+        m = len(where)
+        self.idx[:m] = self.idx[:n][where]
+        self.rows[:m] = self.rows[:n][where]
+        self.gram[:m, :m] = self.gram[np.ix_(where, where)]
+        self.projections[:m] = self.projections[:n][where]
+        self.n = m
 
     def _grow(self, capacity: int) -> None:
         n = self.n

@@ -158,6 +158,9 @@ class Library:
     # (version, (K, L, C) float32 prompts stacked) for a small library, made at its first bridge of
     # a version: stacking the support's prompts anew was a tenth of a server's CPU per bridge
     _stacked: tuple[int, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    # (version, asset ids, every id with weight 0.0) for the answer's weights: a bridge copies the zeros
+    # and sets its support (building the mapping from every asset anew was a tenth of a K = 4,096 bridge)
+    _zeros: tuple[int, list[str], dict[str, float]] | None = field(default=None, repr=False, compare=False)
 
     @property
     def size(self) -> int:
@@ -217,7 +220,7 @@ class Library:
         appends, (k, asset) writes over asset k (the server's group commit makes the decisions of
         `submit` itself). The hull is copied and kept current, O(K C) once and O(C) per change, so
         bridges running on this library are untouched and the copy needs no rebuild."""
-        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1, _stacked=None)
+        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1, _stacked=None, _zeros=None)
         if self._hull is not None and self._hull_version == self.version:
             copy._hull, copy._hull_version = self._hull.copy(), self.version
         for index, asset in changes:
@@ -294,13 +297,25 @@ class Library:
             return Bridge.nothing(self.version)
         solution = self.hull().solve(target, self.spec.lam, method)
         return Bridge(
-            weights=dict(zip([a.id for a in self.assets], solution.weights.tolist(), strict=True)),
+            weights=self._weights_by_id(solution.weights),
             prompt=self._mixed_prompt(solution.weights),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
             objective=solution.objective,
             version=self.version,
         )
+
+    def _weights_by_id(self, weights: np.ndarray) -> dict[str, float]:
+        """{asset id: w_j} for every asset, in the library's order."""
+        zeros = self._zeros
+        if zeros is None or zeros[0] != self.version:
+            ids = [a.id for a in self.assets]
+            zeros = self._zeros = (self.version, ids, dict.fromkeys(ids, 0.0))
+        out, ids = zeros[2].copy(), zeros[1]
+        support = np.flatnonzero(weights)
+        for j, w in zip(support.tolist(), weights[support].tolist(), strict=True):
+            out[ids[j]] = w
+        return out
 
     def _mixed_prompt(self, weights: np.ndarray) -> np.ndarray:
         """P_b = sum_j w_j P_j, float32 (L, C). Up to STACKED_PROMPTS_MAX_K assets, one float32

@@ -9,6 +9,7 @@ import pytest
 from assetbridge.core import Hull, Library, LibrarySpec, solve_bridge
 from assetbridge.core.bridge import bridge_weights, evaluate_bridge
 from assetbridge.core.hull import FULL_SOLVE_MAX_K, GRAM_MAX_K, PAPER_MAX_K, WORKING_SET
+from assetbridge.core.screen import Screen
 from tests.support.reference_qp import objective, quadprog_weights
 from tests.support.scale import scaled
 
@@ -126,6 +127,10 @@ def assert_current(lib: Library) -> None:
     assert kept.size == fresh.size == lib.size
     np.testing.assert_array_equal(kept.stats, fresh.stats)
     np.testing.assert_array_equal(kept.uncertainty, fresh.uncertainty)
+    if kept._screen is not None:  # the compressed rows (core.screen) follow every change
+        fresh_codes = Screen.of(kept.stats.astype(np.float64) - kept.shift, kept.size)
+        for mine, theirs in zip(kept._screen._parts(), fresh_codes._parts(), strict=True):
+            np.testing.assert_array_equal(mine[: kept.size], theirs)
     if kept.gram is not None:  # centred on another point: the same Gram up to rounding
         c = kept.stats - kept.shift
         np.testing.assert_allclose(kept.gram, c @ c.T, rtol=1e-10, atol=1e-10)
@@ -147,6 +152,7 @@ def test_submissions_merges_and_deletions_update_the_hull_in_place(k_max):
     lib.remove(lib.assets[-1].id)
     assert lib.hull() is first  # never rebuilt
     assert (first.gram is not None) == (FULL_SOLVE_MAX_K < k_max <= GRAM_MAX_K)
+    assert (first._screen is not None) == (k_max > FULL_SOLVE_MAX_K)
     assert_current(lib)
     direct = solve_bridge(lib.stats_matrix(), target, [a.uncertainty for a in lib.assets], lib.spec.lam)
     assert lib.bridge(target).objective == pytest.approx(direct.objective, rel=REL, abs=1e-14)

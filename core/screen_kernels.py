@@ -1,0 +1,68 @@
+"""The compiled loops of core.screen: a pass over the int8 codes of every row with a residual.
+
+Sums in float32, in any order the compiler likes (reassociation lets it vectorise); core.screen's
+error bound allows for any order. Cached on disk by numba like core.active_set, and the GIL is
+released while they run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_SUMS = {"reassoc", "contract"}  # float32 sums in any order (vectorised): what core.screen's gamma allows for
+DECIDED = 1e300  # the gap of a row that is not checked
+
+
+@njit(cache=True, nogil=True, fastmath=_SUMS)
+def code_products(codes: np.ndarray, k: int, r: np.ndarray, scale: np.ndarray, out: np.ndarray) -> None:
+    """out[j] = scale[j] * (codes[j] . r) for the first k rows, summed in float32."""
+    width = codes.shape[1]
+    for i in range(k):
+        total = np.float32(0.0)
+        for j in range(width):
+            total += np.float32(codes[i, j]) * r[j]
+        out[i] = scale[i] * np.float64(total)
+
+
+@njit(cache=True, nogil=True, fastmath=_SUMS)
+def code_gaps(
+    high: np.ndarray,
+    low: np.ndarray,
+    k: int,
+    r: np.ndarray,
+    scale: np.ndarray,
+    rounding: np.ndarray,
+    weight: np.ndarray,
+    skip: np.ndarray,
+    length: float,
+    own: float,
+    factor: float,
+    level: float,
+    tol: float,
+    gap: np.ndarray,
+    unsure: np.ndarray,
+) -> int:
+    """gap[j] = factor * (estimate of c_j . r) - level for the rows not skipped (DECIDED for those),
+    from the high codes and, where that is not decided, the low codes too; the rows that even both
+    leave within their bound of [-tol, tol] are listed in unsure; returns how many."""
+    width = high.shape[1]
+    count = 0
+    for i in range(k):
+        if skip[i]:
+            gap[i] = DECIDED
+            continue
+        coarse = np.float32(0.0)
+        for j in range(width):
+            coarse += np.float32(high[i, j]) * r[j]
+        value = factor * scale[i, 0] * np.float64(coarse) - level
+        if abs(value) <= tol + factor * (rounding[i, 0] * length + weight[i, 0] * own):
+            fine = np.float32(0.0)
+            for j in range(width):
+                fine += np.float32(low[i, j]) * r[j]
+            value = factor * (scale[i, 0] * np.float64(coarse) + scale[i, 1] * np.float64(fine)) - level
+            if abs(value) <= tol + factor * (rounding[i, 1] * length + weight[i, 1] * own):
+                unsure[count] = i
+                count += 1
+        gap[i] = value
+    return count
