@@ -28,7 +28,7 @@ from .bridge import (
     check_finite_target,
     retrieval_weights,
 )
-from .screen import Screen
+from .screen import Screen, Since
 
 WORKING_SET = 64  # assets in a first working set
 ENTERING = WORKING_SET // 2  # the most violating assets that join the set per round
@@ -79,7 +79,7 @@ class Hull:
         # demand after a change, so a library and a fresh copy of it answer bit for bit alike
         # (and the rows as float64, which the evaluation of its answer reuses)
         self._whole: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-        # int16 codes of the centred rows for the working set's checks (core.screen): made by the first
+        # int8 codes of the centred rows for the working set's checks (core.screen): made by the first
         # working-set solve, then kept current
         self._screen: Screen | None = None
 
@@ -244,6 +244,7 @@ class Hull:
         ws = _WorkingSet(self, np.sort(np.argpartition(self._norms[:k] - 2.0 * estimate, WORKING_SET)[:WORKING_SET]), b)
         # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises)
         scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
+        since = Since(np.sqrt(self._norms[:k]) * (1 + 1e-12))  # ||c_j||, for the bounds checks hand on
         rounds, ties_added, pruning = 0, False, True
         dropped = np.zeros(k, dtype=bool)
         while True:
@@ -260,7 +261,7 @@ class Hull:
             on_set = 2.0 * (ws.gram[:n, :n] @ sub_w - ws.projections[:n] + lam * u[idx] * sub_w) / scale
             level = float(np.mean(on_set[sub_w > 0]))
             tol = TOLERANCE * max(1.0, float(np.max(np.abs(on_set))))
-            gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol)
+            gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol, since)
             if len(unsure):
                 exact = (rows[unsure].astype(np.float64) - self.shift) @ residual
                 gap[unsure] = 2.0 * exact / scale - level

@@ -34,6 +34,17 @@ def _kernels() -> ModuleType:
     return screen_kernels
 
 
+class Since:
+    """What one check of a solve tells the next: each row's lower bound on its gap, and the residual and
+    level they were taken at. lengths: (k,) an upper bound on each ||c_j||."""
+
+    def __init__(self, lengths: np.ndarray) -> None:
+        self.lengths = lengths
+        self.floor = np.full(len(lengths), -1e300)
+        self.residual: np.ndarray | None = None
+        self.level = 0.0
+
+
 class Screen:
     """Two bytes per value of each centred row: int8 codes q_j with a scale s_j, and int8 codes q'_j of
     what they leave (c_j - s_j q_j, at most s_j / 2 a value) with the scale s_j / 254, so that
@@ -111,21 +122,34 @@ class Screen:
         return out
 
     def gaps(
-        self, r: np.ndarray, k: int, skip: np.ndarray, factor: float, level: float, tol: float
+        self,
+        r: np.ndarray,
+        k: int,
+        skip: np.ndarray,
+        factor: float,
+        level: float,
+        tol: float,
+        since: Since | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The optimality check's gaps factor * c_j . r - level of the first k rows, those in skip
         (k,) bool left out (a huge gap), from the codes; and the rows whose estimate is within its
         bound of [-tol, tol], whose gaps the caller must compute exactly. Any other row's gap has
-        the sign and the side of tol of its exact value."""
+        the sign and the side of tol of its exact value (for a row that since's bounds decide, the
+        gap is that bound). since: what the previous check of the same solve left, updated here."""
         low = r.astype(np.float32)
         low64 = low.astype(np.float64)
         gamma = (self.width + 1) * _UNIT / (1 - (self.width + 1) * _UNIT)
         own = float(np.linalg.norm(r - low64)) + gamma * float(np.linalg.norm(low64)) + _TINY * self.width
+        if since is None:
+            since = Since(np.ones(k))
+        moved = factor * float(np.linalg.norm(r - since.residual)) * (1 + 1e-9) if since.residual is not None else 0.0
+        rise = level - since.level
         gap, unsure = np.empty(k), np.empty(k, dtype=np.int64)
         count = _kernels().code_gaps(
             self.high, self.low, k, low, self.scale, self.rounding, self.weight, skip, float(np.linalg.norm(r)), own,
-            factor, level, tol, gap, unsure,
+            factor, level, tol, since.floor, since.lengths, moved, rise, gap, unsure,
         )  # fmt: skip
+        since.residual, since.level = r.copy(), level
         return gap, unsure[:count]
 
 

@@ -40,29 +40,47 @@ def code_gaps(
     factor: float,
     level: float,
     tol: float,
+    floor: np.ndarray,
+    lengths: np.ndarray,
+    moved: float,
+    rise: float,
     gap: np.ndarray,
     unsure: np.ndarray,
 ) -> int:
     """gap[j] = factor * (estimate of c_j . r) - level for the rows not skipped (DECIDED for those),
     from the high codes and, where that is not decided, the low codes too; the rows that even both
-    leave within their bound of [-tol, tol] are listed in unsure; returns how many."""
+    leave within their bound of [-tol, tol] are listed in unsure; returns how many.
+
+    floor[j] is a lower bound on row j's gap at the previous check, which moved the residual by a
+    length of moved / factor and the level by rise: a row whose floor stays above tol after the
+    largest change that allows (lengths[j] * moved + rise) is not read, and its gap is that bound.
+    floor is updated to the bounds of this check (-DECIDED for the skipped rows)."""
     width = high.shape[1]
     count = 0
     for i in range(k):
         if skip[i]:
             gap[i] = DECIDED
+            floor[i] = -DECIDED
+            continue
+        kept = floor[i] - lengths[i] * moved - rise
+        if kept > tol:
+            gap[i] = kept
+            floor[i] = kept
             continue
         coarse = np.float32(0.0)
         for j in range(width):
             coarse += np.float32(high[i, j]) * r[j]
         value = factor * scale[i, 0] * np.float64(coarse) - level
-        if abs(value) <= tol + factor * (rounding[i, 0] * length + weight[i, 0] * own):
+        bound = factor * (rounding[i, 0] * length + weight[i, 0] * own)
+        if abs(value) <= tol + bound:
             fine = np.float32(0.0)
             for j in range(width):
                 fine += np.float32(low[i, j]) * r[j]
             value = factor * (scale[i, 0] * np.float64(coarse) + scale[i, 1] * np.float64(fine)) - level
-            if abs(value) <= tol + factor * (rounding[i, 1] * length + weight[i, 1] * own):
+            bound = factor * (rounding[i, 1] * length + weight[i, 1] * own)
+            if abs(value) <= tol + bound:
                 unsure[count] = i
                 count += 1
         gap[i] = value
+        floor[i] = value - bound
     return count

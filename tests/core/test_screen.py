@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from assetbridge.core.screen import Screen
+from assetbridge.core.screen import Screen, Since
 
 
 def rows_and_residuals(rng, scale: float, width: int = 300):
@@ -99,3 +99,30 @@ def test_importing_the_core_loads_no_compiler():
     call that never bridges does not pay for it."""
     code = "import sys, assetbridge.core; assert 'numba' not in sys.modules, 'numba imported'"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
+
+
+def test_bounds_handed_from_check_to_check_decide_only_what_they_must():
+    """A solve's later checks skip the rows whose previous bound, moved by the most the residual's
+    change allows, still clears the tolerance; each of those must clear it exactly too."""
+    rng = np.random.default_rng(4)
+    rows, residuals = rows_and_residuals(rng, 1.0)
+    screen = Screen.of(rows, len(rows))
+    skip = np.zeros(len(rows), dtype=bool)
+    since = Since(np.linalg.norm(rows, axis=1) * (1 + 1e-12))
+    r = residuals[0]
+    level = float(np.quantile(2.0 * exact_products(rows, r), 0.05))
+    tol = 1e-3
+    read = []
+    for step, size in enumerate([0.0, 1e-4, 1e-3, 1e-2, 0.3, 1e-5]):
+        r = r + size * rng.normal(size=r.shape)
+        level += size * 0.1
+        skip[step * 7] = True  # members come and go
+        skip[(step - 1) * 7] = False
+        gap, unsure = screen.gaps(r, len(rows), skip, 2.0, level, tol, since)
+        truth = 2.0 * exact_products(rows, r) - level
+        decided = ~skip & ~np.isin(np.arange(len(rows)), unsure)
+        assert np.array_equal(gap[decided] < -tol, truth[decided] < -tol)
+        assert np.all(np.abs(gap[decided]) > tol)
+        assert np.all(since.floor[~skip] <= truth[~skip] + 1e-12)  # the bounds handed on hold
+        read.append(int(np.sum(~skip & (gap != since.floor))) if step else len(rows))
+    assert read[1] < len(rows) / 2 and read[4] > read[1]  # a small move leaves most rows unread, a large one not
