@@ -9,10 +9,11 @@ assets, the Gram matrix) in O(K C) each; nothing is rebuilt.
 
 ``exact`` solves small libraries whole (the active set of core.bridge over the cached Gram
 matrix). A larger library is solved on a working set: the WORKING_SET assets nearest the
-target, then the optimality (KKT) conditions are checked on every asset, which costs one
-product of the statistics with the residual, O(K C); violators join the set and it is solved
-again until none remains. The answer is the whole problem's optimum, ties broken towards the
-least-norm point as the full solve does.
+target in W2, then the optimality (KKT) conditions are checked on every asset, one
+product of the statistics with the residual, O(K C), made on their compressed copy with a
+guaranteed error bound (core.screen); violators join the set and it is solved again until none
+remains. The answer is the whole problem's optimum, ties broken towards the least-norm point as
+the full solve does (docs/method.md, "Large libraries").
 """
 
 from __future__ import annotations
@@ -217,8 +218,8 @@ class Hull:
             return self._evaluate(target, lam, weights, rounds)
         if self._gram is None and k <= GRAM_MAX_K:  # the first working set of this size: O(K^2 C) once
             self._rebuild_gram()
-        weights, rounds = self._working_set(target, lam)
-        return self._evaluate(target, lam, weights, rounds)
+        weights, rounds, residual = self._working_set(target, lam)
+        return self._evaluate(target, lam, weights, rounds, residual)
 
     def _whole_library(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         whole = self._whole
@@ -234,12 +235,14 @@ class Hull:
             self._screen = Screen.of(self._exact_rows() - self.shift, self._rows.shape[0])
         return self._screen
 
-    def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int]:
+    def _working_set(self, target: np.ndarray, lam: float) -> tuple[np.ndarray, int, np.ndarray]:
+        """(weights, closed-form solves used, the residual A w - b formed from the set's centred rows)."""
         rows, u, k = self.stats, self.uncertainty, self.size
         screen = self._screened()
         b = target - self.shift
         # the nearest assets in W2 first: ||c_j - b||^2 = ||c_j||^2 - 2 c_j.b + ||b||^2 for the centred c_j and
-        # b; any first set gives the same answer, so the screen's estimates of c_j.b rank them
+        # b; any first set gives the same answer, so the screen's estimates of c_j.b rank them (ranking by
+        # c_j.b / ||c_j|| instead was 4% faster for far targets and 4% slower for near ones: a tie)
         estimate = screen.estimates(b, k)
         ws = _WorkingSet(self, np.sort(np.argpartition(self._norms[:k] - 2.0 * estimate, WORKING_SET)[:WORKING_SET]), b)
         # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises)
@@ -274,7 +277,7 @@ class Hull:
             else:
                 entering = violating
             if not len(entering):
-                return weights, rounds
+                return weights, rounds, residual
             # the set keeps its support and takes the entering assets, and the next solve starts from all of
             # them; once an asset dropped comes back, the set only grows from there (so the loop ends even
             # where a violation is too small for the sub-solve to act on)
@@ -284,17 +287,22 @@ class Hull:
                 ws.keep(sub_w > 0)
             ws.add(entering)
 
-    def _evaluate(self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int) -> BridgeSolution:
-        """J, residual and induced statistics, the residual formed directly (A w - b)."""
+    def _evaluate(
+        self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int, residual: np.ndarray | None = None
+    ) -> BridgeSolution:
+        """J, residual and induced statistics, the residual formed directly (A w - b), or given: a working
+        set's, formed from its centred float64 rows (as accurate, and no gathering of the support's rows)."""
         whole = self._whole
-        if whole is not None and len(whole[3]) == self.size:  # a whole-library solve's float64 rows
+        if residual is not None:
+            mixed = residual + target
+        elif whole is not None and len(whole[3]) == self.size:  # a whole-library solve's float64 rows
             mixed = weights @ whole[3]
         elif self.size <= FULL_SOLVE_MAX_K:
             mixed = weights @ self._exact_rows()
         else:  # the support only: O(support x C)
             support = np.flatnonzero(weights)
             mixed = weights[support] @ self._exact_rows(support)
-        diff = mixed - target
+        diff = mixed - target if residual is None else residual
         sq_residual = float(diff @ diff)
         objective = sq_residual + float(lam) * float(np.dot(self.uncertainty, weights * weights))
         return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
@@ -337,8 +345,12 @@ class _WorkingSet:
         self.chosen[self.idx[:n][~kept]] = False
         where = np.flatnonzero(kept)
         m = len(where)
+        if m == n:
+            return
+        first = int(np.argmin(kept))  # rows before the first one dropped stay where they are
+        moving = where[first:]
+        self.rows[first:m] = self.rows[moving]
         self.idx[:m] = self.idx[:n][where]
-        self.rows[:m] = self.rows[:n][where]
         self.gram[:m, :m] = self.gram[np.ix_(where, where)]
         self.projections[:m] = self.projections[:n][where]
         self.n = m

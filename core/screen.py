@@ -1,18 +1,18 @@
 """A compressed copy of a large library's centred statistics, for the working set's optimality checks
-(core.hull; docs/method.md, "Large libraries").
+(core.hull; docs/method.md, "The checks, on compressed statistics with a guarantee").
 
-Each centred row c_j = a_j - m is kept as int16 codes q_j with a scale s_j (c_j ~ s_j q_j), half
-the bytes of the float32 statistics, so the product of every row with a residual r, one pass over
-the library, moves half the memory. The products are not rounded guesses: each comes with a
-bound on its error that holds for any data,
+Each centred row c_j = a_j - m is kept as int8 codes q_j with a scale s_j (c_j ~ s_j q_j) and int8
+codes of what those leave, 254 times finer: two bytes a value, half the float32 statistics, and a
+pass over the first level moves a quarter of their bytes. The products are not rounded guesses:
+each comes with a bound on its error that holds for any data,
 
     |c_j . r - s_j (q_j . r')|  <=  e_j ||r|| + s_j ||q_j|| (||r - r'|| + gamma ||r'||) + tiny,
 
 with e_j = ||c_j - s_j q_j|| (the codes' rounding, computed once per row), r' = r in float32 and
 gamma = (D + 1) u / (1 - (D + 1) u) for D terms summed in float32 (u = 2^-24) in any order, which
-covers the compiled loop's reordering. A check that is decided beyond the bound is decided as the
-exact product would decide it; only rows within the bound of the threshold are recomputed from the
-statistics themselves.
+covers the compiled loop's reordering; the same with both levels. A check that is decided beyond
+the bound is decided as the exact product would decide it; only rows within the bound of the
+threshold are recomputed from the statistics themselves.
 """
 
 from __future__ import annotations
