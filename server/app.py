@@ -92,6 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         bridge_freshness=settings.bridge_freshness_seconds,
     )
     app.state.metrics = Metrics()
+    app.state.version_checks = bridge.VersionChecks()  # the bridge routes' shared version checks
     app.state.authenticator = Authenticator(
         db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
     )

@@ -199,6 +199,12 @@ class BridgeCache:
                 return None
             return self._items.get(confirmed[0])
 
+    def age(self, name: str) -> float:
+        """Seconds since this name's version was last confirmed (infinite if never, or forgotten)."""
+        with self._lock:
+            confirmed = self._confirmed.get(name)
+        return float("inf") if confirmed is None else time.monotonic() - confirmed[1]
+
     def confirm(self, name: str, library_id: int) -> None:
         with self._lock:
             self._confirmed[name] = (library_id, time.monotonic())
@@ -949,6 +955,12 @@ class LibraryService:
     def fresh_library(self, name: str) -> Library | None:
         """The cached library if its version was confirmed within the freshness window: no query."""
         return self.cache.fresh(name, self.bridge_freshness) if self.bridge_freshness > 0 else None
+
+    def due_for_check(self, name: str) -> bool:
+        """True when the cached library's confirmation is past half its freshness window: a check
+        made now keeps it fresh for the bridges that follow (the bridge route makes it in the
+        background, so that under load no bridge ever waits for one)."""
+        return self.bridge_freshness > 0 and self.cache.age(name) >= self.bridge_freshness / 2
 
     def answer_batch(self, library: Library, body: BridgeBatchRequest) -> BridgeBatchResponse:
         """Every target of a batch on the one library version read."""

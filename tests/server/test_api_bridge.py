@@ -122,6 +122,31 @@ def test_bridges_take_the_fast_path_and_every_refusal_is_the_routes_own(tmp_path
     assert 'route="/v1/libraries/{name}/bridge",status="422"' in text
 
 
+def test_steady_bridges_never_wait_for_a_version_check(tmp_path, rng):
+    """Past half its freshness window a cached library's version is checked in the background
+    (server/routes/bridge.py VersionChecks.ahead), so bridges arriving steadily are all answered on
+    the fast path: only the first, which loads the library, goes to the route, however many
+    windows the stream spans."""
+    url = f"sqlite:///{tmp_path / 'steady.db'}"
+    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, bridge_freshness_seconds=0.6)).start()
+    try:
+        with live.client() as admin:
+            make_library(admin, "steady")
+            admin.post("/v1/libraries/steady/assets", json=asset_body(rng))
+            query = {"mean": [0.0] * 8, "std": [1.0] * 8}
+            before, _ = fast_path_counts(live)
+            start, answered = time.monotonic(), 0
+            while time.monotonic() - start < 3.0:  # five windows
+                assert admin.post("/v1/libraries/steady/bridge", json=query).status_code == 200
+                answered += 1
+                time.sleep(0.02)
+            after, _ = fast_path_counts(live)
+    finally:
+        live.stop()
+    assert after["handed_on"] - before["handed_on"] == 1
+    assert after["answered"] - before["answered"] == answered - 1
+
+
 def test_a_large_library_bridges_exactly_and_refuses_the_papers_huge_solve(admin, lib_name, rng):
     """1,100 assets arrive in one import; exact answers on a working set (equal to the full
     solve), the paper's K x K closed form is refused with a 422 naming `method`."""
