@@ -58,7 +58,18 @@ def stats_vector(tokens: Any) -> np.ndarray:
 
 
 def layer_discrepancies(layers: Sequence[torch.Tensor], source: torch.Tensor) -> torch.Tensor:
-    """d^(l) = ||mu_S - mu_l|| + ||sigma_S - sigma_l|| for each layer; source: (M, 2C). Returns (M,)."""
+    """d^(l) = ||mu_S - mu_l|| + ||sigma_S - sigma_l|| for each layer; source: (M, 2C). Returns (M,).
+
+    Layers of one shape (every watched layer of a HookedPolicy) are reduced together, a handful of
+    tensor operations in all rather than a dozen per layer (which were a tenth of a covered step)."""
+    if len(layers) > 1 and all(t.shape == layers[0].shape for t in layers):
+        tokens = torch.stack(list(layers))  # (M, N, C)
+        if tokens.shape[1] < 2:
+            raise ValueError(f"statistics need at least 2 candidate tokens, got {tokens.shape[1]}")
+        mean = tokens.mean(dim=1)
+        std = torch.sqrt(tokens.var(dim=1, unbiased=True) + EPS)
+        source_mean, source_std = split_stats(source)
+        return torch.linalg.vector_norm(source_mean - mean, dim=-1) + torch.linalg.vector_norm(source_std - std, dim=-1)
     out = []
     for tokens, row in zip(layers, source, strict=True):
         mean, std = feature_stats(tokens)

@@ -140,3 +140,21 @@ def test_layer_discrepancy_is_mean_plus_std_distance():
 
 def test_entropy_of_uniform_logits_is_log_n():
     assert entropy(torch.zeros(8)) == pytest.approx(np.log(8))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_layers_of_one_shape_reduced_together_equal_each_layer_alone(dtype):
+    """layer_discrepancies reduces a stack of same-shaped layers at once: the same values and the
+    same gradients as one layer at a time, and still a clear error for a single token."""
+    g = torch.Generator().manual_seed(0)
+    layers = [torch.randn(7, 16, generator=g, dtype=dtype, requires_grad=True) for _ in range(4)]
+    source = torch.randn(4, 32, generator=g, dtype=torch.float64)
+    together = layer_discrepancies(layers, source)
+    alone = torch.stack([layer_discrepancies([t], source[m : m + 1])[0] for m, t in enumerate(layers)])
+    torch.testing.assert_close(together, alone, rtol=0, atol=0)
+    weights = torch.arange(1.0, 5.0, dtype=torch.float64)
+    (g_together,) = torch.autograd.grad(together @ weights, layers[2])
+    (g_alone,) = torch.autograd.grad(alone @ weights, layers[2])
+    torch.testing.assert_close(g_together, g_alone)
+    with pytest.raises(ValueError, match="at least 2"):
+        layer_discrepancies([t[:1] for t in layers], source)
