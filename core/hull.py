@@ -18,6 +18,8 @@ the full solve does (docs/method.md, "Large libraries").
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -261,9 +263,10 @@ class Hull:
             # working set the centred products are G w - p (exact, float64); off it, the screen's estimates,
             # each within a bound of the exact product: an asset whose estimate is decided beyond its bound
             # is decided, the others (within the bound of the tolerance) are computed from their rows.
-            on_set = 2.0 * (ws.gram[:n, :n] @ sub_w - ws.projections[:n] + lam * u[idx] * sub_w) / scale
-            level = float(np.mean(on_set[sub_w > 0]))
-            tol = TOLERANCE * max(1.0, float(np.max(np.abs(on_set))))
+            level, largest = _loops().support_level(
+                ws.gram[:n, :n], sub_w, ws.projections[:n], u[idx], lam, 2.0 / scale
+            )
+            tol = TOLERANCE * max(1.0, largest)
             gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol, since)
             if len(unsure):
                 exact = (rows[unsure].astype(np.float64) - self.shift) @ residual
@@ -308,6 +311,13 @@ class Hull:
         return BridgeSolution(weights, mixed, float(np.sqrt(sq_residual)), objective, rounds)
 
 
+def _loops() -> ModuleType:
+    """The working set's compiled bookkeeping (core.screen_kernels), imported with the first solve."""
+    from . import screen_kernels
+
+    return screen_kernels
+
+
 class _WorkingSet:
     """The assets of a working set, their centred float64 rows, Gram matrix and projections on the
     target, in buffers that grow by doubling: a round adds its entering rows in place."""
@@ -327,14 +337,12 @@ class _WorkingSet:
         if n + m > len(self.idx):
             self._grow(max(n + m, 2 * len(self.idx)))
         new = self.rows[n : n + m]
-        new[:] = self.hull._rows[entering]
-        new -= self.hull.shift
+        _loops().gather_centred(self.hull._rows, entering, self.hull.shift, self.b, new, self.projections[n : n + m])
         if self.hull._gram is not None:
             self.gram[: n + m, n : n + m] = self.hull._gram[np.ix_(np.r_[self.idx[:n], entering], entering)]
         else:
             self.gram[: n + m, n : n + m] = self.rows[: n + m] @ new.T
         self.gram[n : n + m, :n] = self.gram[:n, n : n + m].T
-        self.projections[n : n + m] = new @ self.b
         self.idx[n : n + m] = entering
         self.chosen[entering] = True
         self.n = n + m
@@ -343,17 +351,7 @@ class _WorkingSet:
         """Keep only the members where kept (n,) is True, in their order; the others may enter again."""
         n = self.n
         self.chosen[self.idx[:n][~kept]] = False
-        where = np.flatnonzero(kept)
-        m = len(where)
-        if m == n:
-            return
-        first = int(np.argmin(kept))  # rows before the first one dropped stay where they are
-        moving = where[first:]
-        self.rows[first:m] = self.rows[moving]
-        self.idx[:m] = self.idx[:n][where]
-        self.gram[:m, :m] = self.gram[np.ix_(where, where)]
-        self.projections[:m] = self.projections[:n][where]
-        self.n = m
+        self.n = _loops().compact(self.rows, self.gram, self.projections, self.idx, kept)
 
     def _grow(self, capacity: int) -> None:
         n = self.n

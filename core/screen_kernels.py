@@ -1,4 +1,5 @@
-"""The compiled loops of core.screen: a pass over the int8 codes of every row with a residual.
+"""The compiled loops of core.screen (a pass over the int8 codes of every row with a residual) and of
+core.hull's working set (moving its rows, its Gram matrix and its projections).
 
 Sums in float32, in any order the compiler likes (reassociation lets it vectorise); core.screen's
 error bound allows for any order. Cached on disk by numba like core.active_set, and the GIL is
@@ -84,3 +85,61 @@ def code_gaps(
         gap[i] = value
         floor[i] = value - bound
     return count
+
+
+# ---- the working set's own bookkeeping (core.hull._WorkingSet), compiled: as numpy calls these were
+# a fifth of a large bridge (a few dozen microseconds each, several per round)
+
+
+@njit(cache=True, nogil=True)
+def compact(rows: np.ndarray, gram: np.ndarray, projections: np.ndarray, idx: np.ndarray, kept: np.ndarray) -> int:
+    """Keep the members where kept (n,) is True, in their order, moving rows, Gram entries,
+    projections and indices up in place; returns how many are kept. (Reading position where[a] >= a
+    never reads an entry already overwritten.)"""
+    where = np.flatnonzero(kept)
+    m = where.shape[0]
+    for a in range(m):
+        source = where[a]
+        if source != a:
+            rows[a, :] = rows[source, :]
+        for b in range(m):
+            gram[a, b] = gram[source, where[b]]
+        projections[a] = projections[source]
+        idx[a] = idx[source]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def gather_centred(
+    stats: np.ndarray, entering: np.ndarray, shift: np.ndarray, b: np.ndarray, rows: np.ndarray, projections: np.ndarray
+) -> None:
+    """rows[i] = stats[entering[i]] - shift in float64 and projections[i] = rows[i] . b."""
+    width = stats.shape[1]
+    for i in range(entering.shape[0]):
+        source = entering[i]
+        total = 0.0
+        for j in range(width):
+            value = np.float64(stats[source, j]) - shift[j]
+            rows[i, j] = value
+            total += value * b[j]
+        projections[i] = total
+
+
+@njit(cache=True, nogil=True)
+def support_level(
+    gram: np.ndarray, w: np.ndarray, projections: np.ndarray, u: np.ndarray, lam: float, factor: float
+) -> tuple[float, float]:
+    """On the working set, gradient_i = factor (G w - p + lam u w)_i: (its mean over the support
+    (w > 0), its largest magnitude over the set)."""
+    n = w.shape[0]
+    level, count, largest = 0.0, 0, 0.0
+    for i in range(n):
+        total = 0.0
+        for j in range(n):
+            total += gram[i, j] * w[j]
+        value = factor * (total - projections[i] + lam * u[i] * w[i])
+        largest = max(largest, abs(value))
+        if w[i] > 0:
+            level += value
+            count += 1
+    return level / max(count, 1), largest
