@@ -79,7 +79,7 @@ def main() -> int:
         "queue: throughput stays flat and p99 grows with the queue (each agent here bridges back to back; a "
         "real agent bridges once per window). With more cores than workers + the load generator, the limit "
         "would be the database's version check, which each worker makes at most every "
-        "BRIDGE_FRESHNESS_SECONDS per library (no shared lock on the bridge path). This machine is shared and "
+        "half BRIDGE_FRESHNESS_SECONDS per library, in the background (no shared lock on the bridge path). This machine is shared and "
         "its speed varies between runs: compare rows of one run only.",
         "",
     ]
