@@ -132,19 +132,23 @@ def render(rows: list[dict], args) -> str:
             f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | {full} | "
             f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} |"
         )
-    lines += ["", "![bridge p50 against K](reports/bridge_scale.png)", ""]
+    lines += ["", "![bridge p50 and p99 against K, and a cached library's memory](reports/bridge_scale.png)", ""]
     return "\n".join(lines) + "\n"
 
 
 def plot(rows: list[dict], path: Path) -> None:
+    """Left: bridge p50 (and the cached path's p99) against K; right: the memory a cached library holds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4))
+    fig, (ax, mem) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 2]})
     ks = [r["k"] for r in rows]
     ax.plot(ks, [r["cached_p50_ms"] for r in rows], "o-", label="exact, cached (working set above K = 128)")
+    ax.plot(
+        ks, [r["cached_p99_ms"] for r in rows], "o", color="C0", alpha=0.4, ls=(0, (1, 2)), label="exact, cached, p99"
+    )
     ax.plot(ks, [r["after_submit_p50_ms"] for r in rows], "s--", label="exact, first bridge after a submission")
     full = [r for r in rows if "full_p50_ms" in r]
     ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")
@@ -154,7 +158,17 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_xlabel("assets in the library (K), C = 768")
     ax.set_ylabel("bridge p50 (ms), one BLAS thread")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
+    footprint = [r["k"] * (L * C + 2 * C + 2) * 4 / 2**20 for r in rows]
+    mem.plot(ks, [r["memory_x_float32"] * f for r, f in zip(rows, footprint, strict=True)], "o-", label="held (MiB)")
+    mem.plot(ks, footprint, "k:", label="float32 footprint (MiB)")
+    mem.plot(ks, [2 * f for f in footprint], color="0.6", ls="--", lw=0.8, label="2x the footprint (the goal)")
+    mem.set_xscale("log", base=2)
+    mem.set_yscale("log")
+    mem.set_xlabel("assets in the library (K)")
+    mem.set_ylabel("memory of a cached library (MiB)")
+    mem.grid(True, which="both", alpha=0.3)
+    mem.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(exist_ok=True)
     fig.savefig(path, dpi=120)
