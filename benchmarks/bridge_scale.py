@@ -153,22 +153,20 @@ def plot(rows: list[dict], path: Path) -> None:
     full = [r for r in rows if "full_p50_ms" in r]
     ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")
     ax.plot([r["k"] for r in full], [r["paper_p50_ms"] for r in full], "v:", label="paper's clip, whole library")
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log")
-    ax.set_xlabel("assets in the library (K), C = 768")
-    ax.set_ylabel("bridge p50 (ms), one BLAS thread")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
     footprint = [r["k"] * (L * C + 2 * C + 2) * 4 / 2**20 for r in rows]
     mem.plot(ks, [r["memory_x_float32"] * f for r, f in zip(rows, footprint, strict=True)], "o-", label="held (MiB)")
     mem.plot(ks, footprint, "k:", label="float32 footprint (MiB)")
     mem.plot(ks, [2 * f for f in footprint], color="0.6", ls="--", lw=0.8, label="2x the footprint (the goal)")
-    mem.set_xscale("log", base=2)
-    mem.set_yscale("log")
-    mem.set_xlabel("assets in the library (K)")
-    mem.set_ylabel("memory of a cached library (MiB)")
-    mem.grid(True, which="both", alpha=0.3)
-    mem.legend(fontsize=7)
+    for axes, xlabel, ylabel in (
+        (ax, "assets in the library (K), C = 768", "bridge p50 (ms), one BLAS thread"),
+        (mem, "assets in the library (K)", "memory of a cached library (MiB)"),
+    ):
+        axes.set_xscale("log", base=2)
+        axes.set_yscale("log")
+        axes.set_xlabel(xlabel)
+        axes.set_ylabel(ylabel)
+        axes.grid(True, which="both", alpha=0.3)
+        axes.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -256,8 +256,6 @@ class Hull:
             n, idx = ws.n, ws.idx[: ws.n]
             sub_w, used = bridge_weights(ws.gram[:n, :n], ws.projections[:n], u[idx], lam)
             rounds += used
-            weights = np.zeros(k)
-            weights[idx] = sub_w
             residual = sub_w @ ws.rows[:n] - b  # A w - b, centred
             # The KKT conditions on every asset: each gradient's gap to the level of the support. On the
             # working set the centred products are G w - p (exact, float64); off it, the screen's estimates,
@@ -280,6 +278,8 @@ class Hull:
             else:
                 entering = violating
             if not len(entering):
+                weights = np.zeros(k)
+                weights[idx] = sub_w
                 return weights, rounds, residual
             # the set keeps its support and takes the entering assets, and the next solve starts from all of
             # them; once an asset dropped comes back, the set only grows from there (so the loop ends even

@@ -51,7 +51,7 @@ class Screen:
     s_j q_j + s_j / 254 q'_j is as close as 16-bit codes; and each level's two error coefficients (the
     codes' rounding e_j, and the length that multiplies the residual's own errors). A check reads the
     first level of every row, half the bytes of a 16-bit copy, and the second only where the first
-    leaves it undecided (a few per cent of the rows). Buffers of the hull's capacity; a row changes in
+    leaves it undecided (about a tenth of the rows). Buffers of the hull's capacity; a row changes in
     O(C)."""
 
     def __init__(self, capacity: int, width: int) -> None:

@@ -85,18 +85,29 @@ def fast_path_counts(server) -> tuple[dict[str, float], str]:
     return {outcome: float(found.get(outcome, 0)) for outcome in ("answered", "handed_on")}, text
 
 
+def one_asset_server(tmp_path, name: str, freshness: float, rng) -> LiveServer:
+    """A live server on SQLite with the given BRIDGE_FRESHNESS_SECONDS and a library `name` of one asset."""
+    url = f"sqlite:///{tmp_path / (name + '.db')}"
+    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, bridge_freshness_seconds=freshness)).start()
+    try:
+        with live.client() as admin:
+            make_library(admin, name)
+            assert admin.post(f"/v1/libraries/{name}/assets", json=asset_body(rng)).status_code == 201
+    except BaseException:
+        live.stop()
+        raise
+    return live
+
+
 def test_bridges_take_the_fast_path_and_every_refusal_is_the_routes_own(tmp_path, rng):
     """server/routes/bridge.py BridgeFastPath: a bridge whose key and library version are cached
     is answered there; a refusal (a bad body, a key scoped to another library), a key that needs
     a lookup and a library version to confirm go on to the FastAPI route, whose answers they get;
     both count in the request metrics under the route's template. (A long freshness window here,
     so a slow machine cannot turn a cached version into a lookup between two requests.)"""
-    url = f"sqlite:///{tmp_path / 'fast.db'}"
-    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, bridge_freshness_seconds=60)).start()
+    live = one_asset_server(tmp_path, "fast", 60, rng)
     try:
         with live.client() as admin:
-            make_library(admin, "fast")
-            admin.post("/v1/libraries/fast/assets", json=asset_body(rng))
             agent = admin.post("/v1/keys", json={"role": "agent"}).json()["key"]
             other = admin.post("/v1/keys", json={"role": "agent", "libraries": ["elsewhere"]}).json()["key"]
             query = {"mean": [0.0] * 8, "std": [1.0] * 8}
@@ -127,12 +138,9 @@ def test_steady_bridges_never_wait_for_a_version_check(tmp_path, rng):
     (server/routes/bridge.py VersionChecks.ahead), so bridges arriving steadily are all answered on
     the fast path: only the first, which loads the library, goes to the route, however many
     windows the stream spans."""
-    url = f"sqlite:///{tmp_path / 'steady.db'}"
-    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, bridge_freshness_seconds=0.6)).start()
+    live = one_asset_server(tmp_path, "steady", 0.6, rng)
     try:
         with live.client() as admin:
-            make_library(admin, "steady")
-            admin.post("/v1/libraries/steady/assets", json=asset_body(rng))
             query = {"mean": [0.0] * 8, "std": [1.0] * 8}
             before, _ = fast_path_counts(live)
             start, answered = time.monotonic(), 0
