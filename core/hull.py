@@ -265,7 +265,15 @@ class Hull:
                 ws.gram[:n, :n], sub_w, ws.projections[:n], u[idx], lam, 2.0 / scale
             )
             tol = TOLERANCE * max(1.0, largest)
-            gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol, since)
+            # The first level of codes alone, first: while it finds violators beyond doubt, the rows it leaves
+            # undecided need not be decided (any violators may enter; only the last check must decide all)
+            gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol, since, resolve=False)
+            certain = gap < -tol
+            certain[unsure] = False
+            if len(unsure) and not certain.any():
+                unsure = screen.refine(residual, unsure, gap, 2.0 / scale, level, tol, since)
+            elif len(unsure):
+                unsure = unsure[:0]
             if len(unsure):
                 exact = (rows[unsure].astype(np.float64) - self.shift) @ residual
                 gap[unsure] = 2.0 * exact / scale - level

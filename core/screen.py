@@ -130,34 +130,59 @@ class Screen:
         level: float,
         tol: float,
         since: Since | None = None,
+        resolve: bool = True,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The optimality check's gaps factor * c_j . r - level of the first k rows, those in skip
         (k,) bool left out (a huge gap), from the codes; and the rows whose estimate is within its
         bound of [-tol, tol], whose gaps the caller must compute exactly. Any other row's gap has
         the sign and the side of tol of its exact value (for a row that since's bounds decide, the
-        gap is that bound). since: what the previous check of the same solve left, updated here."""
-        low = r.astype(np.float32)
-        low64 = low.astype(np.float64)
-        gamma = (self.width + 1) * _UNIT / (1 - (self.width + 1) * _UNIT)
-        own = float(np.linalg.norm(r - low64)) + gamma * float(np.linalg.norm(low64)) + _TINY * self.width
+        gap is that bound). since: what the previous check of the same solve left, updated here.
+        resolve=False reads the first level only: the rows it leaves undecided are listed (their gaps
+        are estimates), for refine to decide if the caller needs them decided."""
+        low, length, own = self._residual_terms(r)
         if since is None:
             since = Since(np.ones(k))
         moved = factor * float(np.linalg.norm(r - since.residual)) * (1 + 1e-9) if since.residual is not None else 0.0
         rise = level - since.level
         gap, unsure = np.empty(k), np.empty(k, dtype=np.int64)
         count = _kernels().code_gaps(
-            self.high, self.low, k, low, self.scale, self.rounding, self.weight, skip, float(np.linalg.norm(r)), own,
-            factor, level, tol, since.floor, since.lengths, moved, rise, gap, unsure,
+            self.high, self.low, k, low, self.scale, self.rounding, self.weight, skip, length, own,
+            factor, level, tol, since.floor, since.lengths, moved, rise, resolve, gap, unsure,
         )  # fmt: skip
         since.residual, since.level = r.copy(), level
         return gap, unsure[:count]
+
+    def refine(
+        self, r: np.ndarray, rows: np.ndarray, gap: np.ndarray, factor: float, level: float, tol: float, since: Since
+    ) -> np.ndarray:
+        """Decide the rows a gaps(..., resolve=False) of the same r, factor, level and tol left undecided,
+        from both levels of codes: their gaps and since's bounds as gaps with resolve would have made them;
+        returns the rows still undecided, for the caller to compute exactly."""
+        low, length, own = self._residual_terms(r)
+        unsure = np.empty(len(rows), dtype=np.int64)
+        count = _kernels().code_refine(
+            self.high, self.low, rows, low, self.scale, self.rounding, self.weight, length, own, factor, level, tol,
+            since.floor, gap, unsure,
+        )  # fmt: skip
+        return unsure[:count]
+
+    def _residual_terms(self, r: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """r in float32, ||r||, and the bound on r's own errors in a product: its float32 rounding and
+        float32 sums of width terms in any order (gamma), with an allowance for underflow."""
+        low = r.astype(np.float32)
+        low64 = low.astype(np.float64)
+        gamma = (self.width + 1) * _UNIT / (1 - (self.width + 1) * _UNIT)
+        own = float(np.linalg.norm(r - low64)) + gamma * float(np.linalg.norm(low64)) + _TINY * self.width
+        return low, float(np.linalg.norm(r)), own
 
 
 def warm_up() -> None:
     """Load (or compile) the products' loop."""
     screen = Screen.of(np.ones((2, 3)), 2)
     screen.estimates(np.ones(3), 2)
-    screen.gaps(np.ones(3), 2, np.zeros(2, dtype=np.bool_), 1.0, 0.0, 0.0)
+    since = Since(np.ones(2))
+    _, unsure = screen.gaps(np.ones(3), 2, np.zeros(2, dtype=np.bool_), 1.0, 0.0, 0.0, since, resolve=False)
+    screen.refine(np.ones(3), unsure, np.zeros(2), 1.0, 0.0, 0.0, since)
     loops = _kernels()  # and the working set's bookkeeping (core.hull)
     rows, gram, ones = np.ones((2, 3)), np.eye(2), np.ones(2)
     loops.gather_centred(np.ones((2, 3), dtype=np.float32), np.arange(2), np.zeros(3), np.ones(3), rows, ones)

@@ -45,12 +45,13 @@ def code_gaps(
     lengths: np.ndarray,
     moved: float,
     rise: float,
+    resolve: bool,
     gap: np.ndarray,
     unsure: np.ndarray,
 ) -> int:
     """gap[j] = factor * (estimate of c_j . r) - level for the rows not skipped (DECIDED for those),
-    from the high codes and, where that is not decided, the low codes too; the rows that even both
-    leave within their bound of [-tol, tol] are listed in unsure; returns how many.
+    from the high codes and, where that is not decided and resolve is set, the low codes too; the rows
+    that the codes read leave within their bound of [-tol, tol] are listed in unsure; returns how many.
 
     floor[j] is a lower bound on row j's gap at the previous check, which moved the residual by a
     length of moved / factor and the level by rise: a row whose floor stays above tol after the
@@ -74,17 +75,76 @@ def code_gaps(
         value = factor * scale[i, 0] * np.float64(coarse) - level
         bound = factor * (rounding[i, 0] * length + weight[i, 0] * own)
         if abs(value) <= tol + bound:
-            fine = np.float32(0.0)
-            for j in range(width):
-                fine += np.float32(low[i, j]) * r[j]
-            value = factor * (scale[i, 0] * np.float64(coarse) + scale[i, 1] * np.float64(fine)) - level
-            bound = factor * (rounding[i, 1] * length + weight[i, 1] * own)
-            if abs(value) <= tol + bound:
+            if resolve:
+                value, bound = _both_levels(
+                    high, low, i, r, coarse, scale, rounding, weight, length, own, factor, level
+                )
+            if not resolve or abs(value) <= tol + bound:
                 unsure[count] = i
                 count += 1
         gap[i] = value
         floor[i] = value - bound
     return count
+
+
+@njit(cache=True, nogil=True, fastmath=_SUMS)
+def code_refine(
+    high: np.ndarray,
+    low: np.ndarray,
+    rows: np.ndarray,
+    r: np.ndarray,
+    scale: np.ndarray,
+    rounding: np.ndarray,
+    weight: np.ndarray,
+    length: float,
+    own: float,
+    factor: float,
+    level: float,
+    tol: float,
+    floor: np.ndarray,
+    gap: np.ndarray,
+    unsure: np.ndarray,
+) -> int:
+    """The second level of code_gaps for the listed rows (those a first-level pass left undecided):
+    gap and floor as code_gaps with resolve sets them; the rows still within their bound of [-tol, tol]
+    are listed in unsure; returns how many."""
+    width = high.shape[1]
+    count = 0
+    for a in range(rows.shape[0]):
+        i = rows[a]
+        coarse = np.float32(0.0)
+        for j in range(width):
+            coarse += np.float32(high[i, j]) * r[j]
+        value, bound = _both_levels(high, low, i, r, coarse, scale, rounding, weight, length, own, factor, level)
+        if abs(value) <= tol + bound:
+            unsure[count] = i
+            count += 1
+        gap[i] = value
+        floor[i] = value - bound
+    return count
+
+
+@njit(cache=True, nogil=True, fastmath=_SUMS, inline="always")
+def _both_levels(
+    high: np.ndarray,
+    low: np.ndarray,
+    i: int,
+    r: np.ndarray,
+    coarse: np.float32,
+    scale: np.ndarray,
+    rounding: np.ndarray,
+    weight: np.ndarray,
+    length: float,
+    own: float,
+    factor: float,
+    level: float,
+) -> tuple[float, float]:
+    """Row i's gap from both levels of codes (coarse: its first level's float32 sum), and its bound."""
+    fine = np.float32(0.0)
+    for j in range(high.shape[1]):
+        fine += np.float32(low[i, j]) * r[j]
+    value = factor * (scale[i, 0] * np.float64(coarse) + scale[i, 1] * np.float64(fine)) - level
+    return value, factor * (rounding[i, 1] * length + weight[i, 1] * own)
 
 
 # ---- the working set's own bookkeeping (core.hull._WorkingSet), compiled: as numpy calls these were

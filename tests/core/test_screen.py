@@ -126,3 +126,24 @@ def test_bounds_handed_from_check_to_check_decide_only_what_they_must():
         assert np.all(since.floor[~skip] <= truth[~skip] + 1e-12)  # the bounds handed on hold
         read.append(int(np.sum(~skip & (gap != since.floor))) if step else len(rows))
     assert read[1] < len(rows) / 2 and read[4] > read[1]  # a small move leaves most rows unread, a large one not
+
+
+def test_a_first_level_pass_refined_decides_as_a_full_check():
+    """gaps(resolve=False) leaves the rows its first level cannot decide to refine, which must then
+    give the gaps, bounds and undecided rows that one full check gives."""
+    rng = np.random.default_rng(5)
+    rows, residuals = rows_and_residuals(rng, 1.0)
+    screen = Screen.of(rows, len(rows))
+    skip = np.zeros(len(rows), dtype=bool)
+    skip[3::17] = True
+    for r in residuals[:2] + residuals[3:]:
+        exact = 2.0 * exact_products(rows, r)
+        level, tol = float(np.quantile(exact, 0.2)), 1e-3 * float(np.max(np.abs(exact)) or 1.0)
+        full, full_since = Since(np.ones(len(rows))), Since(np.ones(len(rows)))
+        gap, unsure = screen.gaps(r, len(rows), skip, 2.0, level, tol, full_since)
+        part, first = screen.gaps(r, len(rows), skip, 2.0, level, tol, full, resolve=False)
+        assert len(first) > len(unsure)  # the first level leaves more undecided than both
+        left = screen.refine(r, first, part, 2.0, level, tol, full)
+        np.testing.assert_array_equal(left, unsure)
+        np.testing.assert_array_equal(part, gap)
+        np.testing.assert_array_equal(full.floor, full_since.floor)
