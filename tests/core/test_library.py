@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from assetbridge.core import Library, LibrarySpec, gaussian_w2, merge_into, merge_libraries, solve_bridge, stack_stats
+from assetbridge.core import library as library_module
 
 
 def spec(**kw):
@@ -83,10 +84,12 @@ def test_lowering_k_max_merges_nearest_pairs():
     assert sum(a.count for a in lib.assets) == 5
 
 
-@pytest.mark.parametrize("k_max", [8, 200])  # prompts stacked per version, and stacked per bridge
-def test_bridged_prompts_follow_every_change_of_the_library(k_max):
+@pytest.mark.parametrize(("k_max", "stacked_max"), [(8, 128), (200, 128), (200, 4)])
+def test_bridged_prompts_follow_every_change_of_the_library(k_max, stacked_max, monkeypatch):
     """The prompts a bridge mixes are the current assets' after submissions that add, merge and
-    delete, and in a copy made by applied(): no stale stack of an earlier version."""
+    delete, and in a copy made by applied(): no stale stack of an earlier version. stacked_max = 4:
+    a library past the size that keeps a stack, which mixes its support's prompts per bridge."""
+    monkeypatch.setattr(library_module, "STACKED_PROMPTS_MAX_K", stacked_max)
     lib = Library(spec(k_max=k_max))
     rng = np.random.default_rng(7)
     for _ in range(6):
