@@ -28,6 +28,7 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from assetbridge.core import Library, LibrarySpec  # noqa: E402
 from assetbridge.core.bridge import bridge_weights, evaluate_bridge  # noqa: E402
+from assetbridge.schemas import BridgeResponse  # noqa: E402
 from benchmarks.solver import write_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,6 +92,11 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
         "cached_p99_ms": 1e3 * float(np.quantile(cached, 0.99)),
         "after_submit_p50_ms": 1e3 * statistics.median(after),
     }
+    for shown in ("all", "support"):  # the answer on the wire (base64 tensors): its size and encoding time
+        answers = [BridgeResponse.from_bridge(library.bridge(t, weights=shown), "b64") for t in goals[:8]]
+        encode = [timed(lambda a=a: a.model_dump_json())[0] for a in answers]
+        row[f"answer_{shown}_kb"] = statistics.median(len(a.model_dump_json()) for a in answers) / 1e3
+        row[f"encode_{shown}_ms"] = 1e3 * statistics.median(encode)
     hull = library.hull()
     footprint = k * (L * C + 2 * C + 2) * 4
     assets = sum(a.prompt.nbytes + a.stats.nbytes + 16 for a in library.assets)
@@ -118,11 +124,13 @@ def render(rows: list[dict], args) -> str:
         f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
         "bridge; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
-        "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes.",
+        "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes; "
+        "`answer`: the JSON of a BridgeResponse (base64 tensors) listing every asset's weight / the support's "
+        '(`"weights": "support"`), in KB, and its encoding time (pydantic).',
         "",
         "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | full exact p50 (ms) | paper p50 (ms) "
-        "| J gap | memory x float32 | fill (ms / submission) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| J gap | memory x float32 | fill (ms / submission) | answer all / support (KB) | encode all / support (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         full = f"{r['full_p50_ms']:.1f}" if "full_p50_ms" in r else "not run"
@@ -130,7 +138,8 @@ def render(rows: list[dict], args) -> str:
         gap = f"{r['worst_relative_J_gap']:.1e}" if "worst_relative_J_gap" in r else "-"
         lines.append(
             f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | {full} | "
-            f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} |"
+            f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} | "
+            f"{r['answer_all_kb']:.1f} / {r['answer_support_kb']:.1f} | {r['encode_all_ms']:.3f} / {r['encode_support_ms']:.3f} |"
         )
     lines += ["", "![bridge p50 and p99 against K, and a cached library's memory](reports/bridge_scale.png)", ""]
     return "\n".join(lines) + "\n"

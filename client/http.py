@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
-from assetbridge.core import Bridge, BridgeMethod, split_stats, stack_stats
+from assetbridge.core import Bridge, BridgeMethod, WeightsShown, split_stats, stack_stats
 from assetbridge.schemas import (
     AssetOut,
     AssetPage,
@@ -224,20 +224,37 @@ class _Routes:
     # ---- bridge and sharing ----------------------------------------------------------
 
     def bridge(
-        self, name: str, mean: Any, std: Any, method: BridgeMethod = "exact", timeout: float | None = None
+        self,
+        name: str,
+        mean: Any,
+        std: Any,
+        method: BridgeMethod = "exact",
+        timeout: float | None = None,
+        weights: WeightsShown = "all",
     ) -> Bridge:
-        """The bridge for target statistics; never retried (the caller decides what a miss costs)."""
-        body = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1), "method": method}
+        """The bridge for target statistics; never retried (the caller decides what a miss costs).
+        weights: "all" (every asset's) or "support" (the assets it mixes: a far smaller answer at large K)."""
+        body: dict[str, Any] = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1)}
+        body["method"] = method
+        if weights != "all":
+            body["weights"] = weights
         return self._execute(
             Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout)
         )
 
     def bridges(
-        self, name: str, targets: Any, method: BridgeMethod = "exact", timeout: float | None = None
+        self,
+        name: str,
+        targets: Any,
+        method: BridgeMethod = "exact",
+        timeout: float | None = None,
+        weights: WeightsShown = "all",
     ) -> list[Bridge]:
         """Bridges for several targets on one library version, in one request (up to 64):
         targets are rows [mean; std] of an (n, 2C) array, or (mean, std) pairs. Never retried."""
-        body = {"targets": self._layers(targets), "method": method}
+        body: dict[str, Any] = {"targets": self._layers(targets), "method": method}
+        if weights != "all":
+            body["weights"] = weights
         call = Call("POST", f"/v1/libraries/{name}/bridges", json=body, parse=_parse_bridges, timeout=timeout)
         return self._execute(call)
 

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from assetbridge.core import Asset, Bridge, BridgeMethod, Library, LibrarySpec, ServedBy, split_stats
+from assetbridge.core import Asset, Bridge, BridgeMethod, Library, LibrarySpec, ServedBy, WeightsShown, split_stats
 from assetbridge.schemas import Matrix, Vector
 from assetbridge.schemas.library_file import LibraryFile
 
@@ -60,15 +60,20 @@ def warm_up_solver() -> threading.Thread:
 class AssetLibrary(Protocol):
     spec: LibrarySpec
 
-    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge: ...
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact", weights: WeightsShown = "support") -> Bridge:
+        """The bridge for target statistics [mean; std]; its weights list the assets it mixes (weight > 0)
+        unless weights="all" asks for every asset's (a large library's answer is then mostly zeros)."""
+        ...
 
     def submit(self, prompt: np.ndarray, stats: np.ndarray, uncertainty: float, agent_id: str | None = None) -> str: ...
 
     def source_stats(self) -> np.ndarray | None: ...
 
 
-def _bridged(library: Library, stats: np.ndarray, method: BridgeMethod, served_by: ServedBy) -> Bridge:
-    answer = library.bridge(stats, method)
+def _bridged(
+    library: Library, stats: np.ndarray, method: BridgeMethod, weights: WeightsShown, served_by: ServedBy
+) -> Bridge:
+    answer = library.bridge(stats, method, weights)
     return answer if answer.empty else replace(answer, served_by=served_by)
 
 
@@ -84,9 +89,9 @@ class LocalLibrary:
     def spec(self) -> LibrarySpec:
         return self.library.spec
 
-    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact", weights: WeightsShown = "support") -> Bridge:
         with self._lock:
-            return _bridged(self.library, stats, method, "local")
+            return _bridged(self.library, stats, method, weights, "local")
 
     def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
         with self._lock:
@@ -121,9 +126,9 @@ class RemoteLibrary:
         info = client.get_library(name)
         self.spec = _spec_of(info)
 
-    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact", weights: WeightsShown = "support") -> Bridge:
         start = time.perf_counter()
-        answer = self.client.bridge(self.name, *split_stats(stats), method, timeout=self.bridge_timeout)
+        answer = self.client.bridge(self.name, *split_stats(stats), method, self.bridge_timeout, weights)
         return replace(answer, network_s=time.perf_counter() - start)
 
     def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
@@ -181,11 +186,11 @@ class CachedRemoteLibrary:
 
     # ---- the interface -------------------------------------------------------------
 
-    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact") -> Bridge:
+    def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact", weights: WeightsShown = "support") -> Bridge:
         if time.monotonic() >= self._down_until:
             start = time.perf_counter()
             future = self._executor.submit(
-                self.client.bridge, self.name, *split_stats(stats), method, self.bridge_timeout
+                self.client.bridge, self.name, *split_stats(stats), method, self.bridge_timeout, weights
             )
             try:
                 return replace(future.result(timeout=self.bridge_timeout), network_s=time.perf_counter() - start)
@@ -194,7 +199,7 @@ class CachedRemoteLibrary:
         with self._copy_lock:
             if self._copy is None:
                 return Bridge.nothing(0)
-            return _bridged(self._copy, stats, method, "cache")
+            return _bridged(self._copy, stats, method, weights, "cache")
 
     def submit(self, prompt: ArrayLike, stats: ArrayLike, uncertainty: float, agent_id: str | None = None) -> str:
         """Spool the submission (durable at once) and return "queued"; delivery is in the background."""

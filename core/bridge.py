@@ -40,6 +40,9 @@ from .faces import equality_minimiser, least_norm_minimiser
 BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
 SOLVED_METHODS: tuple[str, ...] = ("exact", "paper")
+# which weights a bridge's answer lists: every asset's (zeros included, in the library's order), or only
+# those of the assets it mixes (weight > 0): at K = 4,096 the first is ~185 KB of JSON, the second ~3 KB
+WeightsShown = Literal["all", "support"]
 # A first face larger than this is factored by LAPACK before the compiled loop takes over.
 LAPACK_FACTOR_MIN = 64
 # DPCore-style weights: softmax(-d_j / (T * mean_j d_j)); T relative to the mean distance.

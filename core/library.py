@@ -17,7 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .bridge import BridgeMethod, check_finite_target
+from .bridge import BridgeMethod, WeightsShown, check_finite_target
 from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
@@ -289,15 +289,16 @@ class Library:
 
     # ---- bridges ---------------------------------------------------------------
 
-    def bridge(self, target: ArrayLike, method: BridgeMethod = "exact") -> Bridge:
-        """Bridge for target statistics (2C,). K = 0 answers an empty Bridge; a non-finite target is a ValueError."""
+    def bridge(self, target: ArrayLike, method: BridgeMethod = "exact", weights: WeightsShown = "all") -> Bridge:
+        """Bridge for target statistics (2C,). K = 0 answers an empty Bridge; a non-finite target is a ValueError.
+        weights: "all" lists every asset's weight in the library's order, "support" only the positive ones."""
         target = np.asarray(target, dtype=np.float64).reshape(self.spec.stats_dim)
         if not self.assets:
             check_finite_target(target)
             return Bridge.nothing(self.version)
         solution = self.hull().solve(target, self.spec.lam, method)
         return Bridge(
-            weights=self._weights_by_id(solution.weights),
+            weights=self._weights_by_id(solution.weights, weights == "all"),
             prompt=self._mixed_prompt(solution.weights),
             stats=solution.stats.astype(np.float32),
             residual=solution.residual,
@@ -305,13 +306,13 @@ class Library:
             version=self.version,
         )
 
-    def _weights_by_id(self, weights: np.ndarray) -> dict[str, float]:
-        """{asset id: w_j} for every asset, in the library's order."""
+    def _weights_by_id(self, weights: np.ndarray, everything: bool = True) -> dict[str, float]:
+        """{asset id: w_j} for every asset in the library's order, or (everything False) for the support only."""
         zeros = self._zeros
         if zeros is None or zeros[0] != self.version:
             ids = [a.id for a in self.assets]
             zeros = self._zeros = (self.version, ids, dict.fromkeys(ids, 0.0))
-        out, ids = zeros[2].copy(), zeros[1]
+        out, ids = zeros[2].copy() if everything else {}, zeros[1]
         support = np.flatnonzero(weights)
         for j, w in zip(support.tolist(), weights[support].tolist(), strict=True):
             out[ids[j]] = w

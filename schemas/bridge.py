@@ -6,7 +6,7 @@ from dataclasses import replace
 
 from pydantic import BaseModel, Field
 
-from assetbridge.core import Bridge, BridgeMethod, LibrarySpec, ServedBy, split_stats, stack_stats
+from assetbridge.core import Bridge, BridgeMethod, LibrarySpec, ServedBy, WeightsShown, split_stats, stack_stats
 
 from .asset import Moments, check_width
 from .library import Strict
@@ -20,6 +20,11 @@ class BridgeRequest(Moments):
     encoding: Encoding | None = Field(
         default=None, description="encoding of the tensors in the answer; default: the one `mean` came in"
     )
+    weights: WeightsShown = Field(
+        default="all",
+        description="`all`: every asset's weight, zeros included, in the library's order; `support`: only the "
+        "assets the bridge mixes (weight > 0), for large libraries (at K = 4,096 the answer shrinks from ~185 KB to ~3 KB)",
+    )
 
     @property
     def answer_encoding(self) -> Encoding:
@@ -30,7 +35,8 @@ class BridgeRequest(Moments):
 
 
 class BridgeResponse(BaseModel):
-    """core.Bridge on the wire: weights by asset id; prompt P_b (L, C); mean/std of Gamma_b = A w;
+    """core.Bridge on the wire: weights by asset id (every asset's, or the support's when the request
+    asks for `support`); prompt P_b (L, C); mean/std of Gamma_b = A w;
     residual = W2(Gamma_t, Gamma_b); objective = J. All null but the version when empty.
 
     Its fields are core.Bridge's (stats split into mean and std, version named
@@ -91,6 +97,11 @@ class BridgeBatchRequest(Strict):
     method: BridgeMethod = "exact"
     encoding: Encoding | None = Field(
         default=None, description="encoding of the tensors in the answers; default: the one the first `mean` came in"
+    )
+    weights: WeightsShown = Field(
+        default="all",
+        description="`all`: every asset's weight, zeros included, in the library's order; `support`: only the "
+        "assets the bridge mixes (weight > 0), for large libraries (at K = 4,096 the answer shrinks from ~185 KB to ~3 KB)",
     )
 
     @property

@@ -29,6 +29,7 @@ from assetbridge.core import (
     BridgeMethod,
     Library,
     LibrarySpec,
+    WeightsShown,
     heaviest_first,
     merge_into,
     merge_target,
@@ -279,9 +280,11 @@ def admission_refusal(row: LibraryRow, body: AssetSubmission) -> tuple[str, str]
     return None
 
 
-def _bridge_out(library: Library, stats: np.ndarray, method: BridgeMethod, encoding: Encoding) -> BridgeResponse:
+def _bridge_out(
+    library: Library, stats: np.ndarray, method: BridgeMethod, encoding: Encoding, weights: WeightsShown = "all"
+) -> BridgeResponse:
     try:
-        answer = library.bridge(stats, method)
+        answer = library.bridge(stats, method, weights)
     except ValueError as exc:  # a method this library's size does not offer (the paper's above 1,024)
         raise Unprocessable(str(exc), ("body", "method"), "bridge_method") from None
     return BridgeResponse.from_bridge(answer, encoding)
@@ -965,13 +968,15 @@ class LibraryService:
     def answer_batch(self, library: Library, body: BridgeBatchRequest) -> BridgeBatchResponse:
         """Every target of a batch on the one library version read."""
         body.check_spec(library.spec)
-        answers = [_bridge_out(library, t.stats(), body.method, body.answer_encoding) for t in body.targets]
+        answers = [
+            _bridge_out(library, t.stats(), body.method, body.answer_encoding, body.weights) for t in body.targets
+        ]
         return BridgeBatchResponse(answers=answers, library_version=library.version)
 
     def answer(self, library: Library, body: BridgeRequest) -> BridgeResponse:
         """The bridge of one request on a library read at some version (the answer names it)."""
         body.check_spec(library.spec)
-        return _bridge_out(library, body.stats(), body.method, body.answer_encoding)
+        return _bridge_out(library, body.stats(), body.method, body.answer_encoding, body.weights)
 
     def cached_library(self, name: str) -> Library:
         """The library as core.Library, from the cache when its version is current.

@@ -316,7 +316,7 @@ async function bridgeTab(body, info, params, base) {
     }
     try {
       const [exact, paper] = await Promise.all(["exact", "paper"].map((method) =>
-        call("POST", `${lib(info.name)}/bridge`, { json: { mean: target.mean, std: target.std, method, encoding: "list" } })));
+        call("POST", `${lib(info.name)}/bridge`, { json: { mean: target.mean, std: target.std, method, encoding: "list", weights: "support" } })));
       await showBridge(out, info, exact, paper);
     } catch (error) {
       banner(error.message);
@@ -339,7 +339,8 @@ async function showBridge(out, info, exact, paper) {
   const ids = [...new Set([...Object.keys(exact.weights), ...Object.keys(paper.weights)])];
   ids.sort((a, b) => (exact.weights[b] || 0) - (exact.weights[a] || 0));
   const shown = ids.slice(0, SHOWN_WEIGHTS);
-  // the agents behind the heaviest weights, one small read each (a library may hold thousands)
+  // the assets either method mixes (the answers list only those); the agents behind the heaviest,
+  // one small read each (a library may hold thousands)
   const assets = await Promise.all(shown.map((id) => get(`${lib(info.name)}/assets/${encodeURIComponent(id)}`).catch(() => null)));
   const agentOf = Object.fromEntries(assets.filter(Boolean).map((a) => [a.id, a.agent_id]));
   mount(out, h("div", { class: "card" },

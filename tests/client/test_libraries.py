@@ -51,10 +51,15 @@ def test_remote_and_local_libraries_answer_the_same_bridge(server, lib_name, rng
             a = asset(rng)
             assert remote.submit(*a) == local.submit(*a)
         target = asset(rng)[1]
-        r, lo = remote.bridge(target), local.bridge(target)
+        r, lo = remote.bridge(target, weights="all"), local.bridge(target, weights="all")
         np.testing.assert_allclose(sorted(r.weights.values()), sorted(lo.weights.values()), atol=1e-6)
         np.testing.assert_allclose(r.prompt, lo.prompt, atol=1e-5)
         assert r.served_by == "remote" and lo.served_by == "local" and r.network_s > 0
+        assert len(r.weights) == len(lo.weights) == 4
+        # an agent's libraries answer with the assets a bridge mixes unless asked for every asset's
+        mixed = {i: w for i, w in r.weights.items() if w > 0}
+        assert remote.bridge(target).weights == mixed and len(mixed) < 4
+        assert sorted(local.bridge(target).weights.values()) == pytest.approx(sorted(mixed.values()), abs=1e-6)
 
 
 @pytest.fixture
@@ -75,14 +80,15 @@ def test_cached_library_bridges_from_its_copy_when_the_server_dies(process, tmp_
         lib.submit(*asset(rng))
     assert lib.flush(10) and lib.sync()
     target = asset(rng)[1]
-    online = lib.bridge(target)
+    online = lib.bridge(target, weights="all")
     assert online.served_by == "remote" and len(online.weights) == 3
     process.proc.kill()
     process.proc.wait()
     start = time.perf_counter()
-    offline = lib.bridge(target)
+    offline = lib.bridge(target, weights="all")
     assert time.perf_counter() - start < 0.5
     assert offline.served_by == "cache" and offline.weights == pytest.approx(online.weights, abs=1e-6)
+    assert lib.bridge(target).weights == {i: w for i, w in offline.weights.items() if w > 0}  # the default
     lib.close()
     client.close()
 

@@ -133,6 +133,10 @@ def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
     assert bridge.objective == pytest.approx(direct.objective)
     assert bridge.version == lib.version
     assert set(bridge.weights) == {a.id for a in lib.assets}
+    mixed = lib.bridge(target, weights="support")  # the assets it mixes only, in the library's order
+    assert mixed.weights == {i: w for i, w in bridge.weights.items() if w > 0} and len(mixed.weights) < lib.size
+    np.testing.assert_array_equal(mixed.prompt, bridge.prompt)
+    assert mixed.objective == bridge.objective and not mixed.empty
 
 
 def test_bridge_cache_follows_the_version():

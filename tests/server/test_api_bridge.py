@@ -73,6 +73,7 @@ def test_bad_bridge_requests_are_422(admin, library):
         ({"mean": [0.0] * 8, "std": [-1.0] * 8}, "std"),
         ({"mean": [0.0] * 8, "std": [1.0] * 8, "method": "clip"}, "method"),
         ({"mean": [0.0] * 8}, "std"),
+        ({"mean": [0.0] * 8, "std": [1.0] * 8, "weights": "some"}, "weights"),
     ]:
         r = admin.post(f"/v1/libraries/{library}/bridge", json=body)
         assert r.status_code == 422 and field in map(str, r.json()["detail"][0]["loc"]), r.text
@@ -217,6 +218,32 @@ def test_a_batch_of_targets_gets_the_answers_each_would_get_alone(admin, library
         assert answer == alone and answer["library_version"] == batch["library_version"]
 
 
+def test_a_bridge_may_list_only_the_assets_it_mixes(admin, lib_name, rng):
+    """weights=support: the answer lists the assets of positive weight, with the weights, prompt and J
+    that the full answer has; a batch does the same for every target, and the default is every asset."""
+    library = make_library(admin, lib_name, k_max=12)["name"]
+    for _ in range(12):
+        admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
+    # the mean of two stored environments: inside the hull, mixed by few of the 12
+    _, stats, _, _ = stored(admin, library)
+    inside = (stats[0] + stats[1]) / 2
+    targets = [{"mean": b64(inside[:8]), "std": b64(inside[8:])}] + [
+        {"mean": b64(rng.normal(size=8)), "std": b64(rng.uniform(0.5, 1.5, size=8))} for _ in range(2)
+    ]
+    for target in targets:
+        full = admin.post(f"/v1/libraries/{library}/bridge", json=target).json()
+        support = admin.post(f"/v1/libraries/{library}/bridge", json={**target, "weights": "support"}).json()
+        assert len(full["weights"]) == 12
+        assert support["weights"] == {i: w for i, w in full["weights"].items() if w > 0}
+        assert 0 < len(support["weights"]) < 12
+        assert {k: v for k, v in support.items() if k != "weights"} == {k: v for k, v in full.items() if k != "weights"}
+    batch = admin.post(f"/v1/libraries/{library}/bridges", json={"targets": targets, "weights": "support"}).json()
+    for target, answer in zip(targets, batch["answers"], strict=True):
+        assert answer == admin.post(f"/v1/libraries/{library}/bridge", json={**target, "weights": "support"}).json()
+    r = admin.post(f"/v1/libraries/{library}/bridges", json={"targets": targets, "weights": ["support"]})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "weights"], r.text
+
+
 @pytest.mark.parametrize(
     "change, loc",
     [
@@ -248,3 +275,7 @@ def test_the_client_bridges_a_batch(server, library, rng):
         for row, answer in zip(rows, batch, strict=True):
             alone = client.bridge(library, row[:8], row[8:])
             assert answer.weights == alone.weights and answer.version == alone.version and answer.served_by == "remote"
+            mixed = client.bridge(library, row[:8], row[8:], weights="support")
+            assert mixed.weights == {i: w for i, w in alone.weights.items() if w > 0}
+        supports = client.bridges(library, rows, weights="support")
+        assert [b.weights for b in supports] == [{i: w for i, w in b.weights.items() if w > 0} for b in batch]

@@ -173,9 +173,15 @@ def test_an_operator_walks_every_page(site, driver):
             f"/v1/libraries/fleet/assets/{asset_id}", params={"include": "tensors", "encoding": "list"}
         ).json()
         answer = admin.post("/v1/libraries/fleet/bridge", json={"mean": target["mean"], "std": target["std"]}).json()
+        paper = admin.post(
+            "/v1/libraries/fleet/bridge", json={"mean": target["mean"], "std": target["std"], "method": "paper"}
+        ).json()
     top = max(answer["weights"], key=answer["weights"].get)
-    first_row = driver.find_elements("css selector", "#weights tbody tr")[0].find_elements("tag name", "td")
+    rows = driver.find_elements("css selector", "#weights tbody tr")
+    first_row = rows[0].find_elements("tag name", "td")
     assert top.startswith(first_row[0].text) and abs(float(first_row[2].text) - answer["weights"][top]) < 1e-2
+    mixed = {i for b in (answer, paper) for i, w in b["weights"].items() if w > 0}
+    assert len(rows) == min(20, len(mixed))  # the assets either method mixes, the heaviest 20 at most
 
     # activity: the chart and the audit trail, filters kept in the URL
     browser.visit(driver, base + "#/library/fleet/activity?interval=minute&kind=asset_merged")
