@@ -44,10 +44,14 @@ def upgrade(engine: Engine, url: str) -> str:
     """Bring the database to head (what `assetbridge db upgrade` runs)."""
     with engine.begin() as conn:
         _lock(conn)
-        config = alembic_config(url)
-        config.attributes["connection"] = conn
-        command.upgrade(config, "head")
+        _upgrade(conn, url)
     return head_revision()
+
+
+def _upgrade(conn, url: str) -> None:
+    config = alembic_config(url)
+    config.attributes["connection"] = conn
+    command.upgrade(config, "head")
 
 
 def ensure_schema(engine: Engine, url: str, *, migrate_empty: bool = True) -> str:
@@ -57,15 +61,22 @@ def ensure_schema(engine: Engine, url: str, *, migrate_empty: bool = True) -> st
     if revision == head:
         return head
     if revision is None and migrate_empty:
-        with engine.connect() as conn:
-            tables = set(inspect(conn).get_table_names()) - {"alembic_version"}
-        if tables:
-            raise SchemaMismatch(
-                f"the database at {_safe(url)} holds tables {sorted(tables)[:5]} but no assetbridge schema revision; "
-                "point the server at an empty database or an assetbridge one"
-            )
-        upgrade(engine, url)
-        return head
+        # Decided again under the lock: a worker migrating at the same moment may commit between a read of
+        # the revision and a look at the tables, which would make its fresh schema look foreign.
+        with engine.begin() as conn:
+            _lock(conn)
+            revision = MigrationContext.configure(conn).get_current_revision()
+            if revision == head:
+                return head
+            if revision is None:
+                tables = set(inspect(conn).get_table_names()) - {"alembic_version"}
+                if tables:
+                    raise SchemaMismatch(
+                        f"the database at {_safe(url)} holds tables {sorted(tables)[:5]} but no assetbridge schema "
+                        "revision; point the server at an empty database or an assetbridge one"
+                    )
+                _upgrade(conn, url)
+                return head
     raise SchemaMismatch(
         f"the database at {_safe(url)} is at schema revision {revision!r} but this server needs {head!r}; "
         f"run `assetbridge db upgrade --database-url ...` (after a backup) and start again"

@@ -183,3 +183,37 @@ def test_fastapis_opentelemetry_is_off_unless_the_setting_asks_for_it(tmp_path):
     assert not any(plain._telemetry[part] for part in ("tracing", "metrics", "logs"))
     traced = create_app(Settings(database_url=url, opentelemetry=True))
     assert all(traced._telemetry[part] for part in ("tracing", "metrics", "logs"))
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_workers_starting_together_on_an_empty_database_all_start(kind, tmp_path, request):
+    """Workers that start at the same moment on one empty database: one migrates, the others find the
+    schema in place; none mistakes the migration committing under it for a foreign schema (a check of
+    the revision and the tables outside the migration's lock did, now and then, under load)."""
+    import threading
+
+    from tests.support.stores import make_database_url
+
+    for trial in range(8):
+        url = make_database_url(kind, tmp_path / str(trial), request) if kind == "postgresql" else None
+        if url is None:
+            (tmp_path / str(trial)).mkdir()
+            url = f"sqlite:///{tmp_path / str(trial) / 'assetbridge.db'}"
+        dbs = [open_database(Settings(database_url=url)) for _ in range(6)]
+        barrier, outcomes = threading.Barrier(len(dbs)), []
+
+        def start(db, url=url, barrier=barrier, outcomes=outcomes):
+            barrier.wait()
+            try:
+                outcomes.append(ensure_schema(db.write_engine, url))
+            except Exception as exc:  # noqa: BLE001 - recorded, asserted below
+                outcomes.append(exc)
+
+        threads = [threading.Thread(target=start, args=(db,)) for db in dbs]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for db in dbs:
+            db.dispose()
+        assert outcomes == [head_revision()] * len(dbs), outcomes
