@@ -9,7 +9,9 @@ server processes.
 
 from __future__ import annotations
 
+import sqlite3
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -97,6 +99,22 @@ def open_database(settings: Settings) -> Database:
     )
 
 
+def _use_wal(cursor, patience: float) -> None:
+    """Put the database in WAL mode (kept in the file: only a new database needs it). Switching needs
+    the file to itself, and SQLite answers "database is locked" at once, without waiting, while other
+    connections open a new file at the same moment (workers starting together), so it is retried for
+    up to `patience` seconds."""
+    deadline = time.monotonic() + patience
+    while True:
+        try:
+            cursor.execute("PRAGMA journal_mode=WAL")  # an in-memory database stays "memory": no error
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
     engine = create_engine(
         settings.database_url,
@@ -110,8 +128,8 @@ def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
         # Let SQLAlchemy, not pysqlite, decide when transactions begin.
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
-        cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute(f"PRAGMA busy_timeout={settings.sqlite_busy_timeout_ms}")
+        _use_wal(cursor, settings.sqlite_busy_timeout_ms / 1000)
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import traceback
 
 import pytest
 import sqlalchemy as sa
@@ -189,7 +190,8 @@ def test_fastapis_opentelemetry_is_off_unless_the_setting_asks_for_it(tmp_path):
 def test_workers_starting_together_on_an_empty_database_all_start(kind, tmp_path, request):
     """Workers that start at the same moment on one empty database: one migrates, the others find the
     schema in place; none mistakes the migration committing under it for a foreign schema (a check of
-    the revision and the tables outside the migration's lock did, now and then, under load)."""
+    the revision and the tables outside the migration's lock did, now and then, under load), and on
+    SQLite none fails to open the new file while another switches it to WAL."""
     import threading
 
     from tests.support.stores import make_database_url
@@ -206,8 +208,8 @@ def test_workers_starting_together_on_an_empty_database_all_start(kind, tmp_path
             barrier.wait()
             try:
                 outcomes.append(ensure_schema(db.write_engine, url))
-            except Exception as exc:  # noqa: BLE001 - recorded, asserted below
-                outcomes.append(exc)
+            except Exception as exc:  # noqa: BLE001 - recorded (with where it came from), asserted below
+                outcomes.append("".join(traceback.format_exception(exc)))
 
         threads = [threading.Thread(target=start, args=(db,)) for db in dbs]
         for t in threads:
