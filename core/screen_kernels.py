@@ -57,7 +57,6 @@ def code_gaps(
     length of moved / factor and the level by rise: a row whose floor stays above tol after the
     largest change that allows (lengths[j] * moved + rise) is not read, and its gap is that bound.
     floor is updated to the bounds of this check (-DECIDED for the skipped rows)."""
-    width = high.shape[1]
     count = 0
     for i in range(k):
         if skip[i]:
@@ -69,9 +68,7 @@ def code_gaps(
             gap[i] = kept
             floor[i] = kept
             continue
-        coarse = np.float32(0.0)
-        for j in range(width):
-            coarse += np.float32(high[i, j]) * r[j]
+        coarse = _first_level(high, i, r)
         value = factor * scale[i, 0] * np.float64(coarse) - level
         bound = factor * (rounding[i, 0] * length + weight[i, 0] * own)
         if abs(value) <= tol + bound:
@@ -108,13 +105,10 @@ def code_refine(
     """The second level of code_gaps for the listed rows (those a first-level pass left undecided):
     gap and floor as code_gaps with resolve sets them; the rows still within their bound of [-tol, tol]
     are listed in unsure; returns how many."""
-    width = high.shape[1]
     count = 0
     for a in range(rows.shape[0]):
         i = rows[a]
-        coarse = np.float32(0.0)
-        for j in range(width):
-            coarse += np.float32(high[i, j]) * r[j]
+        coarse = _first_level(high, i, r)
         value, bound = _both_levels(high, low, i, r, coarse, scale, rounding, weight, length, own, factor, level)
         if abs(value) <= tol + bound:
             unsure[count] = i
@@ -122,6 +116,15 @@ def code_refine(
         gap[i] = value
         floor[i] = value - bound
     return count
+
+
+@njit(cache=True, nogil=True, fastmath=_SUMS, inline="always")
+def _first_level(high: np.ndarray, i: int, r: np.ndarray) -> np.float32:
+    """Row i's first-level codes . r, summed in float32."""
+    total = np.float32(0.0)
+    for j in range(high.shape[1]):
+        total += np.float32(high[i, j]) * r[j]
+    return total
 
 
 @njit(cache=True, nogil=True, fastmath=_SUMS, inline="always")
