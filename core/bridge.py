@@ -41,7 +41,7 @@ BridgeMethod = Literal["exact", "paper", "nearest", "dpcore"]
 BRIDGE_METHODS: tuple[str, ...] = ("exact", "paper", "nearest", "dpcore")
 SOLVED_METHODS: tuple[str, ...] = ("exact", "paper")
 # which weights a bridge's answer lists: every asset's (zeros included, in the library's order), or only
-# those of the assets it mixes (weight > 0): at K = 4,096 the first is ~185 KB of JSON, the second ~3 KB
+# those of the assets it mixes (weight > 0): a K = 4,096 answer (base64 tensors) is 185 KB of JSON with the first, 28 KB with the second
 WeightsShown = Literal["all", "support"]
 # A first face larger than this is factored by LAPACK before the compiled loop takes over.
 LAPACK_FACTOR_MIN = 64

@@ -12,6 +12,12 @@ from .asset import Moments, check_width
 from .library import Strict
 from .tensor import Encoding, Matrix, Vector
 
+_WEIGHTS = (
+    "`all`: every asset's weight, zeros included, in the library's order; `support`: only the assets the bridge "
+    "mixes (weight > 0), for large libraries (a K = 4,096 answer with base64 tensors is 185 KB of JSON listing "
+    "every weight, 28 KB listing the support)"
+)
+
 
 class BridgeRequest(Moments):
     """The target statistics Gamma_t (mean, std: (C,)) of the last fusion layer, without prompt."""
@@ -20,11 +26,7 @@ class BridgeRequest(Moments):
     encoding: Encoding | None = Field(
         default=None, description="encoding of the tensors in the answer; default: the one `mean` came in"
     )
-    weights: WeightsShown = Field(
-        default="all",
-        description="`all`: every asset's weight, zeros included, in the library's order; `support`: only the "
-        "assets the bridge mixes (weight > 0), for large libraries (at K = 4,096 the answer shrinks from ~185 KB to ~3 KB)",
-    )
+    weights: WeightsShown = Field(default="all", description=_WEIGHTS)
 
     @property
     def answer_encoding(self) -> Encoding:
@@ -98,11 +100,7 @@ class BridgeBatchRequest(Strict):
     encoding: Encoding | None = Field(
         default=None, description="encoding of the tensors in the answers; default: the one the first `mean` came in"
     )
-    weights: WeightsShown = Field(
-        default="all",
-        description="`all`: every asset's weight, zeros included, in the library's order; `support`: only the "
-        "assets the bridge mixes (weight > 0), for large libraries (at K = 4,096 the answer shrinks from ~185 KB to ~3 KB)",
-    )
+    weights: WeightsShown = Field(default="all", description=_WEIGHTS)
 
     @property
     def answer_encoding(self) -> Encoding:
