@@ -76,7 +76,7 @@ class BabyAINet(nn.Module):
         b = view.shape[0]
         words = self.word(mission) + self.word_position[: mission.shape[1]]
         text = self.text(words, src_key_padding_mask=~mission_valid)
-        weights = mission_valid.float()[..., None]
+        weights = mission_valid.to(text.dtype)[..., None]
         pooled = (text * weights).sum(1) / weights.sum(1).clamp(min=1)
         gamma, beta = self.film(pooled).chunk(2, dim=-1)
         tiles = self.patch(view) + self.position
@@ -95,8 +95,9 @@ def batch(observations: list[Observation]):
     """Padded inputs for BabyAINet.forward; history right-aligned (the latest action last)."""
     b = len(observations)
     k = max(int(o.mission.shape[0]) for o in observations)
-    history = torch.full((b, HISTORY), len(ACTIONS), dtype=torch.long)
-    mission = torch.zeros(b, k, dtype=torch.long)
+    where = observations[0].view.device  # the observations' own (the CPU, as the environment gives them)
+    history = torch.full((b, HISTORY), len(ACTIONS), dtype=torch.long, device=where)
+    mission = torch.zeros(b, k, dtype=torch.long, device=where)
     for i, o in enumerate(observations):
         h = int(o.history.shape[0])
         if h:
@@ -107,10 +108,15 @@ def batch(observations: list[Observation]):
 
 
 def _run(net: BabyAINet, o: Observation) -> torch.Tensor:
-    return net(*batch([o]))
+    """One observation (made on the CPU, as the environment gives it) through the network, on the
+    network's device and in its dtype."""
+    device, dtype = net.query.device, net.query.dtype
+    view, history, mission, valid = batch([o])
+    return net(view.to(device=device, dtype=dtype), history.to(device), mission.to(device), valid.to(device))
 
 
 ACTION_ROWS = torch.arange(TILES + HISTORY, TILES + HISTORY + len(ACTIONS))
+TILE_ROWS = torch.arange(TILES)
 
 
 def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
@@ -132,7 +138,7 @@ def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
         watch=[f"fusion.{i}" for i in range(LAYERS)],
         strip=f"fusion.{LAYERS - 1}",
         candidate_rows=lambda o: ACTION_ROWS,
-        stat_rows=lambda o: torch.arange(TILES),
+        stat_rows=lambda o: TILE_ROWS,
         dim=DIM,
         asset=asset,
     )

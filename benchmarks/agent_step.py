@@ -73,9 +73,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40, help="timed steps per row")
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--device", default="cpu", help="where the policy runs: cpu (default), cuda, cuda:1, ...")
+    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"), help="the policy's")
+    parser.add_argument("--no-server", action="store_true", help="skip the rows through a live server (its packages)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    device, dtype = torch.device(args.device), getattr(torch, args.dtype)
     policy = load_policy()
+    policy.model.to(device=device, dtype=dtype)  # observations stay on the CPU, as a robot's sensors give them
     pools = split_pools(0)
     source = source_stats(
         policy, [[observe(e, n, t) for t, n in enumerate(e.path)] for e in training_episodes(pools, 128, 99)]
@@ -92,8 +97,29 @@ def main() -> int:
         median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, reuse=REUSE)), obs, mean=True)
     )
 
+    if not args.no_server:
+        rows.update(server_rows(spec, policy, source, obs))
+    where = (
+        f"CPU, torch {torch.__version__}, one thread"
+        if device.type == "cpu"
+        else f"{torch.cuda.get_device_name(device) if device.type == 'cuda' else device}, torch {torch.__version__}"
+    )
+    text = render(rows, args, where)
+    print(text)
+    if not args.no_write:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        from solver import write_section
+
+        write_section(text, name="agent_step" if device.type == "cpu" else f"agent_step_{device.type}")
+        print("wrote BENCHMARKS.md")
+    return 0
+
+
+def server_rows(spec: LibrarySpec, policy, source, obs) -> dict:
+    """The covered and the optimised step with the library behind a live server on loopback."""
     from tests.support.live import ServerProcess  # a real server on loopback
 
+    rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         server = ServerProcess(f"sqlite:///{os.path.join(tmp, 'bench.db')}").start()
         try:
@@ -109,13 +135,20 @@ def main() -> int:
             client.close()
         finally:
             server.stop()
+    return rows
 
+
+def render(rows: dict, args, where: str) -> str:
     base = rows["plain forward (source policy)"][0]
+    on_cpu = args.device == "cpu"
+    command = "./dev bench agent_step" + ("" if on_cpu else f" --device {args.device}")
+    command += "" if args.dtype == "float32" else f" --dtype {args.dtype}"
+    command += " --no-server" if args.no_server else ""
     lines = [
-        "## Agent step",
+        "## Agent step" + ("" if on_cpu else f" on {where.split(',')[0]}"),
         "",
-        f"Command: `./dev bench agent_step` ({args.steps} timed steps per row, medians unless the row says mean); one run on {platform.machine()}, "
-        f"CPU, torch {torch.__version__}, one thread. DigitNav-C v2 policy through HookedPolicy "
+        f"Command: `{command}` ({args.steps} timed steps per row, medians unless the row says mean); one run on {platform.machine()}, "
+        f"{where}, the policy in {args.dtype}. DigitNav-C v2 policy through HookedPolicy "
         "(15-19 visual tokens a step): C = 64, M = 4 fusion layers, a prompt of L = 4 (the paper's step).",
         "",
         "| step | median (ms) | x plain forward | of which network (ms) | of which optimisation (ms) |",
@@ -125,20 +158,14 @@ def main() -> int:
         net = 1e3 * statistics.median(t.network_s for t in traces)
         opt = 1e3 * statistics.median(t.optimisation_s for t in traces)
         lines.append(f"| {label} | {ms:.2f} | {ms / base:.1f} | {net:.2f} | {opt:.1f} |")
-    lines += [
-        "",
-        "No GPU was lent to this task, so there is no accelerator row; the device check is one script away "
-        "(`python benchmarks/agent_step.py --no-write` on the device machine).",
-    ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        sys.path.insert(0, str(ROOT / "benchmarks"))
-        from solver import write_section
-
-        write_section(text, name="agent_step")
-        print("wrote BENCHMARKS.md")
-    return 0
+    if on_cpu:
+        lines += [
+            "",
+            "No GPU has been lent to this project's tasks yet, so there is no accelerator table; the check is one "
+            "script (`bash benchmarks/device_check.sh` on a machine with a CUDA GPU: this benchmark with "
+            "`--device cuda`, in float32 and bfloat16, and the device tests on the GPU).",
+        ]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -108,38 +108,45 @@ class DigitNavNet(nn.Module):
         text_valid=None,
         token_map=None,
     ) -> torch.Tensor:
-        b, h = views.shape[0], history.shape[1]
+        b, h, device = views.shape[0], history.shape[1], views.device
         v = self.encode(views, token_map) + self.kind(navigable.long())
-        age = torch.arange(h - 1, -1, -1).clamp(max=MAX_HISTORY - 1)
+        age = torch.arange(h - 1, -1, -1, device=device).clamp(max=MAX_HISTORY - 1)
         g = self.encode(history, token_map) + self.kind.weight[2] + self.order(age)
         stop = (self.stop + self.kind.weight[3]).expand(b, 1, -1)
         x = torch.cat([v, g, stop], dim=1)
         k = instruction.shape[1]
-        words = self.digit(instruction) + self.slot(torch.arange(k))
+        words = self.digit(instruction) + self.slot(torch.arange(k, device=device))
         text = torch.cat([self.progress(progress)[:, None], words], dim=1)
         pad = None
         if history_valid is not None:
-            ones = torch.ones(b, views.shape[1], dtype=torch.bool)
-            pad = ~torch.cat([ones, history_valid, torch.ones(b, 1, dtype=torch.bool)], 1)
-        text_pad = None if text_valid is None else ~torch.cat([torch.ones(b, 1, dtype=torch.bool), text_valid], 1)
+            ones = torch.ones(b, views.shape[1], dtype=torch.bool, device=device)
+            pad = ~torch.cat([ones, history_valid, torch.ones(b, 1, dtype=torch.bool, device=device)], 1)
+        if text_valid is None:
+            text_pad = None
+        else:
+            text_pad = ~torch.cat([torch.ones(b, 1, dtype=torch.bool, device=device), text_valid], 1)
         for layer in self.fusion:
             x = layer(x, text, tgt_key_padding_mask=pad, memory_key_padding_mask=text_pad)
         return self.head(x).squeeze(-1)
 
 
 def _run(net: DigitNavNet, o: Observation) -> torch.Tensor:
+    """One observation (made on the CPU, as a robot's sensors give it) through the network, on the
+    network's device and in its dtype."""
+    device, dtype = net.stop.device, net.stop.dtype
+    token_map = None if o.token_map is None else tuple(t.to(device=device, dtype=dtype) for t in o.token_map)
     return net(
-        o.views[None],
-        o.navigable[None],
-        o.history[None],
-        o.instruction[None],
-        torch.tensor([o.progress]),
-        token_map=o.token_map,
+        o.views[None].to(device=device, dtype=dtype),
+        o.navigable[None].to(device),
+        o.history[None].to(device=device, dtype=dtype),
+        o.instruction[None].to(device),
+        torch.tensor([o.progress], device=device),
+        token_map=token_map,
     )
 
 
 def candidate_rows(o: Observation) -> torch.Tensor:
-    return torch.cat([o.candidate_slots, torch.tensor([o.rows])])
+    return torch.cat([o.candidate_slots, torch.tensor([o.rows], device=o.candidate_slots.device)])
 
 
 def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
@@ -151,13 +158,14 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
     wrapped = HookedPolicy(
         net,
         run=_run,
-        logits=lambda scores, o: scores[0].index_select(0, candidate_rows(o)),
+        logits=lambda scores, o: scores[0].index_select(0, candidate_rows(o).to(scores.device)),
         inject="fusion.0",
         watch=[f"fusion.{i}" for i in range(LAYERS)],
         strip=f"fusion.{LAYERS - 1}",
         candidate_rows=candidate_rows,
-        stat_rows=lambda o: torch.arange(o.rows + 1),
-        exclude_rows=lambda o: torch.tensor([o.rows]),  # STOP: a constant token, no information
+        stat_rows=lambda o: torch.arange(o.rows + 1, device=o.candidate_slots.device),
+        # STOP: a constant token, no information
+        exclude_rows=lambda o: torch.tensor([o.rows], device=o.candidate_slots.device),
         dim=DIM,
         asset=asset,
     )

@@ -208,6 +208,30 @@ def test_the_wrapped_policy_exposes_tile_statistics_and_takes_both_asset_kinds()
         assert not torch.allclose(moved, out.logits)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_wrapped_policy_computes_on_its_networks_device_and_dtype(dtype):
+    """Observations come as the environment gives them (CPU tensors) and run on the network's device
+    in its dtype: a tensor made without the device lands on the meta device here and fails, as it
+    would on a GPU (the check tests/client/test_device.py makes of the client)."""
+    from assetbridge.babyai.policy import policy
+
+    torch.manual_seed(0)
+    net = BabyAINet()
+    views = [np.random.default_rng(i).integers(0, 255, (49, 192), dtype=np.uint8) for i in range(3)]
+    traj = Trajectory(encode_mission("go to the red ball"), views=views, taken=[2, 0, 1], labels=[2, 0, 1])
+    o = observation_at(traj, 2)
+    reference = policy(net)(o).logits
+    p = policy(BabyAINet().to(dtype))
+    p.model.load_state_dict({k: v.to(dtype) for k, v in net.state_dict().items()})
+    prompt = torch.randn(4, 64, dtype=torch.float64)  # the client's, in its own dtype
+    with torch.device("meta"):
+        out = p(o, prompt)
+        plain = p(o)
+    assert out.logits.device.type == "cpu" and out.logits.dtype == dtype and out.layers[0].dtype == dtype
+    close = 1e-6 if dtype == torch.float32 else 0.1  # bfloat16 keeps 8 bits of mantissa
+    torch.testing.assert_close(plain.logits.float(), reference, atol=close, rtol=close)
+
+
 def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
     seeds = episode_seeds("GoToLocal/blur-4-0/0", 0, 50)
     assert min(seeds) >= EVAL_SEEDS and len(set(seeds)) == 50

@@ -265,3 +265,33 @@ def test_bootstrap_intervals_reach_their_nominal_coverage_on_synthetic_visits():
         assert n == 240
         hits += lo <= 100 * true_gain <= hi
     assert 0.88 <= hits / trials <= 0.99
+
+
+@pytest.mark.parametrize("asset", ["prompt", "token_map"])
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_the_benchmark_policy_computes_on_its_networks_device_and_dtype(asset, dtype):
+    """The DigitNav policy takes observations as a robot's sensors give them (CPU tensors) and runs
+    them on its network's device, in its dtype: any tensor it makes without the device lands on
+    PyTorch's meta device here and fails (the check tests/client/test_device.py makes of the client),
+    as it would fail on a GPU. What agent_step --device cuda relies on."""
+    import torch
+
+    from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary
+    from assetbridge.client.adapt import source_stats
+    from assetbridge.core import LibrarySpec
+    from assetbridge.digitnav.world import training_episodes
+
+    policy = load_policy(asset=asset)
+    reference = load_policy(asset=asset)
+    policy.model.to(getattr(torch, dtype))
+    walk = [observe(e, n, t) for e in training_episodes(split_pools(0), 3, 7) for t, n in enumerate(e.path)][:6]
+    source = source_stats(policy, [walk[:3]])
+    library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=4))
+    with torch.device("meta"):
+        agent = IdeaAgent(policy, library, source, AgentConfig(steps=2))
+        traces = [agent.step(o).trace for o in walk]
+        logits = policy(walk[0]).logits
+    assert library.library.size >= 1 and all(np.isfinite(t.d0) for t in traces)
+    assert logits.dtype == getattr(torch, dtype) and logits.device.type == "cpu"
+    close = 1e-6 if dtype == "float32" else 0.1  # bfloat16 keeps 8 bits of mantissa
+    torch.testing.assert_close(logits.float(), reference(walk[0]).logits, atol=close, rtol=close)

@@ -5,9 +5,13 @@ on PyTorch's `meta` device (`with torch.device("meta")`): a meta tensor mixed wi
 policy's CPU tensors, or read as a number, raises. A client that builds a tensor on the
 default device instead of the policy's fails these tests exactly as it would fail on a GPU.
 The policy also refuses inputs of another dtype than its own (float32, bfloat16).
+ASSETBRIDGE_TEST_DEVICE=cuda (benchmarks/device_check.sh) puts the policy and the observations
+on that device instead of the CPU: the same tests, on a GPU.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -18,6 +22,8 @@ from assetbridge.client.adapt import source_stats
 from assetbridge.client.fitted import fit_labelled_asset, fit_neutral_asset
 from assetbridge.core import LibrarySpec
 from tests.support.tiny_policy import DIM, LAYERS, FusionNet, hooked, observation
+
+DEVICE = torch.device(os.environ.get("ASSETBRIDGE_TEST_DEVICE", "cpu"))  # where the policy computes
 
 
 class StrictNet(FusionNet):
@@ -31,19 +37,19 @@ class StrictNet(FusionNet):
 
 
 def strict_policy(dtype: torch.dtype):
-    net = StrictNet().to(dtype).eval()
+    net = StrictNet().to(device=DEVICE, dtype=dtype).eval()
     for p in net.parameters():
         p.requires_grad_(False)
 
     def check_injected(_module, args):
-        assert args[0].dtype == dtype and args[0].device.type == "cpu", (args[0].dtype, args[0].device)
+        assert args[0].dtype == dtype and args[0].device.type == DEVICE.type, (args[0].dtype, args[0].device)
 
     net.layers[0].register_forward_pre_hook(check_injected)  # after the prompt is appended
     return hooked(net)
 
 
 def obs(seed: int, dtype: torch.dtype, shift: float = 0.0) -> dict:
-    return {k: v.to(dtype) for k, v in observation(seed, shift=shift).items()}
+    return {k: v.to(device=DEVICE, dtype=dtype) for k, v in observation(seed, shift=shift).items()}
 
 
 def library() -> LocalLibrary:

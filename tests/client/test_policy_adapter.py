@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -92,7 +94,7 @@ class GraphLayer(torch.nn.Module):
     def forward(self, txt, txt_mask, nodes, node_mask, graph_sprels=None):
         x = nodes + self.cross(nodes, txt, txt, key_padding_mask=~txt_mask)[0]
         bias = graph_sprels.repeat_interleave(2, 0) if graph_sprels is not None else None
-        padding = torch.zeros(node_mask.shape, dtype=x.dtype).masked_fill(~node_mask, float("-inf"))
+        padding = torch.zeros(node_mask.shape, dtype=x.dtype, device=x.device).masked_fill(~node_mask, float("-inf"))
         return x + self.self_att(x, x, x, key_padding_mask=padding, attn_mask=bias)[0]
 
 
@@ -123,14 +125,17 @@ class GraphNav(torch.nn.Module):
 def extend_duet_style(args, kwargs, length):
     """Grow the node mask with valid entries and the graph distances with zero bias."""
     txt, txt_mask, nodes, node_mask = args
-    node_mask = torch.cat([node_mask, torch.ones(node_mask.shape[0], length, dtype=torch.bool)], 1)
+    ones = torch.ones(node_mask.shape[0], length, dtype=torch.bool, device=node_mask.device)
+    node_mask = torch.cat([node_mask, ones], 1)
     sprels = torch.nn.functional.pad(kwargs["graph_sprels"], (0, length, 0, length))
     return (txt, txt_mask, nodes, node_mask), {**kwargs, "graph_sprels": sprels}
 
 
 def test_duet_shaped_model_with_masks_and_graph_distances():
+    """On the CPU, or on ASSETBRIDGE_TEST_DEVICE (benchmarks/device_check.sh sets cuda)."""
+    device = torch.device(os.environ.get("ASSETBRIDGE_TEST_DEVICE", "cpu"))
     torch.manual_seed(0)
-    net = GraphNav().double().eval()
+    net = GraphNav().double().eval().to(device)
     n = 6
     batch = {
         "txt": torch.randn(1, 5, 16, dtype=torch.float64),
@@ -139,6 +144,7 @@ def test_duet_shaped_model_with_masks_and_graph_distances():
         "node_mask": torch.tensor([[True] * (n - 1) + [False]]),
         "sprels": torch.randn(1, n, n, dtype=torch.float64),
     }
+    batch = {k: v.to(device) for k, v in batch.items()}
     policy = HookedPolicy(
         net,
         run=lambda m, b: m(b),
