@@ -24,6 +24,8 @@ from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, Settin
 from ..errors import ERRORS, PayloadTooLarge
 from ..service import EventFilter
 
+MAX_EVENT_ID = 2**31 - 1  # events.id is a 32-bit integer on PostgreSQL: a larger id is a 422, not a failed query
+
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ERRORS)
 
 Force = Annotated[
@@ -98,7 +100,8 @@ def list_events(
     actor: Annotated[str | None, Query(pattern=ID_PATTERN, max_length=64, description="only this key id")] = None,
     since: Annotated[datetime | None, Query(description="only events at or after this time (ISO 8601)")] = None,
     after: Annotated[
-        int | None, Query(ge=0, description="only events after this event id (to follow the trail)")
+        int | None,
+        Query(ge=0, le=MAX_EVENT_ID, description="only events after this event id (to follow the trail)"),
     ] = None,
     order: Annotated[
         Literal["oldest", "newest"], Query(description="oldest first (default) or newest first")

@@ -37,7 +37,7 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
         out = subprocess.run(
             [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {ADMIN_KEY}", "-n", str(EXAMPLES),
              "--checks", CHECKS, "--seed", "1", "--workers", "1"],
-            capture_output=True, text=True, timeout=600, cwd=tmp_path,
+            capture_output=True, text=True, timeout=max(600, 3 * EXAMPLES), cwd=tmp_path,
         )  # fmt: skip
     finally:
         server.stop()

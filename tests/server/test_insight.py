@@ -149,6 +149,13 @@ def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
     assert [e["id"] for e in newest] == [e["id"] for e in reversed(oldest)]
     bad = admin.get(f"/v1/libraries/{lib_name}/events", params={"order": "sideways"})
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "order"]
+    # an event id past what the database stores (found by the full fuzz: a 500 on SQLite at 2^70, and on
+    # PostgreSQL, whose events.id is 32-bit, past 2^31 - 1)
+    for huge in (2**31, 2**63, 2**70):
+        r = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": huge})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "after"], r.text
+    last = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": 2**31 - 1}).json()
+    assert last["items"] == [] and last["next_cursor"] is None
     page = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json()
     assert len(page["items"]) == 30 and page["next_cursor"] is None
     assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json() == page  # kept per version

@@ -119,11 +119,11 @@ def rss_kb(pid: int) -> int:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
 
 
-async def drive(urls: list[str], key: str, pids: list[int]) -> Run:
+async def drive(urls: list[str], keys: list[str], pids: list[int]) -> Run:
     run = Run()
     end = SECONDS
     await asyncio.gather(
-        *(agent(i, urls[i % len(urls)], key, run, end) for i in range(AGENTS)),
+        *(agent(i, urls[i % len(urls)], keys[i], run, end) for i in range(AGENTS)),
         checker(urls, run, end),
         rss_sampler(pids, run, end),
     )
@@ -175,8 +175,10 @@ def test_agents_under_load_see_no_errors_and_the_invariants_hold(request, tmp_pa
             for _ in range(K_MAX - 2):  # two short of the budget
                 admin.submit_asset("fleet", rng.normal(size=(LEN, DIM)), *agent_stats(rng, rng.normal(size=DIM)), 0.5)
             prefilled = admin.get_library("fleet").submissions
-            key = admin.create_key("agent", ["fleet"]).key
-            run = asyncio.run(drive([s.url for s in servers], key, [s.proc.pid for s in servers]))
+            # a key per robot, as a fleet runs (one key shared by 32 agents at full counts went over the
+            # per-key submission limit, 600 a minute, and the run counted the 429s as errors)
+            keys = [admin.create_key("agent", ["fleet"]).key for _ in range(AGENTS)]
+            run = asyncio.run(drive([s.url for s in servers], keys, [s.proc.pid for s in servers]))
             lib = admin.get_library("fleet").model_dump()
             assets = [a.model_dump() for a in admin.list_assets("fleet", limit=500).items]
             events = audit_trail(admin)
