@@ -234,9 +234,12 @@ class _Routes:
     ) -> Bridge:
         """The bridge for target statistics; never retried (the caller decides what a miss costs).
         weights: "all" (every asset's) or "support" (the assets it mixes: a far smaller answer at large K)."""
-        body: dict[str, Any] = {"mean": tensor(mean, self.encoding, 1), "std": tensor(std, self.encoding, 1)}
-        body["method"] = method
-        if weights != "all":
+        body: dict[str, Any] = {
+            "mean": tensor(mean, self.encoding, 1),
+            "std": tensor(std, self.encoding, 1),
+            "method": method,
+        }
+        if weights != "all":  # left out by default: a server from before the field still answers
             body["weights"] = weights
         return self._execute(
             Call("POST", f"/v1/libraries/{name}/bridge", json=body, parse=parse_bridge, timeout=timeout)
@@ -253,7 +256,7 @@ class _Routes:
         """Bridges for several targets on one library version, in one request (up to 64):
         targets are rows [mean; std] of an (n, 2C) array, or (mean, std) pairs. Never retried."""
         body: dict[str, Any] = {"targets": self._layers(targets), "method": method}
-        if weights != "all":
+        if weights != "all":  # as in bridge
             body["weights"] = weights
         call = Call("POST", f"/v1/libraries/{name}/bridges", json=body, parse=_parse_bridges, timeout=timeout)
         return self._execute(call)

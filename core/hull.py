@@ -268,12 +268,13 @@ class Hull:
             # The first level of codes alone, first: while it finds violators beyond doubt, the rows it leaves
             # undecided need not be decided (any violators may enter; only the last check must decide all)
             gap, unsure = screen.gaps(residual, k, ws.chosen, 2.0 / scale, level, tol, since, resolve=False)
-            certain = gap < -tol
-            certain[unsure] = False
-            if len(unsure) and not certain.any():
-                unsure = screen.refine(residual, unsure, gap, 2.0 / scale, level, tol, since)
-            elif len(unsure):
-                unsure = unsure[:0]
+            if len(unsure):
+                certain = gap < -tol
+                certain[unsure] = False
+                if certain.any():  # violators beyond doubt: the undecided rows may stay so
+                    unsure = unsure[:0]
+                else:
+                    unsure = screen.refine(residual, unsure, gap, 2.0 / scale, level, tol, since)
             if len(unsure):
                 exact = (rows[unsure].astype(np.float64) - self.shift) @ residual
                 gap[unsure] = 2.0 * exact / scale - level

@@ -281,7 +281,7 @@ def admission_refusal(row: LibraryRow, body: AssetSubmission) -> tuple[str, str]
 
 
 def _bridge_out(
-    library: Library, stats: np.ndarray, method: BridgeMethod, encoding: Encoding, weights: WeightsShown = "all"
+    library: Library, stats: np.ndarray, method: BridgeMethod, encoding: Encoding, weights: WeightsShown
 ) -> BridgeResponse:
     try:
         answer = library.bridge(stats, method, weights)
