@@ -12,8 +12,10 @@ import json
 import logging
 import sys
 import time
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -24,6 +26,7 @@ from fastapi_offline import FastAPIOffline
 from pydantic.json_schema import models_json_schema
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from assetbridge.core.bridge import warm_up
 from assetbridge.schemas import SpecMismatch
@@ -32,6 +35,7 @@ from .auth import Authenticator
 from .db import open_database
 from .errors import RateLimited, ServiceError, Unprocessable
 from .metrics import Metrics
+from .retention import Retention, Sweeper
 from .routes import assets, bridge, health, insight, keys, libraries, library_path, sharing, snapshots
 from .schema_version import ensure_schema
 from .service import LibraryService
@@ -45,7 +49,7 @@ IMPORT_SUFFIX = "/import"
 SWITCH_INTERVAL_S = 0.0005
 
 
-def _telemetry(settings: Settings) -> dict:
+def _telemetry(settings: Settings) -> dict[str, Any]:
     """FastAPI's native OpenTelemetry off unless asked for: on, FastAPI asks for the global tracer
     and meter providers on every request (environment lookups, 3% of a submission's CPU when none
     is configured). FastAPI releases before the option have no such per-request work."""
@@ -65,11 +69,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ensure_schema(db.write_engine, settings.database_url)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         counts = app.state.service.bridge_counts
         counts.start()
+        retention = Retention.of_days(settings.event_retention_days, settings.bridge_count_retention_days)
+        sweeper = Sweeper(db, retention, settings.retention_sweep_seconds)
+        sweeper.start()
         warm_up()  # the compiled bridge loops, loaded before the first request rather than in it
         yield
+        sweeper.stop()
         counts.stop()
         db.dispose()
 
@@ -133,7 +141,7 @@ def _mount_console(app: FastAPI) -> None:
     app.mount("/console", StaticFiles(directory=CONSOLE, html=True), name="console")
 
 
-def _openapi(app: FastAPI) -> dict:
+def _openapi(app: FastAPI) -> dict[str, Any]:
     """FastAPI's document plus the request bodies the bridge routes parse themselves, as named
     components (every reused schema is a component: tests/server/test_openapi.py)."""
     if app.openapi_schema is None:
@@ -225,10 +233,10 @@ class SubmissionGate:
     """429 for a submission from a key this process already refused, before its body is read:
     a flooding agent costs a header lookup, not a JSON parse and a transaction."""
 
-    def __init__(self, app) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         refusal = self._refusal(scope)
         if refusal is None:
             return await self.app(scope, receive, send)
@@ -236,7 +244,7 @@ class SubmissionGate:
         await _send_error(send, 429, detail, retry_after=wait)
 
     @staticmethod
-    def _refusal(scope) -> tuple[str, int] | None:
+    def _refusal(scope: Scope) -> tuple[str, int] | None:
         if scope["type"] != "http" or scope["method"] != "POST":
             return None
         match = _SUBMIT_PATH.match(scope["path"])
@@ -267,18 +275,18 @@ class DeadlineMiddleware:
     Its outcome is unknown to the caller: writes that may be retried carry an Idempotency-Key.
     """
 
-    def __init__(self, app, seconds: float, retry_after: int) -> None:
+    def __init__(self, app: ASGIApp, seconds: float, retry_after: int) -> None:
         self.app = app
         self.seconds = seconds
         self.retry_after = retry_after
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         path = scope["path"] if scope["type"] == "http" else ""
         if not (path.startswith("/v1/") or path == "/readyz") or path.endswith(IMPORT_SUFFIX):
             return await self.app(scope, receive, send)  # imports stream large bodies: their own limits
         state = {"started": False, "late": False}
 
-        async def tracked_send(message):
+        async def tracked_send(message: Message) -> None:
             if state["late"]:
                 return
             state["started"] = True
@@ -298,7 +306,7 @@ class DeadlineMiddleware:
         )
 
 
-def _drop_result(task: asyncio.Future) -> None:
+def _drop_result(task: asyncio.Future[None]) -> None:
     if not task.cancelled() and task.exception() is not None:
         log.info("a request answered 503 at its deadline later failed: %r", task.exception())
 
@@ -309,11 +317,11 @@ class BodyLimitMiddleware:
     Imports have their own, larger limit (enforced by that route).
     """
 
-    def __init__(self, app, limit: int) -> None:
+    def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app = app
         self.limit = limit
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"].endswith(IMPORT_SUFFIX):
             return await self.app(scope, receive, send)
         declared = dict(scope["headers"]).get(b"content-length")
@@ -322,7 +330,7 @@ class BodyLimitMiddleware:
         seen = 0
         refused = False
 
-        async def limited_receive():
+        async def limited_receive() -> Message:
             nonlocal seen, refused
             if refused:
                 return {"type": "http.disconnect"}
@@ -336,18 +344,18 @@ class BodyLimitMiddleware:
                     return {"type": "http.disconnect"}
             return message
 
-        async def guarded_send(message):
+        async def guarded_send(message: Message) -> None:
             if not refused:
                 await send(message)
 
         await self.app(scope, limited_receive, guarded_send)
 
 
-async def _too_large(send, limit: int) -> None:
+async def _too_large(send: Send, limit: int) -> None:
     await _send_error(send, 413, f"request body exceeds the limit of {limit} bytes")
 
 
-async def _send_error(send, status: int, detail: str, retry_after: int | None = None) -> None:
+async def _send_error(send: Send, status: int, detail: str, retry_after: int | None = None) -> None:
     """A {"detail": ...} answer sent straight from a middleware (the app never sees the request)."""
     body = json.dumps({"detail": detail}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
@@ -369,10 +377,10 @@ class DocsPolicyMiddleware:
     """Content-Security-Policy headers: the console's strict one on /console, the docs' on /docs
     and /redoc (and their static files); nosniff on both."""
 
-    def __init__(self, app) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         path = scope.get("path", "") if scope["type"] == "http" else ""
         if path.startswith("/console"):
             policy = CONSOLE_POLICY
@@ -381,7 +389,7 @@ class DocsPolicyMiddleware:
         else:
             return await self.app(scope, receive, send)
 
-        async def with_policy(message):
+        async def with_policy(message: Message) -> None:
             if message["type"] == "http.response.start":
                 extra = [(b"content-security-policy", policy), (b"x-content-type-options", b"nosniff")]
                 message = {**message, "headers": [*message.get("headers", []), *extra]}
@@ -393,17 +401,17 @@ class DocsPolicyMiddleware:
 class MetricsMiddleware:
     """Counts requests by route template and status, and times them."""
 
-    def __init__(self, app, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
         self.metrics = metrics
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         start = time.perf_counter()
         status = 500
 
-        async def recording_send(message):
+        async def recording_send(message: Message) -> None:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]

@@ -17,9 +17,10 @@ import hmac
 import secrets
 import threading
 import time
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 from functools import cache
-from typing import Literal
+from typing import Literal, cast
 
 from pydantic import BaseModel
 from sqlalchemy import select
@@ -27,6 +28,7 @@ from sqlalchemy.orm import Session
 
 from assetbridge.schemas import NAMES_LIBRARY, Role
 
+from .db import Database
 from .errors import Forbidden, Unauthorized
 from .models import ApiKeyRow
 
@@ -52,7 +54,7 @@ class Principal:
             where = f" on library {library!r}" if library else ""
             raise Forbidden(f"key {self.key_id!r} (role {self.role}) may not {action}{where}")
 
-    def require_each(self, action: Action, libraries) -> None:
+    def require_each(self, action: Action, libraries: Iterable[str]) -> None:
         """require() on every library a request names (a path and body fields alike)."""
         for library in libraries:
             self.require(action, library)
@@ -63,7 +65,7 @@ class Principal:
         if body is not None:
             self.require_each(action, libraries_named(body))
 
-    def covers(self, role: Role, libraries) -> bool:
+    def covers(self, role: Role, libraries: Collection[str] | None) -> bool:
         """A key with this role and scope has no right this principal lacks: an agent never
         covers an admin, and a scoped principal covers only keys scoped within its own
         libraries (never an unscoped one)."""
@@ -73,7 +75,7 @@ class Principal:
             return True
         return libraries is not None and set(libraries) <= self.libraries
 
-    def require_covers(self, role: Role, libraries) -> None:
+    def require_covers(self, role: Role, libraries: Collection[str] | None) -> None:
         if not self.covers(role, libraries):
             scope = "every library" if libraries is None else f"libraries {sorted(libraries)}"
             raise Forbidden(
@@ -113,7 +115,7 @@ class Authenticator:
     process's cache at once, other processes within `ttl`.
     """
 
-    def __init__(self, db, env_admin_key: str | None, ttl: float = 2.0) -> None:
+    def __init__(self, db: Database, env_admin_key: str | None, ttl: float = 2.0) -> None:
         self.db = db
         self._env_digest = hash_key(env_admin_key) if env_admin_key else None
         self.ttl = ttl
@@ -153,7 +155,7 @@ class Authenticator:
             row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == digest)).first()
         if row is None or not hmac.compare_digest(row.key_hash, digest):
             raise Unauthorized("unknown or revoked API key")
-        principal = Principal(row.id, row.role, None if row.libraries is None else frozenset(row.libraries))  # type: ignore[arg-type]
+        principal = Principal(row.id, cast(Role, row.role), None if row.libraries is None else frozenset(row.libraries))
         if self.ttl > 0:
             with self._lock:
                 if len(self._cache) > 10_000:
@@ -166,7 +168,7 @@ class Authenticator:
             self._cache.clear()
 
 
-def _marked(schema) -> bool:
+def _marked(schema: object) -> bool:
     if isinstance(schema, dict):
         return bool(schema.get(NAMES_LIBRARY)) or any(_marked(v) for k, v in schema.items() if k != "$defs")
     if isinstance(schema, list):

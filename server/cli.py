@@ -10,8 +10,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from typing import TYPE_CHECKING, Any
 
 DEFAULT_DATABASE = "sqlite:///./assetbridge.db"
+
+if TYPE_CHECKING:
+    from .settings import Settings
 
 try:  # the fleet commands need httpx (the [cli] extra); without it the others still work
     from assetbridge.client import cli as fleet
@@ -110,13 +114,14 @@ def _remote_options(parser: argparse.ArgumentParser) -> None:
 def _snapshots(args: argparse.Namespace) -> int:
     if fleet is None:
         return _needs_cli()
-    from assetbridge.client.remotes import Remote
+    from assetbridge.client.remotes import Remote, Remotes
 
-    def command(args: argparse.Namespace):
-        ref = fleet.Remotes().library(args.library)
+    def command(args: argparse.Namespace) -> tuple[str, Any]:
+        ref = Remotes().library(args.library)
         remote = ref.remote
         if args.server or args.key:  # the older flags name the server directly
             remote = Remote("given", args.server or remote.url)
+        out: object
         with fleet.client_for(remote, key=args.key) as client:
             if args.snapshots_command == "create":
                 out = client.create_snapshot(ref.library)
@@ -142,7 +147,7 @@ def _database_url(args: argparse.Namespace) -> str:
     return args.database_url or os.environ.get("ASSETBRIDGE_DATABASE_URL") or DEFAULT_DATABASE
 
 
-def _settings(args: argparse.Namespace):
+def _settings(args: argparse.Namespace) -> Settings:
     from .settings import Settings
 
     return Settings(database_url=_database_url(args))

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, Connection, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings
@@ -62,7 +62,7 @@ class Database:
             self.write_engine.dispose()
 
 
-def _timeouts(settings: Settings, url) -> dict:
+def _timeouts(settings: Settings, url: URL) -> dict[str, str]:
     """Server-side bounds on a statement and on waiting for a lock: a slow or locked database
     answers an error (503) instead of holding a request. Added to the URL's own `options`."""
     ms = settings.db_statement_timeout_ms
@@ -99,7 +99,7 @@ def open_database(settings: Settings) -> Database:
     )
 
 
-def _use_wal(cursor, patience: float) -> None:
+def _use_wal(cursor: sqlite3.Cursor, patience: float) -> None:
     """Put the database in WAL mode (kept in the file: only a new database needs it). Switching needs
     the file to itself, and SQLite answers "database is locked" at once, without waiting, while other
     connections open a new file at the same moment (workers starting together), so it is retried for
@@ -124,7 +124,7 @@ def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
     )
 
     @event.listens_for(engine, "connect")
-    def _on_connect(dbapi_connection, _record):
+    def _on_connect(dbapi_connection: sqlite3.Connection, _record: object) -> None:
         # Let SQLAlchemy, not pysqlite, decide when transactions begin.
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
@@ -135,7 +135,7 @@ def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
         cursor.close()
 
     @event.listens_for(engine, "begin")
-    def _on_begin(conn):
+    def _on_begin(conn: Connection) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
     return engine

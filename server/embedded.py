@@ -59,7 +59,14 @@ class ThreadServer:
     def stop(self) -> None:
         if self._server is not None:
             self._server.should_exit = True
-            self._thread.join(timeout=10)
+            if self._thread is not None:
+                self._thread.join(timeout=10)
+
+
+class LoggedProcess(subprocess.Popen[bytes]):
+    """A server child process and the file its output goes to."""
+
+    log_path: Path
 
 
 @contextmanager
@@ -78,11 +85,11 @@ def spawn_server(
     admin_key: str | None = None,
     workers: int = 1,
     timeout: float = 30,
-    log_path: str | os.PathLike | None = None,
+    log_path: str | os.PathLike[str] | None = None,
     log_level: str = "warning",
     env: dict[str, str] | None = None,
     access_log: bool = False,
-) -> subprocess.Popen:
+) -> LoggedProcess:
     """`assetbridge serve` as a child process; returns once /healthz answers.
 
     Its output goes to log_path (a new temporary file if None; `proc.log_path` says
@@ -96,13 +103,13 @@ def spawn_server(
         os.close(handle)
     command = [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(port), "--workers", str(workers)]
     with open(log_path, "ab") as log:
-        proc = subprocess.Popen(
+        proc = LoggedProcess(
             [*command, "--log-level", log_level, *(["--access-log"] if access_log else [])],
             env=child_env,
             stdout=log,
             stderr=subprocess.STDOUT,
         )
-    proc.log_path = Path(log_path)
+    proc.log_path = Path(log_path)  # where its output goes
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -116,7 +123,7 @@ def spawn_server(
     raise RuntimeError(f"the server did not become healthy in {timeout:.0f} s")
 
 
-def stop_process(proc: subprocess.Popen | None, timeout: float = 10) -> None:
+def stop_process(proc: subprocess.Popen[bytes] | None, timeout: float = 10) -> None:
     if proc is not None and proc.poll() is None:
         proc.terminate()
         try:

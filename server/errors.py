@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class ServiceError(Exception):
     status = 400
@@ -56,7 +58,7 @@ class Unprocessable(ServiceError):
         self.kind = kind
 
 
-def documented(*statuses: int) -> dict[int | str, dict]:
+def documented(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses` entries for error statuses, all with the {"detail": ...} body."""
     from assetbridge.schemas import ErrorBody
 

@@ -25,7 +25,7 @@ class Ticket:
 
     __slots__ = ("payload", "_result", "_error", "_settled", "_waiter")
 
-    def __init__(self, payload: Any, waiter: asyncio.Future | None = None) -> None:
+    def __init__(self, payload: Any, waiter: asyncio.Future[Any] | None = None) -> None:
         self.payload = payload
         self._result: Any = None
         self._error: BaseException | None = None
@@ -68,7 +68,7 @@ class GroupCommit:
         self.apply = apply
         self.max_batch = max_batch
         self._queues: dict[tuple[int, str], deque[Ticket]] = {}  # present exactly while its drain runs
-        self._drains: set[asyncio.Task] = set()  # strong references: the loop keeps only weak ones
+        self._drains: set[asyncio.Task[None]] = set()  # strong references: the loop keeps only weak ones
         self.batches = 0  # how many batches were applied, and how many items (tests, benchmarks)
         self.items = 0
 

@@ -28,6 +28,7 @@ from assetbridge.schemas import (
     ActivityBucket,
     AssetDetail,
     AssetMap,
+    AssetOut,
     EventOut,
     MapPoint,
     Neighbour,
@@ -36,7 +37,8 @@ from assetbridge.schemas.insight import MAP_DISTANCES_MAX_K, MAX_BUCKETS
 
 from .db import Database
 from .errors import Unprocessable
-from .models import BridgeCountRow, EventRow
+from .models import AssetRow, BridgeCountRow, EventRow
+from .periodic import Periodic
 from .storage import Summary
 
 log = logging.getLogger("assetbridge.server")
@@ -159,11 +161,13 @@ def event_out(row: EventRow) -> EventOut:
         kind=row.kind,
         actor=row.actor,
         detail=row.detail,
-        created_at=row.created_at,  # type: ignore[arg-type]
+        created_at=row.created_at,
     )
 
 
-def asset_detail(session: Session, name: str, library: Summary, row, asset_out, count: int) -> AssetDetail:
+def asset_detail(
+    session: Session, name: str, library: Summary, row: AssetRow, asset_out: AssetOut, count: int
+) -> AssetDetail:
     found, source_w2 = neighbours(library, row.id, count)
     return AssetDetail(
         asset=asset_out,
@@ -231,8 +235,9 @@ class BridgeCounter:
         self.every = every
         self._counts: dict[tuple[str, int], int] = defaultdict(int)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._flushing = Periodic(
+            "assetbridge-bridge-counts", every, self.flush, "bridge counts not stored (%s); kept for the next try"
+        )
 
     def count(self, library: str, n: int = 1) -> None:
         minute = int(time.time()) // 60 * 60
@@ -261,7 +266,7 @@ class BridgeCounter:
             if dialect == "postgresql":
                 from sqlalchemy.dialects.postgresql import insert
             else:
-                from sqlalchemy.dialects.sqlite import insert
+                from sqlalchemy.dialects.sqlite import insert  # type: ignore[assignment]  # the same upsert, typed apart
             statement = insert(BridgeCountRow).values(library=library, minute=minute, bridges=n)
             statement = statement.on_conflict_do_update(
                 index_elements=["library", "minute"],
@@ -276,20 +281,10 @@ class BridgeCounter:
             row.bridges += n
 
     def start(self) -> None:
-        def loop() -> None:
-            while not self._stop.wait(self.every):
-                try:
-                    self.flush()
-                except Exception as exc:  # logged, retried on the next round
-                    log.warning("bridge counts not stored (%s); kept for the next try", exc.__class__.__name__)
-
-        self._thread = threading.Thread(target=loop, name="assetbridge-bridge-counts", daemon=True)
-        self._thread.start()
+        self._flushing.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        self._flushing.stop()
         try:
             self.flush()
         except Exception as exc:

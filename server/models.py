@@ -8,6 +8,7 @@ its asset rows.
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 from sqlalchemy import (
@@ -23,23 +24,28 @@ from sqlalchemy import (
     String,
     UniqueConstraint,
 )
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, object_session
 from sqlalchemy.types import TypeDecorator
 
 from assetbridge.core import Asset, LibrarySpec
+
+# ids of tables that gain a row per submission: 64-bit on PostgreSQL (migration 0005); on SQLite an
+# INTEGER PRIMARY KEY is already 64-bit, and only that exact type is its auto-incrementing rowid
+WIDE_ID = BigInteger().with_variant(Integer(), "sqlite")
 
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
-class UTCDateTime(TypeDecorator):
+class UTCDateTime(TypeDecorator[datetime]):
     """Timezone-aware UTC on every backend (SQLite hands back naive values)."""
 
     impl = DateTime(timezone=True)
     cache_ok = True
 
-    def process_result_value(self, value, dialect):
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is not None and value.tzinfo is None:
             return value.replace(tzinfo=UTC)
         return value
@@ -66,7 +72,7 @@ class LibraryRow(Base):
     next_seq: Mapped[int] = mapped_column(BigInteger, default=1)
     source_stats: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     source_layers: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    admission: Mapped[dict | None] = mapped_column(JSON, nullable=True)  # schemas.Admission, null: all off
+    admission: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # schemas.Admission, null: all off
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -75,7 +81,7 @@ class LibraryRow(Base):
 
     def source_matrix(self) -> np.ndarray | None:
         """(M, 2C) float32 or None."""
-        if self.source_stats is None:
+        if self.source_stats is None or self.source_layers is None:
             return None
         return np.frombuffer(self.source_stats, dtype="<f4").reshape(self.source_layers, 2 * self.dim).copy()
 
@@ -140,11 +146,11 @@ class IdempotencyRow(Base):
     __tablename__ = "idempotency_keys"
     __table_args__ = (UniqueConstraint("library_id", "key"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(WIDE_ID, primary_key=True, autoincrement=True)
     library_id: Mapped[int] = mapped_column(ForeignKey("libraries.id", ondelete="CASCADE"))
     key: Mapped[str] = mapped_column(String(256))
     request_hash: Mapped[str] = mapped_column(String(64))
-    response: Mapped[dict] = mapped_column(JSON)
+    response: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -154,7 +160,7 @@ class ApiKeyRow(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)
     role: Mapped[str] = mapped_column(String(16))
-    libraries: Mapped[list | None] = mapped_column(JSON, nullable=True)
+    libraries: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -168,11 +174,11 @@ class EventRow(Base):
         Index("ix_events_library_asset", "library", "asset_id"),  # an asset's history (the console)
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(WIDE_ID, primary_key=True, autoincrement=True)
     library: Mapped[str] = mapped_column(String(64))
     kind: Mapped[str] = mapped_column(String(32))
     actor: Mapped[str] = mapped_column(String(64))
-    detail: Mapped[dict] = mapped_column(JSON)
+    detail: Mapped[dict[str, Any]] = mapped_column(JSON)
     asset_id: Mapped[str | None] = mapped_column(String(64), nullable=True)  # detail's asset_id, indexed
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -217,8 +223,8 @@ class SnapshotRow(Base):
     size: Mapped[int] = mapped_column(Integer)
     reason: Mapped[str] = mapped_column(String(32))  # manual, or before_merge / before_import / ...
     actor: Mapped[str] = mapped_column(String(64))
-    settings: Mapped[dict] = mapped_column(JSON)  # k_max, lam, tau, merge_rule, admission
-    contributors: Mapped[dict] = mapped_column(JSON)  # asset id -> [contributor key, mixed]
+    settings: Mapped[dict[str, Any]] = mapped_column(JSON)  # k_max, lam, tau, merge_rule, admission
+    contributors: Mapped[dict[str, Any]] = mapped_column(JSON)  # asset id -> [contributor key, mixed]
     data: Mapped[bytes] = mapped_column(LargeBinary)  # schemas.library_file encoding
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 

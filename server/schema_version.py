@@ -13,7 +13,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, inspect, text
+from sqlalchemy import Connection, Engine, inspect, text
 
 import assetbridge.migrations as migrations_package
 
@@ -32,7 +32,10 @@ def alembic_config(url: str) -> Config:
 
 
 def head_revision() -> str:
-    return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+    head = ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+    if head is None:  # the package ships its migrations: only a broken install has none
+        raise RuntimeError("assetbridge's migrations are missing from this install")
+    return head
 
 
 def current_revision(engine: Engine) -> str | None:
@@ -48,7 +51,7 @@ def upgrade(engine: Engine, url: str) -> str:
     return head_revision()
 
 
-def _upgrade(conn, url: str) -> None:
+def _upgrade(conn: Connection, url: str) -> None:
     config = alembic_config(url)
     config.attributes["connection"] = conn
     command.upgrade(config, "head")
@@ -83,7 +86,7 @@ def ensure_schema(engine: Engine, url: str, *, migrate_empty: bool = True) -> st
     )
 
 
-def _lock(conn) -> None:
+def _lock(conn: Connection) -> None:
     if conn.dialect.name == "postgresql":
         conn.execute(text("select pg_advisory_xact_lock(:k)"), {"k": _ADVISORY_LOCK})
 

@@ -16,8 +16,10 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 from sqlalchemy import Select, delete, event, func, insert, select, text
@@ -86,6 +88,8 @@ from .models import (
     utcnow,
 )
 
+V = TypeVar("V")  # what a Kept holds
+
 
 @dataclass
 class Submission:
@@ -102,7 +106,7 @@ class HeldStats:
     version: what the budget rule reads. Kept between group commits, so that a submission to a
     large library costs O(C) to record instead of a read of all K assets' statistics."""
 
-    def __init__(self, key: tuple, ids: list[str], matrix: np.ndarray) -> None:
+    def __init__(self, key: tuple[datetime, int], ids: list[str], matrix: np.ndarray) -> None:
         self.key = key  # (created_at, version) of the library row it matches
         self.ids = ids
         self._rows = matrix
@@ -129,13 +133,13 @@ class _Batch:
     spec: LibrarySpec
     held: HeldStats
     stored: dict[str, IdempotencyRow]  # the batch's idempotency keys already stored
-    answered: dict[str, tuple[str, dict]] = field(default_factory=dict)  # key -> (request hash, answer) here
-    windows: dict[str, list] = field(default_factory=dict)  # agent key -> [count, oldest] of its rate window
+    answered: dict[str, tuple[str, dict[str, Any]]] = field(default_factory=dict)  # key -> (request hash, answer) here
+    windows: dict[str, list[Any]] = field(default_factory=dict)  # agent key -> [count, oldest] of its rate window
     added: dict[str, AssetRow] = field(default_factory=dict)  # new rows, kept out of the session for one INSERT
     changes: list[tuple[int | None, Asset]] = field(default_factory=list)  # (None: added | merged into k, asset)
-    events: list[dict] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
 
-    def event(self, row: LibraryRow, kind: str, actor: Principal, now: datetime, **detail) -> None:
+    def event(self, row: LibraryRow, kind: str, actor: Principal, now: datetime, **detail: Any) -> None:
         self.events.append(
             {
                 "library": row.name,
@@ -155,23 +159,23 @@ class _Batch:
 HELD_LIBRARIES = 8  # libraries whose statistics a process keeps between group commits (K x 2C float32 each)
 
 
-class Kept:
+class Kept(Generic[V]):
     """A few values by key, least recently used dropped first, safe across threads. The console's
     views key them by (library id, version, ...): what one version of a library holds never changes."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
-        self._items: OrderedDict = OrderedDict()
+        self._items: OrderedDict[Hashable, V] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key):
+    def get(self, key: Hashable) -> V | None:
         with self._lock:
             value = self._items.get(key)
             if value is not None:
                 self._items.move_to_end(key)
             return value
 
-    def put(self, key, value) -> None:
+    def put(self, key: Hashable, value: V) -> None:
         with self._lock:
             self._items[key] = value
             while len(self._items) > self.capacity:
@@ -212,7 +216,7 @@ class BridgeCache:
             if len(self._confirmed) > 4 * self.capacity:
                 self._confirmed.clear()
 
-    def forget(self, names) -> None:
+    def forget(self, names: Iterable[str]) -> None:
         with self._lock:
             for name in names:
                 self._confirmed.pop(name, None)
@@ -233,7 +237,7 @@ class BridgeCache:
                 self._items.popitem(last=False)
 
 
-def forget_committed(cache: BridgeCache):
+def forget_committed(cache: BridgeCache) -> Callable[[Session], None]:
     """A session hook: after a commit, the libraries whose version it moved (LibraryRow.touch) or
     that it deleted are no longer fresh in this process's bridge cache."""
 
@@ -304,7 +308,13 @@ def library_out(row: LibraryRow, size: int) -> LibraryOut:
 
 
 def _insert_asset(
-    session: Session, row: LibraryRow, asset: Asset, keep_id: bool, contributor: str | None, mixed: bool, now
+    session: Session,
+    row: LibraryRow,
+    asset: Asset,
+    keep_id: bool,
+    contributor: str | None,
+    mixed: bool,
+    now: datetime,
 ) -> AssetRow:
     """A new asset row at the end of the library (its id kept if asked and free). The caller holds the lock."""
     asset_id = asset.id if keep_id and session.get(AssetRow, asset.id) is None else new_asset_id()
@@ -313,7 +323,9 @@ def _insert_asset(
     return added
 
 
-def _asset_row(row: LibraryRow, asset: Asset, asset_id: str, contributor: str | None, mixed: bool, now) -> AssetRow:
+def _asset_row(
+    row: LibraryRow, asset: Asset, asset_id: str, contributor: str | None, mixed: bool, now: datetime
+) -> AssetRow:
     """The row of a new asset at the end of the library (not yet added to the session)."""
     added = AssetRow(
         id=asset_id,
@@ -339,7 +351,7 @@ def snapshot_out(snap: SnapshotRow, library: str) -> SnapshotOut:
         version=snap.version,
         size=snap.size,
         submissions=snap.submissions,
-        reason=snap.reason,  # type: ignore[arg-type]
+        reason=snap.reason,
         actor=snap.actor,
         created_at=snap.created_at,
     )
@@ -371,7 +383,7 @@ def submission_hash(body: AssetSubmission) -> str:
     return digest.hexdigest()
 
 
-def _exported_source(provenance: dict) -> tuple[str, str, int] | None:
+def _exported_source(provenance: dict[str, Any]) -> tuple[str, str, int] | None:
     """(deployment, library, version) a file was exported from, when its provenance names all three."""
     deployment, library, version = (
         _text(provenance.get("deployment")),
@@ -381,11 +393,11 @@ def _exported_source(provenance: dict) -> tuple[str, str, int] | None:
     return (deployment, library, version) if deployment and library and version is not None else None
 
 
-def _text(value) -> str | None:
+def _text(value: object) -> str | None:
     return None if value is None else str(value)[:64]
 
 
-def _integer(value) -> int | None:
+def _integer(value: Any) -> int | None:
     try:
         return int(value)
     except (TypeError, ValueError):
@@ -401,13 +413,13 @@ def _hash(kind: str, payload: bytes) -> str:
 class EventFilter:
     """Which events of a library to list (GET .../events): None is no filter."""
 
-    kinds: list[str] | None = None
+    kinds: Sequence[str] | None = None
     actor: str | None = None
     since: datetime | None = None
     after: int | None = None  # an event id
     newest_first: bool = False
 
-    def apply(self, query: Select) -> Select:
+    def apply(self, query: Select[EventRow]) -> Select[EventRow]:
         if self.kinds:
             query = query.where(EventRow.kind.in_(self.kinds))
         if self.actor is not None:
@@ -448,7 +460,9 @@ class LibraryService:
         self._loading_lock = threading.Lock()
         # the console's views, per library version: (id, version, distances) -> AssetMap,
         # (id, version, cursor, limit) -> asset page JSON, (id, version) -> storage.Summary
-        self._maps, self._pages, self._summaries = Kept(16), Kept(32), Kept(4)
+        self._maps: Kept[AssetMap] = Kept(16)
+        self._pages: Kept[bytes] = Kept(32)
+        self._summaries: Kept[storage.Summary] = Kept(4)
 
     def deployment_id(self) -> str:
         """This deployment's stable id: made once (the first worker to ask wins), then read."""
@@ -468,7 +482,7 @@ class LibraryService:
 
     # ---- idempotency -------------------------------------------------------------
 
-    def _replay(self, session: Session, row: LibraryRow, key: str | None, request_hash: str) -> dict | None:
+    def _replay(self, session: Session, row: LibraryRow, key: str | None, request_hash: str) -> dict[str, Any] | None:
         """The stored answer for this Idempotency-Key, None if the key is new or its answer expired;
         422 if it came with another body. Every keyed write first sweeps the library's expired answers."""
         if not key:
@@ -493,7 +507,9 @@ class LibraryService:
         )
 
     @staticmethod
-    def _remember(session: Session, row: LibraryRow, key: str | None, request_hash: str, response: dict) -> None:
+    def _remember(
+        session: Session, row: LibraryRow, key: str | None, request_hash: str, response: dict[str, Any]
+    ) -> None:
         if key:
             session.add(
                 IdempotencyRow(
@@ -597,7 +613,7 @@ class LibraryService:
             session.info.setdefault("changed_libraries", set()).add(name)
             session.delete(row)
 
-    def put_source_stats(self, name: str, body: SourceStats, actor: Principal) -> dict:
+    def put_source_stats(self, name: str, body: SourceStats, actor: Principal) -> dict[str, Any]:
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             body.check_spec(row.spec())
@@ -609,7 +625,7 @@ class LibraryService:
             )
             return {"layers": matrix.shape[0], "library_version": row.version}
 
-    def get_source_stats(self, name: str, encoding: Encoding) -> dict:
+    def get_source_stats(self, name: str, encoding: Encoding) -> dict[str, Any]:
         with self.db.read() as session:
             row = storage.get_library(session, name)
             matrix = row.source_matrix()
@@ -627,7 +643,7 @@ class LibraryService:
 
     def submit(
         self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
-    ) -> tuple[dict, str | None]:
+    ) -> tuple[dict[str, Any], str | None]:
         """Returns (response JSON, action or None for a replay): one submission in its own transaction.
         The HTTP route goes through submit_async, which commits concurrent submissions together."""
         ticket = Ticket(self._submission(name, body, idempotency_key, actor))
@@ -636,7 +652,7 @@ class LibraryService:
 
     async def submit_async(
         self, name: str, body: AssetSubmission, idempotency_key: str | None, actor: Principal
-    ) -> tuple[dict, str | None]:
+    ) -> tuple[dict[str, Any], str | None]:
         """submit, group-committed: concurrent submissions to one library are applied together, in
         one transaction under the library's lock (`_commit_submissions`); each is decided as if it
         came alone, in the order they queued, and answered only after the commit that holds it."""
@@ -668,14 +684,16 @@ class LibraryService:
             else:
                 ticket.resolve(outcome)
 
-    def _apply_submissions(self, name: str, items: list[Submission]) -> list[tuple[dict, str | None] | Exception]:
+    def _apply_submissions(
+        self, name: str, items: list[Submission]
+    ) -> list[tuple[dict[str, Any], str | None] | Exception]:
         """Each submission's answer, or the error it gets; all written by one commit.
 
         The decisions and events are those of one submission at a time (core.budget.merge_target,
         core.library.merge_into; tests/server/test_parity.py): the statistics come from memory
         (HeldStats) or one read, the idempotency keys from one query, the
         rate windows from one query per key, and the new assets and events go in one INSERT each."""
-        outcomes: list[tuple[dict, str | None] | Exception] = []
+        outcomes: list[tuple[dict[str, Any], str | None] | Exception] = []
         with self.db.write() as session:
             row = storage.get_library(session, name, lock=True)
             before = row.version
@@ -704,7 +722,9 @@ class LibraryService:
         self._carry_into_cache(row.id, before, row.version, batch.changes)
         return outcomes
 
-    def _carry_into_cache(self, library_id: int, before: int, after: int, changes: list) -> None:
+    def _carry_into_cache(
+        self, library_id: int, before: int, after: int, changes: list[tuple[int | None, Asset]]
+    ) -> None:
         """This process's committed submissions, applied to its cached library (a copy, see
         core.Library.applied), so the next bridge needs no reload: a K = 4,096 library is 72 MB."""
         cached = self.cache.get(library_id, before)
@@ -713,7 +733,7 @@ class LibraryService:
 
     def _apply_one(
         self, session: Session, row: LibraryRow, batch: _Batch, item: Submission
-    ) -> tuple[dict, str | None] | Exception:
+    ) -> tuple[dict[str, Any], str | None] | Exception:
         body, actor, key = item.body, item.actor, item.idempotency_key
         body.check_spec(batch.spec)
         if key:
@@ -766,7 +786,7 @@ class LibraryService:
         return response, action
 
     @staticmethod
-    def _batched_replay(batch: _Batch, key: str, request_hash: str) -> dict | None:
+    def _batched_replay(batch: _Batch, key: str, request_hash: str) -> dict[str, Any] | None:
         """_replay for a submission in a batch: the keys stored before it, and those answered earlier in it."""
         if key in batch.answered:
             stored_hash, response = batch.answered[key]
@@ -822,7 +842,7 @@ class LibraryService:
                 retry_after=wait,
             )
 
-    def _check_rate(self, session: Session, row: LibraryRow, actor: Principal, windows: dict[str, list]) -> None:
+    def _check_rate(self, session: Session, row: LibraryRow, actor: Principal, windows: dict[str, list[Any]]) -> None:
         """429 once this key's submissions to this library (refused ones included) in the last
         minute reach the limit; Retry-After is when the oldest of them leaves the window.
         windows holds each key's [count, oldest] for the batch: read once, then counted in memory."""
@@ -1058,7 +1078,7 @@ class LibraryService:
 
     def import_file(
         self, name: str, data: bytes, actor: Principal, idempotency_key: str | None = None, force: bool = False
-    ) -> tuple[dict, bool]:
+    ) -> tuple[dict[str, Any], bool]:
         """Absorb a library file once. Returns (MergeResult JSON, replayed).
 
         The same Idempotency-Key with the same file replays the first answer; a file this
@@ -1125,7 +1145,7 @@ class LibraryService:
 
     def merge(
         self, name: str, sources: list[str], actor: Principal, idempotency_key: str | None = None
-    ) -> tuple[dict, bool]:
+    ) -> tuple[dict[str, Any], bool]:
         """Absorb the sources' assets. Returns (MergeResult JSON, replayed); the same Idempotency-Key
         with the same sources replays the first answer instead of merging twice."""
         unique = list(dict.fromkeys(sources))
@@ -1174,7 +1194,7 @@ class LibraryService:
         size = len(stored)
         taken = storage.taken_asset_ids(session, [a.id for a in incoming])
         added_here: dict[str, AssetRow] = {}  # new rows, kept out of the session until the bulk insert
-        events: list[dict] = []
+        events: list[dict[str, Any]] = []
         rule = row.spec().merge_rule
         tally = {"added": 0, "merged": 0}
         with session.no_autoflush:
@@ -1431,4 +1451,4 @@ class LibraryService:
 
 
 def key_out(row: ApiKeyRow) -> KeyOut:
-    return KeyOut(id=row.id, role=row.role, libraries=row.libraries, created_at=row.created_at)  # type: ignore[arg-type]
+    return KeyOut(id=row.id, role=row.role, libraries=row.libraries, created_at=row.created_at)

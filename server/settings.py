@@ -59,6 +59,22 @@ class Settings(BaseSettings):
         description="FastAPI's native OpenTelemetry spans and metrics (needs a provider configured in the process); "
         "off, the server asks no tracer or meter provider per request (the Prometheus /metrics are always on)",
     )
+    event_retention_days: float = Field(
+        0,
+        ge=0,
+        description="events (the audit trail, a row per submission) older than this many days are deleted (see "
+        "retention_sweep_seconds); an asset's provenance and a key's contributions then show only the events kept. "
+        "0: kept for ever",
+    )
+    bridge_count_retention_days: float = Field(
+        90,
+        ge=0,
+        description="the console's bridge counts (a row per library and minute) older than this many days are "
+        "deleted (see retention_sweep_seconds); 0: kept for ever",
+    )
+    retention_sweep_seconds: float = Field(
+        3600.0, ge=1, description="how often each worker deletes the events and bridge counts past their retention"
+    )
     snapshot_retention: int = Field(
         10,
         ge=0,

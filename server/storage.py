@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import binascii
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine, Select, delete, func, select
@@ -15,6 +16,8 @@ from assetbridge.core import Library
 
 from .errors import BadRequest, NotFound
 from .models import AssetRow, EventRow, IdempotencyRow, LibraryRow, utcnow
+
+T = TypeVar("T")  # a page's row type
 
 
 def get_library(session: Session, name: str, *, lock: bool = False) -> LibraryRow:
@@ -105,7 +108,7 @@ class Summary:
 
 def summary(session: Session, row: LibraryRow) -> Summary:
     query = (
-        select(AssetRow.id, AssetRow.stats, AssetRow.count, AssetRow.uncertainty, AssetRow.agent_id)
+        select(AssetRow.id, AssetRow.stats, AssetRow.count.label("uses"), AssetRow.uncertainty, AssetRow.agent_id)
         .where(AssetRow.library_id == row.id)
         .order_by(AssetRow.seq)
     )
@@ -115,7 +118,7 @@ def summary(session: Session, row: LibraryRow) -> Summary:
         version=row.version,
         ids=[r.id for r in found],
         stats=stats,
-        counts=[r.count for r in found],
+        counts=[r.uses for r in found],  # not r.count: a row is a tuple, whose count() is a method
         uncertainty=[r.uncertainty for r in found],
         agent_ids=[r.agent_id for r in found],
         source_stats=row.source_matrix(),
@@ -159,7 +162,7 @@ def load_library(session: Session, row: LibraryRow) -> Library:
     )
 
 
-def record_event(session: Session, library: str, kind: str, actor: str, **detail) -> None:
+def record_event(session: Session, library: str, kind: str, actor: str, **detail: Any) -> None:
     asset_id = detail.get("asset_id")
     session.add(
         EventRow(library=library, kind=kind, actor=actor, detail=detail, asset_id=asset_id, created_at=utcnow())
@@ -176,8 +179,13 @@ def delete_assets(session: Session, ids: list[str]) -> None:
 
 
 def keyset_page(
-    session: Session, query: Select, key: InstrumentedAttribute, after, limit: int, descending: bool = False
-) -> tuple[list, str | None]:
+    session: Session,
+    query: Select[T],
+    key: InstrumentedAttribute[Any],
+    after: str | int | None,
+    limit: int,
+    descending: bool = False,
+) -> tuple[list[T], str | None]:
     """At most limit rows of query after the key value `after` (None: from the start), in key
     order (descending: newest first), and the cursor of the next page (None on the last one)."""
     query = query.order_by(key.desc() if descending else key).limit(limit + 1)
@@ -194,7 +202,7 @@ def encode_cursor(value: str | int) -> str:
     return base64.urlsafe_b64encode(str(value).encode()).decode().rstrip("=")
 
 
-def decode_cursor(cursor: str | None, kind: type = str):
+def decode_cursor(cursor: str | None, kind: type[str] | type[int] = str) -> str | int | None:
     if cursor is None:
         return None
     try:

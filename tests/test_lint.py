@@ -29,7 +29,7 @@ def test_code_is_formatted():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_types_check_strictly_on_core_schemas_and_client(tmp_path):
+def test_types_check_strictly_on_core_schemas_client_and_server(tmp_path):
     """mypy, strict (pyproject.toml [tool.mypy]), on the layers users import. The layers live at
     the top of the repository and install under the assetbridge namespace; a tree of links lays
     them out that way for mypy."""
@@ -37,7 +37,7 @@ def test_types_check_strictly_on_core_schemas_and_client(tmp_path):
         pytest.skip("mypy is not installed (it comes with the [dev] extra)")
     tree = tmp_path / "assetbridge"
     tree.mkdir()
-    for layer in ("core", "schemas", "client"):
+    for layer in ("core", "schemas", "client", "server", "migrations"):
         (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
     out = subprocess.run(
         [
@@ -49,7 +49,16 @@ def test_types_check_strictly_on_core_schemas_and_client(tmp_path):
             "--cache-dir",
             str(ROOT / ".mypy_cache"),
         ]
-        + ["-p", "assetbridge.core", "-p", "assetbridge.schemas", "-p", "assetbridge.client"],
+        + [
+            "-p",
+            "assetbridge.core",
+            "-p",
+            "assetbridge.schemas",
+            "-p",
+            "assetbridge.client",
+            "-p",
+            "assetbridge.server",
+        ],
         cwd=tmp_path,
         capture_output=True,
         text=True,

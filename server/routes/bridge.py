@@ -8,12 +8,13 @@ validate afterwards), and answers with pydantic's own JSON encoding.
 from __future__ import annotations
 
 import asyncio
-from typing import TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from fastapi import APIRouter, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from assetbridge.schemas import BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse, LibraryName
 
@@ -21,6 +22,12 @@ from ..auth import Principal
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
 from . import library_path
+
+if TYPE_CHECKING:
+    from assetbridge.core import Library
+
+    from ..metrics import Metrics
+    from ..service import LibraryService
 
 Body = TypeVar("Body", bound=BaseModel)
 INLINE_SOLVE_MAX_K = 128  # libraries up to this size are solved on the event loop (core.hull.FULL_SOLVE_MAX_K)
@@ -33,7 +40,7 @@ router = APIRouter(prefix="/v1/libraries/{name}", tags=["bridge"], responses=ERR
 BODY_MODELS: tuple[type[BaseModel], ...] = (BridgeRequest, BridgeBatchRequest)
 
 
-def _body_schema(model: type[BaseModel]) -> dict:
+def _body_schema(model: type[BaseModel]) -> dict[str, Any]:
     schema = {"$ref": f"#/components/schemas/{model.__name__}"}
     return {"required": True, "content": {"application/json": {"schema": schema}}}
 
@@ -59,31 +66,34 @@ class VersionChecks:
     from a version confirmed within BRIDGE_FRESHNESS_SECONDS)."""
 
     def __init__(self) -> None:
-        self._running: dict[str, asyncio.Future] = {}
+        self._running: dict[str, asyncio.Future[Library]] = {}
 
-    async def library(self, service, name: str):
+    async def library(self, service: LibraryService, name: str) -> Library:
         running = self._running.get(name)
         if running is None:
             running = asyncio.ensure_future(run_in_threadpool(service.cached_library, name))
             self._running[name] = running
-            running.add_done_callback(lambda _, name=name: self._running.pop(name, None))
+            running.add_done_callback(lambda _: self._forget(name))
         return await asyncio.shield(running)  # a request that goes away does not cancel the others' check
 
-    def ahead(self, service, name: str) -> None:
+    def _forget(self, name: str) -> None:
+        self._running.pop(name, None)
+
+    def ahead(self, service: LibraryService, name: str) -> None:
         if name in self._running or not service.due_for_check(name):
             return
         task = asyncio.ensure_future(self.library(service, name))
         task.add_done_callback(_consumed)
 
 
-def _consumed(task: asyncio.Future) -> None:
+def _consumed(task: asyncio.Future[Library]) -> None:
     """A check made ahead of time has no caller: a failure (library deleted, database down) is left
     to the next bridge that needs the check, which reports it."""
     if not task.cancelled():
         task.exception()
 
 
-async def _library(service, checks: VersionChecks, name: str):
+async def _library(service: LibraryService, checks: VersionChecks, name: str) -> Library:
     """The library to bridge on: from the cache within the freshness window, else after its one
     query, which runs off the event loop (a hung database must not stall the worker)."""
     library = service.fresh_library(name)
@@ -102,13 +112,19 @@ async def bridge(
 
 
 async def answer_bridge(
-    service, metrics, checks: VersionChecks, name: str, key: Principal, raw: bytes, cached_only: bool = False
+    service: LibraryService,
+    metrics: Metrics,
+    checks: VersionChecks,
+    name: str,
+    key: Principal,
+    raw: bytes,
+    cached_only: bool = False,
 ) -> Response | None:
     """One bridge request, authorised, parsed, solved and counted (the route above and
     BridgeFastPath). cached_only: answer only from the worker's cache within its freshness
     window (None otherwise), so the answer needs no database."""
     key.authorize("bridge", name)
-    body = parse_body(raw)
+    body: BridgeRequest = parse_body(raw)
     library = service.fresh_library(name) if cached_only else await _library(service, checks, name)
     if library is None:
         return None
@@ -139,16 +155,17 @@ class BridgeFastPath:
     request deadline (server/app.py DeadlineMiddleware, which guards requests that wait on one).
     """
 
-    def __init__(self, app) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
         # the FastAPI route, for scope["route"] (the metrics label requests by its path template)
         self.route = next(r for r in router.routes if getattr(r, "path", "") == "/v1/libraries/{name}/bridge")
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         matched = BRIDGE_PATH.match(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
         if matched is None:
             return await self.app(scope, receive, send)
-        chunks, more = [], True
+        chunks: list[bytes] = []
+        more = True
         while more:
             message = await receive()
             if message["type"] != "http.request":  # the client went away
@@ -175,10 +192,10 @@ class BridgeFastPath:
         return await response(scope, receive, send)
 
 
-def _replay(raw: bytes):
+def _replay(raw: bytes) -> Receive:
     sent = False
 
-    async def receive():
+    async def receive() -> Message:
         nonlocal sent
         if sent:
             return {"type": "http.disconnect"}

@@ -11,12 +11,12 @@ router = APIRouter(tags=["health"], responses=documented(503))
 
 
 @router.get("/healthz")
-async def healthz() -> dict:
+async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
 @router.get("/readyz")
-def readyz(service: ServiceDep) -> dict:
+def readyz(service: ServiceDep) -> dict[str, str]:
     """200 once the database answers; 503 with Retry-After while it does not (for load balancers)."""
     service.ping()
     return {"status": "ready"}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Response, status
 
 from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryPage, LibraryUpdate, SourceStats
@@ -44,12 +46,14 @@ def delete_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> R
 
 
 @router.put("/{name}/source-stats")
-def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: CurrentKey) -> dict:
+def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: CurrentKey) -> dict[str, Any]:
     key.authorize("admin", name, body)
     return service.put_source_stats(name, body, key)
 
 
 @router.get("/{name}/source-stats")
-def get_source_stats(name: LibraryName, service: ServiceDep, key: CurrentKey, encoding: EncodingQuery = "b64") -> dict:
+def get_source_stats(
+    name: LibraryName, service: ServiceDep, key: CurrentKey, encoding: EncodingQuery = "b64"
+) -> dict[str, Any]:
     key.authorize("read", name)
     return service.get_source_stats(name, encoding)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
@@ -24,7 +24,7 @@ from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, Settin
 from ..errors import ERRORS, PayloadTooLarge
 from ..service import EventFilter
 
-MAX_EVENT_ID = 2**31 - 1  # events.id is a 32-bit integer on PostgreSQL: a larger id is a 422, not a failed query
+MAX_EVENT_ID = 2**63 - 1  # events.id is a 64-bit integer (migration 0005): a larger id is a 422, not a failed query
 
 router = APIRouter(prefix="/v1/libraries/{name}", tags=["sharing"], responses=ERRORS)
 
@@ -36,7 +36,7 @@ Force = Annotated[
 KeyIdQuery = Annotated[str, Query(pattern=ID_PATTERN, min_length=1, max_length=64, description="the key's id")]
 
 
-def _answer(response: dict, replayed: bool) -> JSONResponse:
+def _answer(response: dict[str, Any], replayed: bool) -> JSONResponse:
     return JSONResponse(response, headers={"Idempotent-Replay": "true"} if replayed else None)
 
 

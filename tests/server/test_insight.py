@@ -149,12 +149,12 @@ def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
     assert [e["id"] for e in newest] == [e["id"] for e in reversed(oldest)]
     bad = admin.get(f"/v1/libraries/{lib_name}/events", params={"order": "sideways"})
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "order"]
-    # an event id past what the database stores (found by the full fuzz: a 500 on SQLite at 2^70, and on
-    # PostgreSQL, whose events.id is 32-bit, past 2^31 - 1)
-    for huge in (2**31, 2**63, 2**70):
+    # an event id past what the database stores (found by the full fuzz: a 500 on SQLite at 2^70); events.id
+    # is 64-bit on both databases
+    for huge in (2**63, 2**70):
         r = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": huge})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "after"], r.text
-    last = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": 2**31 - 1}).json()
+    last = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": 2**63 - 1}).json()
     assert last["items"] == [] and last["next_cursor"] is None
     page = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5000}).json()
     assert len(page["items"]) == 30 and page["next_cursor"] is None
@@ -165,6 +165,71 @@ def test_events_newest_first_and_large_asset_pages(admin, lib_name, rng):
     refused = admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 501, "include": "tensors"})
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["query", "limit"]
     assert admin.get(f"/v1/libraries/{lib_name}/assets", params={"limit": 5001}).status_code == 422
+
+
+def test_event_and_idempotency_ids_run_past_32_bits(server, admin, lib_name, rng):
+    """A fleet's audit trail gains an event per submission (and an Idempotency-Key's answer a row): ids past
+    2^31 - 1, where PostgreSQL's integer and its sequence stopped, are stored and followed."""
+    import sqlalchemy
+
+    start = 2**31 + 5
+    engine = sqlalchemy.create_engine(server.settings.database_url)
+    with engine.begin() as conn:
+        if conn.dialect.name == "postgresql":
+            for table in ("events", "idempotency_keys"):
+                conn.execute(sqlalchemy.text(f"select setval(pg_get_serial_sequence('{table}', 'id'), {start})"))
+        else:  # SQLite's rowid goes on from the largest id: an event of another library at start
+            conn.execute(
+                sqlalchemy.text(
+                    "insert into events (id, library, kind, actor, detail, created_at) "
+                    "values (:id, 'elsewhere', 'library_created', 'k', '{}', :now)"
+                ),
+                {"id": start, "now": datetime.now(UTC)},
+            )
+    make_library(admin, lib_name, k_max=4)
+    headers = {"Idempotency-Key": f"{lib_name}/first"}
+    body = asset_body(rng)
+    first = admin.post(f"/v1/libraries/{lib_name}/assets", json=body, headers=headers)
+    assert first.status_code == 201, first.text
+    replay = admin.post(f"/v1/libraries/{lib_name}/assets", json=body, headers=headers)
+    assert replay.json() == first.json()  # the answer stored under a wide id is found again
+    with engine.connect() as conn:
+        stored = conn.execute(sqlalchemy.text("select max(id) from idempotency_keys")).scalar()
+    engine.dispose()
+    trail = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": 2**31}).json()["items"]
+    assert [e["kind"] for e in trail] == ["library_created", "asset_added"]
+    assert all(e["id"] > start for e in trail)
+    assert stored is not None and (stored > start or server.settings.database_url.startswith("sqlite"))
+    later = admin.get(f"/v1/libraries/{lib_name}/events", params={"after": trail[0]["id"]}).json()["items"]
+    assert [e["id"] for e in later] == [trail[1]["id"]]
+
+
+def test_migration_0005_widens_the_ids_of_a_database_at_their_limit(database_url):
+    """A PostgreSQL database at 0004 whose events sequence is at its last 32-bit value: after the upgrade the
+    next ids go past it (SQLite's ids are 64-bit already; the upgrade leaves them be)."""
+    import sqlalchemy
+    from alembic import command
+
+    from assetbridge.server.schema_version import alembic_config, upgrade
+
+    engine = sqlalchemy.create_engine(database_url)
+    with engine.begin() as conn:
+        config = alembic_config(database_url)
+        config.attributes["connection"] = conn
+        command.upgrade(config, "0004")
+        postgres = conn.dialect.name == "postgresql"
+        if postgres:
+            conn.execute(sqlalchemy.text("select setval(pg_get_serial_sequence('events', 'id'), 2147483647)"))
+    upgrade(engine, database_url)
+    insert = sqlalchemy.text(
+        "insert into events (library, kind, actor, detail, created_at) values ('old', 'library_created', 'k', '{}', :now)"
+    )
+    with engine.begin() as conn:
+        for _ in range(2):
+            conn.execute(insert, {"now": datetime.now(UTC)})
+        ids = conn.execute(sqlalchemy.text("select id from events order by id")).scalars().all()
+    engine.dispose()
+    assert ids == ([2**31, 2**31 + 1] if postgres else [1, 2])
 
 
 def test_migration_0004_gives_old_events_their_asset(database_url):
