@@ -113,7 +113,7 @@ def make_agent(
         return SourceAgent(load_policy(level))
     if name == "tent":
         policy = load_policy(level)
-        return TentAgent(policy, [policy.net.fusion], lr=1e-3)
+        return TentAgent(policy, [policy.model.fusion], lr=1e-3)
     if name == "ours":
         kind = "token_map"
         library = library if library is not None else fresh_library(level, kind)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from assetbridge.client import HookedPolicy
+from assetbridge.digitnav.policy import frozen_fusion_policy, load_weights
 
 from .env import ACTIONS, MAX_MISSION, TILE, VIEW, VOCAB
 
@@ -120,37 +121,19 @@ TILE_ROWS = torch.arange(TILES)
 
 
 def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
-    """The frozen network as an assetbridge Policy, through the public adapter."""
-    net.eval()
-    for p in net.parameters():
-        p.requires_grad_(False)
-
-    def strip_full(scores, _o):
-        return scores[0]
-
-    # The head reads the last three rows of the last fusion layer; HookedPolicy strips the
-    # prompt after that layer, so the head sees the original rows only.
-    wrapped = HookedPolicy(
+    """The frozen network as an assetbridge Policy, through the public adapter. The head reads the
+    last three rows of the last fusion layer, after the prompt rows are dropped: the original rows only."""
+    return frozen_fusion_policy(
         net,
+        LAYERS,
         run=_run,
-        logits=strip_full,
-        inject="fusion.0",
-        watch=[f"fusion.{i}" for i in range(LAYERS)],
-        strip=f"fusion.{LAYERS - 1}",
+        logits=lambda scores, o: scores[0],
         candidate_rows=lambda o: ACTION_ROWS,
         stat_rows=lambda o: TILE_ROWS,
         dim=DIM,
         asset=asset,
     )
-    wrapped.net = net  # Tent adapts the network's LayerNorms
-    return wrapped
-
-
-def checkpoint_tensors(net: BabyAINet) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
 
 
 def load_net(tensors: dict[str, np.ndarray]) -> BabyAINet:
-    net = BabyAINet()
-    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in tensors.items()})
-    return net.eval()
+    return load_weights(BabyAINet(), tensors)

@@ -24,10 +24,11 @@ import torch
 from safetensors.numpy import load_file, save_file
 
 from assetbridge.client import HookedPolicy
+from assetbridge.digitnav.policy import checkpoint_tensors
 
 from .env import ACTIONS, EVAL_SEEDS, LEVEL, encode_mission, make_env, quiet_reset, tiles
 from .expert import expert_action, expert_demo, target_tiles
-from .policy import HISTORY, BabyAINet, Observation, batch, checkpoint_tensors, load_net, policy
+from .policy import HISTORY, BabyAINet, Observation, batch, load_net, policy
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 TRAIN_SEEDS = 0  # training episodes use seeds from here up (below EVAL_SEEDS)

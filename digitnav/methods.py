@@ -42,7 +42,7 @@ class Method:
             return SourceAgent(load_policy())
         if self.name == "tent":
             policy = load_policy()  # its own copy: Tent changes LayerNorm parameters
-            return TentAgent(policy, [policy.net.fusion], lr=1e-3)
+            return TentAgent(policy, [policy.model.fusion], lr=1e-3)
         config = replace(self.config, seed=seed)
         return IdeaAgent(
             load_policy(asset=self.asset),

@@ -17,6 +17,7 @@ STOP excluded.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from assetbridge.client import HookedPolicy
 from .world import MAX_INSTRUCTION, VIEWS, Episode
 
 DIM, LAYERS, HEADS = 64, 4, 4
+Net = TypeVar("Net", bound=nn.Module)
 MAX_HISTORY = MAX_INSTRUCTION + 4  # graph nodes kept (a wandering agent may exceed the path)
 
 
@@ -152,16 +154,11 @@ def candidate_rows(o: Observation) -> torch.Tensor:
 def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
     """The frozen network as an assetbridge Policy, through the public adapter.
     asset "prompt" (the paper) or "token_map" (a map of the visual tokens before fusion)."""
-    net.eval()
-    for p in net.parameters():
-        p.requires_grad_(False)
-    wrapped = HookedPolicy(
+    return frozen_fusion_policy(
         net,
+        LAYERS,
         run=_run,
         logits=lambda scores, o: scores[0].index_select(0, candidate_rows(o).to(scores.device)),
-        inject="fusion.0",
-        watch=[f"fusion.{i}" for i in range(LAYERS)],
-        strip=f"fusion.{LAYERS - 1}",
         candidate_rows=candidate_rows,
         stat_rows=lambda o: torch.arange(o.rows + 1, device=o.candidate_slots.device),
         # STOP: a constant token, no information
@@ -169,15 +166,29 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
         dim=DIM,
         asset=asset,
     )
-    wrapped.net = net  # Tent adapts the network's LayerNorms
-    return wrapped
 
 
-def checkpoint_tensors(net: DigitNavNet) -> dict[str, np.ndarray]:
+def frozen_fusion_policy(net: nn.Module, layers: int, **hooks: Any) -> HookedPolicy:
+    """A network whose tokens pass through `fusion.0` ... `fusion.{layers - 1}` (this package's and
+    BabyAI's), frozen, as an assetbridge Policy: the asset acts at the first fusion layer, every layer's
+    statistics are read, and the prompt rows are dropped after the last; hooks: the rest of
+    HookedPolicy's arguments. Tent adapts the network's LayerNorms (policy.model.fusion)."""
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    watch = [f"fusion.{i}" for i in range(layers)]
+    return HookedPolicy(net, inject=watch[0], watch=watch, strip=watch[-1], **hooks)
+
+
+def checkpoint_tensors(net: nn.Module) -> dict[str, np.ndarray]:
     return {k: v.detach().cpu().numpy() for k, v in net.state_dict().items()}
 
 
-def load_net(tensors: dict[str, np.ndarray]) -> DigitNavNet:
-    net = DigitNavNet()
+def load_weights(net: Net, tensors: dict[str, np.ndarray]) -> Net:
+    """net with the checkpoint's tensors, in eval mode."""
     net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in tensors.items()})
     return net.eval()
+
+
+def load_net(tensors: dict[str, np.ndarray]) -> DigitNavNet:
+    return load_weights(DigitNavNet(), tensors)
