@@ -34,10 +34,12 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
     try:
         with server.client() as admin:
             make_library(admin, "lib")  # so some generated names hit a real library
+        # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples took 19-25 min
+        # on PostgreSQL with the machine shared, past the 3 s per example this allowed before
         out = subprocess.run(
             [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {ADMIN_KEY}", "-n", str(EXAMPLES),
              "--checks", CHECKS, "--seed", "1", "--workers", "1"],
-            capture_output=True, text=True, timeout=max(600, 3 * EXAMPLES), cwd=tmp_path,
+            capture_output=True, text=True, timeout=max(600, 6 * EXAMPLES), cwd=tmp_path,
         )  # fmt: skip
     finally:
         server.stop()
