@@ -15,14 +15,16 @@ import json
 import sys
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
+from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import worker_pool
@@ -34,6 +36,9 @@ from .report import write_report
 from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
+
+Row = dict[str, Any]  # one episode's metrics (run.run_domains), or one task's result
+Task = tuple[str, tuple[Any, ...]]  # a function of this module by name, and its arguments
 
 
 def spec(level: str, kind: str) -> LibrarySpec:
@@ -61,14 +66,14 @@ class BenchConfig:
     asset: str = "prompt"
 
     @classmethod
-    def for_level(cls, level: str, **changes) -> BenchConfig:
+    def for_level(cls, level: str, **changes: Any) -> BenchConfig:
         """The run settings of a level (protocol.LEVEL_RUN over the defaults), then `changes`."""
         return cls(level=level, **{**LEVEL_RUN.get(level, {}), **changes})
 
 
 def domains(split: str, config: BenchConfig) -> dict[str, Domain]:
     """The split's domains by name (family-severity-k); seeds depend on the split and config.seed only."""
-    out = {}
+    out: dict[str, Domain] = {}
     for family, severity in split_domains(config.level)[split]:
         for k in range(config.domains_per_family):
             seed = zlib.crc32(f"babyai/{split}/{family}/{config.seed}/{k}".encode()) % 100_000
@@ -106,14 +111,14 @@ def fresh_library(level: str, kind: str) -> LocalLibrary:
 
 
 def make_agent(
-    name: str, config: BenchConfig, library: LocalLibrary | None = None, agent_config: AgentConfig | None = None
-):
+    name: str, config: BenchConfig, library: AssetLibrary | None = None, agent_config: AgentConfig | None = None
+) -> SourceAgent | TentAgent | IdeaAgent:
     level = config.level
     if name == "source":
         return SourceAgent(load_policy(level))
     if name == "tent":
         policy = load_policy(level)
-        return TentAgent(policy, [policy.model.fusion], lr=1e-3)
+        return TentAgent(policy, [policy.model.get_submodule("fusion")], lr=1e-3)
     if name == "ours":
         kind = "token_map"
         library = library if library is not None else fresh_library(level, kind)
@@ -137,7 +142,13 @@ def make_agent(
     raise KeyError(f"unknown method {name!r}")
 
 
-def _walk(agent, split: str, config: BenchConfig, visits: int | None = None, on_visit=None) -> list[dict]:
+def _walk(
+    agent: Agent,
+    split: str,
+    config: BenchConfig,
+    visits: int | None = None,
+    on_visit: Callable[[str], None] | None = None,
+) -> list[Row]:
     torch.set_num_threads(1)
     return run_domains(
         agent,
@@ -150,7 +161,7 @@ def _walk(agent, split: str, config: BenchConfig, visits: int | None = None, on_
     )
 
 
-def run_method(name: str, split: str, config: BenchConfig) -> dict:
+def run_method(name: str, split: str, config: BenchConfig) -> Row:
     torch.manual_seed(config.seed)
     agent = make_agent(name, config)
     start = time.perf_counter()
@@ -158,7 +169,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
     return {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
 
 
-def run_clean(config: BenchConfig) -> dict:
+def run_clean(config: BenchConfig) -> Row:
     """The frozen policy on clean episodes: the top of every gate's gap."""
     torch.set_num_threads(1)
     episodes = max(config.episodes_per_visit, 50 if config.visits > 1 else 5)
@@ -168,7 +179,7 @@ def run_clean(config: BenchConfig) -> dict:
     return {"kind": "clean", "rows": rows}
 
 
-def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> dict:
+def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> Row:
     """The labelled asset of one domain: fitted on the expert's episodes (fit seeds, never evaluated), judged on held-out ones."""
     from assetbridge.client.fitted import fit_labelled_asset
 
@@ -193,14 +204,14 @@ def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> dict:
     }
 
 
-def run_oracle(split: str, fits: list[dict], config: BenchConfig, kind: str) -> dict:
+def run_oracle(split: str, fits: list[Row], config: BenchConfig, kind: str) -> Row:
     assets = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == kind}
     agent = FixedPromptAgent(assets, kind, policy=load_policy(config.level, kind))
     rows = _walk(agent, split, config, on_visit=agent.enter)
     return {"kind": "main", "method": f"oracle-{kind}", "split": split, "rows": rows}
 
 
-def labelled_library(fits: list[dict], split: str, config: BenchConfig, leave_out: str | None = None) -> LocalLibrary:
+def labelled_library(fits: list[Row], split: str, config: BenchConfig, leave_out: str | None = None) -> LocalLibrary:
     library = fresh_library(config.level, "token_map")
     for f in fits:
         if f["asset"] != "token_map" or f["split"] != split or not f["shareable"]:
@@ -213,7 +224,9 @@ def labelled_library(fits: list[dict], split: str, config: BenchConfig, leave_ou
     return library
 
 
-def _shared(protocol: str, split: str, gate, agent, config: BenchConfig, library: LocalLibrary) -> dict:
+def _shared(
+    protocol: str, split: str, gate: float | None, agent: Agent, config: BenchConfig, library: LocalLibrary
+) -> Row:
     """A sharing protocol's row: the agent walks the split's stream bridging from (and maybe adding to) library."""
     rows = _walk(agent, split, config)
     return {
@@ -226,21 +239,21 @@ def _shared(protocol: str, split: str, gate, agent, config: BenchConfig, library
     }
 
 
-def run_shared(split: str, fits: list[dict], config: BenchConfig, gate) -> dict:
+def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | None) -> Row:
     """A fresh agent, no optimisation, bridging from the library of labelled assets of the split's domains."""
     library = labelled_library(fits, split, config)
     agent = make_agent("ours", config, library, replace(BRIDGE_ONLY, gate=gate))
     return _shared("labelled", split, gate, agent, config, library)
 
 
-def run_shared_online(split: str, fits: list[dict], config: BenchConfig) -> dict:
+def run_shared_online(split: str, fits: list[Row], config: BenchConfig) -> Row:
     """The labelled library again, with online adaptation on (our default): the agent bridges where
     the library covers its window and optimises (adding what it learns) where it does not."""
     library = labelled_library(fits, split, config)
     return _shared("labelled + online", split, OURS.gate, make_agent("ours", config, library), config, library)
 
 
-def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
+def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     """A library built by an unsupervised agent on other episodes of the split (visits shifted by a seed),
     then bridged by a fresh agent with no optimisation."""
     library = fresh_library(config.level, "token_map")
@@ -250,7 +263,7 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
     return _shared("unsupervised", split, OURS.gate, agent, config, library)
 
 
-def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
+def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     """N agents with our default share one library on a live server (taking the stream's visits in
     turn) against the same agents each alone; then a late joiner starting from the fleet's library
     against a fresh agent and the frozen policy, on later rounds of the same domains."""
@@ -264,9 +277,9 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
     torch.set_num_threads(1)
     library_spec = spec(config.level, "token_map")
     named = domains(split, config)
-    out: dict = {"kind": "fleet", "split": split, "agents": agents, "fleet": [], "alone": []}
+    out: Row = {"kind": "fleet", "split": split, "agents": agents, "fleet": [], "alone": []}
 
-    def walk(agent, name, round_, visits=1):
+    def walk(agent: Agent, name: str, round_: int, visits: int = 1) -> list[Row]:
         return run_domains(
             agent, {name: named[name]}, config.level, visits, config.episodes_per_visit, config.seed, first_round=round_
         )
@@ -289,7 +302,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
             "fleet", np.zeros((4, DIM), np.float32), *split_stats(neutral_stats(config.level)), 0.0, agent_id="neutral"
         )
 
-        def member(library, k):
+        def member(library: AssetLibrary, k: int) -> Agent:
             return make_agent("ours", replace(config, seed=config.seed + k), library)
 
         fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
@@ -314,12 +327,12 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
 # ---- orchestration ---------------------------------------------------------------------
 
 
-def _call(task):
+def _call(task: Task) -> Row:
     fn, args = task
     return globals()[fn](*args)
 
 
-def _key(task) -> str:
+def _key(task: Task) -> str:
     fn, args = task
     parts = [fn] + [a if isinstance(a, str | int | float) or a is None else "" for a in args if not isinstance(a, list)]
     cfg = next(a for a in args if isinstance(a, BenchConfig))
@@ -328,18 +341,22 @@ def _key(task) -> str:
 
 
 def run_all(
-    config: BenchConfig, workers: int, cache: Path | None, progress=None, tally: dict | None = None
-) -> list[dict]:
+    config: BenchConfig,
+    workers: int,
+    cache: Path | None,
+    progress: Callable[[Task], object] | None = None,
+    tally: dict[str, int] | None = None,
+) -> list[Row]:
     """tally, if given, receives how many tasks came from the cache and how many ran now."""
     tally = tally if tally is not None else {}
     tally.update(cached=0, ran=0)
-    done: dict[str, dict] = {}
+    done: dict[str, Row] = {}
     if cache is not None and cache.exists():
         for line in cache.read_text().splitlines():
             entry = json.loads(line)
             done[entry["key"]] = entry["result"]
 
-    def execute(tasks):
+    def execute(tasks: list[Task]) -> list[Row]:
         todo = [t for t in tasks if _key(t) not in done]
         results = [done[_key(t)] for t in tasks if _key(t) in done]
         tally["cached"] += len(results)
@@ -368,7 +385,7 @@ def run_all(
         )
     ]
     methods = [m for m in METHODS if m != "idea-paper" or config.costly_visits > 0]
-    tasks = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
+    tasks: list[Task] = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
     tasks += [("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
     tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
@@ -383,7 +400,7 @@ def report_name(level: str) -> str:
     return "babyai" if level == LEVEL else f"babyai-{level.lower()}"
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="the BabyAI-C benchmark (writes reports/babyai.md)")
     parser.add_argument("--quick", action="store_true", help="a tiny run (one domain per family, few episodes)")
     parser.add_argument("--level", default=LEVEL, choices=sorted(LEVEL_DOMAINS), help=f"the level (default {LEVEL})")
@@ -412,7 +429,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"
     start = time.perf_counter()
-    tally: dict = {}
+    tally: dict[str, int] = {}
     results = run_all(
         config,
         args.workers,

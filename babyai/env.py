@@ -14,8 +14,13 @@ from __future__ import annotations
 import contextlib
 import io
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+# A BabyAI level's gymnasium environment (minigrid's, wrapped): minigrid carries no type annotations, and
+# the expert reads its grid, agent and mission through the unwrapped environment.
+BabyAIEnv = Any
 
 # The benchmark's main level: one room (6 x 6 floor) with the target among 7 distractors, so the
 # mission's colour and type decide the goal. MULTI_ROOM: four rooms behind closed doors, longer
@@ -64,7 +69,7 @@ SEED_SPAN = 10**8
 EVAL_SEEDS, FIT_SEEDS = SEED_SPAN, 2 * SEED_SPAN
 
 
-def make_env(level: str = LEVEL):
+def make_env(level: str = LEVEL) -> BabyAIEnv:
     """The level's gymnasium environment with the RGB egocentric view."""
     try:
         import gymnasium as gym
@@ -77,7 +82,7 @@ def make_env(level: str = LEVEL):
     return RGBImgPartialObsWrapper(gym.make(LEVELS[level]), tile_size=TILE)
 
 
-def quiet_reset(env, seed: int):
+def quiet_reset(env: BabyAIEnv, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """env.reset(seed=...) without minigrid's 'Sampling rejected' prints."""
     with contextlib.redirect_stdout(io.StringIO()):
         return env.reset(seed=seed)
@@ -112,14 +117,15 @@ class Demo:
         return int(len(self.actions))
 
 
-def bot_demo(level: str, seed: int, env=None) -> Demo:
+def bot_demo(level: str, seed: int, env: BabyAIEnv | None = None) -> Demo:
     """The BabyAI bot's episode on (level, seed). Raises if the bot asks for an action outside ACTIONS."""
     from minigrid.utils.baby_ai_bot import BabyAIBot
 
     env = env or make_env(level)
     obs, _ = quiet_reset(env, seed)
     bot = BabyAIBot(env.unwrapped)
-    views, actions = [], []
+    views: list[np.ndarray] = []
+    actions: list[int] = []
     reward, done = 0.0, False
     while not done:
         action = int(bot.replan())

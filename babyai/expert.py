@@ -25,25 +25,28 @@ find the shortest path to a target it can see, which the policy can read off the
 from __future__ import annotations
 
 from collections import deque
+from typing import Any
 
 import numpy as np
+
+from .env import BabyAIEnv, Demo
 
 LEFT, RIGHT, FORWARD, TOGGLE = 0, 1, 2, 5
 _STEP = ((1, 0), (0, 1), (-1, 0), (0, -1))  # minigrid's headings: right, down, left, up
 
 
-def _passable(cell) -> bool:
+def _passable(cell: Any) -> bool:  # a minigrid WorldObj, or None for an empty cell
     return cell is None or cell.can_overlap()
 
 
-def _closed_door(cell) -> bool:
+def _closed_door(cell: Any) -> bool:
     return cell is not None and cell.type == "door" and not cell.is_open and not cell.is_locked
 
 
-def _seen(env) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+def _seen(env: BabyAIEnv) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     u = env.unwrapped
     _, vis = u.gen_obs_grid()
-    out = []
+    out: list[tuple[tuple[int, int], tuple[int, int]]] = []
     for x, y in u.instrs.desc.obj_poss:
         rel = u.relative_coords(x, y)
         if rel is not None and vis[rel[0], rel[1]]:
@@ -51,12 +54,12 @@ def _seen(env) -> list[tuple[tuple[int, int], tuple[int, int]]]:
     return out
 
 
-def visible_targets(env) -> list[tuple[int, int]]:
+def visible_targets(env: BabyAIEnv) -> list[tuple[int, int]]:
     """Grid positions of the mission's targets the agent sees now (minigrid's visibility mask)."""
     return [grid for grid, _ in _seen(env)]
 
 
-def target_tiles(env) -> np.ndarray:
+def target_tiles(env: BabyAIEnv) -> np.ndarray:
     """(49,) bool over the view's tiles (row-major, as `env.tiles` orders them): which hold a visible
     target. A training-time signal only (the policy learns to ground the mission with it); no
     evaluation reads it."""
@@ -68,7 +71,7 @@ def target_tiles(env) -> np.ndarray:
     return mask
 
 
-def _path_action(env, targets: list[tuple[int, int]]) -> int | None:
+def _path_action(env: BabyAIEnv, targets: list[tuple[int, int]]) -> int | None:
     """First action of a shortest (cell, heading) path to a state facing one of `targets`;
     a closed door right ahead is opened (toggle); closed doors further along block. Ties go to forward,
     then left, then right."""
@@ -84,7 +87,7 @@ def _path_action(env, targets: list[tuple[int, int]]) -> int | None:
         fx, fy = x + dx, y + dy
         if (fx, fy) in goal:
             return first[(x, y, d)] if first[(x, y, d)] is not None else FORWARD
-        moves = []
+        moves: list[tuple[int, tuple[int, int, int]]] = []
         if 0 <= fx < grid.width and 0 <= fy < grid.height:
             ahead = grid.get(fx, fy)
             if _passable(ahead):
@@ -99,7 +102,7 @@ def _path_action(env, targets: list[tuple[int, int]]) -> int | None:
     return None
 
 
-def search_action(env, history: list[int]) -> int:
+def search_action(env: BabyAIEnv, history: list[int]) -> int:
     """The no-target-in-view rule: a function of the cell ahead and the last three actions."""
     u = env.unwrapped
     fx, fy = (int(v) for v in u.front_pos)
@@ -118,7 +121,7 @@ def search_action(env, history: list[int]) -> int:
     return FORWARD
 
 
-def expert_action(env, history: list[int]) -> int:
+def expert_action(env: BabyAIEnv, history: list[int]) -> int:
     """The reactive expert's action in the environment's current state, given the actions taken so far."""
     targets = visible_targets(env)
     if targets:
@@ -128,12 +131,16 @@ def expert_action(env, history: list[int]) -> int:
     return search_action(env, history)
 
 
-def expert_episode(env, seed: int, max_steps: int | None = None):
+def expert_episode(
+    env: BabyAIEnv, seed: int, max_steps: int | None = None
+) -> tuple[list[np.ndarray], list[int], bool, list[np.ndarray]]:
     """The expert drives one episode from reset(seed): (views, actions, success, target tiles per step)."""
     from .env import quiet_reset
 
     obs, _ = quiet_reset(env, seed)
-    views, actions, masks = [], [], []
+    views: list[np.ndarray] = []
+    actions: list[int] = []
+    masks: list[np.ndarray] = []
     done, reward = False, 0.0
     while not done:
         a = expert_action(env, actions)
@@ -142,12 +149,12 @@ def expert_episode(env, seed: int, max_steps: int | None = None):
         actions.append(a)
         obs, reward, terminated, truncated, _ = env.step(a)
         done = terminated or truncated or (max_steps is not None and len(actions) >= max_steps)
-    return views, actions, reward > 0, masks
+    return views, actions, bool(reward > 0), masks
 
 
-def expert_demo(level: str, seed: int, env=None):
+def expert_demo(level: str, seed: int, env: BabyAIEnv | None = None) -> Demo:
     """The reactive expert's episode on (level, seed) as an `env.Demo` (clean views, its actions)."""
-    from .env import Demo, make_env
+    from .env import make_env
 
     env = env or make_env(level)
     views, actions, success, masks = expert_episode(env, seed)

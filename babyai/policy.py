@@ -73,7 +73,15 @@ class BabyAINet(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
 
-    def forward(self, view, history, mission, mission_valid, target_logits: bool = False):
+    def forward(
+        self,
+        view: torch.Tensor,
+        history: torch.Tensor,
+        mission: torch.Tensor,
+        mission_valid: torch.Tensor,
+        target_logits: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The action scores (B, len(ACTIONS)); with target_logits, also the tile tokens' target logits (B, TILES)."""
         b = view.shape[0]
         words = self.word(mission) + self.word_position[: mission.shape[1]]
         text = self.text(words, src_key_padding_mask=~mission_valid)
@@ -92,7 +100,7 @@ class BabyAINet(nn.Module):
         return scores
 
 
-def batch(observations: list[Observation]):
+def batch(observations: list[Observation]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Padded inputs for BabyAINet.forward; history right-aligned (the latest action last)."""
     b = len(observations)
     k = max(int(o.mission.shape[0]) for o in observations)

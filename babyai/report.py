@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.report import resumed_note
@@ -11,24 +13,27 @@ from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_differ
 
 from .protocol import METHODS, SPLITS, split_domains
 
+Row = dict[str, Any]  # one episode's metrics, or one task's result
+Main = dict[tuple[str, str], list[Row]]  # (method, split): episode rows
 
-def _sr(rows):
+
+def _sr(rows: list[Row]) -> tuple[float, float, float]:
     return bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
 
 
-def _fmt(ci, signed=False, digits=1):
+def _fmt(ci: Sequence[float], signed: bool = False, digits: int = 1) -> str:
     m, lo, hi = ci[:3]
     f = f"{{:+.{digits}f}}" if signed else f"{{:.{digits}f}}"
     return f"{f.format(m)} [{f.format(lo)}, {f.format(hi)}]"
 
 
-def _mean(rows, key):
+def _mean(rows: list[Row], key: str) -> float:
     return sum(r[key] for r in rows) / max(len(rows), 1)
 
 
-def choose_gate(results) -> float | None:
+def choose_gate(results: list[Row]) -> float | None:
     """The gate with the best SR of the training-free labelled library on the val split."""
-    scores = {}
+    scores: dict[float | None, float] = {}
     for r in results:
         if r["kind"] == "shared" and r["protocol"] == "labelled" and r["split"] == "val":
             scores[r["gate"]] = _mean(r["rows"], "success")
@@ -65,8 +70,16 @@ def _training(level: str) -> str:
     )
 
 
-def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool = False) -> list[str]:
-    def verdict(ok):
+def _goals(
+    results: list[Row],
+    main: Main,
+    config: dict[str, Any],
+    clean_sr: float,
+    seconds: float,
+    path: Path,
+    resumed: bool = False,
+) -> list[str]:
+    def verdict(ok: bool) -> str:
         return "met" if ok else "**NOT met**"
 
     out = []
@@ -75,10 +88,10 @@ def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool =
         d = paired_difference(ours, source)
         t = paired_difference(ours, tent) if tent else (float("nan"),) * 3
         ok = d[0] >= 3 and d[1] > 0 and t[1] > 0
-        val = main.get(("ours", "val")), main.get(("source", "val"))
+        val_ours, val_source = main.get(("ours", "val")), main.get(("source", "val"))
         caveat = ""
-        if ok and all(val):
-            v = paired_difference(*val)
+        if ok and val_ours and val_source:
+            v = paired_difference(val_ours, val_source)
             if v[0] < 3:
                 caveat = f", on test only: on val the same default gave {_fmt(v, True)}, so the gain is unconfirmed"
                 if (path.parent / "babyai_seed_check.md").exists():
@@ -117,7 +130,7 @@ def _goals(results, main, config, clean_sr, seconds, path: Path, resumed: bool =
     return out
 
 
-def _splits_note(main, config, path: Path) -> list[str]:
+def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:
     """Where val and test disagree for an unsupervised method, say so: a gain on one split and one seed."""
     out = []
     for method in ("ours", "tent"):
@@ -127,7 +140,7 @@ def _splits_note(main, config, path: Path) -> list[str]:
             if rows and source:
                 deltas[split] = paired_difference(rows, source)
 
-        def side(d) -> int:  # which side of zero the interval lies on, 0 if it holds zero
+        def side(d: Sequence[float]) -> int:  # which side of zero the interval lies on, 0 if it holds zero
             return 1 if d[1] > 0 else -1 if d[2] < 0 else 0
 
         if len(deltas) == 2 and (
@@ -146,11 +159,11 @@ def _splits_note(main, config, path: Path) -> list[str]:
     return out
 
 
-def write_report(payload: dict, path: Path) -> None:
+def write_report(payload: dict[str, Any], path: Path) -> None:
     results = payload["results"]
     config = payload["config"]
-    main = {(r["method"], r["split"]): r["rows"] for r in results if r["kind"] == "main"}
-    clean = next((r["rows"] for r in results if r["kind"] == "clean"), [])
+    main: Main = {(r["method"], r["split"]): r["rows"] for r in results if r["kind"] == "main"}
+    clean: list[Row] = next((r["rows"] for r in results if r["kind"] == "clean"), [])
     clean_sr = _mean(clean, "success") * 100 if clean else float("nan")
     fits = [r for r in results if r["kind"] == "fit"]
     domains = split_domains(config["level"])
@@ -203,7 +216,7 @@ def write_report(payload: dict, path: Path) -> None:
         for family, severity in domains[split]:
             name = f"{family}-{severity}"
 
-            def of(rows, name=name):
+            def of(rows: list[Row], name: str = name) -> list[Row]:
                 return [r for r in rows if r["domain"].rsplit("-", 1)[0] == name]
 
             s = _mean(of(src), "success") * 100
@@ -288,8 +301,13 @@ def write_report(payload: dict, path: Path) -> None:
         )
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
-        opt = lambda rows: sum(r["optimised"] for r in rows)  # noqa: E731
-        pd = lambda a, b: _fmt(paired_difference(fleet[a], fleet[b]), signed=True)  # noqa: E731
+
+        def opt(rows: list[Row]) -> int:
+            return sum(r["optimised"] for r in rows)
+
+        def pd(a: str, b: str) -> str:
+            return _fmt(paired_difference(fleet[a], fleet[b]), signed=True)
+
         lines += [
             "",
             "## Fleet: one shared library on a live server vs each agent alone",
@@ -343,7 +361,7 @@ def write_report(payload: dict, path: Path) -> None:
     _plot(main, path.with_name(path.stem + "_sr_difference.png"))
 
 
-def _plot(main, out: Path) -> None:
+def _plot(main: Main, out: Path) -> None:
     try:
         import matplotlib
 

@@ -19,13 +19,17 @@ import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from .env import EVAL_SEEDS, LEVEL, SEED_SPAN, bot_demo, encode_mission, make_env, quiet_reset, tiles
+from .env import EVAL_SEEDS, LEVEL, SEED_SPAN, BabyAIEnv, bot_demo, encode_mission, make_env, quiet_reset, tiles
 from .policy import HISTORY, Observation
 from .shifts import Corruption, checked
+
+if TYPE_CHECKING:
+    from assetbridge.client import Agent
 
 
 def observation(view: np.ndarray, taken: Sequence[int], mission: np.ndarray) -> Observation:
@@ -48,7 +52,14 @@ class EpisodeResult:
     optimised: int
 
 
-def run_episode(agent, level: str, seed: int, corrupt: Corruption, rng: np.random.Generator, env=None) -> EpisodeResult:
+def run_episode(
+    agent: Agent,
+    level: str,
+    seed: int,
+    corrupt: Corruption,
+    rng: np.random.Generator,
+    env: BabyAIEnv | None = None,
+) -> EpisodeResult:
     """The agent acts until the mission succeeds or minigrid's step limit ends the episode."""
     env = env or make_env(level)
     reference = bot_demo(level, seed, env).steps
@@ -66,7 +77,7 @@ def run_episode(agent, level: str, seed: int, corrupt: Corruption, rng: np.rando
         taken.append(int(result.action))
         obs, reward, terminated, truncated, _ = env.step(int(result.action))
         done = terminated or truncated
-    success = reward > 0
+    success = bool(reward > 0)
     return EpisodeResult(
         seed=seed,
         success=success,
@@ -86,7 +97,7 @@ def episode_seeds(tag: str, visit: int, count: int, base: int = EVAL_SEEDS) -> l
 
 
 def run_domains(
-    agent,
+    agent: Agent,
     domains: Mapping[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]],
     level: str = LEVEL,
     visits: int = 3,
@@ -95,7 +106,7 @@ def run_domains(
     on_visit: Callable[[str], None] | None = None,
     progress: Callable[[], None] | None = None,
     first_round: int = 0,
-) -> list[dict]:
+) -> list[dict[str, Any]]:
     """Walk the agent through `visits` rounds over the named domains (round-robin), each
     visit a batch of new episodes; returns one row per episode (keys: visit, episode,
     domain, success, spl, steps, reference, ms, covered, optimised).
@@ -109,7 +120,7 @@ def run_domains(
         raise ValueError("run_domains needs at least one domain")
     wrapped = {name: checked(fn, name) for name, fn in domains.items()}
     env = make_env(level)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for round_ in range(first_round, first_round + visits):
         for name, corrupt in wrapped.items():
             if on_visit is not None:
@@ -145,7 +156,7 @@ def labelled_steps(
 
     env = make_env(level)
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[tuple[Observation, int]] = []
     for s in seeds:
         demo = expert_demo(level, s, env)
         mission = encode_mission(demo.mission)
@@ -154,7 +165,7 @@ def labelled_steps(
     return out
 
 
-def summarise(rows: list[dict]) -> dict[str, float]:
+def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
     n = max(len(rows), 1)
     steps = max(sum(r["steps"] for r in rows), 1)
     return {

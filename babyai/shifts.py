@@ -34,7 +34,7 @@ FAMILIES = (
 )
 
 
-def check_view(out, like: np.ndarray, name: str = "corrupt") -> np.ndarray:
+def check_view(out: object, like: np.ndarray, name: str = "corrupt") -> np.ndarray:
     """The output of a shift, validated: an ndarray of the input's shape and dtype uint8."""
     if not isinstance(out, np.ndarray):
         raise TypeError(f"{name} must return a numpy array, got {type(out).__name__}")
@@ -49,7 +49,7 @@ def checked(corrupt: Corruption, name: str | None = None) -> Corruption:
     """A user's shift with the contract enforced on every call."""
     if not callable(corrupt):
         raise TypeError(f"a shift must be callable as corrupt(image, rng), got {type(corrupt).__name__}")
-    label = name or getattr(corrupt, "__name__", "corrupt")
+    label = name if name else str(getattr(corrupt, "__name__", "corrupt"))
 
     def run(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return check_view(corrupt(image, rng), image, label)

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,6 +31,7 @@ from assetbridge.digitnav.policy import checkpoint_tensors
 from .env import ACTIONS, EVAL_SEEDS, LEVEL, encode_mission, make_env, quiet_reset, tiles
 from .expert import expert_action, expert_demo, target_tiles
 from .policy import HISTORY, BabyAINet, Observation, batch, load_net, policy
+from .shifts import Corruption
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 TRAIN_SEEDS = 0  # training episodes use seeds from here up (below EVAL_SEEDS)
@@ -60,26 +63,36 @@ def observation_at(traj: Trajectory, t: int) -> Observation:
 
 def demos(level: str, seeds: range) -> list[Trajectory]:
     env = make_env(level)
-    out = []
+    out: list[Trajectory] = []
     for seed in seeds:
         d = expert_demo(level, seed, env)
         t = Trajectory(encode_mission(d.mission))
         t.views = [uint8_tiles(v) for v in d.views]
         t.taken = d.actions.tolist()
         t.labels = d.actions.tolist()
+        if d.target_tiles is None:  # the reactive expert's demos carry them (the bot's do not)
+            raise ValueError(f"the demonstration of {level} seed {seed} has no target tiles")
         t.targets = list(d.target_tiles)
         out.append(t)
     return out
 
 
 def rollouts(
-    net: BabyAINet, level: str, seeds, label: bool = False, corrupt=None, rng_seed: int = 0, parallel: int = 64
-):
+    net: BabyAINet,
+    level: str,
+    seeds: Iterable[int],
+    label: bool = False,
+    corrupt: Corruption | None = None,
+    rng_seed: int = 0,
+    parallel: int = 64,
+) -> tuple[list[Trajectory], list[bool], list[int]]:
     """The network drives `parallel` episodes at a time (batched forward, greedy actions).
     label: the reactive expert labels each state the network reaches. corrupt: a shift of the RGB view.
     Returns (trajectories, successes, episode lengths)."""
     seeds = list(seeds)
-    trajectories, successes, lengths = [], [], []
+    trajectories: list[Trajectory] = []
+    successes: list[bool] = []
+    lengths: list[int] = []
     rng = np.random.default_rng(rng_seed)
     for lo in range(0, len(seeds), parallel):
         group = seeds[lo : lo + parallel]
@@ -98,12 +111,12 @@ def rollouts(
             with torch.no_grad():
                 scores = net(*batch([observation_at(trajs[i], len(trajs[i].views) - 1) for i in alive]))
             actions = scores.argmax(1).tolist()
-            still = []
+            still: list[int] = []
             for i, a in zip(alive, actions, strict=True):
                 trajs[i].taken.append(a)
                 obs[i], reward, terminated, truncated, _ = envs[i].step(a)
                 if terminated or truncated:
-                    done_success[i] = reward > 0
+                    done_success[i] = bool(reward > 0)
                 else:
                     still.append(i)
             alive = still
@@ -122,7 +135,16 @@ AUX_WEIGHT = 0.5  # the target-tile loss beside the action loss
 TARGET_POS_WEIGHT = 10.0  # a target holds about one tile in 49
 
 
-def fit(net: BabyAINet, samples, epochs: int, lr: float, batch_size: int, rng, log, tag: str) -> None:
+def fit(
+    net: BabyAINet,
+    samples: list[tuple[Trajectory, int]],
+    epochs: int,
+    lr: float,
+    batch_size: int,
+    rng: np.random.Generator,
+    log: Callable[[str], object],
+    tag: str,
+) -> None:
     """Cross-entropy on the expert's actions plus AUX_WEIGHT x a per-tile binary loss on which
     tiles hold the mission's target (grounding the mission in the view is what the policy learns
     slowest from actions alone)."""
@@ -166,9 +188,9 @@ def train(
     dagger_epochs: int = 3,
     lr: float = 3e-3,
     batch_size: int = 128,
-    log=print,
-    on_phase=None,
-) -> tuple[BabyAINet, dict]:
+    log: Callable[[str], object] = print,
+    on_phase: Callable[[BabyAINet, dict[str, Any]], object] | None = None,
+) -> tuple[BabyAINet, dict[str, Any]]:
     """Behaviour cloning, then DAgger; returns the network and a training record.
 
     After cloning and after each round the policy is measured on `VALIDATION` fresh training-range
@@ -183,9 +205,9 @@ def train(
     )
     net = BabyAINet()
     fit(net, _labelled(data), epochs, lr, batch_size, rng, log, "cloning")
-    record = {"level": level, "seed": seed, "demos": demo_episodes, "rounds": [], "validation": []}
+    record: dict[str, Any] = {"level": level, "seed": seed, "demos": demo_episodes, "rounds": [], "validation": []}
     next_seed = TRAIN_SEEDS + demo_episodes
-    best: dict = {}
+    best: dict[str, Any] = {}
 
     def validate(phase: str) -> None:
         nonlocal next_seed
@@ -238,7 +260,7 @@ def load_policy(level: str = LEVEL, asset: str = "prompt", path: Path | None = N
     return policy(load_net(load_file(str(path))), asset)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="train the BabyAI-C policy by imitation of the expert, then DAgger")
     parser.add_argument("--level", default=LEVEL)
     parser.add_argument("--seed", type=int, default=0)
@@ -255,7 +277,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_suffix(".partial.safetensors")
 
-    def save_partial(net, record):  # a cut-off run keeps its last finished phase
+    def save_partial(net: BabyAINet, record: dict[str, Any]) -> None:  # a cut-off run keeps its last finished phase
         save_file(checkpoint_tensors(net), str(partial), metadata={"rounds": str(len(record["rounds"]))})
 
     net, record = train(

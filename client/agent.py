@@ -35,7 +35,7 @@ import time
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -134,6 +134,19 @@ class StepTrace:
 class StepResult:
     action: int
     trace: StepTrace
+
+
+class Agent(Protocol):
+    """What runs a robot's steps: SourceAgent, TentAgent, IdeaAgent, or anyone's own with these two
+    methods (the benchmarks' runners take any of them)."""
+
+    def reset(self) -> None:
+        """A new episode begins."""
+        ...
+
+    def step(self, observation: Any) -> StepResult:
+        """Act on one observation."""
+        ...
 
 
 class SourceAgent:

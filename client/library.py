@@ -58,7 +58,8 @@ def warm_up_solver() -> threading.Thread:
 
 
 class AssetLibrary(Protocol):
-    spec: LibrarySpec
+    @property
+    def spec(self) -> LibrarySpec: ...
 
     def bridge(self, stats: np.ndarray, method: BridgeMethod = "exact", weights: WeightsShown = "support") -> Bridge:
         """The bridge for target statistics [mean; std]; its weights list the assets it mixes (weight > 0)

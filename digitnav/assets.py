@@ -3,15 +3,21 @@ library holding both, and the expert's labelled steps. Shared by the benchmark a
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .images import split_pools
 from .methods import SPEC, SPECS, WINDOW
-from .policy import observe
+from .policy import Observation, observe
 from .train import load_policy
-from .world import training_episodes
+from .world import Episode, training_episodes
+
+if TYPE_CHECKING:
+    from assetbridge.client import LocalLibrary
+    from assetbridge.client.fitted import FittedAsset
 
 
 @lru_cache(maxsize=4)
@@ -24,12 +30,12 @@ def source_statistics(window: int | None = None) -> np.ndarray:
     return source_stats(policy, [expert_observations(e) for e in episodes], window=window)
 
 
-def expert_observations(episode):
+def expert_observations(episode: Episode) -> list[Observation]:
     """The observations along the expert's path of one episode."""
     return [observe(episode, n, t, list(episode.path[: t + 1])) for t, n in enumerate(episode.path)]
 
 
-def labelled_steps(episodes):
+def labelled_steps(episodes: Iterable[Episode]) -> list[tuple[Observation, int]]:
     """(observation, the expert's action) for every step of the episodes."""
     return [
         (observe(e, n, t, list(e.path[: t + 1])), e.right_action(t)) for e in episodes for t, n in enumerate(e.path)
@@ -37,7 +43,7 @@ def labelled_steps(episodes):
 
 
 @lru_cache(maxsize=1)
-def neutral_asset():
+def neutral_asset() -> FittedAsset:
     """The source asset of a token-map library: the identity (zeros), exactly neutral, at the windowed Gamma_S."""
     from assetbridge.client.adapt import HeldOut
     from assetbridge.client.fitted import FittedAsset, address
@@ -48,7 +54,7 @@ def neutral_asset():
     return FittedAsset(np.zeros((4, SPEC.dim), np.float32), stats, 0.0, HeldOut(1.0, 1.0, 0.0, 0.0), [])
 
 
-def fresh_library(with_neutral: bool = True):
+def fresh_library(with_neutral: bool = True) -> LocalLibrary:
     """A token-map library with the windowed source statistics (and the neutral asset)."""
     from assetbridge.client import LocalLibrary
 

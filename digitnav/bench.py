@@ -20,8 +20,10 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +36,12 @@ from .report import write_report
 from .stats import summarise_rows
 from .train import load_policy
 from .world import SPLITS, StreamConfig, Visit, make_stream
+
+if TYPE_CHECKING:
+    from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, Policy
+
+Row = dict[str, Any]  # one episode's metrics, or one task's result
+Task = tuple[str, tuple[Any, ...]]  # a function of this module by name, and its arguments
 
 LABELLED_HOUSES, HELDOUT_HOUSES = 6, 2  # per domain: labelled episodes on 6 houses, 2 held-out houses
 
@@ -55,8 +63,13 @@ def visit_key(visit: Visit) -> str:
 # ---- one run: an agent walking a stream ------------------------------------------------
 
 
-def walk(agent, visits: list[Visit], reference=None, on_visit=None) -> list[dict]:
-    rows = []
+def walk(
+    agent: Agent,
+    visits: list[Visit],
+    reference: Policy | None = None,
+    on_visit: Callable[[Visit], object] | None = None,
+) -> list[Row]:
+    rows: list[Row] = []
     for visit in visits:
         if on_visit is not None:
             on_visit(visit)
@@ -91,7 +104,7 @@ def stream(split: str, config: BenchConfig, house_offset: int = 0, costly: bool 
     return make_stream(split, split_pools(0), config.seed, c, house_offset=house_offset)
 
 
-def run_method(name: str, split: str, config: BenchConfig) -> dict:
+def run_method(name: str, split: str, config: BenchConfig) -> Row:
     import torch
 
     torch.set_num_threads(1)
@@ -99,7 +112,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
     m = method(name)
     source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
     neutral_start = m.config is not None and m.config.init == "neutral"  # our default: token maps
-    library = fresh_library() if neutral_start else None
+    library: LocalLibrary | None = fresh_library() if neutral_start else None
     if library is None and m.config is not None:
         from assetbridge.client import LocalLibrary
 
@@ -108,7 +121,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
     agent = m.make(source, library=library, seed=config.seed, neutral=neutral)
     start = time.perf_counter()
     rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
-    out = {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
+    out: Row = {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
     if library is not None:
         out["library_size"] = library.library.size
     return out
@@ -117,7 +130,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> dict:
 # ---- labelled assets, the oracle, the sharing protocols ----------------------------------------
 
 
-def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = "token_map") -> dict:
+def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = "token_map") -> Row:
     """The labelled asset of one domain: fitted on 60 labelled episodes of 6 houses no evaluation shows,
     judged on 2 further houses."""
     import torch
@@ -156,7 +169,7 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = 
     }
 
 
-def run_clean(config: BenchConfig, houses: int = 8) -> dict:
+def run_clean(config: BenchConfig, houses: int = 8) -> Row:
     """The frozen policy on clean houses of the unseen pool: the top of every gate's gap."""
     from .images import Domain
     from .world import episodes_in, make_house
@@ -169,7 +182,7 @@ def run_clean(config: BenchConfig, houses: int = 8) -> dict:
     return {"kind": "clean", "rows": walk(method("source").make(None), visits)}
 
 
-def run_oracle(split: str, fits: list[dict], config: BenchConfig, asset: str = "token_map") -> dict:
+def run_oracle(split: str, fits: list[Row], config: BenchConfig, asset: str = "token_map") -> Row:
     prompts = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == asset}
     agent = FixedPromptAgent(prompts, asset)
     rows = walk(agent, stream(split, config), on_visit=lambda v: agent.enter(visit_key(v)))
@@ -177,7 +190,9 @@ def run_oracle(split: str, fits: list[dict], config: BenchConfig, asset: str = "
     return {"kind": "main", "method": name, "split": split, "rows": rows}
 
 
-def labelled_library(fits: list[dict], split: str, leave_out: str | None = None, only_shareable: bool = True):
+def labelled_library(
+    fits: list[Row], split: str, leave_out: str | None = None, only_shareable: bool = True
+) -> LocalLibrary:
     library = fresh_library()
     for f in fits:
         if f["asset"] != "token_map" or f["split"] != split or f["control"] or (only_shareable and not f["shareable"]):
@@ -190,14 +205,14 @@ def labelled_library(fits: list[dict], split: str, leave_out: str | None = None,
     return library
 
 
-def run_shared(split: str, fits: list[dict], config: BenchConfig, gate, protocol: str) -> dict:
+def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | None, protocol: str) -> Row:
     """A fresh agent, no optimisation, bridging from the labelled library (full, or leaving each family out)."""
     import torch
 
     torch.set_num_threads(1)
     agent_config = replace(BRIDGE_ONLY, gate=gate, seed=config.seed)
     visits = stream(split, config)
-    rows = []
+    rows: list[Row] = []
     if protocol == "labelled":
         rows = walk(bridge_agent(labelled_library(fits, split), agent_config), visits)
     elif protocol == "leave-one-out":
@@ -207,7 +222,7 @@ def run_shared(split: str, fits: list[dict], config: BenchConfig, gate, protocol
     return {"kind": "shared", "protocol": protocol, "split": split, "gate": gate, "rows": rows}
 
 
-def bridge_agent(library, agent_config):
+def bridge_agent(library: AssetLibrary, agent_config: AgentConfig) -> IdeaAgent:
     from assetbridge.client import IdeaAgent
 
     return IdeaAgent(
@@ -220,7 +235,7 @@ def bridge_agent(library, agent_config):
     )
 
 
-def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
+def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     """Our default builds a library on other houses of the split's domains; a fresh agent then bridges
     from it with no optimisation, on the evaluation stream."""
     import torch
@@ -241,7 +256,7 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> dict:
     }
 
 
-def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
+def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     """N agents with our default share one library on a live server (each walks every N-th visit,
     in stream order) against the same agents each alone; then a late joiner starting from the
     fleet's library against a fresh agent, on visits of other houses."""
@@ -259,10 +274,10 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
     late_visits = [v for v in stream(split, config, house_offset=4) if not v.control][: max(1, len(visits) // 4)]
     n = neutral_asset()
 
-    def agent(library, k):
+    def agent(library: AssetLibrary, k: int) -> Agent:
         return method("ours").make(source_statistics(WINDOW), library, config.seed + k, neutral=n.prompt)
 
-    out = {"kind": "fleet", "split": split, "agents": agents}
+    out: Row = {"kind": "fleet", "split": split, "agents": agents}
     with (
         tempfile.TemporaryDirectory() as tmp,
         thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
@@ -284,7 +299,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> dict:
     return out
 
 
-def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int = 4, windows: int = 6) -> list[dict]:
+def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int = 4, windows: int = 6) -> list[Row]:
     """Cosine between each objective's gradient at the neutral prompt and the supervised cross-entropy's,
     over windows of expert steps on gated val domains (the check the issue asks before any full run)."""
     import torch
@@ -294,14 +309,14 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
     policy = load_policy(asset="token_map")
     source = torch.as_tensor(source_statistics(WINDOW), dtype=torch.float64)
     alpha = torch.full((policy.num_layers,), 1.0 / policy.num_layers, dtype=torch.float64)
-    out = []
+    out: list[Row] = []
     for visit in stream(split, config)[:domains]:
         steps = labelled_steps(visit.episodes)
         for w in range(windows):
             chunk = steps[w * WINDOW : (w + 1) * WINDOW]
             if len(chunk) < WINDOW:
                 break
-            grads = {}
+            grads: dict[str, torch.Tensor] = {}
             for name in ("cross-entropy", "discrepancy", "entropy-kl"):
                 prompt = torch.as_tensor(neutral_asset().prompt, dtype=torch.float64).clone().requires_grad_(True)
                 if name == "cross-entropy":
@@ -327,25 +342,29 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
 # ---- the whole run ---------------------------------------------------------------------------
 
 
-def _call(task):
+def _call(task: Task) -> Row:
     fn, args = task
     return globals()[fn](*args)
 
 
-def _call_keyed(task):
+def _call_keyed(task: Task) -> tuple[Task, Row]:
     """(task, its result): a pool's results arrive as they finish, each naming its task."""
     return task, _call(task)
 
 
 def run_all(
-    config: BenchConfig, workers: int, progress=None, cache: Path | None = None, tally: dict | None = None
-) -> list[dict]:
+    config: BenchConfig,
+    workers: int,
+    progress: Callable[[Task], object] | None = None,
+    cache: Path | None = None,
+    tally: dict[str, int] | None = None,
+) -> list[Row]:
     """tally, if given, receives how many tasks came from the cache and how many ran now."""
-    done: dict[str, dict] = {}
+    done: dict[str, Row] = {}
     tally = tally if tally is not None else {}
     tally.update(cached=0, ran=0)
 
-    def key(task) -> str:
+    def key(task: Task) -> str:
         fn, args = task
         return json.dumps(
             [fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]]
@@ -361,18 +380,19 @@ def run_all(
             if row.pop("config_tag") == tag:
                 done[row.pop("task_key")] = row
 
-    def execute(tasks):
+    def execute(tasks: list[Task]) -> list[Row]:
         todo = [t for t in tasks if key(t) not in done]
         tally["cached"] += len(tasks) - len(todo)
         tally["ran"] += len(todo)
 
-        def keep(results) -> None:
+        def keep(results: Iterable[tuple[Task, Row]]) -> None:
             for t, r in results:  # cached as each finishes, so an interrupted run resumes from there
                 done[key(t)] = r
                 if cache is not None:
                     with cache.open("a") as f:
                         f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
-                progress and progress(t)
+                if progress is not None:
+                    progress(t)
 
         if workers > 1 and len(todo) > 1:
             # spawn, not fork (a forked child inherits locks held by threads it does not have, such
@@ -385,7 +405,7 @@ def run_all(
 
     from .world import split_domains
 
-    fit_tasks = [
+    fit_tasks: list[Task] = [
         ("fit_domain", (s, i, config, kind))
         for kind in ("token_map", "prompt")
         for s in SPLITS
@@ -393,10 +413,10 @@ def run_all(
     ]
     costly = [n for n in MAIN_METHODS if method(n).cost == "costly"]
     cheap = [n for n in MAIN_METHODS if n not in costly]
-    main_tasks = [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
+    main_tasks: list[Task] = [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
     fits = execute(fit_tasks)
     out = list(fits) + execute(main_tasks)
-    shared = [("run_clean", (config,))]
+    shared: list[Task] = [("run_clean", (config,))]
     shared += [("run_oracle", (s, fits, config, kind)) for s in SPLITS for kind in ("token_map", "prompt")]
     shared += [
         ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
@@ -408,9 +428,9 @@ def run_all(
     return out
 
 
-def choose_gate(results: list[dict]) -> float | None:
+def choose_gate(results: list[Row]) -> float | None:
     """The gate with the best mean SR over the val splits' full and leave-one-out libraries."""
-    scores = {}
+    scores: dict[float | None, float] = {}
     for g in GATES:
         rows = [
             r
@@ -421,12 +441,12 @@ def choose_gate(results: list[dict]) -> float | None:
             and x["protocol"] in ("labelled", "leave-one-out")
             for r in x["rows"]
         ]
-        scores[g] = np.mean([r["success"] for r in rows]) if rows else -1
+        scores[g] = float(np.mean([r["success"] for r in rows])) if rows else -1.0
     return max(GATES, key=lambda g: scores[g])
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--seed", type=int, default=0, help="the streams' seed (domains, houses, episodes)")
     parser.add_argument("--quick", action="store_true", help="a tiny stream: a smoke run in about a minute")
@@ -451,7 +471,8 @@ def main(argv=None) -> int:
     if args.from_cache:  # a report from the runs finished so far (an interrupted run)
         results = [json.loads(line) for line in (args.out / ".runs-v2.jsonl").read_text().splitlines()]
         for r in results:
-            r.pop("task_key", None), r.pop("config_tag", None)
+            r.pop("task_key", None)
+            r.pop("config_tag", None)
         results.append({"kind": "gradient", "rows": gradient_check(BenchConfig(seed=args.seed))})
         data = {
             "config": asdict(BenchConfig(seed=args.seed)),
@@ -479,11 +500,11 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.fresh else args.out / (".runs-v2-quick.jsonl" if args.quick else ".runs-v2.jsonl")
 
-    def tick(task):
+    def tick(task: Task) -> None:
         bar.set_postfix_str(f"{task[0]} {task[1][:2]}")
         bar.update(1)
 
-    tally: dict = {}
+    tally: dict[str, int] = {}
     results = run_all(config, args.workers, tick, cache, tally)
     bar.close()
     command = argv if argv is not None else sys.argv[1:]

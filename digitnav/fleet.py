@@ -23,20 +23,27 @@ import secrets
 import sys
 import tempfile
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from assetbridge.client import SourceAgent
+from assetbridge.client import AssetLibrary, IdeaAgent, SourceAgent
 from assetbridge.core import split_stats
 
+from .images import Domain
 from .methods import SPEC_MAP as SPEC
 from .methods import WINDOW, method
-from .navigate import run_episode
+from .navigate import EpisodeResult, run_episode
 from .stats import paired_difference
 from .train import load_policy
-from .world import StreamConfig
+from .world import Episode, StreamConfig
+
+if TYPE_CHECKING:
+    from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
+    from assetbridge.server.embedded import LoggedProcess
 
 LIBRARY = "digitnav-fleet"
 
@@ -44,16 +51,15 @@ LIBRARY = "digitnav-fleet"
 @dataclass
 class AgentRun:
     name: str
-    episodes: list = field(default_factory=list)
-    keys: list = field(default_factory=list)  # (visit, episode index) for pairing
-    source_successes: list = field(default_factory=list)
+    episodes: list[EpisodeResult] = field(default_factory=list)
+    keys: list[tuple[int, int]] = field(default_factory=list)  # (visit, episode index) for pairing
+    source_successes: list[bool] = field(default_factory=list)
     added: int = 0
     merged: int = 0
-    library_sizes: list = field(default_factory=list)
 
 
-def parse(argv) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="assetbridge demo", description=__doc__.splitlines()[0])
+def parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="assetbridge demo", description=(__doc__ or "").splitlines()[0])
     p.add_argument("--agents", type=int, default=3, help="agents from the start (default 3); one more joins late")
     p.add_argument(
         "--episodes", type=int, default=60, help="episodes per agent (default 60); the late agent walks half"
@@ -86,7 +92,7 @@ def parse(argv) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     args = parse(argv)
     import torch
     from tqdm import tqdm
@@ -137,14 +143,16 @@ def main(argv=None) -> int:
     return 0
 
 
-def _domains(args):
+def _domains(args: argparse.Namespace) -> list[Domain]:
     from .world import split_domains
 
     config = StreamConfig(domains_per_family=max(1, args.environments), control=False)
     return [d for d, _ in split_domains(args.split, config, args.seed)][: args.environments]
 
 
-def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
+def _share_demonstrations(
+    args: argparse.Namespace, url: str, key: str, domains: Sequence[Domain]
+) -> list[dict[str, Any]]:
     """Robot-1 fits a prompt per domain from its demonstrations and shares those that prove themselves."""
     from assetbridge.client import AssetBridgeClient, RemoteLibrary
     from assetbridge.client.fitted import fit_labelled_asset, share
@@ -158,7 +166,7 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
         return []
     policy = load_policy(asset="token_map")
     pool = split_pools(0)[SPLIT_POOLS[args.split]]
-    out = []
+    out: list[dict[str, Any]] = []
     with AssetBridgeClient(url, api_key=key) as client:
         library = RemoteLibrary(client, LIBRARY, bridge_timeout=5.0)
         for k, domain in enumerate(domains):
@@ -187,13 +195,13 @@ def _share_demonstrations(args, url: str, key: str, domains) -> list[dict]:
     return out
 
 
-def _start_server(db: Path, port: int, admin_key: str):
+def _start_server(db: Path, port: int, admin_key: str) -> LoggedProcess:
     from assetbridge.server.embedded import spawn_server
 
     return spawn_server(f"sqlite:///{db}", port, admin_key)
 
 
-def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
+def _tally_actions(admin: AssetBridgeClient, runs: list[AgentRun], key_ids: list[str]) -> None:
     """Assets added / merged per agent, from the library's audit trail (each robot has its own key)."""
     by_key = {k: r for k, r in zip(key_ids, runs, strict=False)}  # the fresh comparison agent has no key
     cursor = None
@@ -211,7 +219,14 @@ def _tally_actions(admin, runs: list[AgentRun], key_ids: list[str]) -> None:
             return
 
 
-def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, domains) -> list[AgentRun]:
+def _run_fleet(
+    args: argparse.Namespace,
+    url: str,
+    agent_keys: list[str],
+    data_dir: Path,
+    tqdm: Callable[..., Any],
+    domains: Sequence[Domain],
+) -> list[AgentRun]:
     from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
 
     from .assets import fresh_library, neutral_asset, source_statistics
@@ -220,7 +235,7 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, doma
 
     pool = split_pools(0)[SPLIT_POOLS[args.split]]
     rng = np.random.default_rng([args.seed, 99])
-    base = []  # (visit, episode index, episode) on houses no demonstration came from
+    base: list[tuple[int, int, Episode]] = []  # (visit, episode index, episode) on houses no demonstration came from
     for v in range(max(2, args.episodes // 5) * len(domains)):
         house = make_house(pool, domains[v % len(domains)], rng, f"fleet-{v}")
         base += [(v, i, e) for i, e in enumerate(episodes_in(house, 5, rng))]
@@ -240,18 +255,21 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, doma
                 half_done.wait()  # the late agent joins once the others are half-way
             start = np.random.default_rng(args.seed * 100 + min(i, late)).integers(0, len(base))
             episodes = [base[(start + j) % len(base)] for j in range(counts[i])]
-            client = library = None
+            client: AssetBridgeClient | None = None
+            remote: CachedRemoteLibrary | None = None
+            library: AssetLibrary
             if i <= late:
                 client = AssetBridgeClient(url, api_key=agent_keys[i], retries=2)
-                library = CachedRemoteLibrary(client, LIBRARY, data_dir / f"spool-{i}", bridge_timeout=0.05)
+                library = remote = CachedRemoteLibrary(client, LIBRARY, data_dir / f"spool-{i}", bridge_timeout=0.05)
             else:  # the comparison: the same episodes as the late joiner, an empty library of its own
                 library = fresh_library()
             agent = method(args.method).make(
                 source_statistics(WINDOW), library=library, seed=args.seed + i, neutral=neutral_asset().prompt
             )
-            if getattr(agent, "config", None) is not None and agent.config.window > 1:
-                agent.config = replace(agent.config, gate=args.gate or None)
-            agent.agent_id = names[i]
+            if isinstance(agent, IdeaAgent):
+                if agent.config.window > 1:
+                    agent.config = replace(agent.config, gate=args.gate or None)
+                agent.agent_id = names[i]
             reference = SourceAgent(load_policy())
             for visit, index, episode in episodes:
                 result = run_episode(agent, episode, keep_traces=True)
@@ -264,8 +282,8 @@ def _run_fleet(args, url: str, agent_keys: list[str], data_dir: Path, tqdm, doma
                         done_first[0] += 1
                         if done_first[0] >= args.agents * args.episodes // 2:
                             half_done.set()
-            if client is not None:
-                library.close(flush_timeout=30)
+            if remote is not None and client is not None:
+                remote.close(flush_timeout=30)
                 client.close()
         except BaseException as exc:  # surface it in the main thread
             errors.append(exc)
@@ -293,7 +311,7 @@ def _paired(run: AgentRun) -> tuple[float, float, float]:
     return mean, lo, hi
 
 
-def _row(r: AgentRun) -> dict:
+def _row(r: AgentRun) -> dict[str, Any]:
     steps = sum(e.steps for e in r.episodes) or 1
     traces = [t for e in r.episodes for t in e.traces]
     diff = _paired(r)
@@ -310,7 +328,7 @@ def _row(r: AgentRun) -> dict:
     }
 
 
-def _print_summary(runs: list[AgentRun], info: dict, report: Path, shared: list[dict]) -> None:
+def _print_summary(runs: list[AgentRun], info: dict[str, Any], report: Path, shared: list[dict[str, Any]]) -> None:
     print()
     for s in shared:
         print(
@@ -342,7 +360,9 @@ def _print_summary(runs: list[AgentRun], info: dict, report: Path, shared: list[
     print(f"report: {report}")
 
 
-def _write_report(args, runs: list[AgentRun], info: dict, shared: list[dict]) -> Path:
+def _write_report(
+    args: argparse.Namespace, runs: list[AgentRun], info: dict[str, Any], shared: list[dict[str, Any]]
+) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")

@@ -38,7 +38,7 @@ def digits() -> tuple[np.ndarray, np.ndarray]:
     return (data.images / 16.0).astype(np.float32), data.target.astype(np.int64)
 
 
-def split_pools(seed: int = 0, fractions=(0.6, 0.2, 0.2)) -> dict[str, np.ndarray]:
+def split_pools(seed: int = 0, fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)) -> dict[str, np.ndarray]:
     """Image indices for train / seen / unseen, stratified by label."""
     _, labels = digits()
     rng = np.random.default_rng(seed)
@@ -68,7 +68,7 @@ class Domain:
     def render(self, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Corrupt (n, 8, 8) images in [0, 1]; per-image randomness from rng."""
         s = self.severity
-        x = images.astype(np.float32).copy()
+        x: np.ndarray = images.astype(np.float32).copy()
         if self.family == "clean" or self.family in FEATURE_FAMILIES:
             return x
         if self.family == "gaussian_noise":
@@ -93,7 +93,7 @@ class Domain:
         elif self.family == "motion_blur":
             length = [2, 3, 4, 5, 6][s - 1]
             axis = 1 + int(np.random.default_rng(self.seed).integers(0, 2))
-            x = sum(np.roll(x, k, axis=axis) for k in range(length)) / length
+            x = np.asarray(sum(np.roll(x, k, axis=axis) for k in range(length))) / length
         elif self.family == "dead_pixels":
             mask = np.random.default_rng(self.seed).random((8, 8)) < [0.3, 0.45, 0.6, 0.7, 0.8][s - 1]
             x[:, mask] = 0.0

@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
 
-from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent, StepResult, StepTrace, TentAgent
+from assetbridge.client import (
+    AgentConfig,
+    AssetLibrary,
+    IdeaAgent,
+    LocalLibrary,
+    Policy,
+    SourceAgent,
+    StepResult,
+    StepTrace,
+    TentAgent,
+)
 from assetbridge.core import LibrarySpec
 
 from .train import load_policy
@@ -36,13 +47,22 @@ class Method:
     cost: str = "cheap"  # "costly": optimises 50 AdamW steps on every uncovered step
     asset: str = "prompt"  # the asset kind: prompt (the paper) or token_map
 
-    def make(self, source: np.ndarray, library: LocalLibrary | None = None, seed: int = 0, neutral=None):
-        """A fresh agent (and, for IDEA variants, its library unless one is given)."""
+    def make(
+        self,
+        source: np.ndarray | None,
+        library: AssetLibrary | None = None,
+        seed: int = 0,
+        neutral: np.ndarray | None = None,
+    ) -> SourceAgent | TentAgent | IdeaAgent:
+        """A fresh agent (and, for IDEA variants, its library unless one is given); source: the source
+        statistics an IDEA variant compares with (None: the library's)."""
         if self.name == "source":
             return SourceAgent(load_policy())
         if self.name == "tent":
             policy = load_policy()  # its own copy: Tent changes LayerNorm parameters
-            return TentAgent(policy, [policy.model.fusion], lr=1e-3)
+            return TentAgent(policy, [policy.model.get_submodule("fusion")], lr=1e-3)
+        if self.config is None:
+            raise ValueError(f"method {self.name!r} is not an IDEA variant and has no agent config")
         config = replace(self.config, seed=seed)
         return IdeaAgent(
             load_policy(asset=self.asset),
@@ -76,7 +96,7 @@ class FixedPromptAgent:
 
     name = "oracle"
 
-    def __init__(self, prompts: dict[str, np.ndarray], asset: str = "prompt", policy=None) -> None:
+    def __init__(self, prompts: dict[str, np.ndarray], asset: str = "prompt", policy: Policy | None = None) -> None:
         self.policy = policy if policy is not None else load_policy(asset=asset)
         self.prompts = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in prompts.items()}
         self.prompt: torch.Tensor | None = None
@@ -88,7 +108,7 @@ class FixedPromptAgent:
     def reset(self) -> None:
         pass
 
-    def step(self, observation) -> StepResult:
+    def step(self, observation: Any) -> StepResult:
         with torch.no_grad():
             logits = self.policy(observation, self.prompt).logits
         trace = StepTrace(self._step, int(torch.argmax(logits)), int(logits.shape[0]), covered=self.prompt is not None)

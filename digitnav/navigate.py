@@ -12,6 +12,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+from assetbridge.client import Agent, Policy, StepTrace
+
 from .policy import observe
 from .world import Episode
 
@@ -29,11 +31,13 @@ class EpisodeResult:
     steps: int
     covered: int  # steps answered by a bridge
     optimised: int  # steps that built a new asset
-    traces: list = field(default_factory=list, repr=False)
-    audit: list = field(default_factory=list, repr=False)  # (kind, agent right, reference right) per on-path step
+    traces: list[StepTrace] = field(default_factory=list, repr=False)
+    audit: list[tuple[str, bool, bool]] = field(
+        default_factory=list, repr=False
+    )  # (kind, agent right, reference right) per on-path step
 
 
-def step_kind(trace) -> str:
+def step_kind(trace: StepTrace) -> str:
     if trace.skipped:
         return "skipped"
     if trace.covered:
@@ -46,7 +50,9 @@ def on_path(episode: Episode, walked: list[int]) -> bool:
     return len(walked) <= len(episode.path) and tuple(walked) == episode.path[: len(walked)]
 
 
-def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=None) -> EpisodeResult:
+def run_episode(
+    agent: Agent, episode: Episode, keep_traces: bool = False, reference: Policy | None = None
+) -> EpisodeResult:
     """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3).
 
     reference: a policy whose unprompted choice is compared with the agent's on every
@@ -56,7 +62,8 @@ def run_episode(agent, episode: Episode, keep_traces: bool = False, reference=No
 
     house = episode.house
     node, moves, walked = episode.start, 0, [episode.start]
-    traces, audit = [], []
+    traces: list[StepTrace] = []
+    audit: list[tuple[str, bool, bool]] = []
     start = time.perf_counter()
     agent.reset()
     for _ in range(episode.max_steps):

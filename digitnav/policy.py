@@ -91,7 +91,7 @@ class DigitNavNet(nn.Module):
         )
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
 
-    def encode(self, images: torch.Tensor, token_map=None) -> torch.Tensor:
+    def encode(self, images: torch.Tensor, token_map: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """(..., 8, 8) -> (..., C), the camera's token map applied when given."""
         shape = images.shape[:-2]
         v = self.visual(images.reshape(-1, 8, 8)).reshape(*shape, -1)
@@ -101,14 +101,14 @@ class DigitNavNet(nn.Module):
 
     def forward(
         self,
-        views,
-        navigable,
-        history,
-        instruction,
-        progress,
-        history_valid=None,
-        text_valid=None,
-        token_map=None,
+        views: torch.Tensor,
+        navigable: torch.Tensor,
+        history: torch.Tensor,
+        instruction: torch.Tensor,
+        progress: torch.Tensor,
+        history_valid: torch.Tensor | None = None,
+        text_valid: torch.Tensor | None = None,
+        token_map: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         b, h, device = views.shape[0], history.shape[1], views.device
         v = self.encode(views, token_map) + self.kind(navigable.long())
@@ -136,7 +136,7 @@ def _run(net: DigitNavNet, o: Observation) -> torch.Tensor:
     """One observation (made on the CPU, as a robot's sensors give it) through the network, on the
     network's device and in its dtype."""
     device, dtype = net.stop.device, net.stop.dtype
-    token_map = None if o.token_map is None else tuple(t.to(device=device, dtype=dtype) for t in o.token_map)
+    token_map = None if o.token_map is None else (o.token_map[0].to(device, dtype), o.token_map[1].to(device, dtype))
     return net(
         o.views[None].to(device=device, dtype=dtype),
         o.navigable[None].to(device),

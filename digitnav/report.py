@@ -5,6 +5,7 @@ from __future__ import annotations
 import platform
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -12,24 +13,28 @@ from .methods import MAIN_METHODS, method
 from .stats import bootstrap_mean, gain_ratio, paired_difference, summarise_rows
 from .world import SPLITS
 
+Row = dict[str, Any]  # an episode's metrics (bench.walk), or a task's result
+Main = dict[tuple[str, str], list[Row]]  # (method, split): headline episode rows
+Shared = dict[tuple[str, str, float | None], Row]  # (protocol, split, gate): a sharing run
 
-def _sr(rows) -> str:
+
+def _sr(rows: list[Row]) -> str:
     mean, lo, hi = bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
     return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
-def _diff(a, b) -> str:
+def _diff(a: list[Row], b: list[Row]) -> str:
     if not a or not b:
         return "-"
     mean, lo, hi, n = paired_difference(a, b)
     return f"{mean:+.1f} [{lo:+.1f}, {hi:+.1f}]"
 
 
-def _headline(rows):
+def _headline(rows: list[Row]) -> list[Row]:
     return [r for r in rows if not r.get("control")]
 
 
-def resumed_note(data: dict) -> str:
+def resumed_note(data: dict[str, Any]) -> str:
     """', for the N tasks this invocation ran; it resumed M ...' when a run took tasks from its cache, else ''."""
     tasks = data.get("tasks") or {}
     if not tasks.get("cached"):
@@ -40,15 +45,15 @@ def resumed_note(data: dict) -> str:
     )
 
 
-def write_report(out: Path, data: dict) -> Path:
+def write_report(out: Path, data: dict[str, Any]) -> Path:
 
     out.mkdir(parents=True, exist_ok=True)
     results, gate = data["results"], data["gate"]
-    main = {(r["method"], r["split"]): _headline(r["rows"]) for r in results if r["kind"] == "main"}
+    main: Main = {(r["method"], r["split"]): _headline(r["rows"]) for r in results if r["kind"] == "main"}
     control = {
         (r["method"], r["split"]): [x for x in r["rows"] if x.get("control")] for r in results if r["kind"] == "main"
     }
-    shared = {(r["protocol"], r["split"], r["gate"]): r for r in results if r["kind"] == "shared"}
+    shared: Shared = {(r["protocol"], r["split"], r["gate"]): r for r in results if r["kind"] == "shared"}
     fits = [r for r in results if r["kind"] == "fit"]
     clean = next(r for r in results if r["kind"] == "clean")["rows"]
     clean_sr = 100 * np.mean([r["success"] for r in clean])
@@ -205,7 +210,7 @@ def write_report(out: Path, data: dict) -> Path:
             fixed = sum(1 for _k, agent, ref in audit if agent and not ref)
             broken = sum(1 for _k, agent, ref in audit if ref and not agent)
             lines.append(f"| {method(name).label} | {split} | {fixed} | {broken} |")
-    grad = next((r["rows"] for r in results if r["kind"] == "gradient"), [])
+    grad: list[Row] = next((r["rows"] for r in results if r["kind"] == "gradient"), [])
     lines += ["", "## Gradient check (val_unseen, at the neutral prompt)", ""]
     if not grad:
         lines.append(
@@ -251,11 +256,11 @@ def _label(name: str) -> str:
     return extra.get(name) or method(name).label
 
 
-def _gates(shared):
+def _gates(shared: Shared) -> list[float | None]:
     return sorted({k[2] for k in shared if k[0] == "labelled"}, key=lambda g: (g is None, g or 0))
 
 
-def _protocol_label(p):
+def _protocol_label(p: str) -> str:
     return {
         "labelled": "library of labelled assets (other houses of these domains) + neutral asset",
         "leave-one-out": "the same, leaving the test family's assets out",
@@ -263,8 +268,8 @@ def _protocol_label(p):
     }[p]
 
 
-def _findings(main, shared, gate, fits) -> list[str]:
-    out = []
+def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -> list[str]:
+    out: list[str] = []
     test = "test_unseen"
     if ("ours", test) in main:
         d = paired_difference(main[("ours", test)], main[("source", test)])
@@ -316,9 +321,8 @@ def _findings(main, shared, gate, fits) -> list[str]:
     return out
 
 
-def _fleet(f: dict) -> list[str]:
-
-    def cell(rows):
+def _fleet(f: Row) -> list[str]:
+    def cell(rows: list[Row]) -> str:
         t = summarise_rows(rows)
         return f"{_sr(rows)} | {t['optimised']} | {t['coverage']:.0f}"
 
@@ -337,7 +341,7 @@ def _fleet(f: dict) -> list[str]:
     return lines
 
 
-def _per_family(main, shared, gate) -> list[str]:
+def _per_family(main: Main, shared: Shared, gate: float | None) -> list[str]:
     split = "test_unseen"
     columns = [(n, main.get((n, split), [])) for n in (*MAIN_METHODS, "oracle-prompt", "oracle")]
     r = shared.get(("labelled", split, gate))
@@ -357,13 +361,13 @@ def _per_family(main, shared, gate) -> list[str]:
     return lines
 
 
-def _plot(out: Path, main, shared, gate) -> Path:
+def _plot(out: Path, main: Main, shared: Shared, gate: float | None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    entries = defaultdict(list)
+    entries: defaultdict[str, list[tuple[str, tuple[float, float, float, int]]]] = defaultdict(list)
     for split in SPLITS:
         src = main.get(("source", split))
         if not src:

@@ -7,12 +7,14 @@ resampling whole visits keeps that correlation inside the interval.
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import Any
 
 import numpy as np
 
 
-def _by_visit(values: dict[tuple, float]) -> tuple[np.ndarray, np.ndarray]:
-    sums, counts = defaultdict(float), defaultdict(int)
+def _by_visit(values: dict[tuple[Any, Any], float]) -> tuple[np.ndarray, np.ndarray]:
+    sums: defaultdict[Any, float] = defaultdict(float)
+    counts: defaultdict[Any, int] = defaultdict(int)
     for (visit, _episode), v in values.items():
         sums[visit] += v
         counts[visit] += 1
@@ -21,7 +23,7 @@ def _by_visit(values: dict[tuple, float]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def bootstrap_mean(
-    values: dict[tuple, float], resamples: int = 2000, seed: int = 0, level: float = 0.95
+    values: dict[tuple[Any, Any], float], resamples: int = 2000, seed: int = 0, level: float = 0.95
 ) -> tuple[float, float, float]:
     """Mean of per-episode values keyed (visit, episode), and a percentile interval over visits."""
     if not values:
@@ -36,7 +38,11 @@ def bootstrap_mean(
 
 
 def paired_difference(
-    rows_a: list[dict], rows_b: list[dict], metric: str = "success", scale: float = 100.0, **kw
+    rows_a: list[dict[str, Any]],
+    rows_b: list[dict[str, Any]],
+    metric: str = "success",
+    scale: float = 100.0,
+    **kw: Any,
 ) -> tuple[float, float, float, int]:
     """Mean of a - b over the episodes both walked, its bootstrap interval, and the episode count."""
     a = {(r["visit"], r["episode"]): float(r[metric]) for r in rows_a}
@@ -47,10 +53,17 @@ def paired_difference(
 
 
 def gain_ratio(
-    rows_method: list[dict], rows_oracle: list[dict], rows_source: list[dict], resamples: int = 2000, seed: int = 0
+    rows_method: list[dict[str, Any]],
+    rows_oracle: list[dict[str, Any]],
+    rows_source: list[dict[str, Any]],
+    resamples: int = 2000,
+    seed: int = 0,
 ) -> tuple[float, float, float]:
     """(method - source) / (oracle - source) in SR over shared episodes, interval by resampling visits."""
-    key = lambda r: (r["visit"], r["episode"])  # noqa: E731
+
+    def key(r: dict[str, Any]) -> tuple[Any, Any]:
+        return r["visit"], r["episode"]
+
     m, o, s = ({key(r): float(r["success"]) for r in rows} for rows in (rows_method, rows_oracle, rows_source))
     common = sorted(m.keys() & o.keys() & s.keys())
     if not common:
@@ -72,7 +85,7 @@ def gain_ratio(
     return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
-def summarise_rows(rows: list[dict]) -> dict:
+def summarise_rows(rows: list[dict[str, Any]]) -> dict[str, float]:
     """The navigation metrics (SR, SPL, NE, OSR, TL in %, or per episode) and the adaptation counts of episode rows."""
     n = max(len(rows), 1)
     steps = max(sum(r["steps"] for r in rows), 1)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,22 +21,25 @@ from safetensors.numpy import load_file, save_file
 from assetbridge.client import HookedPolicy
 
 from .images import split_pools
-from .policy import DigitNavNet, checkpoint_tensors, load_net, observe, policy
-from .world import VIEWS, training_episodes
+from .policy import DigitNavNet, Observation, checkpoint_tensors, load_net, observe, policy
+from .world import VIEWS, Episode, training_episodes
 
 SHIPPED = Path(__file__).resolve().parent / "checkpoints" / "policy.safetensors"
 
 
-def teacher_samples(episodes):
+Sample = tuple[Observation, int]  # an observation and the right action there
+
+
+def teacher_samples(episodes: Sequence[Episode]) -> list[Sample]:
     """One sample per step along each expert path: the observation and the right action."""
-    samples = []
+    samples: list[Sample] = []
     for ep in episodes:
         for t, node in enumerate(ep.path):
             samples.append((observe(ep, node, t, list(ep.path[: t + 1])), ep.right_action(t)))
     return samples
 
 
-def collate(batch):
+def collate(batch: Sequence[Sample]) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
     """Padded tensors for DigitNavNet.forward, the candidate mask and the target row of each sample."""
     b = len(batch)
     h_max = max(o.history.shape[0] for o, _ in batch)
@@ -63,7 +67,12 @@ def collate(batch):
 
 
 def train(
-    seed: int = 0, episodes: int = 6000, epochs: int = 8, batch_size: int = 128, lr: float = 2e-3, log=print
+    seed: int = 0,
+    episodes: int = 6000,
+    epochs: int = 8,
+    batch_size: int = 128,
+    lr: float = 2e-3,
+    log: Callable[[str], object] = print,
 ) -> DigitNavNet:
     torch.manual_seed(seed)
     pools = split_pools(0)

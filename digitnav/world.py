@@ -34,8 +34,8 @@ class House:
     labels: np.ndarray  # (n + n_distractors,)
     domain: Domain
     house_id: str
-    panoramas: list[np.ndarray] = field(repr=False, default=None)  # per node: (VIEWS,) image rows
-    rendered: np.ndarray = field(repr=False, default=None)  # (n + n_distractors, 8, 8) as this domain shows them
+    panoramas: list[np.ndarray] = field(repr=False)  # per node: (VIEWS,) image rows
+    rendered: np.ndarray = field(repr=False)  # (n + n_distractors, 8, 8) as this domain shows them
 
     @property
     def size(self) -> int:
@@ -76,14 +76,16 @@ class Episode:
         return neighbours.index(self.path[t + 1]) if t < len(self.instruction) else len(neighbours)
 
 
-def make_house(pool: np.ndarray, domain: Domain, rng: np.random.Generator, house_id: str, nodes=(9, 13)) -> House:
+def make_house(
+    pool: np.ndarray, domain: Domain, rng: np.random.Generator, house_id: str, nodes: tuple[int, int] = (9, 13)
+) -> House:
     """A random connected graph (a random tree plus extra edges), images drawn from pool, a panorama per node."""
     n = int(rng.integers(nodes[0], nodes[1] + 1))
     edges = {tuple(sorted((i, int(rng.integers(0, i))))) for i in range(1, n)}
     for _ in range(n // 2):
         a, b = rng.choice(n, size=2, replace=False)
         edges.add(tuple(sorted((int(a), int(b)))))
-    adjacency = [[] for _ in range(n)]
+    adjacency: list[list[int]] = [[] for _ in range(n)]
     for a, b in edges:
         adjacency[a].append(b)
         adjacency[b].append(a)
@@ -97,8 +99,8 @@ def make_house(pool: np.ndarray, domain: Domain, rng: np.random.Generator, house
         distractors = rng.choice(np.arange(n, n + extra), size=VIEWS - len(adjacency[u]), replace=False)
         slots = np.array([*adjacency[u], *distractors.tolist()])
         panoramas.append(slots[rng.permutation(VIEWS)])
-    house = House(adjacency, ids, labels[ids], domain, house_id, panoramas)
-    house.rendered = domain.render(images[ids], rng)
+    rendered = domain.render(images[ids], rng)
+    house = House(adjacency, ids, labels[ids], domain, house_id, panoramas, rendered)
     return house
 
 
@@ -129,7 +131,7 @@ def make_episode(house: House, rng: np.random.Generator, tries: int = 200) -> Ep
 
 
 def episodes_in(house: House, count: int, rng: np.random.Generator) -> list[Episode]:
-    out = []
+    out: list[Episode] = []
     while len(out) < count:
         episode = make_episode(house, rng)
         if episode is not None:

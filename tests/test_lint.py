@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the packages that install under the assetbridge namespace (migrations: Alembic's scripts, imported by the
+# server, not checked as a package of their own)
+PACKAGES = ("core", "schemas", "client", "server", "migrations", "digitnav", "babyai")
 SOURCES = ["core", "schemas", "server", "client", "digitnav", "babyai", "migrations", "tests", "benchmarks"]
 
 
@@ -29,15 +32,15 @@ def test_code_is_formatted():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_types_check_strictly_on_core_schemas_client_and_server(tmp_path):
-    """mypy, strict (pyproject.toml [tool.mypy]), on the layers users import. The layers live at
-    the top of the repository and install under the assetbridge namespace; a tree of links lays
-    them out that way for mypy."""
+def test_types_check_strictly(tmp_path):
+    """mypy, strict (pyproject.toml [tool.mypy]), on every package: the layers users import and the
+    benchmarks (digitnav, babyai). The packages live at the top of the repository and install under
+    the assetbridge namespace; a tree of links lays them out that way for mypy."""
     if importlib.util.find_spec("mypy") is None:
         pytest.skip("mypy is not installed (it comes with the [dev] extra)")
     tree = tmp_path / "assetbridge"
     tree.mkdir()
-    for layer in ("core", "schemas", "client", "server", "migrations"):
+    for layer in PACKAGES:
         (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
     out = subprocess.run(
         [
@@ -49,16 +52,7 @@ def test_types_check_strictly_on_core_schemas_client_and_server(tmp_path):
             "--cache-dir",
             str(ROOT / ".mypy_cache"),
         ]
-        + [
-            "-p",
-            "assetbridge.core",
-            "-p",
-            "assetbridge.schemas",
-            "-p",
-            "assetbridge.client",
-            "-p",
-            "assetbridge.server",
-        ],
+        + [arg for package in PACKAGES if package != "migrations" for arg in ("-p", f"assetbridge.{package}")],
         cwd=tmp_path,
         capture_output=True,
         text=True,
