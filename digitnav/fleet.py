@@ -412,7 +412,9 @@ def _write_report(
     lines += [
         "",
         f"Library: {info['size']} assets, {info['submissions']} submissions, version {info['version']}. "
-        "'fresh (alone)' walks the late joiner's episodes with a library of its own (neutral asset only).",
+        "'fresh (alone)' walks the late joiner's episodes with a library of its own (neutral asset only). "
+        "'bridge fallbacks' counts bridges answered from the agent's local copy of the library (as last synced) "
+        "because the server did not answer within 50 ms: it depends on the machine's load, not on the method.",
         "",
         f"![SR against the frozen policy]({plot.name})",
     ]
