@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from assetbridge.core import LibrarySpec, MergeRule
 
@@ -17,6 +17,21 @@ LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min
 # (server/auth.py libraries_named), so a new field of this type is authorised without a new line.
 NAMES_LIBRARY = "x-names-library"
 LibraryRef = Annotated[LibraryName, Field(json_schema_extra={NAMES_LIBRARY: True})]
+# Free text a client names things with (a feature space, an agent id) may hold any character but NUL:
+# PostgreSQL's text and jsonb cannot store U+0000, so one would fail there and pass on SQLite.
+NUL = "\x00"
+
+
+def without_nul(text: str) -> str:
+    if NUL in text:
+        raise ValueError("must not contain the NUL character (U+0000)")
+    return text
+
+
+NoNul = AfterValidator(without_nul)
+FeatureSpace = Annotated[str, StringConstraints(min_length=1, max_length=256), NoNul]
+
+
 # Asset and key ids: the server makes them (hex); imported files must use the same alphabet.
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 
@@ -66,7 +81,7 @@ class Admission(Strict):
 
 class LibraryCreate(Strict):
     name: LibraryRef
-    feature_space: Annotated[str, StringConstraints(min_length=1, max_length=256)] = Field(
+    feature_space: FeatureSpace = Field(
         description="model name + checkpoint hash; assets of another feature space are refused"
     )
     dim: Annotated[int, Field(ge=1, le=MAX_DIM, description="feature width C")]

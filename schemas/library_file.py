@@ -27,7 +27,7 @@ from safetensors.numpy import save as st_save
 
 from assetbridge.core import Library, LibrarySpec
 
-from .library import ID_PATTERN
+from .library import ID_PATTERN, NUL
 
 FORMAT = "assetbridge.library/1"
 TENSOR_DTYPES = {
@@ -202,9 +202,9 @@ class LibraryFile:
         if len(set(self.asset_ids)) != k:
             raise LibraryFileError("asset_ids must be unique")
         if len(self.agent_ids) != k or not all(
-            a is None or (isinstance(a, str) and len(a) <= 128) for a in self.agent_ids
+            a is None or (isinstance(a, str) and len(a) <= 128 and NUL not in a) for a in self.agent_ids
         ):
-            raise LibraryFileError("agent_ids must list one string or null per asset")
+            raise LibraryFileError("agent_ids must list one string (at most 128 characters, no NUL) or null per asset")
         for name in ("prompts", "stats", "uncertainty", "source_stats"):
             array = getattr(self, name)
             if array is not None and not np.all(np.isfinite(array)):

@@ -109,3 +109,12 @@ def test_extra_and_missing_tensors_are_refused():
 def test_the_good_file_round_trips():
     f = LibraryFile.decode(GOOD)
     assert f.size == 3 and f.spec.dim == 4 and f.counts.tolist() == [1, 1, 1]
+
+
+def test_an_agent_id_holding_nul_is_refused():
+    """A file the server could not store on PostgreSQL (its text holds no U+0000), though written
+    and checksummed correctly, is refused on decoding, like a submission naming such an agent."""
+    lib = Library(LibrarySpec(dim=4, prompt_len=2, k_max=4, feature_space="f"))
+    lib.submit(np.zeros((2, 4)), np.r_[np.zeros(4), np.ones(4)], 0.5, agent_id="robot\x00one")
+    with pytest.raises(LibraryFileError, match="NUL"):
+        LibraryFile.decode(LibraryFile.from_library(lib).encode())

@@ -105,6 +105,7 @@ def bad_bodies(rng):
     yield "prompt", {**good, "prompt": {"dtype": "int64", "shape": [2, 8], "b64": ""}}, 422
     yield "mean", {**good, "mean": "zeros"}, 422
     yield "agent_id", {**good, "agent_id": "x" * 200}, 422
+    yield "agent_id", {**good, "agent_id": "robot\x00one"}, 422  # PostgreSQL's text holds no U+0000
     yield "extra", {**good, "extra": 1}, 422
 
 

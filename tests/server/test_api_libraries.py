@@ -39,6 +39,12 @@ def test_bad_names_and_fields_are_422_naming_the_field(admin):
         assert r.json()["detail"][0]["loc"] == ["body", "name"]
     r = admin.post("/v1/libraries", json={"name": "ok", "feature_space": "x", "dim": 0, "prompt_len": 2})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "dim"]
+    # PostgreSQL's text cannot hold U+0000: refused on every store, before anything is written (the full
+    # run's API fuzz found this as a 500 on PostgreSQL)
+    r = admin.post("/v1/libraries", json={"name": "nul-space", "feature_space": "duet\x00x", "dim": 8, "prompt_len": 2})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "feature_space"], r.text
+    assert "NUL" in r.json()["detail"][0]["msg"]
+    assert admin.get("/v1/libraries/nul-space").status_code == 404
 
 
 def test_unknown_library_is_404_and_bad_name_in_path_is_422(admin):

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from safetensors.numpy import save
 
 from assetbridge.schemas.library_file import LibraryFile
-from tests.support.bodies import asset_body, make_library
+from tests.support.bodies import DIM, LEN, asset_body, make_library
 from tests.support.scale import scaled
 
 
@@ -95,6 +95,19 @@ def test_tampered_or_foreign_files_are_refused_and_change_nothing(admin, filled,
         r = admin.post(f"/v1/libraries/{target}/import", content=bad)
         assert r.status_code == 422, (label, r.text)
         assert snapshot(admin, target) == before, label
+
+
+def test_a_file_naming_an_agent_with_nul_is_refused_and_changes_nothing(admin, lib_name):
+    """Written and checksummed correctly, but PostgreSQL's text cannot hold U+0000: 422 on every store."""
+    from assetbridge.core import Library, LibrarySpec
+
+    make_library(admin, lib_name)
+    lib = Library(LibrarySpec(dim=DIM, prompt_len=LEN, feature_space="test@1"))
+    lib.submit(np.zeros((LEN, DIM)), np.r_[np.zeros(DIM), np.ones(DIM)], 0.5, agent_id="robot\x00one")
+    before = snapshot(admin, lib_name)
+    r = admin.post(f"/v1/libraries/{lib_name}/import", content=LibraryFile.from_library(lib).encode())
+    assert r.status_code == 422 and "NUL" in r.text, r.text
+    assert snapshot(admin, lib_name) == before
 
 
 def test_file_of_another_feature_space_is_refused(admin, filled, lib_name):
