@@ -1,7 +1,7 @@
 """The full reliability run: the fuzz, fault, load, security and robustness tests at full counts,
 then the figures section of RELIABILITY.md and reports/reliability.png.
 
-    ./dev bench reliability                 # the full run (about 25 minutes on 2 cores), then the write-up
+    ./dev bench reliability                 # the full run (25-40 minutes on 2 cores), then the write-up
     ./dev bench reliability --render-only   # re-render from reports/reliability.json
     ./dev bench reliability --reduced       # the CI counts (a few minutes), to check this script
 
