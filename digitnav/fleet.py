@@ -176,7 +176,7 @@ def _share_demonstrations(
             train = [e for h in houses[:3] for e in episodes_in(h, per_house, rng)]
             held = episodes_in(houses[3], max(4, per_house), rng)
             print(
-                f"robot-1 fits a token-map asset from {len(train)} demonstrated episodes of {domain.name} ...",
+                f"robot-1 fits a token-map asset from {len(train)} demonstrated episodes of {domain.name} (seed {domain.seed}) ...",
                 flush=True,
             )
             asset = fit_labelled_asset(
@@ -185,7 +185,8 @@ def _share_demonstrations(
             action = share(library, asset, agent_id="robot-1")
             out.append(
                 {
-                    "domain": domain.name,
+                    # two domains of one family differ by their seed (their fixed parts), so it is named too
+                    "domain": f"{domain.name} (seed {domain.seed})",
                     "episodes": len(train),
                     "heldout": asset.heldout.accuracy,
                     "plain": asset.heldout.plain_accuracy,
