@@ -117,17 +117,20 @@ def test_an_oracle_asset_recovers_much_of_each_headline_familys_gap(split):
     report's larger sample). Domains of a family differ in strength, so both are pooled."""
     from assetbridge.digitnav.bench import BenchConfig, fit_domain
     from assetbridge.digitnav.methods import FixedPromptAgent
+    from assetbridge.digitnav.pools import worker_pool
     from assetbridge.digitnav.world import SPLIT_POOLS, episodes_in, split_domains
 
     pool = split_pools(0)[SPLIT_POOLS[split]]
     rng = np.random.default_rng(321)
     config = BenchConfig()
     domains = split_domains(split, config.stream, config.seed)
+    # the two fits (seeded, one thread each, most of this test's time) side by side, as the benchmark runs them
+    with worker_pool(2) as workers:
+        fits = workers.starmap(fit_domain, [(split, index, config, "token_map") for index in (0, 1)])
     source, oracle = [], []
-    for index in (0, 1):
+    for index, fitted in zip((0, 1), fits, strict=True):
         domain, control = domains[index]
         assert not control
-        fitted = fit_domain(split, index, config, "token_map")
         test = [e for h in range(6) for e in episodes_in(make_house(pool, domain, rng, f"test-{h}"), 8, rng)]
         agent = FixedPromptAgent({"d": np.array(fitted["prompt"], np.float32)}, "token_map")
         agent.enter("d")
