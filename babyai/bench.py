@@ -27,7 +27,8 @@ import torch
 from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
-from assetbridge.digitnav.pools import worker_pool
+from assetbridge.digitnav.pools import Task, worker_pool
+from assetbridge.digitnav.stats import Row
 
 from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
@@ -36,9 +37,6 @@ from .report import write_report
 from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
-
-Row = dict[str, Any]  # one episode's metrics (run.run_domains), or one task's result
-Task = tuple[str, tuple[Any, ...]]  # a function of this module by name, and its arguments
 
 
 def spec(level: str, kind: str) -> LibrarySpec:

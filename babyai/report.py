@@ -9,12 +9,9 @@ from typing import Any
 
 from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.report import resumed_note
-from assetbridge.digitnav.stats import bootstrap_mean, gain_ratio, paired_difference
+from assetbridge.digitnav.stats import Main, Row, bootstrap_mean, gain_ratio, paired_difference
 
 from .protocol import METHODS, SPLITS, split_domains
-
-Row = dict[str, Any]  # one episode's metrics, or one task's result
-Main = dict[tuple[str, str], list[Row]]  # (method, split): episode rows
 
 
 def _sr(rows: list[Row]) -> tuple[float, float, float]:

@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -31,17 +31,15 @@ from .assets import fresh_library, labelled_steps, neutral_asset, source_statist
 from .images import split_pools
 from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
-from .pools import worker_pool
+from .pools import Task, worker_pool
 from .report import write_report
-from .stats import summarise_rows
+from .stats import Row, summarise_rows
 from .train import load_policy
 from .world import SPLITS, StreamConfig, Visit, make_stream
 
 if TYPE_CHECKING:
     from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, Policy
 
-Row = dict[str, Any]  # one episode's metrics, or one task's result
-Task = tuple[str, tuple[Any, ...]]  # a function of this module by name, and its arguments
 
 LABELLED_HOUSES, HELDOUT_HOUSES = 6, 2  # per domain: labelled episodes on 6 houses, 2 held-out houses
 

@@ -14,6 +14,9 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from multiprocessing.pool import Pool
+from typing import Any
+
+Task = tuple[str, tuple[Any, ...]]  # a function of a benchmark's module, by name, and its arguments
 
 
 @contextmanager

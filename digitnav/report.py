@@ -10,11 +10,9 @@ from typing import Any
 import numpy as np
 
 from .methods import MAIN_METHODS, method
-from .stats import bootstrap_mean, gain_ratio, paired_difference, summarise_rows
+from .stats import Main, Row, bootstrap_mean, gain_ratio, paired_difference, summarise_rows
 from .world import SPLITS
 
-Row = dict[str, Any]  # an episode's metrics (bench.walk), or a task's result
-Main = dict[tuple[str, str], list[Row]]  # (method, split): headline episode rows
 Shared = dict[tuple[str, str, float | None], Row]  # (protocol, split, gate): a sharing run
 
 

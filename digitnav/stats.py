@@ -11,6 +11,9 @@ from typing import Any
 
 import numpy as np
 
+Row = dict[str, Any]  # one episode's metrics (keyed visit, episode, success, ...), or one benchmark task's result
+Main = dict[tuple[str, str], list[Row]]  # (method, split): a benchmark's episode rows
+
 
 def _by_visit(values: dict[tuple[Any, Any], float]) -> tuple[np.ndarray, np.ndarray]:
     sums: defaultdict[Any, float] = defaultdict(float)
@@ -38,8 +41,8 @@ def bootstrap_mean(
 
 
 def paired_difference(
-    rows_a: list[dict[str, Any]],
-    rows_b: list[dict[str, Any]],
+    rows_a: list[Row],
+    rows_b: list[Row],
     metric: str = "success",
     scale: float = 100.0,
     **kw: Any,
@@ -53,15 +56,15 @@ def paired_difference(
 
 
 def gain_ratio(
-    rows_method: list[dict[str, Any]],
-    rows_oracle: list[dict[str, Any]],
-    rows_source: list[dict[str, Any]],
+    rows_method: list[Row],
+    rows_oracle: list[Row],
+    rows_source: list[Row],
     resamples: int = 2000,
     seed: int = 0,
 ) -> tuple[float, float, float]:
     """(method - source) / (oracle - source) in SR over shared episodes, interval by resampling visits."""
 
-    def key(r: dict[str, Any]) -> tuple[Any, Any]:
+    def key(r: Row) -> tuple[Any, Any]:
         return r["visit"], r["episode"]
 
     m, o, s = ({key(r): float(r["success"]) for r in rows} for rows in (rows_method, rows_oracle, rows_source))
@@ -85,7 +88,7 @@ def gain_ratio(
     return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
-def summarise_rows(rows: list[dict[str, Any]]) -> dict[str, float]:
+def summarise_rows(rows: list[Row]) -> dict[str, float]:
     """The navigation metrics (SR, SPL, NE, OSR, TL in %, or per episode) and the adaptation counts of episode rows."""
     n = max(len(rows), 1)
     steps = max(sum(r["steps"] for r in rows), 1)
