@@ -20,6 +20,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TextIO
 
+from assetbridge.schemas.library import first_control, is_control
+
 from .errors import APIError, AssetBridgeError, Conflict, NotFound, ServerUnreachable
 from .http import AssetBridgeClient
 from .remotes import LibraryRef, Remote, RemoteError, Remotes
@@ -160,30 +162,49 @@ def run(args: argparse.Namespace, command: Callable[[argparse.Namespace], Any]) 
     try:
         result = command(args)
     except RemoteError as exc:
-        print(f"assetbridge: {exc}", file=sys.stderr)
+        _say(f"assetbridge: {exc}", sys.stderr)
         return EXIT["usage"]
     except CommandError as exc:
-        print(f"assetbridge: {exc}", file=sys.stderr)
+        _say(f"assetbridge: {exc}", sys.stderr)
         return EXIT[exc.code]
     except ServerUnreachable as exc:
-        print(f"assetbridge: cannot reach the server: {exc}", file=sys.stderr)
+        _say(f"assetbridge: cannot reach the server: {exc}", sys.stderr)
         return EXIT["unreachable"]
     except APIError as exc:
-        print(f"assetbridge: {exc.status} {_reason(exc.status)}: {exc.message}", file=sys.stderr)
+        _say(f"assetbridge: {exc.status} {_reason(exc.status)}: {exc.message}", sys.stderr)
         return EXIT[_BY_STATUS.get(exc.status, "failed")]
     except AssetBridgeError as exc:
-        print(f"assetbridge: {exc}", file=sys.stderr)
+        _say(f"assetbridge: {exc}", sys.stderr)
         return EXIT["failed"]
     except KeyboardInterrupt:
-        print("assetbridge: interrupted", file=sys.stderr)
+        _say("assetbridge: interrupted", sys.stderr)
         return 130
     if result is not None:
         human, data = result
         if getattr(args, "json", False):
             print(json.dumps(data, indent=2, default=str), file=out)
         elif human:
-            print(human, file=out)
+            _say(human, out)
     return EXIT["ok"]
+
+
+def shown(value: Any, lines: bool = False) -> str:
+    """value as text for the operator's terminal, control characters written as escapes (an escape
+    character as \\x1b): names and messages come from the server, and one holding an escape sequence
+    could recolour, clear or rewrite the operator's screen. The server refuses control characters in
+    new names, but older data and other servers may hold them. lines: keep line feeds (the command's
+    own layout); a table cell or a name keeps none."""
+    text = str(value)
+    if first_control(text) is None:
+        return text
+    return "".join(
+        ch if (lines and ch == "\n") or not is_control(ch) else ch.encode("unicode_escape").decode("ascii")
+        for ch in text
+    )
+
+
+def _say(text: str, file: TextIO) -> None:
+    print(shown(text, lines=True), file=file, flush=True)
 
 
 def _reason(status: int) -> str:
@@ -209,7 +230,7 @@ def plain(value: Any) -> Any:
 
 
 def _table(rows: list[list[Any]], header: list[str]) -> str:
-    cells = [header, *[[str(c) for c in row] for row in rows]]
+    cells = [header, *[[shown(c) for c in row] for row in rows]]
     widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in cells)
 
@@ -325,11 +346,11 @@ def _library_show(args: argparse.Namespace) -> tuple[str, Any]:
     lines = [
         f"{ref}  ({ref.remote.url})",
         f"  size {library.size} / k_max {library.k_max}   version {library.version}   submissions {library.submissions}",
-        f"  feature space {library.feature_space}   C = {library.dim}   L = {library.prompt_len}",
+        f"  feature space {shown(library.feature_space)}   C = {library.dim}   L = {library.prompt_len}",
         f"  lambda {library.lam:g}   tau {library.tau:g}   merge rule {library.merge_rule}",
         f"  created {_when(library.created_at)}   updated {_when(library.updated_at)}",
         "  recent events:" if recent else "  no events",
-        *[f"    {_when(e.created_at)}  {e.kind:<16} {e.actor}" for e in recent],
+        *[f"    {_when(e.created_at)}  {e.kind:<16} {shown(e.actor)}" for e in recent],
     ]
     return "\n".join(lines), {"library": plain(library), "recent_events": plain(recent)}
 
@@ -501,16 +522,16 @@ def _events(args: argparse.Namespace) -> tuple[str, Any] | None:
 
 def _detail(detail: dict[str, Any]) -> str:
     text = ", ".join(f"{k}={v}" for k, v in detail.items() if not isinstance(v, dict | list))
-    return text[:80]
+    return shown(text[:80])
 
 
 def _print_event(event: Any, as_json: bool) -> None:
     if as_json:
         print(json.dumps(plain(event), default=str), flush=True)
     else:
-        print(
-            f"{event.id}  {_when(event.created_at)}  {event.kind:<16} {event.actor}  {_detail(event.detail)}",
-            flush=True,
+        _say(
+            f"{event.id}  {_when(event.created_at)}  {event.kind:<16} {shown(event.actor)}  {_detail(event.detail)}",
+            sys.stdout,
         )
 
 

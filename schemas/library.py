@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
@@ -17,19 +18,41 @@ LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min
 # (server/auth.py libraries_named), so a new field of this type is authorised without a new line.
 NAMES_LIBRARY = "x-names-library"
 LibraryRef = Annotated[LibraryName, Field(json_schema_extra={NAMES_LIBRARY: True})]
-# Free text a client names things with (a feature space, an agent id) may hold any character but NUL:
-# PostgreSQL's text and jsonb cannot store U+0000, so one would fail there and pass on SQLite.
+# Free text a client names things with (a feature space, an agent id) may hold any printable character.
+# Control characters (Unicode's Cc: U+0000-U+001F and U+007F-U+009F) are refused: NUL because PostgreSQL's
+# text and jsonb cannot store it (one would fail there and pass on SQLite), the others because these names
+# are printed on operators' terminals and in logs, where an escape sequence or a line break in a name
+# could rewrite what an operator sees (a colour, a cleared screen, a forged line).
 NUL = "\x00"
+_CONTROL_NAMES = {0x00: "NUL", 0x09: "tab", 0x0A: "line feed", 0x0D: "carriage return", 0x1B: "escape"}
 
 
-def without_nul(text: str) -> str:
-    if NUL in text:
-        raise ValueError("must not contain the NUL character (U+0000)")
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
+
+
+def is_control(ch: str) -> bool:
+    """Whether ch is a control character (Unicode category Cc)."""
+    return _CONTROL.fullmatch(ch) is not None
+
+
+def first_control(text: str) -> str | None:
+    """A description of text's first control character ("U+001B (escape) at position 5"), or None."""
+    found = _CONTROL.search(text)
+    if found is None:
+        return None
+    code, name = ord(found.group()), _CONTROL_NAMES.get(ord(found.group()))
+    return f"U+{code:04X}{f' ({name})' if name else ''} at position {found.start()}"
+
+
+def without_control(text: str) -> str:
+    found = first_control(text)
+    if found is not None:
+        raise ValueError(f"must not contain control characters: {found}")
     return text
 
 
-NoNul = AfterValidator(without_nul)
-FeatureSpace = Annotated[str, StringConstraints(min_length=1, max_length=256), NoNul]
+NoControl = AfterValidator(without_control)
+FeatureSpace = Annotated[str, StringConstraints(min_length=1, max_length=256), NoControl]
 
 
 # Asset and key ids: the server makes them (hex); imported files must use the same alphabet.

@@ -201,6 +201,9 @@ class LibraryFile:
             raise LibraryFileError("asset_ids must be 1-64 characters of A-Z, a-z, 0-9, '_' and '-'")
         if len(set(self.asset_ids)) != k:
             raise LibraryFileError("asset_ids must be unique")
+        # no NUL (PostgreSQL cannot store it); other control characters, which the API refuses in new
+        # names, are kept: a library written before that refusal must still round-trip through a file,
+        # and whatever prints a name escapes them (client.cli.shown)
         if len(self.agent_ids) != k or not all(
             a is None or (isinstance(a, str) and len(a) <= 128 and NUL not in a) for a in self.agent_ids
         ):

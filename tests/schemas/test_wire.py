@@ -105,6 +105,32 @@ def test_negative_or_non_finite_uncertainty_is_refused():
         assert error_locs(info.value) == [("uncertainty",)]
 
 
+CONTROL = [chr(c) for c in (*range(0x20), *range(0x7F, 0xA0))]  # Unicode's Cc
+
+
+@given(
+    st.text(st.characters(exclude_categories=["Cc", "Cs"]), min_size=1, max_size=128),
+    st.sampled_from(CONTROL),
+    st.data(),
+)
+def test_names_take_any_printable_text_and_refuse_every_control_character(name, control, data):
+    base = {"prompt": [[0.0, 0.0]], "mean": [0.0, 0.0], "std": [1.0, 1.0], "uncertainty": 0.5}
+    assert AssetSubmission.model_validate({**base, "agent_id": name}).agent_id == name
+    assert (
+        LibraryCreate.model_validate({"name": "n", "feature_space": name, "dim": 2, "prompt_len": 1}).feature_space
+        == name
+    )
+    at = data.draw(st.integers(0, len(name) - 1))
+    bad = name[:at] + control + name[at + 1 :]
+    with pytest.raises(ValidationError) as info:
+        AssetSubmission.model_validate({**base, "agent_id": bad})
+    assert error_locs(info.value) == [("agent_id",)]
+    assert f"U+{ord(control):04X}" in str(info.value) and f"at position {bad.index(control)}" in str(info.value)
+    with pytest.raises(ValidationError) as info:
+        LibraryCreate.model_validate({"name": "n", "feature_space": bad, "dim": 2, "prompt_len": 1})
+    assert error_locs(info.value) == [("feature_space",)]
+
+
 def test_submission_is_checked_against_the_library_spec():
     spec = LibrarySpec(dim=2, prompt_len=3)
     good = AssetSubmission.model_validate(

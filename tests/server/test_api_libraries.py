@@ -45,6 +45,16 @@ def test_bad_names_and_fields_are_422_naming_the_field(admin):
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "feature_space"], r.text
     assert "NUL" in r.json()["detail"][0]["msg"]
     assert admin.get("/v1/libraries/nul-space").status_code == 404
+    # nor any other control character: names are printed on operators' terminals
+    for space, named in (
+        ("duet\x1b[2J", "U+001B (escape) at position 4"),
+        ("duet\nx", "line feed"),
+        ("a\x85", "U+0085"),
+    ):
+        r = admin.post("/v1/libraries", json={"name": "ctl-space", "feature_space": space, "dim": 8, "prompt_len": 2})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "feature_space"], r.text
+        assert named in r.json()["detail"][0]["msg"], r.text
+    assert admin.get("/v1/libraries/ctl-space").status_code == 404
 
 
 def test_unknown_library_is_404_and_bad_name_in_path_is_422(admin):

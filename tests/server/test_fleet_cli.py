@@ -127,6 +127,29 @@ def test_list_show_export_import(cli, servers, lib_name, tmp_path):
     assert code == 0 and _library(servers["pg"], lib_name)["submissions"] == 18
 
 
+def test_names_holding_control_characters_reach_the_terminal_escaped(cli, servers, lib_name):
+    """The server refuses control characters in new names, but a database written before it did (or
+    another server) may hold them: the CLI prints them as escapes, never as commands to the terminal
+    (a title change, a cleared screen, a forged line); --json carries them intact, escaped by JSON."""
+    import sqlalchemy
+
+    from assetbridge.client.cli import _table
+
+    _seed(servers["lite"], lib_name, 2)
+    hostile = "duet\x1b]0;owned\x07\x1b[2J\nforged line\x9b"
+    engine = sqlalchemy.create_engine(servers["lite"].settings.database_url)
+    with engine.begin() as conn:
+        update = sqlalchemy.text("update libraries set feature_space = :space where name = :name")
+        conn.execute(update, {"space": hostile, "name": lib_name})
+    engine.dispose()
+    code, out, _ = cli("library", "show", f"lite:{lib_name}")
+    assert code == 0 and not any(ch in out for ch in "\x1b\x07\x9b"), repr(out)
+    assert "feature space duet\\x1b]0;owned\\x07\\x1b[2J\\nforged line\\x9b " in out
+    code, out, _ = cli("library", "show", f"lite:{lib_name}", "--json")
+    assert code == 0 and json.loads(out)["library"]["feature_space"] == hostile and "\x1b" not in out
+    assert _table([["a\x1b[31mb", "x\ny"]], ["A", "B"]).splitlines() == ["A" + " " * 11 + "B", "a\\x1b[31mb  x\\ny"]
+
+
 def test_copy_dry_run_agrees_with_the_copy(cli, servers, lib_name):
     _seed(servers["lite"], lib_name, 14, k_max=8, seed=1)
     _seed(servers["pg"], lib_name, 5, k_max=8, seed=2)  # the target already holds assets
