@@ -61,6 +61,7 @@ class BenchConfig:
     heldout_episodes: int = 20
     fit_epochs: int = 20
     costly_visits: int = 1  # visits walked by the paper's IDEA (50 AdamW steps per uncovered step); 0: not run
+    paper_steps: int = PAPER.steps  # the paper's IDEA's AdamW steps per uncovered step (the paper's 50)
     asset: str = "prompt"
 
     @classmethod
@@ -134,7 +135,7 @@ def make_agent(
             load_policy(level),
             LocalLibrary(spec(level, "prompt")),
             source_statistics(level, None),
-            replace(PAPER, bridge_method="paper", seed=config.seed),
+            replace(PAPER, bridge_method="paper", steps=config.paper_steps, seed=config.seed),
             name=name,
         )
     raise KeyError(f"unknown method {name!r}")
@@ -423,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
             fit_episodes=4,
             heldout_episodes=2,
             fit_epochs=2,
+            paper_steps=5,  # a smoke test of every path: 50 steps would be most of its time (the report says 5)
         )
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"

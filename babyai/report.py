@@ -241,6 +241,8 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "oracle-prompt": "Oracle prompt per domain (labelled, knows the domain)",
         "oracle-token_map": "Oracle token map per domain",
     }
+    if config.get("paper_steps", 50) != 50:  # the quick run's smoke test
+        labels["idea-paper"] = f"IDEA, the paper's settings but {config['paper_steps']} AdamW steps (clip bridge)"
     for method, label in labels.items():
         cells = []
         for split in SPLITS:
@@ -268,7 +270,8 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
     lines += [
         "",
         (
-            f"The paper's IDEA walks {config['costly_visits']} visit(s) per domain (50 AdamW steps on every uncovered step); "
+            f"The paper's IDEA walks {config['costly_visits']} visit(s) per domain ({config.get('paper_steps', 50)} AdamW steps "
+            "on every uncovered step); "
             "its differences are paired on those episodes only."
             if config.get("costly_visits", 1)
             else "The paper's IDEA is not run on this level (protocol.LEVEL_RUN: 50 AdamW steps on every uncovered step "
