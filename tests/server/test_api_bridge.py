@@ -138,14 +138,15 @@ def test_steady_bridges_never_wait_for_a_version_check(tmp_path, rng):
     """Past half its freshness window a cached library's version is checked in the background
     (server/routes/bridge.py VersionChecks.ahead), so bridges arriving steadily are all answered on
     the fast path: only the first, which loads the library, goes to the route, however many
-    windows the stream spans."""
-    live = one_asset_server(tmp_path, "steady", 0.6, rng)
+    windows the stream spans. (A window of 1.5 s: the check made ahead has 0.75 s to finish; with
+    0.6 s, a check that waited 0.3 s for a thread once failed this test while the machine was busy.)"""
+    live = one_asset_server(tmp_path, "steady", 1.5, rng)
     try:
         with live.client() as admin:
             query = {"mean": [0.0] * 8, "std": [1.0] * 8}
             before, _ = fast_path_counts(live)
             start, answered = time.monotonic(), 0
-            while time.monotonic() - start < 3.0:  # five windows
+            while time.monotonic() - start < 4.5:  # three windows
                 assert admin.post("/v1/libraries/steady/bridge", json=query).status_code == 200
                 answered += 1
                 time.sleep(0.02)
