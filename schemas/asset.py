@@ -24,13 +24,13 @@ from pydantic import (
 from assetbridge.core import Asset, LibrarySpec, stack_stats
 
 from .errors import SpecMismatch
-from .library import NoControl, Page, Strict
+from .library import Page, Printable, Strict
 from .tensor import Matrix, Vector
 
 Uncertainty = Annotated[
     float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")
 ]
-AgentId = Annotated[str, StringConstraints(min_length=1, max_length=128), NoControl]
+AgentId = Annotated[Printable, StringConstraints(min_length=1, max_length=128)]
 
 
 def check_width(vector: Vector, dim: int, loc: tuple[str | int, ...]) -> None:

@@ -51,8 +51,12 @@ def without_control(text: str) -> str:
     return text
 
 
-NoControl = AfterValidator(without_control)
-FeatureSpace = Annotated[str, StringConstraints(min_length=1, max_length=256), NoControl]
+# Text with no control character: the rule checked by without_control (whose message names the character
+# and where it is), and stated in the OpenAPI document for clients
+Printable = Annotated[
+    str, AfterValidator(without_control), Field(json_schema_extra={"pattern": "^[^\\x00-\\x1f\\x7f-\\x9f]*$"})
+]
+FeatureSpace = Annotated[Printable, StringConstraints(min_length=1, max_length=256)]
 
 
 # Asset and key ids: the server makes them (hex); imported files must use the same alphabet.

@@ -131,6 +131,22 @@ def test_names_take_any_printable_text_and_refuse_every_control_character(name, 
     assert error_locs(info.value) == [("feature_space",)]
 
 
+def test_the_documented_pattern_of_names_is_the_rule_the_server_checks():
+    """The OpenAPI document states the rule as a pattern; it accepts exactly the characters the validator does."""
+    import re
+
+    from assetbridge.schemas.library import first_control
+
+    for schema in (
+        LibraryCreate.model_json_schema()["properties"]["feature_space"],
+        AssetSubmission.model_json_schema()["properties"]["agent_id"]["anyOf"][0],
+    ):
+        pattern = re.compile(schema["pattern"])
+        every = [chr(c) for c in range(0x110000) if not 0xD800 <= c < 0xE000]
+        assert [ch for ch in every if (pattern.fullmatch(ch) is None) != (first_control(ch) is not None)] == []
+        assert len([ch for ch in every if pattern.fullmatch(ch) is None]) == len(CONTROL) == 65
+
+
 def test_submission_is_checked_against_the_library_spec():
     spec = LibrarySpec(dim=2, prompt_len=3)
     good = AssetSubmission.model_validate(
