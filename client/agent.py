@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from assetbridge.core import Bridge, BridgeMethod, stats_w2
+from assetbridge.schemas.asset import checked_agent_id
 
 from .adapt import (
     FisherMode,
@@ -237,7 +238,7 @@ class IdeaAgent:
         self.policy = policy
         self.library = library
         self.config = config or AgentConfig()
-        self.agent_id = agent_id
+        self.agent_id = checked_agent_id(agent_id)
         self.name = name
         source = source if source is not None else library.source_stats()
         if source is None:

@@ -16,6 +16,8 @@ from pydantic import (
     Field,
     SerializerFunctionWrapHandler,
     StringConstraints,
+    TypeAdapter,
+    ValidationError,
     ValidationInfo,
     field_validator,
     model_serializer,
@@ -24,13 +26,26 @@ from pydantic import (
 from assetbridge.core import Asset, LibrarySpec, stack_stats
 
 from .errors import SpecMismatch
-from .library import Page, Printable, Strict
+from .library import NoControl, Page, Strict
 from .tensor import Matrix, Vector
 
 Uncertainty = Annotated[
     float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")
 ]
-AgentId = Annotated[Printable, StringConstraints(min_length=1, max_length=128)]
+AgentId = Annotated[str, StringConstraints(min_length=1, max_length=128), NoControl]
+
+_AGENT_ID: TypeAdapter[str] = TypeAdapter(AgentId)
+
+
+def checked_agent_id(agent_id: str | None) -> str | None:
+    """agent_id as the server will take it (AgentId), or a ValueError saying why it would refuse it: for
+    agents to fail when they are made, not at their first upload hours later."""
+    if agent_id is None:
+        return None
+    try:
+        return _AGENT_ID.validate_python(agent_id)
+    except ValidationError as exc:
+        raise ValueError(f"agent_id {agent_id!r}: {exc.errors()[0]['msg']}") from None
 
 
 def check_width(vector: Vector, dim: int, loc: tuple[str | int, ...]) -> None:

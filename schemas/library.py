@@ -6,7 +6,16 @@ import re
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetCoreSchemaHandler,
+    GetJsonSchemaHandler,
+    StringConstraints,
+    model_validator,
+)
+from pydantic_core import core_schema
 
 from assetbridge.core import LibrarySpec, MergeRule
 
@@ -51,12 +60,24 @@ def without_control(text: str) -> str:
     return text
 
 
-# Text with no control character: the rule checked by without_control (whose message names the character
-# and where it is), and stated in the OpenAPI document for clients
-Printable = Annotated[
-    str, AfterValidator(without_control), Field(json_schema_extra={"pattern": "^[^\\x00-\\x1f\\x7f-\\x9f]*$"})
-]
-FeatureSpace = Annotated[Printable, StringConstraints(min_length=1, max_length=256)]
+class _NoControl:
+    """Annotated metadata for text with no control character: without_control checks it (its message names
+    the character and where it is), and the OpenAPI document states it as a pattern for clients. Placed
+    after a StringConstraints, whose length messages come first."""
+
+    PATTERN = "^[^\\x00-\\x1f\\x7f-\\x9f]*$"
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        return core_schema.no_info_after_validator_function(without_control, handler(source))
+
+    def __get_pydantic_json_schema__(
+        self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler
+    ) -> dict[str, Any]:
+        return {**handler(schema), "pattern": self.PATTERN}
+
+
+NoControl = _NoControl()
+FeatureSpace = Annotated[str, StringConstraints(min_length=1, max_length=256), NoControl]
 
 
 # Asset and key ids: the server makes them (hex); imported files must use the same alphabet.

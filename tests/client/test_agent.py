@@ -117,6 +117,18 @@ def test_source_statistics_are_required_with_the_right_shape(policy_and_source):
     assert IdeaAgent(policy, library).source.shape == (LAYERS, 2 * DIM)
 
 
+def test_an_agent_id_the_server_would_refuse_fails_when_the_agent_is_made(policy_and_source):
+    """Not at the first upload, hours into a run: the server's own rule (schemas.asset.AgentId)."""
+    policy, source = policy_and_source
+    with pytest.raises(ValueError, match=r"U\+000A \(line feed\) at position 5"):
+        IdeaAgent(policy, local_library(), source, agent_id="robot\n7")
+    with pytest.raises(ValueError, match="at most 128 characters"):
+        IdeaAgent(policy, local_library(), source, agent_id="r" * 129)
+    assert (
+        IdeaAgent(policy, local_library(), source, agent_id="robot-7 (bâtiment B)").agent_id == "robot-7 (bâtiment B)"
+    )
+
+
 def test_agents_share_a_live_library_and_survive_a_server_kill(policy_and_source, tmp_path):
     policy, source = policy_and_source
     server = ServerProcess(f"sqlite:///{tmp_path / 'fleet.db'}").start()

@@ -129,6 +129,8 @@ def test_names_take_any_printable_text_and_refuse_every_control_character(name, 
     with pytest.raises(ValidationError) as info:
         LibraryCreate.model_validate({"name": "n", "feature_space": bad, "dim": 2, "prompt_len": 1})
     assert error_locs(info.value) == [("feature_space",)]
+    with pytest.raises(ValidationError, match="at most 128 characters"):  # the length rule's own message first
+        AssetSubmission.model_validate({**base, "agent_id": name + "x" * 128})
 
 
 def test_the_documented_pattern_of_names_is_the_rule_the_server_checks():
