@@ -312,6 +312,27 @@ def _paired(run: AgentRun) -> tuple[float, float, float]:
     return mean, lo, hi
 
 
+def _pooled(runs: list[AgentRun]) -> tuple[float, float, float, int]:
+    """The paired difference over every episode of the agents that share the library (all but the last,
+    which walks alone), each house one cluster of the bootstrap: agents' walks overlap, so an episode
+    two agents walked is not counted as two independent draws."""
+    rows_a, rows_b = [], []
+    for run in runs[:-1]:
+        for (visit, index), e, s in zip(run.keys, run.episodes, run.source_successes, strict=True):
+            rows_a.append({"visit": visit, "episode": (run.name, index), "success": e.success})
+            rows_b.append({"visit": visit, "episode": (run.name, index), "success": s})
+    return paired_difference(rows_a, rows_b)
+
+
+def _pooled_line(runs: list[AgentRun]) -> str:
+    mean, lo, hi, n = _pooled(runs)
+    return (
+        f"the fleet pooled ({', '.join(r.name for r in runs[:-1])}: every agent that shares the library), "
+        f"{n} episodes: {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] SR against the frozen policy on the same episodes "
+        "(95%, resampling houses)"
+    )
+
+
 def _row(r: AgentRun) -> dict[str, Any]:
     steps = sum(e.steps for e in r.episodes) or 1
     traces = [t for e in r.episodes for t in e.traces]
@@ -349,8 +370,9 @@ def _print_summary(runs: list[AgentRun], info: dict[str, Any], report: Path, sha
             f"{r.added:>6} {r.merged:>7} {x['fallbacks']:>10}"
         )
     late, fresh = _row(runs[-2]), _row(runs[-1])
+    print(f"\n{_pooled_line(runs)}")
     print(
-        f"\nthe late joiner spent {late['optimised']} optimisations for SR {late['sr']:.1f}; an agent starting alone "
+        f"the late joiner spent {late['optimised']} optimisations for SR {late['sr']:.1f}; an agent starting alone "
         f"on the same episodes spent {fresh['optimised']} for SR {fresh['sr']:.1f}"
     )
     footprint = 4 * (info["size"] * (SPEC.prompt_len * SPEC.dim + 2 * SPEC.dim + 2) + 4 * 2 * SPEC.dim) / 1024
@@ -411,6 +433,8 @@ def _write_report(
             f"{x['coverage']:.1f} | {x['optimised']} | {r.added} | {r.merged} | {x['fallbacks']} |"
         )
     lines += [
+        "",
+        _pooled_line(runs)[0].upper() + _pooled_line(runs)[1:] + ".",
         "",
         f"Library: {info['size']} assets, {info['submissions']} submissions, version {info['version']}. "
         "'fresh (alone)' walks the late joiner's episodes with a library of its own (neutral asset only). "

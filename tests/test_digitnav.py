@@ -243,6 +243,7 @@ def test_the_demo_runs_a_fleet_over_http(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "robot-2 (late)" in out.stdout and "fresh (alone)" in out.stdout and "admin key" in out.stdout
+    assert "the fleet pooled (robot-1, robot-2 (late): every agent that shares the library), 3 episodes" in out.stdout
     assert "robot-1's demonstrations" in out.stdout and "paired diff" in out.stdout
     assert (tmp_path / "demo.md").exists() and (tmp_path / "demo_sr.png").exists()
 
@@ -268,6 +269,27 @@ def test_bootstrap_intervals_reach_their_nominal_coverage_on_synthetic_visits():
         assert n == 240
         hits += lo <= 100 * true_gain <= hi
     assert 0.88 <= hits / trials <= 0.99
+
+
+def test_the_demos_pooled_fleet_line_resamples_houses_not_agents():
+    """Agents of the demo walk overlapping episodes: two agents with the very same walk carry no more
+    evidence than one, so the pooled interval is that one agent's, not narrower (each house is one
+    cluster); the agent walking alone (the last run) is left out."""
+    from assetbridge.digitnav.fleet import AgentRun, _paired, _pooled
+    from assetbridge.digitnav.navigate import EpisodeResult
+
+    rng = np.random.default_rng(3)
+    keys = [(visit, i) for visit in range(12) for i in range(5)]
+    wins, source = rng.random(len(keys)) < 0.6, rng.random(len(keys)) < 0.45
+
+    def run(name: str, successes) -> AgentRun:
+        results = [EpisodeResult("h", "d", 0, 0, bool(x), bool(x), 0.0, 0.0, 1, 1, 0) for x in successes]
+        return AgentRun(name, results, list(keys), [bool(x) for x in source])
+
+    one = run("a", wins)
+    mean, lo, hi, n = _pooled([run("a", wins), run("b", wins), run("alone", ~wins)])
+    assert n == 2 * len(keys) and (mean, lo, hi) == pytest.approx(_paired(one))
+    assert hi - lo > 0
 
 
 @pytest.mark.parametrize("asset", ["prompt", "token_map"])
