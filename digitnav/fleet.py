@@ -80,7 +80,10 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--split", default="test_unseen", choices=["val_seen", "val_unseen", "test_unseen"])
     p.add_argument("--environments", type=int, default=2, help="distinct corrupted domains the fleet shares")
     p.add_argument(
-        "--demonstrations", type=int, default=30, help="demonstrated episodes robot-1 has per domain (0: share nothing)"
+        "--demonstrations",
+        type=int,
+        default=60,
+        help="demonstrated episodes robot-1 has per domain (default 60, the benchmark's labelled fits; 0: share nothing)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--port", type=int, default=0, help="server port (default: a free one)")
