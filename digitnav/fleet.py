@@ -245,7 +245,9 @@ def _run_fleet(
         base += [(v, i, e) for i, e in enumerate(episodes_in(house, 5, rng))]
     names = [f"robot-{i + 1}" for i in range(args.agents)] + [f"robot-{args.agents + 1} (late)", "fresh (alone)"]
     counts = [args.episodes] * args.agents + [max(1, args.episodes // 2)] * 2
-    bar = tqdm(total=sum(counts), desc="fleet", unit="episode")
+    # on a terminal the bar redraws in place; into a file or a CI log every redraw is written out, so
+    # there it is redrawn every 15 s, not several times a second
+    bar = tqdm(total=sum(counts), desc="fleet", unit="episode", mininterval=0.1 if sys.stderr.isatty() else 15.0)
     lock = threading.Lock()
     half_done = threading.Event()
     done_first = [0]
