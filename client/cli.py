@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import re
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -20,7 +21,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-from assetbridge.schemas.library import first_control, is_control
+from assetbridge.schemas.library import CONTROL
 
 from .errors import APIError, AssetBridgeError, Conflict, NotFound, ServerUnreachable
 from .http import AssetBridgeClient
@@ -194,13 +195,12 @@ def shown(value: Any, lines: bool = False) -> str:
     could recolour, clear or rewrite the operator's screen. The server refuses control characters in
     new names, but older data and other servers may hold them. lines: keep line feeds (the command's
     own layout); a table cell or a name keeps none."""
-    text = str(value)
-    if first_control(text) is None:
-        return text
-    return "".join(
-        ch if (lines and ch == "\n") or not is_control(ch) else ch.encode("unicode_escape").decode("ascii")
-        for ch in text
-    )
+
+    def escaped(found: re.Match[str]) -> str:
+        ch = found.group()
+        return ch if lines and ch == "\n" else ch.encode("unicode_escape").decode("ascii")
+
+    return CONTROL.sub(escaped, str(value))
 
 
 def _say(text: str, file: TextIO) -> None:

@@ -437,9 +437,10 @@ def _write_report(
             f"| {r.name} | {x['episodes']} | {x['sr']:.1f} | {x['source']:.1f} | {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | "
             f"{x['coverage']:.1f} | {x['optimised']} | {r.added} | {r.merged} | {x['fallbacks']} |"
         )
+    pooled = _pooled_line(runs)
     lines += [
         "",
-        _pooled_line(runs)[0].upper() + _pooled_line(runs)[1:] + ".",
+        pooled[0].upper() + pooled[1:] + ".",
         "",
         f"Library: {info['size']} assets, {info['submissions']} submissions, version {info['version']}. "
         "'fresh (alone)' walks the late joiner's episodes with a library of its own (neutral asset only). "

@@ -34,19 +34,13 @@ LibraryRef = Annotated[LibraryName, Field(json_schema_extra={NAMES_LIBRARY: True
 # could rewrite what an operator sees (a colour, a cleared screen, a forged line).
 NUL = "\x00"
 _CONTROL_NAMES = {0x00: "NUL", 0x09: "tab", 0x0A: "line feed", 0x0D: "carriage return", 0x1B: "escape"}
-
-
-_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
-
-
-def is_control(ch: str) -> bool:
-    """Whether ch is a control character (Unicode category Cc)."""
-    return _CONTROL.fullmatch(ch) is not None
+_CONTROL_RANGES = r"\x00-\x1f\x7f-\x9f"  # Unicode's Cc, as a regular expression's character ranges
+CONTROL = re.compile(f"[{_CONTROL_RANGES}]")  # one control character
 
 
 def first_control(text: str) -> str | None:
     """A description of text's first control character ("U+001B (escape) at position 5"), or None."""
-    found = _CONTROL.search(text)
+    found = CONTROL.search(text)
     if found is None:
         return None
     code, name = ord(found.group()), _CONTROL_NAMES.get(ord(found.group()))
@@ -65,7 +59,7 @@ class _NoControl:
     the character and where it is), and the OpenAPI document states it as a pattern for clients. Placed
     after a StringConstraints, whose length messages come first."""
 
-    PATTERN = "^[^\\x00-\\x1f\\x7f-\\x9f]*$"
+    PATTERN = f"^[^{_CONTROL_RANGES}]*$"
 
     def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
         return core_schema.no_info_after_validator_function(without_control, handler(source))
