@@ -327,7 +327,7 @@ class Library:
         shape = (self.spec.prompt_len, self.spec.dim)
         if self.size > STACKED_PROMPTS_MAX_K:
             support = np.flatnonzero(weights)
-            prompts = np.empty((len(support), shape[0] * shape[1]), dtype=np.float32)
+            prompts = np.empty((len(support), shape[0] * shape[1]))  # float64: each row cast as it is copied
             for row, j in enumerate(support.tolist()):  # into one buffer: a fifth faster than np.stack
                 prompts[row] = self.assets[j].prompt.reshape(-1)
             return (weights[support] @ prompts).reshape(shape).astype(np.float32)  # summed in float64
