@@ -192,8 +192,9 @@ def run(args: argparse.Namespace, command: Callable[[argparse.Namespace], Any]) 
 def shown(value: Any, lines: bool = False) -> str:
     """value as text for the operator's terminal, control characters written as escapes (an escape
     character as \\x1b): names and messages come from the server, and one holding an escape sequence
-    could recolour, clear or rewrite the operator's screen. The server refuses control characters in
-    new names, but older data and other servers may hold them. lines: keep line feeds (the command's
+    could recolour, clear or rewrite the operator's screen; so are the bidirectional formatting ones
+    (\\u202e), which would reorder a name as it is shown. The server refuses both in new names, but
+    older data and other servers may hold them. lines: keep line feeds (the command's
     own layout); a table cell or a name keeps none."""
 
     def escaped(found: re.Match[str]) -> str:

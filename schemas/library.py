@@ -31,15 +31,40 @@ LibraryRef = Annotated[LibraryName, Field(json_schema_extra={NAMES_LIBRARY: True
 # Control characters (Unicode's Cc: U+0000-U+001F and U+007F-U+009F) are refused: NUL because PostgreSQL's
 # text and jsonb cannot store it (one would fail there and pass on SQLite), the others because these names
 # are printed on operators' terminals and in logs, where an escape sequence or a line break in a name
-# could rewrite what an operator sees (a colour, a cleared screen, a forged line).
+# could rewrite what an operator sees (a colour, a cleared screen, a forged line). So are the
+# bidirectional formatting characters (Unicode's Bidi_Control: U+061C, U+200E, U+200F, U+202A-U+202E,
+# U+2066-U+2069): invisible, they reorder the text around them as a terminal or the console shows it,
+# so an agent id "<U+202E>1-tobor" shows as "robot-1" (the "Trojan Source" trick, played on names).
 NUL = "\x00"
-_CONTROL_NAMES = {0x00: "NUL", 0x09: "tab", 0x0A: "line feed", 0x0D: "carriage return", 0x1B: "escape"}
-_CONTROL_RANGES = r"\x00-\x1f\x7f-\x9f"  # Unicode's Cc, as a regular expression's character ranges
-CONTROL = re.compile(f"[{_CONTROL_RANGES}]")  # one control character
+_CONTROL_NAMES = {
+    0x00: "NUL",
+    0x09: "tab",
+    0x0A: "line feed",
+    0x0D: "carriage return",
+    0x1B: "escape",
+    0x061C: "Arabic letter mark",
+    0x200E: "left-to-right mark",
+    0x200F: "right-to-left mark",
+    0x202A: "left-to-right embedding",
+    0x202B: "right-to-left embedding",
+    0x202C: "pop directional formatting",
+    0x202D: "left-to-right override",
+    0x202E: "right-to-left override",
+    0x2066: "left-to-right isolate",
+    0x2067: "right-to-left isolate",
+    0x2068: "first strong isolate",
+    0x2069: "pop directional isolate",
+}
+# Unicode's Bidi_Control and Cc, as a regular expression's character ranges (Python's re and ECMA-262 alike;
+# the console escapes the first set with the same ranges, server/console/ui.js, and a test holds them equal)
+BIDI_RANGES = r"\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069"
+_CONTROL_RANGES = r"\x00-\x1f\x7f-\x9f" + BIDI_RANGES
+CONTROL = re.compile(f"[{_CONTROL_RANGES}]")  # one control or bidirectional formatting character
 
 
 def first_control(text: str) -> str | None:
-    """A description of text's first control character ("U+001B (escape) at position 5"), or None."""
+    """A description of text's first control or bidirectional formatting character ("U+001B (escape) at
+    position 5"), or None."""
     found = CONTROL.search(text)
     if found is None:
         return None
@@ -50,12 +75,12 @@ def first_control(text: str) -> str | None:
 def without_control(text: str) -> str:
     found = first_control(text)
     if found is not None:
-        raise ValueError(f"must not contain control characters: {found}")
+        raise ValueError(f"must not contain control or bidirectional formatting characters: {found}")
     return text
 
 
 class _NoControl:
-    """Annotated metadata for text with no control character: without_control checks it (its message names
+    """Annotated metadata for text with no control or bidirectional formatting character: without_control checks it (its message names
     the character and where it is), and the OpenAPI document states it as a pattern for clients. Placed
     after a StringConstraints, whose length messages come first."""
 

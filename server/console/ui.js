@@ -1,5 +1,12 @@
 // DOM helpers. Every string goes in as text (textContent, setAttribute on known attributes): the
 // console never parses HTML, so an agent id or an event detail holding markup renders inert.
+// Text nodes show Unicode's bidirectional formatting characters as escapes (\u202e): invisible, they
+// would reorder a name as it is shown ("\u202e1-tobor" reads "robot-1"). The server refuses them in new
+// names (schemas/library.py, whose BIDI_RANGES a test holds equal to these); older data may hold them.
+const BIDI = /[\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]/g;
+
+export const visible = (text) =>
+  String(text).replace(BIDI, (c) => "\\u" + c.charCodeAt(0).toString(16).padStart(4, "0"));
 
 const SVG = "http://www.w3.org/2000/svg";
 
@@ -25,7 +32,7 @@ function fill(el, attrs, children) {
   }
   for (const child of children.flat(Infinity)) {
     if (child === undefined || child === null || child === false) continue;
-    el.append(child instanceof Node ? child : document.createTextNode(String(child)));
+    el.append(child instanceof Node ? child : document.createTextNode(visible(child)));
   }
   return el;
 }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import unicodedata
 
 import numpy as np
 import pytest
@@ -105,15 +106,23 @@ def test_negative_or_non_finite_uncertainty_is_refused():
         assert error_locs(info.value) == [("uncertainty",)]
 
 
-CONTROL = [chr(c) for c in (*range(0x20), *range(0x7F, 0xA0))]  # Unicode's Cc
+EXPLICIT_BIDI = {"LRE", "RLE", "PDF", "LRO", "RLO", "LRI", "RLI", "FSI", "PDI"}
+# Unicode's Cc, then its Bidi_Control (PropList.txt): the explicit embeddings, overrides and isolates, which
+# unicodedata knows by their bidirectional class, and the three marks
+BIDI = sorted(
+    {chr(c) for c in range(0x110000) if unicodedata.bidirectional(chr(c)) in EXPLICIT_BIDI}
+    | {"\u061c", "\u200e", "\u200f"}
+)
+CONTROL = [chr(c) for c in (*range(0x20), *range(0x7F, 0xA0))] + BIDI
 
 
 @given(
-    st.text(st.characters(exclude_categories=["Cc", "Cs"]), min_size=1, max_size=128),
+    st.text(st.characters(exclude_categories=["Cc", "Cs"], exclude_characters=BIDI), min_size=1, max_size=128),
     st.sampled_from(CONTROL),
     st.data(),
 )
 def test_names_take_any_printable_text_and_refuse_every_control_character(name, control, data):
+    """Control characters and the bidirectional formatting ones, which reorder a name as it is shown."""
     base = {"prompt": [[0.0, 0.0]], "mean": [0.0, 0.0], "std": [1.0, 1.0], "uncertainty": 0.5}
     assert AssetSubmission.model_validate({**base, "agent_id": name}).agent_id == name
     assert (
@@ -146,7 +155,7 @@ def test_the_documented_pattern_of_names_is_the_rule_the_server_checks():
         pattern = re.compile(schema["pattern"])
         every = [chr(c) for c in range(0x110000) if not 0xD800 <= c < 0xE000]
         assert [ch for ch in every if (pattern.fullmatch(ch) is None) != (first_control(ch) is not None)] == []
-        assert len([ch for ch in every if pattern.fullmatch(ch) is None]) == len(CONTROL) == 65
+        assert len([ch for ch in every if pattern.fullmatch(ch) is None]) == len(CONTROL) == 65 + 12
 
 
 def test_submission_is_checked_against_the_library_spec():

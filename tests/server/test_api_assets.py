@@ -106,7 +106,8 @@ def bad_bodies(rng):
     yield "mean", {**good, "mean": "zeros"}, 422
     yield "agent_id", {**good, "agent_id": "x" * 200}, 422
     yield "agent_id", {**good, "agent_id": "robot\x00one"}, 422  # PostgreSQL's text holds no U+0000
-    for control in ("\x1b[31m", "\n", "\r", "\t", "\x7f", "\x9b"):  # printed on operators' terminals
+    # printed on operators' terminals; the bidirectional ones reorder the name as it is shown
+    for control in ("\x1b[31m", "\n", "\r", "\t", "\x7f", "\x9b", "\u202e", "\u200f", "\u2067"):
         yield "agent_id", {**good, "agent_id": f"robot{control}one"}, 422
     yield "extra", {**good, "extra": 1}, 422
 

@@ -50,6 +50,8 @@ def test_bad_names_and_fields_are_422_naming_the_field(admin):
         ("duet\x1b[2J", "U+001B (escape) at position 4"),
         ("duet\nx", "line feed"),
         ("a\x85", "U+0085"),
+        ("\u202e1-tobor", "U+202E (right-to-left override) at position 0"),  # shows as "robot-1"
+        ("duet\u2066x", "left-to-right isolate"),
     ):
         r = admin.post("/v1/libraries", json={"name": "ctl-space", "feature_space": space, "dim": 8, "prompt_len": 2})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "feature_space"], r.text

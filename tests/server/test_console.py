@@ -3,15 +3,19 @@ against a live server on loopback with seeded libraries.
 
 One browser session walks the pages as an operator would: sign in, every page renders its data,
 a settings change, a merge and an import through the page change the library as the API says,
-an agent key sees read-only pages, an agent id holding markup renders inert, and the browser's
-console records no CSP violation and no error.
+an agent key sees read-only pages, an agent id holding markup renders inert (one holding
+bidirectional formatting characters shows them as escapes), and the browser's console records no
+CSP violation and no error.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from assetbridge.schemas.library import BIDI_RANGES
 from assetbridge.server.settings import Settings
 from tests.support import browser
 from tests.support.bodies import DIM, asset_body, make_library
@@ -264,3 +268,32 @@ def test_an_agent_key_sees_read_only_pages(site, driver):
     browser.wait_for(driver, lambda d: d.find_elements("css selector", "#neighbours tbody tr"), what="neighbours")
     assert "shown to admin keys" in text(driver, "provenance")
     assert console_problems(driver) == []
+
+
+def test_bidirectional_formatting_in_stored_names_shows_as_escapes(site, driver):
+    """The server refuses bidirectional formatting characters in new names, but a database written before
+    it did may hold them: the console shows them as escapes, so "\\u202e1-tobor" cannot pass for robot-1."""
+    import sqlalchemy
+
+    hostile = "\u202e1-tobor"
+    engine = sqlalchemy.create_engine(site["server"].settings.database_url)
+    with engine.begin() as conn:
+        parcel = conn.execute(sqlalchemy.text("select id from libraries where name = 'parcel'")).scalar_one()
+        conn.execute(
+            sqlalchemy.text("update assets set agent_id = :a where library_id = :l"), {"a": hostile, "l": parcel}
+        )
+        conn.execute(
+            sqlalchemy.text("update libraries set feature_space = :s where id = :l"), {"s": "duet\u2067x", "l": parcel}
+        )
+    engine.dispose()
+    sign_in(driver, site, ADMIN_KEY)
+    browser.visit(driver, site["server"].url + "/console/#/library/parcel/assets")
+    browser.wait_for(driver, lambda d: d.find_elements("css selector", "#assets .agent"), what="assets")
+    agents = {e.text for e in driver.find_elements("css selector", "#assets .agent")}
+    assert agents == {"\\u202e1-tobor"}, agents
+    browser.visit(driver, site["server"].url + "/console/#/library/parcel")
+    page = driver.find_element("tag name", "body").text
+    assert "duet\\u2067x" in page and "\u2067" not in page and "\u202e" not in page
+    assert console_problems(driver) == []
+    script = (Path(__file__).parents[2] / "server" / "console" / "ui.js").read_text()
+    assert f"const BIDI = /[{BIDI_RANGES}]/g;" in script  # the console escapes what the server refuses

@@ -136,15 +136,15 @@ def test_names_holding_control_characters_reach_the_terminal_escaped(cli, server
     from assetbridge.client.cli import _table
 
     _seed(servers["lite"], lib_name, 2)
-    hostile = "duet\x1b]0;owned\x07\x1b[2J\nforged line\x9b"
+    hostile = "duet\x1b]0;owned\x07\x1b[2J\nforged line\x9b\u202e"
     engine = sqlalchemy.create_engine(servers["lite"].settings.database_url)
     with engine.begin() as conn:
         update = sqlalchemy.text("update libraries set feature_space = :space where name = :name")
         conn.execute(update, {"space": hostile, "name": lib_name})
     engine.dispose()
     code, out, _ = cli("library", "show", f"lite:{lib_name}")
-    assert code == 0 and not any(ch in out for ch in "\x1b\x07\x9b"), repr(out)
-    assert "feature space duet\\x1b]0;owned\\x07\\x1b[2J\\nforged line\\x9b " in out
+    assert code == 0 and not any(ch in out for ch in "\x1b\x07\x9b\u202e"), repr(out)
+    assert "feature space duet\\x1b]0;owned\\x07\\x1b[2J\\nforged line\\x9b\\u202e " in out
     code, out, _ = cli("library", "show", f"lite:{lib_name}", "--json")
     assert code == 0 and json.loads(out)["library"]["feature_space"] == hostile and "\x1b" not in out
     assert _table([["a\x1b[31mb", "x\ny"]], ["A", "B"]).splitlines() == ["A" + " " * 11 + "B", "a\\x1b[31mb  x\\ny"]
