@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, SourceAgent, TentAgent
+from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, Policy, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import Task, worker_pool
@@ -178,8 +178,9 @@ def run_clean(config: BenchConfig) -> Row:
     return {"kind": "clean", "rows": rows}
 
 
-def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> Row:
-    """The labelled asset of one domain: fitted on the expert's episodes (fit seeds, never evaluated), judged on held-out ones."""
+def fit_domain(split: str, name: str, config: BenchConfig, kind: str, policy: Policy | None = None) -> Row:
+    """The labelled asset of one domain: fitted on the expert's episodes (fit seeds, never evaluated), judged on
+    held-out ones. policy: the one to fit (default the shipped network; benchmarks/labelled_fit.py passes it wrapped)."""
     from assetbridge.client.fitted import fit_labelled_asset
 
     torch.set_num_threads(1)
@@ -191,7 +192,13 @@ def fit_domain(split: str, name: str, config: BenchConfig, kind: str) -> Row:
     steps_held = labelled_steps(config.level, domain, seeds[config.fit_episodes :], seed=2)
     start = time.perf_counter()
     fitted = fit_labelled_asset(
-        load_policy(config.level, kind), steps_train, steps_held, 4, WINDOW, epochs=config.fit_epochs, lr=FIT_LR[kind]
+        load_policy(config.level, kind) if policy is None else policy,
+        steps_train,
+        steps_held,
+        4,
+        WINDOW,
+        epochs=config.fit_epochs,
+        lr=FIT_LR[kind],
     )
     return {
         "kind": "fit",

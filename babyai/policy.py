@@ -16,6 +16,7 @@ over the 49 fused tile tokens.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,8 +120,13 @@ def batch(observations: list[Observation]) -> tuple[torch.Tensor, torch.Tensor, 
 def _run(net: BabyAINet, o: Observation) -> torch.Tensor:
     """One observation (made on the CPU, as the environment gives it) through the network, on the
     network's device and in its dtype."""
+    return _run_batch(net, [o])
+
+
+def _run_batch(net: BabyAINet, observations: Sequence[Observation]) -> torch.Tensor:
+    """Observations through the network in one padded forward: scores (B, len(ACTIONS))."""
     device, dtype = net.query.device, net.query.dtype
-    view, history, mission, valid = batch([o])
+    view, history, mission, valid = batch(list(observations))
     return net(view.to(device=device, dtype=dtype), history.to(device), mission.to(device), valid.to(device))
 
 
@@ -140,6 +146,9 @@ def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
         stat_rows=lambda o: TILE_ROWS,
         dim=DIM,
         asset=asset,
+        run_batch=_run_batch,
+        batch_logits=lambda scores, observations: list(scores),
+        batch_rows=lambda observations: TILE_ROWS,  # a batch's rows are laid out as one observation's
     )
 
 

@@ -28,9 +28,10 @@ import torch
 
 from assetbridge.core import split_stats, stack_stats
 
-from .policy import Policy, policy_device
+from .policy import Policy, batch_logits, policy_device
 
 EPS = 1e-6
+HELDOUT_BATCH = 64  # observations per forward in a held-out check (a policy that answers batch_logits)
 FisherMode = Literal["exact", "sampled", "argmax"]
 
 
@@ -349,7 +350,8 @@ def fit_prompt(
 
     targets: the right action index per observation, or a probability vector (soft
     target, e.g. pi_0's own decision to fit a neutral prompt). Minibatches of
-    `batch_size` steps, AdamW; init defaults to zeros (a small prompt).
+    `batch_size` steps, AdamW; init defaults to zeros (a small prompt). A policy that answers
+    batch_logits (client.policy) runs each minibatch as one forward.
     """
     if len(observations) != len(targets) or not observations:
         raise ValueError(f"need as many targets as observations (got {len(observations)} and {len(targets)})")
@@ -364,7 +366,8 @@ def fit_prompt(
         total = 0.0
         for i in range(0, len(order), batch_size):
             batch = order[i : i + batch_size]
-            loss = torch.stack([step_loss(policy, observations[j], targets[j], prompt) for j in batch]).mean()
+            logits = batch_logits(policy, [observations[j] for j in batch], prompt)
+            loss = torch.stack([logits_loss(z, targets[j]) for z, j in zip(logits, batch, strict=True)]).mean()
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -377,7 +380,12 @@ def step_loss(
     policy: Policy, observation: Any, target: int | torch.Tensor, prompt: torch.Tensor | None
 ) -> torch.Tensor:
     """Cross-entropy of the (prompted) policy's decision against a label or a soft target."""
-    logp = torch.log_softmax(policy(observation, prompt).logits.double(), -1)
+    return logits_loss(policy(observation, prompt).logits, target)
+
+
+def logits_loss(logits: torch.Tensor, target: int | torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of logits (N,) against a label or a soft target (N,), in float64."""
+    logp = torch.log_softmax(logits.double(), -1)
     if isinstance(target, torch.Tensor) and target.dim() == 1:
         return -(target.double() * logp).sum()
     return -logp[int(target)]
@@ -407,10 +415,12 @@ def heldout_check(policy: Policy, prompt: torch.Tensor, observations: Sequence[A
         scores = []
         for p in (prompt, None):
             right, loss = 0, 0.0
-            for o, a in zip(observations, actions, strict=True):
-                logits = policy(o, p).logits
-                right += int(torch.argmax(logits)) == int(a)
-                loss += float(step_loss(policy, o, int(a), p))
+            for start in range(0, len(observations), HELDOUT_BATCH):
+                chunk = list(observations[start : start + HELDOUT_BATCH])
+                labels = actions[start : start + HELDOUT_BATCH]
+                for logits, a in zip(batch_logits(policy, chunk, p), labels, strict=True):
+                    right += int(torch.argmax(logits)) == int(a)
+                    loss += float(logits_loss(logits, int(a)))
             scores.append((right / len(actions), loss / len(actions)))
     (acc, loss), (plain_acc, plain_loss) = scores
     return HeldOut(acc, plain_acc, loss, plain_loss)

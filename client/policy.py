@@ -10,6 +10,11 @@ HookedPolicy provides this for any torch.nn.Module without editing it: a
 forward pre-hook appends the prompt to the input token sequence of one module,
 forward hooks read the candidate rows of the watched modules, and a forward
 hook on a later module removes the prompt rows again before the heads.
+
+A policy may also answer `batch_logits(observations, prompt)`: the logits of
+several observations, as one call each would give them (to rounding). Fitting
+a prompt on labelled steps asks for its minibatches that way (client.adapt);
+a policy without it is called once per observation.
 """
 
 from __future__ import annotations
@@ -39,6 +44,15 @@ class Policy(Protocol):
     dim: int  # C
 
     def __call__(self, observation: Any, prompt: torch.Tensor | None = None) -> PolicyOutput: ...
+
+
+def batch_logits(policy: Policy, observations: Sequence[Any], prompt: torch.Tensor | None) -> list[torch.Tensor]:
+    """Each observation's logits: from the policy's batch_logits when it has one (one forward for
+    all), else one call per observation."""
+    batched = getattr(policy, "batch_logits", None)
+    if batched is not None:
+        return list(batched(observations, prompt))
+    return [policy(o, prompt).logits for o in observations]
 
 
 _PreHook = Callable[[torch.nn.Module, tuple[Any, ...], dict[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
@@ -103,6 +117,14 @@ class HookedPolicy:
     a per-channel affine map plus a rank-1 term, the identity at zero, for shifts
     that added tokens cannot undo (docs/method.md). Its tensors mix like prompts.
     Batch size 1; token_dim is the sequence dimension of the hooked tensors.
+
+    For fits on labelled steps (many observations, logits only) the model may also
+    run a padded batch: run_batch(model, observations) calls it on all of them,
+    batch_logits(output, observations) reads each one's logits, and, for token_map
+    assets, batch_rows(observations) names the rows of the padded batch the asset
+    maps (every row that one observation's would map, padding allowed); extend then
+    also receives the batch's masks. Without run_batch, batch_logits makes one call
+    per observation.
     """
 
     def __init__(
@@ -122,9 +144,17 @@ class HookedPolicy:
         stat_rows: Callable[[Any], torch.Tensor] | None = None,
         exclude_rows: Callable[[Any], torch.Tensor] | None = None,
         asset: str = "prompt",
+        run_batch: Callable[[nn.Module, Sequence[Any]], Any] | None = None,
+        batch_logits: Callable[[Any, Sequence[Any]], Sequence[torch.Tensor]] | None = None,
+        batch_rows: Callable[[Sequence[Any]], torch.Tensor] | None = None,
     ) -> None:
         if asset not in ASSET_KINDS:
             raise ValueError(f"asset must be one of {ASSET_KINDS}, got {asset!r}")
+        if (run_batch is None) != (batch_logits is None):
+            raise ValueError("run_batch and batch_logits come together: one runs a batch, the other reads it")
+        if run_batch is not None and asset == "token_map" and batch_rows is None:
+            raise ValueError("a token_map policy that runs batches needs batch_rows: the rows the asset maps")
+        self._run_batch, self._batch_logits, self._batch_rows = run_batch, batch_logits, batch_rows
         self.asset = asset
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch) if n not in modules]
@@ -169,6 +199,26 @@ class HookedPolicy:
             for h in handles:
                 h.remove()
         return PolicyOutput(self._logits(output, observation), captured)
+
+    def batch_logits(self, observations: Sequence[Any], prompt: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """The logits of each observation, from one forward of the padded batch when run_batch was given
+        (no statistics are read: a fit needs the decisions only), else one call each."""
+        if self._run_batch is None or self._batch_logits is None or len(observations) < 2:
+            return [self(o, prompt).logits for o in observations]
+        handles = []
+        if prompt is not None and self.asset == "token_map":
+            assert self._batch_rows is not None  # checked when made
+            rows = torch.as_tensor(self._batch_rows(observations), dtype=torch.long, device=self.device)
+            handles.append(self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True))
+        elif prompt is not None:
+            handles.append(self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True))
+            handles.append(self._strip.register_forward_hook(self._stripper(prompt.shape[0])))
+        try:
+            output = self._run_batch(self.model, observations)
+        finally:
+            for h in handles:
+                h.remove()
+        return list(self._batch_logits(output, observations))
 
     def _injector(self, prompt: torch.Tensor) -> _PreHook:
         def hook(

@@ -128,9 +128,12 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
 # ---- labelled assets, the oracle, the sharing protocols ----------------------------------------
 
 
-def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = "token_map") -> Row:
+def fit_domain(
+    split: str, domain_index: int, config: BenchConfig, asset: str = "token_map", policy: Policy | None = None
+) -> Row:
     """The labelled asset of one domain: fitted on 60 labelled episodes of 6 houses no evaluation shows,
-    judged on 2 further houses."""
+    judged on 2 further houses. policy: the one to fit (default the shipped network for the asset kind;
+    benchmarks/labelled_fit.py passes it wrapped)."""
     import torch
 
     from assetbridge.client.fitted import fit_labelled_asset
@@ -147,7 +150,7 @@ def fit_domain(split: str, domain_index: int, config: BenchConfig, asset: str = 
     held = [e for h in houses[LABELLED_HOUSES:] for e in episodes_in(h, config.labelled_episodes, rng)]
     start = time.perf_counter()
     fitted = fit_labelled_asset(
-        load_policy(asset=asset),
+        load_policy(asset=asset) if policy is None else policy,
         labelled_steps(train),
         labelled_steps(held),
         SPEC.prompt_len,

@@ -16,6 +16,7 @@ STOP excluded.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -129,6 +130,8 @@ class DigitNavNet(nn.Module):
             text_pad = ~torch.cat([torch.ones(b, 1, dtype=torch.bool, device=device), text_valid], 1)
         for layer in self.fusion:
             x = layer(x, text, tgt_key_padding_mask=pad, memory_key_padding_mask=text_pad)
+            if pad is not None and x.shape[1] > pad.shape[1]:  # rows a hook appended (a prompt's) are never padding
+                pad = torch.cat([pad, pad.new_zeros(b, x.shape[1] - pad.shape[1])], 1)
         return self.head(x).squeeze(-1)
 
 
@@ -145,6 +148,79 @@ def _run(net: DigitNavNet, o: Observation) -> torch.Tensor:
         torch.tensor([o.progress], device=device),
         token_map=token_map,
     )
+
+
+def batch_inputs(observations: Sequence[Observation]) -> tuple[torch.Tensor, ...]:
+    """Padded inputs for DigitNavNet.forward: (views, navigable, history, instruction, progress,
+    history_valid, text_valid), history right-aligned (the current node is always last, with age 0, as
+    in one observation's forward) and the instruction left-aligned; on the observations' device."""
+    b = len(observations)
+    h_max = max(o.history.shape[0] for o in observations)
+    k_max = max(o.instruction.shape[0] for o in observations)
+    where = observations[0].views.device
+    history = torch.zeros(b, h_max, 8, 8, device=where)
+    history_valid = torch.zeros(b, h_max, dtype=torch.bool, device=where)
+    instruction = torch.zeros(b, k_max, dtype=torch.long, device=where)
+    text_valid = torch.zeros(b, k_max, dtype=torch.bool, device=where)
+    for i, o in enumerate(observations):
+        h, k = o.history.shape[0], o.instruction.shape[0]
+        history[i, h_max - h :] = o.history
+        history_valid[i, h_max - h :] = True
+        instruction[i, :k], text_valid[i, :k] = o.instruction, True
+    views = torch.stack([o.views for o in observations])
+    navigable = torch.stack([o.navigable for o in observations])
+    progress = torch.tensor([o.progress for o in observations], device=where)
+    return views, navigable, history, instruction, progress, history_valid, text_valid
+
+
+def _run_batch(net: DigitNavNet, observations: Sequence[Observation]) -> torch.Tensor:
+    """Several observations through the network in one padded forward, each with its own camera (token
+    map; an observation without one takes the identity, exactly): scores (B, VIEWS + H + 1), STOP last."""
+    device, dtype = net.stop.device, net.stop.dtype
+    views, navigable, history, instruction, progress, history_valid, text_valid = batch_inputs(observations)
+    token_map = None
+    if any(o.token_map is not None for o in observations):
+        eye, zero = torch.eye(DIM, device=device, dtype=dtype), torch.zeros(DIM, device=device, dtype=dtype)
+        maps = [
+            (eye, zero) if o.token_map is None else (o.token_map[0].to(device, dtype), o.token_map[1].to(device, dtype))
+            for o in observations
+        ]
+        token_map = (torch.stack([m for m, _ in maps]), torch.stack([s for _, s in maps])[:, None])
+    return net(
+        views.to(device=device, dtype=dtype),
+        navigable.to(device),
+        history.to(device=device, dtype=dtype),
+        instruction.to(device),
+        progress.to(device),
+        history_valid.to(device),
+        text_valid.to(device),
+        token_map=token_map,
+    )
+
+
+def _batch_logits(scores: torch.Tensor, observations: Sequence[Observation]) -> list[torch.Tensor]:
+    stop = scores.shape[1] - 1
+    return [
+        scores[i].index_select(
+            0, torch.cat([o.candidate_slots, torch.tensor([stop], device=o.candidate_slots.device)]).to(scores.device)
+        )
+        for i, o in enumerate(observations)
+    ]
+
+
+def _batch_rows(observations: Sequence[Observation]) -> torch.Tensor:
+    """Every visual row of the padded batch (STOP, the last, excluded): those of each observation, and padding."""
+    rows = VIEWS + max(int(o.history.shape[0]) for o in observations)
+    return torch.arange(rows, device=observations[0].candidate_slots.device)
+
+
+def _extend_pad(args: tuple[Any, ...], kwargs: dict[str, Any], length: int) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    """A prompt's rows, appended at the first fusion layer, are attended to: a batch's padding mask grows
+    by that many valid rows (one observation's forward has no mask; DigitNavNet grows it for later layers)."""
+    pad = kwargs.get("tgt_key_padding_mask")
+    if pad is not None:
+        kwargs = {**kwargs, "tgt_key_padding_mask": torch.cat([pad, pad.new_zeros(pad.shape[0], length)], 1)}
+    return args, kwargs
 
 
 def candidate_rows(o: Observation) -> torch.Tensor:
@@ -165,6 +241,10 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
         exclude_rows=lambda o: torch.tensor([o.rows], device=o.candidate_slots.device),
         dim=DIM,
         asset=asset,
+        extend=_extend_pad,
+        run_batch=_run_batch,
+        batch_logits=_batch_logits,
+        batch_rows=_batch_rows,
     )
 
 

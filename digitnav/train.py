@@ -21,7 +21,7 @@ from safetensors.numpy import load_file, save_file
 from assetbridge.client import HookedPolicy
 
 from .images import split_pools
-from .policy import DigitNavNet, Observation, checkpoint_tensors, load_net, observe, policy
+from .policy import DigitNavNet, Observation, batch_inputs, checkpoint_tensors, load_net, observe, policy
 from .world import VIEWS, Episode, training_episodes
 
 SHIPPED = Path(__file__).resolve().parent / "checkpoints" / "policy.safetensors"
@@ -40,29 +40,16 @@ def teacher_samples(episodes: Sequence[Episode]) -> list[Sample]:
 
 
 def collate(batch: Sequence[Sample]) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
-    """Padded tensors for DigitNavNet.forward, the candidate mask and the target row of each sample."""
-    b = len(batch)
-    h_max = max(o.history.shape[0] for o, _ in batch)
-    k_max = max(o.instruction.shape[0] for o, _ in batch)
-    history = torch.zeros(b, h_max, 8, 8)
-    history_valid = torch.zeros(b, h_max, dtype=torch.bool)
-    instruction = torch.zeros(b, k_max, dtype=torch.long)
-    text_valid = torch.zeros(b, k_max, dtype=torch.bool)
-    candidates = torch.zeros(b, VIEWS + h_max + 1, dtype=torch.bool)
+    """Padded tensors for DigitNavNet.forward (policy.batch_inputs), the candidate mask and the target row of each sample."""
+    inputs = batch_inputs([o for o, _ in batch])
+    h_max = inputs[2].shape[1]
+    candidates = torch.zeros(len(batch), VIEWS + h_max + 1, dtype=torch.bool)
     targets = []
     for i, (o, action) in enumerate(batch):
-        h, k = o.history.shape[0], o.instruction.shape[0]
-        history[i, h_max - h :] = o.history  # right-aligned: the current node is always last
-        history_valid[i, h_max - h :] = True
-        instruction[i, :k], text_valid[i, :k] = o.instruction, True
         candidates[i, o.candidate_slots] = True
         candidates[i, -1] = True
         slots = o.candidate_slots.tolist()
         targets.append(slots[action] if action < len(slots) else VIEWS + h_max)
-    views = torch.stack([o.views for o, _ in batch])
-    navigable = torch.stack([o.navigable for o, _ in batch])
-    progress = torch.tensor([o.progress for o, _ in batch])
-    inputs = (views, navigable, history, instruction, progress, history_valid, text_valid)
     return inputs, candidates, torch.tensor(targets)
 
 

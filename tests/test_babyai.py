@@ -232,6 +232,36 @@ def test_the_wrapped_policy_computes_on_its_networks_device_and_dtype(dtype):
     torch.testing.assert_close(plain.logits.float(), reference, atol=close, rtol=close)
 
 
+@pytest.mark.parametrize("kind", ["prompt", "token_map"])
+def test_a_padded_batch_gives_each_observation_its_own_logits_and_gradient(kind):
+    """The fits run a minibatch as one forward (HookedPolicy.batch_logits): missions of different lengths
+    and histories of 0 to 4 actions, each observation's logits and the prompt's gradient as one call each."""
+    from assetbridge.babyai.policy import policy
+
+    torch.manual_seed(0)
+    p = policy(BabyAINet(), kind)
+    observations = []
+    for mission in ("go to the red ball", "go to a key"):
+        views = [
+            np.random.default_rng(len(observations) + i).integers(0, 255, (49, 192), dtype=np.uint8) for i in range(6)
+        ]
+        traj = Trajectory(encode_mission(mission), views=views, taken=[2, 0, 1, 2, 1, 0], labels=[0] * 6)
+        observations += [observation_at(traj, t) for t in range(6)]
+    assert (
+        len({int((o.mission != 0).sum()) for o in observations}) == 2
+        and len({o.history.shape[0] for o in observations}) == 5
+    )
+    prompt = (0.3 * torch.randn(4, 64, dtype=torch.float64)).requires_grad_()
+    one = [p(o, prompt).logits for o in observations]
+    batched = p.batch_logits(observations, prompt)
+    for b, s in zip(batched, one, strict=True):
+        torch.testing.assert_close(b, s, atol=2e-5, rtol=1e-5)
+    mix = torch.randn(len(one) * len(ACTIONS))
+    (grad_one,) = torch.autograd.grad(torch.cat(one) @ mix, prompt)
+    (grad_batched,) = torch.autograd.grad(torch.cat(batched) @ mix, prompt)
+    torch.testing.assert_close(grad_batched, grad_one, atol=1e-6 * float(grad_one.abs().max()), rtol=1e-4)
+
+
 def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
     seeds = episode_seeds("GoToLocal/blur-4-0/0", 0, 50)
     assert min(seeds) >= EVAL_SEEDS and len(set(seeds)) == 50

@@ -320,3 +320,86 @@ def test_the_benchmark_policy_computes_on_its_networks_device_and_dtype(asset, d
     assert logits.dtype == getattr(torch, dtype) and logits.device.type == "cpu"
     close = 1e-6 if dtype == "float32" else 0.1  # bfloat16 keeps 8 bits of mantissa
     torch.testing.assert_close(logits.float(), reference(walk[0]).logits, atol=close, rtol=close)
+
+
+def _mixed_observations():
+    """Steps of different history lengths from houses of two cameras (token maps) and a clean one."""
+    from assetbridge.digitnav.world import training_episodes
+
+    out = []
+    for i, domain in enumerate((Domain("camera", 3, seed=11), Domain("crosstalk", 3, seed=12), None)):
+        for e in training_episodes(split_pools(0), 4, 40 + i, domain):
+            out += [observe(e, n, t, list(e.path[: t + 1])) for t, n in enumerate(e.path)]
+    return out
+
+
+@pytest.mark.parametrize("asset", ["prompt", "token_map"])
+def test_a_padded_batch_gives_each_observation_its_own_logits_and_gradient(asset):
+    """The fits run a minibatch as one padded forward (HookedPolicy.batch_logits): each observation's
+    logits, and the prompt's gradient, are those of one call per observation to float32 rounding,
+    whatever the history lengths and cameras (token maps, or none) the batch mixes; and it makes every
+    tensor on the network's device (the meta-device check of the test below)."""
+    import torch
+
+    policy = load_policy(asset=asset)
+    observations = _mixed_observations()
+    assert len({o.history.shape[0] for o in observations}) > 2 and any(o.token_map is None for o in observations)
+    assert len({None if o.token_map is None else float(o.token_map[0].sum()) for o in observations}) == 3
+    prompt = (
+        0.2 * torch.randn(4, 64, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ).requires_grad_()
+    one = [policy(o, prompt).logits for o in observations]
+    batched = policy.batch_logits(observations, prompt)
+    assert [b.shape for b in batched] == [s.shape for s in one]
+    for b, s in zip(batched, one, strict=True):
+        torch.testing.assert_close(b, s, atol=2e-5, rtol=1e-5)
+    mix = torch.randn(sum(s.shape[0] for s in one), generator=torch.Generator().manual_seed(1))
+    (grad_one,) = torch.autograd.grad(torch.cat(one) @ mix.to(one[0].dtype), prompt)
+    (grad_batched,) = torch.autograd.grad(torch.cat(batched) @ mix.to(one[0].dtype), prompt)
+    assert float(grad_one.norm()) > 0
+    torch.testing.assert_close(grad_batched, grad_one, atol=1e-6 * float(grad_one.abs().max()), rtol=1e-4)
+    with torch.device("meta"):
+        on_meta = policy.batch_logits(observations[:4], prompt.detach())
+    assert all(z.device.type == "cpu" for z in on_meta)
+
+
+class _OneAtATime:
+    """A Policy without batch_logits (as a third-party policy may be): called once per observation."""
+
+    def __init__(self, policy):
+        self.policy, self.num_layers, self.dim = policy, policy.num_layers, policy.dim
+
+    def __call__(self, observation, prompt=None):
+        return self.policy(observation, prompt)
+
+
+class _Batches(_OneAtATime):
+    """The same policy, answering batch_logits, and counting the batches it was asked for."""
+
+    def __init__(self, policy):
+        super().__init__(policy)
+        self.sizes: list[int] = []
+
+    def batch_logits(self, observations, prompt=None):
+        self.sizes.append(len(observations))
+        return self.policy.batch_logits(observations, prompt)
+
+
+def test_a_fit_runs_its_minibatches_as_batches_and_learns_what_one_call_per_step_learns():
+    import torch
+
+    from assetbridge.client.adapt import fit_prompt, heldout_check
+
+    policy = load_policy(asset="token_map")
+    observations = _mixed_observations()[:40]
+    # another decision than its own, which it must be taught
+    labels = [(int(torch.argmax(policy(o).logits)) + 1) % o.candidates for o in observations]
+    batched, plain = _Batches(policy), _OneAtATime(policy)
+    fits = [fit_prompt(p, observations, labels, 4, epochs=3, batch_size=16, lr=3e-2) for p in (batched, plain)]
+    assert batched.sizes == [16, 16, 8] * 3
+    (a, b) = fits
+    assert a.losses == pytest.approx(b.losses, rel=1e-4) and a.losses[-1] < a.losses[0]
+    torch.testing.assert_close(a.prompt, b.prompt, atol=1e-3, rtol=1e-3)
+    checks = [heldout_check(p, a.prompt, observations, labels) for p in (batched, plain)]
+    assert batched.sizes[-2:] == [40, 40]  # the check: prompted, then plain, one batch each
+    assert checks[0].accuracy == checks[1].accuracy and checks[0].loss == pytest.approx(checks[1].loss, rel=1e-4)

@@ -46,6 +46,18 @@ def test_gradients_reach_the_prompt_and_the_watched_tokens():
     assert all(g.abs().sum() > 0 for g in grads)
 
 
+# the tiny model's hooks, one watched layer
+ONE_LAYER = dict(
+    run=lambda m, o: m(o["candidates"], o["instruction"]),
+    logits=lambda out, o: out,
+    inject="layers.0",
+    watch=["layers.2"],
+    strip="layers.2",
+    candidate_rows=lambda o: torch.arange(1, 6),
+    dim=16,
+)
+
+
 def test_extend_hook_can_grow_masks():
     net, _ = frozen_policy()
     calls = []
@@ -54,17 +66,7 @@ def test_extend_hook_can_grow_masks():
         calls.append(length)
         return args, kwargs
 
-    policy = HookedPolicy(
-        net,
-        run=lambda m, o: m(o["candidates"], o["instruction"]),
-        logits=lambda out, o: out,
-        inject="layers.0",
-        watch=["layers.2"],
-        strip="layers.2",
-        candidate_rows=lambda o: torch.arange(1, 6),
-        dim=16,
-        extend=extend,
-    )
+    policy = HookedPolicy(net, **ONE_LAYER, extend=extend)
     policy(cast(observation(3)), torch.zeros(2, 16, dtype=torch.float64))
     assert calls == [2] and policy.num_layers == 1
 
@@ -163,3 +165,16 @@ def test_duet_shaped_model_with_masks_and_graph_distances():
     assert prompted.logits.shape == (n - 1,) and torch.isfinite(prompted.logits).all()
     assert not torch.allclose(prompted.logits, plain.logits)
     assert all(t.shape == (n - 1, 16) for t in prompted.layers)
+
+
+def test_batch_hooks_come_together_and_without_them_a_batch_is_one_call_each():
+    net, policy = frozen_policy()
+    observations = [cast(observation(i)) for i in range(3)]
+    prompt = torch.randn(4, 16, dtype=torch.float64)
+    one_each = [policy(o, prompt).logits for o in observations]
+    for got, want in zip(policy.batch_logits(observations, prompt), one_each, strict=True):
+        torch.testing.assert_close(got, want)
+    with pytest.raises(ValueError, match="run_batch and batch_logits come together"):
+        HookedPolicy(net, **ONE_LAYER, run_batch=lambda m, batch: None)
+    with pytest.raises(ValueError, match="needs batch_rows"):
+        HookedPolicy(net, **ONE_LAYER, asset="token_map", run_batch=lambda m, b: None, batch_logits=lambda out, b: [])
