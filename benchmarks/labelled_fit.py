@@ -1,4 +1,5 @@
-"""Labelled-asset fits: a minibatch as one padded forward against one call per step.
+"""Labelled-asset fits and our default's window optimisation: a batch as one padded forward against
+one call per step.
 
     ./dev bench labelled_fit          # writes the "Labelled fits" section of BENCHMARKS.md
 
@@ -6,13 +7,16 @@ The benchmarks' own fits (digitnav.bench.fit_domain, babyai.bench.fit_domain: th
 episodes of one domain, the benchmark's epochs, minibatches of 16, the held-out check), one torch
 thread, with the shipped policy (which answers batch_logits, client.policy) and with the same
 policy seen through a wrapper without it, as a third-party policy is fitted. Both must learn the
-same asset to rounding: their held-out checks are printed side by side.
+same asset to rounding: their held-out checks are printed side by side. Then an agent's window
+optimisation with our default's settings (digitnav.methods.OURS: W = 8 steps, 10 AdamW steps of
+the entropy + KL objective, which needs the decisions only), the median of 20, both ways.
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -53,6 +57,34 @@ def babyai(batched: bool) -> dict[str, Any]:
     return fit_domain("val", name, config, "token_map", policy if batched else OneAtATime(policy))
 
 
+def window_optimisation(batched: bool, repeats: int = 20) -> float:
+    """Median seconds of one window optimisation (our default's settings) on DigitNav-C steps."""
+    import numpy as np
+
+    from assetbridge.client.adapt import optimise_window
+    from assetbridge.digitnav.bench import BenchConfig, split_pools
+    from assetbridge.digitnav.methods import OURS
+    from assetbridge.digitnav.policy import observe
+    from assetbridge.digitnav.train import load_policy
+    from assetbridge.digitnav.world import SPLIT_POOLS, episodes_in, make_house, split_domains
+
+    domain, _ = split_domains("val_seen", BenchConfig().stream, 0)[0]
+    rng = np.random.default_rng(5)
+    house = make_house(split_pools(0)[SPLIT_POOLS["val_seen"]], domain, rng, "window")
+    steps = [observe(e, n, t, list(e.path[: t + 1])) for e in episodes_in(house, 4, rng) for t, n in enumerate(e.path)]
+    window = steps[: OURS.window]
+    policy = load_policy(asset="token_map")
+    runner = policy if batched else OneAtATime(policy)
+    init = torch.zeros(4, policy.dim, dtype=torch.float64)
+    source, alpha = torch.zeros(4, 2 * policy.dim, dtype=torch.float64), torch.full((4,), 0.25, dtype=torch.float64)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        optimise_window(runner, window, init, source, alpha, OURS.objective, OURS.steps, OURS.lr, OURS.weight_decay)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 BENCHES = {"DigitNav-C (val_seen, first domain)": digitnav, "BabyAI (val, first domain)": babyai}
 
 
@@ -87,6 +119,14 @@ def main() -> int:
             f"| {one['heldout']['accuracy']:.3f} / {many['heldout']['accuracy']:.3f} "
             f"| {one['heldout']['loss']:.6f} / {many['heldout']['loss']:.6f} |"
         )
+    slow, fast = window_optimisation(False), window_optimisation(True)
+    lines += [
+        "",
+        "| an agent's window optimisation (our default: W = 8, 10 AdamW steps, entropy + KL) "
+        "| one call per step (ms) | batched (ms) | speed-up |",
+        "|---|---|---|---|",
+        f"| DigitNav-C, one window, median of 20 | {1e3 * slow:.1f} | {1e3 * fast:.1f} | {slow / fast:.1f}x |",
+    ]
     text = "\n".join(lines) + "\n\n"
     print(text)
     if not args.no_write:

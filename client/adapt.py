@@ -298,22 +298,23 @@ def optimise_window(
     """P* by AdamW over a window of observations, from init (L, C); only the prompt has grad.
 
     discrepancy: the paper's moment matching with statistics pooled over the window;
-    entropy-kl: decision_objective. The recorded losses are the objective's values.
+    entropy-kl: decision_objective, which needs the decisions only: a policy that answers
+    batch_logits (client.policy) runs the window as one forward. The recorded losses are the
+    objective's values.
     """
+    if objective not in ("discrepancy", "entropy-kl"):
+        raise ValueError(f"unknown objective {objective!r}; expected discrepancy or entropy-kl")
     prompt = init.detach().clone().to(source.dtype).requires_grad_(True)
     optimiser = torch.optim.AdamW([prompt], lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay)
     reference = []
     if objective == "entropy-kl":
         with torch.no_grad():
-            reference = [torch.log_softmax(policy(o, None).logits.double(), -1) for o in observations]
+            reference = [torch.log_softmax(z.double(), -1) for z in batch_logits(policy, observations, None)]
 
     def loss_of(p: torch.Tensor) -> torch.Tensor:
-        outs = [policy(o, p) for o in observations]
         if objective == "discrepancy":
-            return windowed_discrepancy([o.layers for o in outs], source, alpha)
-        if objective == "entropy-kl":
-            return decision_objective([o.logits for o in outs], reference, kl_weight)
-        raise ValueError(f"unknown objective {objective!r}; expected discrepancy or entropy-kl")
+            return windowed_discrepancy([policy(o, p).layers for o in observations], source, alpha)
+        return decision_objective(batch_logits(policy, observations, p), reference, kl_weight)
 
     losses = []
     for _ in range(steps):

@@ -403,3 +403,21 @@ def test_a_fit_runs_its_minibatches_as_batches_and_learns_what_one_call_per_step
     checks = [heldout_check(p, a.prompt, observations, labels) for p in (batched, plain)]
     assert batched.sizes[-2:] == [40, 40]  # the check: prompted, then plain, one batch each
     assert checks[0].accuracy == checks[1].accuracy and checks[0].loss == pytest.approx(checks[1].loss, rel=1e-4)
+
+
+def test_an_agents_window_optimisation_runs_as_one_batch_and_matches_one_call_per_step():
+    """Our default's online objective (entropy-kl over the window) needs the decisions only: the window
+    runs as one padded forward per AdamW step, and learns what one call per observation learns."""
+    import torch
+
+    from assetbridge.client.adapt import optimise_window
+
+    policy = load_policy(asset="token_map")
+    window = _mixed_observations()[:8]
+    init = 0.01 * torch.randn(4, 64, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    source, alpha = torch.zeros(4, 128, dtype=torch.float64), torch.full((4,), 0.25, dtype=torch.float64)
+    batched, plain = _Batches(policy), _OneAtATime(policy)
+    runs = [optimise_window(p, window, init, source, alpha, "entropy-kl", steps=5, lr=1e-2) for p in (batched, plain)]
+    assert batched.sizes == [8] * 7  # the reference decisions, 5 steps, the last loss
+    assert runs[0].losses == pytest.approx(runs[1].losses, rel=1e-5) and runs[0].losses[-1] < runs[0].losses[0]
+    torch.testing.assert_close(runs[0].prompt, runs[1].prompt, atol=1e-4, rtol=1e-4)
