@@ -25,6 +25,7 @@ from typing import Any, Protocol
 
 import torch
 from torch import nn
+from torch.utils.hooks import RemovableHandle
 
 
 @dataclass
@@ -187,12 +188,7 @@ class HookedPolicy:
             rows = rows[~torch.isin(rows, excluded)]
         captured: list[torch.Tensor] = []
         handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
-        if prompt is not None and self.asset == "token_map":
-            handles.append(self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True))
-        elif prompt is not None:
-            length = prompt.shape[0]
-            handles.append(self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True))
-            handles.append(self._strip.register_forward_hook(self._stripper(length)))
+        handles += self._asset_hooks(prompt, rows)
         try:
             output = self._run(self.model, observation)
         finally:
@@ -205,20 +201,30 @@ class HookedPolicy:
         (no statistics are read: a fit needs the decisions only), else one call each."""
         if self._run_batch is None or self._batch_logits is None or len(observations) < 2:
             return [self(o, prompt).logits for o in observations]
-        handles = []
+        rows = None
         if prompt is not None and self.asset == "token_map":
             assert self._batch_rows is not None  # checked when made
             rows = torch.as_tensor(self._batch_rows(observations), dtype=torch.long, device=self.device)
-            handles.append(self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True))
-        elif prompt is not None:
-            handles.append(self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True))
-            handles.append(self._strip.register_forward_hook(self._stripper(prompt.shape[0])))
+        handles = self._asset_hooks(prompt, rows)
         try:
             output = self._run_batch(self.model, observations)
         finally:
             for h in handles:
                 h.remove()
         return list(self._batch_logits(output, observations))
+
+    def _asset_hooks(self, prompt: torch.Tensor | None, rows: torch.Tensor | None) -> list[RemovableHandle]:
+        """The hooks that make the model act with an asset: a token map on rows of the inject module's
+        input, or a prompt appended there and stripped after the strip module; none without one."""
+        if prompt is None:
+            return []
+        if self.asset == "token_map":
+            assert rows is not None
+            return [self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True)]
+        return [
+            self._inject.register_forward_pre_hook(self._injector(prompt), with_kwargs=True),
+            self._strip.register_forward_hook(self._stripper(prompt.shape[0])),
+        ]
 
     def _injector(self, prompt: torch.Tensor) -> _PreHook:
         def hook(
