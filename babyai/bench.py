@@ -39,6 +39,9 @@ from .shifts import Domain
 from .train import load_policy
 
 
+ALIGN_WINDOW = 32  # an aligning agent's window (steps): its moments, its test's observations
+
+
 def spec(level: str, kind: str) -> LibrarySpec:
     """The library of `kind` assets (prompt or token_map) for the shipped policy of `level`."""
     return LibrarySpec(
@@ -90,6 +93,17 @@ def source_statistics(level: str, window: int | None) -> np.ndarray:
     clean = Domain()
     trajectories = [[o for o, _ in labelled_steps(level, clean, [s])] for s in range(50_000, 50_128)]
     return source_stats(load_policy(level), trajectories, window=window)
+
+
+@lru_cache(maxsize=2)
+def source_statistics_with_inputs(level: str, window: int = ALIGN_WINDOW) -> np.ndarray:
+    """(M + 1, 2C): the input moments at the policy's embed point, then Gamma_S per layer, from the same
+    128 clean expert episodes, per window of `window` steps (an aligning agent's granularity)."""
+    from assetbridge.client.adapt import source_stats
+
+    clean = Domain()
+    trajectories = [[o for o, _ in labelled_steps(level, clean, [s])] for s in range(50_000, 50_128)]
+    return source_stats(load_policy(level, "input_map"), trajectories, window=window, inputs=True)
 
 
 @lru_cache(maxsize=2)

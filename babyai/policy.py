@@ -11,7 +11,8 @@ action tokens; they are the candidates.
 
 `policy()` wraps the network as a user wraps DUET (docs/duet.md): the prompt is appended
 to the input of the first fusion layer and stripped after the last; the statistics pool
-over the 49 fused tile tokens.
+over the 49 fused tile tokens. Its embed point is the patch embedding's output (before the
+mission's FiLM): an input_map asset, and an aligning agent's moments, act there.
 """
 
 from __future__ import annotations
@@ -149,6 +150,7 @@ def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
         run_batch=_run_batch,
         batch_logits=lambda scores, observations: list(scores),
         batch_rows=lambda observations: TILE_ROWS,  # a batch's rows are laid out as one observation's
+        embed="patch",  # the tile embeddings, before the mission's FiLM and the positions: where a view shift enters
     )
 
 

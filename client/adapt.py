@@ -206,7 +206,11 @@ def optimise_prompt(
 
 
 def source_stats(
-    policy: Policy, trajectories: Iterable[Iterable[Any]], limit: int = 128, window: int | None = None
+    policy: Policy,
+    trajectories: Iterable[Iterable[Any]],
+    limit: int = 128,
+    window: int | None = None,
+    inputs: bool = False,
 ) -> np.ndarray:
     """Gamma_S^(l) per layer from up to `limit` source trajectories (no prompt). Returns (M, 2C) float32.
 
@@ -214,6 +218,8 @@ def source_stats(
     window W: the steps taken in order, cut into consecutive windows of W steps, and the
     per-window [mean; std] averaged (see windowed_stats): the granularity an agent with
     AgentConfig(window=W) compares against online.
+    inputs: also the moments of the policy's input rows (PolicyOutput.inputs, its embed point) at
+    the same granularity, as a first row: (M + 1, 2C), what an aligning agent and its library carry.
     """
     steps: list[list[torch.Tensor]] = []
     for count, trajectory in enumerate(trajectories):
@@ -221,10 +227,14 @@ def source_stats(
             break
         for observation in trajectory:
             with torch.no_grad():
-                steps.append([t.detach().double() for t in policy(observation, None).layers])
+                out = policy(observation, None)
+            if inputs and out.inputs is None:
+                raise ValueError("inputs=True needs a policy with an embed point (PolicyOutput.inputs)")
+            read = [out.inputs.double()] if inputs and out.inputs is not None else []
+            steps.append(read + [t.detach().double() for t in out.layers])
     if not steps:
         raise ValueError("no source observations")
-    layers = list(zip(*steps, strict=True))  # M sequences of per-step tokens
+    layers = list(zip(*steps, strict=True))  # (1 +) M sequences of per-step tokens
     if window is None:
         return np.stack([stats_vector(torch.cat(list(per_step))) for per_step in layers])
     return np.stack([windowed_stats(list(per_step), window) for per_step in layers])

@@ -23,6 +23,14 @@ AgentConfig's defaults are the paper's. The options beyond it (docs/method.md,
 - objective "entropy-kl": windowed entropy anchored by KL(pi_0 || pi_P);
 - init "neutral": optimisation starts from a prompt fitted to change nothing
   (IdeaAgent(neutral_prompt=...)), not from a random Gaussian one;
+- candidates (alignment mode, docs/method.md "Alignment and the acceptance test"): a non-empty
+  tuple replaces the loop above. Every step is one forward with the asset chosen last; every
+  `decide_every` steps the agent makes its candidates from the window's input moments (the
+  closed-form alignment "align", a bridge from the library "bridge"), scores each and the identity
+  on the window's observations by a label-free test (one batched forward each), and acts with the
+  best only if it beats the identity by `accept_margin`; an accepted alignment is shared as an
+  input_map asset addressed by the window's input moments. A jump of those moments between the
+  newest block and the rest of the window (`change`) restarts the window.
 - reuse R > 1: the prompt a step acted with (a covered bridge's, or a new one) acts for
   the next R - 1 steps too, each one prompted forward and nothing else (no statistics, bridge
   or coverage test; those steps add no rows to the window). For a robot that stays in one
@@ -56,6 +64,7 @@ from .adapt import (
     update_alpha,
     window_stats,
 )
+from .align import ACCEPT_TESTS, IDENTITY, AcceptTest, Moments, alignment_map, choose, score_candidates
 from .errors import AssetBridgeError
 from .library import AssetLibrary
 from .policy import Policy, PolicyOutput, policy_device
@@ -86,6 +95,15 @@ class AgentConfig:
     kl_weight: float = 1.0  # weight of KL(pi_0 || pi_P) in the entropy-kl objective
     init: Literal["random", "neutral"] = "random"  # start of a new prompt when there is no bridge
     reuse: int = 1  # R: the prompt a step acted with acts for the next R - 1 steps (one forward each)
+    # ---- alignment mode (docs/method.md, "Alignment and the acceptance test"); () keeps the loop above
+    candidates: tuple[str, ...] = ()  # of "align" and "bridge": what the test weighs against the identity
+    accept: AcceptTest = "entropy"  # entropy | confidence | off (act with the first candidate, untested)
+    accept_margin: float = 0.0  # a candidate must score below (1 - margin) x the identity's
+    decide_every: int = 8  # steps between decisions
+    align_window: int = 32  # steps whose input rows make the moments and whose observations the test scores
+    align_shrink: float = 1.0  # 1: the source's moments exactly; s: s of the way; 0: the identity
+    change: float | None = None  # restart the window when W2(block, rest) > change * W2(rest, source)
+    share: bool = True  # submit accepted alignments to the library
 
     def __post_init__(self) -> None:
         if self.window < 1:
@@ -98,6 +116,19 @@ class AgentConfig:
             raise ValueError(f"objective must be 'discrepancy' or 'entropy-kl', got {self.objective!r}")
         if self.init not in ("random", "neutral"):
             raise ValueError(f"init must be 'random' or 'neutral', got {self.init!r}")
+        unknown = [c for c in self.candidates if c not in ("align", "bridge")]
+        if unknown:
+            raise ValueError(f"candidates must be among ('align', 'bridge'), got {unknown}")
+        if self.accept not in ACCEPT_TESTS:
+            raise ValueError(f"accept must be one of {ACCEPT_TESTS}, got {self.accept!r}")
+        if not 0.0 <= self.accept_margin < 1.0:
+            raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
+        if self.decide_every < 1 or self.align_window < self.decide_every:
+            raise ValueError(f"need 1 <= decide_every <= align_window, got {self.decide_every} and {self.align_window}")
+        if not 0.0 <= self.align_shrink <= 1.0:
+            raise ValueError(f"align_shrink must be in [0, 1], got {self.align_shrink}")
+        if self.change is not None and not self.change > 0:
+            raise ValueError(f"change must be > 0 or None, got {self.change}")
 
 
 @dataclass
@@ -115,6 +146,10 @@ class StepTrace:
     gate: float | None = None  # residual W2 / the window's W2 to the source (with AgentConfig.gate)
     abstained: bool = False  # the gate refused the bridge: acted unprompted
     reused: bool = False  # acted with an earlier step's prompt (AgentConfig.reuse), nothing else computed
+    chosen: str | None = None  # alignment mode: the candidate acted with (identity, align, bridge)
+    scores: dict[str, float] = field(default_factory=dict)  # alignment mode, decision steps: each candidate's
+    bar: float | None = None  # the score a candidate had to beat at this decision
+    restarted: bool = False  # the window was restarted at this step (a change of environment)
     bridge_weights: dict[str, float] = field(default_factory=dict)
     bridge_served_by: str | None = None
     library_version: int | None = None
@@ -248,6 +283,17 @@ class IdeaAgent:
         # step, on the CPU with the step's M discrepancies.
         self.device = policy_device(policy)
         self.source_stats = np.asarray(source, dtype=np.float64)
+        self.source_inputs: np.ndarray | None = None
+        if self.config.candidates:
+            if getattr(policy, "embed", None) is None:
+                raise ValueError("alignment mode (AgentConfig.candidates) needs a policy with an embed point")
+            if self.source_stats.shape != (policy.num_layers + 1, 2 * policy.dim):
+                raise ValueError(
+                    f"alignment mode needs source statistics with the input moments first: shape "
+                    f"{(policy.num_layers + 1, 2 * policy.dim)} (adapt.source_stats(..., inputs=True)), "
+                    f"got {self.source_stats.shape}"
+                )
+            self.source_inputs, self.source_stats = self.source_stats[0], self.source_stats[1:]
         if self.source_stats.shape != (policy.num_layers, 2 * policy.dim):
             raise ValueError(
                 f"source statistics have shape {self.source_stats.shape}, expected {(policy.num_layers, 2 * policy.dim)}"
@@ -271,6 +317,12 @@ class IdeaAgent:
         self._window: deque[tuple[Any, list[torch.Tensor]]] = deque(maxlen=self.config.window)
         self._since_optimised = self.config.window  # the first uncovered step may optimise
         self._reused: tuple[torch.Tensor, int] | None = None  # (prompt, steps it may still act for)
+        # alignment mode: the window's input moments and observations, and the asset acted with
+        self._moments = Moments(policy.dim, self.config.align_window)
+        self._observed: deque[Any] = deque(maxlen=self.config.align_window)
+        self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
+        self._since_decision = 0
+        self._since_shared = self.config.align_window
 
     @property
     def tau(self) -> float:
@@ -284,10 +336,15 @@ class IdeaAgent:
         self._window.clear()
         self._since_optimised = self.config.window
         self._reused = None
+        self._moments.clear()
+        self._observed.clear()
+        self._acting, self._since_decision = (IDENTITY, None), 0
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
         cfg = self.config
+        if cfg.candidates:
+            return self._align_step(observation, start)
         if self._reused is not None:
             return self._reuse_step(observation, start)
         with torch.no_grad():  # 1. no prompt; no graph (a covered step needs none: 0.6 of a 2.6 ms forward)
@@ -354,6 +411,76 @@ class IdeaAgent:
             trace.submitted = f"failed: {exc.__class__.__name__}"
         trace.network_s += time.perf_counter() - net_start
         return self._finish(trace, adapted.logits, start)
+
+    def _align_step(self, observation: Any, start: float) -> StepResult:
+        """One step of alignment mode: a forward with the asset chosen last (it also reads the input rows,
+        unmapped); at a decision step the choice is made again and, if it changed, the step re-run."""
+        name, asset = self._acting
+        with torch.no_grad():
+            out = self.policy(observation, asset)
+        trace = StepTrace(self._step, 0, int(out.logits.shape[0]), alpha=self.alpha.tolist())
+        trace.forward_s = time.perf_counter() - start
+        self._step += 1
+        if out.inputs is None:
+            raise ValueError(
+                "alignment mode needs the policy's input rows (PolicyOutput.inputs): give it an embed point"
+            )
+        self._moments.add(out.inputs)
+        self._observed.append(observation)
+        self._since_decision += 1
+        self._since_shared += 1
+        if trace.candidates >= 2 and self._since_decision >= self.config.decide_every:
+            self._decide(trace)
+            if self._acting[0] != name:
+                with torch.no_grad():
+                    out = self.policy(observation, self._acting[1])
+        trace.chosen = self._acting[0]
+        trace.covered = self._acting[1] is not None
+        return self._finish(trace, out.logits, start)
+
+    def _decide(self, trace: StepTrace) -> None:
+        cfg = self.config
+        assert self.source_inputs is not None  # alignment mode has them (checked when made)
+        self._since_decision = 0
+        if cfg.change is not None and self._moments.changed(cfg.decide_every, cfg.change, self.source_inputs):
+            self._moments.keep_last(cfg.decide_every)
+            while len(self._observed) > cfg.decide_every:
+                self._observed.popleft()
+            trace.restarted = True
+        target = self._moments.stats()
+        candidates: dict[str, torch.Tensor | None] = {IDENTITY: None}
+        if "align" in cfg.candidates and target is not None:
+            candidates["align"] = torch.as_tensor(
+                alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
+            )
+        if "bridge" in cfg.candidates and target is not None:
+            bridge = self._bridge(target.astype(np.float32), trace)
+            if bridge is not None and bridge.prompt is not None:
+                candidates["bridge"] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
+        scores = (
+            {k: float("nan") for k in candidates}
+            if cfg.accept == "off"
+            else score_candidates(self.policy, list(self._observed), candidates, cfg.accept)
+        )
+        choice = choose(scores, cfg.accept_margin, cfg.accept)
+        self._acting = (choice.chosen, candidates[choice.chosen])
+        trace.scores, trace.bar = choice.scores, choice.bar
+        if choice.chosen == "align" and cfg.share and self._since_shared >= cfg.align_window and target is not None:
+            self._share(candidates["align"], target, scores["align"], trace)
+
+    def _share(self, asset: torch.Tensor | None, target: np.ndarray, score: float, trace: StepTrace) -> None:
+        assert asset is not None
+        uncertainty = score if np.isfinite(score) else 0.0
+        self._since_shared = 0
+        start = time.perf_counter()
+        try:
+            trace.submitted = self.library.submit(
+                asset.float().cpu().numpy(), target.astype(np.float32), uncertainty, agent_id=self.agent_id
+            )
+        except AssetBridgeError as exc:  # a RemoteLibrary without spool: act anyway
+            trace.submitted = f"failed: {exc.__class__.__name__}"
+        trace.uncertainty = uncertainty
+        trace.network_s += time.perf_counter() - start
 
     def _keep(self, prompt: torch.Tensor) -> None:
         if self.config.reuse > 1:

@@ -30,10 +30,13 @@ from torch.utils.hooks import RemovableHandle
 
 @dataclass
 class PolicyOutput:
-    """logits: (N,); layers: M tensors (N, C), last = the last fusion layer."""
+    """logits: (N,); layers: M tensors (N, C), last = the last fusion layer; inputs: the rows (R, C) of
+    the policy's input embeddings, as they came out of the embed module before any asset mapped them
+    (None for a policy without an embed point)."""
 
     logits: torch.Tensor
     layers: list[torch.Tensor]
+    inputs: torch.Tensor | None = None
 
 
 class Policy(Protocol):
@@ -84,7 +87,7 @@ def append_rows(x: torch.Tensor, prompt: torch.Tensor, token_dim: int) -> torch.
     return torch.cat([x, prompt.to(device=x.device, dtype=x.dtype).reshape(view).expand(shape)], dim=token_dim)
 
 
-ASSET_KINDS = ("prompt", "token_map")
+ASSET_KINDS = ("prompt", "token_map", "input_map")
 
 
 def token_map(x: torch.Tensor, asset: torch.Tensor) -> torch.Tensor:
@@ -117,6 +120,14 @@ class HookedPolicy:
     module's input, x -> x * (1 + a) + b + (x . u) w with rows [a, b, u, w] (L = 4):
     a per-channel affine map plus a rank-1 term, the identity at zero, for shifts
     that added tokens cannot undo (docs/method.md). Its tensors mix like prompts.
+    "input_map": the same map, acting on every row of the embed module's output instead:
+    where the visual shift enters, before anything conditions the tokens on the
+    instruction (docs/method.md, "Alignment"). It needs embed.
+    embed: name of the module whose output (..., C) holds the visual input embeddings
+    before any instruction conditioning (for DUET, the view embeddings before
+    cross-modal fusion; called once or several times per forward). Every call's output
+    rows are returned as PolicyOutput.inputs, unmapped: the statistics an aligning agent
+    compares with the source's.
     Batch size 1; token_dim is the sequence dimension of the hooked tensors.
 
     For fits on labelled steps (many observations, logits only) the model may also
@@ -148,9 +159,12 @@ class HookedPolicy:
         run_batch: Callable[[nn.Module, Sequence[Any]], Any] | None = None,
         batch_logits: Callable[[Any, Sequence[Any]], Sequence[torch.Tensor]] | None = None,
         batch_rows: Callable[[Sequence[Any]], torch.Tensor] | None = None,
+        embed: str | None = None,
     ) -> None:
         if asset not in ASSET_KINDS:
             raise ValueError(f"asset must be one of {ASSET_KINDS}, got {asset!r}")
+        if asset == "input_map" and embed is None:
+            raise ValueError("an input_map policy needs embed: the module whose output the asset maps")
         if (run_batch is None) != (batch_logits is None):
             raise ValueError("run_batch and batch_logits come together: one runs a batch, the other reads it")
         if run_batch is not None and asset == "token_map" and batch_rows is None:
@@ -158,7 +172,7 @@ class HookedPolicy:
         self._run_batch, self._batch_logits, self._batch_rows = run_batch, batch_logits, batch_rows
         self.asset = asset
         modules = dict(model.named_modules())
-        missing = [n for n in (inject, strip, *watch) if n not in modules]
+        missing = [n for n in (inject, strip, *watch, *([embed] if embed else [])) if n not in modules]
         if missing:
             raise ValueError(f"modules not found in the model: {missing}")
         self.model = model
@@ -167,6 +181,8 @@ class HookedPolicy:
         self._exclude = exclude_rows
         self._inject, self._strip = modules[inject], modules[strip]
         self._watch = [modules[n] for n in watch]
+        self.embed = embed
+        self._embed = modules[embed] if embed is not None else None
         self.num_layers = len(self._watch)
         self.dim = dim
         self.token_dim = token_dim
@@ -187,14 +203,18 @@ class HookedPolicy:
             excluded = torch.as_tensor(self._exclude(observation), dtype=torch.long, device=device)
             rows = rows[~torch.isin(rows, excluded)]
         captured: list[torch.Tensor] = []
+        inputs: list[torch.Tensor] = []
         handles = [m.register_forward_hook(self._watcher(rows, captured)) for m in self._watch]
+        if self._embed is not None:  # registered before the asset's hooks: it reads the rows unmapped
+            handles.append(self._embed.register_forward_hook(self._input_reader(inputs)))
         handles += self._asset_hooks(prompt, rows)
         try:
             output = self._run(self.model, observation)
         finally:
             for h in handles:
                 h.remove()
-        return PolicyOutput(self._logits(output, observation), captured)
+        read = torch.cat(inputs) if inputs else None
+        return PolicyOutput(self._logits(output, observation), captured, read)
 
     def batch_logits(self, observations: Sequence[Any], prompt: torch.Tensor | None = None) -> list[torch.Tensor]:
         """The logits of each observation, from one forward of the padded batch when run_batch was given
@@ -218,6 +238,9 @@ class HookedPolicy:
         input, or a prompt appended there and stripped after the strip module; none without one."""
         if prompt is None:
             return []
+        if self.asset == "input_map":
+            assert self._embed is not None  # checked when made
+            return [self._embed.register_forward_hook(self._input_mapper(prompt))]
         if self.asset == "token_map":
             assert rows is not None
             return [self._inject.register_forward_pre_hook(self._mapper(prompt, rows), with_kwargs=True)]
@@ -255,6 +278,25 @@ class HookedPolicy:
             if isinstance(where, str):
                 return args, {**kwargs, where: x}
             return (*args[:where], x, *args[where + 1 :]), kwargs
+
+        return hook
+
+    @staticmethod
+    def _input_reader(inputs: list[torch.Tensor]) -> _Hook:
+        def hook(_module: torch.nn.Module, _inputs: Any, output: Any) -> None:
+            x = _first_tensor(output)
+            inputs.append(x.detach().reshape(-1, x.shape[-1]))
+
+        return hook
+
+    @staticmethod
+    def _input_mapper(asset: torch.Tensor) -> _Hook:
+        if asset.shape[0] != 4:
+            raise ValueError(f"an input_map asset has 4 rows [a, b, u, w], got {asset.shape[0]}")
+
+        def hook(_module: torch.nn.Module, _inputs: Any, output: Any) -> Any:
+            x = _first_tensor(output)
+            return _replace_first(output, token_map(x, asset.to(device=x.device, dtype=x.dtype)))
 
         return hook
 

@@ -91,6 +91,9 @@ class DigitNavNet(nn.Module):
             for _ in range(layers)
         )
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 1))
+        # No parameters: the point where the images' tokens leave the camera, before anything reads the
+        # instruction (HookedPolicy's embed point; an input_map asset acts on its output).
+        self.embedded = nn.Identity()
 
     def encode(self, images: torch.Tensor, token_map: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """(..., 8, 8) -> (..., C), the camera's token map applied when given."""
@@ -98,7 +101,7 @@ class DigitNavNet(nn.Module):
         v = self.visual(images.reshape(-1, 8, 8)).reshape(*shape, -1)
         if token_map is not None:
             v = v @ token_map[0] + token_map[1]
-        return v
+        return self.embedded(v)
 
     def forward(
         self,
@@ -245,6 +248,7 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
         run_batch=_run_batch,
         batch_logits=_batch_logits,
         batch_rows=_batch_rows,
+        embed="embedded",  # every image's token as the camera gives it, before fusion with the instruction
     )
 
 

@@ -1,0 +1,160 @@
+"""Alignment probe for BabyAI-C: every shift family at two severities, the frozen policy against the
+closed-form alignment with and without a label-free acceptance test (reports/babyai_align_probe.md).
+
+The settings of our unsupervised default (the test, its margin, the shrinkage) are chosen on the
+"val" domains here: their own domain seeds and episodes, never the benchmark's test ones. The "test"
+rows are the robustness table's: run once, with the settings chosen on val.
+
+    .venv/bin/python benchmarks/babyai_align_probe.py --split val [--level GoToLocal] [--workers 2]
+    .venv/bin/python benchmarks/babyai_align_probe.py --render
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import zlib
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from assetbridge.digitnav.pools import worker_pool
+
+OUT = Path("reports")
+SEVERITIES = (2, 4)
+VISITS, EPISODES = 2, 10
+
+
+def variants() -> dict[str, Any]:
+    from assetbridge.client import AgentConfig
+
+    base = AgentConfig(candidates=("align",), share=False)
+    return {
+        "align-untested": replace(base, accept="off"),
+        "align-half-untested": replace(base, accept="off", align_shrink=0.5),
+        "align+entropy": base,
+        "align+entropy-m0.1": replace(base, accept_margin=0.1),
+        "align+confidence": replace(base, accept="confidence"),
+    }
+
+
+def domain_seed(level: str, split: str, family: str, severity: int) -> int:
+    return zlib.crc32(f"babyai/robust/{level}/{split}/{family}/{severity}".encode()) % 100_000
+
+
+def probe(task: tuple[str, str, str, int, tuple[str, ...]]) -> dict[str, Any]:
+    import numpy as np
+    import torch
+
+    from assetbridge.babyai import bench
+    from assetbridge.babyai.run import run_domains
+    from assetbridge.babyai.shifts import Domain
+    from assetbridge.babyai.train import load_policy
+    from assetbridge.client import IdeaAgent, LocalLibrary, SourceAgent
+
+    level, split, family, severity, names = task
+    torch.set_num_threads(1)
+    name = f"{family}-{severity}"
+    domain = {name: Domain(family, severity, domain_seed(level, split, family, severity))}
+    seed = zlib.crc32(f"{split}/{name}".encode()) % 10_000
+    start = time.perf_counter()
+
+    def walk(agent: Any) -> list[dict[str, Any]]:
+        traces: list[Any] = []
+        step = agent.step
+
+        def traced(o: Any) -> Any:
+            r = step(o)
+            traces.append(r.trace)
+            return r
+
+        agent.step = traced
+        rows = run_domains(agent, domain, level, VISITS, EPISODES, seed)
+        decided = [t for t in traces if t.scores]
+        return [
+            {"success": [bool(r["success"]) for r in rows], "ms": float(np.mean([r["ms"] for r in rows]))},
+            {"decisions": len(decided), "accepted": sum(t.chosen != "identity" for t in decided)},
+        ]
+
+    out: dict[str, Any] = {"level": level, "split": split, "domain": name, "methods": {}}
+    rows, _ = walk(SourceAgent(load_policy(level)))
+    out["methods"]["source"] = rows
+    source = bench.source_statistics_with_inputs(level)
+    every = variants()
+    for v in names:
+        agent = IdeaAgent(
+            load_policy(level, "input_map"), LocalLibrary(bench.spec(level, "input_map")), source, every[v]
+        )
+        rows, tally = walk(agent)
+        out["methods"][v] = {**rows, **tally}
+    out["seconds"] = time.perf_counter() - start
+    return out
+
+
+def render(path: Path) -> str:
+    import numpy as np
+
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    lines = [
+        "# BabyAI-C alignment probe",
+        "",
+        f"From `benchmarks/babyai_align_probe.py`; {VISITS} visits x "
+        f"{EPISODES} episodes per domain, paired with the frozen policy. SR in %; for the tested variants, "
+        "the share of decisions that accepted the alignment.",
+        "",
+    ]
+    for level in sorted({r["level"] for r in rows}):
+        for split in ("val", "test"):
+            picked = [r for r in rows if r["level"] == level and r["split"] == split]
+            if not picked:
+                continue
+            names = [n for n in picked[0]["methods"] if n != "source"]
+            lines += [
+                f"## {level}, {split}",
+                "",
+                "| domain | source | " + " | ".join(names) + " |",
+                "|---|---|" + "---|" * len(names),
+            ]
+            pooled: dict[str, list[float]] = {n: [] for n in names}
+            for r in sorted(picked, key=lambda r: r["domain"]):
+                base = np.mean(r["methods"]["source"]["success"]) * 100
+                cells = []
+                for n in names:
+                    m = r["methods"][n]
+                    sr = np.mean(m["success"]) * 100
+                    pooled[n].append(sr - base)
+                    rate = f" ({100 * m['accepted'] / m['decisions']:.0f}%)" if m.get("decisions") else ""
+                    cells.append(f"{sr:.0f}{rate}")
+                lines.append(f"| {r['domain']} | {base:.0f} | " + " | ".join(cells) + " |")
+            lines.append("| mean difference | | " + " | ".join(f"{np.mean(pooled[n]):+.1f}" for n in names) + " |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--split", default="val", choices=("val", "test"))
+    parser.add_argument("--level", default="GoToLocal")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--variants", nargs="*", default=None)
+    parser.add_argument("--render", action="store_true")
+    args = parser.parse_args()
+    path = OUT / "babyai_align_probe.jsonl"
+    if not args.render:
+        from assetbridge.babyai.shifts import FAMILIES
+
+        names = tuple(args.variants or variants())
+        tasks = [(args.level, args.split, f, s, names) for f in FAMILIES if f != "clean" for s in SEVERITIES]
+        with worker_pool(args.workers) as pool, path.open("a") as f:
+            for result in pool.imap_unordered(probe, tasks):
+                f.write(json.dumps(result) + "\n")
+                f.flush()
+                print(result["domain"], f"{result['seconds']:.0f} s", flush=True)
+    (OUT / "babyai_align_probe.md").write_text(render(path))
+    print((OUT / "babyai_align_probe.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,162 @@
+"""Adaptation without labels by closed-form alignment, and the label-free test that decides whether to use it.
+
+docs/method.md, "Alignment and the acceptance test". The pieces, one function each:
+
+Moments            running per-channel moments of a window of steps' input rows, by step
+alignment_map      the input_map asset [a, b, 0, 0] that gives a window the source's first two moments
+score_candidates   each candidate's label-free score on a window of observations, one batched forward each
+choose             the candidate to act with: the best only if it beats the identity by a margin
+
+An agent never knows when its environment changes; `Moments.changed` tells it from the
+statistics themselves (the newest block of steps against the rest of the window).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from assetbridge.core import stats_w2
+
+from .policy import Policy, batch_logits
+
+AcceptTest = Literal["entropy", "confidence", "off"]
+ACCEPT_TESTS = ("entropy", "confidence", "off")
+IDENTITY = "identity"
+_TINY = 1e-6  # a channel whose std is below this (relative to the source's) is left alone
+
+
+class Moments:
+    """Per-channel first and second moments of the rows of the last `capacity` steps, kept per step
+    (sum, sum of squares, count) so the window slides and a block can be compared with the rest."""
+
+    def __init__(self, dim: int, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.dim = dim
+        self._steps: deque[tuple[np.ndarray, np.ndarray, int]] = deque(maxlen=capacity)
+
+    def __len__(self) -> int:
+        return len(self._steps)
+
+    def add(self, rows: torch.Tensor | np.ndarray) -> None:
+        """One step's rows (R, C); rows with a non-finite value are dropped."""
+        x = rows.detach().double().cpu().numpy() if isinstance(rows, torch.Tensor) else np.asarray(rows, np.float64)
+        x = x.reshape(-1, self.dim)
+        x = x[np.isfinite(x).all(axis=1)]
+        self._steps.append((x.sum(axis=0), (x * x).sum(axis=0), int(x.shape[0])))
+
+    def clear(self) -> None:
+        self._steps.clear()
+
+    def keep_last(self, steps: int) -> None:
+        """Forget all but the newest `steps` steps (a change of environment was detected before them)."""
+        while len(self._steps) > steps:
+            self._steps.popleft()
+
+    def stats(self, first: int = 0, last: int | None = None) -> np.ndarray | None:
+        """[mean; std] (2C,) float64 of the rows of steps [first, last) in the window (oldest first);
+        None when they hold fewer than 2 rows."""
+        picked = list(self._steps)[first:last]
+        count = sum(n for _, _, n in picked)
+        if count < 2:
+            return None
+        total = np.sum([s for s, _, _ in picked], axis=0)
+        squares = np.sum([q for _, q, _ in picked], axis=0)
+        mean = total / count
+        var = np.maximum(squares / count - mean * mean, 0.0) * count / (count - 1)
+        return np.concatenate([mean, np.sqrt(var)])
+
+    def changed(self, block: int, threshold: float, source: np.ndarray) -> bool:
+        """Whether the newest `block` steps look like another environment than the steps before them:
+        W2(block, rest) > threshold * W2(rest, source), i.e. the jump is large against how far the
+        window already is from the source. False while the window holds no more than one block."""
+        if len(self._steps) <= block:
+            return False
+        recent, rest = self.stats(len(self._steps) - block), self.stats(0, len(self._steps) - block)
+        if recent is None or rest is None:
+            return False
+        return float(stats_w2(recent, rest)) > threshold * max(float(stats_w2(rest, source)), 1e-12)
+
+
+def alignment_map(target: np.ndarray | None, source: np.ndarray, shrink: float = 1.0) -> np.ndarray:
+    """The input_map asset (4, C) float32 x -> x * (1 + a) + b that moves rows with moments `target`
+    ([mean; std], 2C) towards `source`'s: with shrink 1 they get the source's mean and std exactly,
+    with shrink s in [0, 1] the moments s of the way (mean and std interpolated linearly), with 0 the
+    identity. A channel whose target or source std is degenerate (zero, NaN) is left unchanged; a
+    missing or non-finite target gives the identity. Rows 2 and 3 (the rank-1 term) are zero."""
+    source = np.asarray(source, np.float64).reshape(-1)
+    c = source.shape[0] // 2
+    out = np.zeros((4, c), np.float32)
+    if not 0.0 <= shrink <= 1.0:
+        raise ValueError(f"shrink must be in [0, 1], got {shrink}")
+    if target is None:
+        return out
+    target = np.asarray(target, np.float64).reshape(-1)
+    if target.shape != source.shape:
+        raise ValueError(f"target moments have shape {target.shape}, the source's {source.shape}")
+    m_t, s_t, m_s, s_s = target[:c], target[c:], source[:c], source[c:]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        good = np.isfinite(m_t) & np.isfinite(s_t) & np.isfinite(m_s) & np.isfinite(s_s)
+        good &= (s_s > 0) & (s_t > _TINY * s_s)
+        scale = np.where(good, (s_t + shrink * (s_s - s_t)) / s_t, 1.0)
+        shift = np.where(good, m_t + shrink * (m_s - m_t) - m_t * scale, 0.0)
+    out[0], out[1] = np.nan_to_num(scale - 1.0), np.nan_to_num(shift)
+    return out
+
+
+def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
+    """Lower is better: the mean action entropy, or one minus the mean top probability."""
+    values = []
+    for z in logits:
+        logp = torch.log_softmax(z.detach().double(), -1)
+        if test == "confidence":
+            values.append(1.0 - float(logp.max().exp()))
+        else:
+            values.append(float(-(logp.exp() * logp).sum()))
+    return float(np.mean(values)) if values else float("nan")
+
+
+def score_candidates(
+    policy: Policy,
+    observations: Sequence[Any],
+    candidates: Mapping[str, torch.Tensor | None],
+    test: AcceptTest = "entropy",
+) -> dict[str, float]:
+    """Each candidate asset's score on the observations (lower is better; None is the identity),
+    one batched forward each where the policy can."""
+    with torch.no_grad():
+        return {
+            name: _score(batch_logits(policy, observations, asset), "entropy" if test == "off" else test)
+            for name, asset in candidates.items()
+        }
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the acceptance test decided: the candidate acted with (IDENTITY when none passed), every
+    candidate's score, and the bar a candidate had to clear."""
+
+    chosen: str
+    scores: dict[str, float]
+    bar: float
+
+
+def choose(scores: Mapping[str, float], margin: float, test: AcceptTest = "entropy") -> Choice:
+    """The lowest-scoring candidate if its score is below (1 - margin) times the identity's, else the
+    identity. With test "off" the first candidate that is not the identity is chosen, untested."""
+    if IDENTITY not in scores:
+        raise ValueError("the scores must include the identity's")
+    if test == "off":
+        return Choice(next((k for k in scores if k != IDENTITY), IDENTITY), dict(scores), float("inf"))
+    others = {k: v for k, v in scores.items() if k != IDENTITY and np.isfinite(v)}
+    bar = (1.0 - margin) * scores[IDENTITY]
+    if not others or not np.isfinite(bar):
+        return Choice(IDENTITY, dict(scores), bar)
+    best = min(others, key=lambda k: others[k])
+    return Choice(best if others[best] < bar else IDENTITY, dict(scores), bar)

@@ -1,0 +1,222 @@
+"""Alignment mode: the closed-form alignment of the input embeddings, the label-free acceptance test,
+change detection from the statistics, and sharing what passed (docs/method.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from assetbridge.client import AgentConfig, AssetBridgeClient, HookedPolicy, IdeaAgent, LocalLibrary, RemoteLibrary
+from assetbridge.client.adapt import source_stats
+from assetbridge.client.align import IDENTITY, Moments, alignment_map, choose, score_candidates
+from assetbridge.core import LibrarySpec
+from assetbridge.schemas.library_file import LibraryFile
+from tests.support.fixtures import ADMIN_KEY
+from tests.support.tiny_policy import DIM, LAYERS, FusionNet, cast, observation
+
+ALIGN = AgentConfig(candidates=("align",), decide_every=2, align_window=6)
+
+
+def aligned(net: FusionNet, asset: str = "input_map") -> HookedPolicy:
+    """The tiny policy with its embed point at the candidates' visual embedding."""
+    last = f"layers.{len(net.layers) - 1}"
+    return HookedPolicy(
+        net,
+        run=lambda model, obs: model(obs["candidates"], obs["instruction"]),
+        logits=lambda output, obs: output,
+        inject="layers.0",
+        watch=[f"layers.{i}" for i in range(len(net.layers))],
+        strip=last,
+        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
+        dim=DIM,
+        asset=asset,
+        embed="visual",
+    )
+
+
+@pytest.fixture(scope="module")
+def setup():
+    net = FusionNet(seed=0).double().eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    policy = aligned(net)
+    source = source_stats(policy, [[cast(observation(1000 + s, n=6))] for s in range(60)], window=6, inputs=True)
+    return net, policy, source
+
+
+def library() -> LocalLibrary:
+    return LocalLibrary(LibrarySpec(dim=DIM, prompt_len=4, k_max=16, feature_space="tiny@1/input_map"))
+
+
+def shifted(seed: int, shift: float = 1.5, scale: float = 2.5) -> dict:
+    return cast(observation(seed, n=6, shift=shift, scale=scale))
+
+
+def moments(rows: np.ndarray) -> np.ndarray:
+    return np.concatenate([rows.mean(0), rows.std(0, ddof=1)])
+
+
+def test_the_alignment_gives_a_window_the_source_moments_exactly_and_is_the_identity_on_the_source():
+    rng = np.random.default_rng(0)
+    source_rows = rng.normal(0.3, 0.7, size=(500, 8))
+    window = rng.normal(-2.0, 3.0, size=(200, 8)) * rng.uniform(0.5, 2, size=8)
+    source = moments(source_rows)
+    asset = alignment_map(moments(window), source)
+    mapped = window * (1 + asset[0]) + asset[1] + (window @ asset[2])[:, None] * asset[3]
+    assert np.allclose(moments(mapped), source, atol=1e-5)
+    assert np.allclose(alignment_map(source, source), 0.0, atol=1e-6)
+    half = alignment_map(moments(window), source, shrink=0.5)
+    halfway = window * (1 + half[0]) + half[1]
+    assert np.allclose(moments(halfway), (moments(window) + source) / 2, atol=1e-5)
+    assert np.allclose(alignment_map(moments(window), source, shrink=0.0), 0.0)
+    with pytest.raises(ValueError, match="shrink"):
+        alignment_map(moments(window), source, shrink=1.5)
+
+
+def test_degenerate_windows_give_the_identity_never_a_nan():
+    source = np.r_[np.zeros(4), np.ones(4)]
+    flat = np.r_[np.ones(4), np.array([0.0, 2.0, 2.0, 2.0])]  # channel 0: zero std
+    asset = alignment_map(flat, source)
+    assert np.all(asset[:, 0] == 0) and np.isfinite(asset).all() and np.any(asset[:, 1:] != 0)
+    for target in (None, np.full(8, np.nan), np.r_[np.full(4, np.inf), np.ones(4)]):
+        assert np.array_equal(alignment_map(target, source), np.zeros((4, 4), np.float32))
+    one = Moments(4, capacity=5)
+    one.add(np.ones((1, 4)))  # one row: no std
+    assert one.stats() is None
+    one.add(np.full((3, 4), np.nan))  # non-finite rows are dropped
+    assert one.stats() is None
+    assert np.array_equal(alignment_map(one.stats(), source), np.zeros((4, 4), np.float32))
+
+
+def test_moments_slide_over_the_last_steps_and_detect_a_change_of_environment():
+    rng = np.random.default_rng(1)
+    window = Moments(3, capacity=4)
+    steps = [rng.normal(size=(5, 3)) for _ in range(6)]
+    for s in steps:
+        window.add(s)
+    assert len(window) == 4
+    assert np.allclose(window.stats(), moments(np.concatenate(steps[-4:])))
+    assert np.allclose(window.stats(2), moments(np.concatenate(steps[-2:])))
+    source = np.r_[np.zeros(3), np.ones(3)]
+    stream = Moments(3, capacity=12)
+    verdicts = []
+    for t in range(16):  # 8 steps of one environment, then another
+        stream.add(rng.normal(2.0 if t < 8 else -1.0, 1.0 if t < 8 else 2.5, size=(20, 3)))
+        verdicts.append(stream.changed(2, 0.5, source))
+    assert not any(verdicts[:8]) and any(verdicts[8:10])
+    stream.keep_last(2)
+    assert len(stream) == 2
+
+
+def test_the_test_picks_the_lowest_score_and_never_acts_on_one_that_failed():
+    assert choose({IDENTITY: 0.5, "align": 0.3, "bridge": 0.4}, 0.0).chosen == "align"
+    assert choose({IDENTITY: 0.5, "align": 0.6}, 0.0).chosen == IDENTITY
+    picked = choose({IDENTITY: 0.5, "align": 0.48}, 0.1)  # better, not by the margin
+    assert picked.chosen == IDENTITY and picked.bar == pytest.approx(0.45)
+    assert choose({IDENTITY: 0.5, "align": float("nan")}, 0.0).chosen == IDENTITY
+    assert choose({IDENTITY: float("nan"), "align": float("nan")}, 0.0, "off").chosen == "align"
+    with pytest.raises(ValueError, match="identity"):
+        choose({"align": 0.1}, 0.0)
+
+
+def test_an_input_map_acts_on_the_embed_output_and_the_inputs_come_back_unmapped(setup):
+    net, policy, _ = setup
+    o = shifted(5)
+    asset = torch.as_tensor(alignment_map(np.r_[np.ones(DIM), 2 * np.ones(DIM)], np.r_[np.zeros(DIM), np.ones(DIM)]))
+    plain, mapped = policy(o, None), policy(o, asset.double())
+    raw = net.visual(o["candidates"])
+    assert torch.allclose(plain.inputs, raw) and torch.allclose(mapped.inputs, raw)  # read before the map
+    x = torch.cat([net.instruction(o["instruction"])[None], (raw - 1) / 2])[None]
+    for layer in net.layers:
+        x = layer(x)
+    assert torch.allclose(mapped.logits, net.head(x[0, 1:]).squeeze(-1))
+    assert not torch.allclose(mapped.logits, plain.logits)
+    scores = score_candidates(policy, [shifted(s) for s in range(4)], {IDENTITY: None, "align": asset.double()})
+    assert set(scores) == {IDENTITY, "align"} and all(np.isfinite(v) for v in scores.values())
+    with pytest.raises(ValueError, match="needs embed"):
+        HookedPolicy(net, run=None, logits=None, inject="layers.0", watch=["layers.0"], strip="layers.0",
+                     candidate_rows=None, dim=DIM, asset="input_map")  # fmt: skip
+
+
+def test_the_agent_acts_only_with_what_passed_and_shares_it(setup):
+    _, policy, source = setup
+    lib = library()
+    agent = IdeaAgent(policy, lib, source, ALIGN, agent_id="robot-1")
+    traces = [agent.step(shifted(s)).trace for s in range(14)]
+    decided = [t for t in traces if t.scores]
+    assert [t.step for t in decided] == [1, 3, 5, 7, 9, 11, 13]
+    for before, t in zip(traces, traces[1:], strict=False):
+        if t.scores:
+            best = min((k for k in t.scores if k != IDENTITY), key=lambda k: t.scores[k])
+            expected = best if t.scores[best] < t.bar else IDENTITY
+            assert t.chosen == expected
+        else:
+            assert t.chosen == before.chosen  # between decisions the last choice acts
+    assert traces[0].chosen == IDENTITY and not traces[0].scores  # one step: nothing to decide on
+    accepted = [t for t in decided if t.chosen == "align"]
+    assert accepted, "the alignment never passed on a strongly shifted stream"
+    shared = [t for t in decided if t.submitted]
+    assert shared and all(t.chosen == "align" for t in shared)
+    assert lib.library.size >= 1 and all(a.agent_id == "robot-1" for a in lib.library.assets)
+    # a test that refuses everything (a margin no candidate reaches) acts unprompted throughout
+    strict = IdeaAgent(policy, library(), source, AgentConfig(candidates=("align",), decide_every=2,
+                       align_window=6, accept_margin=0.99))  # fmt: skip
+    assert all(strict.step(shifted(s)).trace.chosen == IDENTITY for s in range(10))
+
+
+def test_a_bridge_from_shared_alignments_is_a_candidate_for_a_fresh_agent(setup):
+    _, policy, source = setup
+    lib = library()
+    builder = IdeaAgent(policy, lib, source, ALIGN)
+    for s in range(20):
+        builder.step(shifted(s))
+    assert lib.library.size >= 1
+    fresh = IdeaAgent(policy, lib, source, AgentConfig(candidates=("bridge",), decide_every=2, align_window=6))
+    traces = [fresh.step(shifted(100 + s)).trace for s in range(6)]
+    assert all("bridge" in t.scores for t in traces if t.scores)
+    assert any(t.chosen == "bridge" for t in traces)
+
+
+def test_a_change_of_environment_restarts_the_window(setup):
+    _, policy, source = setup
+    cfg = AgentConfig(candidates=("align",), decide_every=2, align_window=8, change=0.5)
+    agent = IdeaAgent(policy, library(), source, cfg)
+    first = [agent.step(shifted(s, shift=2.0, scale=1.0)).trace for s in range(10)]
+    second = [agent.step(shifted(50 + s, shift=-2.0, scale=3.0)).trace for s in range(4)]
+    assert not any(t.restarted for t in first)
+    assert any(t.restarted for t in second)
+
+
+def test_alignment_mode_needs_input_moments_and_an_embed_point(setup):
+    net, policy, source = setup
+    with pytest.raises(ValueError, match="input moments first"):
+        IdeaAgent(policy, library(), source[1:], ALIGN)
+    plain = aligned(net, "prompt")
+    plain.embed, plain._embed = None, None
+    with pytest.raises(ValueError, match="embed point"):
+        IdeaAgent(plain, library(), source, ALIGN)
+    with pytest.raises(ValueError, match="candidates"):
+        AgentConfig(candidates=("tent",))
+    with pytest.raises(ValueError, match="decide_every"):
+        AgentConfig(candidates=("align",), decide_every=8, align_window=4)
+
+
+def test_source_input_moments_round_trip_through_a_library_file_and_the_wire(setup, server, lib_name, tmp_path):
+    _, policy, source = setup
+    assert source.shape == (LAYERS + 1, 2 * DIM)
+    local = library()
+    local.set_source_stats(source)
+    local.save(tmp_path / "lib.safetensors")
+    again = LocalLibrary.load(tmp_path / "lib.safetensors")
+    assert np.array_equal(again.source_stats(), source.astype(np.float32))
+    assert np.array_equal(
+        LibraryFile.decode((tmp_path / "lib.safetensors").read_bytes()).source_stats, again.source_stats()
+    )
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as client:
+        client.create_library(lib_name, "tiny@1/input_map", dim=DIM, prompt_len=4)
+        client.put_source_stats(lib_name, source)
+        remote = RemoteLibrary(client, lib_name, bridge_timeout=5.0)
+        assert np.array_equal(remote.source_stats(), source.astype(np.float32))
+        agent = IdeaAgent(policy, remote, config=ALIGN)  # the source input moments come from the server
+        assert np.allclose(agent.source_inputs, source[0].astype(np.float32))
