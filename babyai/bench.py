@@ -26,7 +26,7 @@ import torch
 
 from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, Policy, SourceAgent, TentAgent
 from assetbridge.core import LibrarySpec
-from assetbridge.digitnav.methods import BRIDGE_ONLY, FIT_LR, GATES, OURS, PAPER, WINDOW, FixedPromptAgent
+from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import Task, worker_pool
 from assetbridge.digitnav.stats import Row
 
@@ -38,8 +38,28 @@ from .run import episode_seeds, labelled_steps, run_domains
 from .shifts import Domain
 from .train import load_policy
 
-
 ALIGN_WINDOW = 32  # an aligning agent's window (steps): its moments, its test's observations
+# Our unsupervised default (docs/method.md, "Alignment and the acceptance test"), chosen on val only
+# (reports/babyai_align_probe.md: every family at two severities on val domains, 20 episodes each):
+# half-way alignment judged by the window's mean entropy was the one variant with no val domain made
+# worse by more than one episode in four (+13.0 mean; untested three-quarter alignment +15.0 but
+# noise-4 -20, haze-4 -10; untested full +11.8 with noise and haze -10 to -15).
+# The change threshold (restart the window when its newest 8 steps are further from the rest than the
+# rest is from the source) was chosen on a val stream of five val domains in turn (120 episodes: no
+# restart +16.7, 0.5 +16.7, 1.0 +20.0; unresolved between them).
+ALIGNED = AgentConfig(
+    candidates=("align", "bridge"),
+    accept="entropy",
+    align_shrink=0.5,
+    decide_every=8,
+    align_window=ALIGN_WINDOW,
+    change=1.0,
+)
+ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment + test, no library
+ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
+# A fresh agent that only bridges from a library of shared alignments (its own alignment off).
+BRIDGE_FROM_ALIGNED = replace(ALIGNED, candidates=("bridge",), share=False)
+METHOD_CONFIGS = {"ours": ALIGNED, "align": ALIGN_UNTESTED, "align+test": ALIGN_TESTED, "entropy-kl": ENTROPY_KL}
 
 
 def spec(level: str, kind: str) -> LibrarySpec:
@@ -115,8 +135,15 @@ def neutral_stats(level: str) -> np.ndarray:
 
 
 def fresh_library(level: str, kind: str) -> LocalLibrary:
-    """A library with the windowed source statistics; a token-map library also holds the identity."""
+    """A library with the windowed source statistics; a token-map library also holds the identity. An
+    input-map library (our unsupervised default's) carries the source's input moments as its first
+    statistics row, and the identity addressed by them."""
     library = LocalLibrary(spec(level, kind))
+    if kind == "input_map":
+        source = source_statistics_with_inputs(level)
+        library.set_source_stats(source)
+        library.submit(np.zeros((4, DIM), np.float32), source[0], 0.0, agent_id="neutral")
+        return library
     library.set_source_stats(source_statistics(level, WINDOW))
     if kind == "token_map":
         library.submit(np.zeros((4, DIM), np.float32), neutral_stats(level), 0.0, agent_id="neutral")
@@ -126,24 +153,26 @@ def fresh_library(level: str, kind: str) -> LocalLibrary:
 def make_agent(
     name: str, config: BenchConfig, library: AssetLibrary | None = None, agent_config: AgentConfig | None = None
 ) -> SourceAgent | TentAgent | IdeaAgent:
+    """A fresh agent of a method (protocol.METHODS). "ours" is our unsupervised default (ALIGNED): the
+    closed-form alignment at the policy's embed point, bridges from an input-map library, the label-free
+    test; library: the one it bridges from and shares to (default a fresh input-map library)."""
     level = config.level
     if name == "source":
         return SourceAgent(load_policy(level))
     if name == "tent":
         policy = load_policy(level)
         return TentAgent(policy, [policy.model.get_submodule("fusion")], lr=1e-3)
-    if name == "ours":
-        kind = "token_map"
-        library = library if library is not None else fresh_library(level, kind)
-        cfg = replace(agent_config or OURS, seed=config.seed)
+    if name in ("ours", "align", "align+test"):
+        library = library if library is not None else fresh_library(level, "input_map")
         return IdeaAgent(
-            load_policy(level, kind),
+            load_policy(level, "input_map"),
             library,
-            source_statistics(level, WINDOW),
-            cfg,
+            source_statistics_with_inputs(level),
+            replace(agent_config or METHOD_CONFIGS[name], seed=config.seed),
             name=name,
-            neutral_prompt=np.zeros((4, DIM)),
         )
+    if name == "entropy-kl":
+        return token_map_agent(config, library, agent_config or ENTROPY_KL, name)
     if name == "idea-paper":
         return IdeaAgent(
             load_policy(level),
@@ -153,6 +182,21 @@ def make_agent(
             name=name,
         )
     raise KeyError(f"unknown method {name!r}")
+
+
+def token_map_agent(
+    config: BenchConfig, library: AssetLibrary | None, agent_config: AgentConfig, name: str = "token-map"
+) -> IdeaAgent:
+    """An IDEA agent over a token-map library (the labelled assets' kind, and our earlier default's)."""
+    level = config.level
+    return IdeaAgent(
+        load_policy(level, "token_map"),
+        library if library is not None else fresh_library(level, "token_map"),
+        source_statistics(level, WINDOW),
+        replace(agent_config, seed=config.seed),
+        name=name,
+        neutral_prompt=np.zeros((4, DIM)),
+    )
 
 
 def _walk(
@@ -262,7 +306,7 @@ def _shared(
 def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | None) -> Row:
     """A fresh agent, no optimisation, bridging from the library of labelled assets of the split's domains."""
     library = labelled_library(fits, split, config)
-    agent = make_agent("ours", config, library, replace(BRIDGE_ONLY, gate=gate))
+    agent = token_map_agent(config, library, replace(BRIDGE_ONLY, gate=gate))
     return _shared("labelled", split, gate, agent, config, library)
 
 
@@ -270,17 +314,19 @@ def run_shared_online(split: str, fits: list[Row], config: BenchConfig) -> Row:
     """The labelled library again, with online adaptation on (our default): the agent bridges where
     the library covers its window and optimises (adding what it learns) where it does not."""
     library = labelled_library(fits, split, config)
-    return _shared("labelled + online", split, OURS.gate, make_agent("ours", config, library), config, library)
+    agent = token_map_agent(config, library, ENTROPY_KL)
+    return _shared("labelled + online", split, ENTROPY_KL.gate, agent, config, library)
 
 
 def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
-    """A library built by an unsupervised agent on other episodes of the split (visits shifted by a seed),
-    then bridged by a fresh agent with no optimisation."""
-    library = fresh_library(config.level, "token_map")
+    """A library built by our unsupervised default on other episodes of the split (visits shifted by a
+    seed): the alignments it accepted, then a fresh agent that bridges from it and aligns nothing itself
+    (the test still judges each bridge before it acts)."""
+    library = fresh_library(config.level, "input_map")
     builder = make_agent("ours", replace(config, seed=config.seed + 1000), library)
     _walk(builder, split, replace(config, seed=config.seed + 1000), visits=2)
-    agent = make_agent("ours", config, library, BRIDGE_ONLY)
-    return _shared("unsupervised", split, OURS.gate, agent, config, library)
+    agent = make_agent("ours", config, library, BRIDGE_FROM_ALIGNED)
+    return _shared("unsupervised", split, None, agent, config, library)
 
 
 def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
@@ -295,7 +341,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     from assetbridge.server.settings import Settings
 
     torch.set_num_threads(1)
-    library_spec = spec(config.level, "token_map")
+    library_spec = spec(config.level, "input_map")
     named = domains(split, config)
     out: Row = {"kind": "fleet", "split": split, "agents": agents, "fleet": [], "alone": []}
 
@@ -317,16 +363,15 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
             k_max=library_spec.k_max,
             lam=library_spec.lam,
         )
-        client.put_source_stats("fleet", source_statistics(config.level, WINDOW))
-        client.submit_asset(
-            "fleet", np.zeros((4, DIM), np.float32), *split_stats(neutral_stats(config.level)), 0.0, agent_id="neutral"
-        )
+        source = source_statistics_with_inputs(config.level)
+        client.put_source_stats("fleet", source)
+        client.submit_asset("fleet", np.zeros((4, DIM), np.float32), *split_stats(source[0]), 0.0, agent_id="neutral")
 
         def member(library: AssetLibrary, k: int) -> Agent:
             return make_agent("ours", replace(config, seed=config.seed + k), library)
 
         fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
-        alone = [member(fresh_library(config.level, "token_map"), k) for k in range(agents)]
+        alone = [member(fresh_library(config.level, "input_map"), k) for k in range(agents)]
         turn = 0
         for round_ in range(config.visits):
             for name in named:
@@ -337,7 +382,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
         late_rounds = max(1, config.visits // 3)
         late = member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents)
         out["late"] = [r for name in named for r in walk(late, name, 100, late_rounds)]
-    fresh = member(fresh_library(config.level, "token_map"), agents)
+    fresh = member(fresh_library(config.level, "input_map"), agents)
     out["fresh"] = [r for name in named for r in walk(fresh, name, 100, late_rounds)]
     source = SourceAgent(load_policy(config.level))
     out["late_source"] = [r for name in named for r in walk(source, name, 100, late_rounds)]
@@ -352,12 +397,27 @@ def _call(task: Task) -> Row:
     return globals()[fn](*args)
 
 
+def _agent_configs(task: Task) -> list[AgentConfig]:
+    """The agent settings a task's result depends on beyond its arguments (a changed default must not
+    resume from the old default's results)."""
+    fn, args = task
+    if fn == "run_method":
+        return [c for c in (METHOD_CONFIGS.get(str(args[0])),) if c is not None]
+    if fn in ("run_unsupervised_library", "run_fleet"):
+        return [ALIGNED, BRIDGE_FROM_ALIGNED]
+    return []
+
+
 def _key(task: Task) -> str:
     fn, args = task
     parts = [fn] + [a if isinstance(a, str | int | float) or a is None else "" for a in args if not isinstance(a, list)]
     cfg = next(a for a in args if isinstance(a, BenchConfig))
     # the level's families too: a changed protocol must not resume from the old families' results
-    return json.dumps([parts, asdict(cfg), split_domains(cfg.level)], default=str)
+    key: list[Any] = [parts, asdict(cfg), split_domains(cfg.level)]
+    configs = _agent_configs(task)
+    if configs:
+        key.append([asdict(c) for c in configs])
+    return json.dumps(key, default=str)
 
 
 def run_all(
@@ -393,17 +453,17 @@ def run_all(
                         progress(task)
         return results
 
-    fits = [
-        r
-        for r in execute(
-            [
-                ("fit_domain", (s, n, config, k))
-                for s in SPLITS
-                for n in domains(s, config)
-                for k in ("prompt", "token_map")
-            ]
-        )
+    fits = execute(fit_tasks(config))
+    return fits + execute(method_tasks(config, fits))
+
+
+def fit_tasks(config: BenchConfig) -> list[Task]:
+    return [
+        ("fit_domain", (s, n, config, k)) for s in SPLITS for n in domains(s, config) for k in ("prompt", "token_map")
     ]
+
+
+def method_tasks(config: BenchConfig, fits: list[Row]) -> list[Task]:
     methods = [m for m in METHODS if m != "idea-paper" or config.costly_visits > 0]
     tasks: list[Task] = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
     tasks += [("run_clean", (config,))]
@@ -412,7 +472,61 @@ def run_all(
     tasks += [("run_shared_online", (s, fits, config)) for s in SPLITS]
     tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
     tasks += [("run_fleet", ("test", config))]
-    return fits + execute(tasks)
+    return tasks
+
+
+def _identity(row: Row) -> tuple[Any, ...]:
+    """Which task a result row came from, read off the row."""
+    kind = row["kind"]
+    if kind == "fit":
+        return kind, row["split"], row["domain"], row["asset"]
+    if kind == "main":
+        return kind, row["method"], row["split"]
+    if kind == "shared":
+        return kind, row["protocol"], row["split"], row["gate"]
+    if kind == "fleet":
+        return kind, row["split"]
+    return (kind,)
+
+
+def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int:
+    """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
+    result cannot have changed: those that depend on no agent setting of ours (_agent_configs). A run then
+    resumes them and runs the rest; the report says how many it resumed. Returns that count."""
+    if asdict(config) != payload["config"]:
+        raise ValueError("the earlier run was made with other settings; its results cannot be reused")
+    rows = {_identity(r): r for r in payload["results"]}
+    fits = [r for r in payload["results"] if r["kind"] == "fit"]
+    seeded = 0
+    with cache.open("a") as f:
+        for task in [*fit_tasks(config), *method_tasks(config, fits)]:
+            if _agent_configs(task):
+                continue
+            fn, args = task
+            probe = _call_identity(fn, args)
+            if probe in rows:
+                f.write(json.dumps({"key": _key(task), "result": rows[probe]}) + "\n")
+                seeded += 1
+    return seeded
+
+
+def _call_identity(fn: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The identity of the row a task would return (see _identity)."""
+    if fn == "fit_domain":
+        return "fit", args[0], args[1], args[3]
+    if fn == "run_method":
+        return "main", args[0], args[1]
+    if fn == "run_oracle":
+        return "main", f"oracle-{args[3]}", args[0]
+    if fn == "run_shared":
+        return "shared", "labelled", args[0], args[3]
+    if fn == "run_shared_online":
+        return "shared", "labelled + online", args[0], ENTROPY_KL.gate
+    if fn == "run_unsupervised_library":
+        return "shared", "unsupervised", args[0], None
+    if fn == "run_fleet":
+        return "fleet", args[0]
+    return ("clean",)
 
 
 def report_name(level: str) -> str:
@@ -428,6 +542,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--no-cache", action="store_true")
     parser.add_argument("--render-only", action="store_true", help="rewrite the report from OUT/babyai.json")
+    parser.add_argument(
+        "--resume-from",
+        type=Path,
+        default=None,
+        help="an earlier run's JSON (e.g. the committed report's): its tasks that depend on none of our agent "
+        "settings are resumed from it, the rest run",
+    )
     args = parser.parse_args(argv)
     if args.render_only:
         name = report_name(args.level)
@@ -449,6 +570,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"
+    if args.resume_from is not None:
+        if cache is None:
+            parser.error("--resume-from needs the cache (not with --quick or --no-cache)")
+        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache)
+        print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     start = time.perf_counter()
     tally: dict[str, int] = {}
     results = run_all(

@@ -51,5 +51,8 @@ METHODS = {
     "source": "Source (no adaptation)",
     "tent": "Tent (LayerNorm, per step)",
     "idea-paper": "IDEA, paper settings (clip bridge)",
-    "ours": "Ours: token-map assets, windowed, gated, neutral start, entropy+KL",
+    "entropy-kl": "Our earlier default: token-map assets, windowed, gated, neutral start, entropy+KL",
+    "align": "Alignment alone (closed form, half-way, no test)",
+    "align+test": "Alignment + entropy test (no library)",
+    "ours": "Ours: alignment + bridges from its library, entropy test, shares what passed",
 }

@@ -84,20 +84,24 @@ def _goals(
     if ours and source:
         d = paired_difference(ours, source)
         t = paired_difference(ours, tent) if tent else (float("nan"),) * 3
-        ok = d[0] >= 3 and d[1] > 0 and t[1] > 0
+        want = GOAL_SR.get(config["level"], 8.0)
+        ok = d[0] >= want and d[1] > 0 and t[1] > 0
         val_ours, val_source = main.get(("ours", "val")), main.get(("source", "val"))
         caveat = ""
-        if ok and val_ours and val_source:
-            v = paired_difference(val_ours, val_source)
-            if v[0] < 3:
-                caveat = f", on test only: on val the same default gave {_fmt(v, True)}, so the gain is unconfirmed"
-                if (path.parent / "babyai_seed_check.md").exists():
-                    caveat += " (fresh seeds: [babyai_seed_check.md](babyai_seed_check.md))"
+        if val_ours and val_source:
+            caveat = f" (val: {_fmt(paired_difference(val_ours, val_source), True)})"
         out.append(
             f"- Unsupervised online adaptation, our default, on the test families: {_fmt(d, True)} SR against the frozen "
-            f"policy and {_fmt(t, True)} against Tent (goal: at least +3 and above Tent, intervals excluding zero): "
-            f"{verdict(ok)}{caveat}."
+            f"policy and {_fmt(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "
+            f"zero): {verdict(ok)}{caveat}."
         )
+        plain_ms = _per_step(source)
+        ours_ms = _per_step(ours)
+        out.append(
+            f"- Cost: {ours_ms:.2f} ms per step for our default against {plain_ms:.2f} for the frozen policy's plain "
+            f"forward on the same episodes, {ours_ms / plain_ms:.2f}x (goal: at most 3x): {verdict(ours_ms <= 3 * plain_ms)}."
+        )
+    out += _robustness_goals(config["level"], path)
     gate = choose_gate(results)
     for r in results:
         if r["kind"] != "shared" or r["split"] != "test" or (r["protocol"] == "labelled" and r["gate"] != gate):
@@ -112,9 +116,17 @@ def _goals(
         elif r["protocol"] == "unsupervised":
             d = paired_difference(r["rows"], source)
             out.append(
-                f"- Sharing from a library built by unsupervised agents: {_fmt(d, True)} SR (goal: at least +2, the "
-                f"interval excluding zero): {verdict(d[0] >= 2 and d[1] > 0)}."
+                f"- Sharing from a library built by unsupervised agents on other layouts (a fresh agent that only bridges): "
+                f"{_fmt(d, True)} SR (goal: at least +5, the interval excluding zero): {verdict(d[0] >= 5 and d[1] > 0)}."
             )
+    fleet = next((r for r in results if r["kind"] == "fleet"), None)
+    if fleet is not None:
+        d = paired_difference(fleet["fleet"], fleet["alone"])
+        out.append(
+            f"- A fleet sharing one library on a live server against each robot alone: {_fmt(d, True)} SR, paired "
+            f"(goal: at least as well as alone): "
+            f"{verdict(d[0] >= 0)}."
+        )
     out.append(
         f"- The frozen policy clean: {clean_sr:.1f}% on {config['level']} (goal: at least 85%): {verdict(clean_sr >= 85)}."
     )
@@ -125,6 +137,82 @@ def _goals(
         f"resumed from the cache ({seconds / 60:.1f} min for what it ran)."
     )
     return out
+
+
+GOAL_SR = {"GoToLocal": 15.0, "GoToObjMazeS4R2": 8.0}  # issue: our default's SR gain on the test families
+
+
+def _per_step(rows: list[Row]) -> float:
+    return sum(r["ms"] for r in rows) / max(sum(r["steps"] for r in rows), 1)
+
+
+def robustness_rows(level: str, path: Path) -> list[dict[str, Any]]:
+    """The alignment probe's test rows for `level` (benchmarks/babyai_align_probe.py --split test), one
+    per domain, its methods merged over the probe's runs."""
+    import json
+
+    probe = path.parent / "babyai_align_probe.jsonl"
+    if not probe.exists():
+        return []
+    merged: dict[str, dict[str, Any]] = {}
+    for line in probe.read_text().splitlines():
+        r = json.loads(line)
+        if r["level"] == level and r["split"] == "test":
+            merged.setdefault(r["domain"], {**r, "methods": {}})["methods"].update(r["methods"])
+    return [r for r in merged.values() if "ours" in r["methods"]]
+
+
+def _episodes(domain: str, success: list[bool]) -> list[Row]:
+    """Probe outcomes as episode rows: each episode its own bootstrap cluster (its own layout)."""
+    return [{"visit": f"{domain}/{i}", "episode": 0, "success": s} for i, s in enumerate(success)]
+
+
+def _robustness_goals(level: str, path: Path) -> list[str]:
+    rows = robustness_rows(level, path)
+    if not rows:
+        return []
+    ours = [e for r in rows for e in _episodes(r["domain"], r["methods"]["ours"]["success"])]
+    source = [e for r in rows for e in _episodes(r["domain"], r["methods"]["source"]["success"])]
+    pooled = paired_difference(ours, source)
+    harmed = []
+    for r in rows:
+        d = paired_difference(
+            _episodes(r["domain"], r["methods"]["ours"]["success"]),
+            _episodes(r["domain"], r["methods"]["source"]["success"]),
+        )
+        if d[0] < -3 and d[2] < 0:
+            harmed.append(f"{r['domain']} {_fmt(d, True)}")
+    verdict = "met" if pooled[0] >= 8 and not harmed else "**NOT met**"
+    return [
+        f"- Robustness over every shift family at severities 2 and 4 ({len(rows)} domains, test seeds): pooled "
+        f"{_fmt(pooled, True)} SR; domains made worse with an interval excluding zero: "
+        f"{', '.join(harmed) if harmed else 'none'} (goal: pooled at least +8 and none harmed): {verdict}."
+    ]
+
+
+def _robustness_table(level: str, path: Path) -> list[str]:
+    rows = robustness_rows(level, path)
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Robustness: every shift family at two severities",
+        "",
+        "Users' shifts are not chosen by a gate: every BabyAI-C family at severities 2 and 4, one domain each "
+        "(its own seed), the frozen policy against our default on the same episodes "
+        "(`benchmarks/babyai_align_probe.py --split test --variants ours`, run once with the settings chosen on "
+        "the probe's val domains; per-domain intervals resample episodes).",
+        "",
+        "| domain | source SR | ours SR | Δ (paired) | episodes |",
+        "|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: r["domain"]):
+        o, s = r["methods"]["ours"]["success"], r["methods"]["source"]["success"]
+        d = paired_difference(_episodes(r["domain"], o), _episodes(r["domain"], s))
+        lines.append(
+            f"| {r['domain']} | {100 * sum(s) / len(s):.0f} | {100 * sum(o) / len(o):.0f} | {_fmt(d, True)} | {len(s)} |"
+        )
+    return lines
 
 
 def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:
@@ -280,11 +368,12 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "",
         "## Sharing, training-free",
         "",
-        f"A fresh agent that never optimises bridges from a token-map library (window {WINDOW}, abstention gate chosen on val: **{gate}**). "
-        "Labelled: the assets were fitted on the expert's episodes of other layouts of the split's domains (shared only if they beat "
-        "the frozen policy on held-out episodes). Unsupervised: the library an unsupervised agent built on other episodes. "
-        "Labelled + online: the labelled library with online adaptation on (our default: it optimises and adds where the "
-        "library does not cover its window), the transfer with and without online adaptation side by side.",
+        f"Labelled: a fresh agent that never optimises bridges from a token-map library (window {WINDOW}, abstention gate "
+        f"chosen on val: **{gate}**) of assets fitted on the expert's episodes of other layouts of the split's domains "
+        "(shared only if they beat the frozen policy on held-out episodes). Labelled + online: the same library with our "
+        "earlier default's online adaptation on (it optimises and adds where the library does not cover its window). "
+        "Unsupervised: the input-map library that our default built on other episodes of the split (the alignments it "
+        "used, addressed by the input moments of their windows), bridged by a fresh agent that aligns nothing itself.",
         "",
         "| split | library | SR | Δ vs source | share of the oracle's gain |",
         "|---|---|---|---|---|",
@@ -299,6 +388,7 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
             f"| {r['split']} | {r['protocol']} | {_fmt(_sr(r['rows']))} | "
             f"{_fmt(paired_difference(r['rows'], src), signed=True)} | {_fmt(ratio, digits=2)} |"
         )
+    lines += _robustness_table(config["level"], path)
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
 

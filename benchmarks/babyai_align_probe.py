@@ -36,6 +36,9 @@ def variants() -> dict[str, Any]:
         "align+entropy": base,
         "align+entropy-m0.1": replace(base, accept_margin=0.1),
         "align+confidence": replace(base, accept="confidence"),
+        "align-3q-untested": replace(base, accept="off", align_shrink=0.75),
+        "align-half+entropy": replace(base, align_shrink=0.5),
+        "align-half+confidence": replace(base, accept="confidence", align_shrink=0.5),
     }
 
 
@@ -43,7 +46,7 @@ def domain_seed(level: str, split: str, family: str, severity: int) -> int:
     return zlib.crc32(f"babyai/robust/{level}/{split}/{family}/{severity}".encode()) % 100_000
 
 
-def probe(task: tuple[str, str, str, int, tuple[str, ...]]) -> dict[str, Any]:
+def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, Any]:
     import numpy as np
     import torch
 
@@ -53,7 +56,7 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...]]) -> dict[str, Any]:
     from assetbridge.babyai.train import load_policy
     from assetbridge.client import IdeaAgent, LocalLibrary, SourceAgent
 
-    level, split, family, severity, names = task
+    level, split, family, severity, names, visits = task
     torch.set_num_threads(1)
     name = f"{family}-{severity}"
     domain = {name: Domain(family, severity, domain_seed(level, split, family, severity))}
@@ -70,7 +73,7 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...]]) -> dict[str, Any]:
             return r
 
         agent.step = traced
-        rows = run_domains(agent, domain, level, VISITS, EPISODES, seed)
+        rows = run_domains(agent, domain, level, visits, EPISODES, seed)
         decided = [t for t in traces if t.scores]
         return [
             {"success": [bool(r["success"]) for r in rows], "ms": float(np.mean([r["ms"] for r in rows]))},
@@ -83,19 +86,28 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...]]) -> dict[str, Any]:
     source = bench.source_statistics_with_inputs(level)
     every = variants()
     for v in names:
-        agent = IdeaAgent(
-            load_policy(level, "input_map"), LocalLibrary(bench.spec(level, "input_map")), source, every[v]
+        agent = (
+            bench.make_agent("ours", bench.BenchConfig.for_level(level))  # exactly what a user gets
+            if v == "ours"
+            else IdeaAgent(
+                load_policy(level, "input_map"), LocalLibrary(bench.spec(level, "input_map")), source, every[v]
+            )
         )
         rows, tally = walk(agent)
         out["methods"][v] = {**rows, **tally}
-    out["seconds"] = time.perf_counter() - start
+    out["visits"], out["seconds"] = visits, time.perf_counter() - start
     return out
 
 
 def render(path: Path) -> str:
     import numpy as np
 
-    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    merged: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for line in path.read_text().splitlines():  # several runs add variants to the same domains
+        r = json.loads(line)
+        key = (r["level"], r["split"], r["domain"])
+        merged.setdefault(key, {**r, "methods": {}})["methods"].update(r["methods"])
+    rows = list(merged.values())
     lines = [
         "# BabyAI-C alignment probe",
         "",
@@ -109,7 +121,7 @@ def render(path: Path) -> str:
             picked = [r for r in rows if r["level"] == level and r["split"] == split]
             if not picked:
                 continue
-            names = [n for n in picked[0]["methods"] if n != "source"]
+            names = [n for n in [*variants(), "ours"] if all(n in r["methods"] for r in picked)]
             lines += [
                 f"## {level}, {split}",
                 "",
@@ -129,7 +141,35 @@ def render(path: Path) -> str:
                 lines.append(f"| {r['domain']} | {base:.0f} | " + " | ".join(cells) + " |")
             lines.append("| mean difference | | " + " | ".join(f"{np.mean(pooled[n]):+.1f}" for n in names) + " |")
             lines.append("")
+            lines += _record(picked)
     return "\n".join(lines)
+
+
+RECORD = ("align-half-untested", "align-half+entropy")  # the default's alignment, used blindly and under its test
+
+
+def _record(picked: list[dict[str, Any]]) -> list[str]:
+    """The acceptance test's record per family: how often it accepted the half-way alignment, and whether
+    that alignment helps when used unconditionally (the call the test should make)."""
+    import numpy as np
+
+    blind, tested = RECORD
+    if not all(blind in r["methods"] and tested in r["methods"] for r in picked):
+        return []
+    lines = [
+        "### The acceptance test's record (half-way alignment, entropy test)",
+        "",
+        "| domain | alignment used blindly: Δ SR | accepted | tested: Δ SR |",
+        "|---|---|---|---|",
+    ]
+    for r in sorted(picked, key=lambda r: r["domain"]):
+        base = np.mean(r["methods"]["source"]["success"]) * 100
+        b, t = r["methods"][blind], r["methods"][tested]
+        lines.append(
+            f"| {r['domain']} | {np.mean(b['success']) * 100 - base:+.0f} | {100 * t['accepted'] / max(t['decisions'], 1):.0f}% "
+            f"| {np.mean(t['success']) * 100 - base:+.0f} |"
+        )
+    return [*lines, ""]
 
 
 def main() -> int:
@@ -137,7 +177,8 @@ def main() -> int:
     parser.add_argument("--split", default="val", choices=("val", "test"))
     parser.add_argument("--level", default="GoToLocal")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--variants", nargs="*", default=None)
+    parser.add_argument("--variants", nargs="*", default=None, help="of variants(), and 'ours' (the default)")
+    parser.add_argument("--visits", type=int, default=VISITS)
     parser.add_argument("--render", action="store_true")
     args = parser.parse_args()
     path = OUT / "babyai_align_probe.jsonl"
@@ -145,7 +186,9 @@ def main() -> int:
         from assetbridge.babyai.shifts import FAMILIES
 
         names = tuple(args.variants or variants())
-        tasks = [(args.level, args.split, f, s, names) for f in FAMILIES if f != "clean" for s in SEVERITIES]
+        tasks = [
+            (args.level, args.split, f, s, names, args.visits) for f in FAMILIES if f != "clean" for s in SEVERITIES
+        ]
         with worker_pool(args.workers) as pool, path.open("a") as f:
             for result in pool.imap_unordered(probe, tasks):
                 f.write(json.dumps(result) + "\n")

@@ -34,9 +34,12 @@ FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (se
 PAPER = AgentConfig()
 # Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
 # start, and the decision-aware objective; chosen on the val splits only.
-OURS = AgentConfig(window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2)
+ENTROPY_KL = AgentConfig(
+    window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2
+)
+OURS = ENTROPY_KL  # DigitNav-C's default: the alignment mode is not measured here yet (BabyAI-C's is, babyai.bench)
 # Training-free sharing: bridge from the library with the same gate, never optimise.
-BRIDGE_ONLY = replace(OURS, adapt=False)
+BRIDGE_ONLY = replace(ENTROPY_KL, adapt=False)
 
 
 @dataclass(frozen=True)

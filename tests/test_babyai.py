@@ -155,6 +155,35 @@ def test_the_public_shift_api_accepts_a_user_callable_and_rejects_a_broken_one()
         checked("not a function")
 
 
+def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
+    """make_agent("ours", BenchConfig()) and run_domains with a shift of the user's own, as an independent check
+    would: the alignment is a candidate at every decision and the test's verdict is what acts."""
+    from assetbridge.babyai.bench import BenchConfig, make_agent
+
+    def dim(image, rng):  # a low-light camera: no family of ours
+        return (image * 0.3 + rng.integers(0, 8, size=image.shape)).astype(np.uint8)
+
+    agent = make_agent("ours", BenchConfig())
+    traces = []
+    step = agent.step
+
+    def traced(o):
+        result = step(o)
+        traces.append(result.trace)
+        return result
+
+    agent.step = traced
+    rows = run_domains(agent, {"dim": dim}, visits=1, episodes_per_visit=4)
+    assert len(rows) == 4
+    decided = [t for t in traces if t.scores]
+    assert decided and all({"identity", "align"} <= set(t.scores) for t in decided)
+    for t in decided:
+        others = {k: v for k, v in t.scores.items() if k != "identity"}
+        best = min(others, key=others.get)
+        assert t.chosen == (best if others[best] < t.bar else "identity")
+    assert [t.chosen for t in traces[: agent.config.decide_every - 1]] == ["identity"] * (agent.config.decide_every - 1)
+
+
 def BabyAINetPolicy():
     from assetbridge.babyai.policy import policy
 
