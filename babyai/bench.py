@@ -363,9 +363,9 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
             k_max=library_spec.k_max,
             lam=library_spec.lam,
         )
-        source = source_statistics_with_inputs(config.level)
-        client.put_source_stats("fleet", source)
-        client.submit_asset("fleet", np.zeros((4, DIM), np.float32), *split_stats(source[0]), 0.0, agent_id="neutral")
+        moments = source_statistics_with_inputs(config.level)
+        client.put_source_stats("fleet", moments)
+        client.submit_asset("fleet", np.zeros((4, DIM), np.float32), *split_stats(moments[0]), 0.0, agent_id="neutral")
 
         def member(library: AssetLibrary, k: int) -> Agent:
             return make_agent("ours", replace(config, seed=config.seed + k), library)

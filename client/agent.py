@@ -64,10 +64,19 @@ from .adapt import (
     update_alpha,
     window_stats,
 )
-from .align import ACCEPT_TESTS, IDENTITY, AcceptTest, Moments, alignment_map, choose, score_candidates
+from .align import (
+    ACCEPT_TESTS,
+    IDENTITY,
+    AcceptTest,
+    Moments,
+    alignment_map,
+    choose,
+    score_candidates,
+    step_scores,
+)
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy, PolicyOutput, policy_device
+from .policy import Policy, PolicyOutput, batch_logits, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -320,6 +329,9 @@ class IdeaAgent:
         # alignment mode: the window's input moments and observations, and the asset acted with
         self._moments = Moments(policy.dim, self.config.align_window)
         self._observed: deque[Any] = deque(maxlen=self.config.align_window)
+        # the identity's score of each observation in the window (the frozen policy's never changes):
+        # from the step's own forward when it acted unprompted, else computed once at the next decision
+        self._plain_scores: deque[float | None] = deque(maxlen=self.config.align_window)
         self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
         self._since_decision = 0
         self._since_shared = self.config.align_window
@@ -338,6 +350,7 @@ class IdeaAgent:
         self._reused = None
         self._moments.clear()
         self._observed.clear()
+        self._plain_scores.clear()
         self._acting, self._since_decision = (IDENTITY, None), 0
 
     def step(self, observation: Any) -> StepResult:
@@ -427,6 +440,8 @@ class IdeaAgent:
             )
         self._moments.add(out.inputs)
         self._observed.append(observation)
+        plain = asset is None and self.config.accept != "off"
+        self._plain_scores.append(step_scores([out.logits], self.config.accept)[0] if plain else None)
         self._since_decision += 1
         self._since_shared += 1
         if trace.candidates >= 2 and self._since_decision >= self.config.decide_every:
@@ -446,6 +461,7 @@ class IdeaAgent:
             self._moments.keep_last(cfg.decide_every)
             while len(self._observed) > cfg.decide_every:
                 self._observed.popleft()
+                self._plain_scores.popleft()
             trace.restarted = True
         target = self._moments.stats()
         candidates: dict[str, torch.Tensor | None] = {IDENTITY: None}
@@ -455,18 +471,29 @@ class IdeaAgent:
             )
         if "bridge" in cfg.candidates and target is not None:
             bridge = self._bridge(target.astype(np.float32), trace)
-            if bridge is not None and bridge.prompt is not None:
+            if bridge is not None and bridge.prompt is not None and np.abs(bridge.prompt).max() > 0:
+                # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
                 candidates["bridge"] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
-        scores = (
-            {k: float("nan") for k in candidates}
-            if cfg.accept == "off"
-            else score_candidates(self.policy, list(self._observed), candidates, cfg.accept)
-        )
+        scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates)
         choice = choose(scores, cfg.accept_margin, cfg.accept)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
         if choice.chosen == "align" and cfg.share and self._since_shared >= cfg.align_window and target is not None:
             self._share(candidates["align"], target, scores["align"], trace)
+
+    def _scores(self, candidates: dict[str, torch.Tensor | None]) -> dict[str, float]:
+        """Each candidate's score on the window: the identity's from the cached per-observation scores
+        (the missing ones in one batched forward), the others one batched forward each."""
+        observed = list(self._observed)
+        missing = [i for i, v in enumerate(self._plain_scores) if v is None]
+        if missing:
+            with torch.no_grad():
+                fresh = step_scores(batch_logits(self.policy, [observed[i] for i in missing], None), self.config.accept)
+            for i, v in zip(missing, fresh, strict=True):
+                self._plain_scores[i] = v
+        plain = [v for v in self._plain_scores if v is not None]
+        others = {k: v for k, v in candidates.items() if k != IDENTITY}
+        return {IDENTITY: float(np.mean(plain)), **score_candidates(self.policy, observed, others, self.config.accept)}
 
     def _share(self, asset: torch.Tensor | None, target: np.ndarray, score: float, trace: StepTrace) -> None:
         assert asset is not None

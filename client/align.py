@@ -110,8 +110,8 @@ def alignment_map(target: np.ndarray | None, source: np.ndarray, shrink: float =
     return out
 
 
-def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
-    """Lower is better: the mean action entropy, or one minus the mean top probability."""
+def step_scores(logits: Sequence[torch.Tensor], test: AcceptTest = "entropy") -> list[float]:
+    """Each step's score, lower is better: its action entropy, or one minus its top probability."""
     values = []
     for z in logits:
         logp = torch.log_softmax(z.detach().double(), -1)
@@ -119,6 +119,11 @@ def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
             values.append(1.0 - float(logp.max().exp()))
         else:
             values.append(float(-(logp.exp() * logp).sum()))
+    return values
+
+
+def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
+    values = step_scores(logits, test)
     return float(np.mean(values)) if values else float("nan")
 
 

@@ -143,9 +143,15 @@ def test_the_agent_acts_only_with_what_passed_and_shares_it(setup):
     _, policy, source = setup
     lib = library()
     agent = IdeaAgent(policy, lib, source, ALIGN, agent_id="robot-1")
-    traces = [agent.step(shifted(s)).trace for s in range(14)]
+    observations = [shifted(s) for s in range(14)]
+    traces = [agent.step(o).trace for o in observations]
     decided = [t for t in traces if t.scores]
     assert [t.step for t in decided] == [1, 3, 5, 7, 9, 11, 13]
+    for t in decided:  # the identity's score (cached per observation) is the window's mean plain entropy
+        window = observations[max(0, t.step - ALIGN.align_window + 1) : t.step + 1]
+        with torch.no_grad():
+            plain = [torch.log_softmax(policy(o, None).logits, -1) for o in window]
+        assert t.scores[IDENTITY] == pytest.approx(float(np.mean([-(p.exp() * p).sum() for p in plain])), rel=1e-9)
     for before, t in zip(traces, traces[1:], strict=False):
         if t.scores:
             best = min((k for k in t.scores if k != IDENTITY), key=lambda k: t.scores[k])
