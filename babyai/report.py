@@ -283,8 +283,16 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "and the oracles ran, on 90 episodes per candidate); the table under Gates recomputes the gate on this run's own "
         "episodes.",
         *_splits_note(main, config, path),
-        "- **Nothing was tuned on BabyAI** but the sharing gate (on val): our default's settings, the paper's settings, "
-        "the fits' learning rates and the candidate gates are DigitNav-C's.",
+        "- **What was chosen on BabyAI, and where.** Our unsupervised default's settings (the alignment's strength, the "
+        "test, the change threshold) were chosen on val domains only: every shift family at two severities with seeds "
+        "of their own ([babyai_align_probe.md](babyai_align_probe.md), which also holds the acceptance test's record per "
+        "family), and a val stream of five of them in turn; the sharing gate on the val split. The paper's settings, the "
+        "fits' learning rates, the candidate gates and our earlier default are DigitNav-C's.",
+        "- **Our default** (`make_agent(\"ours\", BenchConfig())`, docs/method.md \"Alignment and the acceptance test\"): "
+        "every 8 steps it moves the window's patch-embedding moments half-way to the source's (a closed form, no "
+        "gradient), scores that map, a bridge from its library of such maps and the identity by the window's mean "
+        "action entropy, and acts with the best only if it beats the identity; it shares the alignments it used. "
+        "Alignment alone is the same map used on every step, untested; alignment + test is ours without the library.",
         "- **Labelled assets** are fitted on the expert's demonstrations of layouts no evaluation uses (seeds from "
         "`env.FIT_SEEDS` up) and shared only if they beat the frozen policy on held-out demonstrations.",
         "",

@@ -46,6 +46,9 @@ def main(argv=None) -> int:
         f"{args.workers} workers). Our default against the frozen policy, paired episodes, 95% bootstrap over visits; "
         "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai.md).",
         "",
+        "Our default is the alignment mode since 2026-12-18 (babyai.bench.ALIGNED). The earlier default (entropy + KL "
+        "optimisation of token maps) gave, on these seeds, +16.7 and -5.8 on val and +0.4 and -5.8 on test: a tie.",
+        "",
         "| seed | split | frozen SR | ours SR | Δ SR (ours - frozen) | episodes |",
         "|---|---|---|---|---|---|",
     ]

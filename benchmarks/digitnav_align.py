@@ -128,6 +128,15 @@ def main() -> int:
         lines += reach(clean, split)
     lines += [
         "",
+        "Why the alignment cannot reach these shifts (what the families are, digitnav/images.py): camera-5 mixes "
+        "every channel into every other (A is 70% a random rotation with channel gains), crosstalk-5 adds a "
+        "rank-8 mixing, and sensor-3, though diagonal, reverses the polarity of 30% of the channels. A per-channel "
+        "moment match restores each channel's mean and spread; it cannot unmix channels, and it cannot see a sign. "
+        "The labelled token maps reach further (a full per-channel map with a rank-1 term, fitted on labels at the "
+        "first fusion layer; reports/digitnav.md).",
+    ]
+    lines += [
+        "",
         "## SR: the benchmark's streams, paired with the frozen policy",
         "",
         "Each split's stream as the benchmark walks it (control domains left out), 95% intervals over visits.",
