@@ -288,7 +288,7 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "of their own ([babyai_align_probe.md](babyai_align_probe.md), which also holds the acceptance test's record per "
         "family), and a val stream of five of them in turn; the sharing gate on the val split. The paper's settings, the "
         "fits' learning rates, the candidate gates and our earlier default are DigitNav-C's.",
-        "- **Our default** (`make_agent(\"ours\", BenchConfig())`, docs/method.md \"Alignment and the acceptance test\"): "
+        '- **Our default** (`make_agent("ours", BenchConfig())`, docs/method.md "Alignment and the acceptance test"): '
         "every 8 steps it moves the window's patch-embedding moments half-way to the source's (a closed form, no "
         "gradient), scores that map, a bridge from its library of such maps and the identity by the window's mean "
         "action entropy, and acts with the best only if it beats the identity; it shares the alignments it used. "
