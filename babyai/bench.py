@@ -24,7 +24,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from assetbridge.client import Agent, AgentConfig, AssetLibrary, IdeaAgent, LocalLibrary, Policy, SourceAgent, TentAgent
+from assetbridge.client import (
+    UNSUPERVISED,
+    Agent,
+    AgentConfig,
+    AssetLibrary,
+    IdeaAgent,
+    LocalLibrary,
+    Policy,
+    SourceAgent,
+    TentAgent,
+)
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import Task, worker_pool
@@ -47,14 +57,7 @@ ALIGN_WINDOW = 32  # an aligning agent's window (steps): its moments, its test's
 # The change threshold (restart the window when its newest 8 steps are further from the rest than the
 # rest is from the source) was chosen on a val stream of five val domains in turn (120 episodes: no
 # restart +16.7, 0.5 +16.7, 1.0 +20.0; unresolved between them).
-ALIGNED = AgentConfig(
-    candidates=("align", "bridge"),
-    accept="entropy",
-    align_shrink=0.5,
-    decide_every=8,
-    align_window=ALIGN_WINDOW,
-    change=1.0,
-)
+ALIGNED = UNSUPERVISED  # the client's named default is this choice
 ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment + test, no library
 ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
 # A fresh agent that only bridges from a library of shared alignments (its own alignment off).
@@ -493,8 +496,13 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int
     """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
     result cannot have changed: those that depend on no agent setting of ours (_agent_configs). A run then
     resumes them and runs the rest; the report says how many it resumed. Returns that count."""
-    if asdict(config) != payload["config"]:
-        raise ValueError("the earlier run was made with other settings; its results cannot be reused")
+    earlier, now = payload["config"], asdict(config)
+    defaults = asdict(BenchConfig())
+    # a setting the earlier run did not have yet must be at its default (what that run did implicitly)
+    if any(earlier.get(k, defaults[k]) != v for k, v in now.items()) or set(earlier) - set(now):
+        raise ValueError(
+            f"the earlier run was made with other settings ({earlier}, now {now}); its results cannot be reused"
+        )
     rows = {_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     seeded = 0

@@ -31,12 +31,13 @@ from .http import AssetBridgeClient, AsyncAssetBridgeClient
 from .library import AssetLibrary, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
 
 if TYPE_CHECKING:
-    from .agent import Agent, AgentConfig, IdeaAgent, SourceAgent, StepResult, StepTrace, TentAgent
+    from .agent import UNSUPERVISED, Agent, AgentConfig, IdeaAgent, SourceAgent, StepResult, StepTrace, TentAgent
     from .policy import HookedPolicy, Policy, PolicyOutput
 
 _NEEDS_TORCH = {
     **dict.fromkeys(
-        ("Agent", "AgentConfig", "IdeaAgent", "SourceAgent", "StepResult", "StepTrace", "TentAgent"), "agent"
+        ("Agent", "AgentConfig", "IdeaAgent", "SourceAgent", "StepResult", "StepTrace", "TentAgent", "UNSUPERVISED"),
+        "agent",
     ),
     **dict.fromkeys(("HookedPolicy", "Policy", "PolicyOutput"), "policy"),
 }
@@ -50,6 +51,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "UNSUPERVISED",
     "APIError",
     "Agent",
     "AgentConfig",

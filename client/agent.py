@@ -140,6 +140,21 @@ class AgentConfig:
             raise ValueError(f"change must be > 0 or None, got {self.change}")
 
 
+# Our unsupervised default for a policy with an embed point (docs/method.md, "Alignment and the acceptance
+# test"): half-way alignment of the input embeddings, bridges from the library, the window's mean entropy as
+# the test, decisions every 8 steps over 32, the window restarted on a jump of its moments. Chosen on
+# BabyAI-C's val domains (reports/babyai_align_probe.md); the source statistics need the input moments
+# (adapt.source_stats(..., window=32, inputs=True)).
+UNSUPERVISED = AgentConfig(
+    candidates=("align", "bridge"),
+    accept="entropy",
+    align_shrink=0.5,
+    decide_every=8,
+    align_window=32,
+    change=1.0,
+)
+
+
 @dataclass
 class StepTrace:
     """What one step did and what it cost (seconds)."""

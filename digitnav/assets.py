@@ -30,6 +30,17 @@ def source_statistics(window: int | None = None) -> np.ndarray:
     return source_stats(policy, [expert_observations(e) for e in episodes], window=window)
 
 
+@lru_cache(maxsize=1)
+def source_statistics_with_inputs(window: int = 32) -> np.ndarray:
+    """(M + 1, 2C): the input moments at the policy's embed point, then Gamma_S per layer, from the same
+    128 clean trajectories, per window of `window` steps (what an aligning agent and its library carry)."""
+    from assetbridge.client.adapt import source_stats
+
+    policy = load_policy(asset="input_map")
+    episodes = training_episodes(split_pools(0), 128, seed=99)
+    return source_stats(policy, [expert_observations(e) for e in episodes], window=window, inputs=True)
+
+
 def expert_observations(episode: Episode) -> list[Observation]:
     """The observations along the expert's path of one episode."""
     return [observe(episode, n, t, list(episode.path[: t + 1])) for t, n in enumerate(episode.path)]

@@ -2,9 +2,12 @@
 
     assetbridge demo [--agents 3] [--episodes 30] [--method ours] ...
 
-It starts an assetbridge server on the embedded SQLite default and creates a
-library with the policy's windowed source statistics and the neutral source
-asset. Then robot-1, which has a few demonstrated episodes in each of the
+It starts an assetbridge server on the embedded SQLite default. First the fleet
+has no labels at all: the agents walk new houses with our unsupervised default
+(the closed-form alignment of the view tokens under a label-free test, sharing
+the alignments that passed through a library of their own), beside the frozen
+policy on the same episodes. Then it creates a library with the policy's
+windowed source statistics and the neutral source asset, and robot-1, which has a few demonstrated episodes in each of the
 fleet's domains, fits a token-map asset per domain from them, checks each on held-out
 demonstrations, and shares those that beat the unprompted policy. The agents
 (threads, each with its own copy of the frozen policy and an offline-tolerant
@@ -12,8 +15,9 @@ client) then walk NEW houses of those domains with our default options (windowed
 gated bridges; they optimise only where the library does not cover them). One
 agent joins late; a fresh agent with an empty library walks the late joiner's
 episodes for comparison. It ends with a summary (SR next to the frozen policy's
-on the same episodes, with the paired difference), a report, and the server's
-URL and admin key.
+on the same episodes, with the paired difference) for both phases, what robot-1's
+demonstrations add over the unlabelled fleet on the same episodes, a report, and
+the server's URL and admin key.
 """
 
 from __future__ import annotations
@@ -34,8 +38,8 @@ from assetbridge.client import AssetLibrary, IdeaAgent, SourceAgent
 from assetbridge.core import split_stats
 
 from .images import Domain
+from .methods import SPEC_INPUT, WINDOW, method
 from .methods import SPEC_MAP as SPEC
-from .methods import WINDOW, method
 from .navigate import EpisodeResult, run_episode
 from .stats import paired_difference
 from .train import load_policy
@@ -46,6 +50,7 @@ if TYPE_CHECKING:
     from assetbridge.server.embedded import LoggedProcess
 
 LIBRARY = "digitnav-fleet"
+UNLABELLED = "digitnav-fleet-unlabelled"  # the alignments the fleet shares before anyone has labels
 
 
 @dataclass
@@ -123,14 +128,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         admin.submit_asset(
             LIBRARY, neutral.prompt, *split_stats(neutral.stats), neutral.uncertainty, agent_id="neutral"
         )
-        keys = [admin.create_key("agent", [LIBRARY]) for _ in range(args.agents + 1)]  # one per robot
+        from .assets import source_statistics_with_inputs
+
+        admin.create_library(
+            UNLABELLED, SPEC_INPUT.feature_space, SPEC_INPUT.dim, SPEC_INPUT.prompt_len, k_max=SPEC_INPUT.k_max
+        )
+        moments = source_statistics_with_inputs()
+        admin.put_source_stats(UNLABELLED, moments)
+        admin.submit_asset(
+            UNLABELLED, np.zeros((4, SPEC.dim), np.float32), *split_stats(moments[0]), 0.0, agent_id="neutral"
+        )
+        keys = [admin.create_key("agent", [LIBRARY, UNLABELLED]) for _ in range(args.agents + 1)]  # one per robot
         domains = _domains(args)
+        unlabelled = _run_fleet(
+            args, url, [k.key for k in keys], data_dir, tqdm, domains, UNLABELLED, _aligning_agent, "no labels"
+        )
         shared = _share_demonstrations(args, url, keys[0].key, domains)
         runs = _run_fleet(args, url, [k.key for k in keys], data_dir, tqdm, domains)
         info = admin.get_library(LIBRARY).model_dump()
         _tally_actions(admin, runs, [k.id for k in keys])
-        report = _write_report(args, runs, info, shared)
+        report = _write_report(args, runs, info, shared, unlabelled)
+        _print_unlabelled(unlabelled)
         _print_summary(runs, info, report, shared)
+        print(_added_line(runs, unlabelled))
         admin.close()
         print(f"\nserver: {url}   console: {url}/console/   docs: {url}/docs   admin key: {admin_key}")
         print(f"library: curl -H 'Authorization: Bearer {admin_key}' {url}/v1/libraries/{LIBRARY}")
@@ -230,7 +250,12 @@ def _run_fleet(
     data_dir: Path,
     tqdm: Callable[..., Any],
     domains: Sequence[Domain],
+    library_name: str = LIBRARY,
+    make: Callable[[argparse.Namespace, AssetLibrary, int], IdeaAgent | SourceAgent] | None = None,
+    label: str = "fleet",
 ) -> list[AgentRun]:
+    """The agents walk new houses of the domains (the late one from half-way, the last alone with a library of
+    its own) over library_name; make(args, library, i) builds agent i (default: args.method's agent)."""
     from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary
 
     from .assets import fresh_library, neutral_asset, source_statistics
@@ -247,7 +272,7 @@ def _run_fleet(
     counts = [args.episodes] * args.agents + [max(1, args.episodes // 2)] * 2
     # on a terminal the bar redraws in place; into a file or a CI log every redraw is written out, so
     # there it is redrawn every 15 s, not several times a second
-    bar = tqdm(total=sum(counts), desc="fleet", unit="episode", mininterval=0.1 if sys.stderr.isatty() else 15.0)
+    bar = tqdm(total=sum(counts), desc=label, unit="episode", mininterval=0.1 if sys.stderr.isatty() else 15.0)
     lock = threading.Lock()
     half_done = threading.Event()
     done_first = [0]
@@ -266,14 +291,18 @@ def _run_fleet(
             library: AssetLibrary
             if i <= late:
                 client = AssetBridgeClient(url, api_key=agent_keys[i], retries=2)
-                library = remote = CachedRemoteLibrary(client, LIBRARY, data_dir / f"spool-{i}", bridge_timeout=0.05)
+                spool = data_dir / f"spool-{library_name}-{i}"
+                library = remote = CachedRemoteLibrary(client, library_name, spool, bridge_timeout=0.05)
             else:  # the comparison: the same episodes as the late joiner, an empty library of its own
-                library = fresh_library()
-            agent = method(args.method).make(
-                source_statistics(WINDOW), library=library, seed=args.seed + i, neutral=neutral_asset().prompt
-            )
+                library = fresh_library() if make is None else _fresh_unlabelled()
+            if make is not None:
+                agent = make(args, library, i)
+            else:
+                agent = method(args.method).make(
+                    source_statistics(WINDOW), library=library, seed=args.seed + i, neutral=neutral_asset().prompt
+                )
             if isinstance(agent, IdeaAgent):
-                if agent.config.window > 1:
+                if agent.config.window > 1 and make is None:
                     agent.config = replace(agent.config, gate=args.gate or None)
                 agent.agent_id = names[i]
             reference = SourceAgent(load_policy())
@@ -304,6 +333,55 @@ def _run_fleet(
     if errors:
         raise errors[0]
     return runs
+
+
+def _aligning_agent(args: argparse.Namespace, library: AssetLibrary, i: int) -> IdeaAgent:
+    """Our unsupervised default (client.UNSUPERVISED) over library: the source's input moments come from it."""
+    from assetbridge.client import UNSUPERVISED
+
+    return IdeaAgent(load_policy(asset="input_map"), library, config=replace(UNSUPERVISED, seed=args.seed + i))
+
+
+def _fresh_unlabelled() -> AssetLibrary:
+    from assetbridge.client import LocalLibrary
+
+    from .assets import source_statistics_with_inputs
+
+    library = LocalLibrary(SPEC_INPUT)
+    moments = source_statistics_with_inputs()
+    library.set_source_stats(moments)
+    library.submit(np.zeros((4, SPEC.dim), np.float32), moments[0], 0.0, agent_id="neutral")
+    return library
+
+
+def _print_unlabelled(runs: list[AgentRun]) -> None:
+    print(
+        "\nno labels: our unsupervised default (alignment of the view tokens under a label-free test), "
+        f"sharing what passed through {UNLABELLED!r}"
+    )
+    print(f"{'agent':<16} {'episodes':>8} {'SR %':>6} {'source SR %':>12} {'paired diff [95%]':>22} {'aligned %':>10}")
+    for r in runs:
+        x = _row(r)
+        d = x["diff"]
+        print(
+            f"{r.name:<16} {x['episodes']:>8} {x['sr']:>6.1f} {x['source']:>12.1f} "
+            f"{f'{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]':>22} {x['coverage']:>10.1f}"
+        )
+    print(_pooled_line(runs))
+
+
+def _added_line(labelled: list[AgentRun], unlabelled: list[AgentRun]) -> str:
+    """What robot-1's demonstrations add: the labelled phase against the unlabelled one, on the same episodes."""
+    rows_a, rows_b = [], []
+    for a, b in zip(labelled[:-1], unlabelled[:-1], strict=True):
+        for (visit, index), e, f in zip(a.keys, a.episodes, b.episodes, strict=True):
+            rows_a.append({"visit": visit, "episode": (a.name, index), "success": e.success})
+            rows_b.append({"visit": visit, "episode": (a.name, index), "success": f.success})
+    mean, lo, hi, n = paired_difference(rows_a, rows_b)
+    return (
+        f"what robot-1's demonstrations add over the fleet with no labels, on the same {n} episodes: "
+        f"{mean:+.1f} [{lo:+.1f}, {hi:+.1f}] SR (95%, resampling houses)"
+    )
 
 
 def _paired(run: AgentRun) -> tuple[float, float, float]:
@@ -389,7 +467,11 @@ def _print_summary(runs: list[AgentRun], info: dict[str, Any], report: Path, sha
 
 
 def _write_report(
-    args: argparse.Namespace, runs: list[AgentRun], info: dict[str, Any], shared: list[dict[str, Any]]
+    args: argparse.Namespace,
+    runs: list[AgentRun],
+    info: dict[str, Any],
+    shared: list[dict[str, Any]],
+    unlabelled: list[AgentRun] | None = None,
 ) -> Path:
     import matplotlib
 
@@ -419,6 +501,29 @@ def _write_report(
         f"--gate {args.gate} --seed {args.seed}`.",
         "",
     ]
+    if unlabelled:
+        lines += [
+            "## No labels",
+            "",
+            "Before anyone has demonstrations, the same agents walk the same episodes with our unsupervised default "
+            "(the closed-form alignment of the view tokens, used only when a label-free test passes it; "
+            f"docs/method.md), sharing the alignments that passed through the library {UNLABELLED!r}. "
+            "'aligned %' is the share of steps that acted with an alignment or a bridge.",
+            "",
+            "| agent | episodes | SR % | source SR % (same episodes) | paired difference [95%] | aligned % |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in unlabelled:
+            x = _row(r)
+            d = x["diff"]
+            lines.append(
+                f"| {r.name} | {x['episodes']} | {x['sr']:.1f} | {x['source']:.1f} | "
+                f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | {x['coverage']:.1f} |"
+            )
+        pooled = _pooled_line(unlabelled)
+        added = _added_line(runs, unlabelled)
+        lines += ["", pooled[0].upper() + pooled[1:] + ".", "", "## With robot-1's demonstrations", "",
+                  added[0].upper() + added[1:] + ".", ""]  # fmt: skip
     for s in shared:
         lines.append(
             f"- robot-1's demonstrations of {s['domain']}: {s['episodes']} episodes; held-out step accuracy "

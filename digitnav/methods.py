@@ -27,7 +27,11 @@ SPEC = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_spa
 # Libraries of token-map assets (a map of the visual tokens before fusion, docs/method.md): the
 # same (4, C) tensors on the wire; the feature space names the kind so libraries never mix.
 SPEC_MAP = LibrarySpec(dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped/token-map")
-SPECS = {"prompt": SPEC, "token_map": SPEC_MAP}
+# Libraries of alignments (input-map assets, docs/method.md "Alignment and the acceptance test").
+SPEC_INPUT = LibrarySpec(
+    dim=64, prompt_len=4, k_max=32, lam=0.4, tau=0.7, feature_space="digitnav-v2@shipped/input-map"
+)
+SPECS = {"prompt": SPEC, "token_map": SPEC_MAP, "input_map": SPEC_INPUT}
 WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, docs/method.md)
 GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
 FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)

@@ -330,3 +330,31 @@ def test_a_quick_benchmark_run_writes_the_report(tmp_path):
         "IDEA, the paper's settings but 5 AdamW steps" in report and "(5 AdamW steps on every uncovered step)" in report
     )
     assert (tmp_path / "babyai-quick_sr_difference.png").stat().st_size > 1000
+
+
+def test_resuming_from_an_earlier_run_takes_only_what_our_settings_cannot_change(tmp_path):
+    """bench --resume-from: an earlier run's rows enter the cache only for tasks that depend on no agent
+    setting of ours; a changed default (ours, the unsupervised library, the fleet) runs again."""
+    import json
+    from dataclasses import asdict, replace
+
+    from assetbridge.babyai.bench import BenchConfig, _key, fit_tasks, method_tasks, seed_cache
+
+    config = BenchConfig()
+    fits = [{"kind": "fit", "split": t[1][0], "domain": t[1][1], "asset": t[1][3]} for t in fit_tasks(config)]
+    rows = [
+        *fits,
+        *({"kind": "main", "method": m, "split": s} for m in ("source", "ours", "tent") for s in ("val", "test")),
+        {"kind": "shared", "protocol": "unsupervised", "split": "test", "gate": None},
+        {"kind": "fleet", "split": "test"},
+    ]
+    cache = tmp_path / "runs.jsonl"
+    seeded = seed_cache(config, {"config": asdict(config), "results": rows}, cache)
+    keys = {json.loads(line)["key"] for line in cache.read_text().splitlines()}
+    assert seeded == len(keys) == len(fits) + 4  # the fits, source and tent on both splits
+    tasks = {t[0] + ":" + str(t[1][0]): _key(t) for t in method_tasks(config, [])}
+    assert tasks["run_method:source"] in keys and tasks["run_method:tent"] in keys
+    assert tasks["run_method:ours"] not in keys and tasks["run_fleet:test"] not in keys
+    assert tasks["run_unsupervised_library:test"] not in keys
+    with pytest.raises(ValueError, match="other settings"):
+        seed_cache(replace(config, visits=3), {"config": asdict(config), "results": rows}, cache)

@@ -245,6 +245,11 @@ def test_the_demo_runs_a_fleet_over_http(tmp_path):
     assert "robot-2 (late)" in out.stdout and "fresh (alone)" in out.stdout and "admin key" in out.stdout
     assert "the fleet pooled (robot-1, robot-2 (late): every agent that shares the library), 3 episodes" in out.stdout
     assert "robot-1's demonstrations" in out.stdout and "paired diff" in out.stdout
+    # the fleet with no labels first (alignment under the test), then what the demonstrations add over it
+    assert "no labels: our unsupervised default" in out.stdout and "'digitnav-fleet-unlabelled'" in out.stdout
+    assert "what robot-1's demonstrations add over the fleet with no labels, on the same 3 episodes" in out.stdout
+    report = (tmp_path / "demo.md").read_text()
+    assert "## No labels" in report and "## With robot-1's demonstrations" in report
     assert (tmp_path / "demo.md").exists() and (tmp_path / "demo_sr.png").exists()
 
 
