@@ -19,10 +19,10 @@ from assetbridge.digitnav.pools import worker_pool
 
 
 def walk(task) -> tuple[str, str, int, list[dict]]:
-    method, split, seed = task
+    method, split, seed, level = task
     from assetbridge.babyai import bench
 
-    config = replace(bench.BenchConfig(), seed=seed)
+    config = replace(bench.BenchConfig.for_level(level), seed=seed)
     return method, split, seed, bench.run_method(method, split, config)["rows"]
 
 
@@ -30,24 +30,29 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path("reports/babyai_seed_check.md"))
+    parser.add_argument("--level", default="GoToLocal")
+    parser.add_argument("--out", type=Path, default=None, help="default reports/babyai_seed_check[-<level>].md")
     args = parser.parse_args(argv)
+    suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
+    args.out = args.out or Path(f"reports/babyai_seed_check{suffix}.md")
     from assetbridge.digitnav.stats import paired_difference
 
     start = time.perf_counter()
-    tasks = [(m, s, seed) for seed in args.seeds for s in ("val", "test") for m in ("source", "ours")]
+    tasks = [(m, s, seed, args.level) for seed in args.seeds for s in ("val", "test") for m in ("source", "ours")]
     with worker_pool(args.workers) as pool:
         rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
     lines = [
-        "# Fresh-seed check of BabyAI-C's unsupervised result (GoToLocal)",
+        f"# Fresh-seed check of BabyAI-C's unsupervised result ({args.level})",
         "",
-        f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))} --workers {args.workers}` ({minutes:.1f} min, "
+        f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))} --level {args.level} "
+        f"--workers {args.workers}` ({minutes:.1f} min, "
         f"{args.workers} workers). Our default against the frozen policy, paired episodes, 95% bootstrap over visits; "
-        "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai.md).",
+        "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai*.md).",
         "",
         "Our default is the alignment mode since 2026-12-18 (babyai.bench.ALIGNED). The earlier default (entropy + KL "
-        "optimisation of token maps) gave, on these seeds, +16.7 and -5.8 on val and +0.4 and -5.8 on test: a tie.",
+        "optimisation of token maps) gave, on GoToLocal's seeds 1 and 2, +16.7 and -5.8 on val and +0.4 and -5.8 on "
+        "test: a tie.",
         "",
         "| seed | split | frozen SR | ours SR | Δ SR (ours - frozen) | episodes |",
         "|---|---|---|---|---|---|",
