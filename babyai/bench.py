@@ -62,6 +62,8 @@ ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment
 ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
 # A fresh agent that only bridges from a library of shared alignments (its own alignment off).
 BRIDGE_FROM_ALIGNED = replace(ALIGNED, candidates=("bridge",), share=False)
+# The smoke run leaves out the ablations of our default (the same code path with other settings).
+QUICK_SKIPS = ("align", "align+test")
 METHOD_CONFIGS = {"ours": ALIGNED, "align": ALIGN_UNTESTED, "align+test": ALIGN_TESTED, "entropy-kl": ENTROPY_KL}
 
 
@@ -429,8 +431,9 @@ def run_all(
     cache: Path | None,
     progress: Callable[[Task], object] | None = None,
     tally: dict[str, int] | None = None,
+    skip: tuple[str, ...] = (),
 ) -> list[Row]:
-    """tally, if given, receives how many tasks came from the cache and how many ran now."""
+    """tally, if given, receives how many tasks came from the cache and how many ran now; skip: methods not run."""
     tally = tally if tally is not None else {}
     tally.update(cached=0, ran=0)
     done: dict[str, Row] = {}
@@ -457,7 +460,7 @@ def run_all(
         return results
 
     fits = execute(fit_tasks(config))
-    return fits + execute(method_tasks(config, fits))
+    return fits + execute(method_tasks(config, fits, skip))
 
 
 def fit_tasks(config: BenchConfig) -> list[Task]:
@@ -466,8 +469,8 @@ def fit_tasks(config: BenchConfig) -> list[Task]:
     ]
 
 
-def method_tasks(config: BenchConfig, fits: list[Row]) -> list[Task]:
-    methods = [m for m in METHODS if m != "idea-paper" or config.costly_visits > 0]
+def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = ()) -> list[Task]:
+    methods = [m for m in METHODS if (m != "idea-paper" or config.costly_visits > 0) and m not in skip]
     tasks: list[Task] = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
     tasks += [("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
@@ -591,6 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         cache,
         progress=lambda t: print(f"done {t[0]} {[a for a in t[1] if isinstance(a, str)]}", flush=True),
         tally=tally,
+        skip=QUICK_SKIPS if args.quick else (),
     )
 
     payload = {

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from assetbridge.client import AssetLibrary, IdeaAgent, SourceAgent
+from assetbridge.client import AssetLibrary, IdeaAgent, SourceAgent, TentAgent
 from assetbridge.core import split_stats
 
 from .images import Domain
@@ -295,6 +295,7 @@ def _run_fleet(
                 library = remote = CachedRemoteLibrary(client, library_name, spool, bridge_timeout=0.05)
             else:  # the comparison: the same episodes as the late joiner, an empty library of its own
                 library = fresh_library() if make is None else _fresh_unlabelled()
+            agent: IdeaAgent | SourceAgent | TentAgent
             if make is not None:
                 agent = make(args, library, i)
             else:
