@@ -467,6 +467,15 @@ def _print_summary(runs: list[AgentRun], info: dict[str, Any], report: Path, sha
     print(f"report: {report}")
 
 
+def _cells(r: AgentRun) -> tuple[dict[str, Any], list[str]]:
+    """An agent's summary, and the report cells every table starts with: name, episodes, SR, the frozen
+    policy's SR on the same episodes, the paired difference."""
+    x = _row(r)
+    d = x["diff"]
+    diff = f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]"
+    return x, [r.name, str(x["episodes"]), f"{x['sr']:.1f}", f"{x['source']:.1f}", diff]
+
+
 def _write_report(
     args: argparse.Namespace,
     runs: list[AgentRun],
@@ -515,12 +524,8 @@ def _write_report(
             "|---|---|---|---|---|---|",
         ]
         for r in unlabelled:
-            x = _row(r)
-            d = x["diff"]
-            lines.append(
-                f"| {r.name} | {x['episodes']} | {x['sr']:.1f} | {x['source']:.1f} | "
-                f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | {x['coverage']:.1f} |"
-            )
+            x, cells = _cells(r)
+            lines.append("| " + " | ".join([*cells, f"{x['coverage']:.1f}"]) + " |")
         pooled = _pooled_line(unlabelled)
         added = _added_line(runs, unlabelled)
         lines += ["", pooled[0].upper() + pooled[1:] + ".", "", "## With robot-1's demonstrations", "",
@@ -537,12 +542,9 @@ def _write_report(
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
-        x = _row(r)
-        d = x["diff"]
-        lines.append(
-            f"| {r.name} | {x['episodes']} | {x['sr']:.1f} | {x['source']:.1f} | {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | "
-            f"{x['coverage']:.1f} | {x['optimised']} | {r.added} | {r.merged} | {x['fallbacks']} |"
-        )
+        x, cells = _cells(r)
+        rest = [f"{x['coverage']:.1f}", str(x["optimised"]), str(r.added), str(r.merged), str(x["fallbacks"])]
+        lines.append("| " + " | ".join([*cells, *rest]) + " |")
     pooled = _pooled_line(runs)
     lines += [
         "",

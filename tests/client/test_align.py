@@ -13,26 +13,14 @@ from assetbridge.client.align import IDENTITY, Moments, alignment_map, choose, s
 from assetbridge.core import LibrarySpec
 from assetbridge.schemas.library_file import LibraryFile
 from tests.support.fixtures import ADMIN_KEY
-from tests.support.tiny_policy import DIM, LAYERS, FusionNet, cast, observation
+from tests.support.tiny_policy import DIM, LAYERS, FusionNet, cast, hooked, observation
 
 ALIGN = AgentConfig(candidates=("align",), decide_every=2, align_window=6)
 
 
 def aligned(net: FusionNet, asset: str = "input_map") -> HookedPolicy:
     """The tiny policy with its embed point at the candidates' visual embedding."""
-    last = f"layers.{len(net.layers) - 1}"
-    return HookedPolicy(
-        net,
-        run=lambda model, obs: model(obs["candidates"], obs["instruction"]),
-        logits=lambda output, obs: output,
-        inject="layers.0",
-        watch=[f"layers.{i}" for i in range(len(net.layers))],
-        strip=last,
-        candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0]),
-        dim=DIM,
-        asset=asset,
-        embed="visual",
-    )
+    return hooked(net, asset=asset, embed="visual")
 
 
 @pytest.fixture(scope="module")

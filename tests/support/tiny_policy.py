@@ -4,6 +4,8 @@ It knows nothing about prompts; HookedPolicy plugs it in."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -40,7 +42,8 @@ def observation(seed: int, n: int = 5, shift: float = 0.0, scale: float = 1.0) -
     }
 
 
-def hooked(net: FusionNet) -> HookedPolicy:
+def hooked(net: FusionNet, **options: Any) -> HookedPolicy:
+    """The tiny net as a Policy; options: more of HookedPolicy's arguments (asset=, embed="visual", ...)."""
     last = f"layers.{len(net.layers) - 1}"
     return HookedPolicy(
         net,
@@ -52,6 +55,7 @@ def hooked(net: FusionNet) -> HookedPolicy:
         # CPU indices, as a robot's own code makes them (the client moves them to the policy's device)
         candidate_rows=lambda obs: torch.arange(1, 1 + obs["candidates"].shape[0], device="cpu"),
         dim=net.visual.out_features,
+        **options,
     )
 
 
