@@ -111,9 +111,10 @@ def render(path: Path) -> str:
     lines = [
         "# BabyAI-C alignment probe",
         "",
-        f"From `benchmarks/babyai_align_probe.py`; {VISITS} visits x "
-        f"{EPISODES} episodes per domain, paired with the frozen policy. SR in %; for the tested variants, "
-        "the share of decisions that accepted the alignment.",
+        "From `benchmarks/babyai_align_probe.py`: each domain's episodes paired with the frozen policy's (the "
+        "count is in each section's title). SR in %; for the tested variants, in brackets, the share of "
+        "decisions that accepted the alignment. The val rows chose our default; the test rows are the "
+        "robustness tables of the BabyAI reports, run once with it.",
         "",
     ]
     for level in sorted({r["level"] for r in rows}):
@@ -122,8 +123,9 @@ def render(path: Path) -> str:
             if not picked:
                 continue
             names = [n for n in [*variants(), "ours"] if all(n in r["methods"] for r in picked)]
+            count = len(picked[0]["methods"]["source"]["success"])
             lines += [
-                f"## {level}, {split}",
+                f"## {level}, {split} ({count} episodes per domain)",
                 "",
                 "| domain | source | " + " | ".join(names) + " |",
                 "|---|---|" + "---|" * len(names),
