@@ -3,6 +3,8 @@
     ./dev bench agent_step        # rewrites the "Agent step" section of BENCHMARKS.md
 
 On the DigitNav policy (C = 64, M = 4, L = 4, about 5 candidates), one thread.
+An aligned step (alignment mode, docs/method.md) is one forward with the asset chosen
+last; every decide_every steps it also scores its candidates on the window.
 A covered step is: forward without prompt, a bridge, forward with the bridge
 prompt. An optimised step adds the Fisher traces, 50 AdamW steps, a forward
 with P* and the submission. Coverage is forced by the library's tau (1e9:
@@ -27,7 +29,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the tests package: its live server helper
 
-from assetbridge.client import AgentConfig, AssetBridgeClient, IdeaAgent, LocalLibrary, RemoteLibrary, SourceAgent  # noqa: E402
+from assetbridge.client import (  # noqa: E402
+    UNSUPERVISED,
+    AgentConfig,
+    AssetBridgeClient,
+    IdeaAgent,
+    LocalLibrary,
+    RemoteLibrary,
+    SourceAgent,
+)
 from assetbridge.client.adapt import source_stats  # noqa: E402
 from assetbridge.core import LibrarySpec  # noqa: E402
 from assetbridge.digitnav.images import split_pools  # noqa: E402
@@ -96,6 +106,16 @@ def main() -> int:
     rows[f"covered step, its prompt reused for {REUSE} steps (reuse = {REUSE}; mean per step), local library"] = (
         median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, reuse=REUSE)), obs, mean=True)
     )
+
+    aligning = load_policy(asset="input_map")
+    aligning.model.to(device=device, dtype=dtype)
+    trajectories = [[observe(e, n, t) for t, n in enumerate(e.path)] for e in training_episodes(pools, 128, 99)]
+    moments = source_stats(aligning, trajectories, window=UNSUPERVISED.align_window, inputs=True)
+    library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map"))
+    rows[
+        f"aligned step (client.UNSUPERVISED: a decision every {UNSUPERVISED.decide_every} steps; mean per step), "
+        "local library"
+    ] = median_ms(IdeaAgent(aligning, library, moments, UNSUPERVISED), obs, mean=True)
 
     if not args.no_server:
         rows.update(server_rows(spec, policy, source, obs))
