@@ -113,11 +113,7 @@ def source_statistics(level: str, window: int | None) -> np.ndarray:
     """Gamma_S per layer from 128 clean expert episodes on training seeds (None: pooled; W: per window)."""
     from assetbridge.client.adapt import source_stats
 
-    from .run import labelled_steps
-
-    clean = Domain()
-    trajectories = [[o for o, _ in labelled_steps(level, clean, [s])] for s in range(50_000, 50_128)]
-    return source_stats(load_policy(level), trajectories, window=window)
+    return source_stats(load_policy(level), _clean_trajectories(level), window=window)
 
 
 @lru_cache(maxsize=2)
@@ -126,9 +122,12 @@ def source_statistics_with_inputs(level: str, window: int = ALIGN_WINDOW) -> np.
     128 clean expert episodes, per window of `window` steps (an aligning agent's granularity)."""
     from assetbridge.client.adapt import source_stats
 
-    clean = Domain()
-    trajectories = [[o for o, _ in labelled_steps(level, clean, [s])] for s in range(50_000, 50_128)]
-    return source_stats(load_policy(level, "input_map"), trajectories, window=window, inputs=True)
+    return source_stats(load_policy(level, "input_map"), _clean_trajectories(level), window=window, inputs=True)
+
+
+def _clean_trajectories(level: str) -> list[list[Any]]:
+    """The source data of every statistics row: 128 clean expert episodes on training seeds."""
+    return [[o for o, _ in labelled_steps(level, Domain(), [s])] for s in range(50_000, 50_128)]
 
 
 @lru_cache(maxsize=2)

@@ -57,27 +57,21 @@ def walk(split: str) -> list[str]:
     import torch
 
     from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary, SourceAgent
-    from assetbridge.client.adapt import source_stats
-    from assetbridge.core import LibrarySpec
     from assetbridge.digitnav import bench
-    from assetbridge.digitnav.assets import expert_observations
-    from assetbridge.digitnav.images import split_pools
+    from assetbridge.digitnav.assets import source_statistics_with_inputs
+    from assetbridge.digitnav.methods import SPEC_INPUT
     from assetbridge.digitnav.stats import paired_difference
     from assetbridge.digitnav.train import load_policy
-    from assetbridge.digitnav.world import training_episodes
 
     torch.set_num_threads(1)
-    policy = load_policy(asset="input_map")
-    trajectories = [expert_observations(e) for e in training_episodes(split_pools(0), 128, seed=99)]
-    source = source_stats(policy, trajectories, window=32, inputs=True)
+    source = source_statistics_with_inputs()
     config = bench.BenchConfig(stream=replace(bench.BenchConfig().stream, control=False))
     visits = bench.stream(split, config)
     base = bench.walk(SourceAgent(load_policy()), visits)
-    spec = LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav-v2@shipped/input_map")
     lines = [f"| {split} | frozen policy | {100 * np.mean([r['success'] for r in base]):.1f} | - | {len(base)} |"]
     for name, changes in VARIANTS.items():
         cfg = replace(AgentConfig(candidates=("align",), share=False), **changes)
-        rows = bench.walk(IdeaAgent(load_policy(asset="input_map"), LocalLibrary(spec), source, cfg), visits)
+        rows = bench.walk(IdeaAgent(load_policy(asset="input_map"), LocalLibrary(SPEC_INPUT), source, cfg), visits)
         d = paired_difference(rows, base)
         lines.append(
             f"| {split} | {name} | {100 * np.mean([r['success'] for r in rows]):.1f} | "
