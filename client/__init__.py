@@ -12,6 +12,7 @@ from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
 from assetbridge.core import Bridge
+from assetbridge.schemas.version import __version__
 
 from .errors import (
     APIError,
@@ -51,6 +52,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "__version__",
     "UNSUPERVISED",
     "APIError",
     "Agent",

@@ -28,8 +28,10 @@ from .library import (
     SnapshotOut,
 )
 from .tensor import ENCODINGS, Encoding, Matrix, Tensor, Vector
+from .version import __version__
 
 __all__ = [
+    "__version__",
     "Activity",
     "ActivityBucket",
     "AssetDetail",

@@ -29,8 +29,9 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from assetbridge.core.bridge import warm_up
-from assetbridge.schemas import SpecMismatch
+from assetbridge.schemas import SpecMismatch, __version__
 
+from .asgi import route_path
 from .auth import Authenticator
 from .db import open_database
 from .errors import RateLimited, ServiceError, Unprocessable
@@ -84,7 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPIOffline(  # FastAPI whose /docs and /redoc load their scripts from this server
         lifespan=lifespan,
         title="assetbridge",
-        version="0.1.0",
+        version=__version__,
         summary="Shared test-time-adaptation assets: libraries, bridges, budget merges.",
         # operationId = the route function's name (unique across routes: tests/server/test_openapi.py),
         # so generated clients get short method names (submit_asset, not submit_asset_v1_libraries_..._post).
@@ -247,7 +248,7 @@ class SubmissionGate:
     def _refusal(scope: Scope) -> tuple[str, int] | None:
         if scope["type"] != "http" or scope["method"] != "POST":
             return None
-        match = _SUBMIT_PATH.match(scope["path"])
+        match = _SUBMIT_PATH.match(route_path(scope))
         if match is None:
             return None
         state = scope["app"].state
@@ -281,7 +282,7 @@ class DeadlineMiddleware:
         self.retry_after = retry_after
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        path = scope["path"] if scope["type"] == "http" else ""
+        path = route_path(scope) if scope["type"] == "http" else ""
         if not (path.startswith("/v1/") or path == "/readyz") or path.endswith(IMPORT_SUFFIX):
             return await self.app(scope, receive, send)  # imports stream large bodies: their own limits
         state = {"started": False, "late": False}
@@ -322,7 +323,7 @@ class BodyLimitMiddleware:
         self.limit = limit
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"].endswith(IMPORT_SUFFIX):
+        if scope["type"] != "http" or route_path(scope).endswith(IMPORT_SUFFIX):
             return await self.app(scope, receive, send)
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.limit:
@@ -381,7 +382,7 @@ class DocsPolicyMiddleware:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        path = scope.get("path", "") if scope["type"] == "http" else ""
+        path = route_path(scope) if scope["type"] == "http" else ""
         if path.startswith("/console"):
             policy = CONSOLE_POLICY
         elif path.startswith("/docs") or path.startswith("/redoc") or path.startswith("/static-offline-docs"):

@@ -81,7 +81,7 @@ def open_database(settings: Settings) -> Database:
     else:
         pool = {
             "pool_size": settings.db_pool_size,
-            "max_overflow": settings.db_pool_size,
+            "max_overflow": settings.db_max_overflow,
             # A connection the database dropped (restart, failover) is noticed at checkout, not by a request.
             "pool_pre_ping": True,
             "connect_args": {"connect_timeout": settings.db_connect_timeout_seconds, **_timeouts(settings, url)},
@@ -120,7 +120,7 @@ def _sqlite_engine(settings: Settings, *, immediate: bool) -> Engine:
         settings.database_url,
         connect_args={"timeout": settings.sqlite_busy_timeout_ms / 1000, "check_same_thread": False},
         pool_size=settings.db_pool_size,
-        max_overflow=settings.db_pool_size,
+        max_overflow=settings.db_max_overflow,
     )
 
     @event.listens_for(engine, "connect")

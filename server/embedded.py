@@ -12,7 +12,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -89,11 +89,13 @@ def spawn_server(
     log_level: str = "warning",
     env: dict[str, str] | None = None,
     access_log: bool = False,
+    interpreter: Sequence[str] = (),
 ) -> LoggedProcess:
     """`assetbridge serve` as a child process; returns once /healthz answers.
 
     Its output goes to log_path (a new temporary file if None; `proc.log_path` says
     which), not to a pipe: nobody drains a pipe, and a full one would stall the server.
+    interpreter: the Python command to run it with (default this one; a test runs another version's).
     """
     child_env = {**os.environ, **(env or {}), "ASSETBRIDGE_DATABASE_URL": database_url}
     if admin_key:
@@ -101,7 +103,16 @@ def spawn_server(
     if log_path is None:
         handle, log_path = tempfile.mkstemp(prefix="assetbridge-server-", suffix=".log")
         os.close(handle)
-    command = [sys.executable, "-m", "assetbridge.server.cli", "serve", "--port", str(port), "--workers", str(workers)]
+    command = [
+        *(interpreter or [sys.executable]),
+        "-m",
+        "assetbridge.server.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--workers",
+        str(workers),
+    ]
     with open(log_path, "ab") as log:
         proc = LoggedProcess(
             [*command, "--log-level", log_level, *(["--access-log"] if access_log else [])],

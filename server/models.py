@@ -209,6 +209,16 @@ class DeploymentRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class SchemaCompatibilityRow(Base):
+    """For each schema revision this database went through, the oldest code revision that can serve it
+    (server/schema_version.py: how servers of two versions share one database during an upgrade)."""
+
+    __tablename__ = "schema_compatibility"
+
+    revision: Mapped[str] = mapped_column(String(32), primary_key=True)
+    serves_from: Mapped[str] = mapped_column(String(32))
+
+
 class SnapshotRow(Base):
     """A point-in-time copy of one library: its assets and source statistics as a library file
     (bit-for-bit), its settings, and who contributed each asset."""

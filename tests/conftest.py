@@ -31,6 +31,7 @@ import time  # noqa: E402
 import pytest  # noqa: E402
 
 from tests.support.fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)
+from tests.support.previous import previous_release  # noqa: E402,F401  (fixture)
 from tests.support.private_postgres import private_postgres  # noqa: E402,F401  (fixture)
 from tests.support.stores import database_url, postgres_url  # noqa: E402,F401  (fixtures)
 

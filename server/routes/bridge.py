@@ -18,6 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from assetbridge.schemas import BridgeBatchRequest, BridgeBatchResponse, BridgeRequest, BridgeResponse, LibraryName
 
+from ..asgi import route_path
 from ..auth import Principal
 from ..deps import CurrentKey, MetricsDep, ServiceDep
 from ..errors import ERRORS
@@ -161,7 +162,9 @@ class BridgeFastPath:
         self.route = next(r for r in router.routes if getattr(r, "path", "") == "/v1/libraries/{name}/bridge")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        matched = BRIDGE_PATH.match(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
+        matched = (
+            BRIDGE_PATH.match(route_path(scope)) if scope["type"] == "http" and scope["method"] == "POST" else None
+        )
         if matched is None:
             return await self.app(scope, receive, send)
         chunks: list[bytes] = []

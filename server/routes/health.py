@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
+from assetbridge.schemas import __version__
+
 from ..deps import MetricsDep, ServiceDep
 from ..errors import documented
 
@@ -12,7 +14,8 @@ router = APIRouter(tags=["health"], responses=documented(503))
 
 @router.get("/healthz")
 async def healthz() -> dict[str, str]:
-    return {"status": "ok"}
+    """200 while the process is up, with the server's version (a rolling upgrade can watch it change)."""
+    return {"status": "ok", "version": __version__}
 
 
 @router.get("/readyz")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import uuid
 
 import pytest
@@ -134,7 +135,7 @@ def test_auth_matrix(server, keys, rng):
 
 def test_health_needs_no_key_and_metrics_are_prometheus_text(server, admin, library, rng):
     with server.client(None) as anon:
-        assert anon.get("/healthz").json() == {"status": "ok"}
+        assert anon.get("/healthz").json() == {"status": "ok", "version": importlib.metadata.version("assetbridge")}
         admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng))
         admin.post(f"/v1/libraries/{library}/bridge", json={"mean": [0.0] * 8, "std": [1.0] * 8})
         text = anon.get("/metrics").text

@@ -36,16 +36,24 @@ def test_migration_creates_exactly_the_models(database_url):
     assert diff == []
 
 
-def test_server_refuses_a_database_at_another_revision(database_url):
+@pytest.mark.parametrize(
+    ("revision", "says"),
+    [("0004", "assetbridge db upgrade"), ("ffff", "newer than this server's")],
+    ids=["older", "unknown"],
+)
+def test_server_refuses_a_database_at_another_revision(database_url, revision, says):
+    """An older schema asks for `db upgrade`; one this version does not know, and whose version
+    wrote down no compatibility (tests/server/test_upgrades.py has the ones that did), is refused."""
     db = open_database(Settings(database_url=database_url))
     ensure_schema(db.write_engine, database_url)
     with db.write_engine.begin() as conn:
-        conn.execute(sa.text("update alembic_version set version_num = 'ffff'"))
+        conn.execute(sa.text("update alembic_version set version_num = :r"), {"r": revision})
+        conn.execute(sa.text("delete from schema_compatibility"))
     db.dispose()
-    with pytest.raises(SchemaMismatch, match="assetbridge db upgrade"):
+    with pytest.raises(SchemaMismatch, match=says):
         create_app(Settings(database_url=database_url))
     out = cli("serve", "--port", "1", url=database_url)
-    assert out.returncode == 2 and "assetbridge db upgrade" in out.stderr
+    assert out.returncode == 2 and says in out.stderr
 
 
 def test_server_refuses_a_foreign_non_empty_database(tmp_path):

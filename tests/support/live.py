@@ -36,6 +36,8 @@ class ServerProcess:
     log_path: Path | None = None  # None: a temporary file (see spawn_server)
     log_level: str = "warning"
     access_log: bool = False
+    interpreter: tuple[str, ...] = ()  # another Python command (tests.support.previous: an older release)
+    env: dict[str, str] | None = None
     proc: subprocess.Popen | None = None
 
     @property
@@ -52,6 +54,8 @@ class ServerProcess:
             log_path=self.log_path,
             log_level=self.log_level,
             access_log=self.access_log,
+            env=self.env,
+            interpreter=self.interpreter,
         )
         return self
 
