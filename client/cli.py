@@ -86,8 +86,54 @@ def add_commands(commands: Any) -> None:
     _json_option(listing)
     listing.set_defaults(run=_libraries_list)
 
-    library = commands.add_parser("library", help="one library: show, export, import, copy, merge")
+    export_all = libraries_commands.add_parser(
+        "export", help="download every library the key can see into DIR, with a manifest of their settings"
+    )
+    export_all.add_argument("--all", action="store_true", required=True, help="every library (required)")
+    export_all.add_argument("directory", type=Path, metavar="DIR")
+    remote_option(export_all)
+    _json_option(export_all)
+    export_all.set_defaults(run=_libraries_export)
+    import_all = libraries_commands.add_parser(
+        "import", help="restore the libraries `libraries export --all` wrote in DIR (created where missing)"
+    )
+    import_all.add_argument("directory", type=Path, metavar="DIR")
+    import_all.add_argument("--force", action="store_true", help="import files the libraries already imported")
+    remote_option(import_all)
+    _json_option(import_all)
+    import_all.set_defaults(run=_libraries_import)
+
+    library = commands.add_parser(
+        "library", help="one library: create, show, settings, delete, export, import, copy, merge"
+    )
     library_commands = library.add_subparsers(dest="library_command", required=True)
+    create = library_commands.add_parser("create", help="make a library (admin key)")
+    create.add_argument("ref", metavar="REMOTE:NAME")
+    create.add_argument("--feature-space", required=True, help="the policy's name + checkpoint hash, e.g. duet@1a2b3c")
+    create.add_argument("--dim", type=int, required=True, help="feature width C")
+    create.add_argument("--prompt-len", type=int, required=True, help="prompt length L")
+    _setting_options(create)
+    create.add_argument(
+        "--source-stats",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help='the policy\'s source statistics: a .npy of (M, 2C) rows [mean; std], or JSON {"layers": [...]}',
+    )
+    _json_option(create)
+    create.set_defaults(run=_library_create)
+    settings = library_commands.add_parser(
+        "settings", help="change k_max, lambda, tau, the merge rule or the admission checks (admin key)"
+    )
+    settings.add_argument("ref", metavar="REMOTE:NAME")
+    _setting_options(settings, defaults=False)
+    _json_option(settings)
+    settings.set_defaults(run=_library_settings)
+    delete = library_commands.add_parser("delete", help="delete a library and everything in it (admin key)")
+    delete.add_argument("ref", metavar="REMOTE:NAME")
+    delete.add_argument("--yes", action="store_true", help="do not ask (scripts); without it, type the name to confirm")
+    _json_option(delete)
+    delete.set_defaults(run=_library_delete)
     show = library_commands.add_parser("show", help="settings, size, version and recent activity")
     show.add_argument("ref", metavar="REMOTE:NAME")
     _json_option(show)
@@ -140,6 +186,49 @@ def add_key_commands(key_commands: Any) -> None:
     remote_option(revoke)
     _json_option(revoke)
     revoke.set_defaults(run=_keys_revoke)
+
+
+ADMISSION_CHECKS = ("submit_rate_per_minute", "max_prompt_norm", "max_source_w2", "min_uncertainty", "max_uncertainty")
+
+
+def _off_or_number(text: str) -> float | None:
+    if text.lower() in {"off", "none", "null"}:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number nor 'off'") from None
+
+
+def _setting_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
+    """The mutable settings; library create shows the server's defaults, library settings changes only what is given."""
+    say = (lambda default: f" (default {default})") if defaults else (lambda default: "")
+    parser.add_argument("--k-max", type=int, default=None, help="capacity budget K_max" + say(32))
+    parser.add_argument("--lam", type=float, default=None, help="uncertainty regulariser lambda" + say(0.4))
+    parser.add_argument("--tau", type=float, default=None, help="coverage ratio tau" + say(0.7))
+    parser.add_argument("--merge-rule", choices=["paper", "count_weighted"], default=None, help="" + say("paper"))
+    for check in ADMISSION_CHECKS:
+        parser.add_argument(
+            "--" + check.replace("_", "-"),
+            type=_off_or_number,
+            default=argparse.SUPPRESS,
+            metavar="N|off",
+            help="admission check (docs/cli.md); off: no check",
+        )
+
+
+def _settings_given(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the settings given, the admission checks given) from the options."""
+    given = {
+        name: getattr(args, name) for name in ("k_max", "lam", "tau", "merge_rule") if getattr(args, name) is not None
+    }
+    checks = {name: getattr(args, name) for name in ADMISSION_CHECKS if hasattr(args, name)}
+    if checks.get("submit_rate_per_minute") is not None:
+        rate = checks["submit_rate_per_minute"]
+        if rate != int(rate):
+            raise CommandError("--submit-rate-per-minute takes a whole number", "invalid")
+        checks["submit_rate_per_minute"] = int(rate)
+    return given, checks
 
 
 def remote_option(parser: argparse.ArgumentParser) -> None:
@@ -331,6 +420,171 @@ def _libraries_list(args: argparse.Namespace) -> tuple[str, Any]:
     rows = [[i.name, i.size, i.k_max, i.version, i.submissions, _when(i.updated_at)] for i in items]
     human = _table(rows, ["NAME", "SIZE", "K_MAX", "VERSION", "SUBMISSIONS", "UPDATED"]) if rows else "no libraries"
     return human, plain(items)
+
+
+def _libraries_export(args: argparse.Namespace) -> tuple[str, Any]:
+    """Every library into DIR/NAME.safetensors, and DIR/manifest.json with each one's settings (the
+    admission checks are not in a library file) and its file's sha256."""
+    remote = Remotes().get(args.remote)
+    args.directory.mkdir(parents=True, exist_ok=True)
+    entries = []
+    with client_for(remote) as client:
+        for library in list(all_libraries(client)):
+            data = download(client, library.name, library.name)
+            path = args.directory / f"{library.name}.safetensors"
+            path.write_bytes(data)
+            entries.append({"file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "library": plain(library)})
+    manifest = {"format": "assetbridge-libraries/1", "server": remote.url, "exported_at": datetime.now().isoformat()}
+    manifest["libraries"] = entries
+    (args.directory / MANIFEST).write_text(json.dumps(manifest, indent=2, default=str))
+    assets = sum(e["library"]["size"] for e in entries)
+    return f"wrote {len(entries)} libraries ({assets} assets) and {MANIFEST} into {args.directory}", manifest
+
+
+MANIFEST = "manifest.json"
+
+
+def _libraries_import(args: argparse.Namespace) -> tuple[str, Any]:
+    """The libraries of a `libraries export --all` folder, each created with its settings where
+    missing, then its file imported. Every file is checked against the manifest before anything is sent."""
+    try:
+        manifest = json.loads((args.directory / MANIFEST).read_text())
+        entries = manifest["libraries"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CommandError(f"{args.directory / MANIFEST} is not a libraries manifest: {exc}", "invalid") from None
+    files = []
+    for entry in entries:
+        data = _read_file(args.directory / entry["file"])
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise CommandError(f"{entry['file']} does not match its sha256 in {MANIFEST}", "invalid")
+        file_summary(data, check=True)
+        files.append((entry["library"], data))
+    results = []
+    with client_for(Remotes().get(args.remote)) as client:
+        for settings, data in files:
+            name = settings["name"]
+            try:
+                client.get_library(name)
+                created = False
+            except NotFound:
+                keep = ("feature_space", "dim", "prompt_len", "k_max", "lam", "tau", "merge_rule", "admission")
+                client.create_library(name, **{k: settings[k] for k in keep})
+                created = True
+            try:
+                result = upload(client, name, data, name, force=args.force)
+                outcome = {"name": name, "created": created, **plain(result)}
+            except Conflict as exc:
+                if ALREADY_IMPORTED not in exc.message:
+                    raise
+                outcome = {"name": name, "created": created, "already_imported": True, "added": 0, "merged": 0}
+            results.append(outcome)
+    lines = [
+        f"{r['name']}{' (created)' if r['created'] else ''}: "
+        + (
+            "already imported, nothing added"
+            if r.get("already_imported")
+            else f"{r['added']} added, {r['merged']} merged"
+        )
+        for r in results
+    ]
+    return "\n".join(lines) or "the manifest lists no libraries", results
+
+
+def _library_create(args: argparse.Namespace) -> tuple[str, Any]:
+    ref = Remotes().library(args.ref)
+    given, checks = _settings_given(args)
+    layers = _source_stats(args.source_stats, args.dim) if args.source_stats else None
+    with client_for(ref.remote) as client:
+        library = client.create_library(
+            ref.library, args.feature_space, args.dim, args.prompt_len, admission=checks, **given
+        )
+        if layers is not None:
+            try:
+                client.put_source_stats(ref.library, layers)
+            except APIError:
+                client.delete_library(ref.library)  # all or nothing: no library without the statistics asked for
+                raise
+            library = client.get_library(ref.library)
+    stats = f", source statistics from {args.source_stats} ({layers.shape[0]} layers)" if layers is not None else ""
+    human = (
+        f"created {ref}: feature space {shown(library.feature_space)}, C = {library.dim}, L = {library.prompt_len}, "
+        f"k_max {library.k_max}{stats}"
+    )
+    return human, plain(library)
+
+
+def _source_stats(path: Path, dim: int) -> Any:
+    """(M, 2C) float32 rows [mean; std] from a .npy file or JSON ({"layers": [{"mean", "std"}, ...]}
+    or a list of rows), checked here so a bad file creates nothing."""
+    import numpy as np
+
+    try:
+        if path.suffix == ".npy":
+            matrix = np.load(path, allow_pickle=False)
+        else:
+            data = json.loads(path.read_text())
+            layers = data["layers"] if isinstance(data, dict) else data
+            rows = [list(x["mean"]) + list(x["std"]) if isinstance(x, dict) else x for x in layers]
+            matrix = np.asarray(rows, dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CommandError(f"cannot read source statistics from {path}: {exc}", "invalid") from None
+    if matrix.ndim != 2 or matrix.shape[1] != 2 * dim or matrix.shape[0] < 1:
+        raise CommandError(
+            f"{path}: source statistics have shape {list(matrix.shape)}, expected [M, {2 * dim}] (rows [mean; std])",
+            "invalid",
+        )
+    if not np.all(np.isfinite(matrix)) or np.any(matrix[:, dim:] < 0):
+        raise CommandError(f"{path}: source statistics must be finite, with std >= 0", "invalid")
+    return matrix.astype(np.float32)
+
+
+def _library_settings(args: argparse.Namespace) -> tuple[str, Any]:
+    ref = Remotes().library(args.ref)
+    given, checks = _settings_given(args)
+    if not given and not checks:
+        raise CommandError(
+            "give at least one setting to change: --k-max, --lam, --tau, --merge-rule or an admission check", "usage"
+        )
+    with client_for(ref.remote) as client:
+        before = client.get_library(ref.library)
+        if checks:  # the server replaces the whole set: keep the checks not given
+            given["admission"] = {**before.admission.model_dump(), **checks}
+        after = client.update_library(ref.library, **given)
+    changed = [
+        f"{name} {getattr(before, name)} -> {getattr(after, name)}"
+        for name in ("k_max", "lam", "tau", "merge_rule")
+        if getattr(before, name) != getattr(after, name)
+    ]
+    changed += [
+        f"{name} {getattr(before.admission, name)} -> {getattr(after.admission, name)}"
+        for name in ADMISSION_CHECKS
+        if getattr(before.admission, name) != getattr(after.admission, name)
+    ]
+    merged = before.size - after.size
+    note = f"; {merged} assets merged to fit" if merged > 0 else ""
+    human = f"{ref}: " + (", ".join(changed) if changed else "nothing changed") + note
+    return human, plain(after)
+
+
+def _library_delete(args: argparse.Namespace) -> tuple[str, Any]:
+    ref = Remotes().library(args.ref)
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise CommandError("deleting a library cannot be undone: pass --yes to delete without asking", "usage")
+        with client_for(ref.remote) as client:
+            library = client.get_library(ref.library)
+        print(
+            f"{ref} holds {library.size} assets and {library.submissions} submissions; deleting cannot be undone "
+            "(snapshots go with it). Type the library's name to delete it: ",
+            end="",
+            file=sys.stderr,
+            flush=True,
+        )
+        if sys.stdin.readline().strip() != ref.library:
+            raise CommandError("not deleted: the name did not match", "failed")
+    with client_for(ref.remote) as client:
+        client.delete_library(ref.library)
+    return f"deleted {ref}", {"deleted": ref.library}
 
 
 def _library_show(args: argparse.Namespace) -> tuple[str, Any]:

@@ -73,7 +73,9 @@ class Settings(BaseSettings):
         le=256,
         description="worker processes; each opens two connection pools (see db_pool_size), and /metrics sums them",
     )
-    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field("info")
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
+        "info", description="critical, error, warning, info, debug or trace"
+    )
     access_log: bool = Field(False, description="log every request (method, path, status); off by default for speed")
     ssl_certfile: str | None = Field(None, description="serve HTTPS with this PEM certificate (chain)")
     ssl_keyfile: str | None = Field(None, description="the certificate's PEM private key")
@@ -103,7 +105,9 @@ class Settings(BaseSettings):
     )
     max_body_bytes: int = Field(4 << 20, ge=1024, description="request body limit; larger bodies get 413")
     max_import_bytes: int = Field(256 << 20, ge=1024, description="body limit of POST .../import")
-    sqlite_busy_timeout_ms: int = Field(30_000, ge=0)
+    sqlite_busy_timeout_ms: int = Field(
+        30_000, ge=0, description="how long a SQLite writer waits for the database lock"
+    )
     db_pool_size: int = Field(
         10,
         ge=1,

@@ -10,6 +10,7 @@ import re
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -59,8 +60,14 @@ def test_the_version_is_one_and_everywhere():
     import assetbridge.server
 
     assert assetbridge.client.__version__ == assetbridge.server.__version__ == __version__
-    changelog = (__import__("pathlib").Path(__file__).parents[2] / "CHANGELOG.md").read_text()
+    changelog = (Path(__file__).parents[2] / "CHANGELOG.md").read_text()
     assert re.search(rf"^## {re.escape(__version__)}\b", changelog, re.M), "CHANGELOG.md has no entry for this version"
+
+
+def test_every_setting_is_in_the_deployment_table():
+    table = (Path(__file__).parents[2] / "docs" / "deployment.md").read_text()
+    missing = [name for name in Settings.model_fields if f"| `ASSETBRIDGE_{name.upper()}` |" not in table]
+    assert not missing, f"docs/deployment.md's settings table lacks {missing}"
 
 
 def test_serve_takes_every_setting_from_the_environment_and_secrets_from_files(tmp_path):

@@ -328,3 +328,138 @@ def test_the_cli_runs_without_torch(servers, tmp_path):
     run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     assert isinstance(json.loads(run.stdout), list)
+
+
+# ---- a library's whole lifecycle from the command line -----------------------------------
+
+
+@pytest.mark.parametrize("remote", ["lite", "pg"])
+def test_library_create_settings_and_delete(cli, servers, remote, tmp_path, monkeypatch):
+    name = f"life-{remote}"
+    stats = np.concatenate([np.zeros((2, 8)), np.ones((2, 8))], axis=1).astype(np.float32)
+    stats[1, :8] = 0.5
+    np.save(tmp_path / "source.npy", stats)
+    code, out, err = cli(
+        "library", "create", f"{remote}:{name}", "--feature-space", "test@1", "--dim", "8", "--prompt-len", "2",
+        "--k-max", "8", "--max-uncertainty", "5", "--source-stats", str(tmp_path / "source.npy"), "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    made = json.loads(out)
+    assert (made["k_max"], made["admission"]["max_uncertainty"], made["admission"]["max_prompt_norm"]) == (8, 5, None)
+    with servers[remote].client() as admin:
+        got = admin.get(f"/v1/libraries/{name}/source-stats", params={"encoding": "list"}).json()
+    assert "layers" in got, got
+    rows = np.array([layer["mean"] + layer["std"] for layer in got["layers"]])
+    assert np.allclose(rows, stats)
+    assert (
+        cli("library", "create", f"{remote}:{name}", "--feature-space", "x@1", "--dim", "8", "--prompt-len", "2")[0]
+        == EXIT["conflict"]
+    )
+
+    rng = np.random.default_rng(1)
+    with servers[remote].client() as admin:
+        for _ in range(6):
+            assert admin.post(f"/v1/libraries/{name}/assets", json=asset_body(rng, uncertainty=1.0)).status_code == 201
+    code, out, err = cli("library", "settings", f"{remote}:{name}", "--k-max", "4", "--max-prompt-norm", "50")
+    assert code == 0, err
+    assert "k_max 8 -> 4" in out and "max_prompt_norm None -> 50.0" in out and "2 assets merged to fit" in out
+    after = _library(servers[remote], name)
+    assert after["k_max"] == 4 and after["size"] == 4
+    assert after["admission"]["max_prompt_norm"] == 50 and after["admission"]["max_uncertainty"] == 5  # kept
+    code, out, err = cli("library", "settings", f"{remote}:{name}", "--max-uncertainty", "off", "--json")
+    assert code == 0 and json.loads(out)["admission"]["max_uncertainty"] is None, err
+
+    # refusals change nothing and say why
+    assert cli("library", "settings", f"{remote}:{name}")[0] == EXIT["usage"]
+    code, _, err = cli("library", "settings", f"{remote}:{name}", "--k-max", "0")
+    assert code == EXIT["invalid"] and "k_max" in err
+    assert _library(servers[remote], name)["k_max"] == 4
+
+    monkeypatch.setattr("sys.stdin", __import__("io").StringIO(""))  # not a terminal: no one to ask
+    code, _, err = cli("library", "delete", f"{remote}:{name}")
+    assert code == EXIT["usage"] and "--yes" in err
+    assert _library(servers[remote], name)["size"] == 4
+    code, out, err = cli("library", "delete", f"{remote}:{name}", "--yes", "--json")
+    assert code == 0 and json.loads(out) == {"deleted": name}, err
+    assert cli("library", "show", f"{remote}:{name}")[0] == EXIT["not_found"]
+
+
+def test_library_create_refuses_bad_source_statistics_and_creates_nothing(cli, servers, tmp_path):
+    np.save(tmp_path / "wrong.npy", np.zeros((2, 9), dtype=np.float32))
+    (tmp_path / "negative.json").write_text(json.dumps({"layers": [{"mean": [0.0] * 8, "std": [-1.0] * 8}]}))
+    (tmp_path / "garbage.json").write_text("{not json")
+    for bad, says in (
+        ("wrong.npy", "expected [M, 16]"),
+        ("negative.json", "std >= 0"),
+        ("garbage.json", "cannot read"),
+    ):
+        code, _, err = cli(
+            "library", "create", "lite:never", "--feature-space", "t@1", "--dim", "8", "--prompt-len", "2",
+            "--source-stats", str(tmp_path / bad),
+        )  # fmt: skip
+        assert code == EXIT["invalid"] and says in err, (bad, err)
+    assert cli("library", "show", "lite:never")[0] == EXIT["not_found"]
+
+
+def test_libraries_export_all_and_import_restore_every_library(cli, request, tmp_path_factory, tmp_path):
+    """Every library, its settings (the admission checks included, which no library file holds), its
+    assets and its source statistics, from a SQLite deployment into a PostgreSQL one; again: nothing."""
+    made = {}
+    for name, kind in (("src", "sqlite"), ("dst", "postgresql")):
+        url = make_database_url(kind, tmp_path_factory.mktemp(f"backup-{name}"), request)
+        made[name] = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY)).start()
+    try:
+        rng = np.random.default_rng(2)
+        with made["src"].client() as admin:
+            make_library(admin, "cams", k_max=5, admission={"max_prompt_norm": 40.0})
+            make_library(admin, "arms", k_max=3, lam=0.2)
+            admin.put("/v1/libraries/cams/source-stats", json={"layers": [{"mean": [0.1] * 8, "std": [1.0] * 8}]})
+            for name, n in (("cams", 4), ("arms", 5)):
+                for _ in range(n):
+                    admin.post(f"/v1/libraries/{name}/assets", json=asset_body(rng))
+        for name in made:
+            assert cli("remote", "add", name, made[name].url, "--key-env", "LITE_KEY")[0] == 0
+        folder = tmp_path / "backup"
+        code, out, err = cli("libraries", "export", "--all", str(folder), "-r", "src")
+        assert code == 0 and "wrote 2 libraries (7 assets)" in out, err
+        assert sorted(p.name for p in folder.iterdir()) == ["arms.safetensors", "cams.safetensors", "manifest.json"]
+
+        code, out, err = cli("libraries", "import", str(folder), "-r", "dst")
+        assert code == 0 and "cams (created): 4 added" in out and "arms (created): 3 added" in out, err
+        for name in ("cams", "arms"):
+            with made["src"].client() as a, made["dst"].client() as b:
+                before, after = a.get(f"/v1/libraries/{name}").json(), b.get(f"/v1/libraries/{name}").json()
+                for field in (
+                    "feature_space",
+                    "dim",
+                    "prompt_len",
+                    "k_max",
+                    "lam",
+                    "tau",
+                    "merge_rule",
+                    "admission",
+                    "size",
+                ):
+                    assert before[field] == after[field], (name, field)
+                assert _prompts(a, name) == _prompts(b, name), name
+        with made["dst"].client() as b:
+            stats = b.get("/v1/libraries/cams/source-stats", params={"encoding": "list"}).json()
+            assert stats["layers"][0]["mean"][0] == pytest.approx(0.1)
+
+        code, out, err = cli("libraries", "import", str(folder), "-r", "dst")
+        assert code == 0 and out.count("already imported, nothing added") == 2, (out, err)
+
+        (folder / "arms.safetensors").write_bytes((folder / "arms.safetensors").read_bytes()[:-1] + b"\0")
+        code, _, err = cli("libraries", "import", str(folder), "-r", "dst", "--force")
+        assert code == EXIT["invalid"] and "does not match its sha256" in err
+        with made["dst"].client() as b:
+            assert b.get("/v1/libraries/arms").json()["size"] == 3  # nothing was sent
+    finally:
+        for server in made.values():
+            server.stop()
+
+
+def _prompts(client, name: str) -> list[tuple[float, ...]]:
+    """A library's prompts, as a sorted list (ids may differ between deployments; the tensors may not)."""
+    page = client.get(f"/v1/libraries/{name}/assets", params={"include": "tensors", "encoding": "list"}).json()
+    return sorted(tuple(np.round(np.asarray(item["prompt"], dtype=float).ravel(), 5)) for item in page["items"])
