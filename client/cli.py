@@ -202,11 +202,16 @@ def _off_or_number(text: str) -> float | None:
 
 def _setting_options(parser: argparse.ArgumentParser, defaults: bool = True) -> None:
     """The mutable settings; library create shows the server's defaults, library settings changes only what is given."""
-    say = (lambda default: f" (default {default})") if defaults else (lambda default: "")
+
+    def say(default: object) -> str:
+        return f" (default {default})" if defaults else ""
+
     parser.add_argument("--k-max", type=int, default=None, help="capacity budget K_max" + say(32))
     parser.add_argument("--lam", type=float, default=None, help="uncertainty regulariser lambda" + say(0.4))
     parser.add_argument("--tau", type=float, default=None, help="coverage ratio tau" + say(0.7))
-    parser.add_argument("--merge-rule", choices=["paper", "count_weighted"], default=None, help="" + say("paper"))
+    parser.add_argument(
+        "--merge-rule", choices=["paper", "count_weighted"], default=None, help="how two assets merge" + say("paper")
+    )
     for check in ADMISSION_CHECKS:
         parser.add_argument(
             "--" + check.replace("_", "-"),
@@ -322,7 +327,8 @@ def plain(value: Any) -> Any:
 def _table(rows: list[list[Any]], header: list[str]) -> str:
     cells = [header, *[[shown(c) for c in row] for row in rows]]
     widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in cells)
+    # one width per column; no zip(strict=...): the client runs on Python 3.9
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells)  # noqa: B905
 
 
 def _when(value: datetime) -> str:
@@ -434,8 +440,8 @@ def _libraries_export(args: argparse.Namespace) -> tuple[str, Any]:
             path = args.directory / f"{library.name}.safetensors"
             path.write_bytes(data)
             entries.append({"file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "library": plain(library)})
-    manifest = {"format": "assetbridge-libraries/1", "server": remote.url, "exported_at": datetime.now().isoformat()}
-    manifest["libraries"] = entries
+    manifest: dict[str, Any] = {"format": "assetbridge-libraries/1", "server": remote.url}
+    manifest |= {"exported_at": datetime.now().isoformat(), "libraries": entries}
     (args.directory / MANIFEST).write_text(json.dumps(manifest, indent=2, default=str))
     assets = sum(e["library"]["size"] for e in entries)
     return f"wrote {len(entries)} libraries ({assets} assets) and {MANIFEST} into {args.directory}", manifest
@@ -776,7 +782,7 @@ def _events(args: argparse.Namespace) -> tuple[str, Any] | None:
 
 
 def _detail(detail: dict[str, Any]) -> str:
-    text = ", ".join(f"{k}={v}" for k, v in detail.items() if not isinstance(v, dict | list))
+    text = ", ".join(f"{k}={v}" for k, v in detail.items() if not isinstance(v, (dict, list)))
     return shown(text[:80])
 
 

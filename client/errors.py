@@ -103,6 +103,6 @@ _BY_STATUS: dict[int, type[APIError]] = {
 def error_for(status: int, detail: Any, method: str, path: str, retry_after: str | None = None) -> APIError:
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else APIError)
     error = cls(status, detail, method, path)
-    if isinstance(error, ServerError | RateLimited) and retry_after is not None and retry_after.strip().isdigit():
+    if isinstance(error, (ServerError, RateLimited)) and retry_after is not None and retry_after.strip().isdigit():
         error.retry_after = float(retry_after)
     return error

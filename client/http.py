@@ -18,7 +18,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Optional, TypeVar
 
 import httpx
 import numpy as np
@@ -54,7 +54,7 @@ MAX_RETRY_AFTER = 30.0
 
 
 T = TypeVar("T")
-Progress = Callable[[int, int | None], None]
+Progress = Callable[[int, Optional[int]], None]  # noqa: UP045 - evaluated at import (Python 3.9)
 M = TypeVar("M", bound=BaseModel)
 
 

@@ -314,7 +314,7 @@ class Library:
             zeros = self._zeros = (self.version, ids, dict.fromkeys(ids, 0.0))
         out, ids = zeros[2].copy() if everything else {}, zeros[1]
         support = np.flatnonzero(weights)
-        for j, w in zip(support.tolist(), weights[support].tolist(), strict=True):
+        for j, w in zip(support.tolist(), weights[support].tolist()):  # noqa: B905 - Python 3.9 (same index set)
             out[ids[j]] = w
         return out
 

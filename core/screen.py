@@ -99,7 +99,7 @@ class Screen:
 
     def grown(self, capacity: int, size: int) -> Screen:
         other = Screen(capacity, self.width)
-        for mine, theirs in zip(self._parts(), other._parts(), strict=True):
+        for mine, theirs in zip(self._parts(), other._parts()):  # noqa: B905 - Python 3.9 (the same parts)
             theirs[:size] = mine[:size]
         return other
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from datetime import datetime
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, Optional, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -119,7 +119,8 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-Bound = Annotated[float | None, Field(gt=0, le=1e12, allow_inf_nan=False)]
+# Optional, not `float | None`: evaluated at import, and the client runs on Python 3.9.
+Bound = Annotated[Optional[float], Field(gt=0, le=1e12, allow_inf_nan=False)]  # noqa: UP045
 
 
 class Admission(Strict):

@@ -224,7 +224,31 @@ SERVE_FLAGS = (
 )
 
 
+def _needs_server() -> int | None:
+    """2 with a message where the server cannot run: it needs Python >= 3.11 and the [server] extra."""
+    if sys.version_info < (3, 11):
+        print(
+            f"assetbridge: the server needs Python 3.11 or newer (this is {sys.version.split()[0]}); the client "
+            "and the fleet commands run here",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        import sqlalchemy  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as exc:
+        print(
+            f"assetbridge: this command needs the [server] extra: pip install 'assetbridge[server]' ({exc})",
+            file=sys.stderr,
+        )
+        return 2
+    return None
+
+
 def _serve(args: argparse.Namespace) -> int:
+    refused = _needs_server()
+    if refused is not None:
+        return refused
     import uvicorn
 
     from .db import open_database
@@ -333,6 +357,9 @@ def _shared_metrics(settings: Settings) -> Iterator[None]:
 
 
 def _db(args: argparse.Namespace) -> int:
+    refused = _needs_server()
+    if refused is not None:
+        return refused
     from .db import open_database
     from .schema_version import SchemaMismatch, current_revision, downgrade, head_revision, migration_settings, upgrade
 
@@ -359,6 +386,9 @@ def _keys_create(args: argparse.Namespace) -> int:
         if fleet is None:
             return _needs_cli()
         return fleet.run(args, fleet.keys_create)
+    refused = _needs_server()
+    if refused is not None:
+        return refused
     from .auth import create_key
     from .db import open_database
     from .schema_version import ensure_schema
