@@ -149,6 +149,11 @@ class CachedRemoteLibrary:
     its Idempotency-Key); rejected/ beneath it keeps those the server refused
     for good (4xx), with the reason. After an unreachable server, the remote
     is not asked again for ``retry_after`` seconds.
+
+    copy_path: a library file that keeps the offline copy across restarts. If it exists it is the
+    copy at start (its settings and source statistics included), so a robot that boots while the
+    server is unreachable still bridges from the library it last saw; every sync that changes the
+    copy rewrites it. A file of `assetbridge library export` seeds a robot that never reached the server.
     """
 
     def __init__(
@@ -160,6 +165,7 @@ class CachedRemoteLibrary:
         retry_after: float = 1.0,
         sync_interval: float = 5.0,
         spec: LibrarySpec | None = None,
+        copy_path: str | os.PathLike[str] | None = None,
     ) -> None:
         self.client = client
         self.name = name
@@ -180,6 +186,11 @@ class CachedRemoteLibrary:
         self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="assetbridge-bridge")
         self.delivered = 0
         warm_up_solver()  # its fallback bridges are solved here
+        self.copy_path = None if copy_path is None else Path(copy_path)
+        if self.copy_path is not None and self.copy_path.exists():
+            saved = LibraryFile.decode(self.copy_path.read_bytes()).to_library()
+            self._copy, self._source = saved, saved.source_stats
+            spec = spec or saved.spec
         self.spec = spec or self._fetch_spec()
         self.sync()
         self._thread = threading.Thread(target=self._deliver_forever, name="assetbridge-delivery", daemon=True)
@@ -279,6 +290,9 @@ class CachedRemoteLibrary:
         with self._copy_lock:
             self._copy, self._source, self.spec = copy, source, copy.spec
             self._synced_version, self._dirty = info.version, False
+        if self.copy_path is not None:
+            provenance = {"library": self.name, "version": info.version, "synced_at": time.time()}
+            _atomic_write(self.copy_path, LibraryFile.from_library(copy, provenance).encode())
         return True
 
     def close(self, flush_timeout: float = 0.0) -> None:

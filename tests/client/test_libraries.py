@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
+from assetbridge.client import AssetBridgeClient, CachedRemoteLibrary, LocalLibrary, RemoteLibrary, ServerUnreachable
 from assetbridge.core import LibrarySpec
 from tests.support.live import ADMIN_KEY, ServerProcess
 
@@ -91,6 +91,41 @@ def test_cached_library_bridges_from_its_copy_when_the_server_dies(process, tmp_
     assert lib.bridge(target).weights == {i: w for i, w in offline.weights.items() if w > 0}  # the default
     lib.close()
     client.close()
+
+
+def test_a_robot_that_boots_without_the_server_bridges_from_its_saved_copy(process, tmp_path, rng):
+    """copy_path: the copy of the last sync survives a restart, source statistics included, and a
+    library that boots while the server is down answers from it (and knows its spec without asking)."""
+    saved = tmp_path / "fleet.safetensors"
+    with AssetBridgeClient(process.url, api_key=ADMIN_KEY) as admin:
+        admin.put_source_stats("fleet", np.ones((2, 16)))
+    client = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0)
+    lib = CachedRemoteLibrary(client, "fleet", tmp_path / "spool", retry_after=0.2, copy_path=saved)
+    for _ in range(3):
+        lib.submit(*asset(rng))
+    assert lib.flush(10) and lib.sync() and saved.exists()
+    target = asset(rng)[1]
+    online = lib.bridge(target, weights="all")
+    lib.close()
+    client.close()
+    process.proc.kill()
+    process.proc.wait()
+
+    down = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0, timeout=0.5)
+    rebooted = CachedRemoteLibrary(down, "fleet", tmp_path / "spool", retry_after=5.0, copy_path=saved)
+    try:
+        assert rebooted.spec.k_max == 16 and rebooted.source_stats().shape == (2, 16)
+        offline = rebooted.bridge(target, weights="all")
+        assert offline.served_by == "cache" and offline.weights == pytest.approx(online.weights, abs=1e-6)
+        queued = rebooted.submit(*asset(rng))  # spooled for when the server is back
+        assert queued == "queued" and rebooted.pending() == 1
+    finally:
+        rebooted.close()
+        down.close()
+    without = AssetBridgeClient(process.url, api_key=ADMIN_KEY, retries=0, timeout=0.5)
+    with pytest.raises(ServerUnreachable):  # no copy, no spec, no server: it cannot even say its shape
+        CachedRemoteLibrary(without, "fleet", tmp_path / "spool2")
+    without.close()
 
 
 def test_spooled_submissions_arrive_exactly_once_after_a_restart(process, tmp_path, rng):
