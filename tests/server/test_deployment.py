@@ -52,7 +52,7 @@ def _wait(url: str, proc: subprocess.Popen[bytes], timeout: float = 30) -> None:
     raise AssertionError(f"{url} did not answer in {timeout:.0f} s")
 
 
-def test_the_version_is_one_and_everywhere():
+def test_the_version_is_one_and_everywhere(tmp_path):
     assert __version__ == importlib.metadata.version("assetbridge")
     out = subprocess.run([sys.executable, "-m", "assetbridge.server.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == f"assetbridge {__version__}"
@@ -60,6 +60,9 @@ def test_the_version_is_one_and_everywhere():
     import assetbridge.server
 
     assert assetbridge.client.__version__ == assetbridge.server.__version__ == __version__
+    from assetbridge.server.app import create_app
+
+    assert create_app(Settings(database_url=f"sqlite:///{tmp_path / 'v.db'}")).openapi()["info"]["version"] == __version__
     changelog = (Path(__file__).parents[2] / "CHANGELOG.md").read_text()
     assert re.search(rf"^## {re.escape(__version__)}\b", changelog, re.M), "CHANGELOG.md has no entry for this version"
 
