@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import assetbridge.schemas
 from assetbridge.client import (
     AssetBridgeClient,
     AsyncAssetBridgeClient,
@@ -59,7 +60,7 @@ def test_every_route_round_trips(client, lib_name, rng):
     key = client.create_key("agent", [lib_name])
     assert key.id in [k.id for k in client.list_keys()]
     client.delete_key(key.id)
-    assert client.healthz() == {"status": "ok"}
+    assert client.healthz() == {"status": "ok", "version": assetbridge.schemas.__version__}
 
 
 def test_errors_are_typed_and_carry_the_servers_message(client, server, lib_name):
