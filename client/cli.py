@@ -118,7 +118,7 @@ def add_commands(commands: Any) -> None:
         type=Path,
         default=None,
         metavar="FILE",
-        help='the policy\'s source statistics: a .npy of (M, 2C) rows [mean; std], or JSON {"layers": [...]}',
+        help='the policy\'s source statistics: a .safetensors file of (M, 2C) rows [mean; std], or JSON {"layers": [...]}',
     )
     _json_option(create)
     create.set_defaults(run=_library_create)
@@ -520,19 +520,25 @@ def _library_create(args: argparse.Namespace) -> tuple[str, Any]:
 
 
 def _source_stats(path: Path, dim: int) -> Any:
-    """(M, 2C) float32 rows [mean; std] from a .npy file or JSON ({"layers": [{"mean", "std"}, ...]}
-    or a list of rows), checked here so a bad file creates nothing."""
+    """(M, 2C) float32 rows [mean; std] from a safetensors file (its one tensor, or the one named
+    "source_stats") or JSON ({"layers": [{"mean", "std"}, ...]} or a list of rows), checked here so a
+    bad file creates nothing. No .npy: nothing in the product calls numpy's loader (it can unpickle)."""
     import numpy as np
 
     try:
-        if path.suffix == ".npy":
-            matrix = np.load(path, allow_pickle=False)
+        if path.suffix == ".safetensors":
+            from safetensors.numpy import load as load_tensors
+
+            tensors = load_tensors(path.read_bytes())
+            if "source_stats" not in tensors and len(tensors) != 1:
+                raise ValueError(f"holds {sorted(tensors)}: name the tensor source_stats")
+            matrix = tensors.get("source_stats", next(iter(tensors.values()), None))
         else:
             data = json.loads(path.read_text())
             layers = data["layers"] if isinstance(data, dict) else data
             rows = [list(x["mean"]) + list(x["std"]) if isinstance(x, dict) else x for x in layers]
             matrix = np.asarray(rows, dtype=np.float64)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any unreadable file: say so, create nothing
         raise CommandError(f"cannot read source statistics from {path}: {exc}", "invalid") from None
     if matrix.ndim != 2 or matrix.shape[1] != 2 * dim or matrix.shape[0] < 1:
         raise CommandError(

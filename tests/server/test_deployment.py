@@ -62,7 +62,9 @@ def test_the_version_is_one_and_everywhere(tmp_path):
     assert assetbridge.client.__version__ == assetbridge.server.__version__ == __version__
     from assetbridge.server.app import create_app
 
-    assert create_app(Settings(database_url=f"sqlite:///{tmp_path / 'v.db'}")).openapi()["info"]["version"] == __version__
+    assert (
+        create_app(Settings(database_url=f"sqlite:///{tmp_path / 'v.db'}")).openapi()["info"]["version"] == __version__
+    )
     changelog = (Path(__file__).parents[2] / "CHANGELOG.md").read_text()
     assert re.search(rf"^## {re.escape(__version__)}\b", changelog, re.M), "CHANGELOG.md has no entry for this version"
 

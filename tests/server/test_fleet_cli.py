@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from safetensors.numpy import save_file
 
 from assetbridge.client.cli import EXIT
 from assetbridge.server.cli import main
@@ -338,10 +339,10 @@ def test_library_create_settings_and_delete(cli, servers, remote, tmp_path, monk
     name = f"life-{remote}"
     stats = np.concatenate([np.zeros((2, 8)), np.ones((2, 8))], axis=1).astype(np.float32)
     stats[1, :8] = 0.5
-    np.save(tmp_path / "source.npy", stats)
+    save_file({"source_stats": stats}, tmp_path / "source.safetensors")
     code, out, err = cli(
         "library", "create", f"{remote}:{name}", "--feature-space", "test@1", "--dim", "8", "--prompt-len", "2",
-        "--k-max", "8", "--max-uncertainty", "5", "--source-stats", str(tmp_path / "source.npy"), "--json",
+        "--k-max", "8", "--max-uncertainty", "5", "--source-stats", str(tmp_path / "source.safetensors"), "--json",
     )  # fmt: skip
     assert code == 0, err
     made = json.loads(out)
@@ -385,11 +386,11 @@ def test_library_create_settings_and_delete(cli, servers, remote, tmp_path, monk
 
 
 def test_library_create_refuses_bad_source_statistics_and_creates_nothing(cli, servers, tmp_path):
-    np.save(tmp_path / "wrong.npy", np.zeros((2, 9), dtype=np.float32))
+    save_file({"source_stats": np.zeros((2, 9), dtype=np.float32)}, tmp_path / "wrong.safetensors")
     (tmp_path / "negative.json").write_text(json.dumps({"layers": [{"mean": [0.0] * 8, "std": [-1.0] * 8}]}))
     (tmp_path / "garbage.json").write_text("{not json")
     for bad, says in (
-        ("wrong.npy", "expected [M, 16]"),
+        ("wrong.safetensors", "expected [M, 16]"),
         ("negative.json", "std >= 0"),
         ("garbage.json", "cannot read"),
     ):
