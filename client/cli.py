@@ -39,9 +39,10 @@ EXIT = {
     "conflict": 7,  # 409
     "invalid": 8,  # 422 (the message names the field), 400, 413
     "busy": 9,  # 429, 503
+    "incompatible": 10,  # 426: the server serves only newer clients (docs/compatibility.md)
 }
 _BY_STATUS = {401: "unauthorized", 403: "forbidden", 404: "not_found", 409: "conflict", 422: "invalid", 400: "invalid"}
-_BY_STATUS |= {413: "invalid", 429: "busy", 503: "busy"}
+_BY_STATUS |= {413: "invalid", 426: "incompatible", 429: "busy", 503: "busy"}
 # The server's 409 for a file (or a source version) a library already imported starts so.
 ALREADY_IMPORTED = "already imported"
 CHUNK = 1 << 16
@@ -305,7 +306,10 @@ def _say(text: str, file: TextIO) -> None:
 def _reason(status: int) -> str:
     reasons = {401: "unauthorized", 403: "forbidden", 404: "not found", 409: "conflict", 422: "invalid"}
     return reasons.get(
-        status, {400: "bad request", 413: "too large", 429: "slow down", 503: "unavailable"}.get(status, "error")
+        status,
+        {400: "bad request", 413: "too large", 426: "upgrade the client", 429: "slow down", 503: "unavailable"}.get(
+            status, "error"
+        ),
     )
 
 
@@ -532,7 +536,7 @@ def _source_stats(path: Path, dim: int) -> Any:
             tensors = load_tensors(path.read_bytes())
             if "source_stats" not in tensors and len(tensors) != 1:
                 raise ValueError(f"holds {sorted(tensors)}: name the tensor source_stats")
-            matrix = tensors.get("source_stats", next(iter(tensors.values()), None))
+            matrix = tensors["source_stats"] if "source_stats" in tensors else next(iter(tensors.values()))
         else:
             data = json.loads(path.read_text())
             layers = data["layers"] if isinstance(data, dict) else data

@@ -62,6 +62,13 @@ class PayloadTooLarge(APIError):
     status = 413
 
 
+class ClientTooOld(APIError):
+    """426: the server serves only clients from a version on (its ASSETBRIDGE_OLDEST_CLIENT); the
+    message names both versions."""
+
+    status = 426
+
+
 class InvalidRequest(APIError):
     """422: a field is malformed or does not fit the library."""
 
@@ -96,6 +103,7 @@ _BY_STATUS: dict[int, type[APIError]] = {
     409: Conflict,
     413: PayloadTooLarge,
     422: InvalidRequest,
+    426: ClientTooOld,
     429: RateLimited,
 }
 

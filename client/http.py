@@ -44,6 +44,7 @@ from assetbridge.schemas import (
     SubmitResponse,
     Tensor,
     Vector,
+    __version__,
 )
 
 from .errors import APIError, RateLimited, ServerError, ServerUnreachable, error_for
@@ -372,6 +373,10 @@ class _Routes:
     def healthz(self) -> dict[str, str]:
         return self._execute(Call("GET", "/healthz"))
 
+    def server_version(self) -> str | None:
+        """The server's version, from /healthz; None from a server older than 0.2.0, which did not say."""
+        return self._execute(Call("GET", "/healthz", retry=True, parse=lambda r: r.json().get("version")))
+
     def _layers(self, layers: Any) -> list[dict[str, Any]]:
         if isinstance(layers, np.ndarray) or hasattr(layers, "detach"):
             pairs = [split_stats(row) for row in Matrix(layers).array]
@@ -415,7 +420,10 @@ class _Base:
         self.encoding = encoding
         self.retries = retries
         self.backoff = backoff
-        self._headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        # every request says which client it is (a server may refuse one too old for it: docs/compatibility.md)
+        self._headers = {"Assetbridge-Client": __version__, "User-Agent": f"assetbridge-python/{__version__}"}
+        if api_key:
+            self._headers["Authorization"] = f"Bearer {api_key}"
         self._timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
 
     def _attempts(self, call: Call[Any]) -> int:

@@ -30,8 +30,18 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from assetbridge.core import Asset, Bridge, BridgeMethod, Library, LibrarySpec, ServedBy, WeightsShown, split_stats
-from assetbridge.schemas import Matrix, Vector
+from assetbridge.core import (
+    MERGE_RULES,
+    Asset,
+    Bridge,
+    BridgeMethod,
+    Library,
+    LibrarySpec,
+    ServedBy,
+    WeightsShown,
+    split_stats,
+)
+from assetbridge.schemas import Matrix, Vector, __version__
 from assetbridge.schemas.library_file import LibraryFile
 
 from .errors import APIError, AssetBridgeError, NotFound, ServerError, ServerUnreachable
@@ -358,6 +368,14 @@ class CachedRemoteLibrary:
 
 
 def _spec_of(info: Any) -> LibrarySpec:
+    """The library's spec from the server's answer. A newer server may name a merge rule this client
+    does not know: the answer parses, but a local copy could not merge by it, so this says why."""
+    merge_rule = getattr(info, "merge_rule", None)
+    if merge_rule is not None and merge_rule not in MERGE_RULES:
+        raise AssetBridgeError(
+            f"library {getattr(info, 'name', '?')!r} merges by {merge_rule!r}, which this client ({__version__}) "
+            "does not know; upgrade the client to keep a local copy of it"
+        )
     return LibrarySpec.from_mapping(info)
 
 

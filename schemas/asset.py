@@ -26,7 +26,7 @@ from pydantic import (
 from assetbridge.core import Asset, LibrarySpec, stack_stats
 
 from .errors import SpecMismatch
-from .library import NoControl, Page, Strict
+from .library import NoControl, Open, Page, Strict
 from .tensor import Matrix, Vector
 
 Uncertainty = Annotated[
@@ -146,6 +146,6 @@ class AssetPage(Page[AssetOut]):
 
 
 class SubmitResponse(BaseModel):
-    action: Literal["added", "merged"]
+    action: Open[Literal["added", "merged"]] = Field(description="added or merged; a newer server may add outcomes")
     asset: AssetOut
     library_version: int

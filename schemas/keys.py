@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field
 
-from .library import LibraryRef, Strict
+from .library import LibraryRef, Open, Strict
 
 Role = Literal["admin", "agent"]
 
@@ -21,7 +21,7 @@ class KeyCreate(Strict):
 
 class KeyOut(BaseModel):
     id: str
-    role: Role
+    role: Open[Role] = Field(description="admin or agent; a newer server may add roles")
     libraries: list[str] | None
     created_at: datetime
 
@@ -34,5 +34,5 @@ class KeySelf(BaseModel):
     """The key a request came with (GET /v1/keys/me)."""
 
     id: str
-    role: Role
+    role: Open[Role] = Field(description="admin or agent; a newer server may add roles")
     libraries: list[str] | None = Field(description="its scope; null: every library")

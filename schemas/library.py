@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from datetime import datetime
-from typing import Annotated, Any, Generic, Literal, Optional, TypeVar
+from typing import Annotated, Any, Generic, Literal, Optional, TypeVar, Union
 
 from pydantic import (
     BaseModel,
@@ -13,6 +13,7 @@ from pydantic import (
     GetCoreSchemaHandler,
     GetJsonSchemaHandler,
     StringConstraints,
+    field_validator,
     model_validator,
 )
 from pydantic_core import core_schema
@@ -114,9 +115,16 @@ Tau = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False, description="cover
 
 
 class Strict(BaseModel):
-    """Unknown fields are refused: a typo must not be silently ignored."""
+    """Unknown fields are refused: a typo must not be silently ignored. Requests only: what the server
+    answers is read leniently (docs/compatibility.md)."""
 
     model_config = ConfigDict(extra="forbid")
+
+
+# An enumerated value in an answer: one this version knows, or any other string a newer server
+# sends, kept as it came (docs/compatibility.md). Requests keep the closed Literal.
+Known = TypeVar("Known")
+Open = Union[Known, str]  # noqa: UP007 - evaluated at import, and the client runs on Python 3.9
 
 
 # Optional, not `float | None`: evaluated at import, and the client runs on Python 3.9.
@@ -184,6 +192,13 @@ class LibraryUpdate(Strict):
         return self
 
 
+class AdmissionOut(Admission):
+    """A library's admission checks as the server shows them; a check this version does not know
+    (a newer server's) is kept, so changing one setting and sending the set back keeps it too."""
+
+    model_config = ConfigDict(extra="allow")
+
+
 class LibraryOut(BaseModel):
     name: str
     feature_space: str
@@ -192,8 +207,13 @@ class LibraryOut(BaseModel):
     k_max: int
     lam: float
     tau: float
-    merge_rule: MergeRule
-    admission: Admission
+    merge_rule: Open[MergeRule]
+    admission: AdmissionOut
+
+    @field_validator("admission", mode="before")
+    @classmethod
+    def _from_settings(cls, value: Any) -> Any:
+        return value.model_dump() if isinstance(value, Admission) and not isinstance(value, AdmissionOut) else value
     size: int
     version: int
     submissions: int
@@ -234,7 +254,9 @@ class SnapshotOut(BaseModel):
     version: int = Field(description="the library's version when the snapshot was taken")
     size: int
     submissions: int
-    reason: SnapshotReason = Field(description="manual, or the change it was taken before (kept under a retention)")
+    reason: Open[SnapshotReason] = Field(
+        description="manual, or the change it was taken before (kept under a retention); a newer server may add reasons"
+    )
     actor: str
     created_at: datetime
 
@@ -282,7 +304,7 @@ EventKind = Literal[
 class EventOut(BaseModel):
     id: int
     library: str
-    kind: EventKind
+    kind: Open[EventKind] = Field(description="one of EventKind; a newer server may add kinds")
     actor: str
     detail: dict[str, Any]
     created_at: datetime

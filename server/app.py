@@ -18,14 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi.responses import JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic.json_schema import models_json_schema
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from assetbridge.core.bridge import warm_up
@@ -120,6 +122,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(bridge.BridgeFastPath)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.add_middleware(VersionMiddleware, oldest_client=settings.oldest_client)
     return app
 
 
@@ -188,13 +191,27 @@ def _install_error_handlers(app: FastAPI, settings: Settings) -> None:
         return JSONResponse({"detail": [exc.as_item()]}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
-    def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        # Keep loc/msg/type; drop the echoed input, which can be a whole tensor.
+    def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # Keep loc/msg/type; drop the echoed input, which can be a whole tensor. A field this server
+        # does not know, from a client that says it is newer, says so.
+        hint = newer_client_hint(request.scope)
         items = [
-            {"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": str(e.get("msg", "")) + (hint if e.get("type") == "extra_forbidden" else ""),
+                "type": str(e.get("type", "")),
+            }
             for e in exc.errors()
         ]
         return JSONResponse({"detail": items}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        # a route or a method this server does not have, asked for by a newer client, says so
+        hint = newer_client_hint(request.scope) if exc.status_code in (404, 405) else ""
+        if hint and isinstance(exc.detail, str):
+            exc = StarletteHTTPException(exc.status_code, exc.detail + hint, headers=exc.headers)
+        return await http_exception_handler(request, exc)
 
     unlogged = {"since": 0.0, "count": 0}
 
@@ -397,6 +414,64 @@ class DocsPolicyMiddleware:
             await send(message)
 
         await self.app(scope, receive, with_policy)
+
+
+SERVER_HEADER = b"assetbridge-server"
+CLIENT_HEADER = b"assetbridge-client"
+
+
+def parse_version(text: str | None) -> tuple[int, ...] | None:
+    """(major, minor, patch) of "X.Y.Z" (anything after a "+" or "-" ignored), None if it is not one."""
+    if not text:
+        return None
+    core = text.strip().split("+", 1)[0].split("-", 1)[0].split(".")
+    if len(core) != 3 or not all(part.isdigit() for part in core):
+        return None
+    return tuple(int(part) for part in core)
+
+
+def client_version(scope: Scope) -> str | None:
+    return next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == CLIENT_HEADER), None)
+
+
+def newer_client_hint(scope: Scope) -> str:
+    """ " (the client says it is X, newer than this server): ...", or "" when it does not say it is newer."""
+    said = client_version(scope)
+    theirs, ours = parse_version(said), parse_version(__version__)
+    if theirs is None or ours is None or theirs <= ours:
+        return ""
+    return f" (this server is {__version__}, older than the client's {said}: it may use what this server does not have)"
+
+
+class VersionMiddleware:
+    """Every answer says the server's version (Assetbridge-Server); a request from a client that says
+    it is older than `oldest_client` gets 426 naming both (docs/compatibility.md)."""
+
+    def __init__(self, app: ASGIApp, oldest_client: str | None) -> None:
+        self.app = app
+        self.oldest = parse_version(oldest_client)
+        self.oldest_text = oldest_client
+        self.header = (SERVER_HEADER, __version__.encode())
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def versioned(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), self.header]}
+            await send(message)
+
+        if self.oldest is not None:
+            said = client_version(scope)
+            theirs = parse_version(said)
+            if theirs is not None and theirs < self.oldest and route_path(scope).startswith("/v1/"):
+                detail = (
+                    f"this server ({__version__}) serves clients from {self.oldest_text} on; this client is {said}: "
+                    "upgrade it (pip install -U 'assetbridge[cli]')"
+                )
+                return await _send_error(versioned, 426, detail)
+        await self.app(scope, receive, versioned)
 
 
 class MetricsMiddleware:

@@ -12,12 +12,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
 import uvicorn
+from starlette.types import ASGIApp
 
 from .app import create_app
 from .settings import Settings
@@ -32,8 +33,12 @@ def free_port() -> int:
 class ThreadServer:
     """uvicorn serving create_app(settings) on 127.0.0.1 in a daemon thread."""
 
-    def __init__(self, settings: Settings, port: int | None = None) -> None:
+    def __init__(
+        self, settings: Settings, port: int | None = None, wrap: Callable[[ASGIApp], ASGIApp] | None = None
+    ) -> None:
+        """wrap: an ASGI layer put around the app (a test's variant of the server)."""
         self.settings = settings
+        self.wrap = wrap
         self.port = port or free_port()
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -43,9 +48,10 @@ class ThreadServer:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout: float = 30) -> ThreadServer:
-        config = uvicorn.Config(
-            create_app(self.settings), host="127.0.0.1", port=self.port, log_level="warning", access_log=False
-        )
+        app: ASGIApp = create_app(self.settings)
+        if self.wrap is not None:
+            app = self.wrap(app)
+        config = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, name="assetbridge-server", daemon=True)
         self._thread.start()

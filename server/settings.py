@@ -91,6 +91,12 @@ class Settings(BaseSettings):
         description="the path prefix a reverse proxy serves this server under (e.g. /assetbridge), "
         "with the proxy stripping it; the console and /docs then link under it",
     )
+    oldest_client: str | None = Field(
+        None,
+        pattern=r"^\d+\.\d+\.\d+$",
+        description="refuse requests from clients that say (Assetbridge-Client header) they are older than this "
+        "version, with 426 naming both versions; clients that say nothing are served (docs/compatibility.md)",
+    )
     metrics_dir: str | None = Field(
         None,
         description="with several workers, where they keep their shared metric files "
