@@ -36,7 +36,7 @@ from assetbridge.schemas import SpecMismatch, __version__
 from .asgi import route_path
 from .auth import Authenticator
 from .db import open_database
-from .errors import RateLimited, ServiceError, Unprocessable
+from .errors import RateLimited, ServiceError, Unprocessable, over_limit
 from .metrics import Metrics
 from .retention import Retention, Sweeper
 from .routes import assets, bridge, health, insight, keys, libraries, library_path, sharing, snapshots
@@ -109,6 +109,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     for module in (libraries, assets, bridge, sharing, snapshots, insight, keys, health):
         app.include_router(module.router)
+    app.state.submit_route = next(  # the submission gate labels its 429s with it (MetricsMiddleware)
+        r
+        for r in assets.router.routes
+        if getattr(r, "path", "") == "/v1/libraries/{name}/assets" and "POST" in getattr(r, "methods", ())
+    )
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     _mount_console(app)
     _install_error_handlers(app, settings)
@@ -259,6 +264,9 @@ class SubmissionGate:
         if refusal is None:
             return await self.app(scope, receive, send)
         detail, wait = refusal
+        state = scope["app"].state
+        state.metrics.refusals.labels(reason="rate_limited").inc()
+        scope["route"] = state.submit_route  # counted under its route, as the service's own 429s are
         await _send_error(send, 429, detail, retry_after=wait)
 
     @staticmethod
@@ -275,10 +283,7 @@ class SubmissionGate:
         wait = state.service.limited_for(match.group(1), principal.key_id)
         if wait is None:
             return None
-        return (
-            f"key {principal.key_id} is over the submission limit of library {match.group(1)}; retry after {wait} s",
-            wait,
-        )
+        return over_limit(principal.key_id, match.group(1), wait), wait
 
 
 _SUBMIT_PATH = library_path("assets")

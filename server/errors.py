@@ -37,6 +37,11 @@ class PayloadTooLarge(ServiceError):
     status = 413
 
 
+def over_limit(key_id: str, library: str, wait: int) -> str:
+    """The 429 of a key this process already refused, at the request gate or in the service: one text."""
+    return f"key {key_id} is over the submission limit of library {library!r}; retry after {wait} s"
+
+
 class RateLimited(ServiceError):
     """A 429: this key sent more than the library allows; Retry-After says when to try again."""
 

@@ -63,6 +63,12 @@ class Metrics:
             "assetbridge_submissions_total", "asset submissions", ["action"], registry=self.registry
         )
         self.merges = Counter("assetbridge_merges_total", "assets merged under the budget", registry=self.registry)
+        self.refusals = Counter(
+            "assetbridge_submissions_refused_total",
+            "submissions refused before they changed anything: rate_limited (429, at the gate or by the library)",
+            ["reason"],
+            registry=self.registry,
+        )
 
     def render(self, sizes: dict[str, int]) -> bytes:
         if self.shared_folder is None:

@@ -74,7 +74,7 @@ from assetbridge.schemas.library_file import LibraryFile, LibraryFileError
 from . import insight, storage
 from .auth import Principal, create_key
 from .db import Database
-from .errors import Conflict, NotFound, RateLimited, ServiceError, Unprocessable
+from .errors import Conflict, NotFound, RateLimited, ServiceError, Unprocessable, over_limit
 from .group_commit import GroupCommit, Ticket
 from .models import (
     ApiKeyRow,
@@ -837,10 +837,7 @@ class LibraryService:
     def _still_limited(self, name: str, actor: Principal) -> None:
         wait = self.limited_for(name, actor.key_id)
         if wait is not None:
-            raise RateLimited(
-                f"key {actor.key_id} is over this library's submission limit for {name!r}; retry after the window frees",
-                retry_after=wait,
-            )
+            raise RateLimited(over_limit(actor.key_id, name, wait), retry_after=wait)
 
     def _check_rate(self, session: Session, row: LibraryRow, actor: Principal, windows: dict[str, list[Any]]) -> None:
         """429 once this key's submissions to this library (refused ones included) in the last

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from assetbridge.schemas import ID_PATTERN, AssetOut, AssetPage, AssetSubmission, LibraryName, SubmitResponse
 
 from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, MetricsDep, ServiceDep
-from ..errors import ERRORS, Unprocessable
+from ..errors import ERRORS, RateLimited, Unprocessable
 
 router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"], responses=ERRORS)
 
@@ -34,7 +34,11 @@ async def submit_asset(
     """Add below the budget or merge into the nearest asset. Concurrent submissions to one library
     are committed together (server/group_commit.py); each answer follows its commit."""
     key.authorize("submit", name, body)
-    response, action = await service.submit_async(name, body, idempotency_key, key)
+    try:
+        response, action = await service.submit_async(name, body, idempotency_key, key)
+    except RateLimited:
+        metrics.refusals.labels(reason="rate_limited").inc()
+        raise
     if action is not None:
         metrics.submissions.labels(action=action).inc()
         if action == "merged":

@@ -27,6 +27,7 @@ def test_a_library_refuses_a_flooding_key_with_429_and_retry_after(server, admin
             201
         ] * 3
         before = state(admin, lib_name)
+        counted = _refusals(admin)
         r = bad.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng))
         assert r.status_code == 429 and lib_name in r.json()["detail"] and "3 per key per minute" in r.json()["detail"]
         assert 1 <= int(r.headers["Retry-After"]) <= 60
@@ -36,6 +37,10 @@ def test_a_library_refuses_a_flooding_key_with_429_and_retry_after(server, admin
             f"/v1/libraries/{lib_name}/assets", content=b"not json", headers={"Content-Type": "application/json"}
         )
         assert junk.status_code == 429 and junk.headers["Retry-After"].isdigit()
+        assert "over the submission limit" in junk.json()["detail"]
+        # both refusals are in /metrics: the library's own and the gate's, under the submission route
+        refused, routed = (a - b for a, b in zip(_refusals(admin), counted, strict=True))
+        assert (refused, routed) == (2, 2)
         # the limit is per key: another agent and the admin still submit
         assert good.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng)).status_code == 201
         for _ in range(4):
@@ -222,3 +227,17 @@ def test_a_flooding_key_changes_at_most_its_rate_and_others_keep_bridging(tmp_pa
         bridge_p99_ms_flood=round(p99(loud), 2),
         bridge_p99_ratio=round(p99(loud) / p99(quiet), 2),
     )
+
+
+def _refusals(client) -> tuple[float, float]:
+    """(submissions refused as rate_limited, 429 answers counted under the submission route) from /metrics."""
+    import re
+
+    text = client.get("/metrics").text
+    refused = re.search(r'^assetbridge_submissions_refused_total\{reason="rate_limited"\} (\S+)$', text, re.M)
+    routed = re.findall(
+        r'^assetbridge_requests_total\{method="POST",route="/v1/libraries/\{name\}/assets",status="429"\} (\S+)$',
+        text,
+        re.M,
+    )
+    return (float(refused.group(1)) if refused else 0.0, sum(map(float, routed)))
