@@ -296,3 +296,58 @@ def test_a_hung_database_answers_503_within_the_deadline_while_healthz_answers(p
         answered_s={path: round(s, 2) for path, _, _, s in answers},
         healthz_s_max=round(max(s for _, s in alive), 3),
     )
+
+
+@pytest.mark.postgres
+def test_a_submission_answered_503_at_its_deadline_lands_once_and_its_retry_returns_it(request, tmp_path):
+    """The retry-after-503 contract (README, "Running the server"): a submission held past the request
+    deadline is answered 503, but its work goes on and may commit. Retried with the same
+    Idempotency-Key, it is answered with what committed (201, Idempotent-Replay), or performed once:
+    never twice. Here another transaction holds the library's row lock past the deadline."""
+    import threading
+    import uuid
+
+    import sqlalchemy as sa
+
+    from assetbridge.server.settings import Settings
+    from tests.support.live import LiveServer
+    from tests.support.stores import make_database_url
+
+    url = make_database_url("postgresql", tmp_path, request)
+    live = LiveServer(Settings(database_url=url, admin_key=ADMIN_KEY, request_deadline_seconds=0.5)).start()
+    blocker = sa.create_engine(url)
+    rng = np.random.default_rng(0)
+    key = uuid.uuid4().hex
+    body = asset_body(rng)
+    try:
+        with live.client() as admin:
+            make_library(admin, "held")
+            before = admin.get("/v1/libraries/held").json()["submissions"]
+            answers: list = []
+            with blocker.connect() as holding:
+                holding.execute(sa.text("select id from libraries where name = 'held' for update"))
+                first = threading.Thread(
+                    target=lambda: answers.append(
+                        admin.post("/v1/libraries/held/assets", json=body, headers={"Idempotency-Key": key})
+                    )
+                )
+                first.start()
+                first.join(timeout=20)
+                # a retry while the first is still held: also past the deadline, also 503
+                answers.append(admin.post("/v1/libraries/held/assets", json=body, headers={"Idempotency-Key": key}))
+                holding.rollback()  # the lock goes; the held work goes on
+            assert [a.status_code for a in answers] == [503, 503], [a.text for a in answers]
+            assert all(a.headers.get("retry-after", "").isdigit() for a in answers)
+            deadline = time.monotonic() + 20
+            while admin.get("/v1/libraries/held").json()["submissions"] == before and time.monotonic() < deadline:
+                time.sleep(0.05)
+            retry = admin.post("/v1/libraries/held/assets", json=body, headers={"Idempotency-Key": key})
+            assert retry.status_code == 201 and retry.headers.get("idempotent-replay") == "true", retry.text
+            time.sleep(0.5)  # give a second copy, were there one, the time to land
+            after = admin.get("/v1/libraries/held").json()["submissions"]
+            assert after == before + 1  # performed once, though asked three times
+            again = admin.post("/v1/libraries/held/assets", json=body, headers={"Idempotency-Key": key})
+            assert again.json() == retry.json()
+    finally:
+        blocker.dispose()
+        live.stop()
