@@ -18,7 +18,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any, Generic, Optional, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Optional, TypeVar
 
 import httpx
 import numpy as np
@@ -515,9 +515,106 @@ class AssetBridgeClient(_Routes, _Base):
         self.close()
 
 
-class AsyncAssetBridgeClient(_Routes, _Base):
+if TYPE_CHECKING:
+
+    class _AsyncRoutes:
+        """The routes as a mypy user of the async client awaits them: _Routes' signatures, each a
+        coroutine. Written out from _Routes; tests/client/test_async_types.py keeps the two in step."""
+
+        async def create_library(
+            self,
+            name: str,
+            feature_space: str,
+            dim: int,
+            prompt_len: int,
+            k_max: int = 32,
+            lam: float = 0.4,
+            tau: float = 0.7,
+            merge_rule: str = "paper",
+            admission: dict[str, Any] | None = None,
+        ) -> LibraryOut: ...
+        async def get_library(self, name: str) -> LibraryOut: ...
+        async def list_libraries(self, cursor: str | None = None, limit: int = 100) -> LibraryPage: ...
+        async def update_library(self, name: str, **changes: Any) -> LibraryOut: ...
+        async def delete_library(self, name: str) -> None: ...
+        async def put_source_stats(self, name: str, layers: Any) -> dict[str, int]: ...
+        async def get_source_stats(self, name: str) -> np.ndarray: ...
+        async def submit_asset(
+            self,
+            name: str,
+            prompt: Any,
+            mean: Any,
+            std: Any,
+            uncertainty: float,
+            agent_id: str | None = None,
+            idempotency_key: str | None = None,
+        ) -> SubmitResponse: ...
+        async def list_assets(
+            self, name: str, cursor: str | None = None, limit: int = 100, include_tensors: bool = False
+        ) -> AssetPage: ...
+        async def get_asset(self, name: str, asset_id: str, include_tensors: bool = False) -> AssetOut: ...
+        async def delete_asset(self, name: str, asset_id: str) -> None: ...
+        async def bridge(
+            self,
+            name: str,
+            mean: Any,
+            std: Any,
+            method: BridgeMethod = "exact",
+            timeout: float | None = None,
+            weights: WeightsShown = "all",
+        ) -> Bridge: ...
+        async def bridges(
+            self,
+            name: str,
+            targets: Any,
+            method: BridgeMethod = "exact",
+            timeout: float | None = None,
+            weights: WeightsShown = "all",
+        ) -> list[Bridge]: ...
+        async def export_library(self, name: str, progress: Progress | None = None) -> bytes: ...
+        async def import_library(
+            self,
+            name: str,
+            data: bytes,
+            force: bool = False,
+            idempotency_key: str | None = None,
+            progress: Progress | None = None,
+        ) -> MergeResult: ...
+        async def merge_libraries(
+            self, name: str, sources: Sequence[str], idempotency_key: str | None = None
+        ) -> MergeResult: ...
+        async def contributions(self, name: str, key_id: str) -> Contributions: ...
+        async def remove_contributions(self, name: str, key_id: str) -> ContributionsRemoved: ...
+        async def create_snapshot(self, name: str) -> SnapshotOut: ...
+        async def list_snapshots(self, name: str) -> list[SnapshotOut]: ...
+        async def get_snapshot(self, name: str, snapshot_id: str) -> SnapshotOut: ...
+        async def restore_snapshot(self, name: str, snapshot_id: str) -> LibraryOut: ...
+        async def delete_snapshot(self, name: str, snapshot_id: str) -> None: ...
+        async def events(
+            self,
+            name: str,
+            cursor: str | None = None,
+            limit: int = 100,
+            kinds: Sequence[str] | None = None,
+            actor: str | None = None,
+            since: datetime | None = None,
+            after: int | None = None,
+            newest_first: bool = False,
+        ) -> EventPage: ...
+        async def create_key(self, role: str, libraries: Sequence[str] | None = None) -> KeyCreated: ...
+        async def list_keys(self) -> list[KeyOut]: ...
+        async def delete_key(self, key_id: str) -> None: ...
+        async def healthz(self) -> dict[str, str]: ...
+        async def server_version(self) -> str | None: ...
+
+    _AsyncRoutesBase = _AsyncRoutes
+else:
+    _AsyncRoutesBase = _Routes
+
+
+class AsyncAssetBridgeClient(_AsyncRoutesBase, _Base):
     """The same routes as AssetBridgeClient; every method returns a coroutine of the type the
-    sync client returns (statically the methods read as the sync ones: await them)."""
+    sync client returns, and is typed so (await them)."""
 
     def __init__(
         self,
@@ -534,7 +631,7 @@ class AsyncAssetBridgeClient(_Routes, _Base):
             base_url=self.base_url, headers=self._headers, timeout=self._timeout, verify=verify
         )
 
-    async def _execute(self, call: Call[T]) -> T:  # type: ignore[override]  # see the class docstring
+    async def _execute(self, call: Call[T]) -> T:
         for attempt in range(self._attempts(call)):
             try:
                 return _parse(call, await self._http.request(call.method, call.path, **self._request_args(call)))
