@@ -209,16 +209,17 @@ class LibraryOut(BaseModel):
     tau: float
     merge_rule: Open[MergeRule]
     admission: AdmissionOut
-
-    @field_validator("admission", mode="before")
-    @classmethod
-    def _from_settings(cls, value: Any) -> Any:
-        return value.model_dump() if isinstance(value, Admission) and not isinstance(value, AdmissionOut) else value
     size: int
     version: int
     submissions: int
     created_at: datetime
     updated_at: datetime
+
+    @field_validator("admission", mode="before")
+    @classmethod
+    def _from_settings(cls, value: Any) -> Any:
+        """The server builds it from a library's Admission: read that as the checks it holds."""
+        return value.model_dump() if isinstance(value, Admission) and not isinstance(value, AdmissionOut) else value
 
     def to_spec(self) -> LibrarySpec:
         return LibrarySpec.from_mapping(self)

@@ -2,7 +2,7 @@
 // URL (#/library/NAME/activity?kind=imported&actor=...), so a view can be bookmarked and shared.
 
 import { ApiError, all, call, get, lib, session } from "./api.js";
-import { banner, download, h, mount, num, ramp, s, table, when } from "./ui.js";
+import { banner, download, h, mount, num, ramp, s, table, typed, when } from "./ui.js";
 
 const main = () => document.getElementById("main");
 let me = null; // {id, role, libraries} of the signed-in key
@@ -119,7 +119,7 @@ async function librariesPage(params) {
   const q = params.get("q") || "";
   const shown = items.filter((l) => l.name.toLowerCase().includes(q.toLowerCase()));
   const search = h("input", { type: "text", id: "search", value: q, placeholder: "search by name",
-    onchange: (e) => go("/libraries", { q: e.target.value }) });
+    onchange: (e) => go("/libraries", { q: typed(e.target) }) });
   mount(main(), h("h1", {}, "Libraries"),
     h("div", { class: "row" }, search, h("span", { class: "muted" }, `${shown.length} of ${items.length}`)),
     table([
@@ -220,7 +220,7 @@ async function assetsTab(body, info, params, base) {
   const onsort = (column) => to({ sort: column, dir: column === sort && dir === "desc" ? "asc" : "desc", page: 1 });
   mount(body,
     h("div", { class: "row" }, h("label", { for: "agent-filter" }, "agent"),
-      h("input", { type: "text", id: "agent-filter", value: agent, placeholder: "filter by agent id", onchange: (e) => to({ agent: e.target.value, page: 1 }) }),
+      h("input", { type: "text", id: "agent-filter", value: agent, placeholder: "filter by agent id", onchange: (e) => to({ agent: typed(e.target), page: 1 }) }),
       h("span", { class: "muted" }, `${shown.length} of ${assets.length} assets`)),
     table([
       { label: "id", sort: "id", value: (a) => h("a", { href: link(`${base}/map`, { asset: a.id }) }, a.id.slice(0, 12)) },
@@ -323,7 +323,7 @@ async function bridgeTab(body, info, params, base) {
     }
   };
   mount(body, h("div", { class: "card" },
-    h("form", { class: "row", onsubmit: (e) => { e.preventDefault(); go(`${base}/bridge`, { asset: picker.value.trim() }); } },
+    h("form", { class: "row", onsubmit: (e) => { e.preventDefault(); go(`${base}/bridge`, { asset: typed(picker).trim() }); } },
       h("label", { for: "bridge-asset" }, "target: an asset's statistics"), picker, h("button", { type: "submit", class: "plain" }, "Use")),
     pasted, h("div", { class: "row" }, h("button", { id: "bridge-run", onclick: run }, "Bridge (exact and paper)"))), out);
   if (chosen) {
@@ -387,8 +387,8 @@ async function activityTab(body, info, params, base) {
     h("h2", {}, "Audit trail (newest first)"),
     h("form", { class: "row", id: "event-filters", onsubmit: (e) => {
       e.preventDefault();
-      to({ kind: [...kindBox.selectedOptions].map((o) => o.value), actor: e.target.querySelector("#actor-filter").value,
-        since: e.target.querySelector("#since-filter").value });
+      to({ kind: [...kindBox.selectedOptions].map((o) => o.value), actor: typed(e.target.querySelector("#actor-filter")),
+        since: typed(e.target.querySelector("#since-filter")) });
     } }, h("label", { for: "kind-filter" }, "kind"), kindBox,
       h("label", { for: "actor-filter" }, "actor"), h("input", { type: "text", id: "actor-filter", value: actor, placeholder: "key id" }),
       h("label", { for: "since-filter" }, "since"), h("input", { type: "text", id: "since-filter", value: since, placeholder: "2026-12-16T09:00Z" }),

@@ -8,6 +8,17 @@ const BIDI = /[\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]/g;
 export const visible = (text) =>
   String(text).replace(BIDI, (c) => "\\u" + c.charCodeAt(0).toString(16).padStart(4, "0"));
 
+// What a text field holds, with the escapes `visible` put there turned back into their characters: a
+// filter pre-filled from the URL shows "\u202e" and still sends the character it stands for.
+const ESCAPED = /\\u(061c|200e|200f|202[a-e]|206[6-9])/gi;
+export const typed = (field) => field.value.replace(ESCAPED, (_, code) => String.fromCharCode(parseInt(code, 16)));
+
+// Attributes whose value is not shown as text, kept exactly (a link's target, an element's id).
+// Every other attribute (title, placeholder, alt, aria-label, a download's file name) is shown, and
+// shows the bidirectional characters as escapes, as text nodes do. An <option>'s value is sent back
+// to the server, so it stays as it came; its label is a text node.
+const EXACT = new Set(["href", "id", "for", "name", "type", "autocomplete"]);
+
 const SVG = "http://www.w3.org/2000/svg";
 
 export function h(tag, attrs = {}, ...children) {
@@ -26,9 +37,9 @@ function fill(el, attrs, children) {
     if (name.startsWith("on")) el.addEventListener(name.slice(2), value);
     else if (name === "class") el.setAttribute("class", value);
     else if (name === "dataset") Object.assign(el.dataset, value);
-    else if (name === "value") el.value = value;
+    else if (name === "value") el.value = el.tagName === "OPTION" ? String(value) : visible(value);
     else if (name === "checked") el.checked = Boolean(value);
-    else el.setAttribute(name, value === true ? "" : String(value));
+    else el.setAttribute(name, value === true ? "" : EXACT.has(name) ? String(value) : visible(value));
   }
   for (const child of children.flat(Infinity)) {
     if (child === undefined || child === null || child === false) continue;

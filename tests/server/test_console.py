@@ -294,6 +294,33 @@ def test_bidirectional_formatting_in_stored_names_shows_as_escapes(site, driver)
     browser.visit(driver, site["server"].url + "/console/#/library/parcel")
     page = driver.find_element("tag name", "body").text
     assert "duet\\u2067x" in page and "\u2067" not in page and "\u202e" not in page
+    # in an input's value: a filter filled in from a link shows the escape, and filters by the character
+    browser.visit(driver, site["server"].url + "/console/#/library/parcel/assets?agent=%E2%80%AE1-tobor")
+    browser.wait_for(driver, lambda d: d.find_elements("css selector", "#assets .agent"), what="filtered assets")
+    field = driver.find_element("id", "agent-filter")
+    assert field.get_property("value") == "\\u202e1-tobor"
+    assert {e.text for e in driver.find_elements("css selector", "#assets .agent")} == {"\\u202e1-tobor"}
+    browser.visit(driver, site["server"].url + "/console/#/library/parcel/assets")
+    driver.execute_script(  # typed as the page shows it: the same filter
+        """const f = document.getElementById("agent-filter"); f.value = arguments[0];
+        f.dispatchEvent(new Event("change"));""",
+        "\\u202e1-tobor",
+    )
+    browser.wait_for(driver, lambda d: "agent=%E2%80%AE1-tobor" in d.current_url, what="the filter in the URL")
+    # in an attribute: every shown attribute escapes them (a title, a download's file name); a link's target not
+    shown = driver.execute_async_script(
+        """
+        const done = arguments[arguments.length - 1];
+        import(new URL("ui.js", document.baseURI).href).then(({ h }) => {
+          const title = h("span", { title: "\u202e1-tobor" }).getAttribute("title");
+          const file = h("a", { download: "lib\u202egpj.exe" }).getAttribute("download");
+          const link = h("a", { href: "#/x\u202e" }).getAttribute("href");
+          const option = h("option", { value: "\u202ename" }).value;
+          done([title, file, link, option]);
+        });
+        """
+    )
+    assert shown == ["\\u202e1-tobor", "lib\\u202egpj.exe", "#/x\u202e", "\u202ename"], shown
     assert console_problems(driver) == []
     script = (Path(__file__).parents[2] / "server" / "console" / "ui.js").read_text()
     assert f"const BIDI = /[{BIDI_RANGES}]/g;" in script  # the console escapes what the server refuses
