@@ -75,7 +75,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         counts = app.state.service.bridge_counts
         counts.start()
-        retention = Retention.of_days(settings.event_retention_days, settings.bridge_count_retention_days)
+        retention = Retention.of_days(
+            settings.event_retention_days,
+            settings.bridge_count_retention_days,
+            settings.bridge_count_hourly_after_days,
+            settings.bridge_count_daily_after_days,
+        )
         sweeper = Sweeper(db, retention, settings.retention_sweep_seconds)
         sweeper.start()
         warm_up()  # the compiled bridge loops, loaded before the first request rather than in it
@@ -100,6 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         idempotency_ttl=settings.idempotency_ttl_seconds,
         submit_rate_per_minute=settings.submit_rate_per_minute,
         snapshot_retention=settings.snapshot_retention,
+        snapshot_budget=settings.snapshot_budget_bytes,
         bridge_freshness=settings.bridge_freshness_seconds,
     )
     app.state.metrics = Metrics()

@@ -72,7 +72,7 @@ def documented(*statuses: int) -> dict[int | str, dict[str, Any]]:
         401: "missing or unknown API key",
         403: "the key's role or scope does not allow this",
         404: "no such library, asset or key",
-        409: "the name is taken, or this file was already imported (?force=true to import it again)",
+        409: "the name is taken, this file was already imported (?force=true imports it again), or a snapshot would not fit the budget",
         413: "request body over the limit",
         422: "a field is malformed, does not fit the library, or fails one of its admission checks (the location names it)",
         429: "this key made more submissions than the library allows per minute; retry after Retry-After seconds",

@@ -1,6 +1,12 @@
 """Retention of the two tables that grow with use: the audit trail (events, a row per submission)
 and the bridge counts (a row per library and minute with bridges).
 
+Bridge counts are also rolled up as they age: past `hourly_after` a library's minutes become one
+row per hour, past `daily_after` one per day, each the sum of what it replaces (the console's
+totals stay right; only their resolution goes). A busy library then holds about 2 days x 1,440 +
+28 x 24 + 60 rows under the defaults, not 90 x 1,440. Rows are rolled up a day at a time, under a
+lock (PostgreSQL: an advisory lock), so workers sweeping at once never count a bucket twice.
+
 Each worker sweeps every `retention_sweep_seconds` (an hour by default) in a daemon thread that the app's lifespan starts and stops.
 Rows older than their table's retention are deleted in batches, one short transaction each, so a
 sweep never holds many locks for long, even the first one after a retention was set on a year of
@@ -12,10 +18,12 @@ key's contributions and the audit read, and they show only what is kept).
 from __future__ import annotations
 
 import logging
+from collections import defaultdict
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, extract, func, select, text
+from sqlalchemy.orm import Session
 
 from .db import Database
 from .models import BridgeCountRow, EventRow, utcnow
@@ -29,18 +37,19 @@ COUNT_SPAN = timedelta(days=1)  # bridge counts deleted per transaction: at most
 
 @dataclass(frozen=True)
 class Retention:
-    """How long each table keeps its rows (None: for ever)."""
+    """How long each table keeps its rows (None: for ever), and when bridge counts are rolled up to
+    hours and to days (None: never)."""
 
     events: timedelta | None = None
     bridge_counts: timedelta | None = None
+    hourly_after: timedelta | None = None
+    daily_after: timedelta | None = None
 
     @classmethod
-    def of_days(cls, events: float, bridge_counts: float) -> Retention:
-        """From the settings' days, where 0 means for ever."""
-        return cls(
-            timedelta(days=events) if events > 0 else None,
-            timedelta(days=bridge_counts) if bridge_counts > 0 else None,
-        )
+    def of_days(cls, events: float, bridge_counts: float, hourly_after: float = 0, daily_after: float = 0) -> Retention:
+        """From the settings' days, where 0 means for ever (or never)."""
+        days = [timedelta(days=d) if d > 0 else None for d in (events, bridge_counts, hourly_after, daily_after)]
+        return cls(*days)
 
 
 def sweep(db: Database, retention: Retention, now: datetime | None = None, batch: int = BATCH) -> dict[str, int]:
@@ -52,7 +61,61 @@ def sweep(db: Database, retention: Retention, now: datetime | None = None, batch
         deleted["events"] = _sweep_events(db, now - retention.events, batch)
     if retention.bridge_counts is not None:
         deleted["bridge_counts"] = _sweep_bridge_counts(db, now - retention.bridge_counts)
+    if retention.hourly_after is not None:
+        deleted["bridge_counts"] += roll_up(db, _floor(now - retention.hourly_after, HOUR), HOUR)
+    if retention.daily_after is not None:
+        deleted["bridge_counts"] += roll_up(db, _floor(now - retention.daily_after, DAY), DAY)
     return deleted
+
+
+HOUR, DAY = timedelta(hours=1), timedelta(days=1)
+_ROLL_UP_LOCK = 0x61627263  # "abrc"
+
+
+def _floor(moment: datetime, unit: timedelta) -> datetime:
+    epoch = datetime(1970, 1, 1, tzinfo=moment.tzinfo or UTC)
+    return epoch + (moment - epoch) // unit * unit
+
+
+def roll_up(db: Database, before: datetime, unit: timedelta) -> int:
+    """Sum the bridge counts older than `before` (a multiple of `unit`) into one row per library and
+    unit, a day of rows per transaction; returns how many rows fewer there are."""
+    removed = 0
+    while True:
+        with db.write() as session:
+            if session.get_bind().dialect.name == "postgresql":
+                session.execute(text("select pg_advisory_xact_lock(:k)"), {"k": _ROLL_UP_LOCK})
+                session.execute(text("set local time zone 'UTC'"))  # extract() reads hours in UTC
+            start = _oldest_unrolled(session, before, unit)
+            if start is None:
+                return removed
+            upto = min(_floor(start, DAY) + DAY, before)
+            rows = session.execute(
+                select(BridgeCountRow.library, BridgeCountRow.minute, BridgeCountRow.bridges).where(
+                    BridgeCountRow.minute >= _floor(start, DAY), BridgeCountRow.minute < upto
+                )
+            ).all()
+            sums: dict[tuple[str, datetime], int] = defaultdict(int)
+            for library, minute, bridges in rows:
+                sums[(library, _floor(_aware(minute), unit))] += int(bridges)
+            session.execute(
+                delete(BridgeCountRow).where(BridgeCountRow.minute >= _floor(start, DAY), BridgeCountRow.minute < upto)
+            )
+            session.add_all(BridgeCountRow(library=lib, minute=at, bridges=n) for (lib, at), n in sums.items())
+        removed += len(rows) - len(sums)
+
+
+def _oldest_unrolled(session: Session, before: datetime, unit: timedelta) -> datetime | None:
+    """The oldest bridge count before `before` that is not at the start of its hour (or day)."""
+    off = extract("minute", BridgeCountRow.minute) != 0
+    if unit == DAY:
+        off = off | (extract("hour", BridgeCountRow.minute) != 0)
+    found = session.scalar(select(func.min(BridgeCountRow.minute)).where(BridgeCountRow.minute < before, off))
+    return None if found is None else _aware(found)
+
+
+def _aware(moment: datetime) -> datetime:
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def _sweep_events(db: Database, before: datetime, batch: int) -> int:

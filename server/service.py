@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import threading
 import time
@@ -344,6 +345,9 @@ def _asset_row(
     return added
 
 
+log = logging.getLogger("assetbridge.server")
+
+
 def snapshot_out(snap: SnapshotRow, library: str) -> SnapshotOut:
     return SnapshotOut(
         id=snap.id,
@@ -439,11 +443,13 @@ class LibraryService:
         idempotency_ttl: float = 86_400.0,
         submit_rate_per_minute: int = 600,
         snapshot_retention: int = 10,
+        snapshot_budget: int = 0,
         bridge_freshness: float = 0.0,
     ) -> None:
         self.db = db
         self.bridge_freshness = bridge_freshness
         self.snapshot_retention = snapshot_retention
+        self.snapshot_budget = snapshot_budget
         self.submit_rate_per_minute = submit_rate_per_minute
         # (library, key) -> when its window frees: a key refused once is refused again without a
         # database round trip until then (per process; the window itself is counted in the database)
@@ -1298,6 +1304,9 @@ class LibraryService:
             version=row.version,
             submissions=row.submissions,
         )
+        data = LibraryFile.from_library(library, {"library": row.name, "version": row.version}).encode()
+        if not self._make_room(session, row, len(data), reason):
+            return None
         snap = SnapshotRow(
             id=f"snp_{uuid.uuid4().hex[:20]}",
             library_id=row.id,
@@ -1314,7 +1323,7 @@ class LibraryService:
                 "admission": row.admission,
             },
             contributors={r.id: [r.contributor, r.mixed] for r in rows},
-            data=LibraryFile.from_library(library, {"library": row.name, "version": row.version}).encode(),
+            data=data,
             created_at=utcnow(),
         )
         session.add(snap)
@@ -1332,6 +1341,39 @@ class LibraryService:
             session, row.name, "snapshot_taken", actor.key_id, snapshot=snap.id, reason=reason, version=row.version
         )
         return snap
+
+    def _make_room(self, session: Session, row: LibraryRow, size: int, reason: str) -> bool:
+        """Whether a snapshot of `size` bytes fits the library's snapshot budget, deleting its oldest
+        automatic snapshots as far as that makes it fit. One that cannot fit: a manual snapshot is
+        refused (409, nothing deleted); an automatic one is not taken (False; logged)."""
+        if not self.snapshot_budget:
+            return True
+        kept = session.execute(
+            select(SnapshotRow.id, SnapshotRow.reason, func.length(SnapshotRow.data))
+            .where(SnapshotRow.library_id == row.id)
+            .order_by(SnapshotRow.created_at, SnapshotRow.id)
+        ).all()
+        used = sum(int(n) for _, _, n in kept)
+        freed, dropped = 0, []
+        for snapshot_id, kind, n in kept:
+            if used - freed + size <= self.snapshot_budget:
+                break
+            if kind != "manual":
+                freed += int(n)
+                dropped.append(snapshot_id)
+        if used - freed + size > self.snapshot_budget:
+            message = (
+                f"a snapshot of library {row.name!r} takes {size} bytes, and its manual snapshots already take "
+                f"{used - sum(int(n) for _, k, n in kept if k != 'manual')} of its {self.snapshot_budget} "
+                "(ASSETBRIDGE_SNAPSHOT_BUDGET_BYTES); delete some first"
+            )
+            if reason == "manual":
+                raise Conflict(message)
+            log.warning("no %s snapshot taken: %s", reason, message)
+            return False
+        if dropped:
+            session.execute(delete(SnapshotRow).where(SnapshotRow.id.in_(dropped)))
+        return True
 
     def create_snapshot(self, name: str, actor: Principal) -> SnapshotOut:
         with self.db.write() as session:

@@ -172,8 +172,24 @@ class Settings(BaseSettings):
         description="the console's bridge counts (a row per library and minute) older than this many days are "
         "deleted (see retention_sweep_seconds); 0: kept for ever",
     )
+    bridge_count_hourly_after_days: float = Field(
+        2,
+        ge=0,
+        description="the console's bridge counts older than this many days are kept per hour, not per minute "
+        "(summed: every total stays right; 0: never)",
+    )
+    bridge_count_daily_after_days: float = Field(
+        30, ge=0, description="and older than this many days, per day (0: never)"
+    )
     retention_sweep_seconds: float = Field(
         3600.0, ge=1, description="how often each worker deletes the events and bridge counts past their retention"
+    )
+    snapshot_budget_bytes: int = Field(
+        256 << 20,
+        ge=0,
+        description="bytes of snapshots kept per library: the oldest automatic ones are deleted to make room, and "
+        "a manual snapshot that would not fit is refused (409); an automatic one that would not fit is not taken "
+        "(logged); 0: no budget",
     )
     snapshot_retention: int = Field(
         10,
