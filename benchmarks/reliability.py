@@ -47,6 +47,14 @@ SUITES = [
     ("tests/server/test_poisoning.py", "rate limits, admission checks, a key's contributions, a flooding key"),
     ("tests/server/test_snapshots.py", "restores bit for bit, atomic under concurrent writers"),
     ("tests/server/test_security.py", "names, logs, constant-time keys, pickle, body limits"),
+    (
+        "tests/server/test_compatibility.py",
+        "the previous release's client and CLI on this server; this client, CLI and console on a newer one",
+    ),
+    ("tests/server/test_upgrades.py", "a rolling upgrade from the previous release; every migration down and up"),
+    ("tests/server/test_retention.py", "events and bridge counts past their retention, in batches"),
+    ("tests/server/test_growth.py", "a simulated year: every table bounded, the console's totals right"),
+    ("tests/server/test_backup.py", "pg_dump of a serving deployment, restored into a working copy"),
     ("tests/core/test_numerical_robustness.py", "identical assets, u = 0, lambda = 0, 1e-8 / 1e8 scaling"),
     ("tests/core/test_bridge.py", "the solver against quadprog and enumeration (hypothesis)"),
 ]
@@ -106,7 +114,7 @@ def render(data: dict) -> str:
     for file, what in SUITES:
         row = per_file.get(file, {"cases": 0, "failed": 0, "skipped": 0, "seconds": 0.0})
         lines.append(f"| `{file}` | {what} | {row['cases']} | {row['seconds']:.0f} | {held(row)} |")
-    lines += ["", *fuzz_lines(fig), *fault_lines(fig), *flap_lines(fig), *load_lines(fig)]
+    lines += ["", *fuzz_lines(fig), *fault_lines(fig), *flap_lines(fig), *load_lines(fig), *growth_lines(fig)]
     lines += ["", f"![load and memory over the run]({PLOT.relative_to(ROOT)})", ""]
     return "\n".join(lines) + "\n"
 
@@ -147,7 +155,27 @@ def fault_lines(fig: dict) -> list[str]:
                 f"{f['recovered_s'] * 1000:.0f} ms after the database was back, no server restart; "
                 f"acknowledged {f['acknowledged']} == submissions {f['submissions']}."
             )
+    hung = fig.get("hung_database")
+    if hung:
+        answered = ", ".join(f"{path} {s} s" for path, s in hung["answered_s"].items())
+        out.append(
+            f"- PostgreSQL paused (SIGSTOP) under a {hung['deadline_s']:.0f} s request deadline: answered 503 in "
+            f"{answered}; /healthz in at most {hung['healthz_s_max']} s; service back after SIGCONT."
+        )
     return [*out, ""]
+
+
+def growth_lines(fig: dict) -> list[str]:
+    out = []
+    for kind in ("sqlite", "postgresql"):
+        f = fig.get(f"simulated_year_{kind}")
+        if f:
+            out.append(
+                f"- A simulated year of one busy library, {kind}: bridge counts at most {f['bridge_count_rows_most']} "
+                f"rows of {f['bridge_count_rows_written']} written; events at most {f['event_rows_most']} of "
+                f"{f['event_rows_written']}; the console's daily totals right every month."
+            )
+    return ["", "### Growth", "", *out, ""] if out else []
 
 
 def flap_lines(fig: dict) -> list[str]:
