@@ -172,9 +172,22 @@ class LibraryCreate(Strict):
         return LibrarySpec.from_mapping(self)
 
 
+def _present_and_not_null(schema: dict[str, Any]) -> None:
+    """The PATCH body's schema as the server checks it: at least one field, none of them null (the
+    model's None only means "not given"), so generated clients and fuzzers send what is accepted."""
+    schema["minProperties"] = 1
+    for field in schema.get("properties", {}).values():
+        choices = field.pop("anyOf", None)
+        if choices is not None:
+            field.update(next(c for c in choices if c.get("type") != "null"))
+        field.pop("default", None)
+
+
 class LibraryUpdate(Strict):
     """PATCH body: any of the mutable settings. Lowering k_max merges nearest pairs; admission
     replaces the whole set of checks (give every check you want on)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_present_and_not_null)
 
     k_max: KMax | None = None
     lam: Lam | None = None
