@@ -104,7 +104,8 @@ def render(data: dict) -> str:
         "## Figures of the last full run" if meta["full"] else "## Figures of a reduced run (not the full counts)",
         "",
         f"`{COMMAND}{'' if meta['full'] else ' --reduced'}` "
-        f"({'full counts' if meta['full'] else 'REDUCED counts, as in CI'}) on {meta['finished']} ({meta['machine']}): "
+        f"({'full counts' if meta['full'] else 'REDUCED counts, as in CI'}) on {meta['finished']} ({meta['machine']}), "
+        f"commit {meta.get('commit', 'not recorded')}: "
         f"{sum(r['cases'] for r in per_file.values())} test cases in {data['wall_s'] / 60:.1f} min, "
         f"{sum(r['failed'] for r in per_file.values())} failed.",
         "",

@@ -48,6 +48,19 @@ def figures():
     return record
 
 
+def _commit() -> str:
+    """The commit the figures were measured at (with "+changes" when the tree differs from it)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(
+        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+    )
+    return (head.stdout.strip() or "unknown") + ("+changes" if dirty.stdout.strip() else "")
+
+
 def pytest_sessionfinish(session, exitstatus):
     out = os.environ.get("ASSETBRIDGE_FIGURES_OUT")
     if out and _FIGURES:
@@ -55,5 +68,6 @@ def pytest_sessionfinish(session, exitstatus):
 
         meta = {"full": FULL, "exit_status": int(exitstatus), "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
         meta["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+        meta["commit"] = _commit()
         with open(out, "w") as f:
             json.dump({"meta": meta, "figures": _FIGURES}, f, indent=1, sort_keys=True)
