@@ -33,7 +33,7 @@ import pytest  # noqa: E402
 from tests.support.fixtures import admin, lib_name, library, rng, server  # noqa: E402,F401  (fixtures)
 from tests.support.previous import previous_release  # noqa: E402,F401  (fixture)
 from tests.support.private_postgres import private_postgres  # noqa: E402,F401  (fixture)
-from tests.support.stores import database_url, postgres_url  # noqa: E402,F401  (fixtures)
+from tests.support.stores import database_url, db, postgres_url  # noqa: E402,F401  (fixtures)
 
 _FIGURES: dict[str, dict] = {}
 

@@ -1,12 +1,13 @@
 """The code base stays lint-clean and formatted (ruff, configured in pyproject.toml)."""
 
-import importlib.util
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from tests.support.typecheck import mypy
 
 ROOT = Path(__file__).resolve().parents[1]
 # the packages that install under the assetbridge namespace (migrations: Alembic's scripts, imported by the
@@ -36,25 +37,6 @@ def test_types_check_strictly(tmp_path):
     """mypy, strict (pyproject.toml [tool.mypy]), on every package: the layers users import and the
     benchmarks (digitnav, babyai). The packages live at the top of the repository and install under
     the assetbridge namespace; a tree of links lays them out that way for mypy."""
-    if importlib.util.find_spec("mypy") is None:
-        pytest.skip("mypy is not installed (it comes with the [dev] extra)")
-    tree = tmp_path / "assetbridge"
-    tree.mkdir()
-    for layer in PACKAGES:
-        (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mypy",
-            "--config-file",
-            str(ROOT / "pyproject.toml"),
-            "--cache-dir",
-            str(ROOT / ".mypy_cache"),
-        ]
-        + [arg for package in PACKAGES if package != "migrations" for arg in ("-p", f"assetbridge.{package}")],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-    )
+    targets = [arg for package in PACKAGES if package != "migrations" for arg in ("-p", f"assetbridge.{package}")]
+    out = mypy(tmp_path, PACKAGES, *targets)
     assert out.returncode == 0, out.stdout + out.stderr

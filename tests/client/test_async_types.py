@@ -6,13 +6,10 @@ keeps the two in step, the second runs mypy, strict, on code a user would write.
 from __future__ import annotations
 
 import ast
-import importlib.util
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
-import pytest
+from tests.support.typecheck import mypy
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -36,12 +33,6 @@ def test_the_async_signatures_are_the_sync_ones():
 
 
 def test_mypy_sees_coroutines_where_the_async_client_returns_them(tmp_path):
-    if importlib.util.find_spec("mypy") is None:
-        pytest.skip("mypy is not installed (it comes with the [dev] extra)")
-    tree = tmp_path / "assetbridge"
-    tree.mkdir()
-    for layer in ("core", "schemas", "client"):
-        (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
     user = textwrap.dedent(
         """
             from assetbridge.client import AssetBridgeClient, AsyncAssetBridgeClient
@@ -62,20 +53,6 @@ def test_mypy_sees_coroutines_where_the_async_client_returns_them(tmp_path):
     )
     (tmp_path / "user.py").write_text(user)
     line = user.splitlines().index("async def forgot_to_await(client: AsyncAssetBridgeClient) -> LibraryOut:") + 2
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mypy",
-            "--config-file",
-            str(ROOT / "pyproject.toml"),
-            "--cache-dir",
-            str(ROOT / ".mypy_cache"),
-            "user.py",
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-    )
+    out = mypy(tmp_path, ("core", "schemas", "client"), "user.py")
     errors = [line for line in out.stdout.splitlines() if ": error:" in line]
     assert len(errors) == 1 and f"user.py:{line}:" in errors[0] and "Coroutine" in errors[0], out.stdout + out.stderr

@@ -13,24 +13,14 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from assetbridge.server.db import open_database
 from assetbridge.server.insight import activity
 from assetbridge.server.models import BridgeCountRow, EventRow
 from assetbridge.server.retention import DAY, HOUR, Retention, sweep
-from assetbridge.server.schema_version import ensure_schema
 from assetbridge.server.settings import Settings
 from tests.support.bodies import asset_body, make_library
 from tests.support.live import ADMIN_KEY, LiveServer
 
 NOW = datetime(2026, 12, 17, 12, 0, tzinfo=UTC)
-
-
-@pytest.fixture
-def db(database_url):
-    database = open_database(Settings(database_url=database_url))
-    ensure_schema(database.write_engine, database_url)
-    yield database
-    database.dispose()
 
 
 def _floor(moment: datetime, unit: timedelta) -> datetime:

@@ -58,6 +58,19 @@ def database_url(request, tmp_path) -> str:
     return make_database_url(request.param, tmp_path, request)
 
 
+@pytest.fixture
+def db(database_url):
+    """An opened server Database (assetbridge.server.db) at the current schema, on each kind."""
+    from assetbridge.server.db import open_database
+    from assetbridge.server.schema_version import ensure_schema
+    from assetbridge.server.settings import Settings
+
+    database = open_database(Settings(database_url=database_url))
+    ensure_schema(database.write_engine, database_url)
+    yield database
+    database.dispose()
+
+
 def _drop_schema(engine, schema: str) -> None:
     import sqlalchemy
 
