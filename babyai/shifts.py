@@ -73,7 +73,10 @@ def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
         pad[axis] = (r, r)
         p = np.pad(x, pad, mode="edge")
         n = x.shape[axis]
-        x = sum(w * np.take(p, np.arange(i, i + n), axis=axis) for i, w in enumerate(k))
+        terms = [w * np.take(p, np.arange(i, i + n), axis=axis) for i, w in enumerate(k)]
+        x = terms[0]
+        for term in terms[1:]:  # the order sum() added them in, so the pixels stay bit for bit
+            x = x + term
     return x
 
 

@@ -31,7 +31,10 @@ COMMAND = "./dev bench reliability"
 
 # (file, what it tries): the order of the table in RELIABILITY.md
 SUITES = [
-    ("tests/server/test_fuzz_api.py", "schemathesis over every route, admin key, SQLite and PostgreSQL"),
+    (
+        "tests/server/test_fuzz_api.py",
+        "schemathesis over every route, scoped agent and admin keys, SQLite and PostgreSQL",
+    ),
     ("tests/schemas/test_library_file_fuzz.py", "library files: truncated, flipped, lying headers, duplicates"),
     ("tests/schemas/test_wire.py", "tensor decoder (hypothesis) and the wire schemas"),
     ("tests/server/test_api_sharing.py", "export/import round trips; mutated exports through the live import route"),

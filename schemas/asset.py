@@ -25,9 +25,25 @@ from pydantic import (
 
 from assetbridge.core import Asset, LibrarySpec, stack_stats
 
+from . import examples
 from .errors import SpecMismatch
-from .library import NoControl, Open, Page, Strict
-from .tensor import Matrix, Vector
+from .library import NoControl, Open, Page, Strict, strict_with_example
+from .tensor import InputMatrix, InputScale, InputVector, Matrix, Vector
+
+# Where a tensor's shape is the target library's, the OpenAPI document says which of the library's
+# fields (GET /v1/libraries/{name}) give each axis, as this extension on the field: JSON Schema cannot
+# state a length that another resource fixes, so the description says it in words and this in data
+# (docs/compatibility.md, "What the document states").
+SHAPE_OF = "x-assetbridge-shape"
+
+
+def _shaped(*axes: str, what: str) -> Any:
+    shape = ", ".join(axes) + ("," if len(axes) == 1 else "")
+    return Field(
+        description=f"{what}: shape ({shape}), the target library's {' and '.join(axes)}",
+        json_schema_extra={SHAPE_OF: list(axes)},
+    )
+
 
 Uncertainty = Annotated[
     float, Field(ge=0, allow_inf_nan=False, description="entropy of the action distribution with the prompt")
@@ -58,8 +74,10 @@ def check_width(vector: Vector, dim: int, loc: tuple[str | int, ...]) -> None:
 class Moments(Strict):
     """Statistics of one layer: mean and std over the candidate tokens, each (C,)."""
 
-    mean: Vector
-    std: Vector
+    model_config = strict_with_example(examples.MOMENTS)
+
+    mean: InputVector = _shaped("dim", what="per-channel mean")
+    std: InputScale = _shaped("dim", what="per-channel standard deviation, >= 0")
 
     @field_validator("std")
     @classmethod
@@ -80,7 +98,9 @@ class Moments(Strict):
 class AssetSubmission(Moments):
     """A new asset (P*, Gamma*, u*): prompt (L, C), mean and std (C,), u >= 0."""
 
-    prompt: Matrix
+    model_config = strict_with_example(examples.ASSET)
+
+    prompt: InputMatrix = _shaped("prompt_len", "dim", what="the soft prompt")
     uncertainty: Uncertainty
     agent_id: AgentId | None = None
 
@@ -97,6 +117,8 @@ class AssetSubmission(Moments):
 
 class SourceStats(Strict):
     """Source statistics Gamma_S^(l), l = 1..M, of the policy's watched layers."""
+
+    model_config = strict_with_example(examples.SOURCE_STATS)
 
     layers: Annotated[list[Moments], Field(min_length=1, max_length=64)]
 

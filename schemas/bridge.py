@@ -8,8 +8,9 @@ from pydantic import BaseModel, Field
 
 from assetbridge.core import Bridge, BridgeMethod, LibrarySpec, ServedBy, WeightsShown, split_stats, stack_stats
 
+from . import examples
 from .asset import Moments, check_width
-from .library import Strict
+from .library import Strict, strict_with_example
 from .tensor import Encoding, Matrix, Vector
 
 _WEIGHTS = (
@@ -21,6 +22,8 @@ _WEIGHTS = (
 
 class BridgeRequest(Moments):
     """The target statistics Gamma_t (mean, std: (C,)) of the last fusion layer, without prompt."""
+
+    model_config = strict_with_example(examples.BRIDGE)
 
     method: BridgeMethod = "exact"
     encoding: Encoding | None = Field(
@@ -94,6 +97,8 @@ MAX_BATCH = 64  # targets in one batch bridge
 class BridgeBatchRequest(Strict):
     """Several targets bridged on one library version in one request (a gateway serving several
     robots, or an agent bridging several windows): each target is [mean; std] of its own."""
+
+    model_config = strict_with_example(examples.BRIDGES)
 
     targets: list[Moments] = Field(min_length=1, max_length=MAX_BATCH)
     method: BridgeMethod = "exact"

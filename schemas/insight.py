@@ -11,6 +11,8 @@ from .library import EventOut
 
 MAP_DISTANCES_MAX_K = 1024  # the K x K W2 matrix is sent only up to this size (4 MiB of JSON at most)
 MAX_BUCKETS = 500
+# The bound on `since` as the OpenAPI document states it (JSON Schema cannot: it counts from now).
+MAX_BUCKETS_EXTENSION = "x-assetbridge-max-buckets"
 
 
 class MapPoint(BaseModel):

@@ -7,12 +7,15 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field
 
-from .library import LibraryRef, Open, Strict
+from . import examples
+from .library import LibraryRef, Open, Strict, strict_with_example
 
 Role = Literal["admin", "agent"]
 
 
 class KeyCreate(Strict):
+    model_config = strict_with_example(examples.KEY_CREATE)
+
     role: Role
     libraries: Annotated[list[LibraryRef], Field(max_length=256)] | None = Field(
         default=None, description="scope: the libraries this key may touch; null means all"

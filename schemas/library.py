@@ -20,10 +20,16 @@ from pydantic_core import core_schema
 
 from assetbridge.core import LibrarySpec, MergeRule
 
+from . import examples
+
 # A name is a URL path segment and a download's file name: it starts with a letter or digit,
 # so ".", "..", ".hidden" and "-flag" are refused along with slashes, quotes and spaces.
 LIBRARY_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
-LibraryName = Annotated[str, StringConstraints(pattern=LIBRARY_NAME_PATTERN, min_length=1, max_length=64)]
+LibraryName = Annotated[
+    str,
+    StringConstraints(pattern=LIBRARY_NAME_PATTERN, min_length=1, max_length=64),
+    Field(examples=[examples.EXAMPLE_LIBRARY]),
+]
 # A body field that names a library. The server checks the caller's scope on every one of them
 # (server/auth.py libraries_named), so a new field of this type is authorised without a new line.
 NAMES_LIBRARY = "x-names-library"
@@ -121,6 +127,11 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def strict_with_example(example: dict[str, Any]) -> ConfigDict:
+    """A Strict model's config with one example request (schemas/examples.py) in the OpenAPI document."""
+    return ConfigDict(extra="forbid", json_schema_extra={"examples": [example]})
+
+
 # An enumerated value in an answer: one this version knows, or any other string a newer server
 # sends, kept as it came (docs/compatibility.md). Requests keep the closed Literal.
 Known = TypeVar("Known")
@@ -156,6 +167,8 @@ class Admission(Strict):
 
 
 class LibraryCreate(Strict):
+    model_config = strict_with_example(examples.LIBRARY_CREATE)
+
     name: LibraryRef
     feature_space: FeatureSpace = Field(
         description="model name + checkpoint hash; assets of another feature space are refused"
@@ -176,6 +189,7 @@ def _present_and_not_null(schema: dict[str, Any]) -> None:
     """The PATCH body's schema as the server checks it: at least one field, none of them null (the
     model's None only means "not given"), so generated clients and fuzzers send what is accepted."""
     schema["minProperties"] = 1
+    schema["examples"] = [examples.LIBRARY_UPDATE]
     for field in schema.get("properties", {}).values():
         choices = field.pop("anyOf", None)
         if choices is not None:
@@ -275,8 +289,18 @@ class SnapshotOut(BaseModel):
     created_at: datetime
 
 
+# On a field of library names: each must be a library that shares the path library's feature space, dim and
+# prompt_len, and is not that library (JSON Schema cannot compare a value with another resource's fields).
+SAME_SPEC = "x-assetbridge-same-spec-as-path"
+
+
 class MergeRequest(Strict):
-    sources: Annotated[list[LibraryRef], Field(min_length=1, max_length=64)]
+    model_config = strict_with_example(examples.MERGE)
+
+    sources: Annotated[list[LibraryRef], Field(min_length=1, max_length=64)] = Field(
+        description="libraries of the same feature space, dim and prompt_len as this one, not this one itself",
+        json_schema_extra={SAME_SPEC: True},
+    )
 
 
 class MergeResult(BaseModel):

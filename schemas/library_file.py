@@ -28,6 +28,7 @@ from safetensors.numpy import save as st_save
 from assetbridge.core import Library, LibrarySpec
 
 from .library import ID_PATTERN, NUL
+from .tensor import MAX_VALUE
 
 FORMAT = "assetbridge.library/1"
 TENSOR_DTYPES = {
@@ -212,6 +213,8 @@ class LibraryFile:
             array = getattr(self, name)
             if array is not None and not np.all(np.isfinite(array)):
                 raise LibraryFileError(f"tensor {name!r} holds NaN or Inf")
+            if name != "uncertainty" and array is not None and array.size and np.max(np.abs(array)) > MAX_VALUE:
+                raise LibraryFileError(f"tensor {name!r} holds a value of magnitude above {MAX_VALUE:g}")
         if k and np.any(self.stats[:, spec.dim :] < 0):
             raise LibraryFileError("stats hold a negative std")
         if np.any(self.uncertainty < 0) or np.any(self.counts < 1):

@@ -27,12 +27,24 @@ WIRE_DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4"), "float64": np.dt
 # One tensor may not hold more numbers than this; the request body limit is the
 # first line of defence, this keeps a shape lie from allocating.
 MAX_ELEMENTS = 1 << 24
+# The largest finite float32: a number beyond it decodes to Inf and is refused, so the document says so.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Every number a request's statistics or prompt carries lies within +-MAX_VALUE. Finite is not enough:
+# a squared W2 distance sums (2 x 1e6)^2 over up to 2C = 32,768 channels, and a Gram entry's products
+# over K = 4,096 assets, both far inside float32's range at this bound, but a library holding 3e38
+# overflows to Inf on its first distance (the asset map's eigensolver then fails). Features and
+# prompts of real policies are within +-1e3.
+MAX_VALUE = 1e6
+# Standard base64 with its padding, as pybase64.b64decode(validate=True) takes it.
+B64_PATTERN = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 
 
 class Tensor:
     """A float32 array plus the encoding it travels in. Subclasses fix the rank."""
 
     ndim: ClassVar[int | None] = None
+    limit: ClassVar[float] = FLOAT32_MAX  # |value| <= limit (answers: any finite float32)
+    minimum: ClassVar[float | None] = None  # a lower bound above -limit (NonNegative: 0)
     __slots__ = ("array", "encoding")
 
     def __init__(self, array: Any, encoding: Encoding = "b64") -> None:
@@ -71,6 +83,8 @@ class Tensor:
             raise ValueError(f"expected a {cls.ndim}-D tensor, got shape {list(array.shape)}")
         if not np.all(np.isfinite(array)):
             raise ValueError("tensor holds NaN or Inf (or a value outside float32 range)")
+        if cls.limit < FLOAT32_MAX and array.size and float(np.max(np.abs(array))) > cls.limit:
+            raise ValueError(f"tensor holds a value of magnitude above {cls.limit:g} (the largest a request may send)")
         return cls(array, encoding)
 
     def encode(self, encoding: Encoding | None = None) -> Any:
@@ -100,7 +114,8 @@ class Tensor:
     def __get_pydantic_json_schema__(
         cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler
     ) -> JsonSchemaValue:
-        nested: dict[str, Any] = {"type": "number"}
+        low = -cls.limit if cls.minimum is None else cls.minimum
+        nested: dict[str, Any] = {"type": "number", "minimum": low, "maximum": cls.limit}
         for _ in range(cls.ndim or 1):
             nested = {"type": "array", "items": nested}
         return {
@@ -122,7 +137,10 @@ class B64Tensor(BaseModel):
 
     dtype: Literal["float32", "float64"]
     shape: list[Annotated[int, Field(ge=0)]]
-    b64: str = Field(description="little-endian raw bytes, base64")
+    b64: str = Field(
+        pattern=B64_PATTERN,
+        description="little-endian raw bytes, base64 with padding: exactly prod(shape) x the dtype's size bytes",
+    )
 
 
 class Vector(Tensor):
@@ -135,6 +153,27 @@ class Matrix(Tensor):
     """A 2-D tensor, e.g. a prompt: (L, C)."""
 
     ndim = 2
+
+
+# The tensors a request sends: within +-MAX_VALUE, which the OpenAPI document states as each number's
+# minimum and maximum. Answers keep Vector and Matrix, so a client reads whatever an older server stored.
+class InputVector(Vector):
+    """A 1-D tensor a request sends, e.g. a mean: (C,), every value within +-MAX_VALUE."""
+
+    limit = MAX_VALUE
+
+
+class InputScale(InputVector):
+    """A 1-D tensor of values >= 0 a request sends, e.g. a std: (C,). The model that holds it checks the
+    sign (its message names the field); this class says so in the OpenAPI document."""
+
+    minimum = 0.0
+
+
+class InputMatrix(Matrix):
+    """A 2-D tensor a request sends, e.g. a prompt: (L, C), every value within +-MAX_VALUE."""
+
+    limit = MAX_VALUE
 
 
 def _decode_list(value: list[Any] | tuple[Any, ...]) -> np.ndarray:

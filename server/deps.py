@@ -9,7 +9,7 @@ from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import Encoding
 
-from .auth import Principal
+from .auth import Action, Principal
 from .metrics import Metrics
 from .service import LibraryService
 from .settings import Settings
@@ -46,6 +46,23 @@ ServiceDep = Annotated[LibraryService, Depends(get_service)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 CurrentKey = Annotated[Principal, Depends(current_key)]
+
+
+def _may(action: Action) -> object:
+    async def check(request: Request, key: CurrentKey) -> Principal:
+        key.require(action, request.path_params.get("name"))
+        return key
+
+    return Depends(check)
+
+
+# The key of a request with a body, already allowed `action` on the path's library (or at all, where the
+# path names none): a key that may not make the request is answered 403 before its body is validated,
+# so a refusal says nothing about a body it could not send anyway. The route still authorises every
+# library the body names (Principal.authorize).
+AdminKey = Annotated[Principal, _may("admin")]
+SubmitKey = Annotated[Principal, _may("submit")]
+BridgeKey = Annotated[Principal, _may("bridge")]
 Cursor = Annotated[str | None, Query(max_length=512, description="next_cursor of the previous page")]
 Limit = Annotated[int, Query(ge=1, le=500, description="page size")]
 EncodingQuery = Annotated[Encoding, Query(description="tensor encoding of the answer")]
@@ -55,6 +72,7 @@ IdempotencyKey = Annotated[
         alias="Idempotency-Key",
         min_length=1,
         max_length=256,
-        description="replays with the same key and body return the first answer and apply nothing again",
+        description="replays with the same key and body return the first answer and apply nothing again; the same "
+        "key with another body is a 422 (make one key per request)",
     ),
 ]

@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 
 from assetbridge.schemas import ID_PATTERN, AssetOut, AssetPage, AssetSubmission, LibraryName, SubmitResponse
 
-from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, MetricsDep, ServiceDep
+from ..deps import CurrentKey, Cursor, EncodingQuery, IdempotencyKey, MetricsDep, ServiceDep, SubmitKey
 from ..errors import ERRORS, RateLimited, Unprocessable
 
 router = APIRouter(prefix="/v1/libraries/{name}/assets", tags=["assets"], responses=ERRORS)
@@ -28,7 +28,7 @@ async def submit_asset(
     body: AssetSubmission,
     service: ServiceDep,
     metrics: MetricsDep,
-    key: CurrentKey,
+    key: SubmitKey,
     idempotency_key: IdempotencyKey = None,
 ) -> JSONResponse:
     """Add below the budget or merge into the nearest asset. Concurrent submissions to one library

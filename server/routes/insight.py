@@ -9,6 +9,7 @@ from fastapi import APIRouter, Query
 from starlette.concurrency import run_in_threadpool
 
 from assetbridge.schemas import Activity, AssetDetail, AssetMap, LibraryName
+from assetbridge.schemas.insight import MAX_BUCKETS, MAX_BUCKETS_EXTENSION
 
 from ..deps import CurrentKey, ServiceDep
 from ..errors import ERRORS
@@ -51,7 +52,14 @@ def activity(
     name: LibraryName,
     service: ServiceDep,
     key: CurrentKey,
-    since: Annotated[datetime | None, Query(description="from this time (ISO 8601; default: 24 h ago)")] = None,
+    since: Annotated[
+        datetime | None,
+        Query(
+            description=f"from this time (ISO 8601; default: 24 h ago); at most {MAX_BUCKETS} buckets from since to "
+            "now (a 422 otherwise: a later since or a longer interval)",
+            json_schema_extra={MAX_BUCKETS_EXTENSION: MAX_BUCKETS},
+        ),
+    ] = None,
     interval: Annotated[Literal["minute", "hour", "day"], Query(description="the width of a bucket")] = "hour",
 ) -> Activity:
     """Submissions added, merged and refused, and bridges answered, per bucket."""

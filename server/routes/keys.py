@@ -13,7 +13,7 @@ from fastapi import APIRouter, Path, Request, Response, status
 
 from assetbridge.schemas import ID_PATTERN, KeyCreate, KeyCreated, KeyOut, KeySelf
 
-from ..deps import CurrentKey, ServiceDep
+from ..deps import AdminKey, CurrentKey, ServiceDep
 from ..errors import ERRORS
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"], responses=ERRORS)
@@ -21,7 +21,7 @@ KeyId = Annotated[str, Path(pattern=ID_PATTERN, min_length=1, max_length=64)]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated)
-def create_key(body: KeyCreate, service: ServiceDep, key: CurrentKey) -> KeyCreated:
+def create_key(body: KeyCreate, service: ServiceDep, key: AdminKey) -> KeyCreated:
     key.authorize("admin")
     key.require_covers(body.role, body.libraries)  # the clearer refusal: what a key may manage
     key.authorize("admin", body=body)

@@ -8,14 +8,14 @@ from fastapi import APIRouter, Response, status
 
 from assetbridge.schemas import LibraryCreate, LibraryName, LibraryOut, LibraryPage, LibraryUpdate, SourceStats
 
-from ..deps import CurrentKey, Cursor, EncodingQuery, Limit, ServiceDep
+from ..deps import AdminKey, CurrentKey, Cursor, EncodingQuery, Limit, ServiceDep
 from ..errors import ERRORS
 
 router = APIRouter(prefix="/v1/libraries", tags=["libraries"], responses=ERRORS)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=LibraryOut)
-def create_library(body: LibraryCreate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
+def create_library(body: LibraryCreate, service: ServiceDep, key: AdminKey) -> LibraryOut:
     key.authorize("admin", body=body)  # a scoped admin creates libraries only inside its scope
     return service.create_library(body, key)
 
@@ -33,7 +33,7 @@ def get_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> Libr
 
 
 @router.patch("/{name}", response_model=LibraryOut)
-def update_library(name: LibraryName, body: LibraryUpdate, service: ServiceDep, key: CurrentKey) -> LibraryOut:
+def update_library(name: LibraryName, body: LibraryUpdate, service: ServiceDep, key: AdminKey) -> LibraryOut:
     key.authorize("admin", name, body)
     return service.update_library(name, body, key)
 
@@ -46,7 +46,7 @@ def delete_library(name: LibraryName, service: ServiceDep, key: CurrentKey) -> R
 
 
 @router.put("/{name}/source-stats")
-def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: CurrentKey) -> dict[str, Any]:
+def put_source_stats(name: LibraryName, body: SourceStats, service: ServiceDep, key: AdminKey) -> dict[str, Any]:
     key.authorize("admin", name, body)
     return service.put_source_stats(name, body, key)
 

@@ -20,7 +20,7 @@ from assetbridge.schemas import (
     MergeResult,
 )
 
-from ..deps import CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
+from ..deps import AdminKey, CurrentKey, Cursor, IdempotencyKey, Limit, ServiceDep, SettingsDep
 from ..errors import ERRORS, PayloadTooLarge
 from ..service import EventFilter
 
@@ -82,7 +82,7 @@ async def import_library(
 
 @router.post("/merge", response_model=MergeResult)
 def merge_libraries(
-    name: LibraryName, body: MergeRequest, service: ServiceDep, key: CurrentKey, idempotency_key: IdempotencyKey = None
+    name: LibraryName, body: MergeRequest, service: ServiceDep, key: AdminKey, idempotency_key: IdempotencyKey = None
 ) -> JSONResponse:
     """Absorb the sources' assets; a retry with the same Idempotency-Key returns the first answer."""
     key.authorize("admin", name, body)  # merging copies the sources' assets: the key must hold them too

@@ -118,3 +118,11 @@ def test_an_agent_id_holding_nul_is_refused():
     lib.submit(np.zeros((2, 4)), np.r_[np.zeros(4), np.ones(4)], 0.5, agent_id="robot\x00one")
     with pytest.raises(LibraryFileError, match="NUL"):
         LibraryFile.decode(LibraryFile.from_library(lib).encode())
+
+
+def test_values_beyond_the_wire_bound_are_refused_as_a_submission_would_be():
+    """A file is a second door into a library: 3e38 is finite, but the first distance over it is Inf."""
+    lib = Library(LibrarySpec(dim=4, prompt_len=2, k_max=4, feature_space="f"))
+    lib.submit(np.full((2, 4), 3e38), np.r_[np.zeros(4), np.ones(4)], 0.5)
+    with pytest.raises(LibraryFileError, match="magnitude above"):
+        LibraryFile.decode(LibraryFile.from_library(lib).encode())

@@ -80,6 +80,8 @@ def test_torch_like_and_numpy_inputs_are_accepted():
         ({"dtype": "float32", "shape": [1 << 30], "b64": ""}, "exceeds the limit"),
         ({"dtype": "float32", "shape": [1], "b64": "AAAAAA==", "extra": 1}, "exactly the keys"),
         (b64([np.nan]), "NaN or Inf"),
+        ([1.0, -2e6], "magnitude above 1e+06"),  # finite, but a distance over it overflows float32
+        (b64([3e38]), "magnitude above 1e+06"),
     ],
 )
 def test_bad_tensors_are_refused_naming_the_field(value, message):
@@ -87,6 +89,10 @@ def test_bad_tensors_are_refused_naming_the_field(value, message):
         BridgeRequest.model_validate({"mean": value, "std": [1.0]})
     assert ("mean",) in error_locs(info.value)
     assert message in str(info.value)
+
+
+def test_answers_carry_any_finite_float32_so_a_client_reads_what_an_older_server_stored():
+    assert Vector.decode([3e38]).shape == (1,) and Matrix.decode([[-3e38]]).shape == (1, 1)
 
 
 def test_std_must_match_mean_and_be_non_negative():

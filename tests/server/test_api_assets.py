@@ -101,6 +101,10 @@ def bad_bodies(rng):
     yield "std", {**good, "std": [1.0] * 7}, 422
     yield "std", {**good, "std": [-1.0] + [1.0] * 7}, 422
     yield "uncertainty", {**good, "uncertainty": -0.5}, 422
+    # finite, but a library holding them overflowed on its first distance (the asset map answered 500)
+    yield "prompt", {**good, "prompt": np.full((2, 8), 3e38).tolist()}, 422
+    yield "mean", {**good, "mean": [-2e6] + [0.0] * 7}, 422
+    yield "std", {**good, "std": [1e7] * 8}, 422
     yield "prompt", {**good, "prompt": {"dtype": "float32", "shape": [2, 8], "b64": "not base64!"}}, 422
     yield "prompt", {**good, "prompt": {"dtype": "int64", "shape": [2, 8], "b64": ""}}, 422
     yield "mean", {**good, "mean": "zeros"}, 422

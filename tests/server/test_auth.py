@@ -339,3 +339,21 @@ def test_an_imported_file_of_this_deployment_needs_rights_on_the_library_it_came
         r = me.post(f"/v1/libraries/{lib}/import", content=foreign.encode())
         assert r.status_code == 200, r.text
     assert admin.get(f"/v1/libraries/{lib}").json()["size"] == before["size"] + 1
+
+
+def test_a_key_that_may_not_make_a_request_is_refused_before_its_body_is_read(server, keys):
+    """403 before 422: a refusal tells an agent nothing about a body it could not send anyway, so an
+    agent's malformed settings change is a 403, as its well-formed one is."""
+    bad = {"admission": {"min_uncertainty": 2.0, "max_uncertainty": 1.0}}
+    with server.client(keys["agent"]["key"]) as agent, server.client() as admin:
+        for method, path, body in [
+            ("PATCH", f"/v1/libraries/{keys['lib']}", bad),
+            ("POST", "/v1/libraries", {"name": "x", "dim": "wide"}),
+            ("PUT", f"/v1/libraries/{keys['lib']}/source-stats", {"layers": "none"}),
+            ("POST", f"/v1/libraries/{keys['lib']}/merge", {"sources": 3}),
+            ("POST", "/v1/keys", {"role": "root"}),
+        ]:
+            assert agent.request(method, path, json=body).status_code == 403, (method, path)
+            assert admin.request(method, path, json=body).status_code == 422, (method, path)
+    with server.client(keys["scoped"]["key"]) as scoped:  # the path's library is outside its scope
+        assert scoped.post(f"/v1/libraries/{keys['lib']}/assets", json={"prompt": "?"}).status_code == 403

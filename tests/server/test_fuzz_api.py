@@ -1,12 +1,23 @@
-"""Schemathesis against the server's own OpenAPI schema: every route, with an admin key, bounded examples.
+"""Schemathesis against the server's own OpenAPI schema: every route, with a scoped agent key and an admin key.
 
-No 5xx, status codes and content types as documented, bodies matching the response schemas.
+No 5xx, status codes and content types as documented, bodies matching the response schemas, and no
+"schema validation mismatch": schemathesis's warning that an operation refused every request the
+document calls valid, which means the server enforces a rule the document does not state.
+
+The document's examples (assetbridge.schemas.examples) name two libraries that the test creates
+first; tests/support/fuzz_hooks.py gives valid cases the shapes the document states as extensions
+(a tensor's axes are the target library's) and sends half of them to those libraries. The agent
+key runs first (the admin run revokes keys it finds). Each key's run is split in two: the
+operations that change or delete a library run after the others, so a fuzzed admission bound of
+1e-300 on the example library does not refuse every later valid submission.
+
 25 examples per operation in the default suite; 500 under ASSETBRIDGE_RELIABILITY=full (see scale.py),
 or any number with ASSETBRIDGE_FUZZ_EXAMPLES=N.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -15,13 +26,26 @@ from pathlib import Path
 
 import pytest
 
-from tests.support.bodies import make_library
+from assetbridge.schemas.examples import EXAMPLE_LIBRARIES, EXAMPLE_LIBRARY
 from tests.support.live import ADMIN_KEY, ServerProcess
 from tests.support.scale import scaled
 from tests.support.stores import make_database_url
 
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = scaled(25, 500, env="ASSETBRIDGE_FUZZ_EXAMPLES")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
+SETTINGS_OPERATIONS = "^(update_library|delete_library)$"
+MISMATCH = "Schema validation mismatch"
+
+
+def _summary(stdout: str) -> dict:
+    summary = {}
+    for label in ("Operations", "Test cases"):  # schemathesis's own summary lines
+        found = re.search(rf"{label}:\s*(.+)", stdout)
+        if found:
+            summary[label.lower().replace(" ", "_")] = found.group(1).strip()
+    summary["warnings"] = re.findall(r"⚠️\s*(.+)", stdout)
+    return summary
 
 
 @pytest.mark.slow
@@ -31,23 +55,42 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
     if exe is None:
         pytest.skip("schemathesis is not installed (it comes with the [dev] extra)")
     server = ServerProcess(make_database_url(kind, tmp_path, request)).start()
+    runs = {}
     try:
         with server.client() as admin:
-            make_library(admin, "lib")  # so some generated names hit a real library
-        # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples took 19-25 min
-        # on PostgreSQL with the machine shared, past the 3 s per example this allowed before
-        out = subprocess.run(
-            [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {ADMIN_KEY}", "-n", str(EXAMPLES),
-             "--checks", CHECKS, "--seed", "1", "--workers", "1"],
-            capture_output=True, text=True, timeout=max(600, 6 * EXAMPLES), cwd=tmp_path,
-        )  # fmt: skip
+            for body in EXAMPLE_LIBRARIES.values():
+                assert admin.post("/v1/libraries", json=body).status_code == 201
+            created = admin.post("/v1/keys", json={"role": "agent", "libraries": [EXAMPLE_LIBRARY]})
+            agent_key = created.json()["key"]
+        env = {
+            **os.environ,
+            "SCHEMATHESIS_HOOKS": "tests.support.fuzz_hooks",
+            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+            "ASSETBRIDGE_FUZZ_URL": server.url,
+            "ASSETBRIDGE_FUZZ_KEY": ADMIN_KEY,
+            "ASSETBRIDGE_FUZZ_LIBRARIES": ",".join(EXAMPLE_LIBRARIES),
+        }
+        for role, key in (("agent", agent_key), ("admin", ADMIN_KEY)):
+            for part, selection in (("others", "--exclude"), ("settings", "--include")):
+                # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples took
+                # 19-25 min on PostgreSQL with the machine shared
+                out = subprocess.run(
+                    [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {key}",
+                     "-n", str(EXAMPLES), "--checks", CHECKS, "--seed", "1", "--workers", "1",
+                     f"{selection}-operation-id-regex", SETTINGS_OPERATIONS],
+                    capture_output=True, text=True, timeout=max(600, 6 * EXAMPLES), cwd=tmp_path, env=env,
+                )  # fmt: skip
+                assert out.returncode == 0, f"{role} key, {part}:\n{out.stdout[-6000:]}\n{out.stderr[-2000:]}"
+                assert MISMATCH not in out.stdout, f"{role} key, {part}:\n{out.stdout[-6000:]}"
+                runs[f"{role}_{part}"] = _summary(out.stdout)
     finally:
         server.stop()
-    assert out.returncode == 0, out.stdout[-6000:]
-    summary = {"examples_per_operation": EXAMPLES, "exit_code": out.returncode}
-    for label in ("Operations", "Test cases"):  # schemathesis's own summary lines
-        found = re.search(rf"{label}:\s*(.+)", out.stdout)
-        if found:
-            summary[label.lower().replace(" ", "_")] = found.group(1).strip()
-    summary["warnings"] = re.findall(r"⚠️\s*(.+)", out.stdout)
-    figures(f"fuzz_api_{kind}", **summary)
+    admin_run = runs["admin_others"]
+    figures(
+        f"fuzz_api_{kind}",
+        examples_per_operation=EXAMPLES,
+        exit_code=0,
+        operations=admin_run.get("operations", "?"),
+        test_cases="; ".join(f"{name} {run.get('test_cases', '?')}" for name, run in runs.items()),
+        warnings=sorted({f"{name}: {w}" for name, run in runs.items() for w in run["warnings"]}),
+    )
