@@ -30,11 +30,11 @@ MAX_ELEMENTS = 1 << 24
 # The largest finite float32: a number beyond it decodes to Inf and is refused, so the document says so.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 # Every number a request's statistics or prompt carries lies within +-MAX_VALUE. Finite is not enough:
-# a squared W2 distance sums (2 x 1e6)^2 over up to 2C = 32,768 channels, and a Gram entry's products
-# over K = 4,096 assets, both far inside float32's range at this bound, but a library holding 3e38
-# overflows to Inf on its first distance (the asset map's eigensolver then fails). Features and
-# prompts of real policies are within +-1e3.
-MAX_VALUE = 1e6
+# a library holding 3e38 overflows to Inf on its first distance (the asset map's eigensolver then
+# failed with a 500). At 1e8, the scale the solver is tested at (tests/core/test_numerical_robustness.py),
+# a squared W2 distance over 2C = 32,768 channels is 1.3e21 and a Gram entry summed over K = 4,096
+# assets 1.3e24, far inside float32's 3.4e38. Features and prompts of real policies are within +-1e3.
+MAX_VALUE = 1e8
 # Standard base64 with its padding, as pybase64.b64decode(validate=True) takes it.
 B64_PATTERN = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 

@@ -80,8 +80,8 @@ def test_torch_like_and_numpy_inputs_are_accepted():
         ({"dtype": "float32", "shape": [1 << 30], "b64": ""}, "exceeds the limit"),
         ({"dtype": "float32", "shape": [1], "b64": "AAAAAA==", "extra": 1}, "exactly the keys"),
         (b64([np.nan]), "NaN or Inf"),
-        ([1.0, -2e6], "magnitude above 1e+06"),  # finite, but a distance over it overflows float32
-        (b64([3e38]), "magnitude above 1e+06"),
+        ([1.0, -2e8], "magnitude above 1e+08"),  # finite, but a distance over it overflows float32
+        (b64([3e38]), "magnitude above 1e+08"),
     ],
 )
 def test_bad_tensors_are_refused_naming_the_field(value, message):

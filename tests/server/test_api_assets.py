@@ -103,8 +103,8 @@ def bad_bodies(rng):
     yield "uncertainty", {**good, "uncertainty": -0.5}, 422
     # finite, but a library holding them overflowed on its first distance (the asset map answered 500)
     yield "prompt", {**good, "prompt": np.full((2, 8), 3e38).tolist()}, 422
-    yield "mean", {**good, "mean": [-2e6] + [0.0] * 7}, 422
-    yield "std", {**good, "std": [1e7] * 8}, 422
+    yield "mean", {**good, "mean": [-2e8] + [0.0] * 7}, 422
+    yield "std", {**good, "std": [1e9] * 8}, 422
     yield "prompt", {**good, "prompt": {"dtype": "float32", "shape": [2, 8], "b64": "not base64!"}}, 422
     yield "prompt", {**good, "prompt": {"dtype": "int64", "shape": [2, 8], "b64": ""}}, 422
     yield "mean", {**good, "mean": "zeros"}, 422
@@ -179,3 +179,18 @@ def test_idempotency_answers_expire_and_are_swept(tmp_path, rng):
             assert conn.execute(text("select key from idempotency_keys")).scalars().all() == ["k"]
     finally:
         live.stop()
+
+
+def test_a_library_at_the_value_bound_still_maps_bridges_and_details(admin, library):
+    """±MAX_VALUE is the edge of what a request may send; every read over such assets answers (the
+    asset map's eigensolver failed with a 500 on a library holding 3e38, before the bound)."""
+    from assetbridge.schemas.tensor import MAX_VALUE
+
+    for v in (MAX_VALUE, -MAX_VALUE, 1.0):
+        body = {"prompt": [[v] * 8] * 2, "mean": [v] * 8, "std": [abs(v)] * 8, "uncertainty": 0.1}
+        assert admin.post(f"/v1/libraries/{library}/assets", json=body).status_code == 201
+    assert admin.get(f"/v1/libraries/{library}/map").status_code == 200
+    r = admin.post(f"/v1/libraries/{library}/bridge", json={"mean": [1.0] * 8, "std": [1.0] * 8})
+    assert r.status_code == 200 and not r.json()["empty"]
+    first = admin.get(f"/v1/libraries/{library}/assets").json()["items"][0]["id"]
+    assert admin.get(f"/v1/libraries/{library}/assets/{first}/detail").status_code == 200
