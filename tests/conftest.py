@@ -49,14 +49,17 @@ def figures():
 
 
 def _commit() -> str:
-    """The commit the figures were measured at (with "+changes" when the tree differs from it)."""
+    """The commit the figures were measured at (with "+changes" when the code differs from it: reports/,
+    which a run rewrites, beginning with the figures file it deletes before it starts, does not count)."""
     import subprocess
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
     dirty = subprocess.run(
-        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)reports"],
+        capture_output=True,
+        text=True,
     )
     return (head.stdout.strip() or "unknown") + ("+changes" if dirty.stdout.strip() else "")
 

@@ -122,7 +122,8 @@ def _one_key_per_body(case: Any) -> None:
     headers = case.headers or {}
     key = headers.get("Idempotency-Key")
     if isinstance(key, str) and key:
-        body = case.body if isinstance(case.body, bytes) else repr(case.body).encode()
+        body = case.body.data if isinstance(case.body, Binary) else case.body
+        body = body if isinstance(body, bytes) else repr(body).encode()
         headers["Idempotency-Key"] = f"{key[:239]}-{hashlib.sha256(body).hexdigest()[:16]}"
 
 
@@ -167,18 +168,23 @@ def map_case(context: Any, case: Any) -> Any:
     meta = case.meta
     if meta is not None and meta.generation.mode.is_negative:
         return case
+    _fit_case(case)
+    _one_key_per_body(case)  # last: over the body as it will be sent
+    return case
+
+
+def _fit_case(case: Any) -> None:
     name = (case.path_parameters or {}).get("name")
     known = os.environ.get("ASSETBRIDGE_FUZZ_LIBRARIES", "").split(",")
     if isinstance(name, str) and known[0] and hashlib.sha256(name.encode()).digest()[0] % 2 == 0:
         name = case.path_parameters["name"] = known[hashlib.sha256(name.encode()).digest()[1] % len(known)]
     library = _library(name) if isinstance(name, str) else None
-    _one_key_per_body(case)
     if case.path.endswith("/import"):
         # a valid file, to a library that may not exist: that answer is the 404
         exported = next((f for f in map(_export, [name] * (library is not None) + known) if f is not None), None)
         if exported is not None:
             case.body = type(case.body)(exported) if isinstance(case.body, Binary) else exported
-        return case
+        return
     if case.path.endswith("/activity") and case.query and isinstance(case.query.get("since"), str):
         _fit_since(case.query, case.path, case.method)
     if case.path.endswith("/merge") and library is not None and isinstance(case.body, dict):
@@ -188,7 +194,6 @@ def map_case(context: Any, case: Any) -> Any:
     if schema is not None and isinstance(case.body, (dict, list)):
         axes = {axis: library[axis] for axis in FALLBACK_AXES} if library is not None else FALLBACK_AXES
         case.body = _fit(case.body, schema, axes)
-    return case
 
 
 @schemathesis.hook
