@@ -44,7 +44,7 @@ class Tensor:
 
     ndim: ClassVar[int | None] = None
     limit: ClassVar[float] = FLOAT32_MAX  # |value| <= limit (answers: any finite float32)
-    minimum: ClassVar[float | None] = None  # a lower bound above -limit (NonNegative: 0)
+    minimum: ClassVar[float | None] = None  # a lower bound above -limit (InputScale: 0)
     __slots__ = ("array", "encoding")
 
     def __init__(self, array: Any, encoding: Encoding = "b64") -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from assetbridge.schemas.tensor import MAX_VALUE
 from tests.support.bodies import asset_body, b64, decode
 
 
@@ -184,8 +185,6 @@ def test_idempotency_answers_expire_and_are_swept(tmp_path, rng):
 def test_a_library_at_the_value_bound_still_maps_bridges_and_details(admin, library):
     """±MAX_VALUE is the edge of what a request may send; every read over such assets answers (the
     asset map's eigensolver failed with a 500 on a library holding 3e38, before the bound)."""
-    from assetbridge.schemas.tensor import MAX_VALUE
-
     for v in (MAX_VALUE, -MAX_VALUE, 1.0):
         body = {"prompt": [[v] * 8] * 2, "mean": [v] * 8, "std": [abs(v)] * 8, "uncertainty": 0.1}
         assert admin.post(f"/v1/libraries/{library}/assets", json=body).status_code == 201
