@@ -73,8 +73,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        counts = app.state.service.bridge_counts
-        counts.start()
+        service = app.state.service
+        service.start()
         retention = Retention.of_days(
             settings.event_retention_days,
             settings.bridge_count_retention_days,
@@ -86,7 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         warm_up()  # the compiled bridge loops, loaded before the first request rather than in it
         yield
         sweeper.stop()
-        counts.stop()
+        service.stop()
         db.dispose()
 
     app = FastAPIOffline(  # FastAPI whose /docs and /redoc load their scripts from this server
@@ -100,6 +100,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         **_telemetry(settings),
     )
     app.state.settings = settings
+    app.state.authenticator = authenticator = Authenticator(
+        db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
+    )
     app.state.service = LibraryService(
         db,
         idempotency_ttl=settings.idempotency_ttl_seconds,
@@ -107,12 +110,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         snapshot_retention=settings.snapshot_retention,
         snapshot_budget=settings.snapshot_budget_bytes,
         bridge_freshness=settings.bridge_freshness_seconds,
+        keys_revoked=authenticator.forget,
     )
     app.state.metrics = Metrics()
-    app.state.version_checks = bridge.VersionChecks()  # the bridge routes' shared version checks
-    app.state.authenticator = Authenticator(
-        db, settings.admin_key.get_secret_value() if settings.admin_key else None, settings.auth_cache_seconds
-    )
     for module in (libraries, assets, bridge, sharing, snapshots, insight, keys, health):
         app.include_router(module.router)
     app.state.submit_route = next(  # the submission gate labels its 429s with it (MetricsMiddleware)
@@ -286,10 +286,10 @@ class SubmissionGate:
         principal = state.authenticator.cached(dict(scope["headers"]).get(b"authorization", b"").decode("latin-1"))
         if principal is None or principal.role != "agent":
             return None
-        wait = state.service.limited_for(match.group(1), principal.key_id)
-        if wait is None:
+        found = state.service.limited_for(match.group(1), principal.key_id)
+        if found is None:
             return None
-        return over_limit(principal.key_id, match.group(1), wait), wait
+        return over_limit(principal.key_id, match.group(1), *found), found[0]
 
 
 _SUBMIT_PATH = library_path("assets")

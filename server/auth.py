@@ -59,13 +59,19 @@ class Principal:
         for library in libraries:
             self.require(action, library)
 
-    def authorize(self, action: Action, library: str | None = None, body: BaseModel | None = None) -> None:
-        """The one authorisation rule: the action on the path's library and on every library the body names."""
+    def authorize(
+        self, action: Action, library: str | None = None, body: BaseModel | None = None, copies_from: str | None = None
+    ) -> None:
+        """The one authorisation rule: the action on the path's library, on every library the body
+        names, and on the library of this deployment whose assets the request copies (an import of
+        its export is a merge by another route: the same rights)."""
         self.require(action, library)
         if body is not None:
             self.require_each(action, libraries_named(body))
+        if copies_from is not None:
+            self.require(action, copies_from)
 
-    def covers(self, role: Role, libraries: Collection[str] | None) -> bool:
+    def covers(self, role: str, libraries: Collection[str] | None) -> bool:
         """A key with this role and scope has no right this principal lacks: an agent never
         covers an admin, and a scoped principal covers only keys scoped within its own
         libraries (never an unscoped one)."""

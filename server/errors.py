@@ -37,9 +37,12 @@ class PayloadTooLarge(ServiceError):
     status = 413
 
 
-def over_limit(key_id: str, library: str, wait: int) -> str:
-    """The 429 of a key this process already refused, at the request gate or in the service: one text."""
-    return f"key {key_id} is over the submission limit of library {library!r}; retry after {wait} s"
+def over_limit(key_id: str, library: str, wait: int, limit: int) -> str:
+    """The 429 of a key over a library's submission limit, from the request gate or the service: one text."""
+    return (
+        f"key {key_id} is over the submission limit of library {library!r} ({limit} per key per minute); "
+        f"retry after {wait} s"
+    )
 
 
 class RateLimited(ServiceError):

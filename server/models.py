@@ -25,7 +25,7 @@ from sqlalchemy import (
     UniqueConstraint,
 )
 from sqlalchemy.engine import Dialect
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, object_session
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
 from assetbridge.core import Asset, LibrarySpec
@@ -86,13 +86,10 @@ class LibraryRow(Base):
         return np.frombuffer(self.source_stats, dtype="<f4").reshape(self.source_layers, 2 * self.dim).copy()
 
     def touch(self) -> int:
-        """Every change bumps the version; returns the new one. The session remembers the library,
-        so that its commit can tell this process's bridge cache (service.forget_committed)."""
+        """Every change bumps the version; returns the new one. (Its commit tells this process's
+        bridge cache: service/bridges.py watches every flushed LibraryRow.)"""
         self.version += 1
         self.updated_at = utcnow()
-        session = object_session(self)
-        if session is not None:
-            session.info.setdefault("changed_libraries", set()).add(self.name)
         return self.version
 
 

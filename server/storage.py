@@ -15,7 +15,7 @@ from sqlalchemy.orm import InstrumentedAttribute, Session
 from assetbridge.core import Library
 
 from .errors import BadRequest, NotFound
-from .models import AssetRow, EventRow, IdempotencyRow, LibraryRow, utcnow
+from .models import AssetRow, IdempotencyRow, LibraryRow
 
 T = TypeVar("T")  # a page's row type
 
@@ -159,13 +159,6 @@ def load_library(session: Session, row: LibraryRow) -> Library:
         source_stats=row.source_matrix(),
         version=row.version,
         submissions=row.submissions,
-    )
-
-
-def record_event(session: Session, library: str, kind: str, actor: str, **detail: Any) -> None:
-    asset_id = detail.get("asset_id")
-    session.add(
-        EventRow(library=library, kind=kind, actor=actor, detail=detail, asset_id=asset_id, created_at=utcnow())
     )
 
 

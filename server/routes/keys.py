@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Request, Response, status
+from fastapi import APIRouter, Path, Response, status
 
 from assetbridge.schemas import ID_PATTERN, KeyCreate, KeyCreated, KeyOut, KeySelf
 
@@ -41,8 +41,8 @@ def list_keys(service: ServiceDep, key: CurrentKey) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", status_code=status.HTTP_204_NO_CONTENT)
-def revoke_key(key_id: KeyId, request: Request, service: ServiceDep, key: CurrentKey) -> Response:
+def revoke_key(key_id: KeyId, service: ServiceDep, key: CurrentKey) -> Response:
+    """The key stops at once on this server process, on the others within AUTH_CACHE_SECONDS."""
     key.authorize("admin")
     service.revoke_key(key_id, key)
-    request.app.state.authenticator.forget()
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -77,7 +77,9 @@ async def import_library(
         if total > settings.max_import_bytes:
             raise PayloadTooLarge(f"library file exceeds {settings.max_import_bytes} bytes")
         chunks.append(chunk)
-    return _answer(*await run_in_threadpool(service.import_file, name, b"".join(chunks), key, idempotency_key, force))
+    upload = await run_in_threadpool(service.read_upload, b"".join(chunks))
+    key.authorize("admin", name, copies_from=upload.copies_from)  # an export of another library copies it
+    return _answer(*await run_in_threadpool(service.import_file, name, upload, key, idempotency_key, force))
 
 
 @router.post("/merge", response_model=MergeResult)
