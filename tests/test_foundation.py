@@ -171,6 +171,45 @@ def test_the_http_client_and_libraries_import_without_torch():
     )
 
 
+# The service package's modules, foundation first (server/service/__init__.py says what each holds).
+SERVICE_LAYERS = (
+    "base",
+    "views",
+    "events",
+    "idempotency",
+    "rate",
+    "budget",
+    "bridges",
+    "snapshots",
+    "libraries",
+    "assets",
+    "submissions",
+    "sharing",
+    "console",
+    "keys",
+)
+
+
+def test_the_service_package_imports_one_way():
+    """Inside server/service/, a module imports only those before it in SERVICE_LAYERS (its facade,
+    the package itself, imports them all), and every module of the package is in the list."""
+    graph = _import_graph()
+    prefix = "assetbridge.server.service."
+    modules = {m.removeprefix(prefix) for m in graph if m.startswith(prefix)}
+    assert modules == set(SERVICE_LAYERS), modules ^ set(SERVICE_LAYERS)
+    for rank, name in enumerate(SERVICE_LAYERS):
+        inside = {t.removeprefix(prefix) for t in graph[prefix + name] if t.startswith(prefix)}
+        later = inside - set(SERVICE_LAYERS[:rank])
+        assert not later, f"service.{name} imports {sorted(later)}, which come after it"
+        assert "assetbridge.server.service" not in graph[prefix + name], f"service.{name} imports the facade"
+
+
+def test_the_layer_check_sees_a_backward_import():
+    graph = _import_graph()
+    assert "assetbridge.server.service.base" in graph["assetbridge.server.service.submissions"]
+    assert "assetbridge.server.service.submissions" not in graph["assetbridge.server.service.base"]
+
+
 def test_routes_go_through_the_service():
     """Routes parse, authorize and answer; every query is the service's (no ORM in a route)."""
     graph = _import_graph()

@@ -261,3 +261,142 @@ def test_this_processs_submissions_reach_its_bridge_cache_without_a_reload(servi
     assert x.weights.keys() == y.weights.keys()
     np.testing.assert_allclose(x.weight_vector, y.weight_vector, atol=1e-9)
     np.testing.assert_allclose(x.prompt, y.prompt, atol=1e-6)
+
+
+# ---- a submission commits whole or not at all, wherever it fails -----------------------
+
+
+class Injected(RuntimeError):
+    """The failure a test injects into one step of one submission's write."""
+
+
+# (the module or class, the attribute, the index in _mixed_submissions() of a submission whose path calls it)
+_DECIDE, _WRITE = "decide", "write"
+FAULTS = [
+    ("AssetSubmission", "check_spec", 0, _DECIDE),
+    ("Answers", "replay", 1, _DECIDE),
+    ("submissions", "utcnow", 0, _DECIDE),
+    ("Windows", "check", 8, _DECIDE),
+    ("submissions", "admission_refusal", 0, _DECIDE),
+    ("Events", "row", 5, _DECIDE),  # a refusal's record
+    ("submissions", "new_asset_id", 0, _DECIDE),
+    ("budget", "merge_target", 0, _DECIDE),
+    ("budget", "merge_into", 12, _DECIDE),  # a merge into a full library
+    ("BudgetPass", "plan", 7, _DECIDE),
+    ("BudgetPass", "submitted", 1, _DECIDE),
+    ("submissions", "asset_meta", 0, _DECIDE),
+    ("SubmitResponse", "model_dump", 12, _DECIDE),
+    ("Placement", "asset", 0, _DECIDE),
+    ("BudgetPass", "apply_submitted", 0, _WRITE),
+    ("BudgetPass", "apply", 12, _WRITE),
+    ("HeldStats", "append", 6, _WRITE),
+    ("Answers", "remember", 1, _WRITE),
+    ("Windows", "count", 9, _WRITE),
+]
+
+
+def _fault_target(where: str):
+    from assetbridge.schemas import SubmitResponse
+    from assetbridge.server.service import budget, events, idempotency, rate, submissions
+
+    return {
+        "submissions": submissions,
+        "budget": budget,
+        "AssetSubmission": AssetSubmission,
+        "SubmitResponse": SubmitResponse,
+        "Answers": idempotency.Answers,
+        "Windows": rate.Windows,
+        "Events": events.Events,
+        "BudgetPass": budget.BudgetPass,
+        "HeldStats": budget.HeldStats,
+        "Placement": budget.Placement,
+    }[where]
+
+
+@pytest.mark.parametrize(("where", "name", "victim", "phase"), FAULTS, ids=[f"{w}.{n}" for w, n, _, _ in FAULTS])
+def test_a_submission_that_fails_anywhere_in_its_write_changes_nothing(
+    service, monkeypatch, where, name, victim, phase
+):
+    """A failure injected at one step of one submission in a batch: that submission gets an error
+    and leaves no trace (no asset, event, idempotency answer, version, rate count, held statistics
+    or cached library changed); every other submission of the batch is decided and committed as
+    if the failing one had never come. A failure while deciding fails that submission alone; one
+    while writing rolls the batch back and retries each submission alone."""
+    from assetbridge.server import storage
+    from assetbridge.server.service.submissions import BatchBroken, Submissions
+
+    items = _mixed_submissions()
+    _library(service, "reference")
+    _library(service, "faulty")
+    expected = []
+    for i, (body, key, actor) in enumerate(items):
+        if i == victim:
+            continue
+        try:
+            expected.append(service.submit("reference", AssetSubmission.model_validate(body), key, actor))
+        except (ServiceError, SpecMismatch) as exc:
+            expected.append(exc)
+    service.cached_library("faulty")  # warm: the batch's changes are carried into it
+    tickets = []
+    for body, key, actor in items:
+        submission = AssetSubmission.model_validate(body)
+        tickets.append(Ticket(Submission(submission, key, submission_hash(submission) if key else "", actor)))
+    doomed = tickets[victim].payload
+    current: list[object] = [None]
+    fired = []
+    decide, write = Submissions._decide, Submissions._write
+
+    def tracking_decide(self, batch, item):
+        current[0] = (item, _DECIDE)
+        try:
+            return decide(self, batch, item)
+        finally:
+            current[0] = None
+
+    def tracking_write(batch, item, decision):
+        current[0] = (item, _WRITE)
+        try:
+            return write(batch, item, decision)
+        finally:
+            current[0] = None
+
+    target = _fault_target(where)
+    real = getattr(target, name)
+
+    def failing(*args, **kwargs):
+        if current[0] is not None and current[0][0] is doomed and current[0][1] == phase:  # by identity
+            fired.append(name)
+            raise Injected(f"{where}.{name}")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(Submissions, "_decide", tracking_decide)
+    monkeypatch.setattr(Submissions, "_write", staticmethod(tracking_write))
+    monkeypatch.setattr(target, name, failing)  # a module's function, or a class's (then `self` comes first in args)
+    service._commit_submissions("faulty", tickets)
+    monkeypatch.undo()
+    assert fired, f"{where}.{name} was never called for submission {victim}"
+    outcomes = []
+    for ticket in tickets:
+        try:
+            outcomes.append(ticket.outcome())
+        except Exception as exc:  # noqa: BLE001
+            outcomes.append(exc)
+    failed = outcomes.pop(victim)
+    if phase == _DECIDE:
+        assert isinstance(failed, Injected), failed
+    else:
+        assert isinstance(failed, BatchBroken) and isinstance(failed.__cause__, Injected), failed
+    assert [_described(o, "faulty") for o in outcomes] == [_described(o, "reference") for o in expected]
+    assert _state(service, "faulty") == _state(service, "reference")
+    with service.db.read() as session:  # the cached library was carried forward exactly
+        stored = storage.load_library(session, storage.get_library(session, "faulty"))
+    cached = service.cached_library("faulty")
+    assert [(a.id, a.count) for a in cached.assets] == [(a.id, a.count) for a in stored.assets]
+    assert all(np.array_equal(a.stats, b.stats) for a, b in zip(cached.assets, stored.assets, strict=True))
+    # and the statistics held for the next batch are those stored: one more submission decides alike
+    later = AssetSubmission.model_validate(asset_body(np.random.default_rng(11)))
+    assert (
+        _described(service.submit("faulty", later, None, ADMIN), "faulty")[1:]
+        == _described(service.submit("reference", later, None, ADMIN), "reference")[1:]
+    )
+    assert _state(service, "faulty") == _state(service, "reference")
