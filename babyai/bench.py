@@ -37,7 +37,7 @@ from assetbridge.client import (
 )
 from assetbridge.core import LibrarySpec
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
-from assetbridge.digitnav.pools import Task, worker_pool
+from assetbridge.digitnav.pools import Task, TaskRunner
 from assetbridge.digitnav.stats import Row
 
 from .env import FIT_SEEDS, LEVEL
@@ -433,33 +433,9 @@ def run_all(
     skip: tuple[str, ...] = (),
 ) -> list[Row]:
     """tally, if given, receives how many tasks came from the cache and how many ran now; skip: methods not run."""
-    tally = tally if tally is not None else {}
-    tally.update(cached=0, ran=0)
-    done: dict[str, Row] = {}
-    if cache is not None and cache.exists():
-        for line in cache.read_text().splitlines():
-            entry = json.loads(line)
-            done[entry["key"]] = entry["result"]
-
-    def execute(tasks: list[Task]) -> list[Row]:
-        todo = [t for t in tasks if _key(t) not in done]
-        results = [done[_key(t)] for t in tasks if _key(t) in done]
-        tally["cached"] += len(results)
-        tally["ran"] += len(todo)
-        if todo:
-            with worker_pool(workers) as pool:
-                for task, result in zip(todo, pool.imap(_call, todo), strict=True):
-                    done[_key(task)] = result
-                    results.append(result)
-                    if cache is not None:
-                        with cache.open("a") as f:
-                            f.write(json.dumps({"key": _key(task), "result": result}) + "\n")
-                    if progress is not None:
-                        progress(task)
-        return results
-
-    fits = execute(fit_tasks(config))
-    return fits + execute(method_tasks(config, fits, skip))
+    runner = TaskRunner(_call, _key, workers, cache, progress, tally)
+    fits = runner.run(fit_tasks(config))
+    return fits + runner.run(method_tasks(config, fits, skip))
 
 
 def fit_tasks(config: BenchConfig) -> list[Task]:

@@ -9,7 +9,7 @@ from typing import Any
 
 from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.report import resumed_note
-from assetbridge.digitnav.stats import Main, Row, bootstrap_mean, gain_ratio, paired_difference
+from assetbridge.digitnav.stats import Main, Row, best_gate, bootstrap_mean, gain_ratio, paired_difference
 
 from .protocol import METHODS, SPLITS, split_domains
 
@@ -30,11 +30,7 @@ def _mean(rows: list[Row], key: str) -> float:
 
 def choose_gate(results: list[Row]) -> float | None:
     """The gate with the best SR of the training-free labelled library on the val split."""
-    scores: dict[float | None, float] = {}
-    for r in results:
-        if r["kind"] == "shared" and r["protocol"] == "labelled" and r["split"] == "val":
-            scores[r["gate"]] = _mean(r["rows"], "success")
-    return max(GATES, key=lambda g: scores.get(g, -1))
+    return best_gate(results, GATES, lambda r: r["protocol"] == "labelled" and r["split"] == "val")
 
 
 LEVEL_TEXT = {

@@ -163,16 +163,3 @@ def labelled_steps(
         for t, view in enumerate(demo.views):
             out.append((observation(corrupt(view, rng), demo.actions[:t].tolist(), mission), int(demo.actions[t])))
     return out
-
-
-def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
-    n = max(len(rows), 1)
-    steps = max(sum(r["steps"] for r in rows), 1)
-    return {
-        "SR": 100 * sum(r["success"] for r in rows) / n,
-        "SPL": 100 * sum(r["spl"] for r in rows) / n,
-        "length": sum(r["steps"] for r in rows) / n,
-        "ms": sum(r["ms"] for r in rows) / n,
-        "coverage": 100 * sum(r["covered"] for r in rows) / steps,
-        "episodes": len(rows),
-    }

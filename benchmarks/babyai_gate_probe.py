@@ -18,6 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from assetbridge.digitnav.pools import worker_pool
+from assetbridge.digitnav.stats import grade_candidate, verdict
 
 
 def _setup(task):
@@ -88,21 +89,18 @@ def main(argv=None) -> int:
     if args.scan:
         with worker_pool(args.workers) as pool:
             for split, domain, sr in pool.imap(scan, tasks):
-                print(f"{split:5s} {domain:16s} source {sr:5.1f} (a) {'yes' if 40 <= sr <= 65 else 'NO'}", flush=True)
+                print(f"{split:5s} {domain:16s} source {sr:5.1f} (a) {verdict(40 <= sr <= 65)}", flush=True)
         return 0
     with worker_pool(args.workers) as pool, args.out.open("a") as out:
         for r in pool.imap_unordered(probe, tasks):
-            gap = args.clean - r["source"]
             r["clean"] = args.clean
-            best = max(r["prompt"], r["token_map"])
-            r["share"] = (best - r["source"]) / gap if gap > 0 else float("nan")
-            r["gate_a"], r["gate_b"] = 40 <= r["source"] <= 65, r["share"] >= 0.5
+            grade_candidate(r, args.clean, max(r["prompt"], r["token_map"]))
             out.write(json.dumps(r) + "\n")
             out.flush()
             print(
                 f"{r['split']:5s} {r['domain']:16s} source {r['source']:5.1f} prompt {r['prompt']:5.1f} "
-                f"token map {r['token_map']:5.1f} share {r['share']:+.2f} (a) {'yes' if r['gate_a'] else 'NO'} "
-                f"(b) {'yes' if r['gate_b'] else 'NO'} [{r['episodes']} eps, {r['seconds']:.0f} s]",
+                f"token map {r['token_map']:5.1f} share {r['share']:+.2f} (a) {verdict(r['gate_a'])} "
+                f"(b) {verdict(r['gate_b'])} [{r['episodes']} eps, {r['seconds']:.0f} s]",
                 flush=True,
             )
     return 0
@@ -127,7 +125,7 @@ def render(source: Path, out: Path) -> None:
     for r in rows:
         lines.append(
             f"| {r['split']} | {r['domain']} | {r['source']:.1f} | {r['prompt']:.1f} | {r['token_map']:.1f} | "
-            f"{r['share']:+.2f} | {'yes' if r['gate_a'] else 'NO'} | {'yes' if r['gate_b'] else 'NO'} |"
+            f"{r['share']:+.2f} | {verdict(r['gate_a'])} | {verdict(r['gate_b'])} |"
         )
     out.write_text("\n".join(lines) + "\n")
 

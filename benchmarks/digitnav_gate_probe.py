@@ -19,6 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from assetbridge.digitnav.pools import worker_pool
+from assetbridge.digitnav.stats import grade_candidate, verdict
 
 
 def probe(task: tuple[str, str, int, int]) -> dict:
@@ -65,15 +66,12 @@ def main(argv=None) -> int:
         tasks.append((split, family, int(severity), args.visits))
     with worker_pool(args.workers) as pool, args.out.open("a") as out:
         for r in pool.imap_unordered(probe, tasks):
-            gap = args.clean - r["source"]
-            r["share"] = (r["oracle"] - r["source"]) / gap if gap > 0 else float("nan")
-            r["gate_a"] = 40 <= r["source"] <= 65
-            r["gate_b"] = r["share"] >= 0.5
+            grade_candidate(r, args.clean, r["oracle"])
             out.write(json.dumps(r) + "\n")
             out.flush()
             print(
                 f"{r['split']:12s} {r['domain']:16s} source {r['source']:5.1f} oracle {r['oracle']:5.1f} "
-                f"share {r['share']:+.2f} (a) {'yes' if r['gate_a'] else 'NO'} (b) {'yes' if r['gate_b'] else 'NO'} "
+                f"share {r['share']:+.2f} (a) {verdict(r['gate_a'])} (b) {verdict(r['gate_b'])} "
                 f"[{r['episodes']} eps, {r['seconds']:.0f} s]",
                 flush=True,
             )
@@ -96,7 +94,7 @@ def render(source: Path, out: Path) -> None:
     for r in rows:
         lines.append(
             f"| {r['split']} | {r['domain']} | {r['source']:.1f} | {r['oracle']:.1f} | {r['share']:+.2f} | "
-            f"{'yes' if r['gate_a'] else 'NO'} | {'yes' if r['gate_b'] else 'NO'} |"
+            f"{verdict(r['gate_a'])} | {verdict(r['gate_b'])} |"
         )
     lines += [
         "",

@@ -20,7 +20,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -31,9 +31,9 @@ from .assets import fresh_library, labelled_steps, neutral_asset, source_statist
 from .images import split_pools
 from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
-from .pools import Task, worker_pool
+from .pools import Task, TaskRunner
 from .report import write_report
-from .stats import Row, summarise_rows
+from .stats import Row, best_gate, summarise_rows
 from .train import load_policy
 from .world import SPLITS, StreamConfig, Visit, make_stream
 
@@ -348,11 +348,6 @@ def _call(task: Task) -> Row:
     return globals()[fn](*args)
 
 
-def _call_keyed(task: Task) -> tuple[Task, Row]:
-    """(task, its result): a pool's results arrive as they finish, each naming its task."""
-    return task, _call(task)
-
-
 def run_all(
     config: BenchConfig,
     workers: int,
@@ -361,50 +356,17 @@ def run_all(
     tally: dict[str, int] | None = None,
 ) -> list[Row]:
     """tally, if given, receives how many tasks came from the cache and how many ran now."""
-    done: dict[str, Row] = {}
-    tally = tally if tally is not None else {}
-    tally.update(cached=0, ran=0)
+    from .world import CONTROL_DOMAINS, SPLIT_DOMAINS, split_domains
+
+    # the families are part of what a cached run measured: changing them invalidates the cache
+    tag = [asdict(config), SPLIT_DOMAINS, CONTROL_DOMAINS]
 
     def key(task: Task) -> str:
         fn, args = task
-        return json.dumps(
-            [fn, [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]]
-        )
+        named = [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]
+        return json.dumps([tag, fn, named], sort_keys=True, default=str)
 
-    from .world import CONTROL_DOMAINS, SPLIT_DOMAINS
-
-    # the families are part of what a cached run measured: changing them invalidates the cache
-    tag = json.dumps([asdict(config), SPLIT_DOMAINS, CONTROL_DOMAINS], sort_keys=True)
-    if cache is not None and cache.exists():
-        for line in cache.read_text().splitlines():
-            row = json.loads(line)
-            if row.pop("config_tag") == tag:
-                done[row.pop("task_key")] = row
-
-    def execute(tasks: list[Task]) -> list[Row]:
-        todo = [t for t in tasks if key(t) not in done]
-        tally["cached"] += len(tasks) - len(todo)
-        tally["ran"] += len(todo)
-
-        def keep(results: Iterable[tuple[Task, Row]]) -> None:
-            for t, r in results:  # cached as each finishes, so an interrupted run resumes from there
-                done[key(t)] = r
-                if cache is not None:
-                    with cache.open("a") as f:
-                        f.write(json.dumps({**r, "task_key": key(t), "config_tag": tag}) + "\n")
-                if progress is not None:
-                    progress(t)
-
-        if workers > 1 and len(todo) > 1:
-            # spawn, not fork (a forked child inherits locks held by threads it does not have, such
-            # as torch's pools', and can hang on its first torch call); SIGTERM ends the workers too
-            with worker_pool(workers) as pool:
-                keep(pool.imap_unordered(_call_keyed, todo))
-        else:
-            keep((t, _call(t)) for t in todo)
-        return [done[key(t)] for t in tasks]
-
-    from .world import split_domains
+    execute = TaskRunner(_call, key, workers, cache, progress, tally).run
 
     fit_tasks: list[Task] = [
         ("fit_domain", (s, i, config, kind))
@@ -431,19 +393,11 @@ def run_all(
 
 def choose_gate(results: list[Row]) -> float | None:
     """The gate with the best mean SR over the val splits' full and leave-one-out libraries."""
-    scores: dict[float | None, float] = {}
-    for g in GATES:
-        rows = [
-            r
-            for x in results
-            if x["kind"] == "shared"
-            and x["gate"] == g
-            and x["split"] != "test_unseen"
-            and x["protocol"] in ("labelled", "leave-one-out")
-            for r in x["rows"]
-        ]
-        scores[g] = float(np.mean([r["success"] for r in rows])) if rows else -1.0
-    return max(GATES, key=lambda g: scores[g])
+    return best_gate(
+        results,
+        GATES,
+        lambda r: r["split"] != "test_unseen" and r["protocol"] in ("labelled", "leave-one-out"),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from assetbridge.client import Agent, Policy, StepTrace
 
 from .policy import observe
+from .stats import Metric
+from .stats import summarise as summarise_rows
 from .world import Episode
 
 
@@ -103,16 +105,16 @@ def run_episode(
     )
 
 
+EPISODE_METRICS: tuple[Metric, ...] = (
+    ("TL", "tl", "mean"),
+    ("NE", "ne", "mean"),
+    ("SR", "success", "%"),
+    ("OSR", "oracle", "%"),
+    ("SPL", "spl", "%"),
+    ("ms", "ms", "mean"),
+    ("coverage", "covered", "% of steps"),
+)
+
+
 def summarise(results: list[EpisodeResult]) -> dict[str, float]:
-    n = max(len(results), 1)
-    steps = max(sum(r.steps for r in results), 1)
-    return {
-        "TL": sum(r.tl for r in results) / n,
-        "NE": sum(r.ne for r in results) / n,
-        "SR": 100 * sum(r.success for r in results) / n,
-        "OSR": 100 * sum(r.oracle for r in results) / n,
-        "SPL": 100 * sum(r.spl for r in results) / n,
-        "ms": sum(r.ms for r in results) / n,
-        "coverage": 100 * sum(r.covered for r in results) / steps,
-        "episodes": len(results),
-    }
+    return summarise_rows([vars(r) for r in results], EPISODE_METRICS)

@@ -1,4 +1,5 @@
-"""Intervals for DigitNav-C: 95% bootstrap over environment visits, paired by episode.
+"""Both benchmarks' numbers: episode summaries, and 95% bootstrap intervals over environment
+visits, paired by episode; the gate choice and the gate probes' verdicts.
 
 Episodes of one visit share a house and a domain, so they are not independent;
 resampling whole visits keeps that correlation inside the interval.
@@ -7,6 +8,7 @@ resampling whole visits keeps that correlation inside the interval.
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -88,18 +90,56 @@ def gain_ratio(
     return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
-def summarise_rows(rows: list[Row]) -> dict[str, float]:
-    """The navigation metrics (SR, SPL, NE, OSR, TL in %, or per episode) and the adaptation counts of episode rows."""
+Metric = tuple[str, str, str]  # (name in the summary, the row's field, "%" | "mean" | "sum" | "% of steps")
+ROW_METRICS: tuple[Metric, ...] = (  # DigitNav-C's episode rows (digitnav/bench.py)
+    ("SR", "success", "%"),
+    ("SPL", "spl", "%"),
+    ("NE", "ne", "mean"),
+    ("OSR", "oracle", "%"),
+    ("TL", "tl", "mean"),
+    ("ms", "ms", "mean"),
+    ("coverage", "covered", "% of steps"),
+    ("optimised", "optimised", "sum"),
+)
+
+
+def summarise(rows: Sequence[Mapping[str, Any]], metrics: Sequence[Metric]) -> dict[str, float]:
+    """The metrics of episode rows (each has `steps` for the per-step ones), and how many episodes:
+    the one summary both benchmarks' tables are made of."""
     n = max(len(rows), 1)
     steps = max(sum(r["steps"] for r in rows), 1)
-    return {
-        "SR": 100 * sum(r["success"] for r in rows) / n,
-        "SPL": 100 * sum(r["spl"] for r in rows) / n,
-        "NE": sum(r["ne"] for r in rows) / n,
-        "OSR": 100 * sum(r["oracle"] for r in rows) / n,
-        "TL": sum(r["tl"] for r in rows) / n,
-        "ms": sum(r["ms"] for r in rows) / n,
-        "coverage": 100 * sum(r["covered"] for r in rows) / steps,
-        "optimised": sum(r["optimised"] for r in rows),
-        "episodes": len(rows),
-    }
+    out: dict[str, float] = {}
+    for name, field, how in metrics:
+        total = sum(r[field] for r in rows)
+        per = {"%": 100 * total / n, "mean": total / n, "% of steps": 100 * total / steps}
+        out[name] = total if how == "sum" else per[how]
+    out["episodes"] = len(rows)
+    return out
+
+
+def summarise_rows(rows: list[Row]) -> dict[str, float]:
+    """The navigation metrics (SR, SPL, NE, OSR, TL in %, or per episode) and the adaptation counts of episode rows."""
+    return summarise(rows, ROW_METRICS)
+
+
+def best_gate(results: list[Row], gates: Sequence[float | None], chosen: Callable[[Row], bool]) -> float | None:
+    """The gate whose shared-library rows (of the `shared` results `chosen` picks: validation splits
+    only) have the best mean success; the first such gate on a tie, a gate with no rows never."""
+    scores: dict[float | None, float] = {}
+    for g in gates:
+        rows = [r for x in results if x["kind"] == "shared" and x["gate"] == g and chosen(x) for r in x["rows"]]
+        scores[g] = float(np.mean([r["success"] for r in rows])) if rows else -1.0
+    return max(gates, key=lambda g: scores[g])
+
+
+def grade_candidate(r: Row, clean: float, best: float) -> Row:
+    """A gate probe's verdict on a candidate family (benchmarks/*_gate_probe.py): (a) the frozen
+    policy's SR is 40-65%, (b) the best oracle recovers at least half of the gap to clean."""
+    gap = clean - r["source"]
+    r["share"] = (best - r["source"]) / gap if gap > 0 else float("nan")
+    r["gate_a"], r["gate_b"] = 40 <= r["source"] <= 65, r["share"] >= 0.5
+    return r
+
+
+def verdict(passed: bool) -> str:
+    return "yes" if passed else "NO"

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 try:  # the fleet commands need httpx (the [cli] extra); without it the others still work
     from assetbridge.client import cli as fleet
 except ImportError:  # pragma: no cover - depends on the install
-    fleet = None  # type: ignore[assignment]
+    fleet = None  # type: ignore[assignment]  # the module where it imports, None where it cannot
 
 
 def main(argv: list[str] | None = None) -> int:

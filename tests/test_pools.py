@@ -48,3 +48,37 @@ def test_sigterm_to_the_parent_ends_the_workers_mid_task():
         for pid in workers:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+# ---- TaskRunner: both benchmarks' tasks, resumable ----------------------------------------
+
+
+def _square(task):
+    _, (x,) = task
+    return {"x": x, "square": x * x, "pid": os.getpid()}
+
+
+def _key(task):
+    return f"{task[0]}:{task[1][0]}"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_runner_keeps_each_result_and_resumes_from_them(tmp_path, workers):
+    from assetbridge.digitnav.pools import TaskRunner
+
+    cache = tmp_path / "runs.jsonl"
+    cache.write_text('{"task_key": "old format", "config_tag": "x", "x": 1}\n')  # an older cache's line: run again
+    ran, tally = [], {}
+    runner = TaskRunner(_square, _key, workers, cache, ran.append, tally)
+    first = runner.run([("sq", (x,)) for x in (3, 1, 2, 3)])
+    assert [r["square"] for r in first] == [9, 1, 4, 9]  # in the order asked, a repeated task run once
+    assert tally == {"cached": 0, "ran": 3} and sorted(t[1][0] for t in ran) == [1, 2, 3]
+    if workers > 1:
+        assert all(r["pid"] != os.getpid() for r in first)  # in the pool's workers
+    assert len(cache.read_text().splitlines()) == 1 + 3  # each result kept as it finished
+    again = TaskRunner(_square, _key, workers, cache, None, tally)  # a new invocation resumes
+    assert again.run([("sq", (2,)), ("sq", (4,))]) == [
+        first[2],
+        {"x": 4, "square": 16, "pid": again.done[_key(("sq", (4,)))]["pid"]},
+    ]
+    assert tally == {"cached": 1, "ran": 1}

@@ -56,7 +56,7 @@ def list_assets(
     limit: AssetLimit = 100,
     include: Include = None,
     encoding: EncodingQuery = "b64",
-) -> AssetPage:
+) -> Response:
     key.authorize("read", name)
     if include == "tensors" and limit > MAX_PAGE_WITH_TENSORS:
         raise Unprocessable(
@@ -66,7 +66,7 @@ def list_assets(
         )
     # An AssetPage as pydantic encodes it (FastAPI would validate a page of 5,000 assets a second time).
     page = service.asset_page_json(name, cursor, limit, include == "tensors", encoding)
-    return Response(page, media_type="application/json")  # type: ignore[return-value]
+    return Response(page, media_type="application/json")
 
 
 @router.get("/{asset_id}", response_model=AssetOut)

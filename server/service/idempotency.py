@@ -55,6 +55,11 @@ class Answers:
             for answer in storage.idempotency_answers(session, row.id, keys):
                 self._known[answer.key] = (answer.request_hash, answer.response)
 
+    @classmethod
+    def of(cls, session: Session, row: LibraryRow, ttl: timedelta, key: str | None) -> Answers:
+        """The answers a write with one Idempotency-Key (or none) may replay."""
+        return cls(session, row, ttl, [key] if key else [])
+
     def replay(self, key: str | None, hashed: str) -> dict[str, Any] | None:
         """The answer already given for this key, None if it is new; 422 if it came with another body."""
         if not key or key not in self._known:

@@ -100,11 +100,8 @@ class Sharing:
         source = upload.source
         hashed = request_hash("import", (repr(source) if source else upload.checksum).encode())
         with self.ctx.locked(name) as (session, row):
-            answers = Answers(
-                session, row, self.ctx.settings.idempotency_ttl, [idempotency_key] if idempotency_key else []
-            )
-            replay = answers.replay(idempotency_key, hashed)
-            if replay is not None:
+            answers = Answers.of(session, row, self.ctx.settings.idempotency_ttl, idempotency_key)
+            if (replay := answers.replay(idempotency_key, hashed)) is not None:
                 return replay, True
             if not force:
                 _refuse_second_import(session, row, upload.checksum, source)
@@ -154,11 +151,8 @@ class Sharing:
         unique = list(dict.fromkeys(sources))
         hashed = request_hash("merge", json.dumps(unique).encode())
         with self.ctx.locked(name) as (session, row):
-            answers = Answers(
-                session, row, self.ctx.settings.idempotency_ttl, [idempotency_key] if idempotency_key else []
-            )
-            replay = answers.replay(idempotency_key, hashed)
-            if replay is not None:
+            answers = Answers.of(session, row, self.ctx.settings.idempotency_ttl, idempotency_key)
+            if (replay := answers.replay(idempotency_key, hashed)) is not None:
                 return replay, True
             spec = row.spec()
             assets: list[Asset] = []

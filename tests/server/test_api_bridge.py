@@ -136,7 +136,7 @@ def test_bridges_take_the_fast_path_and_every_refusal_is_the_routes_own(tmp_path
 
 def test_steady_bridges_never_wait_for_a_version_check(tmp_path, rng):
     """Past half its freshness window a cached library's version is checked in the background
-    (server/routes/bridge.py VersionChecks.ahead), so bridges arriving steadily are all answered on
+    (server/service/bridges.py Bridges.ahead), so bridges arriving steadily are all answered on
     the fast path: only the first, which loads the library, goes to the route, however many
     windows the stream spans. (A window of 1.5 s: the check made ahead has 0.75 s to finish; with
     0.6 s, a check that waited 0.3 s for a thread once failed this test while the machine was busy.)"""

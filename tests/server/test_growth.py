@@ -1,4 +1,4 @@
-"""Bounded growth over months (server/retention.py, the snapshot budget in server/service.py): the
+"""Bounded growth over months (server/retention.py, the snapshot budget in server/service/snapshots.py): the
 bridge counts rolled up from minutes to hours to days with every total kept, and a simulated year of
 one busy library, clock injected into the sweeps and the console's activity, in which every table
 that grows with use stays bounded while every figure the console shows stays right."""
