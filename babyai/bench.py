@@ -36,6 +36,7 @@ from assetbridge.client import (
     TentAgent,
 )
 from assetbridge.core import LibrarySpec
+from assetbridge.digitnav.harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import Task, TaskRunner
 from assetbridge.digitnav.stats import Row
@@ -227,7 +228,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
     agent = make_agent(name, config)
     start = time.perf_counter()
     rows = _walk(agent, split, config, config.costly_visits if name == "idea-paper" else None)
-    return {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
+    return main_row(name, split, rows, seconds=time.perf_counter() - start)
 
 
 def run_clean(config: BenchConfig) -> Row:
@@ -262,49 +263,24 @@ def fit_domain(split: str, name: str, config: BenchConfig, kind: str, policy: Po
         epochs=config.fit_epochs,
         lr=FIT_LR[kind],
     )
-    return {
-        "kind": "fit",
-        "split": split,
-        "domain": name,
-        "asset": kind,
-        **fitted.record(),
-        "seconds": time.perf_counter() - start,
-    }
+    return fit_row(split, name, kind, fitted, time.perf_counter() - start)
 
 
 def run_oracle(split: str, fits: list[Row], config: BenchConfig, kind: str) -> Row:
-    assets = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == kind}
-    agent = FixedPromptAgent(assets, kind, policy=load_policy(config.level, kind))
-    rows = _walk(agent, split, config, on_visit=agent.enter)
-    return {"kind": "main", "method": f"oracle-{kind}", "split": split, "rows": rows}
+    agent = FixedPromptAgent(oracle_assets(fits, split, kind), kind, policy=load_policy(config.level, kind))
+    return main_row(f"oracle-{kind}", split, _walk(agent, split, config, on_visit=agent.enter))
 
 
 def labelled_library(fits: list[Row], split: str, config: BenchConfig, leave_out: str | None = None) -> LocalLibrary:
     library = fresh_library(config.level, "token_map")
-    for f in fits:
-        if f["asset"] != "token_map" or f["split"] != split or not f["shareable"]:
-            continue
-        if leave_out is not None and f["domain"].split("-")[0] == leave_out:
-            continue
-        library.submit(
-            np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled"
-        )
-    return library
+    return add_labelled(library, fits, split, family=lambda domain: domain.split("-")[0], leave_out=leave_out)
 
 
 def _shared(
     protocol: str, split: str, gate: float | None, agent: Agent, config: BenchConfig, library: LocalLibrary
 ) -> Row:
     """A sharing protocol's row: the agent walks the split's stream bridging from (and maybe adding to) library."""
-    rows = _walk(agent, split, config)
-    return {
-        "kind": "shared",
-        "protocol": protocol,
-        "split": split,
-        "gate": gate,
-        "rows": rows,
-        "library_size": library.library.size,
-    }
+    return shared_row(protocol, split, gate, _walk(agent, split, config), library_size=library.library.size)
 
 
 def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | None) -> Row:
@@ -337,12 +313,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     """N agents with our default share one library on a live server (taking the stream's visits in
     turn) against the same agents each alone; then a late joiner starting from the fleet's library
     against a fresh agent and the frozen policy, on later rounds of the same domains."""
-    import tempfile
-
-    from assetbridge.client import AssetBridgeClient, RemoteLibrary
-    from assetbridge.core import split_stats
-    from assetbridge.server.embedded import thread_server
-    from assetbridge.server.settings import Settings
+    from assetbridge.client import RemoteLibrary
 
     torch.set_num_threads(1)
     library_spec = spec(config.level, "input_map")
@@ -354,22 +325,8 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
             agent, {name: named[name]}, config.level, visits, config.episodes_per_visit, config.seed, first_round=round_
         )
 
-    with (
-        tempfile.TemporaryDirectory() as tmp,
-        thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
-        AssetBridgeClient(url, api_key="bench") as client,
-    ):
-        client.create_library(
-            "fleet",
-            library_spec.feature_space,
-            library_spec.dim,
-            library_spec.prompt_len,
-            k_max=library_spec.k_max,
-            lam=library_spec.lam,
-        )
-        moments = source_statistics_with_inputs(config.level)
-        client.put_source_stats("fleet", moments)
-        client.submit_asset("fleet", np.zeros((4, DIM), np.float32), *split_stats(moments[0]), 0.0, agent_id="neutral")
+    moments = source_statistics_with_inputs(config.level)
+    with fleet_server(library_spec, moments, np.zeros((4, DIM), np.float32), moments[0]) as client:
 
         def member(library: AssetLibrary, k: int) -> Agent:
             return make_agent("ours", replace(config, seed=config.seed + k), library)

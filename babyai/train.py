@@ -27,6 +27,7 @@ from safetensors.numpy import load_file, save_file
 
 from assetbridge.client import HookedPolicy
 from assetbridge.digitnav.policy import checkpoint_tensors
+from assetbridge.digitnav.train import fit_supervised
 
 from .env import ACTIONS, EVAL_SEEDS, LEVEL, encode_mission, make_env, quiet_reset, tiles
 from .expert import expert_action, expert_demo, target_tiles
@@ -148,33 +149,19 @@ def fit(
     """Cross-entropy on the expert's actions plus AUX_WEIGHT x a per-tile binary loss on which
     tiles hold the mission's target (grounding the mission in the view is what the policy learns
     slowest from actions alone)."""
-    optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=0.01)
-    steps = max(1, epochs * (len(samples) // batch_size))
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps, pct_start=0.15)
-    net.train()
-    start = time.perf_counter()
-    for epoch in range(epochs):
-        order = rng.permutation(len(samples))
-        correct = total = 0
-        for i in range(len(samples) // batch_size):
-            chosen = [samples[j] for j in order[i * batch_size : (i + 1) * batch_size]]
-            inputs = batch([observation_at(t, k) for t, k in chosen])
-            targets = torch.tensor([t.labels[k] for t, k in chosen])
-            tiles_true = torch.from_numpy(np.stack([t.targets[k] for t, k in chosen])).float()
-            scores, tile_logits = net(*inputs, target_logits=True)
-            loss = torch.nn.functional.cross_entropy(scores, targets)
-            loss = loss + AUX_WEIGHT * torch.nn.functional.binary_cross_entropy_with_logits(
-                tile_logits, tiles_true, pos_weight=torch.tensor(TARGET_POS_WEIGHT)
-            )
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            schedule.step()
-            correct += int((scores.argmax(1) == targets).sum())
-            total += len(targets)
-        log(
-            f"{tag} epoch {epoch + 1}/{epochs}: action accuracy {correct / max(total, 1):.3f} ({time.perf_counter() - start:.0f} s)"
+
+    def loss_of(chosen: list[tuple[Trajectory, int]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        inputs = batch([observation_at(t, k) for t, k in chosen])
+        targets = torch.tensor([t.labels[k] for t, k in chosen])
+        tiles_true = torch.from_numpy(np.stack([t.targets[k] for t, k in chosen])).float()
+        scores, tile_logits = net(*inputs, target_logits=True)
+        loss = torch.nn.functional.cross_entropy(scores, targets)
+        loss = loss + AUX_WEIGHT * torch.nn.functional.binary_cross_entropy_with_logits(
+            tile_logits, tiles_true, pos_weight=torch.tensor(TARGET_POS_WEIGHT)
         )
+        return loss, scores, targets
+
+    fit_supervised(net, samples, loss_of, epochs, batch_size, lr, rng, log, "action accuracy", 0.15, f"{tag} ")
     net.eval()
 
 

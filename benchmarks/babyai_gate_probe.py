@@ -17,8 +17,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from assetbridge.digitnav.harness import candidates, run_gate_probe
 from assetbridge.digitnav.pools import worker_pool
-from assetbridge.digitnav.stats import grade_candidate, verdict
+from assetbridge.digitnav.stats import verdict
 
 
 def _setup(task):
@@ -82,27 +83,24 @@ def main(argv=None) -> int:
     if args.render:
         render(args.out, args.out.with_suffix(".md"))
         return 0
-    tasks = []
-    for c in args.candidates:
-        split, family, severity = c.split(":")
-        tasks.append((level, split, family, int(severity), args.visits, args.episodes))
+    tasks = [(level, *c, args.visits, args.episodes) for c in candidates(args.candidates)]
     if args.scan:
         with worker_pool(args.workers) as pool:
             for split, domain, sr in pool.imap(scan, tasks):
                 print(f"{split:5s} {domain:16s} source {sr:5.1f} (a) {verdict(40 <= sr <= 65)}", flush=True)
         return 0
-    with worker_pool(args.workers) as pool, args.out.open("a") as out:
-        for r in pool.imap_unordered(probe, tasks):
-            r["clean"] = args.clean
-            grade_candidate(r, args.clean, max(r["prompt"], r["token_map"]))
-            out.write(json.dumps(r) + "\n")
-            out.flush()
-            print(
-                f"{r['split']:5s} {r['domain']:16s} source {r['source']:5.1f} prompt {r['prompt']:5.1f} "
-                f"token map {r['token_map']:5.1f} share {r['share']:+.2f} (a) {verdict(r['gate_a'])} "
-                f"(b) {verdict(r['gate_b'])} [{r['episodes']} eps, {r['seconds']:.0f} s]",
-                flush=True,
-            )
+    run_gate_probe(
+        probe,
+        tasks,
+        args.workers,
+        args.out,
+        args.clean,
+        best=lambda r: max(r["prompt"], r["token_map"]),
+        line=lambda r: (
+            f"{r['split']:5s} {r['domain']:16s} source {r['source']:5.1f} prompt {r['prompt']:5.1f} "
+            f"token map {r['token_map']:5.1f}"
+        ),
+    )
     return 0
 
 

@@ -18,8 +18,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from assetbridge.digitnav.pools import worker_pool
-from assetbridge.digitnav.stats import grade_candidate, verdict
+from assetbridge.digitnav.harness import candidates, run_gate_probe
+from assetbridge.digitnav.stats import verdict
 
 
 def probe(task: tuple[str, str, int, int]) -> dict:
@@ -60,21 +60,16 @@ def main(argv=None) -> int:
     if args.render:
         render(args.out, args.out.with_suffix(".md"))
         return 0
-    tasks = []
-    for c in args.candidates:
-        split, family, severity = c.split(":")
-        tasks.append((split, family, int(severity), args.visits))
-    with worker_pool(args.workers) as pool, args.out.open("a") as out:
-        for r in pool.imap_unordered(probe, tasks):
-            grade_candidate(r, args.clean, r["oracle"])
-            out.write(json.dumps(r) + "\n")
-            out.flush()
-            print(
-                f"{r['split']:12s} {r['domain']:16s} source {r['source']:5.1f} oracle {r['oracle']:5.1f} "
-                f"share {r['share']:+.2f} (a) {verdict(r['gate_a'])} (b) {verdict(r['gate_b'])} "
-                f"[{r['episodes']} eps, {r['seconds']:.0f} s]",
-                flush=True,
-            )
+    tasks = [(*c, args.visits) for c in candidates(args.candidates)]
+    run_gate_probe(
+        probe,
+        tasks,
+        args.workers,
+        args.out,
+        args.clean,
+        best=lambda r: r["oracle"],
+        line=lambda r: f"{r['split']:12s} {r['domain']:16s} source {r['source']:5.1f} oracle {r['oracle']:5.1f}",
+    )
     return 0
 
 

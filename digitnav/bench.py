@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .assets import fresh_library, labelled_steps, neutral_asset, source_statistics
+from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
 from .images import split_pools
 from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
 from .navigate import run_episode
@@ -119,7 +120,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
     agent = m.make(source, library=library, seed=config.seed, neutral=neutral)
     start = time.perf_counter()
     rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
-    out: Row = {"kind": "main", "method": name, "split": split, "rows": rows, "seconds": time.perf_counter() - start}
+    out = main_row(name, split, rows, seconds=time.perf_counter() - start)
     if library is not None:
         out["library_size"] = library.library.size
     return out
@@ -159,15 +160,7 @@ def fit_domain(
         lr=FIT_LR[asset],
     )
     key = f"{domain.family}-{domain.severity}-{domain.seed}"
-    return {
-        "kind": "fit",
-        "split": split,
-        "domain": key,
-        "control": control,
-        "asset": asset,
-        **fitted.record(),
-        "seconds": time.perf_counter() - start,
-    }
+    return fit_row(split, key, asset, fitted, time.perf_counter() - start, control=control)
 
 
 def run_clean(config: BenchConfig, houses: int = 8) -> Row:
@@ -184,26 +177,22 @@ def run_clean(config: BenchConfig, houses: int = 8) -> Row:
 
 
 def run_oracle(split: str, fits: list[Row], config: BenchConfig, asset: str = "token_map") -> Row:
-    prompts = {f["domain"]: np.array(f["prompt"]) for f in fits if f["split"] == split and f["asset"] == asset}
-    agent = FixedPromptAgent(prompts, asset)
+    agent = FixedPromptAgent(oracle_assets(fits, split, asset), asset)
     rows = walk(agent, stream(split, config), on_visit=lambda v: agent.enter(visit_key(v)))
-    name = "oracle" if asset == "token_map" else "oracle-prompt"
-    return {"kind": "main", "method": name, "split": split, "rows": rows}
+    return main_row("oracle" if asset == "token_map" else "oracle-prompt", split, rows)
 
 
 def labelled_library(
     fits: list[Row], split: str, leave_out: str | None = None, only_shareable: bool = True
 ) -> LocalLibrary:
-    library = fresh_library()
-    for f in fits:
-        if f["asset"] != "token_map" or f["split"] != split or f["control"] or (only_shareable and not f["shareable"]):
-            continue
-        if leave_out is not None and f["domain"].rsplit("-", 1)[0] == leave_out:
-            continue
-        library.submit(
-            np.array(f["prompt"], np.float32), np.array(f["stats"], np.float32), f["uncertainty"], "labelled"
-        )
-    return library
+    return add_labelled(
+        fresh_library(),
+        fits,
+        split,
+        family=lambda domain: domain.rsplit("-", 1)[0],
+        leave_out=leave_out,
+        keep=lambda f: not f["control"] and (f["shareable"] or not only_shareable),
+    )
 
 
 def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | None, protocol: str) -> Row:
@@ -220,7 +209,7 @@ def run_shared(split: str, fits: list[Row], config: BenchConfig, gate: float | N
         for family in sorted({v.domain.name for v in visits if not v.control}):
             agent = bridge_agent(labelled_library(fits, split, family), agent_config)
             rows += walk(agent, [v for v in visits if v.domain.name == family])
-    return {"kind": "shared", "protocol": protocol, "split": split, "gate": gate, "rows": rows}
+    return shared_row(protocol, split, gate, rows)
 
 
 def bridge_agent(library: AssetLibrary, agent_config: AgentConfig) -> IdeaAgent:
@@ -246,29 +235,19 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     builder = method("ours").make(source_statistics(WINDOW), library, config.seed, neutral=neutral_asset().prompt)
     built = walk(builder, stream(split, config, house_offset=3))
     rows = walk(bridge_agent(library, replace(BRIDGE_ONLY, seed=config.seed)), stream(split, config))
-    return {
-        "kind": "shared",
-        "protocol": "unsupervised library",
-        "split": split,
-        "gate": OURS.gate,
-        "rows": rows,
-        "builder_optimised": sum(r["optimised"] for r in built),
-        "library_size": library.library.size,
-    }
+    optimised = sum(r["optimised"] for r in built)
+    return shared_row(
+        "unsupervised library", split, OURS.gate, rows, builder_optimised=optimised, library_size=library.library.size
+    )
 
 
 def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     """N agents with our default share one library on a live server (each walks every N-th visit,
     in stream order) against the same agents each alone; then a late joiner starting from the
     fleet's library against a fresh agent, on visits of other houses."""
-    import tempfile
-
     import torch
 
-    from assetbridge.client import AssetBridgeClient, RemoteLibrary
-    from assetbridge.core import split_stats
-    from assetbridge.server.embedded import thread_server
-    from assetbridge.server.settings import Settings
+    from assetbridge.client import RemoteLibrary
 
     torch.set_num_threads(1)
     visits = [v for v in stream(split, config) if not v.control]
@@ -279,14 +258,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
         return method("ours").make(source_statistics(WINDOW), library, config.seed + k, neutral=n.prompt)
 
     out: Row = {"kind": "fleet", "split": split, "agents": agents}
-    with (
-        tempfile.TemporaryDirectory() as tmp,
-        thread_server(Settings(database_url=f"sqlite:///{tmp}/fleet.db", admin_key="bench")) as url,
-        AssetBridgeClient(url, api_key="bench") as client,
-    ):
-        client.create_library("fleet", SPEC.feature_space, SPEC.dim, SPEC.prompt_len, k_max=SPEC.k_max, lam=SPEC.lam)
-        client.put_source_stats("fleet", source_statistics(WINDOW))
-        client.submit_asset("fleet", n.prompt, *split_stats(n.stats), n.uncertainty, agent_id="neutral")
+    with fleet_server(SPEC, source_statistics(WINDOW), n.prompt, n.stats, n.uncertainty) as client:
         fleet = [agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
         alone = [agent(fresh_library(), k) for k in range(agents)]
         out["fleet"], out["alone"] = [], []

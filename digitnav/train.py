@@ -13,6 +13,7 @@ import argparse
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -65,26 +66,52 @@ def train(
     pools = split_pools(0)
     samples = teacher_samples(training_episodes(pools, episodes, seed))
     net = DigitNavNet()
+
+    def loss_of(chosen: list[Sample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        inputs, candidates, targets = collate(chosen)
+        scores = net(*inputs).masked_fill(~candidates, float("-inf"))
+        return torch.nn.functional.cross_entropy(scores, targets), scores, targets
+
+    fit_supervised(net, samples, loss_of, epochs, batch_size, lr, np.random.default_rng(seed), log, "step accuracy")
+    return net.eval()
+
+
+T = TypeVar("T")  # a training sample
+
+
+def fit_supervised(
+    net: torch.nn.Module,
+    samples: Sequence[T],
+    loss_of: Callable[[list[T]], tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    rng: np.random.Generator,
+    log: Callable[[str], object],
+    what: str,
+    pct_start: float = 0.3,
+    tag: str = "",
+) -> None:
+    """Both benchmarks' policy training: AdamW under a one-cycle schedule over shuffled batches;
+    loss_of(batch) gives (loss, scores, targets), and each epoch logs the accuracy of scores."""
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=0.01)
-    steps = epochs * (len(samples) // batch_size)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps)
-    rng = np.random.default_rng(seed)
+    steps = max(1, epochs * (len(samples) // batch_size))
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps, pct_start=pct_start)
+    net.train()
     start = time.perf_counter()
     for epoch in range(epochs):
         order = rng.permutation(len(samples))
         correct = total = 0
         for i in range(len(samples) // batch_size):
-            inputs, candidates, targets = collate([samples[j] for j in order[i * batch_size : (i + 1) * batch_size]])
-            scores = net(*inputs).masked_fill(~candidates, float("-inf"))
-            loss = torch.nn.functional.cross_entropy(scores, targets)
+            loss, scores, targets = loss_of([samples[j] for j in order[i * batch_size : (i + 1) * batch_size]])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             schedule.step()
             correct += int((scores.argmax(1) == targets).sum())
             total += len(targets)
-        log(f"epoch {epoch + 1}/{epochs}: step accuracy {correct / total:.3f} ({time.perf_counter() - start:.0f} s)")
-    return net.eval()
+        took = time.perf_counter() - start
+        log(f"{tag}epoch {epoch + 1}/{epochs}: {what} {correct / max(total, 1):.3f} ({took:.0f} s)")
 
 
 def load_policy(path: Path | None = None, asset: str = "prompt") -> HookedPolicy:

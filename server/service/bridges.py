@@ -207,17 +207,16 @@ class Bridges:
         found = storage.library_version(self.ctx.db.read_engine, name)
         if found is None:
             raise NotFound(f"library {name!r} not found")
-        library = self.cached(*found)
+        library_id, library = found[0], self.cached(*found)
         if library is None:
             with self.ctx.db.read() as session:
                 row = storage.get_library(session, name)
-                library = storage.load_library(session, row)
-                library_id = row.id
+                library, library_id = storage.load_library(session, row), row.id
             library.hull()  # prepared before the waiters are let in
             self._put(library_id, library)
         with self._lock:  # confirmed only if no commit of this process changed it since the check began
             if self._forgotten.get(name, 0) < started:
-                self._confirmed[name] = (found[0], time.monotonic())
+                self._confirmed[name] = (library_id, time.monotonic())
                 if len(self._confirmed) > 4 * self.capacity:
                     self._confirmed.clear()
         return library

@@ -400,3 +400,47 @@ def test_a_submission_that_fails_anywhere_in_its_write_changes_nothing(
         == _described(service.submit("reference", later, None, ADMIN), "reference")[1:]
     )
     assert _state(service, "faulty") == _state(service, "reference")
+
+
+def test_a_version_check_in_flight_across_this_workers_commit_confirms_nothing(database_url, monkeypatch):
+    """A version check that read the library just before this worker committed a change to it (here
+    a delete, which is not carried into the cache) must not mark the older version fresh: the next
+    bridge would answer on it, with the deleted asset, for a whole freshness window."""
+    from assetbridge.server import storage
+
+    db = open_database(Settings(database_url=database_url))
+    ensure_schema(db.write_engine, database_url)
+    service = LibraryService(db, bridge_freshness=60.0)
+    try:
+        service.create_library(LibraryCreate(name="race", feature_space="test@1", dim=8, prompt_len=2, k_max=8), ADMIN)
+        rng = np.random.default_rng(9)
+        for _ in range(3):
+            service.submit("race", AssetSubmission.model_validate(asset_body(rng)), None, ADMIN)
+        before = service.cached_library("race")
+        assert service.fresh_library("race") is before
+        service.bridges.forget(["race"])  # its confirmation lapsed: the next bridge checks again
+        read, go = threading.Event(), threading.Event()
+        real = storage.library_version
+
+        def stalled(engine, name):  # the real query, then a pause before the check confirms what it read
+            found = real(engine, name)
+            read.set()
+            go.wait(10)
+            return found
+
+        monkeypatch.setattr(storage, "library_version", stalled)
+        checked: list = []
+        check = threading.Thread(target=lambda: checked.append(service.cached_library("race")))
+        check.start()
+        assert read.wait(10)
+        monkeypatch.undo()
+        service.delete_asset("race", before.assets[0].id, ADMIN)  # committed while the check is in flight
+        go.set()
+        check.join(10)
+        assert checked == [before]  # that check's own caller got what it read
+        assert service.fresh_library("race") is None  # but it confirmed nothing
+        after = service.cached_library("race")
+        assert after.version == before.version + 1 and after.size == 2
+        assert service.fresh_library("race") is after
+    finally:
+        db.dispose()
