@@ -43,9 +43,11 @@ def test_the_wheel_holds_the_packages_and_their_data(tmp_path):
     expected |= {
         f"assetbridge/{p.relative_to(ROOT).as_posix()}" for p in (ROOT / "migrations" / "versions").glob("*.py")
     }
-    expected |= {
-        f"assetbridge/{package}/__init__.py"
-        for package in ("core", "schemas", "server", "server/routes", "client", "digitnav", "babyai")
+    expected |= {  # every module of the product, so that a new subpackage missing from pyproject fails here
+        f"assetbridge/{p.relative_to(ROOT).as_posix()}"
+        for package in ("core", "schemas", "server", "client", "digitnav", "babyai", "migrations")
+        for p in (ROOT / package).rglob("*.py")
+        if "__pycache__" not in p.parts
     }
     assert expected <= names, sorted(expected - names)
     assert not any(name.startswith(("tests/", "benchmarks/", "assetbridge/tests")) for name in names)
