@@ -9,19 +9,17 @@ from typing import Any
 
 from assetbridge.digitnav.methods import GATES, WINDOW
 from assetbridge.digitnav.report import resumed_note
-from assetbridge.digitnav.stats import Main, Row, best_gate, bootstrap_mean, gain_ratio, paired_difference
+from assetbridge.digitnav.stats import (
+    Main,
+    Row,
+    best_gate,
+    gain_ratio,
+    interval_text,
+    paired_difference,
+    success_interval,
+)
 
 from .protocol import METHODS, SPLITS, split_domains
-
-
-def _sr(rows: list[Row]) -> tuple[float, float, float]:
-    return bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
-
-
-def _fmt(ci: Sequence[float], signed: bool = False, digits: int = 1) -> str:
-    m, lo, hi = ci[:3]
-    f = f"{{:+.{digits}f}}" if signed else f"{{:.{digits}f}}"
-    return f"{f.format(m)} [{f.format(lo)}, {f.format(hi)}]"
 
 
 def _mean(rows: list[Row], key: str) -> float:
@@ -85,10 +83,10 @@ def _goals(
         val_ours, val_source = main.get(("ours", "val")), main.get(("source", "val"))
         caveat = ""
         if val_ours and val_source:
-            caveat = f" (val: {_fmt(paired_difference(val_ours, val_source), True)})"
+            caveat = f" (val: {interval_text(paired_difference(val_ours, val_source), True)})"
         out.append(
-            f"- Unsupervised online adaptation, our default, on the test families: {_fmt(d, True)} SR against the frozen "
-            f"policy and {_fmt(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "
+            f"- Unsupervised online adaptation, our default, on the test families: {interval_text(d, True)} SR against the frozen "
+            f"policy and {interval_text(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "
             f"zero): {verdict(ok)}{caveat}."
         )
         plain_ms = _per_step(source)
@@ -105,21 +103,21 @@ def _goals(
         if r["protocol"] == "labelled" and main.get(("oracle-token_map", "test")):
             ratio = gain_ratio(r["rows"], main[("oracle-token_map", "test")], source)
             out.append(
-                f"- Sharing, training-free, labelled library: {_fmt(paired_difference(r['rows'], source), True)} SR, "
-                f"{_fmt(ratio, digits=2)} of the oracle's gain (goal: at least half, the gain's interval excluding zero): "
+                f"- Sharing, training-free, labelled library: {interval_text(paired_difference(r['rows'], source), True)} SR, "
+                f"{interval_text(ratio, digits=2)} of the oracle's gain (goal: at least half, the gain's interval excluding zero): "
                 f"{verdict(ratio[0] >= 0.5 and paired_difference(r['rows'], source)[1] > 0)}."
             )
         elif r["protocol"] == "unsupervised":
             d = paired_difference(r["rows"], source)
             out.append(
                 f"- Sharing from a library built by unsupervised agents on other layouts (a fresh agent that only bridges): "
-                f"{_fmt(d, True)} SR (goal: at least +5, the interval excluding zero): {verdict(d[0] >= 5 and d[1] > 0)}."
+                f"{interval_text(d, True)} SR (goal: at least +5, the interval excluding zero): {verdict(d[0] >= 5 and d[1] > 0)}."
             )
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
         d = paired_difference(fleet["fleet"], fleet["alone"])
         out.append(
-            f"- A fleet sharing one library on a live server against each robot alone: {_fmt(d, True)} SR, paired "
+            f"- A fleet sharing one library on a live server against each robot alone: {interval_text(d, True)} SR, paired "
             f"(goal: at least as well as alone): "
             f"{verdict(d[0] >= 0)}."
         )
@@ -177,11 +175,11 @@ def _robustness_goals(level: str, path: Path) -> list[str]:
             _episodes(r["domain"], r["methods"]["source"]["success"]),
         )
         if d[0] < -3 and d[2] < 0:
-            harmed.append(f"{r['domain']} {_fmt(d, True)}")
+            harmed.append(f"{r['domain']} {interval_text(d, True)}")
     verdict = "met" if pooled[0] >= 8 and not harmed else "**NOT met**"
     return [
         f"- Robustness over every shift family at severities 2 and 4 ({len(rows)} domains, test seeds): pooled "
-        f"{_fmt(pooled, True)} SR; domains made worse with an interval excluding zero: "
+        f"{interval_text(pooled, True)} SR; domains made worse with an interval excluding zero: "
         f"{', '.join(harmed) if harmed else 'none'} (goal: pooled at least +8 and none harmed): {verdict}."
     ]
 
@@ -206,7 +204,7 @@ def _robustness_table(level: str, path: Path) -> list[str]:
         o, s = r["methods"]["ours"]["success"], r["methods"]["source"]["success"]
         d = paired_difference(_episodes(r["domain"], o), _episodes(r["domain"], s))
         lines.append(
-            f"| {r['domain']} | {100 * sum(s) / len(s):.0f} | {100 * sum(o) / len(o):.0f} | {_fmt(d, True)} | {len(s)} |"
+            f"| {r['domain']} | {100 * sum(s) / len(s):.0f} | {100 * sum(o) / len(o):.0f} | {interval_text(d, True)} | {len(s)} |"
         )
     return lines
 
@@ -228,8 +226,8 @@ def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:
             (deltas["val"][0] > 0) != (deltas["test"][0] > 0) or side(deltas["val"]) != side(deltas["test"])
         ):
             out.append(
-                f"- **Val and test disagree** for {METHODS[method].split(':')[0]}: {_fmt(deltas['val'], True)} on val, "
-                f"{_fmt(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
+                f"- **Val and test disagree** for {METHODS[method].split(':')[0]}: {interval_text(deltas['val'], True)} on val, "
+                f"{interval_text(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
                 "a difference on one split that the other does not show is unconfirmed until a fresh seed repeats it"
                 + (
                     " (fresh seeds of ours: [babyai_seed_check.md](babyai_seed_check.md))."
@@ -342,9 +340,9 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
             if not rows:
                 cells += ["-", "-"]
                 continue
-            cells.append(_fmt(_sr(rows)))
+            cells.append(interval_text(success_interval(rows)))
             src = main.get(("source", split), [])
-            cells.append("-" if method == "source" else _fmt(paired_difference(rows, src), signed=True))
+            cells.append("-" if method == "source" else interval_text(paired_difference(rows, src), signed=True))
         t = main.get((method, "test"), [])
         if not t:  # not run on this level
             lines.append(f"| {label} | " + " | ".join(cells + ["-"] * 4 + ["0"]) + " |")
@@ -389,8 +387,8 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         oracle = main.get(("oracle-token_map", r["split"]), [])
         ratio = gain_ratio(r["rows"], oracle, src) if oracle else (float("nan"),) * 3
         lines.append(
-            f"| {r['split']} | {r['protocol']} | {_fmt(_sr(r['rows']))} | "
-            f"{_fmt(paired_difference(r['rows'], src), signed=True)} | {_fmt(ratio, digits=2)} |"
+            f"| {r['split']} | {r['protocol']} | {interval_text(success_interval(r['rows']))} | "
+            f"{interval_text(paired_difference(r['rows'], src), signed=True)} | {interval_text(ratio, digits=2)} |"
         )
     lines += _robustness_table(config["level"], path)
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
@@ -400,7 +398,7 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
             return sum(r["optimised"] for r in rows)
 
         def pd(a: str, b: str) -> str:
-            return _fmt(paired_difference(fleet[a], fleet[b]), signed=True)
+            return interval_text(paired_difference(fleet[a], fleet[b]), signed=True)
 
         lines += [
             "",
@@ -411,14 +409,14 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
             "",
             "| who | SR | Δ (paired) | optimisation steps | episodes |",
             "|---|---|---|---|---|",
-            f"| fleet (shared library) | {_fmt(_sr(fleet['fleet']))} | {pd('fleet', 'alone')} vs alone "
+            f"| fleet (shared library) | {interval_text(success_interval(fleet['fleet']))} | {pd('fleet', 'alone')} vs alone "
             f"| {opt(fleet['fleet'])} | {len(fleet['fleet'])} |",
-            f"| each alone | {_fmt(_sr(fleet['alone']))} | - | {opt(fleet['alone'])} | {len(fleet['alone'])} |",
-            f"| late joiner (fleet's library, size {fleet['library_size']}) | {_fmt(_sr(fleet['late']))} | "
+            f"| each alone | {interval_text(success_interval(fleet['alone']))} | - | {opt(fleet['alone'])} | {len(fleet['alone'])} |",
+            f"| late joiner (fleet's library, size {fleet['library_size']}) | {interval_text(success_interval(fleet['late']))} | "
             f"{pd('late', 'fresh')} vs fresh | {opt(fleet['late'])} | {len(fleet['late'])} |",
-            f"| fresh agent, same episodes | {_fmt(_sr(fleet['fresh']))} | {pd('fresh', 'late_source')} vs source "
+            f"| fresh agent, same episodes | {interval_text(success_interval(fleet['fresh']))} | {pd('fresh', 'late_source')} vs source "
             f"| {opt(fleet['fresh'])} | {len(fleet['fresh'])} |",
-            f"| frozen policy, same episodes | {_fmt(_sr(fleet['late_source']))} | - | 0 | {len(fleet['late_source'])} |",
+            f"| frozen policy, same episodes | {interval_text(success_interval(fleet['late_source']))} | - | 0 | {len(fleet['late_source'])} |",
         ]
     lines += [
         "",

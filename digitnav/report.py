@@ -10,22 +10,23 @@ from typing import Any
 import numpy as np
 
 from .methods import MAIN_METHODS, method
-from .stats import Main, Row, bootstrap_mean, gain_ratio, paired_difference, summarise_rows
+from .stats import (
+    Main,
+    Row,
+    difference_text,
+    gain_ratio,
+    interval_text,
+    paired_difference,
+    success_interval,
+    summarise_rows,
+)
 from .world import SPLITS
 
 Shared = dict[tuple[str, str, float | None], Row]  # (protocol, split, gate): a sharing run
 
 
 def _sr(rows: list[Row]) -> str:
-    mean, lo, hi = bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
-    return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
-
-
-def _diff(a: list[Row], b: list[Row]) -> str:
-    if not a or not b:
-        return "-"
-    mean, lo, hi, n = paired_difference(a, b)
-    return f"{mean:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+    return interval_text(success_interval(rows))
 
 
 def _headline(rows: list[Row]) -> list[Row]:
@@ -138,7 +139,7 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
         cells = []
         for split in SPLITS:
             rows = main[(name, split)]
-            cells += [_sr(rows), "-" if name == "source" else _diff(rows, main[("source", split)])]
+            cells += [_sr(rows), "-" if name == "source" else difference_text(rows, main[("source", split)])]
         t = summarise_rows(main[(name, "test_unseen")])
         label = _label(name)
         lines.append(
@@ -150,7 +151,7 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
     lines += [
         "",
         "Ours against Tent, paired: "
-        + ", ".join(f"{s} {_diff(main[('ours', s)], main[('tent', s)])}" for s in SPLITS)
+        + ", ".join(f"{s} {difference_text(main[('ours', s)], main[('tent', s)])}" for s in SPLITS)
         + ".",
     ]
     lines += ["", "## Sharing, training-free (a fresh agent that never optimises)", ""]
@@ -174,7 +175,7 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
                 q, lo, hi = gain_ratio(rows, main[("oracle", split)], main[("source", split)])
                 ratio = f"{q:.2f} [{lo:.2f}, {hi:.2f}]"
             lines.append(
-                f"| {_protocol_label(protocol)} | {split} | {_sr(rows)} | {_diff(rows, main[('source', split)])} | {ratio} |"
+                f"| {_protocol_label(protocol)} | {split} | {_sr(rows)} | {difference_text(rows, main[('source', split)])} | {ratio} |"
             )
     lines += ["", "Gate selection (val splits only; labelled and leave-one-out libraries pooled):", ""]
     lines += [
@@ -186,7 +187,7 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
         for split in SPLITS:
             for p in ("labelled", "leave-one-out"):
                 r = shared.get((p, split, g))
-                cells.append(_diff(_headline(r["rows"]), main[("source", split)]) if r else "-")
+                cells.append(difference_text(_headline(r["rows"]), main[("source", split)]) if r else "-")
         lines.append(f"| {g} | " + " | ".join(cells) + " |")
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
@@ -199,7 +200,9 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
     for name in MAIN_METHODS:
         rows = control.get((name, "test_unseen"), [])
         if rows:
-            lines.append(f"| {method(name).label} | {_sr(rows)} | {_diff(rows, control[('source', 'test_unseen')])} |")
+            lines.append(
+                f"| {method(name).label} | {_sr(rows)} | {difference_text(rows, control[('source', 'test_unseen')])} |"
+            )
     lines += ["", "## Flip audit (on-path steps, against the frozen policy's choice)", ""]
     lines += ["| method | split | wrong -> right | right -> wrong |", "|---|---|---|---|"]
     for (name, split), rows in sorted(main.items()):
@@ -333,8 +336,8 @@ def _fleet(f: Row) -> list[str]:
         f"| fresh agent on the late joiner's episodes | {cell(f['fresh'])} |",
         f"| frozen policy on those episodes | {cell(f['late_source'])} |",
         "",
-        f"Paired: fleet - alone {_diff(f['fleet'], f['alone'])}; late joiner - fresh {_diff(f['late'], f['fresh'])}; "
-        f"late joiner - frozen {_diff(f['late'], f['late_source'])}.",
+        f"Paired: fleet - alone {difference_text(f['fleet'], f['alone'])}; late joiner - fresh {difference_text(f['late'], f['fresh'])}; "
+        f"late joiner - frozen {difference_text(f['late'], f['late_source'])}.",
     ]
     return lines
 

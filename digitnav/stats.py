@@ -90,6 +90,23 @@ def gain_ratio(
     return ratio, float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
+def success_interval(rows: list[Row]) -> tuple[float, float, float]:
+    """SR in % with its 95% interval over visits: the cell both reports print most."""
+    return bootstrap_mean({(r["visit"], r["episode"]): 100.0 * r["success"] for r in rows})
+
+
+def interval_text(ci: Sequence[float], signed: bool = False, digits: int = 1) -> str:
+    """ "m [lo, hi]" of (mean, low, high, ...)."""
+    m, lo, hi = ci[:3]
+    f = f"{{:+.{digits}f}}" if signed else f"{{:.{digits}f}}"
+    return f"{f.format(m)} [{f.format(lo)}, {f.format(hi)}]"
+
+
+def difference_text(a: list[Row], b: list[Row]) -> str:
+    """The paired SR difference a - b with its interval, "-" when either side has no episodes."""
+    return interval_text(paired_difference(a, b), signed=True) if a and b else "-"
+
+
 Metric = tuple[str, str, str]  # (name in the summary, the row's field, "%" | "mean" | "sum" | "% of steps")
 ROW_METRICS: tuple[Metric, ...] = (  # DigitNav-C's episode rows (digitnav/bench.py)
     ("SR", "success", "%"),
