@@ -168,10 +168,14 @@ class Bridges:
 
     def ahead(self, name: str) -> None:
         """Start a check in the background when the confirmation is due and none is in flight."""
-        with self._lock:
+        if self.freshness <= 0:
+            return
+        with self._lock:  # one acquisition on the hot path: no check in flight, and the confirmation due
             if name in self._flights:
                 return
-        if self.due_for_check(name):
+            confirmed = self._confirmed.get(name)
+            due = confirmed is None or time.monotonic() - confirmed[1] >= self.freshness / 2
+        if due:
             flight, started, mine = self._flight(name)
             if mine:
                 self._launch(name, flight, started)
