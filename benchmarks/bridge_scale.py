@@ -10,7 +10,9 @@ targets (half outside the hull, half near one asset), one BLAS thread:
 - after a submission: a merge into the library, then the bridge (the hull is updated, not rebuilt);
 - full exact: the active set over the whole Gram matrix (core.bridge.bridge_weights), and the
   paper's clipped closed form over all K, where they run in reasonable time (K <= 1,024);
-- J of the working-set answer against the full solve's, and memory against the float32 footprint.
+- J of the working-set answer against the full solve's, and memory against the float32 footprint;
+- the floor: one float32 GEMV of the library's (K, 2C) statistics (a bridge must read them at least once),
+  timed in the same run, and each bridge as a multiple of it ("GEMV-equivalents").
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from benchmarks.solver import write_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 C, L = 768, 4
-SIZES = (32, 128, 256, 512, 1024, 2048, 4096)
+SIZES = (32, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
 FULL_MAX_K = 1024
 
 
@@ -60,6 +62,12 @@ def full_solve(stats: np.ndarray, target: np.ndarray, u: np.ndarray, lam: float,
     centered = exact - exact.mean(axis=0)
     weights, _ = bridge_weights(centered @ centered.T, centered @ (target - exact.mean(axis=0)), u, lam, method)  # type: ignore[arg-type]
     return evaluate_bridge(exact, target, u, lam, weights)
+
+
+def gemv_ms(stats: np.ndarray, repeats: int = 30) -> float:
+    """The physical floor of a bridge: the median of one float32 product (K, 2C) @ (2C,), one thread."""
+    x = np.ones(stats.shape[1], dtype=np.float32)
+    return 1e3 * statistics.median(timed(lambda: stats @ x)[0] for _ in range(repeats))
 
 
 def timed(fn) -> tuple[float, object]:
@@ -91,6 +99,7 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
         "cached_p50_ms": 1e3 * statistics.median(cached),
         "cached_p99_ms": 1e3 * float(np.quantile(cached, 0.99)),
         "after_submit_p50_ms": 1e3 * statistics.median(after),
+        "gemv_ms": gemv_ms(np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)),
     }
     for shown in ("all", "support"):  # the answer on the wire (base64 tensors): its size and encoding time
         answers = [BridgeResponse.from_bridge(library.bridge(t, weights=shown), "b64") for t in goals[:8]]
@@ -123,21 +132,25 @@ def render(rows: list[dict], args) -> str:
         f"Command: `./dev bench bridge_scale` (targets={args.targets}, lambda={args.lam}, seed={args.seed}, one BLAS "
         f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
-        "bridge; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
+        "bridge; `GEMV`: one float32 product of the (K, 2C) statistics with a vector, the floor a bridge cannot go "
+        "below, timed in the same run; `x GEMV`: the cached p50 over it; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
         "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes; "
         "`answer`: the JSON of a BridgeResponse (base64 tensors) listing every asset's weight / the support's "
         '(`"weights": "support"`), in KB, and its encoding time (pydantic).',
         "",
-        "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | full exact p50 (ms) | paper p50 (ms) "
+        "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | after submit / cached | GEMV (ms) "
+        "| x GEMV | full exact p50 (ms) | paper p50 (ms) "
         "| J gap | memory x float32 | fill (ms / submission) | answer all / support (KB) | encode all / support (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         full = f"{r['full_p50_ms']:.1f}" if "full_p50_ms" in r else "not run"
         paper = f"{r['paper_p50_ms']:.1f}" if "paper_p50_ms" in r else "refused"
         gap = f"{r['worst_relative_J_gap']:.1e}" if "worst_relative_J_gap" in r else "-"
         lines.append(
-            f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | {full} | "
+            f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | "
+            f"{r['after_submit_p50_ms'] / r['cached_p50_ms']:.2f} | {r['gemv_ms']:.3f} | "
+            f"{r['cached_p50_ms'] / r['gemv_ms']:.1f} | {full} | "
             f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} | "
             f"{r['answer_all_kb']:.1f} / {r['answer_support_kb']:.1f} | {r['encode_all_ms']:.3f} / {r['encode_support_ms']:.3f} |"
         )
@@ -159,6 +172,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ks, [r["cached_p99_ms"] for r in rows], "o", color="C0", alpha=0.4, ls=(0, (1, 2)), label="exact, cached, p99"
     )
     ax.plot(ks, [r["after_submit_p50_ms"] for r in rows], "s--", label="exact, first bridge after a submission")
+    ax.plot(ks, [r["gemv_ms"] for r in rows], "k:", label="floor: one float32 GEMV of the statistics")
     full = [r for r in rows if "full_p50_ms" in r]
     ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")
     ax.plot([r["k"] for r in full], [r["paper_p50_ms"] for r in full], "v:", label="paper's clip, whole library")

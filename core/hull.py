@@ -38,6 +38,7 @@ ENTERING = WORKING_SET // 2  # the most violating assets that join the set per r
 FULL_SOLVE_MAX_K = 128  # up to this size exact solves the whole library at once
 GRAM_MAX_K = 512  # up to this size the hull keeps the K x K Gram matrix
 PAPER_MAX_K = 1024  # the paper's closed form is a K x K solve over every asset; refused above this
+RECENT = 16  # answers a hull remembers as first sets for targets near theirs (an agent asking again)
 TOLERANCE = 1e-10  # a KKT gap below this (in units of H's mean diagonal, relative to the gradients) is a tie
 
 
@@ -85,6 +86,10 @@ class Hull:
         # int8 codes of the centred rows for the working set's checks (core.screen): made by the first
         # working-set solve, then kept current
         self._screen: Screen | None = None
+        # the last RECENT working-set answers, (centred target, support, residual norm), newest last: a
+        # target near one of them starts from its support (any first set gives the same answer; a near
+        # one saves the ranking pass and most rounds). A tuple, replaced whole: solves in threads read it.
+        self._recent: tuple[tuple[np.ndarray, np.ndarray, float], ...] = ()
 
     @classmethod
     def of(cls, stats: ArrayLike, uncertainty: ArrayLike) -> Hull:
@@ -135,6 +140,7 @@ class Hull:
         other._gram = None if self._gram is None else self._gram.copy()
         other._whole = self._whole  # replaced after a change, never written in place
         other._screen = None if self._screen is None else self._screen.copy()
+        other._recent = self._recent  # never written in place; indices stay valid until a delete
         return other
 
     # ---- changes: O(K C) each ------------------------------------------------------------
@@ -156,6 +162,7 @@ class Hull:
 
     def delete(self, index: int) -> None:
         self._whole = None
+        self._recent = ()  # the rows after index move up: the remembered supports no longer name them
         k = self.size
         self._rows[index : k - 1] = self._rows[index + 1 : k]
         self._norms[index : k - 1] = self._norms[index + 1 : k]
@@ -245,8 +252,11 @@ class Hull:
         # the nearest assets in W2 first: ||c_j - b||^2 = ||c_j||^2 - 2 c_j.b + ||b||^2 for the centred c_j and
         # b; any first set gives the same answer, so the screen's estimates of c_j.b rank them (ranking by
         # c_j.b / ||c_j|| instead was 4% faster for far targets and 4% slower for near ones: a tie)
-        estimate = screen.estimates(b, k)
-        ws = _WorkingSet(self, np.sort(np.argpartition(self._norms[:k] - 2.0 * estimate, WORKING_SET)[:WORKING_SET]), b)
+        first = self._remembered(b, k)
+        if first is None:
+            estimate = screen.estimates(b, k)
+            first = np.sort(np.argpartition(self._norms[:k] - 2.0 * estimate, WORKING_SET)[:WORKING_SET])
+        ws = _WorkingSet(self, first, b)
         # J's gradient, compared in units of the mean diagonal of H (as bridge_weights normalises)
         scale = float(np.mean(self._norms[:k] + lam * u)) or 1.0
         since = Since(np.sqrt(self._norms[:k]) * (1 + 1e-12))  # ||c_j||, for the bounds checks hand on
@@ -289,6 +299,7 @@ class Hull:
             if not len(entering):
                 weights = np.zeros(k)
                 weights[idx] = sub_w
+                self._remember(b, idx[sub_w > 0], float(np.sqrt(residual @ residual)))
                 return weights, rounds, residual
             # the set keeps its support and takes the entering assets, and the next solve starts from all of
             # them; once an asset dropped comes back, the set only grows from there (so the loop ends even
@@ -298,6 +309,19 @@ class Hull:
                 dropped[idx[sub_w <= 0]] = True
                 ws.keep(sub_w > 0)
             ws.add(entering)
+
+    def _remembered(self, b: np.ndarray, k: int) -> np.ndarray | None:
+        """The support of the remembered answer whose target is nearest b, if b lies within that answer's
+        residual of its target (an agent whose statistics moved a little); else None."""
+        best, nearest = None, np.inf
+        for target, support, residual in self._recent:
+            distance = float(np.linalg.norm(target - b))
+            if distance <= residual and distance < nearest and len(support) and support[-1] < k:
+                best, nearest = support, distance
+        return best
+
+    def _remember(self, b: np.ndarray, support: np.ndarray, residual: float) -> None:
+        self._recent = (*self._recent[-(RECENT - 1) :], (b.copy(), np.sort(support), residual))
 
     def _evaluate(
         self, target: np.ndarray, lam: float, weights: np.ndarray, rounds: int, residual: np.ndarray | None = None

@@ -194,3 +194,57 @@ def test_a_library_of_float32_statistics_bridges_exactly_too():
         mine = hull.solve(target, 0.4)
         full = full_exact(exact, target, u, 0.4)
         assert mine.objective == pytest.approx(full.objective, rel=REL, abs=1e-14)
+
+
+def test_a_target_near_a_remembered_answer_starts_from_its_support():
+    """An agent asking again with statistics that moved a little: the second solve starts from the
+    first's support (fewer closed-form solves) and still finds the whole problem's optimum."""
+    rng = np.random.default_rng(21)
+    k = 1024
+    stats = environments(rng, k, 64)
+    u = rng.uniform(0, 2, size=k)
+    for name, target in targets(rng, stats).items():
+        hull = Hull.of(stats, u)
+        first = hull.solve(target, 0.4)
+        moved = target + 1e-3 * rng.normal(size=target.shape)
+        again = hull.solve(moved, 0.4)
+        cold = Hull.of(stats, u).solve(moved, 0.4)
+        assert len(hull._recent) == 2, name
+        assert again.rounds < cold.rounds, name  # (54 -> 4, 6 -> 1, 28 -> 1 closed-form solves when written)
+        assert again.objective == pytest.approx(full_exact(stats, moved, u, 0.4).objective, rel=REL, abs=1e-14), name
+        assert again.objective == pytest.approx(cold.objective, rel=1e-12, abs=1e-14), name
+        assert first.objective == pytest.approx(full_exact(stats, target, u, 0.4).objective, rel=REL, abs=1e-14)
+
+
+def test_any_remembered_support_gives_the_exact_answer():
+    """A remembered support is only a first set: wrong ones (random, too short, naming rows past the
+    library) change the work, never the answer."""
+    rng = np.random.default_rng(22)
+    k = 600
+    stats = environments(rng, k, 32)
+    u = rng.uniform(0, 2, size=k)
+    hull = Hull.of(stats, u)
+    for target in targets(rng, stats).values():
+        b = target - hull.shift
+        for support in (rng.choice(k, 5, replace=False), np.array([0]), rng.choice(k, 300, replace=False)):
+            hull._recent = ((b, np.sort(support), np.inf),)
+            mine = hull.solve(target, 0.4)
+            assert mine.objective == pytest.approx(full_exact(stats, target, u, 0.4).objective, rel=REL, abs=1e-14)
+        hull._recent = ((b, np.array([k + 5]), np.inf),)  # a row this library does not have: not used
+        assert hull._remembered(b, k) is None
+
+
+def test_a_deletion_forgets_the_remembered_supports():
+    rng = np.random.default_rng(23)
+    k = 300
+    stats = environments(rng, k, 16)
+    u = rng.uniform(0, 2, size=k)
+    hull = Hull.of(stats, u)
+    target = targets(rng, stats)["outside"]
+    hull.solve(target, 0.4)
+    assert hull._recent
+    hull.delete(7)
+    assert hull._recent == ()
+    kept = np.delete(stats, 7, axis=0)
+    mine = hull.solve(target, 0.4)
+    assert mine.objective == pytest.approx(full_exact(kept, target, np.delete(u, 7), 0.4).objective, rel=REL, abs=1e-14)
