@@ -11,6 +11,11 @@ targets (half outside the hull, half near one asset), one BLAS thread:
 - full exact: the active set over the whole Gram matrix (core.bridge.bridge_weights), and the
   paper's clipped closed form over all K, where they run in reasonable time (K <= 1,024);
 - J of the working-set answer against the full solve's, and memory against the float32 footprint;
+- an agent's next bridge: its target moved by MOVED of its distance from the library's mean, in a
+  random direction (the median move of an aligning agent's consecutive DigitNav-C windows was 2.8%
+  of its distance from the source), answered from the remembered support of its previous answer;
+- the library's centre: a bridge to the mean of its statistics, which mixes nearly every asset (the
+  penalty spreads the weight), the working set's worst case; once, up to CENTRE_MAX_K;
 - the floor: one float32 GEMV of the library's (K, 2C) statistics (a bridge must read them at least once),
   timed in the same run, and each bridge as a multiple of it ("GEMV-equivalents").
 """
@@ -37,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 C, L = 768, 4
 SIZES = (32, 128, 256, 512, 1024, 2048, 4096, 8192, 16384)
 FULL_MAX_K = 1024
+MOVED = 0.03
+CENTRE_MAX_K = 4096  # the centre's bridge is O(K^3) (every asset in the support): 6 s at 4,096 here
 
 
 def environments(k: int, rng: np.random.Generator) -> np.ndarray:
@@ -55,6 +62,10 @@ def targets(stats: np.ndarray, rng: np.random.Generator, n: int) -> list[np.ndar
         else:  # a new environment, outside the hull
             out.append(stats.mean(axis=0).astype(np.float64) + 0.15 * rng.normal(size=2 * C))
     return out
+
+
+def centre_target(stats: np.ndarray) -> np.ndarray:
+    return stats.astype(np.float64).mean(axis=0)
 
 
 def full_solve(stats: np.ndarray, target: np.ndarray, u: np.ndarray, lam: float, method: str):
@@ -88,8 +99,19 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
     goals = targets(stats[:k], rng, n_targets)
     build_s, _ = timed(lambda: library.bridge(goals[0]))  # the hull, built once
     cached = [timed(lambda t=t: library.bridge(t))[0] for t in goals]
-    after = []
-    for i, t in enumerate(goals[:8]):  # merges: the library is at its budget
+    centre = stats[:k].astype(np.float64).mean(axis=0)
+    following = []
+    for t in goals[:8]:
+        library.bridge(t)  # the agent's previous bridge
+        step = rng.normal(size=t.shape)
+        moved = t + MOVED * np.linalg.norm(t - centre) * step / np.linalg.norm(step)
+        following.append(timed(lambda m=moved: library.bridge(m))[0])
+    centre_ms = None
+    if k <= CENTRE_MAX_K:
+        centre_s, centre = timed(lambda: library.bridge(centre_target(stats[:k])))
+        centre_ms, centre_support = 1e3 * centre_s, sum(1 for w in centre.weights.values() if w > 0)
+    after = []  # targets not bridged before (a remembered answer would start the solve)
+    for i, t in enumerate(targets(stats[:k], rng, 8)):  # merges: the library is at its budget
         library.submit(prompts[k + i], stats[k + i], float(u[k + i]))
         after.append(timed(lambda t=t: library.bridge(t))[0])
     row = {
@@ -99,6 +121,8 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
         "cached_p50_ms": 1e3 * statistics.median(cached),
         "cached_p99_ms": 1e3 * float(np.quantile(cached, 0.99)),
         "after_submit_p50_ms": 1e3 * statistics.median(after),
+        "next_p50_ms": 1e3 * statistics.median(following),
+        **({} if centre_ms is None else {"centre_ms": centre_ms, "centre_support": centre_support}),
         "gemv_ms": gemv_ms(np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)),
     }
     for shown in ("all", "support"):  # the answer on the wire (base64 tensors): its size and encoding time
@@ -120,6 +144,9 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
             paper.append(timed(lambda t=t: full_solve(current, t, uu, lam, "paper"))[0])
             mine = library.bridge(t).objective
             gaps.append(abs(mine - answer.objective) / answer.objective)  # type: ignore[attr-defined]
+        middle = centre_target(current)  # and the centre's (the largest support)
+        answer = full_solve(current, middle, uu, lam, "exact")
+        gaps.append(abs(library.bridge(middle).objective - answer.objective) / answer.objective)  # type: ignore[attr-defined]
         row.update(full_p50_ms=1e3 * statistics.median(full), paper_p50_ms=1e3 * statistics.median(paper))
         row["worst_relative_J_gap"] = max(gaps)
     return row
@@ -133,24 +160,28 @@ def render(rows: list[dict], args) -> str:
         f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
         "bridge; `GEMV`: one float32 product of the (K, 2C) statistics with a vector, the floor a bridge cannot go "
-        "below, timed in the same run; `x GEMV`: the cached p50 over it; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
+        "below, timed in the same run; `x GEMV`: the cached p50 over it; `next`: an agent's next bridge, its target "
+        f"moved by {MOVED:.0%} of its distance from the library's mean (started from its previous answer's support); `centre`: one bridge to the mean of the library's statistics, "
+        "which mixes nearly every asset (its support in brackets), the working set's worst case; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
         "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes; "
         "`answer`: the JSON of a BridgeResponse (base64 tensors) listing every asset's weight / the support's "
         '(`"weights": "support"`), in KB, and its encoding time (pydantic).',
         "",
         "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | after submit / cached | GEMV (ms) "
-        "| x GEMV | full exact p50 (ms) | paper p50 (ms) "
+        "| x GEMV | next p50 (ms) | next x GEMV | centre (ms) [support] | full exact p50 (ms) | paper p50 (ms) "
         "| J gap | memory x float32 | fill (ms / submission) | answer all / support (KB) | encode all / support (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         full = f"{r['full_p50_ms']:.1f}" if "full_p50_ms" in r else "not run"
         paper = f"{r['paper_p50_ms']:.1f}" if "paper_p50_ms" in r else "refused"
         gap = f"{r['worst_relative_J_gap']:.1e}" if "worst_relative_J_gap" in r else "-"
+        centre = f"{r['centre_ms']:.0f} [{r['centre_support']}]" if "centre_ms" in r else "not run"
         lines.append(
             f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | "
             f"{r['after_submit_p50_ms'] / r['cached_p50_ms']:.2f} | {r['gemv_ms']:.3f} | "
-            f"{r['cached_p50_ms'] / r['gemv_ms']:.1f} | {full} | "
+            f"{r['cached_p50_ms'] / r['gemv_ms']:.1f} | {r['next_p50_ms']:.2f} | {r['next_p50_ms'] / r['gemv_ms']:.1f} | "
+            f"{centre} | {full} | "
             f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} | "
             f"{r['answer_all_kb']:.1f} / {r['answer_support_kb']:.1f} | {r['encode_all_ms']:.3f} / {r['encode_support_ms']:.3f} |"
         )
@@ -172,6 +203,9 @@ def plot(rows: list[dict], path: Path) -> None:
         ks, [r["cached_p99_ms"] for r in rows], "o", color="C0", alpha=0.4, ls=(0, (1, 2)), label="exact, cached, p99"
     )
     ax.plot(ks, [r["after_submit_p50_ms"] for r in rows], "s--", label="exact, first bridge after a submission")
+    ax.plot(ks, [r["next_p50_ms"] for r in rows], "d-.", label=f"exact, an agent's next bridge (moved {MOVED:.0%})")
+    central = [r for r in rows if "centre_ms" in r]
+    ax.plot([r["k"] for r in central], [r["centre_ms"] for r in central], "x-", color="C7", label="exact, the library's centre")
     ax.plot(ks, [r["gemv_ms"] for r in rows], "k:", label="floor: one float32 GEMV of the statistics")
     full = [r for r in rows if "full_p50_ms" in r]
     ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")

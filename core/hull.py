@@ -35,6 +35,7 @@ from .screen import Screen, Since
 
 WORKING_SET = 64  # assets in a first working set
 ENTERING = WORKING_SET // 2  # the most violating assets that join the set per round
+GROWING = 256  # a working set of this size or more takes up to its own size in entering assets per round
 FULL_SOLVE_MAX_K = 128  # up to this size exact solves the whole library at once
 GRAM_MAX_K = 512  # up to this size the hull keeps the K x K Gram matrix
 PAPER_MAX_K = 1024  # the paper's closed form is a K x K solve over every asset; refused above this
@@ -290,7 +291,10 @@ class Hull:
                 gap[unsure] = 2.0 * exact / scale - level
             violating = np.flatnonzero(gap < -tol)
             if len(violating):
-                entering = violating[np.argsort(gap[violating])[:ENTERING]]
+                # a set past GROWING members doubles per round at most: a target that mixes a large share of
+                # the library (near its centre) would otherwise take K / ENTERING rounds
+                size = ENTERING if ws.n < GROWING else len(violating)
+                entering = violating[np.argsort(gap[violating])[:size]]
             elif not ties_added:  # let assets that tie share weight, as the full solve does
                 entering = np.flatnonzero(np.abs(gap) <= tol)
                 ties_added = True

@@ -8,7 +8,7 @@ import pytest
 
 from assetbridge.core import Hull, Library, LibrarySpec, solve_bridge
 from assetbridge.core.bridge import bridge_weights, evaluate_bridge
-from assetbridge.core.hull import FULL_SOLVE_MAX_K, GRAM_MAX_K, PAPER_MAX_K, WORKING_SET
+from assetbridge.core.hull import FULL_SOLVE_MAX_K, GRAM_MAX_K, GROWING, PAPER_MAX_K, WORKING_SET
 from assetbridge.core.screen import Screen
 from tests.support.reference_qp import objective, quadprog_weights
 from tests.support.scale import scaled
@@ -248,3 +248,15 @@ def test_a_deletion_forgets_the_remembered_supports():
     kept = np.delete(stats, 7, axis=0)
     mine = hull.solve(target, 0.4)
     assert mine.objective == pytest.approx(full_exact(kept, target, np.delete(u, 7), 0.4).objective, rel=REL, abs=1e-14)
+
+
+def test_a_target_at_the_librarys_centre_mixes_nearly_every_asset_exactly():
+    """The mean of the library's statistics: the penalty spreads weight over almost every asset, so the
+    working set grows past GROWING and takes every violator per round; the answer is still the optimum."""
+    rng = np.random.default_rng(24)
+    k = 700
+    stats = environments(rng, k, 48)
+    u = rng.uniform(0.2, 2, size=k)
+    mine = Hull.of(stats, u).solve(stats.mean(axis=0), 0.4)
+    assert np.count_nonzero(mine.weights) > GROWING
+    assert mine.objective == pytest.approx(full_exact(stats, stats.mean(axis=0), u, 0.4).objective, rel=REL, abs=1e-14)
