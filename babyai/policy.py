@@ -150,6 +150,7 @@ def policy(net: BabyAINet, asset: str = "prompt") -> HookedPolicy:
         run_batch=_run_batch,
         batch_logits=lambda scores, observations: list(scores),
         batch_rows=lambda observations: TILE_ROWS,  # a batch's rows are laid out as one observation's
+        batch_stat_rows=lambda observations: [TILE_ROWS] * len(observations),
         embed="patch",  # the tile embeddings, before the mission's FiLM and the positions: where a view shift enters
     )
 

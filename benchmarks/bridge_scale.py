@@ -161,9 +161,11 @@ def render(rows: list[dict], args) -> str:
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
         "bridge; `GEMV`: one float32 product of the (K, 2C) statistics with a vector, the floor a bridge cannot go "
         "below, timed in the same run; `x GEMV`: the cached p50 over it; `next`: an agent's next bridge, its target "
-        f"moved by {MOVED:.0%} of its distance from the library's mean (started from its previous answer's support); `centre`: one bridge to the mean of the library's statistics, "
-        "which mixes nearly every asset (its support in brackets), the working set's worst case; `full exact` and `paper`: one solve over all K (run up to K = 1,024); `J gap`: the working-set "
-        "answer against the full solve; `memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes; "
+        f"moved by {MOVED:.0%} of its distance from the library's mean (started from its previous answer's "
+        "support); `centre`: one bridge to the mean of the library's statistics, which mixes nearly every asset "
+        "(its support in brackets), the working set's worst case; `full exact` and `paper`: one solve over all K "
+        "(run up to K = 1,024); `J gap`: the working-set answer (the centre's included) against the full solve; "
+        "`memory`: assets, hull and stacked prompts over the float32 footprint K (L C + 2C + 2) x 4 bytes; "
         "`answer`: the JSON of a BridgeResponse (base64 tensors) listing every asset's weight / the support's "
         '(`"weights": "support"`), in KB, and its encoding time (pydantic).',
         "",
@@ -205,7 +207,13 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.plot(ks, [r["after_submit_p50_ms"] for r in rows], "s--", label="exact, first bridge after a submission")
     ax.plot(ks, [r["next_p50_ms"] for r in rows], "d-.", label=f"exact, an agent's next bridge (moved {MOVED:.0%})")
     central = [r for r in rows if "centre_ms" in r]
-    ax.plot([r["k"] for r in central], [r["centre_ms"] for r in central], "x-", color="C7", label="exact, the library's centre")
+    ax.plot(
+        [r["k"] for r in central],
+        [r["centre_ms"] for r in central],
+        "x-",
+        color="C7",
+        label="exact, the library's centre",
+    )
     ax.plot(ks, [r["gemv_ms"] for r in rows], "k:", label="floor: one float32 GEMV of the statistics")
     full = [r for r in rows if "full_p50_ms" in r]
     ax.plot([r["k"] for r in full], [r["full_p50_ms"] for r in full], "^-", label="exact, whole library at once")

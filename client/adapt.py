@@ -28,7 +28,7 @@ import torch
 
 from assetbridge.core import split_stats, stack_stats
 
-from .policy import Policy, batch_logits, policy_device
+from .policy import Policy, batch_layers, batch_logits, policy_device
 
 EPS = 1e-6
 HELDOUT_BATCH = 64  # observations per forward in a held-out check (a policy that answers batch_logits)
@@ -307,9 +307,9 @@ def optimise_window(
 ) -> Optimised:
     """P* by AdamW over a window of observations, from init (L, C); only the prompt has grad.
 
-    discrepancy: the paper's moment matching with statistics pooled over the window;
-    entropy-kl: decision_objective, which needs the decisions only: a policy that answers
-    batch_logits (client.policy) runs the window as one forward. The recorded losses are the
+    discrepancy: the paper's moment matching with statistics pooled over the window (a policy that
+    answers batch_layers runs the window as one forward); entropy-kl: decision_objective, which needs
+    the decisions only: a policy that answers batch_logits (client.policy) runs the window as one forward. The recorded losses are the
     objective's values.
     """
     if objective not in ("discrepancy", "entropy-kl"):
@@ -323,7 +323,7 @@ def optimise_window(
 
     def loss_of(p: torch.Tensor) -> torch.Tensor:
         if objective == "discrepancy":
-            return windowed_discrepancy([policy(o, p).layers for o in observations], source, alpha)
+            return windowed_discrepancy(batch_layers(policy, observations, p), source, alpha)
         return decision_objective(batch_logits(policy, observations, p), reference, kl_weight)
 
     losses = []

@@ -76,7 +76,7 @@ from .align import (
 )
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy, PolicyOutput, batch_logits, policy_device
+from .policy import Policy, PolicyOutput, batch_layers, batch_logits, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -577,11 +577,9 @@ class IdeaAgent:
 
     def _prompted_window(self, current: PolicyOutput, prompt: torch.Tensor) -> list[list[torch.Tensor]]:
         """Per-step prompted tokens of the window: the current step's given, earlier ones recomputed."""
-        earlier = []
-        with torch.no_grad():
-            for o, _ in list(self._window)[:-1]:
-                earlier.append([t.double() for t in self.policy(o, prompt).layers])
-        return [*earlier, [t.double() for t in current.layers]]
+        with torch.no_grad():  # one forward for all of them where the policy can (batch_layers)
+            earlier = batch_layers(self.policy, [o for o, _ in list(self._window)[:-1]], prompt)
+        return [*[[t.double() for t in layers] for layers in earlier], [t.double() for t in current.layers]]
 
     def _bridge(self, target: np.ndarray, trace: StepTrace) -> Bridge | None:
         start = time.perf_counter()

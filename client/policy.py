@@ -14,7 +14,9 @@ hook on a later module removes the prompt rows again before the heads.
 A policy may also answer `batch_logits(observations, prompt)`: the logits of
 several observations, as one call each would give them (to rounding). Fitting
 a prompt on labelled steps asks for its minibatches that way (client.adapt);
-a policy without it is called once per observation.
+a policy without it is called once per observation. Likewise
+`batch_layers(observations, prompt)`: each observation's watched tokens, for the
+paper's discrepancy objective over a window (one forward instead of one per step).
 """
 
 from __future__ import annotations
@@ -57,6 +59,15 @@ def batch_logits(policy: Policy, observations: Sequence[Any], prompt: torch.Tens
     if batched is not None:
         return list(batched(observations, prompt))
     return [policy(o, prompt).logits for o in observations]
+
+
+def batch_layers(policy: Policy, observations: Sequence[Any], prompt: torch.Tensor | None) -> list[list[torch.Tensor]]:
+    """Each observation's M watched token tensors (R_i, C): from the policy's batch_layers when it has
+    one (one forward for all), else one call per observation."""
+    batched = getattr(policy, "batch_layers", None)
+    if batched is not None:
+        return [list(layers) for layers in batched(observations, prompt)]
+    return [policy(o, prompt).layers for o in observations]
 
 
 _PreHook = Callable[[torch.nn.Module, tuple[Any, ...], dict[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
@@ -136,7 +147,10 @@ class HookedPolicy:
     assets, batch_rows(observations) names the rows of the padded batch the asset
     maps (every row that one observation's would map, padding allowed); extend then
     also receives the batch's masks. Without run_batch, batch_logits makes one call
-    per observation.
+    per observation. batch_stat_rows(observations) -> one LongTensor per observation:
+    where its stat rows (exclusions applied, in stat_rows' order) lie in the padded
+    batch; with it, batch_layers reads every observation's watched tokens from one
+    forward (the paper's objective over a window), else it makes one call each.
     """
 
     def __init__(
@@ -160,6 +174,7 @@ class HookedPolicy:
         batch_logits: Callable[[Any, Sequence[Any]], Sequence[torch.Tensor]] | None = None,
         batch_rows: Callable[[Sequence[Any]], torch.Tensor] | None = None,
         embed: str | None = None,
+        batch_stat_rows: Callable[[Sequence[Any]], Sequence[torch.Tensor]] | None = None,
     ) -> None:
         if asset not in ASSET_KINDS:
             raise ValueError(f"asset must be one of {ASSET_KINDS}, got {asset!r}")
@@ -169,7 +184,12 @@ class HookedPolicy:
             raise ValueError("run_batch and batch_logits come together: one runs a batch, the other reads it")
         if run_batch is not None and asset == "token_map" and batch_rows is None:
             raise ValueError("a token_map policy that runs batches needs batch_rows: the rows the asset maps")
+        if batch_stat_rows is not None and run_batch is None:
+            raise ValueError("batch_stat_rows needs run_batch: it names rows of the padded batch run_batch makes")
+        if batch_stat_rows is not None and token_dim != 1:
+            raise ValueError(f"batch_stat_rows reads batches laid out (B, T, C): token_dim must be 1, got {token_dim}")
         self._run_batch, self._batch_logits, self._batch_rows = run_batch, batch_logits, batch_rows
+        self._batch_stat_rows = batch_stat_rows
         self.asset = asset
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch, *([embed] if embed else [])) if n not in modules]
@@ -232,6 +252,34 @@ class HookedPolicy:
             for h in handles:
                 h.remove()
         return list(self._batch_logits(output, observations))
+
+    def batch_layers(self, observations: Sequence[Any], prompt: torch.Tensor | None = None) -> list[list[torch.Tensor]]:
+        """Each observation's watched tokens (M tensors (R_i, C), as its own call returns them, to rounding)
+        from one forward of the padded batch when batch_stat_rows was given, else one call each. The
+        tokens stay in the graph of the prompt (an objective on them differentiates to it)."""
+        if self._run_batch is None or self._batch_stat_rows is None or len(observations) < 2:
+            return [self(o, prompt).layers for o in observations]
+        device = self.device
+        where = [torch.as_tensor(r, dtype=torch.long, device=device) for r in self._batch_stat_rows(observations)]
+        if len(where) != len(observations):
+            raise ValueError(f"batch_stat_rows gave {len(where)} row sets for {len(observations)} observations")
+        outputs: list[torch.Tensor] = []
+
+        def reader(_module: torch.nn.Module, _inputs: Any, output: Any) -> None:
+            outputs.append(_first_tensor(output))
+
+        rows = None
+        if prompt is not None and self.asset == "token_map":
+            assert self._batch_rows is not None  # checked when made
+            rows = torch.as_tensor(self._batch_rows(observations), dtype=torch.long, device=device)
+        handles = [m.register_forward_hook(reader) for m in self._watch]
+        handles += self._asset_hooks(prompt, rows)
+        try:
+            self._run_batch(self.model, observations)
+        finally:
+            for h in handles:
+                h.remove()
+        return [[x.select(0, i).index_select(self.token_dim - 1, r) for x in outputs] for i, r in enumerate(where)]
 
     def _asset_hooks(self, prompt: torch.Tensor | None, rows: torch.Tensor | None) -> list[RemovableHandle]:
         """The hooks that make the model act with an asset: a token map on rows of the inject module's

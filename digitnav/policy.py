@@ -217,6 +217,20 @@ def _batch_rows(observations: Sequence[Observation]) -> torch.Tensor:
     return torch.arange(rows, device=observations[0].candidate_slots.device)
 
 
+def _batch_stat_rows(observations: Sequence[Observation]) -> list[torch.Tensor]:
+    """Each observation's visual rows (its views, then its history) where the padded batch holds them:
+    the views first, the history right-aligned after them (STOP, excluded, is after both)."""
+    h_max = max(int(o.history.shape[0]) for o in observations)
+    where = observations[0].candidate_slots.device
+    views = torch.arange(VIEWS, device=where)
+    return [
+        torch.cat(
+            [views, VIEWS + h_max - int(o.history.shape[0]) + torch.arange(int(o.history.shape[0]), device=where)]
+        )
+        for o in observations
+    ]
+
+
 def _extend_pad(args: tuple[Any, ...], kwargs: dict[str, Any], length: int) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """A prompt's rows, appended at the first fusion layer, are attended to: a batch's padding mask grows
     by that many valid rows (one observation's forward has no mask; DigitNavNet grows it for later layers)."""
@@ -248,6 +262,7 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
         run_batch=_run_batch,
         batch_logits=_batch_logits,
         batch_rows=_batch_rows,
+        batch_stat_rows=_batch_stat_rows,
         embed="embedded",  # every image's token as the camera gives it, before fusion with the instruction
     )
 

@@ -103,7 +103,10 @@ class DeadlineMiddleware:
         task.add_done_callback(_drop_result)
         log.warning("%s %s: no answer within %.0f s; answered 503", scope["method"], scope["path"], self.seconds)
         await _send_error(
-            send, 503, f"no answer within {self.seconds:g} s (the database may be hung); retry later", self.retry_after
+            send,
+            503,
+            f"no answer within {self.seconds:g} s (the database may be hung, or the worker is overloaded); retry later",
+            self.retry_after,
         )
 
 

@@ -291,6 +291,28 @@ def test_a_padded_batch_gives_each_observation_its_own_logits_and_gradient(kind)
     torch.testing.assert_close(grad_batched, grad_one, atol=1e-6 * float(grad_one.abs().max()), rtol=1e-4)
 
 
+@pytest.mark.parametrize("kind", ["prompt", "token_map", "input_map"])
+def test_a_padded_batch_gives_each_observation_its_own_watched_tokens(kind):
+    """The paper's objective over a window reads the tile rows of every step from one forward
+    (HookedPolicy.batch_layers), as one call each gives them."""
+    from assetbridge.babyai.policy import policy
+
+    torch.manual_seed(1)
+    p = policy(BabyAINet(), kind)
+    observations = []
+    for mission in ("go to the red ball", "go to a key"):
+        views = [np.random.default_rng(9 + i).integers(0, 255, (49, 192), dtype=np.uint8) for i in range(4)]
+        traj = Trajectory(encode_mission(mission), views=views, taken=[2, 0, 1, 2], labels=[0] * 4)
+        observations += [observation_at(traj, t) for t in range(4)]
+    prompt = 0.3 * torch.randn(4, 64, dtype=torch.float64)
+    one = [p(o, prompt).layers for o in observations]
+    batched = p.batch_layers(observations, prompt)
+    for b, s in zip(batched, one, strict=True):
+        assert [x.shape for x in b] == [x.shape for x in s]
+        for x, y in zip(b, s, strict=True):
+            torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5)
+
+
 def test_evaluation_and_fit_episodes_never_reuse_training_layouts():
     seeds = episode_seeds("GoToLocal/blur-4-0/0", 0, 50)
     assert min(seeds) >= EVAL_SEEDS and len(set(seeds)) == 50

@@ -368,6 +368,37 @@ def test_a_padded_batch_gives_each_observation_its_own_logits_and_gradient(asset
     assert all(z.device.type == "cpu" for z in on_meta)
 
 
+@pytest.mark.parametrize("asset", ["prompt", "token_map", "input_map"])
+def test_a_padded_batch_gives_each_observation_its_own_watched_tokens_and_gradient(asset):
+    """The paper's objective over a window reads every step's watched tokens from one padded forward
+    (HookedPolicy.batch_layers): each observation's M tensors are those of its own call, in the same
+    rows and order, to float32 rounding, whatever history lengths and cameras the batch mixes; and the
+    windowed discrepancy's gradient to the prompt is the per-step one."""
+    import torch
+
+    from assetbridge.client.adapt import windowed_discrepancy
+
+    policy = load_policy(asset=asset)
+    observations = _mixed_observations()[::3]
+    assert len({o.history.shape[0] for o in observations}) > 2
+    prompt = (
+        0.1 * torch.randn(4, 64, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    ).requires_grad_()
+    one = [policy(o, prompt).layers for o in observations]
+    batched = policy.batch_layers(observations, prompt)
+    assert len(batched) == len(one)
+    for b, s in zip(batched, one, strict=True):
+        assert [x.shape for x in b] == [x.shape for x in s]
+        for x, y in zip(b, s, strict=True):
+            torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5)
+    source = torch.as_tensor(np.abs(np.random.default_rng(4).normal(size=(4, 128))) + 0.5, dtype=torch.float64)
+    alpha = torch.full((4,), 0.25, dtype=torch.float64)
+    (grad_one,) = torch.autograd.grad(windowed_discrepancy(one, source, alpha), prompt)
+    (grad_batched,) = torch.autograd.grad(windowed_discrepancy(batched, source, alpha), prompt)
+    assert float(grad_one.norm()) > 0
+    torch.testing.assert_close(grad_batched, grad_one, atol=1e-6 * float(grad_one.abs().max()), rtol=1e-4)
+
+
 class _OneAtATime:
     """A Policy without batch_logits (as a third-party policy may be): called once per observation."""
 
@@ -408,6 +439,37 @@ def test_a_fit_runs_its_minibatches_as_batches_and_learns_what_one_call_per_step
     checks = [heldout_check(p, a.prompt, observations, labels) for p in (batched, plain)]
     assert batched.sizes[-2:] == [40, 40]  # the check: prompted, then plain, one batch each
     assert checks[0].accuracy == checks[1].accuracy and checks[0].loss == pytest.approx(checks[1].loss, rel=1e-4)
+
+
+class _LayerBatches(_OneAtATime):
+    """The same policy, answering batch_layers, and counting the batches it was asked for."""
+
+    def __init__(self, policy):
+        super().__init__(policy)
+        self.sizes: list[int] = []
+
+    def batch_layers(self, observations, prompt=None):
+        self.sizes.append(len(observations))
+        return self.policy.batch_layers(observations, prompt)
+
+
+def test_the_papers_objective_over_a_window_runs_as_one_batch_and_matches_one_call_per_step():
+    """The paper's discrepancy over a window: one padded forward per AdamW step (batch_layers), the
+    same losses and prompt as one call per observation."""
+    import torch
+
+    from assetbridge.client.adapt import optimise_window
+
+    policy = load_policy()
+    window = _mixed_observations()[:8]
+    init = 0.01 * torch.randn(4, 64, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    source = torch.as_tensor(np.abs(np.random.default_rng(6).normal(size=(4, 128))) + 0.5, dtype=torch.float64)
+    alpha = torch.full((4,), 0.25, dtype=torch.float64)
+    batched, plain = _LayerBatches(policy), _OneAtATime(policy)
+    runs = [optimise_window(p, window, init, source, alpha, "discrepancy", steps=5, lr=1e-2) for p in (batched, plain)]
+    assert batched.sizes == [8] * 6  # 5 steps, the last loss
+    assert runs[0].losses == pytest.approx(runs[1].losses, rel=1e-5) and runs[0].losses[-1] < runs[0].losses[0]
+    torch.testing.assert_close(runs[0].prompt, runs[1].prompt, atol=1e-4, rtol=1e-4)
 
 
 def test_an_agents_window_optimisation_runs_as_one_batch_and_matches_one_call_per_step():

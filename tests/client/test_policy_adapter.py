@@ -178,3 +178,18 @@ def test_batch_hooks_come_together_and_without_them_a_batch_is_one_call_each():
         HookedPolicy(net, **ONE_LAYER, run_batch=lambda m, batch: None)
     with pytest.raises(ValueError, match="needs batch_rows"):
         HookedPolicy(net, **ONE_LAYER, asset="token_map", run_batch=lambda m, b: None, batch_logits=lambda out, b: [])
+    for got, want in zip(
+        policy.batch_layers(observations, prompt), [policy(o, prompt).layers for o in observations], strict=True
+    ):
+        for x, y in zip(got, want, strict=True):
+            torch.testing.assert_close(x, y)  # no batch_stat_rows: one call each
+    with pytest.raises(ValueError, match="batch_stat_rows needs run_batch"):
+        HookedPolicy(net, **ONE_LAYER, batch_stat_rows=lambda b: [])
+    with pytest.raises(ValueError, match="token_dim must be 1"):
+        HookedPolicy(
+            net,
+            **{**ONE_LAYER, "token_dim": 0},
+            run_batch=lambda m, b: None,
+            batch_logits=lambda out, b: [],
+            batch_stat_rows=lambda b: [],
+        )
