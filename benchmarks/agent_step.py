@@ -70,6 +70,25 @@ def median_ms(agent, obs, warmup: int = 3, mean: bool = False) -> tuple[float, l
     return 1e3 * (statistics.fmean(times) if mean else statistics.median(times)), traces
 
 
+def interleaved(agents: dict, obs, warmup: int = 3) -> dict:
+    """Every agent steps through the same observations in turn, observation by observation, so a slow
+    moment of a shared machine falls on every row alike: {label: (median or mean ms, traces)}."""
+    for o in obs[:warmup]:
+        for agent, _ in agents.values():
+            agent.step(o)
+    times: dict[str, list[float]] = {label: [] for label in agents}
+    traces: dict[str, list] = {label: [] for label in agents}
+    for o in obs:
+        for label, (agent, _) in agents.items():
+            start = time.perf_counter()
+            traces[label].append(agent.step(o).trace)
+            times[label].append(time.perf_counter() - start)
+    return {
+        label: (1e3 * (statistics.fmean(times[label]) if mean else statistics.median(times[label])), traces[label])
+        for label, (_, mean) in agents.items()
+    }
+
+
 def seeded_library(spec: LibrarySpec, policy, source, obs) -> LocalLibrary:
     """A library with a few real assets, built by an agent that never counts as covered."""
     lib = LocalLibrary(spec)
@@ -97,14 +116,19 @@ def main() -> int:
     )
     obs = observations(args.steps + 10)
     spec = LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped")
-    rows = {}
-    rows["plain forward (source policy)"] = median_ms(SourceAgent(policy), obs)
+    agents: dict[str, tuple[object, bool]] = {"plain forward (source policy)": (SourceAgent(policy), False)}
     for label, tau in (("covered step (bridge)", 1e9), ("optimised step (50 AdamW steps)", 0.0)):
         lib = seeded_library(spec, policy, source, obs)
-        rows[label + ", local library"] = median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=tau)), obs)
+        agents[label + ", local library"] = (IdeaAgent(policy, lib, source, AgentConfig(tau=tau)), False)
     lib = seeded_library(spec, policy, source, obs)
-    rows[f"covered step, its prompt reused for {REUSE} steps (reuse = {REUSE}; mean per step), local library"] = (
-        median_ms(IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, reuse=REUSE)), obs, mean=True)
+    agents["covered step, pipelined (pipeline = True: one paired forward, the last step's bridge), local library"] = (
+        IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, pipeline=True)),
+        False,
+    )
+    lib = seeded_library(spec, policy, source, obs)
+    agents[f"covered step, its prompt reused for {REUSE} steps (reuse = {REUSE}; mean per step), local library"] = (
+        IdeaAgent(policy, lib, source, AgentConfig(tau=1e9, reuse=REUSE)),
+        True,
     )
 
     aligning = load_policy(asset="input_map")
@@ -112,10 +136,11 @@ def main() -> int:
     trajectories = [[observe(e, n, t) for t, n in enumerate(e.path)] for e in training_episodes(pools, 128, 99)]
     moments = source_stats(aligning, trajectories, window=UNSUPERVISED.align_window, inputs=True)
     library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map"))
-    rows[
+    agents[
         f"aligned step (client.UNSUPERVISED: a decision every {UNSUPERVISED.decide_every} steps; mean per step), "
         "local library"
-    ] = median_ms(IdeaAgent(aligning, library, moments, UNSUPERVISED), obs, mean=True)
+    ] = (IdeaAgent(aligning, library, moments, UNSUPERVISED), True)
+    rows = interleaved(agents, obs)
 
     if not args.no_server:
         rows.update(server_rows(spec, policy, source, obs))
@@ -124,7 +149,7 @@ def main() -> int:
         if device.type == "cpu"
         else f"{torch.cuda.get_device_name(device) if device.type == 'cuda' else device}, torch {torch.__version__}"
     )
-    text = render(rows, args, where)
+    text = render(rows, args, where) + window_table(policy, source, obs)
     print(text)
     if not args.no_write:
         sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -158,6 +183,53 @@ def server_rows(spec: LibrarySpec, policy, source, obs) -> dict:
     return rows
 
 
+class _PerStep:
+    """The policy without batch_layers: the paper's objective calls it once per observation, as before."""
+
+    def __init__(self, policy) -> None:
+        self.policy, self.num_layers, self.dim = policy, policy.num_layers, policy.dim
+
+    def __call__(self, observation, prompt=None):
+        return self.policy(observation, prompt)
+
+    def batch_logits(self, observations, prompt=None):
+        return self.policy.batch_logits(observations, prompt)
+
+
+def window_table(policy, source, obs, window: int = 8, steps: int = 10, repeats: int = 5) -> str:
+    """One optimisation over a window of our default's size, at the same number of AdamW steps: the
+    paper's discrepancy objective (batched watchers, and one call per step as before) and ours."""
+    from assetbridge.client.adapt import optimise_window
+
+    src = torch.as_tensor(source, dtype=torch.float64)
+    alpha = torch.full((policy.num_layers,), 1.0 / policy.num_layers, dtype=torch.float64)
+    init = 0.02 * torch.randn(4, policy.dim, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    cases = {
+        "the paper's discrepancy, one padded forward per AdamW step (batch_layers)": (policy, "discrepancy"),
+        "the paper's discrepancy, one call per observation (as before)": (_PerStep(policy), "discrepancy"),
+        "ours, entropy + KL to the unprompted decisions (batch_logits)": (policy, "entropy-kl"),
+    }
+    times: dict[str, list[float]] = {label: [] for label in cases}
+    for _ in range(repeats):  # interleaved, so a slow moment of the machine falls on every row alike
+        for label, (p, objective) in cases.items():
+            start = time.perf_counter()
+            optimise_window(p, obs[:window], init, src, alpha, objective, steps=steps, lr=1e-2)
+            times[label].append(time.perf_counter() - start)
+    ours = statistics.median(times["ours, entropy + KL to the unprompted decisions (batch_logits)"])
+    lines = [
+        "",
+        f"One window optimisation ({steps} AdamW steps over a window of {window} observations, our default's; median of "
+        f"{repeats}, interleaved), the same policy and thread:",
+        "",
+        "| objective | ms | x ours |",
+        "|---|---|---|",
+    ]
+    for label, seconds in times.items():
+        ms = 1e3 * statistics.median(seconds)
+        lines.append(f"| {label} | {ms:.1f} | {ms / (1e3 * ours):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def render(rows: dict, args, where: str) -> str:
     base = rows["plain forward (source policy)"][0]
     on_cpu = args.device == "cpu"
@@ -167,7 +239,8 @@ def render(rows: dict, args, where: str) -> str:
     lines = [
         "## Agent step" + ("" if on_cpu else f" on {where.split(',')[0]}"),
         "",
-        f"Command: `{command}` ({args.steps} timed steps per row, medians unless the row says mean); one run on {platform.machine()}, "
+        f"Command: `{command}` ({args.steps} timed steps per row, medians unless the row says mean; the local rows "
+        f"interleaved, observation by observation); one run on {platform.machine()}, "
         f"{where}, the policy in {args.dtype}. DigitNav-C v2 policy through HookedPolicy "
         "(15-19 visual tokens a step): C = 64, M = 4 fusion layers, a prompt of L = 4 (the paper's step).",
         "",

@@ -76,7 +76,7 @@ from .align import (
 )
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy, PolicyOutput, batch_layers, batch_logits, policy_device
+from .policy import Policy, PolicyOutput, batch_layers, batch_logits, pair, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -104,6 +104,9 @@ class AgentConfig:
     kl_weight: float = 1.0  # weight of KL(pi_0 || pi_P) in the entropy-kl objective
     init: Literal["random", "neutral"] = "random"  # start of a new prompt when there is no bridge
     reuse: int = 1  # R: the prompt a step acted with acts for the next R - 1 steps (one forward each)
+    # True: a covered step tests and acts with the bridge of the statistics up to the step before (one step
+    # behind), so its unprompted and prompted forwards run as one batch (HookedPolicy.pair) where the policy can
+    pipeline: bool = False
     # ---- alignment mode (docs/method.md, "Alignment and the acceptance test"); () keeps the loop above
     candidates: tuple[str, ...] = ()  # of "align" and "bridge": what the test weighs against the identity
     accept: AcceptTest = "entropy"  # entropy | confidence | off (act with the first candidate, untested)
@@ -341,6 +344,9 @@ class IdeaAgent:
         self._window: deque[tuple[Any, list[torch.Tensor]]] = deque(maxlen=self.config.window)
         self._since_optimised = self.config.window  # the first uncovered step may optimise
         self._reused: tuple[torch.Tensor, int] | None = None  # (prompt, steps it may still act for)
+        # pipeline: the bridge of the last step's statistics, which the next step tests and acts with
+        # (its prompt, and its residual's ratio to the window's W2 from the source for the gate)
+        self._ahead: tuple[torch.Tensor, float] | None = None
         # alignment mode: the window's input moments and observations, and the asset acted with
         self._moments = Moments(policy.dim, self.config.align_window)
         self._observed: deque[Any] = deque(maxlen=self.config.align_window)
@@ -363,6 +369,7 @@ class IdeaAgent:
         self._window.clear()
         self._since_optimised = self.config.window
         self._reused = None
+        self._ahead = None
         self._moments.clear()
         self._observed.clear()
         self._plain_scores.clear()
@@ -375,6 +382,8 @@ class IdeaAgent:
             return self._align_step(observation, start)
         if self._reused is not None:
             return self._reuse_step(observation, start)
+        if cfg.pipeline and self._ahead is not None:
+            return self._pipelined_step(observation, start)
         with torch.no_grad():  # 1. no prompt; no graph (a covered step needs none: 0.6 of a 2.6 ms forward)
             plain = self.policy(observation, None)
         trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
@@ -389,6 +398,7 @@ class IdeaAgent:
         trace.d0 = d0 = self._discrepancy([layers for _, layers in self._window])
 
         bridge = self._bridge(target, trace)  # 2.
+        self._look_ahead(bridge, target)
         usable = bridge is not None and bridge.prompt is not None
         if bridge is not None and usable and cfg.gate is not None:
             gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source_stats[-1])), 1e-12)
@@ -416,6 +426,14 @@ class IdeaAgent:
                 return self._finish(trace, plain.logits, start)
             init = self._fresh_prompt()
 
+        return self._optimise_step(observation, init, target, trace, start)
+
+    def _optimise_step(
+        self, observation: Any, init: torch.Tensor, target: np.ndarray, trace: StepTrace, start: float
+    ) -> StepResult:
+        """4-6: a new asset from init on this step's window, acted with and submitted."""
+        cfg = self.config
+        self._ahead = None  # the next step bridges afresh: the library has the new asset
         if cfg.weighting == "fisher":  # 4. the same forward again, with grad, for the Fisher traces
             plain = self.policy(observation, None)
             traces = fisher_traces(plain.logits, plain.layers, cfg.fisher, self.generator)
@@ -439,6 +457,52 @@ class IdeaAgent:
             trace.submitted = f"failed: {exc.__class__.__name__}"
         trace.network_s += time.perf_counter() - net_start
         return self._finish(trace, adapted.logits, start)
+
+    def _look_ahead(self, bridge: Bridge | None, target: np.ndarray) -> None:
+        """pipeline: keep this step's bridge for the next step to test and act with."""
+        if not self.config.pipeline:
+            return
+        if bridge is None or bridge.prompt is None:
+            self._ahead = None
+            return
+        gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source_stats[-1])), 1e-12)
+        self._ahead = (torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device), gate)
+
+    def _pipelined_step(self, observation: Any, start: float) -> StepResult:
+        """A step of the pipeline: the unprompted and the prompted forward (the last step's bridge) in one
+        call, the coverage test on them, then this step's bridge for the next; optimises as a step does."""
+        cfg = self.config
+        assert self._ahead is not None
+        prompt_b, gate = self._ahead
+        with torch.no_grad():
+            plain, bridged = pair(self.policy, observation, prompt_b)
+        trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
+        trace.forward_s = time.perf_counter() - start
+        self._step += 1
+        self._since_optimised += 1
+        self._window.append((observation, [t.detach().double() for t in plain.layers]))
+        if trace.candidates < 2:
+            trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
+            return self._finish(trace, plain.logits, start)
+        target = window_stats([layers[-1] for _, layers in self._window])
+        if cfg.gate is None:  # both discrepancies in one reduction
+            trace.d0, trace.dp = self._discrepancies(
+                [layers for _, layers in self._window], self._prompted_window(bridged, prompt_b)
+            )
+            trace.covered = trace.dp < self.tau * trace.d0
+        else:
+            trace.d0 = self._discrepancy([layers for _, layers in self._window])
+            trace.gate = gate
+            trace.covered = gate <= cfg.gate
+            trace.abstained = not trace.covered
+        self._look_ahead(self._bridge(target, trace), target)  # this step's bridge, for the next step
+        if trace.covered:
+            self._keep(prompt_b)
+            return self._finish(trace, bridged.logits, start)
+        if not cfg.adapt or self._since_optimised < cfg.window:
+            return self._finish(trace, plain.logits if cfg.gate is not None else bridged.logits, start)
+        init = self._ahead[0] if self._ahead is not None else self._fresh_prompt()
+        return self._optimise_step(observation, init, target, trace, start)
 
     def _align_step(self, observation: Any, start: float) -> StepResult:
         """One step of alignment mode: a forward with the asset chosen last (it also reads the input rows,
@@ -602,6 +666,17 @@ class IdeaAgent:
         with torch.no_grad():
             per_layer = layer_discrepancies(pooled, self.source)
         return float(torch.dot(self.alpha, per_layer.cpu()))  # the one sync this needs
+
+    def _discrepancies(self, first: list[list[torch.Tensor]], second: list[list[torch.Tensor]]) -> tuple[float, float]:
+        """The discrepancies of two windows of the same rows (unprompted and prompted) in one reduction."""
+        pooled = [torch.cat(per_step) for per_step in zip(*first, strict=True)]
+        pooled += [torch.cat(per_step) for per_step in zip(*second, strict=True)]
+        with torch.no_grad():
+            per_layer = layer_discrepancies(pooled, torch.cat([self.source, self.source])).cpu()
+        m = len(self.alpha)
+        both = torch.stack([torch.dot(self.alpha, per_layer[:m]), torch.dot(self.alpha, per_layer[m:])])
+        d_first, d_second = both.tolist()  # the one sync this needs
+        return d_first, d_second
 
     @staticmethod
     def _finish(trace: StepTrace, logits: torch.Tensor, start: float) -> StepResult:

@@ -70,6 +70,15 @@ def batch_layers(policy: Policy, observations: Sequence[Any], prompt: torch.Tens
     return [policy(o, prompt).layers for o in observations]
 
 
+def pair(policy: Policy, observation: Any, prompt: torch.Tensor) -> tuple[PolicyOutput, PolicyOutput]:
+    """(unprompted, prompted) outputs of one observation: from the policy's pair when it has one (one
+    batch of two where it can), else two calls."""
+    paired = getattr(policy, "pair", None)
+    if paired is not None:
+        return paired(observation, prompt)
+    return policy(observation, None), policy(observation, prompt)
+
+
 _PreHook = Callable[[torch.nn.Module, tuple[Any, ...], dict[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
 _Hook = Callable[[torch.nn.Module, Any, Any], Any]
 
@@ -151,6 +160,12 @@ class HookedPolicy:
     where its stat rows (exclusions applied, in stat_rows' order) lie in the padded
     batch; with it, batch_layers reads every observation's watched tokens from one
     forward (the paper's objective over a window), else it makes one call each.
+    pair(observation, prompt) runs the unprompted and the prompted forward of one
+    observation as one batch of two (a covered step's two forwards in one call) where
+    the policy can: with batch_stat_rows, and for "prompt" assets mask_prompt(args,
+    kwargs, L, prompted) as well, a pre-hook on every watched module that makes the
+    last L rows (the prompt's) padding for the batch items where prompted (B,) is
+    False; else pair makes the two calls.
     """
 
     def __init__(
@@ -175,6 +190,10 @@ class HookedPolicy:
         batch_rows: Callable[[Sequence[Any]], torch.Tensor] | None = None,
         embed: str | None = None,
         batch_stat_rows: Callable[[Sequence[Any]], Sequence[torch.Tensor]] | None = None,
+        mask_prompt: Callable[
+            [tuple[Any, ...], dict[str, Any], int, torch.Tensor], tuple[tuple[Any, ...], dict[str, Any]]
+        ]
+        | None = None,
     ) -> None:
         if asset not in ASSET_KINDS:
             raise ValueError(f"asset must be one of {ASSET_KINDS}, got {asset!r}")
@@ -190,6 +209,7 @@ class HookedPolicy:
             raise ValueError(f"batch_stat_rows reads batches laid out (B, T, C): token_dim must be 1, got {token_dim}")
         self._run_batch, self._batch_logits, self._batch_rows = run_batch, batch_logits, batch_rows
         self._batch_stat_rows = batch_stat_rows
+        self._mask_prompt = mask_prompt
         self.asset = asset
         modules = dict(model.named_modules())
         missing = [n for n in (inject, strip, *watch, *([embed] if embed else [])) if n not in modules]
@@ -281,6 +301,82 @@ class HookedPolicy:
                 h.remove()
         return [[x.select(0, i).index_select(self.token_dim - 1, r) for x in outputs] for i, r in enumerate(where)]
 
+    @property
+    def pairs(self) -> bool:
+        """Whether pair() runs its two forwards as one batch."""
+        batched = self._run_batch is not None and self._batch_stat_rows is not None
+        return batched and (self.asset != "prompt" or self._mask_prompt is not None)
+
+    def pair(self, observation: Any, prompt: torch.Tensor) -> tuple[PolicyOutput, PolicyOutput]:
+        """(unprompted, prompted) outputs of one observation, as two calls give them (to rounding): one
+        batch of two when the policy pairs (the asset acts on the second item only), else two calls."""
+        if not self.pairs:
+            return self(observation, None), self(observation, prompt)
+        device = self.device
+        both = [observation, observation]
+        where = torch.as_tensor(self._batch_stat_rows(both)[0], dtype=torch.long, device=device)  # type: ignore[misc]
+        outputs: list[torch.Tensor] = []
+        inputs: list[torch.Tensor] = []
+
+        def reader(_module: torch.nn.Module, _inputs: Any, output: Any) -> None:
+            outputs.append(_first_tensor(output))
+
+        def input_reader(_module: torch.nn.Module, _inputs: Any, output: Any) -> None:
+            x = _first_tensor(output)
+            inputs.append(x[0].detach().reshape(-1, x.shape[-1]))
+
+        handles = [m.register_forward_hook(reader) for m in self._watch]
+        if self._embed is not None:  # before the asset's hooks: the rows unmapped
+            handles.append(self._embed.register_forward_hook(input_reader))
+        handles += self._paired_hooks(prompt, both)
+        try:
+            output = self._run_batch(self.model, both)  # type: ignore[misc]
+        finally:
+            for h in handles:
+                h.remove()
+        logits = list(self._batch_logits(output, both))  # type: ignore[misc]
+        read = torch.cat(inputs) if inputs else None
+        layers = [[x[i].index_select(0, where) for x in outputs] for i in (0, 1)]
+        return PolicyOutput(logits[0], layers[0], read), PolicyOutput(logits[1], layers[1], read)
+
+    def _paired_hooks(self, prompt: torch.Tensor, both: list[Any]) -> list[RemovableHandle]:
+        """The hooks that make the second item of a batch of two act with the asset, the first without."""
+        prompted = torch.tensor([False, True], device=self.device)
+        if self.asset == "input_map":
+            assert self._embed is not None  # checked when made
+            mapper = self._input_mapper(prompt)
+
+            def second_input(module: torch.nn.Module, inputs: Any, output: Any) -> Any:
+                x = _first_tensor(output)
+                mapped = _first_tensor(mapper(module, inputs, x))
+                return _replace_first(output, torch.cat([x[:1], mapped[1:]]))
+
+            return [self._embed.register_forward_hook(second_input)]
+        if self.asset == "token_map":
+            assert self._batch_rows is not None  # pairs needs batch_stat_rows, which needs run_batch
+            rows = torch.as_tensor(self._batch_rows(both), dtype=torch.long, device=self.device)
+            mapper = self._mapper(prompt, rows)
+
+            def second_rows(module: torch.nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+                where = self.inject_arg
+                x = kwargs[where] if isinstance(where, str) else args[where]
+                new_args, new_kwargs = mapper(module, args, kwargs)
+                mapped = new_kwargs[where] if isinstance(where, str) else new_args[where]
+                x = torch.cat([x[:1], mapped[1:]])
+                if isinstance(where, str):
+                    return new_args, {**new_kwargs, where: x}
+                return (*new_args[:where], x, *new_args[where + 1 :]), new_kwargs
+
+            return [self._inject.register_forward_pre_hook(second_rows, with_kwargs=True)]
+        assert self._mask_prompt is not None  # pairs checked it
+        length, mask = prompt.shape[0], self._mask_prompt
+
+        def masker(_module: torch.nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+            return mask(args, kwargs, length, prompted)
+
+        handles = self._asset_hooks(prompt, None)  # the prompt appended to both (and stripped after)
+        return handles + [m.register_forward_pre_hook(masker, with_kwargs=True) for m in self._watch]
+
     def _asset_hooks(self, prompt: torch.Tensor | None, rows: torch.Tensor | None) -> list[RemovableHandle]:
         """The hooks that make the model act with an asset: a token map on rows of the inject module's
         input, or a prompt appended there and stripped after the strip module; none without one."""
@@ -355,7 +451,10 @@ class HookedPolicy:
             # logits depend on exactly the tokens handed to the step loop.
             picked = x.index_select(self.token_dim, rows)
             tokens = picked.reshape(len(rows), x.shape[-1])
-            if torch.is_grad_enabled() and not tokens.requires_grad:
+            if not torch.is_grad_enabled():  # nothing differentiates: the rows are read, the output left as it is
+                captured.append(tokens)
+                return None
+            if not tokens.requires_grad:
                 # A frozen model on plain inputs builds no graph; make the first watched
                 # tokens a leaf so later layers (and the logits) are differentiable in them.
                 tokens = tokens.detach().requires_grad_(True)

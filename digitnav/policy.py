@@ -240,6 +240,16 @@ def _extend_pad(args: tuple[Any, ...], kwargs: dict[str, Any], length: int) -> t
     return args, kwargs
 
 
+def _mask_prompt(
+    args: tuple[Any, ...], kwargs: dict[str, Any], length: int, prompted: torch.Tensor
+) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    """Before each fusion layer of a paired forward: the prompt's rows (the last `length`) are padding
+    for the batch items that act without it, so no other row attends to them."""
+    pad = kwargs["tgt_key_padding_mask"].clone()
+    pad[:, -length:] = ~prompted[:, None]
+    return args, {**kwargs, "tgt_key_padding_mask": pad}
+
+
 def candidate_rows(o: Observation) -> torch.Tensor:
     return torch.cat([o.candidate_slots, torch.tensor([o.rows], device=o.candidate_slots.device)])
 
@@ -263,6 +273,7 @@ def policy(net: DigitNavNet, asset: str = "prompt") -> HookedPolicy:
         batch_logits=_batch_logits,
         batch_rows=_batch_rows,
         batch_stat_rows=_batch_stat_rows,
+        mask_prompt=_mask_prompt,
         embed="embedded",  # every image's token as the camera gives it, before fusion with the instruction
     )
 

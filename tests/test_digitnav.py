@@ -488,3 +488,88 @@ def test_an_agents_window_optimisation_runs_as_one_batch_and_matches_one_call_pe
     assert batched.sizes == [8] * 7  # the reference decisions, 5 steps, the last loss
     assert runs[0].losses == pytest.approx(runs[1].losses, rel=1e-5) and runs[0].losses[-1] < runs[0].losses[0]
     torch.testing.assert_close(runs[0].prompt, runs[1].prompt, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("asset", ["prompt", "token_map", "input_map"])
+def test_a_paired_forward_gives_both_calls_outputs(asset):
+    """HookedPolicy.pair: the unprompted and the prompted forward of one observation as one batch of two
+    (a prompt's rows masked for the first item at every fusion layer; a map applied to the second only),
+    each output as its own call gives it, to float32 rounding; one call of the network."""
+    import torch
+
+    policy = load_policy(asset=asset)
+    assert policy.pairs
+    prompt = 0.1 * torch.randn(4, 64, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    calls = []
+    handle = policy.model.register_forward_pre_hook(lambda *_: calls.append(1))
+    try:
+        for o in _mixed_observations()[::5]:
+            calls.clear()
+            with torch.no_grad():
+                plain, prompted = policy.pair(o, prompt)
+            assert len(calls) == 1
+            with torch.no_grad():
+                for got, want in ((plain, policy(o, None)), (prompted, policy(o, prompt))):
+                    torch.testing.assert_close(got.logits, want.logits, atol=2e-5, rtol=1e-5)
+                    for x, y in zip(got.layers, want.layers, strict=True):
+                        torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5)
+                    torch.testing.assert_close(got.inputs, want.inputs)
+            assert not torch.allclose(plain.logits, prompted.logits)
+    finally:
+        handle.remove()
+
+
+@pytest.mark.parametrize("gate", [None, 1e9])  # the paper's test (the library's tau: 1e9), a gate every bridge passes
+def test_a_pipelined_step_acts_with_the_last_steps_bridge_in_one_forward(gate):
+    """AgentConfig(pipeline=True): after its first step, a covered step tests and acts with the bridge of
+    the statistics up to the step before, from one call of the network; what the sequential loop would
+    do with that bridge, step for step."""
+    import torch
+
+    from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary
+    from assetbridge.client.adapt import source_stats, window_stats
+    from assetbridge.core import LibrarySpec
+    from assetbridge.digitnav.world import training_episodes
+
+    policy = load_policy()
+    walk = [observe(e, n, t) for e in training_episodes(split_pools(0), 4, 8) for t, n in enumerate(e.path)][:10]
+    source = source_stats(policy, [walk[:4]])
+    library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=8, tau=1e9))
+    builder = IdeaAgent(policy, library, source, AgentConfig(tau=0.0, steps=3))
+    for o in walk[4:8]:
+        builder.step(o)
+    assert library.library.size >= 2
+    agent = IdeaAgent(policy, library, source, AgentConfig(pipeline=True, gate=gate, adapt=False))
+    calls = []
+    handle = policy.model.register_forward_pre_hook(lambda *_: calls.append(1))
+    try:
+        previous = None
+        for t, o in enumerate(walk):
+            calls.clear()
+            trace = agent.step(o).trace
+            assert len(calls) == (2 if t == 0 else 1), t
+            with torch.no_grad():
+                if previous is not None:
+                    prompt = torch.as_tensor(library.bridge(previous).prompt, dtype=torch.float64)
+                    assert trace.covered and trace.action == int(torch.argmax(policy(o, prompt).logits)), t
+                previous = window_stats([policy(o).layers[-1].double()])
+    finally:
+        handle.remove()
+
+
+def test_a_pipelined_agent_that_is_not_covered_optimises_and_submits_as_the_loop_does():
+    """tau = 0: no bridge covers; the pipelined agent optimises on its uncovered steps as its window
+    permits (every third step here, two of them pipelined steps) and submits."""
+    from assetbridge.client import AgentConfig, IdeaAgent, LocalLibrary
+    from assetbridge.client.adapt import source_stats
+    from assetbridge.core import LibrarySpec
+    from assetbridge.digitnav.world import training_episodes
+
+    policy = load_policy()
+    walk = [observe(e, n, t) for e in training_episodes(split_pools(0), 4, 9) for t, n in enumerate(e.path)][:7]
+    source = source_stats(policy, [walk[:3]])
+    library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=8, tau=0.0))
+    agent = IdeaAgent(policy, library, source, AgentConfig(pipeline=True, steps=2, window=3))
+    traces = [agent.step(o).trace for o in walk]
+    assert [t.step for t in traces if t.optimised] == [0, 3, 6] and all(t.submitted for t in traces if t.optimised)
+    assert not any(t.covered for t in traces) and library.library.size == 3
