@@ -243,6 +243,12 @@ def _prefer_least_norm(
     if not tied.any():
         return w
     idx = np.flatnonzero(free | tied)
+    if float(np.min(regulariser[idx])) > STRICTLY_CONVEX * float(np.trace(h[np.ix_(idx, idx)])):
+        # lambda u_j on every asset of the face, far above the flatness the least-norm solver judges by
+        # (its eigenvalues are at least that, its largest at most the trace): J has one minimiser there,
+        # the KKT point found, so no tie to break (and the eigendecomposition of a face of thousands of
+        # assets, near a large library's centre, was most of its bridge: 18 of 22 s at K = 4,096)
+        return w
     candidate_free = least_norm_minimiser(h[np.ix_(idx, idx)], g[idx])
     if np.any(candidate_free < -tol):
         return w
@@ -254,6 +260,9 @@ def _prefer_least_norm(
     if _objective(h, g, candidate) <= _objective(h, g, w) + 1e3 * tol:
         return candidate
     return w
+
+
+STRICTLY_CONVEX = 1e-9  # a face whose least lambda u_j exceeds this times its trace has one minimiser
 
 
 def _objective(h: np.ndarray, g: np.ndarray, w: np.ndarray) -> float:
