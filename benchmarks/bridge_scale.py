@@ -111,8 +111,9 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
         centre_s, centre = timed(lambda: library.bridge(centre_target(stats[:k])))
         centre_ms, centre_support = 1e3 * centre_s, sum(1 for w in centre.weights.values() if w > 0)
     after = []  # targets not bridged before (a remembered answer would start the solve)
-    for i, t in enumerate(targets(stats[:k], rng, 8)):  # merges: the library is at its budget
-        library.submit(prompts[k + i], stats[k + i], float(u[k + i]))
+    for i, t in enumerate(targets(stats[:k], rng, n_targets)):  # merges: the library is at its budget
+        j = k + i % 16
+        library.submit(prompts[j], stats[j], float(u[j]))
         after.append(timed(lambda t=t: library.bridge(t))[0])
     row = {
         "k": k,

@@ -213,14 +213,14 @@ class Library:
             return SubmitOutcome("added", incoming, self._bump())
         self.assets[k] = merged = merge_into(self.assets[k], incoming, self.spec.merge_rule)
         hull.replace(k, merged.stats, merged.uncertainty)
-        return SubmitOutcome("merged", merged, self._bump())
+        return SubmitOutcome("merged", merged, self._bump(same_ids=True))  # a merge keeps the kept asset's id
 
     def applied(self, changes: Iterable[tuple[int | None, Asset]]) -> Library:
         """A copy with changes decided elsewhere applied in order, each one submission: (None, asset)
         appends, (k, asset) writes over asset k (the server's group commit makes the decisions of
         `submit` itself). The hull is copied and kept current, O(K C) once and O(C) per change, so
         bridges running on this library are untouched and the copy needs no rebuild."""
-        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1, _stacked=None, _zeros=None)
+        copy = replace(self, assets=list(self.assets), _hull=None, _hull_version=-1, _stacked=None)
         if self._hull is not None and self._hull_version == self.version:
             copy._hull, copy._hull_version = self._hull.copy(), self.version
         for index, asset in changes:
@@ -229,11 +229,12 @@ class Library:
                 if copy._hull is not None:
                     copy._hull.append(asset.stats, asset.uncertainty, limit=self.spec.k_max)
             else:
+                same = copy.assets[index].id == asset.id  # a merge keeps the id
                 copy.assets[index] = asset
                 if copy._hull is not None:
                     copy._hull.replace(index, asset.stats, asset.uncertainty)
             copy.submissions += 1
-            copy._bump()
+            copy._bump(same_ids=index is not None and same)
         return copy
 
     def remove(self, asset_id: str) -> Asset:
@@ -279,12 +280,16 @@ class Library:
         self.source_stats = np.asarray(layers, dtype=np.float32).reshape(-1, self.spec.stats_dim)
         self._bump()
 
-    def _bump(self) -> int:
-        """The next version; a hull that was current and has seen the change stays current."""
+    def _bump(self, same_ids: bool = False) -> int:
+        """The next version; a hull that was current and has seen the change stays current, and so does
+        the zero mapping of the answers' weights when the change kept every asset's id (a merge)."""
         current = self._hull is not None and self._hull_version == self.version
+        zeros = self._zeros
         self.version += 1
         if current:
             self._hull_version = self.version
+        if same_ids and zeros is not None and zeros[0] == self.version - 1:
+            self._zeros = (self.version, zeros[1], zeros[2])  # read only: each answer copies the dict
         return self.version
 
     # ---- bridges ---------------------------------------------------------------

@@ -117,6 +117,32 @@ def test_bridged_prompts_follow_every_change_of_the_library(k_max, stacked_max, 
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
 
 
+def test_every_answer_lists_the_current_assets_ids_after_merges_appends_and_replacements():
+    """The answer's weight mapping (every asset's id, zeros included) is kept across a merge, which keeps
+    the ids, and made anew after anything that changes them: an append, a deletion, a replacement
+    with another id in applied()."""
+    lib = Library(spec(k_max=4))
+    rng = np.random.default_rng(8)
+    target = stack_stats(rng.normal(size=6), rng.uniform(0.5, 1.5, size=6))
+
+    def check(library):
+        bridge = library.bridge(target)
+        assert list(bridge.weights) == [a.id for a in library.assets]
+        np.testing.assert_allclose(sum(bridge.weights.values()), 1.0)
+
+    for _ in range(9):  # four appends, then merges
+        lib.submit(*random_asset(rng))
+        check(lib)
+    lib.remove(lib.assets[2].id)
+    check(lib)
+    merged = dataclasses.replace(lib.assets[0], prompt=lib.assets[0].prompt * 2)
+    copy = lib.applied([(0, merged), (None, dataclasses.replace(lib.assets[1], id="appended"))])
+    check(copy)
+    check(lib.applied([(1, dataclasses.replace(lib.assets[1], id="another"))]))
+    check(lib.applied([(1, lib.assets[1])]))
+    check(lib)
+
+
 def test_library_bridge_equals_solve_bridge_and_mixes_prompts():
     lib = Library(spec(k_max=8))
     rng = np.random.default_rng(4)
