@@ -5,7 +5,8 @@
 One `assetbridge serve` worker on SQLite holds a library of K = 4,096 assets at C = 768 (imported
 in one request), at its budget, so every submission merges. One client, as an agent asks:
 `"weights": "support"`, base64 tensors. Each round times a bridge on the unchanged library, then
-submits one asset (timed apart), then times the first bridge after it. Every target is new (none
+submits one asset (timed apart), then times the first bridge after it, for a target of the same kind
+(outside the hull, or near one asset: they differ twofold in cost). Every target is new (none
 near one bridged before, so no remembered answer starts either solve). The worker applies its own
 committed submissions to the library it holds (core.Library.applied) instead of loading the
 library again; the first bridge after a submission pays the version check that the commit made
@@ -53,6 +54,11 @@ def new_targets(stats: np.ndarray, rng: np.random.Generator, n: int) -> list[np.
     return out
 
 
+def paired(after: list[float], before: list[float]) -> float:
+    """The median, over rounds, of the first bridge after the submission over the bridge before it."""
+    return statistics.median(a / b for a, b in zip(after, before, strict=True))
+
+
 def p50(seconds: list[float]) -> float:
     return 1e3 * statistics.median(seconds)
 
@@ -62,7 +68,7 @@ def in_process(library: Library, stats: np.ndarray, rounds: int, rng: np.random.
     library.bridge(new_targets(stats, rng, 1)[0])  # the hull, built once
     with threadpool_limits(1):
         for i in range(rounds):
-            before, following = new_targets(stats, rng, 2)[:: 1 if i % 2 else -1]  # far and near in turn
+            before, following = new_targets(stats, rng, 4)[i % 2 :: 2]  # two of a kind: far, or near one asset
             start = time.perf_counter()
             library.bridge(before, weights="support")
             cached.append(time.perf_counter() - start)
@@ -71,7 +77,7 @@ def in_process(library: Library, stats: np.ndarray, rounds: int, rng: np.random.
             start = time.perf_counter()
             library.bridge(following, weights="support")
             after.append(time.perf_counter() - start)
-    return {"cached_ms": p50(cached), "after_ms": p50(after)}
+    return {"cached_ms": p50(cached), "after_ms": p50(after), "ratio": paired(after, cached)}
 
 
 def through_server(url: str, stats: np.ndarray, rounds: int, rng: np.random.Generator) -> dict:
@@ -88,7 +94,7 @@ def through_server(url: str, stats: np.ndarray, rounds: int, rng: np.random.Gene
 
         bridge(new_targets(stats, rng, 1)[0])  # the worker loads the library and builds its hull once
         for i in range(rounds):
-            before, following = new_targets(stats, rng, 2)[:: 1 if i % 2 else -1]  # far and near in turn
+            before, following = new_targets(stats, rng, 4)[i % 2 :: 2]  # two of a kind: far, or near one asset
             cached.append(bridge(before))
             row = environments(1, rng)[0]
             body = {
@@ -102,7 +108,13 @@ def through_server(url: str, stats: np.ndarray, rounds: int, rng: np.random.Gene
             submits.append(time.perf_counter() - start)
             after.append(bridge(following))
         size = client.get("/v1/libraries/big").json()["size"]
-    return {"cached_ms": p50(cached), "after_ms": p50(after), "submit_ms": p50(submits), "size": size}
+    return {
+        "cached_ms": p50(cached),
+        "after_ms": p50(after),
+        "ratio": paired(after, cached),
+        "submit_ms": p50(submits),
+        "size": size,
+    }
 
 
 def main() -> int:
@@ -136,15 +148,14 @@ def main() -> int:
         f"{platform.machine()} / {platform.python_version()}. In process: core.Library, one BLAS thread. Server: one "
         "uvicorn worker on SQLite and one client on the same 2-core machine, base64 tensors, "
         '`"weights": "support"`; the library at its budget (every submission merges; '
-        f"{server['size']} assets after the run). Every target is new to the library.",
+        f"{server['size']} assets after the run). Every target is new to the library; a round's two are of one "
+        "kind (outside the hull, or near one asset, in turn); `after / unchanged` is the median of the rounds' ratios.",
         "",
         "| where | bridge, unchanged library (ms) | first bridge after a submission (ms) | after / unchanged |",
         "|---|---|---|---|",
     ]
     for label, row in (("in process (core.Library)", core), ("through the server", server)):
-        lines.append(
-            f"| {label} | {row['cached_ms']:.2f} | {row['after_ms']:.2f} | {row['after_ms'] / row['cached_ms']:.2f} |"
-        )
+        lines.append(f"| {label} | {row['cached_ms']:.2f} | {row['after_ms']:.2f} | {row['ratio']:.2f} |")
     lines += ["", f"A submission itself took {server['submit_ms']:.2f} ms through the server (p50)."]
     text = "\n".join(lines) + "\n"
     print(text)

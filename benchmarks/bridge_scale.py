@@ -17,7 +17,7 @@ targets (half outside the hull, half near one asset), one BLAS thread:
 - the library's centre: a bridge to the mean of its statistics, which mixes nearly every asset (the
   penalty spreads the weight), the working set's worst case; once, up to CENTRE_MAX_K;
 - the floor: one float32 GEMV of the library's (K, 2C) statistics (a bridge must read them at least once),
-  timed in the same run, and each bridge as a multiple of it ("GEMV-equivalents").
+  timed before each cached bridge, and each bridge as a multiple of it ("GEMV-equivalents").
 """
 
 from __future__ import annotations
@@ -75,12 +75,6 @@ def full_solve(stats: np.ndarray, target: np.ndarray, u: np.ndarray, lam: float,
     return evaluate_bridge(exact, target, u, lam, weights)
 
 
-def gemv_ms(stats: np.ndarray, repeats: int = 30) -> float:
-    """The physical floor of a bridge: the median of one float32 product (K, 2C) @ (2C,), one thread."""
-    x = np.ones(stats.shape[1], dtype=np.float32)
-    return 1e3 * statistics.median(timed(lambda: stats @ x)[0] for _ in range(repeats))
-
-
 def timed(fn) -> tuple[float, object]:
     start = time.perf_counter()
     out = fn()
@@ -98,7 +92,12 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
     fill_s = time.perf_counter() - fill_start
     goals = targets(stats[:k], rng, n_targets)
     build_s, _ = timed(lambda: library.bridge(goals[0]))  # the hull, built once
-    cached = [timed(lambda t=t: library.bridge(t))[0] for t in goals]
+    matrix = np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)
+    ones = np.ones(matrix.shape[1], dtype=np.float32)
+    cached, floor = [], []
+    for t in goals:  # the floor in turn with the bridges, so both meet the machine in the same state
+        floor.append(timed(lambda: matrix @ ones)[0])
+        cached.append(timed(lambda t=t: library.bridge(t))[0])
     centre = stats[:k].astype(np.float64).mean(axis=0)
     following = []
     for t in goals[:8]:
@@ -110,21 +109,26 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
     if k <= CENTRE_MAX_K:
         centre_s, centre = timed(lambda: library.bridge(centre_target(stats[:k])))
         centre_ms, centre_support = 1e3 * centre_s, sum(1 for w in centre.weights.values() if w > 0)
-    after = []  # targets not bridged before (a remembered answer would start the solve)
-    for i, t in enumerate(targets(stats[:k], rng, n_targets)):  # merges: the library is at its budget
+    after, beside = [], []  # new targets (a remembered answer would start the solve), far and near in turn
+    for i in range(n_targets):  # each after a merge (the library is at its budget), beside one of its kind without
+        unchanged, changed = targets(stats[:k], rng, 4)[i % 2 :: 2]
+        beside.append(timed(lambda t=unchanged: library.bridge(t))[0])
         j = k + i % 16
         library.submit(prompts[j], stats[j], float(u[j]))
-        after.append(timed(lambda t=t: library.bridge(t))[0])
+        after.append(timed(lambda t=changed: library.bridge(t))[0])
     row = {
         "k": k,
         "fill_per_submission_ms": 1e3 * fill_s / k,
         "build_ms": 1e3 * build_s,
         "cached_p50_ms": 1e3 * statistics.median(cached),
+        "far_p50_ms": 1e3 * statistics.median(cached[0::2]),  # targets() alternates: outside the hull, near one
+        "near_p50_ms": 1e3 * statistics.median(cached[1::2]),
         "cached_p99_ms": 1e3 * float(np.quantile(cached, 0.99)),
         "after_submit_p50_ms": 1e3 * statistics.median(after),
+        "after_submit_ratio": statistics.median(a / b for a, b in zip(after, beside, strict=True)),
         "next_p50_ms": 1e3 * statistics.median(following),
         **({} if centre_ms is None else {"centre_ms": centre_ms, "centre_support": centre_support}),
-        "gemv_ms": gemv_ms(np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)),
+        "gemv_ms": 1e3 * statistics.median(floor),
     }
     for shown in ("all", "support"):  # the answer on the wire (base64 tensors): its size and encoding time
         answers = [BridgeResponse.from_bridge(library.bridge(t, weights=shown), "b64") for t in goals[:8]]
@@ -160,8 +164,11 @@ def render(rows: list[dict], args) -> str:
         f"Command: `./dev bench bridge_scale` (targets={args.targets}, lambda={args.lam}, seed={args.seed}, one BLAS "
         f"thread); one run on {platform.machine()} / {platform.python_version()}, numpy {np.__version__}. C = 768, L = 4, "
         "float32 statistics. `cached`: core.Library.bridge with its hull current; `after submit`: a merge, then the "
-        "bridge; `GEMV`: one float32 product of the (K, 2C) statistics with a vector, the floor a bridge cannot go "
-        "below, timed in the same run; `x GEMV`: the cached p50 over it; `next`: an agent's next bridge, its target "
+        "bridge, and the median of its time over that of a bridge of the same kind of target (outside the hull, or "
+        "near one asset) made just before on the unchanged library; `GEMV`: one float32 product of the (K, 2C) "
+        "statistics with a vector, the floor a bridge cannot go "
+        "below, timed before each cached bridge (its p50); `x GEMV`: the cached p50 of the targets outside the hull / near one asset over "
+        "it (the two kinds take 5 and 3 checks: the p50 of all falls between them); `next`: an agent's next bridge, its target "
         f"moved by {MOVED:.0%} of its distance from the library's mean (started from its previous answer's "
         "support); `centre`: one bridge to the mean of the library's statistics, which mixes nearly every asset "
         "(its support in brackets), the working set's worst case; `full exact` and `paper`: one solve over all K "
@@ -171,7 +178,7 @@ def render(rows: list[dict], args) -> str:
         '(`"weights": "support"`), in KB, and its encoding time (pydantic).',
         "",
         "| K | cached p50 (ms) | cached p99 (ms) | after submit p50 (ms) | after submit / cached | GEMV (ms) "
-        "| x GEMV | next p50 (ms) | next x GEMV | centre (ms) [support] | full exact p50 (ms) | paper p50 (ms) "
+        "| x GEMV far / near | next p50 (ms) | next x GEMV | centre (ms) [support] | full exact p50 (ms) | paper p50 (ms) "
         "| J gap | memory x float32 | fill (ms / submission) | answer all / support (KB) | encode all / support (ms) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -182,8 +189,9 @@ def render(rows: list[dict], args) -> str:
         centre = f"{r['centre_ms']:.0f} [{r['centre_support']}]" if "centre_ms" in r else "not run"
         lines.append(
             f"| {r['k']} | {r['cached_p50_ms']:.2f} | {r['cached_p99_ms']:.2f} | {r['after_submit_p50_ms']:.2f} | "
-            f"{r['after_submit_p50_ms'] / r['cached_p50_ms']:.2f} | {r['gemv_ms']:.3f} | "
-            f"{r['cached_p50_ms'] / r['gemv_ms']:.1f} | {r['next_p50_ms']:.2f} | {r['next_p50_ms'] / r['gemv_ms']:.1f} | "
+            f"{r['after_submit_ratio']:.2f} | {r['gemv_ms']:.3f} | "
+            f"{r['far_p50_ms'] / r['gemv_ms']:.1f} / {r['near_p50_ms'] / r['gemv_ms']:.1f} | {r['next_p50_ms']:.2f} | "
+            f"{r['next_p50_ms'] / r['gemv_ms']:.1f} | "
             f"{centre} | {full} | "
             f"{paper} | {gap} | {r['memory_x_float32']:.2f} | {r['fill_per_submission_ms']:.2f} | "
             f"{r['answer_all_kb']:.1f} / {r['answer_support_kb']:.1f} | {r['encode_all_ms']:.3f} / {r['encode_support_ms']:.3f} |"
