@@ -189,14 +189,16 @@ def _run_batch(net: DigitNavNet, observations: Sequence[Observation]) -> torch.T
             for o in observations
         ]
         token_map = (torch.stack([m for m, _ in maps]), torch.stack([s for _, s in maps])[:, None])
+    # a mask only where some row is padding: one that masks nothing changes no score, and costs each of
+    # the fusion layers' attentions a third of their time (a pair of one observation has none)
     return net(
         views.to(device=device, dtype=dtype),
         navigable.to(device),
         history.to(device=device, dtype=dtype),
         instruction.to(device),
         progress.to(device),
-        history_valid.to(device),
-        text_valid.to(device),
+        None if bool(history_valid.all()) else history_valid.to(device),
+        None if bool(text_valid.all()) else text_valid.to(device),
         token_map=token_map,
     )
 
@@ -245,7 +247,9 @@ def _mask_prompt(
 ) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """Before each fusion layer of a paired forward: the prompt's rows (the last `length`) are padding
     for the batch items that act without it, so no other row attends to them."""
-    pad = kwargs["tgt_key_padding_mask"].clone()
+    pad = kwargs.get("tgt_key_padding_mask")
+    x = args[0] if args else kwargs["tgt"]
+    pad = x.new_zeros(x.shape[:2], dtype=torch.bool) if pad is None else pad.clone()
     pad[:, -length:] = ~prompted[:, None]
     return args, {**kwargs, "tgt_key_padding_mask": pad}
 
