@@ -386,11 +386,7 @@ class IdeaAgent:
             return self._pipelined_step(observation, start)
         with torch.no_grad():  # 1. no prompt; no graph (a covered step needs none: 0.6 of a 2.6 ms forward)
             plain = self.policy(observation, None)
-        trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
-        trace.forward_s = time.perf_counter() - start
-        self._step += 1
-        self._since_optimised += 1
-        self._window.append((observation, [t.detach().double() for t in plain.layers]))
+        trace = self._opened(observation, plain, start)
         if trace.candidates < 2:
             trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
             return self._finish(trace, plain.logits, start)
@@ -468,6 +464,15 @@ class IdeaAgent:
         gate = float(bridge.residual or 0.0) / max(float(stats_w2(target, self.source_stats[-1])), 1e-12)
         self._ahead = (torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device), gate)
 
+    def _opened(self, observation: Any, plain: PolicyOutput, start: float) -> StepTrace:
+        """A new step's trace after its unprompted forward, the observation's statistics in the window."""
+        trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
+        trace.forward_s = time.perf_counter() - start
+        self._step += 1
+        self._since_optimised += 1
+        self._window.append((observation, [t.detach().double() for t in plain.layers]))
+        return trace
+
     def _pipelined_step(self, observation: Any, start: float) -> StepResult:
         """A step of the pipeline: the unprompted and the prompted forward (the last step's bridge) in one
         call, the coverage test on them, then this step's bridge for the next; optimises as a step does."""
@@ -476,11 +481,7 @@ class IdeaAgent:
         prompt_b, gate = self._ahead
         with torch.no_grad():
             plain, bridged = pair(self.policy, observation, prompt_b)
-        trace = StepTrace(self._step, 0, int(plain.logits.shape[0]), alpha=self.alpha.tolist())
-        trace.forward_s = time.perf_counter() - start
-        self._step += 1
-        self._since_optimised += 1
-        self._window.append((observation, [t.detach().double() for t in plain.layers]))
+        trace = self._opened(observation, plain, start)
         if trace.candidates < 2:
             trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
             return self._finish(trace, plain.logits, start)
