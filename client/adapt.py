@@ -58,8 +58,8 @@ def stats_vector(tokens: Any) -> np.ndarray:
     return stack_stats(mean, std).astype(np.float32)
 
 
-def layer_discrepancies(layers: Sequence[torch.Tensor], source: torch.Tensor) -> torch.Tensor:
-    """d^(l) = ||mu_S - mu_l|| + ||sigma_S - sigma_l|| for each layer; source: (M, 2C). Returns (M,).
+def layer_moments(layers: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each layer's (mean, std) over its rows, as feature_stats gives them: two (M, C) tensors.
 
     Layers of one shape (every watched layer of a HookedPolicy) are reduced together, a handful of
     tensor operations in all rather than a dozen per layer (which were a tenth of a covered step)."""
@@ -67,16 +67,20 @@ def layer_discrepancies(layers: Sequence[torch.Tensor], source: torch.Tensor) ->
         tokens = torch.stack(list(layers))  # (M, N, C)
         if tokens.shape[1] < 2:
             raise ValueError(f"statistics need at least 2 candidate tokens, got {tokens.shape[1]}")
-        mean = tokens.mean(dim=1)
-        std = torch.sqrt(tokens.var(dim=1, unbiased=True) + EPS)
-        source_mean, source_std = split_stats(source)
-        return torch.linalg.vector_norm(source_mean - mean, dim=-1) + torch.linalg.vector_norm(source_std - std, dim=-1)
-    out = []
-    for tokens, row in zip(layers, source, strict=True):
-        mean, std = feature_stats(tokens)
-        source_mean, source_std = split_stats(row)
-        out.append(torch.linalg.vector_norm(source_mean - mean) + torch.linalg.vector_norm(source_std - std))
-    return torch.stack(out)
+        return tokens.mean(dim=1), torch.sqrt(tokens.var(dim=1, unbiased=True) + EPS)
+    moments = [feature_stats(tokens) for tokens in layers]
+    return torch.stack([mean for mean, _ in moments]), torch.stack([std for _, std in moments])
+
+
+def layer_discrepancies(layers: Sequence[torch.Tensor], source: torch.Tensor) -> torch.Tensor:
+    """d^(l) = ||mu_S - mu_l|| + ||sigma_S - sigma_l|| for each layer; source: (M, 2C). Returns (M,)."""
+    return moment_discrepancies(*layer_moments(layers), source)
+
+
+def moment_discrepancies(mean: torch.Tensor, std: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """layer_discrepancies from the layers' moments (M, C) each, as layer_moments gives them."""
+    source_mean, source_std = split_stats(source)
+    return torch.linalg.vector_norm(source_mean - mean, dim=-1) + torch.linalg.vector_norm(source_std - std, dim=-1)
 
 
 def discrepancy(layers: Sequence[torch.Tensor], source: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:

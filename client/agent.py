@@ -59,10 +59,11 @@ from .adapt import (
     entropy,
     fisher_traces,
     layer_discrepancies,
+    layer_moments,
+    moment_discrepancies,
     optimise_prompt,
     optimise_window,
     update_alpha,
-    window_stats,
 )
 from .align import (
     ACCEPT_TESTS,
@@ -390,8 +391,8 @@ class IdeaAgent:
         if trace.candidates < 2:
             trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
             return self._finish(trace, plain.logits, start)
-        target = window_stats([layers[-1] for _, layers in self._window])
-        trace.d0 = d0 = self._discrepancy([layers for _, layers in self._window])
+        target, d0, _ = self._discrepancies([layers for _, layers in self._window])
+        trace.d0 = d0
 
         bridge = self._bridge(target, trace)  # 2.
         self._look_ahead(bridge, target)
@@ -485,14 +486,12 @@ class IdeaAgent:
         if trace.candidates < 2:
             trace.skipped = "fewer than 2 candidates: no statistics, the decision is forced"
             return self._finish(trace, plain.logits, start)
-        target = window_stats([layers[-1] for _, layers in self._window])
-        if cfg.gate is None:  # both discrepancies in one reduction
-            trace.d0, trace.dp = self._discrepancies(
-                [layers for _, layers in self._window], self._prompted_window(bridged, prompt_b)
-            )
+        window = [layers for _, layers in self._window]
+        if cfg.gate is None:  # both discrepancies and the target in one reduction
+            target, trace.d0, trace.dp = self._discrepancies(window, self._prompted_window(bridged, prompt_b))
             trace.covered = trace.dp < self.tau * trace.d0
         else:
-            trace.d0 = self._discrepancy([layers for _, layers in self._window])
+            target, trace.d0, _ = self._discrepancies(window)
             trace.gate = gate
             trace.covered = gate <= cfg.gate
             trace.abstained = not trace.covered
@@ -668,16 +667,26 @@ class IdeaAgent:
             per_layer = layer_discrepancies(pooled, self.source)
         return float(torch.dot(self.alpha, per_layer.cpu()))  # the one sync this needs
 
-    def _discrepancies(self, first: list[list[torch.Tensor]], second: list[list[torch.Tensor]]) -> tuple[float, float]:
-        """The discrepancies of two windows of the same rows (unprompted and prompted) in one reduction."""
+    def _discrepancies(
+        self, first: list[list[torch.Tensor]], second: list[list[torch.Tensor]] | None = None
+    ) -> tuple[np.ndarray, float, float]:
+        """One reduction over the window's rows unprompted (first) and, given, prompted (second): the
+        bridge's target (the unprompted window's statistics at the last watched layer, as window_stats
+        gives them) and the two discrepancies (the second nan when not given)."""
         pooled = [torch.cat(per_step) for per_step in zip(*first, strict=True)]
-        pooled += [torch.cat(per_step) for per_step in zip(*second, strict=True)]
+        if second is not None:
+            pooled += [torch.cat(per_step) for per_step in zip(*second, strict=True)]
+        m = len(first[0])  # watched layers (one alpha each)
         with torch.no_grad():
-            per_layer = layer_discrepancies(pooled, torch.cat([self.source, self.source])).cpu()
-        m = len(self.alpha)
-        both = torch.stack([torch.dot(self.alpha, per_layer[:m]), torch.dot(self.alpha, per_layer[m:])])
-        d_first, d_second = both.tolist()  # the one sync this needs
-        return d_first, d_second
+            mean, std = layer_moments(pooled)
+            source = self.source if second is None else torch.cat([self.source, self.source])
+            per_layer = moment_discrepancies(mean, std, source).cpu()
+            last = torch.cat([mean[m - 1], std[m - 1]]).float().cpu().numpy()
+        values = [torch.dot(self.alpha, per_layer[:m])]
+        if second is not None:
+            values.append(torch.dot(self.alpha, per_layer[m:]))
+        d_first, *rest = torch.stack(values).tolist()  # the one sync this needs
+        return last, d_first, rest[0] if rest else float("nan")
 
     @staticmethod
     def _finish(trace: StepTrace, logits: torch.Tensor, start: float) -> StepResult:

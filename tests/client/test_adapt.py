@@ -13,10 +13,12 @@ from assetbridge.client.adapt import (
     feature_stats,
     fisher_traces,
     layer_discrepancies,
+    layer_moments,
     optimise_prompt,
     source_stats,
     stats_vector,
     update_alpha,
+    window_stats,
 )
 from tests.support.tiny_policy import cast, frozen_policy, observation
 
@@ -158,3 +160,17 @@ def test_layers_of_one_shape_reduced_together_equal_each_layer_alone(dtype):
     torch.testing.assert_close(g_together, g_alone)
     with pytest.raises(ValueError, match="at least 2"):
         layer_discrepancies([t[:1] for t in layers], source)
+
+
+@pytest.mark.parametrize("ragged", [False, True])
+def test_layer_moments_are_each_layers_feature_stats_and_the_last_is_the_bridges_target(ragged):
+    """layer_moments, stacked (one shape) or layer by layer (ragged), gives each layer's feature_stats;
+    the agent's bridge target, read from the same reduction, is window_stats of the last layer's rows."""
+    g = torch.Generator().manual_seed(1)
+    layers = [torch.randn(7 + (m if ragged else 0), 16, generator=g, dtype=torch.float64) for m in range(4)]
+    mean, std = layer_moments(layers)
+    for m, tokens in enumerate(layers):
+        expected_mean, expected_std = feature_stats(tokens)
+        torch.testing.assert_close(mean[m], expected_mean, rtol=0, atol=1e-15)
+        torch.testing.assert_close(std[m], expected_std, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(torch.cat([mean[-1], std[-1]]).float().numpy(), window_stats([layers[-1]]))
