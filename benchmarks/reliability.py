@@ -41,6 +41,7 @@ SUITES = [
     ("tests/server/test_faults.py", "SIGKILL under submissions; PostgreSQL stopped under load"),
     ("tests/client/test_flapping_server.py", "agents on a server SIGKILLed and restarted every few seconds"),
     ("tests/client/test_libraries.py", "offline bridging and the spool across one restart"),
+    ("tests/client/test_python_versions.py", "the torch-free client and CLI on Python 3.9 to 3.13, live server"),
     ("tests/server/test_load.py", "32 agents, 60 s, two server processes over one PostgreSQL"),
     ("tests/server/test_concurrency.py", "concurrent writers, one and two server processes"),
     (

@@ -2,6 +2,7 @@
 it supports, 3.9 to 3.13: a virtual environment per interpreter gets the wheel of this tree, and
 tests/portable/client_suite.py runs in it against a live server (on this interpreter).
 
+The default suite runs the two ends, 3.9 and 3.13; ASSETBRIDGE_RELIABILITY=full runs 3.10 and 3.12 too.
 The interpreters are pyenv's (these machines have 3.9 - 3.13); one that is missing skips, but fails
 in CI. Each environment's dependencies are installed once and kept under ~/.cache, keyed by
 pyproject.toml; the wheel itself is reinstalled on every run.
@@ -20,11 +21,14 @@ import pytest
 
 from assetbridge.server.settings import Settings
 from tests.support.live import ADMIN_KEY, LiveServer
+from tests.support.scale import FULL
 from tests.support.stores import IN_CI
 
 ROOT = Path(__file__).resolve().parents[2]
 SUITE = ROOT / "tests" / "portable" / "client_suite.py"
-VERSIONS = ("3.9", "3.10", "3.12", "3.13")  # 3.11 runs the whole suite
+# 3.11 runs the whole suite; the default suite checks the two ends of the range, the full reliability
+# run every version between them too (each is about 20-45 s)
+VERSIONS = ("3.9", "3.10", "3.12", "3.13") if FULL else ("3.9", "3.13")
 CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "assetbridge" / "test-pythons"
 
 

@@ -9,7 +9,8 @@ first; tests/support/fuzz_hooks.py gives valid cases the shapes the document sta
 (a tensor's axes are the target library's) and sends half of them to those libraries. The agent
 key runs first (the admin run revokes keys it finds). Each key's run is split in two: the
 operations that change or delete a library run after the others, so a fuzzed admission bound of
-1e-300 on the example library does not refuse every later valid submission.
+1e-300 on the example library does not refuse every later valid submission. The agent key's
+settings part (where it only ever gets 403) runs only under ASSETBRIDGE_RELIABILITY=full.
 
 25 examples per operation in the default suite; 500 under ASSETBRIDGE_RELIABILITY=full (see scale.py),
 or any number with ASSETBRIDGE_FUZZ_EXAMPLES=N.
@@ -28,7 +29,7 @@ import pytest
 
 from assetbridge.schemas.examples import EXAMPLE_LIBRARIES, EXAMPLE_LIBRARY
 from tests.support.live import ADMIN_KEY, ServerProcess
-from tests.support.scale import scaled
+from tests.support.scale import FULL, scaled
 from tests.support.stores import make_database_url
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -72,6 +73,8 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
         }
         for role, key in (("agent", agent_key), ("admin", ADMIN_KEY)):
             for part, selection in (("others", "--exclude"), ("settings", "--include")):
+                if (role, part) == ("agent", "settings") and not FULL:
+                    continue  # an agent key only ever gets 403 there (tests/server/test_auth.py); full runs only
                 # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples took
                 # 19-25 min on PostgreSQL with the machine shared
                 out = subprocess.run(
