@@ -116,10 +116,11 @@ def _goals(
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
         d = paired_difference(fleet["fleet"], fleet["alone"])
+        seeds = _companion(path, "babyai_fleet_check")
         out.append(
             f"- A fleet sharing one library on a live server against each robot alone: {interval_text(d, True)} SR, paired "
             f"(goal: at least as well as alone): "
-            f"{verdict(d[0] >= 0)}."
+            f"{verdict(d[0] >= 0)}" + (f" (fresh seeds and val: [{seeds}]({seeds}))." if seeds else ".")
         )
     out.append(
         f"- The frozen policy clean: {clean_sr:.1f}% on {config['level']} (goal: at least 85%): {verdict(clean_sr >= 85)}."
@@ -209,6 +210,13 @@ def _robustness_table(level: str, path: Path) -> list[str]:
     return lines
 
 
+def _companion(path: Path, name: str) -> str | None:
+    """The file name of a companion report of this level's report (`name` + the level's suffix), if written."""
+    suffix = path.stem.removeprefix("babyai").removesuffix("-quick")
+    found = f"{name}{suffix}.md"
+    return found if (path.parent / found).exists() else None
+
+
 def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:
     """Where val and test disagree for an unsupervised method, say so: a gain on one split and one seed."""
     out = []
@@ -230,8 +238,8 @@ def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:
                 f"{interval_text(deltas['test'], True)} on test (seed {config['seed']}, one run). Nothing here was chosen on test, but "
                 "a difference on one split that the other does not show is unconfirmed until a fresh seed repeats it"
                 + (
-                    " (fresh seeds of ours: [babyai_seed_check.md](babyai_seed_check.md))."
-                    if method == "ours" and (path.parent / "babyai_seed_check.md").exists()
+                    f" (fresh seeds of ours: [{seeds}]({seeds}))."
+                    if method == "ours" and (seeds := _companion(path, "babyai_seed_check"))
                     else "."
                 )
             )
@@ -418,6 +426,9 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
             f"| {opt(fleet['fresh'])} | {len(fleet['fresh'])} |",
             f"| frozen policy, same episodes | {interval_text(success_interval(fleet['late_source']))} | - | 0 | {len(fleet['late_source'])} |",
         ]
+        seeds = _companion(path, "babyai_fleet_check")
+        if seeds:
+            lines += ["", f"The same comparison on fresh seeds' streams, val and test: [{seeds}]({seeds})."]
     lines += [
         "",
         "## Per family (SR)",
