@@ -41,7 +41,10 @@ PAPER = AgentConfig()
 ENTROPY_KL = AgentConfig(
     window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2
 )
-OURS = ENTROPY_KL  # DigitNav-C's default: the alignment mode is not measured here yet (BabyAI-C's is, babyai.bench)
+# DigitNav-C's default stays entropy+KL: the alignment mode (client.UNSUPERVISED, BabyAI-C's default) is
+# measured on this benchmark in reports/digitnav_align.md (benchmarks/digitnav_align.py), where no setting
+# resolves from the frozen policy on val, and a per-channel map removes a quarter of the test split's shift
+OURS = ENTROPY_KL
 # Training-free sharing: bridge from the library with the same gate, never optimise.
 BRIDGE_ONLY = replace(ENTROPY_KL, adapt=False)
 
