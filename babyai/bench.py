@@ -63,8 +63,9 @@ ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment
 ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
 # A fresh agent that only bridges from a library of shared alignments (its own alignment off).
 BRIDGE_FROM_ALIGNED = replace(ALIGNED, candidates=("bridge",), share=False)
-# The smoke run leaves out the ablations of our default (the same code path with other settings).
-QUICK_SKIPS = ("align", "align+test")
+# The smoke run leaves out the ablations of our default (the same code path with other settings) and our
+# earlier default, whose entropy + KL optimisation the labelled + online sharing row still runs.
+QUICK_SKIPS = ("align", "align+test", "entropy-kl")
 METHOD_CONFIGS = {"ours": ALIGNED, "align": ALIGN_UNTESTED, "align+test": ALIGN_TESTED, "entropy-kl": ENTROPY_KL}
 
 
@@ -403,13 +404,14 @@ def fit_tasks(config: BenchConfig) -> list[Task]:
 
 def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = ()) -> list[Task]:
     methods = [m for m in METHODS if (m != "idea-paper" or config.costly_visits > 0) and m not in skip]
-    tasks: list[Task] = [("run_method", (m, s, config)) for m in methods for s in SPLITS]
+    # the long serial tasks first, so that the pool does not end on one of them with a worker idle
+    tasks: list[Task] = [("run_fleet", ("test", config))]
+    tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
+    tasks += [("run_method", (m, s, config)) for m in methods for s in SPLITS]
     tasks += [("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
     tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
     tasks += [("run_shared_online", (s, fits, config)) for s in SPLITS]
-    tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
-    tasks += [("run_fleet", ("test", config))]
     return tasks
 
 
@@ -509,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
             fit_episodes=4,
             heldout_episodes=2,
             fit_epochs=2,
-            paper_steps=5,  # a smoke test of every path: 50 steps would be most of its time (the report says 5)
+            paper_steps=2,  # a smoke test of every path: 50 steps would be most of its time (the report says 2)
         )
     args.out.mkdir(parents=True, exist_ok=True)
     cache = None if args.no_cache or args.quick else args.out / f".runs-{report_name(args.level)}.jsonl"

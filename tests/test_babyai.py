@@ -349,7 +349,7 @@ def test_a_quick_benchmark_run_writes_the_report(tmp_path):
     for heading in ("Gates", "Main results", "Sharing, training-free", "Fleet", "Per family", "Labelled fits", "Goals"):
         assert heading in report, heading
     assert (
-        "IDEA, the paper's settings but 5 AdamW steps" in report and "(5 AdamW steps on every uncovered step)" in report
+        "IDEA, the paper's settings but 2 AdamW steps" in report and "(2 AdamW steps on every uncovered step)" in report
     )
     assert (tmp_path / "babyai-quick_sr_difference.png").stat().st_size > 1000
 
