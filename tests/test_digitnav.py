@@ -183,6 +183,7 @@ def test_the_shipped_policy_navigates_clean_houses():
     assert summarise(results)["SR"] >= 90
 
 
+@pytest.mark.slow  # end to end (about a minute, half a minute): CI runs it, the inner loop does not
 def test_a_tiny_benchmark_run_writes_the_report_and_plots(tmp_path):
     from assetbridge.digitnav.bench import main
 
@@ -218,6 +219,7 @@ def test_oracle_and_labelled_assets_never_see_evaluation_houses():
     assert "stream(" not in inspect.getsource(bench.fit_domain)
 
 
+@pytest.mark.slow  # end to end (about a minute, half a minute): CI runs it, the inner loop does not
 def test_the_demo_runs_a_fleet_over_http(tmp_path):
     out = subprocess.run(
         [
