@@ -11,11 +11,11 @@ that the fleet's difference can be told from the spread between streams. Nothing
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
+
+from babyai_seed_check import parse, parser_for
 
 from assetbridge.digitnav.pools import worker_pool
 
@@ -29,15 +29,9 @@ def walk(task) -> tuple[str, int, dict]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser = parser_for(__doc__.splitlines()[0], "babyai_fleet_check")
     parser.add_argument("--splits", nargs="+", default=["val", "test"], choices=["val", "test"])
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--level", default="GoToLocal")
-    parser.add_argument("--out", type=Path, default=None, help="default reports/babyai_fleet_check[-<level>].md")
-    args = parser.parse_args(argv)
-    suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
-    args.out = args.out or Path(f"reports/babyai_fleet_check{suffix}.md")
+    args = parse(parser, "babyai_fleet_check", argv)
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     start = time.perf_counter()

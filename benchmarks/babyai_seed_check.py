@@ -26,15 +26,26 @@ def walk(task) -> tuple[str, str, int, list[dict]]:
     return method, split, seed, bench.run_method(method, split, config)["rows"]
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parser_for(description: str, report: str) -> argparse.ArgumentParser:
+    """The arguments of a fresh-seed check (this one and babyai_fleet_check): seeds, workers, level, out."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--level", default="GoToLocal")
-    parser.add_argument("--out", type=Path, default=None, help="default reports/babyai_seed_check[-<level>].md")
+    parser.add_argument("--out", type=Path, default=None, help=f"default reports/{report}[-<level>].md")
+    return parser
+
+
+def parse(parser: argparse.ArgumentParser, report: str, argv) -> argparse.Namespace:
+    """The arguments, with the report's path made from the level when --out is not given."""
     args = parser.parse_args(argv)
     suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
-    args.out = args.out or Path(f"reports/babyai_seed_check{suffix}.md")
+    args.out = args.out or Path(f"reports/{report}{suffix}.md")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse(parser_for(__doc__.splitlines()[0], "babyai_seed_check"), "babyai_seed_check", argv)
     from assetbridge.digitnav.stats import paired_difference
 
     start = time.perf_counter()
