@@ -4,6 +4,7 @@ the top-level packages out under the assetbridge namespace, as they install."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+# outside the checkout, so a fresh clone (CI) starts from the last run's cache; mypy checks each cached
+# module against its source's hash, so a changed file is checked again
+CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "assetbridge" / "mypy"
 
 
 def mypy(folder: Path, layers: tuple[str, ...], *targets: str) -> subprocess.CompletedProcess[str]:
@@ -22,5 +26,5 @@ def mypy(folder: Path, layers: tuple[str, ...], *targets: str) -> subprocess.Com
     for layer in layers:
         (tree / layer).symlink_to(ROOT / layer, target_is_directory=True)
     command = [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "pyproject.toml")]
-    command += ["--cache-dir", str(ROOT / ".mypy_cache"), *targets]
+    command += ["--cache-dir", str(CACHE), *targets]
     return subprocess.run(command, cwd=folder, capture_output=True, text=True)
