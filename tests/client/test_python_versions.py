@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from assetbridge.server.settings import Settings
+from tests.support.cache import USER_CACHE
 from tests.support.live import ADMIN_KEY, LiveServer
 from tests.support.scale import FULL
 from tests.support.stores import IN_CI
@@ -29,7 +30,7 @@ SUITE = ROOT / "tests" / "portable" / "client_suite.py"
 # 3.11 runs the whole suite; the default suite checks the two ends of the range, the full reliability
 # run every version between them too (each is about 20-45 s)
 VERSIONS = ("3.9", "3.10", "3.12", "3.13") if FULL else ("3.9", "3.13")
-CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "assetbridge" / "test-pythons"
+CACHE = USER_CACHE / "test-pythons"
 
 
 def interpreter(version: str) -> str | None:

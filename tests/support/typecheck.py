@@ -4,17 +4,18 @@ the top-level packages out under the assetbridge namespace, as they install."""
 from __future__ import annotations
 
 import importlib.util
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.support.cache import USER_CACHE
+
 ROOT = Path(__file__).resolve().parents[2]
-# outside the checkout, so a fresh clone (CI) starts from the last run's cache; mypy checks each cached
-# module against its source's hash, so a changed file is checked again
-CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "assetbridge" / "mypy"
+# outside the checkout; mypy checks each cached module against its source's hash, so a changed file is
+# checked again
+CACHE = USER_CACHE / "mypy"
 
 
 def mypy(folder: Path, layers: tuple[str, ...], *targets: str) -> subprocess.CompletedProcess[str]:
