@@ -114,6 +114,9 @@ class AgentConfig:
     accept_margin: float = 0.0  # a candidate must score below (1 - margin) x the identity's
     decide_every: int = 8  # steps between decisions
     align_window: int = 32  # steps whose input rows make the moments and whose observations the test scores
+    # "window": the moments are the last align_window steps'; "running": every step's since the last restart
+    # (a detected change, or reset) up to RUNNING_STEPS, while the test still scores the last align_window
+    align_moments: Literal["window", "running"] = "window"
     align_shrink: float = 1.0  # 1: the source's moments exactly; s: s of the way; 0: the identity
     change: float | None = None  # restart the window when W2(block, rest) > change * W2(rest, source)
     share: bool = True  # submit accepted alignments to the library
@@ -138,11 +141,15 @@ class AgentConfig:
             raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
         if self.decide_every < 1 or self.align_window < self.decide_every:
             raise ValueError(f"need 1 <= decide_every <= align_window, got {self.decide_every} and {self.align_window}")
+        if self.align_moments not in ("window", "running"):
+            raise ValueError(f"align_moments must be 'window' or 'running', got {self.align_moments!r}")
         if not 0.0 <= self.align_shrink <= 1.0:
             raise ValueError(f"align_shrink must be in [0, 1], got {self.align_shrink}")
         if self.change is not None and not self.change > 0:
             raise ValueError(f"change must be > 0 or None, got {self.change}")
 
+
+RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a detected change empties them)
 
 # Our unsupervised default for a policy with an embed point (docs/method.md, "Alignment and the acceptance
 # test"): half-way alignment of the input embeddings, bridges from the library, the window's mean entropy as
@@ -349,7 +356,8 @@ class IdeaAgent:
         # (its prompt, and its residual's ratio to the window's W2 from the source for the gate)
         self._ahead: tuple[torch.Tensor, float] | None = None
         # alignment mode: the window's input moments and observations, and the asset acted with
-        self._moments = Moments(policy.dim, self.config.align_window)
+        running = self.config.align_moments == "running"
+        self._moments = Moments(policy.dim, RUNNING_STEPS if running else self.config.align_window)
         self._observed: deque[Any] = deque(maxlen=self.config.align_window)
         # the identity's score of each observation in the window (the frozen policy's never changes):
         # from the step's own forward when it acted unprompted, else computed once at the next decision
@@ -357,6 +365,13 @@ class IdeaAgent:
         self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
         self._since_decision = 0
         self._since_shared = self.config.align_window
+
+    @property
+    def acting(self) -> tuple[str, np.ndarray | None]:
+        """Alignment mode: the candidate the agent acts with now (its name, and its asset as a (4, C)
+        array; None for the identity)."""
+        name, asset = self._acting
+        return name, None if asset is None else asset.detach().cpu().numpy()
 
     @property
     def tau(self) -> float:

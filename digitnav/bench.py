@@ -23,11 +23,11 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .assets import fresh_library, labelled_steps, neutral_asset, source_statistics
+from .assets import fresh_library, labelled_steps, neutral_asset, source_statistics, source_statistics_with_inputs
 from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
 from .images import split_pools
 from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
@@ -109,7 +109,10 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
     m = method(name)
-    source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
+    if m.asset == "input_map":  # the alignment rows compare the input rows' moments too
+        source = source_statistics_with_inputs()
+    else:
+        source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
     neutral_start = m.config is not None and m.config.init == "neutral"  # our default: token maps
     library: LocalLibrary | None = fresh_library() if neutral_start else None
     if library is None and m.config is not None:
@@ -320,6 +323,130 @@ def _call(task: Task) -> Row:
     return globals()[fn](*args)
 
 
+def _agent_configs(task: Task) -> list[AgentConfig]:
+    """The agent settings a task's result depends on beyond its arguments (a changed setting must not
+    resume from the old setting's results)."""
+    fn, args = task
+    if fn == "run_method":
+        config = method(str(args[0])).config
+        return [config] if config is not None else []
+    if fn == "run_shared":
+        return [BRIDGE_ONLY]
+    if fn in ("run_unsupervised_library", "run_fleet"):
+        return [OURS, BRIDGE_ONLY]
+    return []
+
+
+def task_key(task: Task, config: BenchConfig) -> str:
+    """Everything a task's result depends on: its arguments, the run's configuration, the protocol's
+    families (changing them invalidates the cache) and the agent settings it runs with."""
+    from .world import CONTROL_DOMAINS, SPLIT_DOMAINS
+
+    fn, args = task
+    named = [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]
+    tag = [asdict(config), SPLIT_DOMAINS, CONTROL_DOMAINS]
+    return json.dumps([tag, fn, named, [asdict(c) for c in _agent_configs(task)]], sort_keys=True, default=str)
+
+
+def fit_tasks(config: BenchConfig) -> list[Task]:
+    from .world import split_domains
+
+    return [
+        ("fit_domain", (s, i, config, kind))
+        for kind in ("token_map", "prompt")
+        for s in SPLITS
+        for i in range(len(split_domains(s, config.stream, config.seed)))
+    ]
+
+
+def main_tasks(config: BenchConfig) -> list[Task]:
+    costly = [n for n in MAIN_METHODS if method(n).cost == "costly"]
+    cheap = [n for n in MAIN_METHODS if n not in costly]
+    return [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
+
+
+def shared_tasks(config: BenchConfig, fits: list[Row]) -> list[Task]:
+    shared: list[Task] = [("run_clean", (config,))]
+    shared += [("run_oracle", (s, fits, config, kind)) for s in SPLITS for kind in ("token_map", "prompt")]
+    shared += [
+        ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
+    ]
+    shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
+    shared += [("run_fleet", ("test_unseen", config))]
+    return shared
+
+
+def _identity(row: Row) -> tuple[Any, ...]:
+    """Which task a result row came from, read off the row."""
+    kind = row["kind"]
+    if kind == "fit":
+        return kind, row["split"], row["domain"], row["asset"]
+    if kind == "main":
+        return kind, row["method"], row["split"]
+    if kind == "shared":
+        return kind, row["protocol"], row["split"], row["gate"]
+    if kind == "fleet":
+        return kind, row["split"]
+    return (kind,)
+
+
+def _task_identity(task: Task) -> tuple[Any, ...]:
+    """The identity (see _identity) of the row a task returns."""
+    from .world import split_domains
+
+    fn, args = task
+    if fn == "fit_domain":
+        split, index, config, asset = args
+        domain, _control = split_domains(split, config.stream, config.seed)[index]
+        return "fit", split, f"{domain.family}-{domain.severity}-{domain.seed}", asset
+    if fn == "run_method":
+        return "main", args[0], args[1]
+    if fn == "run_oracle":
+        return "main", "oracle" if args[3] == "token_map" else "oracle-prompt", args[0]
+    if fn == "run_shared":
+        return "shared", args[4], args[0], args[3]
+    if fn == "run_unsupervised_library":
+        return "shared", "unsupervised library", args[0], OURS.gate
+    if fn == "run_fleet":
+        return "fleet", args[0]
+    return ("clean",)
+
+
+def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int:
+    """Write an earlier run's results (a committed report's JSON) into the cache, so a run resumes them
+    and runs only the tasks that run lacks (a method added since, say); the report counts what it resumed.
+    The earlier run must have the same configuration. Returns how many tasks were seeded."""
+    if payload["config"] != json.loads(json.dumps(asdict(config))):
+        raise ValueError(
+            f"the earlier run was made with other settings ({payload['config']}, now {asdict(config)}); "
+            "its results cannot be reused"
+        )
+    rows = {_identity(r): r for r in payload["results"]}
+    fits = [r for r in payload["results"] if r["kind"] == "fit"]
+    recorded = payload.get("agent_configs")  # None: a run from before they were recorded, taken as it is
+    seeded = 0
+    with cache.open("a") as f:
+        for task in [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]:
+            row = rows.get(_task_identity(task))
+            if recorded is not None and recorded.get(json.dumps(_task_identity(task))) != _configs_of(task):
+                continue  # an agent setting changed since: run it again
+            if row is not None:
+                f.write(json.dumps({"key": task_key(task, config), "result": row}) + "\n")
+                seeded += 1
+    return seeded
+
+
+def _configs_of(task: Task) -> list[dict[str, Any]]:
+    return json.loads(json.dumps([asdict(c) for c in _agent_configs(task)]))
+
+
+def agent_configs(config: BenchConfig, fits: list[Row]) -> dict[str, list[dict[str, Any]]]:
+    """Each task's agent settings, by the identity of its row: what a run's JSON records so that a later
+    --resume-from resumes only the tasks whose settings are unchanged."""
+    tasks = [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]
+    return {json.dumps(_task_identity(t)): _configs_of(t) for t in tasks}
+
+
 def run_all(
     config: BenchConfig,
     workers: int,
@@ -328,37 +455,10 @@ def run_all(
     tally: dict[str, int] | None = None,
 ) -> list[Row]:
     """tally, if given, receives how many tasks came from the cache and how many ran now."""
-    from .world import CONTROL_DOMAINS, SPLIT_DOMAINS, split_domains
-
-    # the families are part of what a cached run measured: changing them invalidates the cache
-    tag = [asdict(config), SPLIT_DOMAINS, CONTROL_DOMAINS]
-
-    def key(task: Task) -> str:
-        fn, args = task
-        named = [a if isinstance(a, str | int | float | type(None)) else type(a).__name__ for a in args]
-        return json.dumps([tag, fn, named], sort_keys=True, default=str)
-
-    execute = TaskRunner(_call, key, workers, cache, progress, tally).run
-
-    fit_tasks: list[Task] = [
-        ("fit_domain", (s, i, config, kind))
-        for kind in ("token_map", "prompt")
-        for s in SPLITS
-        for i in range(len(split_domains(s, config.stream, config.seed)))
-    ]
-    costly = [n for n in MAIN_METHODS if method(n).cost == "costly"]
-    cheap = [n for n in MAIN_METHODS if n not in costly]
-    main_tasks: list[Task] = [("run_method", (n, s, config)) for n in costly + cheap for s in SPLITS]
-    fits = execute(fit_tasks)
-    out = list(fits) + execute(main_tasks)
-    shared: list[Task] = [("run_clean", (config,))]
-    shared += [("run_oracle", (s, fits, config, kind)) for s in SPLITS for kind in ("token_map", "prompt")]
-    shared += [
-        ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
-    ]
-    shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
-    shared += [("run_fleet", ("test_unseen", config))]
-    out += execute(shared)
+    execute = TaskRunner(_call, lambda task: task_key(task, config), workers, cache, progress, tally).run
+    fits = execute(fit_tasks(config))
+    out = list(fits) + execute(main_tasks(config))
+    out += execute(shared_tasks(config, fits))
     out.append({"kind": "gradient", "rows": gradient_check(config)})
     return out
 
@@ -388,6 +488,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SECONDS",
         help="write the report from the runs finished so far (give the wall time they took)",
     )
+    parser.add_argument(
+        "--resume-from",
+        type=Path,
+        metavar="JSON",
+        help="an earlier run's OUT/digitnav.json (same settings): its tasks are resumed from it, the rest run",
+    )
     args = parser.parse_args(argv)
 
     raw = args.out / "digitnav.json"
@@ -396,10 +502,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {write_report(args.out, data)}")
         return 0
     if args.from_cache:  # a report from the runs finished so far (an interrupted run)
-        results = [json.loads(line) for line in (args.out / ".runs-v2.jsonl").read_text().splitlines()]
-        for r in results:
-            r.pop("task_key", None)
-            r.pop("config_tag", None)
+        entries = [json.loads(line) for line in (args.out / ".runs-v2.jsonl").read_text().splitlines()]
+        results = [e["result"] for e in entries if isinstance(e, dict) and "result" in e]  # TaskRunner's lines
         results.append({"kind": "gradient", "rows": gradient_check(BenchConfig(seed=args.seed))})
         data = {
             "config": asdict(BenchConfig(seed=args.seed)),
@@ -407,6 +511,7 @@ def main(argv: list[str] | None = None) -> int:
             "gate": choose_gate(results),
             "seconds": args.from_cache,
             "argv": ["(interrupted; rendered with --from-cache)"],
+            "agent_configs": agent_configs(BenchConfig(seed=args.seed), [r for r in results if r["kind"] == "fit"]),
         }
         raw.write_text(json.dumps(data))
         print(f"wrote {write_report(args.out, data)}")
@@ -431,6 +536,11 @@ def main(argv: list[str] | None = None) -> int:
         bar.set_postfix_str(f"{task[0]} {task[1][:2]}")
         bar.update(1)
 
+    if args.resume_from is not None:
+        if cache is None or args.quick:
+            parser.error("--resume-from needs the cache (not with --quick or --fresh)")
+        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache)
+        print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     tally: dict[str, int] = {}
     results = run_all(config, args.workers, tick, cache, tally)
     bar.close()
@@ -442,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": time.perf_counter() - started,
         "argv": command,
         "tasks": tally,
+        "agent_configs": agent_configs(config, [r for r in results if r["kind"] == "fit"]),
     }
     raw.write_text(json.dumps(data))
     print(f"wrote {write_report(args.out, data)} and its plots")

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from assetbridge.client import (
+    UNSUPERVISED,
     AgentConfig,
     AssetLibrary,
     IdeaAgent,
@@ -47,6 +48,10 @@ ENTROPY_KL = AgentConfig(
 OURS = ENTROPY_KL
 # Training-free sharing: bridge from the library with the same gate, never optimise.
 BRIDGE_ONLY = replace(ENTROPY_KL, adapt=False)
+# The alignment rows (docs/method.md, "Alignment and the acceptance test"): BabyAI-C's default as it is,
+# without its library, and without its test; none was chosen on DigitNav-C.
+ALIGN_ONLY = replace(UNSUPERVISED, candidates=("align",), accept="off", share=False)
+ALIGN_TESTED = replace(UNSUPERVISED, candidates=("align",), share=False)
 
 
 @dataclass(frozen=True)
@@ -55,7 +60,7 @@ class Method:
     label: str
     config: AgentConfig | None = None  # None: not an IDEA variant
     cost: str = "cheap"  # "costly": optimises 50 AdamW steps on every uncovered step
-    asset: str = "prompt"  # the asset kind: prompt (the paper) or token_map
+    asset: str = "prompt"  # the asset kind: prompt (the paper), token_map or input_map (the alignment rows)
 
     def make(
         self,
@@ -93,7 +98,21 @@ METHODS: dict[str, Method] = {
         Method("dpcore", "DPCore-style weights", replace(PAPER, bridge_method="dpcore"), "costly"),
         Method("idea-paper", "IDEA, paper settings (clip bridge)", replace(PAPER, bridge_method="paper"), "costly"),
         Method("idea", "IDEA, Fisher + exact bridge", PAPER, "costly"),
+        # the layer-weight ablation (the paper's component study compares layer-wise decay with Fisher; uniform is
+        # the plain average): beside "idea", Fisher + exact bridge
+        Method("idea-decay", "IDEA, layer decay weights + exact bridge", replace(PAPER, weighting="decay"), "costly"),
+        Method(
+            "idea-uniform", "IDEA, uniform layer weights + exact bridge", replace(PAPER, weighting="uniform"), "costly"
+        ),
         Method("ours", "Ours: token-map assets, windowed, gated, neutral start, entropy+KL", OURS, asset="token_map"),
+        Method("align", "Alignment alone (closed form, half-way, no test)", ALIGN_ONLY, asset="input_map"),
+        Method("align-test", "Alignment + entropy test (no library)", ALIGN_TESTED, asset="input_map"),
+        Method(
+            "align-bridge",
+            "BabyAI-C's default: alignment + bridges from its library, entropy test, shares what passed",
+            UNSUPERVISED,
+            asset="input_map",
+        ),
     )
 }
 MAIN_METHODS = tuple(METHODS)

@@ -280,6 +280,28 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -
             f"policy and {t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}] against Tent (goal: at least +4 and above Tent, interval "
             f"excluding zero): {'met' if d[1] > 0 and d[0] >= 4 and t[1] > 0 else 'NOT met'}."
         )
+    aligned = [n for n in ("align", "align-test", "align-bridge") if (n, test) in main]
+    if aligned:
+        cells = []
+        for n in aligned:
+            d = paired_difference(main[(n, test)], main[("source", test)])
+            cells.append(f"{ALIGN_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
+        out.append(
+            "- The closed-form alignment (BabyAI-C's unsupervised default and its parts, nothing chosen on this "
+            f"benchmark) on test_unseen against the frozen policy: {'; '.join(cells)}. It cannot reach these shifts: "
+            "they mix the token's channels, which a per-channel moment match cannot undo "
+            "([digitnav_align.md](digitnav_align.md) measures the share of each shift it removes)."
+        )
+    ablation = [n for n in ("idea", "idea-decay", "idea-uniform") if (n, test) in main]
+    if len(ablation) > 1:
+        cells = []
+        for n in ablation:
+            d = paired_difference(main[(n, test)], main[("source", test)])
+            cells.append(f"{ABLATION_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
+        out.append(
+            "- The paper's layer-weight ablation (IDEA with the exact bridge, its layer weights varied) on test_unseen "
+            f"against the frozen policy: {'; '.join(cells)} ({d[3]} paired episodes)."
+        )
     for name in ("idea", "idea-paper"):
         if (name, test) in main:
             d = paired_difference(main[(name, test)], main[("source", test)])
@@ -320,6 +342,10 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -
         f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared."
     )
     return out
+
+
+ALIGN_SHORT = {"align": "alone", "align-test": "with the entropy test", "align-bridge": "with the test and a library"}
+ABLATION_SHORT = {"idea": "Fisher", "idea-decay": "layer decay", "idea-uniform": "uniform"}
 
 
 def _fleet(f: Row) -> list[str]:

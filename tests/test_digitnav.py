@@ -575,3 +575,62 @@ def test_a_pipelined_agent_that_is_not_covered_optimises_and_submits_as_the_loop
     traces = [agent.step(o).trace for o in walk]
     assert [t.step for t in traces if t.optimised] == [0, 3, 6] and all(t.submitted for t in traces if t.optimised)
     assert not any(t.covered for t in traces) and library.library.size == 3
+
+
+def test_resuming_from_an_earlier_run_takes_its_rows_and_runs_what_it_lacks(tmp_path):
+    """bench --resume-from: every task whose row the earlier run holds enters the cache under the key
+    run_all looks up; a task the run lacks (a method added since) and a task whose recorded agent
+    settings differ from ours now are left to run; another stream configuration is refused."""
+    import json
+    from dataclasses import asdict, replace
+
+    from assetbridge.digitnav.bench import (
+        BenchConfig,
+        agent_configs,
+        fit_tasks,
+        main_tasks,
+        seed_cache,
+        shared_tasks,
+        task_key,
+    )
+    from assetbridge.digitnav.world import split_domains
+
+    config = BenchConfig(stream=TINY)
+    fits = []
+    for _fn, (split, index, cfg, asset) in fit_tasks(config):
+        domain, _ = split_domains(split, cfg.stream, cfg.seed)[index]
+        fits.append(
+            {
+                "kind": "fit",
+                "split": split,
+                "domain": f"{domain.family}-{domain.severity}-{domain.seed}",
+                "asset": asset,
+            }
+        )
+    main = [
+        {"kind": "main", "method": m, "split": s}
+        for m in ("source", "ours", "idea")
+        for s in ("val_seen", "test_unseen")
+    ]
+    rows = [*fits, *main, {"kind": "shared", "protocol": "labelled", "split": "val_seen", "gate": 0.7}]
+    payload = {"config": json.loads(json.dumps(asdict(config))), "results": rows}
+    cache = tmp_path / "runs.jsonl"
+    assert seed_cache(config, payload, cache) == len(fits) + len(main) + 1
+    keys = {json.loads(line)["key"] for line in cache.read_text().splitlines()}
+    by_name = {(t[0], t[1][0], t[1][1]): task_key(t, config) for t in main_tasks(config)}
+    assert by_name[("run_method", "ours", "test_unseen")] in keys
+    assert by_name[("run_method", "idea-decay", "test_unseen")] not in keys  # not in the earlier run: it runs
+    assert all(task_key(t, config) in keys for t in fit_tasks(config))
+    labelled = [t for t in shared_tasks(config, fits) if t[0] == "run_shared" and t[1][0] == "val_seen"]
+    assert sum(task_key(t, config) in keys for t in labelled) == 1
+
+    # a run that recorded its agent settings: a task whose settings changed since is not resumed
+    recorded = agent_configs(config, fits)
+    recorded['["main", "ours", "test_unseen"]'] = [{"window": 99}]
+    fresh = tmp_path / "recorded.jsonl"
+    assert seed_cache(config, {**payload, "agent_configs": recorded}, fresh) == len(fits) + len(main)
+    kept = {json.loads(line)["key"] for line in fresh.read_text().splitlines()}
+    assert by_name[("run_method", "ours", "test_unseen")] not in kept
+    assert by_name[("run_method", "ours", "val_seen")] in kept
+    with pytest.raises(ValueError, match="other settings"):
+        seed_cache(replace(config, fit_epochs=3), payload, cache)

@@ -182,6 +182,29 @@ def test_a_change_of_environment_restarts_the_window(setup):
     assert any(t.restarted for t in second)
 
 
+def test_running_moments_hold_every_step_since_the_start_while_the_test_scores_the_window(setup):
+    _, policy, source = setup
+    stream = [shifted(s, shift=2.0, scale=1.0) for s in range(8)] + [shifted(50 + s, shift=-1.0) for s in range(6)]
+    with torch.no_grad():
+        rows = [policy(o, None).inputs.numpy() for o in stream]
+    for kind, first in (("window", len(stream) - ALIGN.align_window), ("running", 0)):
+        cfg = AgentConfig(candidates=("align",), decide_every=2, align_window=6, accept="off", align_moments=kind)
+        agent = IdeaAgent(policy, library(), source, cfg)
+        traces = [agent.step(o).trace for o in stream]
+        name, asset = agent.acting
+        expected = alignment_map(moments(np.concatenate(rows[first:])), source[0])
+        assert name == "align" and np.allclose(asset, expected, atol=1e-5), kind
+        assert not any(t.restarted for t in traces)
+    scored = IdeaAgent(policy, library(), source, AgentConfig(candidates=("align",), decide_every=2, align_window=6,
+                       align_moments="running"))  # fmt: skip
+    last = [scored.step(o).trace for o in stream][-1]
+    with torch.no_grad():
+        plain = [torch.log_softmax(policy(o, None).logits, -1) for o in stream[-6:]]
+    assert last.scores[IDENTITY] == pytest.approx(float(np.mean([-(p.exp() * p).sum() for p in plain])), rel=1e-9)
+    with pytest.raises(ValueError, match="align_moments"):
+        AgentConfig(candidates=("align",), align_moments="ema")  # type: ignore[arg-type]
+
+
 def test_alignment_mode_needs_input_moments_and_an_embed_point(setup):
     net, policy, source = setup
     with pytest.raises(ValueError, match="input moments first"):
