@@ -1,10 +1,11 @@
-"""Choose our unsupervised default on the val splits only: a few AgentConfig variants of
-"ours" walk the val streams of DigitNav-C v2; writes reports/digitnav_sweep.md.
+"""Our earlier unsupervised default (entropy+KL token maps, digitnav.methods.ENTROPY_KL) on the val splits
+only: a few AgentConfig variants of it walk the val streams of DigitNav-C v2; writes reports/digitnav_sweep.md.
 
     python benchmarks/digitnav_sweep.py [--workers 2]
 
 The test split is never walked here. The winner (best mean paired SR difference against
-the frozen policy over both val splits) is what digitnav/methods.py's OURS should be.
+the frozen policy over both val splits) is what digitnav/methods.py's ENTROPY_KL should be; our
+default is now the alignment (OURS), whose settings are BabyAI-C's.
 """
 
 from __future__ import annotations
@@ -32,12 +33,12 @@ def run(args):
     import torch
 
     from assetbridge.digitnav import bench
-    from assetbridge.digitnav.methods import OURS, method
+    from assetbridge.digitnav.methods import ENTROPY_KL, method
 
     torch.set_num_threads(1)
     config = bench.BenchConfig()
-    m = method("ours")
-    m = replace(m, config=replace(OURS, **VARIANTS[label]))
+    m = method("entropy-kl")
+    m = replace(m, config=replace(ENTROPY_KL, **VARIANTS[label]))
     window = m.config.window
     agent = m.make(
         bench.source_statistics(window),

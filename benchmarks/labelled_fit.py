@@ -1,4 +1,4 @@
-"""Labelled-asset fits and our default's window optimisation: a batch as one padded forward against
+"""Labelled-asset fits and the entropy+KL window optimisation: a batch as one padded forward against
 one call per step.
 
     ./dev bench labelled_fit          # writes the "Labelled fits" section of BENCHMARKS.md
@@ -8,7 +8,7 @@ episodes of one domain, the benchmark's epochs, minibatches of 16, the held-out 
 thread, with the shipped policy (which answers batch_logits, client.policy) and with the same
 policy seen through a wrapper without it, as a third-party policy is fitted. Both must learn the
 same asset to rounding: their held-out checks are printed side by side. Then an agent's window
-optimisation with our default's settings (digitnav.methods.OURS: W = 8 steps, 10 AdamW steps of
+optimisation with our earlier default's settings (digitnav.methods.ENTROPY_KL: W = 8 steps, 10 AdamW steps of
 the entropy + KL objective, which needs the decisions only), the median of 20, both ways.
 """
 
@@ -58,12 +58,12 @@ def babyai(batched: bool) -> dict[str, Any]:
 
 
 def window_optimisation(batched: bool, repeats: int = 20) -> float:
-    """Median seconds of one window optimisation (our default's settings) on DigitNav-C steps."""
+    """Median seconds of one window optimisation (the entropy+KL settings, our earlier default) on DigitNav-C steps."""
     import numpy as np
 
     from assetbridge.client.adapt import optimise_window
     from assetbridge.digitnav.bench import BenchConfig, split_pools
-    from assetbridge.digitnav.methods import OURS
+    from assetbridge.digitnav.methods import ENTROPY_KL
     from assetbridge.digitnav.policy import observe
     from assetbridge.digitnav.train import load_policy
     from assetbridge.digitnav.world import SPLIT_POOLS, episodes_in, make_house, split_domains
@@ -72,7 +72,7 @@ def window_optimisation(batched: bool, repeats: int = 20) -> float:
     rng = np.random.default_rng(5)
     house = make_house(split_pools(0)[SPLIT_POOLS["val_seen"]], domain, rng, "window")
     steps = [observe(e, n, t, list(e.path[: t + 1])) for e in episodes_in(house, 4, rng) for t, n in enumerate(e.path)]
-    window = steps[: OURS.window]
+    window = steps[: ENTROPY_KL.window]
     policy = load_policy(asset="token_map")
     runner = policy if batched else OneAtATime(policy)
     init = torch.zeros(4, policy.dim, dtype=torch.float64)
@@ -80,7 +80,17 @@ def window_optimisation(batched: bool, repeats: int = 20) -> float:
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        optimise_window(runner, window, init, source, alpha, OURS.objective, OURS.steps, OURS.lr, OURS.weight_decay)
+        optimise_window(
+            runner,
+            window,
+            init,
+            source,
+            alpha,
+            ENTROPY_KL.objective,
+            ENTROPY_KL.steps,
+            ENTROPY_KL.lr,
+            ENTROPY_KL.weight_decay,
+        )
         times.append(time.perf_counter() - start)
     return statistics.median(times)
 
@@ -122,7 +132,7 @@ def main() -> int:
     slow, fast = window_optimisation(False), window_optimisation(True)
     lines += [
         "",
-        "| an agent's window optimisation (our default: W = 8, 10 AdamW steps, entropy + KL) "
+        "| an agent's window optimisation (entropy + KL, our earlier default: W = 8, 10 AdamW steps, entropy + KL) "
         "| one call per step (ms) | batched (ms) | speed-up |",
         "|---|---|---|---|",
         f"| DigitNav-C, one window, median of 20 | {1e3 * slow:.1f} | {1e3 * fast:.1f} | {slow / fast:.1f}x |",

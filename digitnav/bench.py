@@ -27,10 +27,30 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .assets import fresh_library, labelled_steps, neutral_asset, source_statistics, source_statistics_with_inputs
+from .assets import (
+    aligned_library,
+    fresh_library,
+    labelled_steps,
+    neutral_asset,
+    source_statistics,
+    source_statistics_with_inputs,
+)
 from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
 from .images import split_pools
-from .methods import BRIDGE_ONLY, FIT_LR, GATES, MAIN_METHODS, OURS, SPEC, SPECS, WINDOW, FixedPromptAgent, method
+from .methods import (
+    BRIDGE_FROM_ALIGNED,
+    BRIDGE_ONLY,
+    ENTROPY_KL,
+    FIT_LR,
+    GATES,
+    MAIN_METHODS,
+    OURS,
+    SPEC,
+    SPECS,
+    WINDOW,
+    FixedPromptAgent,
+    method,
+)
 from .navigate import run_episode
 from .pools import Task, TaskRunner
 from .report import write_report
@@ -229,24 +249,33 @@ def bridge_agent(library: AssetLibrary, agent_config: AgentConfig) -> IdeaAgent:
 
 
 def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
-    """Our default builds a library on other houses of the split's domains; a fresh agent then bridges
-    from it with no optimisation, on the evaluation stream."""
+    """Our default builds a library of the alignments it used on other houses of the split's domains; a
+    fresh agent then bridges from it and aligns nothing itself (the test still judges each bridge), on
+    the evaluation stream."""
     import torch
 
     torch.set_num_threads(1)
-    library = fresh_library()
-    builder = method("ours").make(source_statistics(WINDOW), library, config.seed, neutral=neutral_asset().prompt)
+    library = aligned_library()
+    builder = method("ours").make(source_statistics_with_inputs(), library, config.seed)
     built = walk(builder, stream(split, config, house_offset=3))
-    rows = walk(bridge_agent(library, replace(BRIDGE_ONLY, seed=config.seed)), stream(split, config))
-    optimised = sum(r["optimised"] for r in built)
+    from assetbridge.client import IdeaAgent
+
+    config_ = replace(BRIDGE_FROM_ALIGNED, seed=config.seed)
+    agent = IdeaAgent(load_policy(asset="input_map"), library, source_statistics_with_inputs(), config_, name="shared")
+    rows = walk(agent, stream(split, config))
     return shared_row(
-        "unsupervised library", split, OURS.gate, rows, builder_optimised=optimised, library_size=library.library.size
+        "unsupervised library",
+        split,
+        None,
+        rows,
+        builder_optimised=sum(r["optimised"] for r in built),
+        library_size=library.library.size,
     )
 
 
 def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
-    """N agents with our default share one library on a live server (each walks every N-th visit,
-    in stream order) against the same agents each alone; then a late joiner starting from the
+    """N agents with our default share one library of alignments on a live server (each walks every N-th
+    visit, in stream order) against the same agents each alone; then a late joiner starting from the
     fleet's library against a fresh agent, on visits of other houses."""
     import torch
 
@@ -255,22 +284,23 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     torch.set_num_threads(1)
     visits = [v for v in stream(split, config) if not v.control]
     late_visits = [v for v in stream(split, config, house_offset=4) if not v.control][: max(1, len(visits) // 4)]
-    n = neutral_asset()
+    moments = source_statistics_with_inputs()
 
     def agent(library: AssetLibrary, k: int) -> Agent:
-        return method("ours").make(source_statistics(WINDOW), library, config.seed + k, neutral=n.prompt)
+        return method("ours").make(moments, library, config.seed + k)
 
     out: Row = {"kind": "fleet", "split": split, "agents": agents}
-    with fleet_server(SPEC, source_statistics(WINDOW), n.prompt, n.stats, n.uncertainty) as client:
+    identity = np.zeros((SPECS["input_map"].prompt_len, SPECS["input_map"].dim), np.float32)
+    with fleet_server(SPECS["input_map"], moments, identity, moments[0]) as client:
         fleet = [agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
-        alone = [agent(fresh_library(), k) for k in range(agents)]
+        alone = [agent(aligned_library(), k) for k in range(agents)]
         out["fleet"], out["alone"] = [], []
         for i, visit in enumerate(visits):  # interleaved: the fleet's agents walk in turn
             out["fleet"] += walk(fleet[i % agents], [visit])
             out["alone"] += walk(alone[i % agents], [visit])
         out["library_size"] = client.get_library("fleet").size
         out["late"] = walk(agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents), late_visits)
-    out["fresh"] = walk(agent(fresh_library(), agents), late_visits)
+    out["fresh"] = walk(agent(aligned_library(), agents), late_visits)
     out["late_source"] = walk(method("source").make(None), late_visits)
     return out
 
@@ -306,7 +336,7 @@ def gradient_check(config: BenchConfig, split: str = "val_unseen", domains: int 
                 else:
                     with torch.no_grad():
                         ref = [torch.log_softmax(policy(o, None).logits.double(), -1) for o, _ in chunk]
-                    loss = decision_objective([x.logits for x in outs], ref, OURS.kl_weight)
+                    loss = decision_objective([x.logits for x in outs], ref, ENTROPY_KL.kl_weight)
                 (g,) = torch.autograd.grad(loss, prompt)
                 grads[name] = g.flatten()
             for name in ("discrepancy", "entropy-kl"):
@@ -333,7 +363,7 @@ def _agent_configs(task: Task) -> list[AgentConfig]:
     if fn == "run_shared":
         return [BRIDGE_ONLY]
     if fn in ("run_unsupervised_library", "run_fleet"):
-        return [OURS, BRIDGE_ONLY]
+        return [OURS, BRIDGE_FROM_ALIGNED]
     return []
 
 
@@ -406,16 +436,18 @@ def _task_identity(task: Task) -> tuple[Any, ...]:
     if fn == "run_shared":
         return "shared", args[4], args[0], args[3]
     if fn == "run_unsupervised_library":
-        return "shared", "unsupervised library", args[0], OURS.gate
+        return "shared", "unsupervised library", args[0], None
     if fn == "run_fleet":
         return "fleet", args[0]
     return ("clean",)
 
 
-def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int:
+def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun: tuple[str, ...] = ()) -> int:
     """Write an earlier run's results (a committed report's JSON) into the cache, so a run resumes them
     and runs only the tasks that run lacks (a method added since, say); the report counts what it resumed.
-    The earlier run must have the same configuration. Returns how many tasks were seeded."""
+    The earlier run must have the same configuration. rerun: methods whose rows are run again (the frozen
+    policy's, say, so that the cost ratios compare episodes timed on one machine). Returns how many tasks
+    were seeded."""
     if payload["config"] != json.loads(json.dumps(asdict(config))):
         raise ValueError(
             f"the earlier run was made with other settings ({payload['config']}, now {asdict(config)}); "
@@ -430,6 +462,8 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int
             row = rows.get(_task_identity(task))
             if recorded is not None and recorded.get(json.dumps(_task_identity(task))) != _configs_of(task):
                 continue  # an agent setting changed since: run it again
+            if task[0] == "run_method" and task[1][0] in rerun:
+                continue
             if row is not None:
                 f.write(json.dumps({"key": task_key(task, config), "result": row}) + "\n")
                 seeded += 1
@@ -494,6 +528,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="JSON",
         help="an earlier run's OUT/digitnav.json (same settings): its tasks are resumed from it, the rest run",
     )
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        default=[],
+        metavar="METHOD",
+        help="with --resume-from: methods run again all the same (e.g. source, for cost ratios timed on this machine)",
+    )
     args = parser.parse_args(argv)
 
     raw = args.out / "digitnav.json"
@@ -539,7 +580,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume_from is not None:
         if cache is None or args.quick:
             parser.error("--resume-from needs the cache (not with --quick or --fresh)")
-        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache)
+        unknown = [m for m in args.rerun if m not in MAIN_METHODS]
+        if unknown:
+            parser.error(f"--rerun: unknown methods {unknown}; known: {list(MAIN_METHODS)}")
+        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache, tuple(args.rerun))
         print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     tally: dict[str, int] = {}
     results = run_all(config, args.workers, tick, cache, tally)

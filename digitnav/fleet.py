@@ -1,6 +1,6 @@
 """The demo: a small fleet of DigitNav-C v2 agents sharing one asset library over HTTP.
 
-    assetbridge demo [--agents 3] [--episodes 30] [--method ours] ...
+    assetbridge demo [--agents 3] [--episodes 30] [--method entropy-kl] ...
 
 It starts an assetbridge server on the embedded SQLite default. First the fleet
 has no labels at all: the agents walk new houses with our unsupervised default
@@ -11,7 +11,7 @@ windowed source statistics and the neutral source asset, and robot-1, which has 
 fleet's domains, fits a token-map asset per domain from them, checks each on held-out
 demonstrations, and shares those that beat the unprompted policy. The agents
 (threads, each with its own copy of the frozen policy and an offline-tolerant
-client) then walk NEW houses of those domains with our default options (windowed,
+client) then walk NEW houses of those domains with the entropy+KL options (windowed,
 gated bridges; they optimise only where the library does not cover them). One
 agent joins late; a fresh agent with an empty library walks the late joiner's
 episodes for comparison. It ends with a summary (SR next to the frozen policy's
@@ -50,6 +50,8 @@ if TYPE_CHECKING:
     from assetbridge.server.embedded import LoggedProcess
 
 LIBRARY = "digitnav-fleet"
+# methods the labelled phase can run: those that act on the library's token maps (or on none)
+LABELLED_PHASE_METHODS = ("entropy-kl", "idea", "idea-paper", "nearest", "dpcore", "source", "tent")
 UNLABELLED = "digitnav-fleet-unlabelled"  # the alignments the fleet shares before anyone has labels
 
 
@@ -78,9 +80,12 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--method",
-        default="ours",
-        help="ours (default: token-map assets, windowed statistics, gated bridges, neutral start, entropy+KL), "
-        "idea (the paper's defaults), idea-paper, nearest, dpcore, source, tent",
+        default="entropy-kl",
+        choices=LABELLED_PHASE_METHODS,
+        help="what the agents run once robot-1 has shared labelled token maps: entropy-kl (default: windowed "
+        "statistics, gated bridges, neutral start, entropy+KL where the library does not cover them), idea (the "
+        "paper's defaults), idea-paper, nearest, dpcore, source, tent. The phase with no labels always runs our "
+        "unsupervised default (the alignment)",
     )
     p.add_argument("--split", default="test_unseen", choices=["val_seen", "val_unseen", "test_unseen"])
     p.add_argument("--environments", type=int, default=2, help="distinct corrupted domains the fleet shares")

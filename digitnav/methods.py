@@ -37,19 +37,23 @@ WINDOW = 8  # steps per window for the options beyond the paper (chosen on val, 
 GATES = (0.5, 0.7, 1.0, None)  # candidate abstention thresholds, chosen on val
 FIT_LR = {"prompt": 3e-2, "token_map": 1e-2}  # AdamW rates of labelled fits (set on val_unseen blur)
 PAPER = AgentConfig()
-# Our unsupervised default (beyond the paper): windowed statistics, abstention, a neutral
-# start, and the decision-aware objective; chosen on the val splits only.
+# Our earlier unsupervised default (beyond the paper): windowed statistics, abstention, a neutral start,
+# and the decision-aware objective; chosen on the val splits only. Its gate still serves the labelled sharing.
 ENTROPY_KL = AgentConfig(
     window=WINDOW, gate=0.7, objective="entropy-kl", kl_weight=1.0, init="neutral", steps=10, lr=1e-2
 )
-# DigitNav-C's default stays entropy+KL: the alignment mode (client.UNSUPERVISED, BabyAI-C's default) is
-# measured on this benchmark in reports/digitnav_align.md (benchmarks/digitnav_align.py), where no setting
-# resolves from the frozen policy on val, and a per-channel map removes a quarter of the test split's shift
-OURS = ENTROPY_KL
-# Training-free sharing: bridge from the library with the same gate, never optimise.
+# Our unsupervised default: the client's (client.UNSUPERVISED, chosen on BabyAI-C's val domains), the same
+# settings on every benchmark: the closed-form alignment of the image tokens, bridges from a library of the
+# alignments that passed, the entropy test. It replaced entropy+KL here on the val splits' evidence
+# (reports/digitnav.md; fresh seeds in reports/digitnav_unsup_seed_check.md).
+OURS = UNSUPERVISED
+# Training-free sharing of labelled assets: bridge from the library with the entropy+KL default's gate,
+# never optimise.
 BRIDGE_ONLY = replace(ENTROPY_KL, adapt=False)
-# The alignment rows (docs/method.md, "Alignment and the acceptance test"): BabyAI-C's default as it is,
-# without its library, and without its test; none was chosen on DigitNav-C.
+# A fresh agent that only bridges from a library of shared alignments (aligns nothing itself; the test
+# still judges each bridge before it acts).
+BRIDGE_FROM_ALIGNED = replace(OURS, candidates=("bridge",), share=False)
+# The alignment default's parts: without its library, and without its test.
 ALIGN_ONLY = replace(UNSUPERVISED, candidates=("align",), accept="off", share=False)
 ALIGN_TESTED = replace(UNSUPERVISED, candidates=("align",), share=False)
 
@@ -104,14 +108,19 @@ METHODS: dict[str, Method] = {
         Method(
             "idea-uniform", "IDEA, uniform layer weights + exact bridge", replace(PAPER, weighting="uniform"), "costly"
         ),
-        Method("ours", "Ours: token-map assets, windowed, gated, neutral start, entropy+KL", OURS, asset="token_map"),
+        Method(
+            "ours",
+            "Ours: alignment + bridges from its library, entropy test, shares what passed",
+            OURS,
+            asset="input_map",
+        ),
         Method("align", "Alignment alone (closed form, half-way, no test)", ALIGN_ONLY, asset="input_map"),
         Method("align-test", "Alignment + entropy test (no library)", ALIGN_TESTED, asset="input_map"),
         Method(
-            "align-bridge",
-            "BabyAI-C's default: alignment + bridges from its library, entropy test, shares what passed",
-            UNSUPERVISED,
-            asset="input_map",
+            "entropy-kl",
+            "Our earlier default: token-map assets, windowed, gated, neutral start, entropy+KL",
+            ENTROPY_KL,
+            asset="token_map",
         ),
     )
 }

@@ -66,25 +66,32 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
         f"{st['domains_per_family']} domains per corruption family, each visited {st['visits']} times with a new house, "
         f"{st['episodes_per_visit']} episodes per visit. The costly paper-family methods (50 AdamW steps per uncovered step) "
         f"walk the first {cfg['costly_visits']} rounds only, and every comparison with them is paired on those episodes.",
-        "Shared assets, oracles and our default use token-map assets (docs/method.md); the paper-family methods keep "
-        "the paper's prompts. Disclosure: the families were chosen by their gate alone "
-        "([digitnav_gate_probe.md](digitnav_gate_probe.md): only the frozen policy and the oracle run, on the split "
-        "each family then joined, test_unseen included, since the gate is part of the benchmark's definition). Our "
-        "default's settings (window, gate 0.7, objective, steps) were fixed on the previous val families (brightness-5, "
-        "dead_pixels-5, blur-5, salt_pepper-5) and were not re-tuned for these; the token-map fit's learning rate was "
-        "set on blur-5.",
+        "Shared labelled assets, the oracles and our earlier default use token-map assets (docs/method.md); our "
+        'default aligns the image tokens and shares input-map assets (docs/method.md, "Alignment and the acceptance '
+        "test\"); the paper-family methods keep the paper's prompts. Disclosure: the families were chosen by their "
+        "gate alone ([digitnav_gate_probe.md](digitnav_gate_probe.md): only the frozen policy and the oracle run, on "
+        "the split each family then joined, test_unseen included, since the gate is part of the benchmark's "
+        "definition). Our default's settings are the client's (`client.UNSUPERVISED`, chosen on BabyAI-C's val "
+        "domains) and were not tuned here. It replaced the earlier default (entropy+KL, whose settings were fixed on "
+        "the previous val families brightness-5, dead_pixels-5, blur-5 and salt_pepper-5) by a rule written before "
+        "the fresh seeds ran: switch if, pooled over the val splits of stream seeds 1 and 2, it is at least as good "
+        "as the earlier default and its gain over the frozen policy excludes zero "
+        "([digitnav_unsup_seed_check.md](digitnav_unsup_seed_check.md)); this run's seed-0 rows, test included, "
+        "were visible when the rule was written. The token-map fit's learning rate was set on blur-5. "
+        "ms/episode: rows resumed from an earlier invocation keep that invocation's timings (another machine, "
+        "possibly); the cost finding compares rows timed by one invocation.",
         "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
         "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
         f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
-        f"Abstention gate chosen on the val splits: **{gate}** (candidates {', '.join(map(str, _gates(shared)))}). "
-        "Our default's other settings were fixed before the run; a val-only sweep of six variants "
+        f"Abstention gate of the labelled sharing, chosen on the val splits: **{gate}** (candidates "
+        f"{', '.join(map(str, _gates(shared)))}). A val-only sweep of six variants of the earlier default "
         "([digitnav_sweep.md](digitnav_sweep.md), `python benchmarks/digitnav_sweep.py`) found none that resolves from "
         "another. The sharing result on a fresh stream seed: [digitnav_seed_check.md](digitnav_seed_check.md).",
         "",
         "## Findings",
         "",
     ]
-    lines += _findings(main, shared, gate, fits)
+    lines += _findings(main, shared, gate, fits, next((r for r in results if r["kind"] == "fleet"), None))
     lines += ["", "## What changed from v1, and why", ""]
     lines += [
         "- **Observations shaped like DUET's.** v1 fused 3-6 candidate tokens; statistics over so few rows could not "
@@ -269,7 +276,7 @@ def _protocol_label(p: str) -> str:
     }[p]
 
 
-def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -> list[str]:
+def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row], fleet: Row | None = None) -> list[str]:
     out: list[str] = []
     test = "test_unseen"
     if ("ours", test) in main:
@@ -278,18 +285,18 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -
         out.append(
             f"- Unsupervised online, our default on test_unseen: {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] against the frozen "
             f"policy and {t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}] against Tent (goal: at least +4 and above Tent, interval "
-            f"excluding zero): {'met' if d[1] > 0 and d[0] >= 4 and t[1] > 0 else 'NOT met'}."
+            f"excluding zero): {'met' if d[1] > 0 and d[0] >= 4 and t[1] > 0 else 'NOT met'} on this stream seed "
+            "(fresh seeds: [digitnav_unsup_seed_check.md](digitnav_unsup_seed_check.md))."
         )
-    aligned = [n for n in ("align", "align-test", "align-bridge") if (n, test) in main]
-    if aligned:
+    parts = [n for n in ("align", "align-test", "entropy-kl") if (n, test) in main]
+    if parts:
         cells = []
-        for n in aligned:
+        for n in parts:
             d = paired_difference(main[(n, test)], main[("source", test)])
-            cells.append(f"{ALIGN_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
+            cells.append(f"{PART_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
         out.append(
-            "- The closed-form alignment (BabyAI-C's unsupervised default and its parts, nothing chosen on this "
-            f"benchmark) on test_unseen against the frozen policy: {'; '.join(cells)}. It cannot reach these shifts: "
-            "they mix the token's channels, which a per-channel moment match cannot undo "
+            f"- Our default's parts and the earlier default on test_unseen, against the frozen policy: {'; '.join(cells)}. "
+            "A per-channel alignment undoes only part of these shifts: they mix the token's channels "
             "([digitnav_align.md](digitnav_align.md) measures the share of each shift it removes)."
         )
     ablation = [n for n in ("idea", "idea-decay", "idea-uniform") if (n, test) in main]
@@ -330,13 +337,28 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -
         d = paired_difference(_headline(r["rows"]), main[("source", test)])
         out.append(
             f"- From a library built by unsupervised agents on other houses ({r['library_size']} assets, "
-            f"{r['builder_optimised']} optimisations to build it): {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] (goal: +3): "
+            + (
+                f"{r['builder_optimised']} optimisations to build it"
+                if r["builder_optimised"]
+                else "alignments, no optimisation"
+            )
+            + f"): {d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}] (goal: +3): "
             f"{'met' if d[0] >= 3 and d[1] > 0 else 'NOT met'}."
+        )
+    if fleet is not None:
+        d = paired_difference(fleet["fleet"], fleet["alone"])
+        out.append(
+            f"- A fleet of {fleet['agents']} sharing one library on a live server against each robot alone: "
+            f"{d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}], paired (goal: at least as well as alone): "
+            f"{'met' if d[0] >= 0 else 'NOT met'}."
         )
     if ("ours", test) in main:
         src, ours = main[("source", test)], main[("ours", test)]
         ratio = np.mean([r["ms"] for r in ours]) / max(np.mean([r["ms"] for r in src]), 1e-9)
-        out.append(f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode (goal: at most 10x).")
+        out.append(
+            f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode on the same episodes "
+            f"(goal: at most 3x): {'met' if ratio <= 3 else 'NOT met'}."
+        )
     shared_fits = sum(f["shareable"] for f in fits)
     out.append(
         f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared."
@@ -344,7 +366,11 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row]) -
     return out
 
 
-ALIGN_SHORT = {"align": "alone", "align-test": "with the entropy test", "align-bridge": "with the test and a library"}
+PART_SHORT = {
+    "align": "alignment alone",
+    "align-test": "alignment + test",
+    "entropy-kl": "the earlier default (entropy+KL)",
+}
 ABLATION_SHORT = {"idea": "Fisher", "idea-decay": "layer decay", "idea-uniform": "uniform"}
 
 

@@ -632,5 +632,10 @@ def test_resuming_from_an_earlier_run_takes_its_rows_and_runs_what_it_lacks(tmp_
     kept = {json.loads(line)["key"] for line in fresh.read_text().splitlines()}
     assert by_name[("run_method", "ours", "test_unseen")] not in kept
     assert by_name[("run_method", "ours", "val_seen")] in kept
+    again = tmp_path / "rerun.jsonl"
+    assert seed_cache(config, payload, again, rerun=("source",)) == len(fits) + len(main) - 2 + 1
+    assert by_name[("run_method", "source", "val_seen")] not in {
+        json.loads(line)["key"] for line in again.read_text().splitlines()
+    }
     with pytest.raises(ValueError, match="other settings"):
         seed_cache(replace(config, fit_epochs=3), payload, cache)
