@@ -39,6 +39,9 @@ def variants() -> dict[str, Any]:
         "align-3q-untested": replace(base, accept="off", align_shrink=0.75),
         "align-half+entropy": replace(base, align_shrink=0.5),
         "align-half+confidence": replace(base, accept="confidence", align_shrink=0.5),
+        # moments since the start (one domain per probe walk) rather than over the last 32 steps
+        "align-half-running-untested": replace(base, accept="off", align_shrink=0.5, align_moments="running"),
+        "align-half-running+entropy": replace(base, align_shrink=0.5, align_moments="running"),
     }
 
 

@@ -1,6 +1,6 @@
-"""Fresh-seed check of BabyAI-C's unsupervised result: our default against the frozen policy on new streams.
+"""Fresh-seed check of BabyAI-C's unsupervised result: our default against the frozen policy and Tent on new streams.
 
-The main run (reports/babyai.md) is seed 0. This walks the same two methods on the streams of other seeds
+The main run (reports/babyai.md) is seed 0. This walks the same methods on the streams of other seeds
 (new domains of the same families, new layouts) and writes reports/babyai_seed_check.md, so that a
 difference the main run shows can be told from the spread between streams. Nothing is chosen here.
 
@@ -49,33 +49,50 @@ def main(argv=None) -> int:
     from assetbridge.digitnav.stats import paired_difference
 
     start = time.perf_counter()
-    tasks = [(m, s, seed, args.level) for seed in args.seeds for s in ("val", "test") for m in ("source", "ours")]
+    methods = ("source", "ours", "tent")
+    tasks = [(m, s, seed, args.level) for seed in args.seeds for s in ("val", "test") for m in methods]
     with worker_pool(args.workers) as pool:
         rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
+
+    def diff(a: list[dict], b: list[dict]) -> str:
+        d = paired_difference(a, b)
+        return f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]"
+
     lines = [
         f"# Fresh-seed check of BabyAI-C's unsupervised result ({args.level})",
         "",
         f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))} --level {args.level} "
         f"--workers {args.workers}` ({minutes:.1f} min, "
-        f"{args.workers} workers). Our default against the frozen policy, paired episodes, 95% bootstrap over visits; "
-        "each seed draws new domains of the same families and new layouts. Seed 0 is the main run (reports/babyai*.md).",
+        f"{args.workers} workers). Our default against the frozen policy and Tent, paired episodes, 95% bootstrap over "
+        "visits; each seed draws new domains of the same families and new layouts. Seed 0 is the main run "
+        "(reports/babyai*.md). The pooled rows keep each seed's visits apart (resampled within the pool).",
         "",
         "Our default is the alignment mode since 2026-12-18 (babyai.bench.ALIGNED). The earlier default (entropy + KL "
         "optimisation of token maps) gave, on GoToLocal's seeds 1 and 2, +16.7 and -5.8 on val and +0.4 and -5.8 on "
         "test: a tie.",
         "",
-        "| seed | split | frozen SR | ours SR | Δ SR (ours - frozen) | episodes |",
-        "|---|---|---|---|---|---|",
+        "| seed | split | frozen SR | ours SR | Tent SR | Δ SR (ours - frozen) | ours - Tent | episodes |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for seed in args.seeds:
         for split in ("val", "test"):
-            src, ours = rows[("source", split, seed)], rows[("ours", split, seed)]
-            d = paired_difference(ours, src)
-            sr = [100 * sum(r["success"] for r in x) / len(x) for x in (src, ours)]
+            src, ours, tent = (rows[(m, split, seed)] for m in methods)
+            sr = [100 * sum(r["success"] for r in x) / len(x) for x in (src, ours, tent)]
             lines.append(
-                f"| {seed} | {split} | {sr[0]:.1f} | {sr[1]:.1f} | {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] | {len(src)} |"
+                f"| {seed} | {split} | {sr[0]:.1f} | {sr[1]:.1f} | {sr[2]:.1f} | {diff(ours, src)} | {diff(ours, tent)} "
+                f"| {len(src)} |"
             )
+    for split in ("val", "test"):
+
+        def pooled(m: str, split: str = split) -> list[dict]:
+            return [{**r, "visit": f"{seed}/{r['visit']}"} for seed in args.seeds for r in rows[(m, split, seed)]]
+
+        src, ours, tent = (pooled(m) for m in methods)
+        lines.append(
+            f"| pooled {'+'.join(map(str, args.seeds))} | {split} | | | | {diff(ours, src)} | {diff(ours, tent)} "
+            f"| {len(src)} |"
+        )
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
