@@ -24,7 +24,9 @@ VARIANTS = {
     "full, untested": {"accept": "off", "align_shrink": 1.0},
     "half, untested": {"accept": "off", "align_shrink": 0.5},
     "full, entropy test": {"align_shrink": 1.0},
-    "half, entropy test (BabyAI-C's default)": {"align_shrink": 0.5},
+    "half, entropy test, no restarts": {"align_shrink": 0.5},
+    # the window restarted on a detected change of environment, as in our default (client.UNSUPERVISED)
+    "half, entropy test, restarts (our default without its library)": {"align_shrink": 0.5, "change": 1.0},
 }
 
 
