@@ -23,6 +23,8 @@ def walk(task) -> tuple[str, str, int, list[dict]]:
     from assetbridge.babyai import bench
 
     config = replace(bench.BenchConfig.for_level(level), seed=seed)
+    if method == "library":  # a fresh agent bridging from the library our default built on other episodes
+        return method, split, seed, bench.run_unsupervised_library(split, config)["rows"]
     return method, split, seed, bench.run_method(method, split, config)["rows"]
 
 
@@ -45,11 +47,17 @@ def parse(parser: argparse.ArgumentParser, report: str, argv) -> argparse.Namesp
 
 
 def main(argv=None) -> int:
-    args = parse(parser_for(__doc__.splitlines()[0], "babyai_seed_check"), "babyai_seed_check", argv)
+    parser = parser_for(__doc__.splitlines()[0], "babyai_seed_check")
+    parser.add_argument(
+        "--with-library",
+        action="store_true",
+        help="also the unsupervised library: a fresh agent bridging from what our default built on other episodes",
+    )
+    args = parse(parser, "babyai_seed_check", argv)
     from assetbridge.digitnav.stats import paired_difference
 
     start = time.perf_counter()
-    methods = ("source", "ours", "tent")
+    methods = ("source", "ours", "tent", *(("library",) if args.with_library else ()))
     tasks = [(m, s, seed, args.level) for seed in args.seeds for s in ("val", "test") for m in methods]
     with worker_pool(args.workers) as pool:
         rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
@@ -63,7 +71,7 @@ def main(argv=None) -> int:
         f"# Fresh-seed check of BabyAI-C's unsupervised result ({args.level})",
         "",
         f"Command: `python benchmarks/babyai_seed_check.py --seeds {' '.join(map(str, args.seeds))} --level {args.level} "
-        f"--workers {args.workers}` ({minutes:.1f} min, "
+        f"--workers {args.workers}{' --with-library' if args.with_library else ''}` ({minutes:.1f} min, "
         f"{args.workers} workers). Our default against the frozen policy and Tent, paired episodes, 95% bootstrap over "
         "visits; each seed draws new domains of the same families and new layouts. Seed 0 is the main run "
         "(reports/babyai*.md). The pooled rows keep each seed's visits apart (resampled within the pool).",
@@ -72,26 +80,29 @@ def main(argv=None) -> int:
         "optimisation of token maps) gave, on GoToLocal's seeds 1 and 2, +16.7 and -5.8 on val and +0.4 and -5.8 on "
         "test: a tie.",
         "",
-        "| seed | split | frozen SR | ours SR | Tent SR | Δ SR (ours - frozen) | ours - Tent | episodes |",
-        "|---|---|---|---|---|---|---|---|",
+        "| seed | split | frozen SR | ours SR | Tent SR | Δ SR (ours - frozen) | ours - Tent | episodes |"
+        + (" unsupervised library - frozen |" if args.with_library else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if args.with_library else ""),
     ]
     for seed in args.seeds:
         for split in ("val", "test"):
-            src, ours, tent = (rows[(m, split, seed)] for m in methods)
+            src, ours, tent = (rows[(m, split, seed)] for m in methods[:3])
             sr = [100 * sum(r["success"] for r in x) / len(x) for x in (src, ours, tent)]
+            extra = f" {diff(rows[('library', split, seed)], src)} |" if args.with_library else ""
             lines.append(
                 f"| {seed} | {split} | {sr[0]:.1f} | {sr[1]:.1f} | {sr[2]:.1f} | {diff(ours, src)} | {diff(ours, tent)} "
-                f"| {len(src)} |"
+                f"| {len(src)} |" + extra
             )
     for split in ("val", "test"):
 
         def pooled(m: str, split: str = split) -> list[dict]:
             return [{**r, "visit": f"{seed}/{r['visit']}"} for seed in args.seeds for r in rows[(m, split, seed)]]
 
-        src, ours, tent = (pooled(m) for m in methods)
+        src, ours, tent = (pooled(m) for m in methods[:3])
+        extra = f" {diff(pooled('library'), src)} |" if args.with_library else ""
         lines.append(
             f"| pooled {'+'.join(map(str, args.seeds))} | {split} | | | | {diff(ours, src)} | {diff(ours, tent)} "
-            f"| {len(src)} |"
+            f"| {len(src)} |" + extra
         )
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
