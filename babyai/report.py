@@ -84,6 +84,9 @@ def _goals(
         caveat = ""
         if val_ours and val_source:
             caveat = f" (val: {interval_text(paired_difference(val_ours, val_source), True)})"
+        seeds = _companion(path, "babyai_seed_check")
+        if seeds:
+            caveat += f"; fresh seeds, Tent beside: [{seeds}]({seeds})"
         out.append(
             f"- Unsupervised online adaptation, our default, on the test families: {interval_text(d, True)} SR against the frozen "
             f"policy and {interval_text(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "
@@ -109,9 +112,11 @@ def _goals(
             )
         elif r["protocol"] == "unsupervised":
             d = paired_difference(r["rows"], source)
+            seeds = _companion(path, "babyai_seed_check")
             out.append(
                 f"- Sharing from a library built by unsupervised agents on other layouts (a fresh agent that only bridges): "
-                f"{interval_text(d, True)} SR (goal: at least +5, the interval excluding zero): {verdict(d[0] >= 5 and d[1] > 0)}."
+                f"{interval_text(d, True)} SR (goal: at least +5, the interval excluding zero): {verdict(d[0] >= 5 and d[1] > 0)}"
+                + (f" (fresh seeds: [{seeds}]({seeds}))." if seeds else ".")
             )
     fleet = next((r for r in results if r["kind"] == "fleet"), None)
     if fleet is not None:
