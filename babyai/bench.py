@@ -36,7 +36,15 @@ from assetbridge.client import (
     TentAgent,
 )
 from assetbridge.core import LibrarySpec
-from assetbridge.digitnav.harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
+from assetbridge.digitnav.harness import (
+    add_labelled,
+    fit_row,
+    fleet_server,
+    main_row,
+    oracle_assets,
+    row_identity,
+    shared_row,
+)
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
 from assetbridge.digitnav.pools import Task, TaskRunner
 from assetbridge.digitnav.stats import Row
@@ -415,20 +423,6 @@ def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = (
     return tasks
 
 
-def _identity(row: Row) -> tuple[Any, ...]:
-    """Which task a result row came from, read off the row."""
-    kind = row["kind"]
-    if kind == "fit":
-        return kind, row["split"], row["domain"], row["asset"]
-    if kind == "main":
-        return kind, row["method"], row["split"]
-    if kind == "shared":
-        return kind, row["protocol"], row["split"], row["gate"]
-    if kind == "fleet":
-        return kind, row["split"]
-    return (kind,)
-
-
 def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int:
     """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
     result cannot have changed: those that depend on no agent setting of ours (_agent_configs). A run then
@@ -440,7 +434,7 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int
         raise ValueError(
             f"the earlier run was made with other settings ({earlier}, now {now}); its results cannot be reused"
         )
-    rows = {_identity(r): r for r in payload["results"]}
+    rows = {row_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     seeded = 0
     with cache.open("a") as f:
@@ -456,7 +450,7 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int
 
 
 def _call_identity(fn: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
-    """The identity of the row a task would return (see _identity)."""
+    """The identity of the row a task would return (see harness.row_identity)."""
     if fn == "fit_domain":
         return "fit", args[0], args[1], args[3]
     if fn == "run_method":

@@ -35,7 +35,7 @@ from .assets import (
     source_statistics,
     source_statistics_with_inputs,
 )
-from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, shared_row
+from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, row_identity, shared_row
 from .images import split_pools
 from .methods import (
     BRIDGE_FROM_ALIGNED,
@@ -406,22 +406,8 @@ def shared_tasks(config: BenchConfig, fits: list[Row]) -> list[Task]:
     return shared
 
 
-def _identity(row: Row) -> tuple[Any, ...]:
-    """Which task a result row came from, read off the row."""
-    kind = row["kind"]
-    if kind == "fit":
-        return kind, row["split"], row["domain"], row["asset"]
-    if kind == "main":
-        return kind, row["method"], row["split"]
-    if kind == "shared":
-        return kind, row["protocol"], row["split"], row["gate"]
-    if kind == "fleet":
-        return kind, row["split"]
-    return (kind,)
-
-
 def _task_identity(task: Task) -> tuple[Any, ...]:
-    """The identity (see _identity) of the row a task returns."""
+    """The identity (see harness.row_identity) of the row a task returns."""
     from .world import split_domains
 
     fn, args = task
@@ -453,7 +439,7 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
             f"the earlier run was made with other settings ({payload['config']}, now {asdict(config)}); "
             "its results cannot be reused"
         )
-    rows = {_identity(r): r for r in payload["results"]}
+    rows = {row_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     recorded = payload.get("agent_configs")  # None: a run from before they were recorded, taken as it is
     seeded = 0

@@ -52,6 +52,21 @@ def shared_row(protocol: str, split: str, gate: float | None, rows: list[Row], *
     return {"kind": "shared", "protocol": protocol, "split": split, "gate": gate, "rows": rows, **extra}
 
 
+def row_identity(row: Row) -> tuple[Any, ...]:
+    """Which task a result row came from, read off the row (a benchmark's --resume-from matches an earlier
+    run's rows to its tasks by this)."""
+    kind = row["kind"]
+    if kind == "fit":
+        return kind, row["split"], row["domain"], row["asset"]
+    if kind == "main":
+        return kind, row["method"], row["split"]
+    if kind == "shared":
+        return kind, row["protocol"], row["split"], row["gate"]
+    if kind == "fleet":
+        return kind, row["split"]
+    return (kind,)
+
+
 # ---- labelled assets ---------------------------------------------------------------------------
 
 
