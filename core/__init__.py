@@ -24,6 +24,7 @@ from .budget import (
 from .distance import gaussian_w2, pairwise_w2, split_stats, stack_stats, stats_w2
 from .hull import Hull, solve_bridge
 from .library import (
+    MAX_COUNT,
     Asset,
     Bridge,
     Library,
@@ -37,6 +38,7 @@ from .library import (
 
 __all__ = [
     "BRIDGE_METHODS",
+    "MAX_COUNT",
     "MERGE_RULES",
     "Asset",
     "Bridge",

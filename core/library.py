@@ -21,6 +21,9 @@ from .bridge import BridgeMethod, WeightsShown, check_finite_target
 from .budget import MERGE_RULES, MergeRule, PairDistances, blend, heaviest_first, keep_share, merge_target
 from .hull import Hull
 
+# The most submissions an asset or a library counts: the largest integer a JSON number holds exactly (and far
+# inside the database's BIGINT). Counters saturate there; a library file may not carry more per asset.
+MAX_COUNT = 2**53 - 1
 STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (1.5 MB at C = 768)
 
 
@@ -204,7 +207,7 @@ class Library:
             count=int(count),
             agent_id=agent_id,
         )
-        self.submissions += incoming.count
+        self.submissions = min(self.submissions + incoming.count, MAX_COUNT)
         hull = self.hull()  # its rows are the statistics matrix, kept current: nothing to stack per submission
         k = merge_target(hull.stats, self.spec.k_max, incoming.stats)
         if k is None:
@@ -233,7 +236,7 @@ class Library:
                 copy.assets[index] = asset
                 if copy._hull is not None:
                     copy._hull.replace(index, asset.stats, asset.uncertainty)
-            copy.submissions += 1
+            copy.submissions = min(copy.submissions + 1, MAX_COUNT)
             copy._bump(same_ids=index is not None and same)
         return copy
 
@@ -361,7 +364,7 @@ def merge_into(kept: Asset, incoming: Asset, rule: MergeRule) -> Asset:
         prompt=blend(kept.prompt, incoming.prompt, share),
         stats=blend(kept.stats, incoming.stats, share),
         uncertainty=share * kept.uncertainty + (1.0 - share) * incoming.uncertainty,
-        count=kept.count + incoming.count,
+        count=min(kept.count + incoming.count, MAX_COUNT),
         agent_id=kept.agent_id,
     )
 

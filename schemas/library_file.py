@@ -25,7 +25,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from assetbridge.core import Library, LibrarySpec
+from assetbridge.core import MAX_COUNT, Library, LibrarySpec
 
 from .library import ID_PATTERN, NUL
 from .tensor import MAX_VALUE
@@ -96,7 +96,7 @@ class LibraryFile:
                     agent_id=self.agent_ids[i],
                 )
             )
-        library.submissions = int(self.counts.sum())
+        library.submissions = min(sum(int(c) for c in self.counts), MAX_COUNT)  # Python ints: no int64 wrap
         library.source_stats = None if self.source_stats is None else self.source_stats.copy()
         library.version = 1
         return library
@@ -217,8 +217,10 @@ class LibraryFile:
                 raise LibraryFileError(f"tensor {name!r} holds a value of magnitude above {MAX_VALUE:g}")
         if k and np.any(self.stats[:, spec.dim :] < 0):
             raise LibraryFileError("stats hold a negative std")
-        if np.any(self.uncertainty < 0) or np.any(self.counts < 1):
-            raise LibraryFileError("uncertainty must be >= 0 and counts >= 1")
+        if np.any(self.uncertainty < 0):
+            raise LibraryFileError("uncertainty must be >= 0")
+        if np.any(self.counts < 1) or np.any(self.counts > MAX_COUNT):
+            raise LibraryFileError(f"counts must be between 1 and {MAX_COUNT} (2^53 - 1) submissions per asset")
 
     def check_fits(self, spec: LibrarySpec) -> None:
         """The target library must share the feature space and shapes; never reshaped."""

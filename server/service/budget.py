@@ -24,7 +24,7 @@ import numpy as np
 from sqlalchemy import insert
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Asset, merge_into, merge_target, new_asset_id
+from assetbridge.core import MAX_COUNT, Asset, merge_into, merge_target, new_asset_id
 
 from .. import storage
 from ..models import AssetRow, LibraryRow, utcnow
@@ -211,7 +211,7 @@ class BudgetPass:
         """Write a submitted asset's step, the submissions it carries, the version and its event:
         assignments only."""
         self.apply(step)
-        self.row.submissions += count
+        self.row.submissions = min(self.row.submissions + count, MAX_COUNT)  # saturates, never overflows
         self.row.version, self.row.updated_at = version, step.now
         self.events.rows.append(event)
 

@@ -233,3 +233,32 @@ def test_a_merge_retried_under_its_idempotency_key_applies_once(admin, lib_name,
         f"/v1/libraries/{target}/merge", json={"sources": [source, target]}, headers={"Idempotency-Key": "m-1"}
     )
     assert other.status_code == 422
+
+
+def test_submission_counts_saturate_and_a_file_over_the_bound_is_refused(admin, filled, lib_name):
+    """An imported file may say an asset carries up to MAX_COUNT submissions; imports and merges that add
+    such counts saturate there instead of overflowing the database's BIGINT (the full fuzz run found the
+    500). A count above the bound is a 422 naming counts, and changes nothing."""
+    from dataclasses import replace
+
+    from assetbridge.core import MAX_COUNT
+
+    f = LibraryFile.decode(admin.get(f"/v1/libraries/{filled}/export").content)
+    heavy = replace(f, counts=np.full(f.size, MAX_COUNT, dtype=np.int64)).encode()
+    target, other = lib_name + "-heavy", lib_name + "-sum"
+    make_library(admin, target, k_max=2)
+    make_library(admin, other, k_max=2)
+    for name in (target, other):
+        for _ in range(2):
+            r = admin.post(f"/v1/libraries/{name}/import", params={"force": "true"}, content=heavy)
+            assert r.status_code == 200, r.text
+    merged = admin.post(f"/v1/libraries/{target}/merge", json={"sources": [other]})
+    assert merged.status_code == 200, merged.text
+    lib = admin.get(f"/v1/libraries/{target}").json()
+    assert lib["submissions"] == MAX_COUNT
+    assert all(a["count"] == MAX_COUNT for a in admin.get(f"/v1/libraries/{target}/assets").json()["items"])
+    before = snapshot(admin, target)
+    over = replace(f, counts=np.full(f.size, MAX_COUNT + 1, dtype=np.int64)).encode()
+    r = admin.post(f"/v1/libraries/{target}/import", params={"force": "true"}, content=over)
+    assert r.status_code == 422 and "counts must be between 1 and" in r.text, r.text
+    assert snapshot(admin, target) == before
