@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         help="also the unsupervised library: a fresh agent bridging from what our default built on other episodes",
     )
     args = parse(parser, "babyai_seed_check", argv)
-    from assetbridge.digitnav.stats import paired_difference
+    from assetbridge.digitnav.stats import difference_text as diff
 
     start = time.perf_counter()
     methods = ("source", "ours", "tent", *(("library",) if args.with_library else ()))
@@ -62,10 +62,6 @@ def main(argv=None) -> int:
     with worker_pool(args.workers) as pool:
         rows = {(m, s, seed): r for m, s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
-
-    def diff(a: list[dict], b: list[dict]) -> str:
-        d = paired_difference(a, b)
-        return f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]"
 
     lines = [
         f"# Fresh-seed check of BabyAI-C's unsupervised result ({args.level})",

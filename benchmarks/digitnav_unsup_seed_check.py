@@ -45,7 +45,7 @@ def main() -> int:
     args = parser.parse_args()
     import numpy as np
 
-    from assetbridge.digitnav.stats import paired_difference
+    from assetbridge.digitnav.stats import difference_text as diff
 
     start = time.perf_counter()
     tasks = [(label, split, seed) for seed in args.seeds for split in args.splits for label in ROWS]
@@ -54,10 +54,6 @@ def main() -> int:
     got = {(r["label"], r["split"], r["seed"]): r["rows"] for r in done}
     raw = args.out.with_suffix(".json")
     raw.write_text(json.dumps(done))
-
-    def diff(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> str:
-        d = paired_difference(a, b)
-        return f"{d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]"
 
     ours, earlier, frozen = "alignment (our default)", "earlier default (entropy+KL)", "frozen policy"
     lines = [

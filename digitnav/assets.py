@@ -65,6 +65,11 @@ def neutral_asset() -> FittedAsset:
     return FittedAsset(np.zeros((4, SPEC.dim), np.float32), stats, 0.0, HeldOut(1.0, 1.0, 0.0, 0.0), [])
 
 
+def identity_map() -> np.ndarray:
+    """The input-map asset that changes nothing (zeros): what a library of alignments starts with."""
+    return np.zeros((SPECS["input_map"].prompt_len, SPECS["input_map"].dim), np.float32)
+
+
 def aligned_library() -> LocalLibrary:
     """A library of alignments (input-map assets, our unsupervised default's): the source's input moments as
     its first statistics row, and the identity addressed by them (what a deployment's library starts with)."""
@@ -73,8 +78,7 @@ def aligned_library() -> LocalLibrary:
     library = LocalLibrary(SPECS["input_map"])
     source = source_statistics_with_inputs()
     library.set_source_stats(source)
-    library.submit(np.zeros((SPECS["input_map"].prompt_len, SPECS["input_map"].dim), np.float32), source[0], 0.0,
-                   agent_id="neutral")  # fmt: skip
+    library.submit(identity_map(), source[0], 0.0, agent_id="neutral")
     return library
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from .assets import (
     aligned_library,
     fresh_library,
+    identity_map,
     labelled_steps,
     neutral_asset,
     source_statistics,
@@ -133,7 +134,7 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
         source = source_statistics_with_inputs()
     else:
         source = source_statistics(WINDOW if m.config is not None and m.config.window > 1 else None)
-    neutral_start = m.config is not None and m.config.init == "neutral"  # our default: token maps
+    neutral_start = m.config is not None and m.config.init == "neutral"  # the entropy+KL default: token maps
     library: LocalLibrary | None = fresh_library() if neutral_start else None
     if library is None and m.config is not None:
         from assetbridge.client import LocalLibrary
@@ -254,14 +255,14 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     the evaluation stream."""
     import torch
 
+    from assetbridge.client import IdeaAgent
+
     torch.set_num_threads(1)
     library = aligned_library()
     builder = method("ours").make(source_statistics_with_inputs(), library, config.seed)
     built = walk(builder, stream(split, config, house_offset=3))
-    from assetbridge.client import IdeaAgent
-
-    config_ = replace(BRIDGE_FROM_ALIGNED, seed=config.seed)
-    agent = IdeaAgent(load_policy(asset="input_map"), library, source_statistics_with_inputs(), config_, name="shared")
+    bridging = replace(BRIDGE_FROM_ALIGNED, seed=config.seed)
+    agent = IdeaAgent(load_policy(asset="input_map"), library, source_statistics_with_inputs(), bridging, name="shared")
     rows = walk(agent, stream(split, config))
     return shared_row(
         "unsupervised library",
@@ -290,8 +291,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
         return method("ours").make(moments, library, config.seed + k)
 
     out: Row = {"kind": "fleet", "split": split, "agents": agents}
-    identity = np.zeros((SPECS["input_map"].prompt_len, SPECS["input_map"].dim), np.float32)
-    with fleet_server(SPECS["input_map"], moments, identity, moments[0]) as client:
+    with fleet_server(SPECS["input_map"], moments, identity_map(), moments[0]) as client:
         fleet = [agent(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
         alone = [agent(aligned_library(), k) for k in range(agents)]
         out["fleet"], out["alone"] = [], []

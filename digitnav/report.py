@@ -288,26 +288,24 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row], f
             f"excluding zero): {'met' if d[1] > 0 and d[0] >= 4 and t[1] > 0 else 'NOT met'} on this stream seed "
             "(fresh seeds: [digitnav_unsup_seed_check.md](digitnav_unsup_seed_check.md))."
         )
-    parts = [n for n in ("align", "align-test", "entropy-kl") if (n, test) in main]
+
+    def against_source(short: dict[str, str]) -> list[str]:
+        return [f"{label} {difference_text(main[(n, test)], main[('source', test)])}" for n, label in short.items()
+                if (n, test) in main]  # fmt: skip
+
+    parts = against_source(PART_SHORT)
     if parts:
-        cells = []
-        for n in parts:
-            d = paired_difference(main[(n, test)], main[("source", test)])
-            cells.append(f"{PART_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
         out.append(
-            f"- Our default's parts and the earlier default on test_unseen, against the frozen policy: {'; '.join(cells)}. "
+            f"- Our default's parts and the earlier default on test_unseen, against the frozen policy: {'; '.join(parts)}. "
             "A per-channel alignment undoes only part of these shifts: they mix the token's channels "
             "([digitnav_align.md](digitnav_align.md) measures the share of each shift it removes)."
         )
-    ablation = [n for n in ("idea", "idea-decay", "idea-uniform") if (n, test) in main]
+    ablation = against_source(ABLATION_SHORT)
     if len(ablation) > 1:
-        cells = []
-        for n in ablation:
-            d = paired_difference(main[(n, test)], main[("source", test)])
-            cells.append(f"{ABLATION_SHORT[n]} {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}]")
+        paired = paired_difference(main[("idea", test)], main[("source", test)])[3]
         out.append(
             "- The paper's layer-weight ablation (IDEA with the exact bridge, its layer weights varied) on test_unseen "
-            f"against the frozen policy: {'; '.join(cells)} ({d[3]} paired episodes)."
+            f"against the frozen policy: {'; '.join(ablation)} ({paired} paired episodes)."
         )
     for name in ("idea", "idea-paper"):
         if (name, test) in main:
@@ -349,7 +347,7 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row], f
         d = paired_difference(fleet["fleet"], fleet["alone"])
         out.append(
             f"- A fleet of {fleet['agents']} sharing one library on a live server against each robot alone: "
-            f"{d[0]:+.1f} SR [{d[1]:+.1f}, {d[2]:+.1f}], paired (goal: at least as well as alone): "
+            f"{interval_text(d, signed=True)} SR, paired (goal: at least as well as alone): "
             f"{'met' if d[0] >= 0 else 'NOT met'}."
         )
     if ("ours", test) in main:
