@@ -318,10 +318,10 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     return _shared("unsupervised", split, None, agent, config, library)
 
 
-def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
-    """N agents with our default share one library on a live server (taking the stream's visits in
-    turn) against the same agents each alone; then a late joiner starting from the fleet's library
-    against a fresh agent and the frozen policy, on later rounds of the same domains."""
+def run_fleet(split: str, config: BenchConfig, agents: int = 3, agent_config: AgentConfig | None = None) -> Row:
+    """N agents with our default (or agent_config) share one library on a live server (taking the
+    stream's visits in turn) against the same agents each alone; then a late joiner starting from the
+    fleet's library against a fresh agent and the frozen policy, on later rounds of the same domains."""
     from assetbridge.client import RemoteLibrary
 
     torch.set_num_threads(1)
@@ -338,7 +338,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     with fleet_server(library_spec, moments, np.zeros((4, DIM), np.float32), moments[0]) as client:
 
         def member(library: AssetLibrary, k: int) -> Agent:
-            return make_agent("ours", replace(config, seed=config.seed + k), library)
+            return make_agent("ours", replace(config, seed=config.seed + k), library, agent_config)
 
         fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
         alone = [member(fresh_library(config.level, "input_map"), k) for k in range(agents)]

@@ -26,7 +26,8 @@ AgentConfig's defaults are the paper's. The options beyond it (docs/method.md,
 - candidates (alignment mode, docs/method.md "Alignment and the acceptance test"): a non-empty
   tuple replaces the loop above. Every step is one forward with the asset chosen last; every
   `decide_every` steps the agent makes its candidates from the window's input moments (the
-  closed-form alignment "align", a bridge from the library "bridge"), scores each and the identity
+  closed-form alignment "align", a bridge from the library "bridge", the library's nearest asset
+  unmixed "nearest"), scores each and the identity
   on the window's observations by a label-free test (one batched forward each), and acts with the
   best only if it beats the identity by `accept_margin`; an accepted alignment is shared as an
   input_map asset addressed by the window's input moments. A jump of those moments between the
@@ -82,6 +83,9 @@ from .policy import Policy, PolicyOutput, batch_layers, batch_logits, pair, poli
 Weighting = Literal["fisher", "decay", "uniform"]
 
 
+CANDIDATES = ("align", "bridge", "nearest")  # alignment mode's candidates besides the identity
+
+
 @dataclass
 class AgentConfig:
     """Knobs of IdeaAgent; defaults follow the paper (tau and the bridge's lambda come from the library)."""
@@ -109,7 +113,9 @@ class AgentConfig:
     # behind), so its unprompted and prompted forwards run as one batch (HookedPolicy.pair) where the policy can
     pipeline: bool = False
     # ---- alignment mode (docs/method.md, "Alignment and the acceptance test"); () keeps the loop above
-    candidates: tuple[str, ...] = ()  # of "align" and "bridge": what the test weighs against the identity
+    # of "align", "bridge" and "nearest" (the library's one asset nearest the window's moments, unmixed):
+    # what the test weighs against the identity
+    candidates: tuple[str, ...] = ()
     accept: AcceptTest = "entropy"  # entropy | confidence | off (act with the first candidate, untested)
     accept_margin: float = 0.0  # a candidate must score below (1 - margin) x the identity's
     decide_every: int = 8  # steps between decisions
@@ -132,9 +138,9 @@ class AgentConfig:
             raise ValueError(f"objective must be 'discrepancy' or 'entropy-kl', got {self.objective!r}")
         if self.init not in ("random", "neutral"):
             raise ValueError(f"init must be 'random' or 'neutral', got {self.init!r}")
-        unknown = [c for c in self.candidates if c not in ("align", "bridge")]
+        unknown = [c for c in self.candidates if c not in CANDIDATES]
         if unknown:
-            raise ValueError(f"candidates must be among ('align', 'bridge'), got {unknown}")
+            raise ValueError(f"candidates must be among {CANDIDATES}, got {unknown}")
         if self.accept not in ACCEPT_TESTS:
             raise ValueError(f"accept must be one of {ACCEPT_TESTS}, got {self.accept!r}")
         if not 0.0 <= self.accept_margin < 1.0:
@@ -563,11 +569,16 @@ class IdeaAgent:
             candidates["align"] = torch.as_tensor(
                 alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
             )
-        if "bridge" in cfg.candidates and target is not None:
-            bridge = self._bridge(target.astype(np.float32), trace)
+        for name, method in (("bridge", cfg.bridge_method), ("nearest", "nearest")):
+            if name not in cfg.candidates or target is None:
+                continue
+            # (the trace records the mixed bridge's weights where both are asked for)
+            bridge = self._bridge(
+                target.astype(np.float32), trace, method, record=name == "bridge" or "bridge" not in cfg.candidates
+            )
             if bridge is not None and bridge.prompt is not None and np.abs(bridge.prompt).max() > 0:
                 # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
-                candidates["bridge"] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
+                candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
         scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates)
         choice = choose(scores, cfg.accept_margin, cfg.accept)
         self._acting = (choice.chosen, candidates[choice.chosen])
@@ -660,15 +671,19 @@ class IdeaAgent:
             earlier = batch_layers(self.policy, [o for o, _ in list(self._window)[:-1]], prompt)
         return [*[[t.double() for t in layers] for layers in earlier], [t.double() for t in current.layers]]
 
-    def _bridge(self, target: np.ndarray, trace: StepTrace) -> Bridge | None:
+    def _bridge(
+        self, target: np.ndarray, trace: StepTrace, method: BridgeMethod | None = None, record: bool = True
+    ) -> Bridge | None:
         start = time.perf_counter()
         try:
-            bridge = self.library.bridge(target, self.config.bridge_method)
+            bridge = self.library.bridge(target, method or self.config.bridge_method)
         except AssetBridgeError as exc:  # RemoteLibrary with the server down: no bridge this step
             trace.bridge_served_by = f"failed: {exc.__class__.__name__}"
             return None
         finally:
             trace.network_s += time.perf_counter() - start
+        if not record:
+            return bridge
         trace.bridge_weights, trace.bridge_served_by, trace.library_version = (
             bridge.weights,
             bridge.served_by,

@@ -10,7 +10,7 @@ import torch
 from assetbridge.client import AgentConfig, AssetBridgeClient, HookedPolicy, IdeaAgent, LocalLibrary, RemoteLibrary
 from assetbridge.client.adapt import source_stats
 from assetbridge.client.align import IDENTITY, Moments, alignment_map, choose, score_candidates
-from assetbridge.core import LibrarySpec
+from assetbridge.core import LibrarySpec, stats_w2
 from assetbridge.schemas.library_file import LibraryFile
 from tests.support.fixtures import ADMIN_KEY
 from tests.support.tiny_policy import DIM, LAYERS, FusionNet, cast, hooked, observation
@@ -170,6 +170,35 @@ def test_a_bridge_from_shared_alignments_is_a_candidate_for_a_fresh_agent(setup)
     traces = [fresh.step(shifted(100 + s)).trace for s in range(6)]
     assert all("bridge" in t.scores for t in traces if t.scores)
     assert any(t.chosen == "bridge" for t in traces)
+
+
+def test_the_nearest_shared_asset_is_a_candidate_acting_unmixed(setup):
+    _, policy, source = setup
+    lib = library()
+    for shift, seeds in ((1.5, range(20)), (-1.0, range(200, 220))):  # two environments' alignments
+        builder = IdeaAgent(policy, lib, source, ALIGN)
+        for s in seeds:
+            builder.step(shifted(s, shift=shift))
+    assert lib.library.size >= 2
+    cfg = AgentConfig(candidates=("bridge", "nearest"), decide_every=2, align_window=6)
+    fresh = IdeaAgent(policy, lib, source, cfg)
+    traces = [fresh.step(shifted(100 + s)).trace for s in range(6)]
+    decided = [t for t in traces if t.scores]
+    assert decided and all({"bridge", "nearest"} <= set(t.scores) for t in decided)
+    for t in decided:  # the trace keeps the mixed bridge's weights, not the nearest asset's one-hot
+        assert t.bridge_weights and t.bridge_served_by is not None
+    # untested, the nearest candidate acts: it is one shared asset exactly (the one nearest the window)
+    untested = IdeaAgent(policy, lib, source, AgentConfig(candidates=("nearest",), decide_every=2, align_window=6,
+                         accept="off"))  # fmt: skip
+    for s in range(6):
+        untested.step(shifted(100 + s))
+    name, acting = untested.acting
+    assert name == "nearest" and acting is not None
+    target = untested._moments.stats()
+    nearest = min(lib.library.assets, key=lambda a: float(stats_w2(target.astype(np.float32), a.stats)))
+    assert np.allclose(acting, nearest.prompt, atol=1e-6)
+    with pytest.raises(ValueError, match="nearest"):
+        AgentConfig(candidates=("closest",))
 
 
 def test_a_change_of_environment_restarts_the_window(setup):
