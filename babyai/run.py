@@ -50,6 +50,7 @@ class EpisodeResult:
     ms: float
     covered: int
     optimised: int
+    library: int  # steps acting with an asset the library gave (StepTrace.from_library)
 
 
 def run_episode(
@@ -67,13 +68,14 @@ def run_episode(
     mission = encode_mission(obs["mission"])
     agent.reset()
     taken: list[int] = []
-    covered = optimised = 0
+    covered = optimised = library = 0
     reward, done = 0.0, False
     start = time.perf_counter()
     while not done:
         result = agent.step(observation(corrupt(obs["image"], rng), taken, mission))
         covered += bool(result.trace.covered)
         optimised += bool(result.trace.optimised)
+        library += result.trace.from_library
         taken.append(int(result.action))
         obs, reward, terminated, truncated, _ = env.step(int(result.action))
         done = terminated or truncated
@@ -87,6 +89,7 @@ def run_episode(
         ms=1e3 * (time.perf_counter() - start),
         covered=covered,
         optimised=optimised,
+        library=library,
     )
 
 
@@ -109,7 +112,7 @@ def run_domains(
 ) -> list[dict[str, Any]]:
     """Walk the agent through `visits` rounds over the named domains (round-robin), each
     visit a batch of new episodes; returns one row per episode (keys: visit, episode,
-    domain, success, spl, steps, reference, ms, covered, optimised).
+    domain, success, spl, steps, reference, ms, covered, optimised, library).
 
     Every callable is checked on every call: it must return the view's shape and uint8.
     Episodes and per-view randomness depend only on (seed, domain name, round), so two
@@ -140,6 +143,7 @@ def run_domains(
                         "ms": r.ms,
                         "covered": r.covered,
                         "optimised": r.optimised,
+                        "library": r.library,
                     }
                 )
                 if progress is not None:

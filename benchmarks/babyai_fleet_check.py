@@ -1,12 +1,16 @@
-"""Fresh-seed check of BabyAI-C's fleet result: a shared library on a live server against each robot alone.
+"""Fresh-seed check of the fleet result: a shared library on a live server against each robot alone.
 
 The main run (reports/babyai*.md) walks the fleet once, on seed 0's test stream. This walks the same
 comparison (`babyai.bench.run_fleet`: agents with our default take the stream's visits in turn, sharing
 one library over HTTP, beside the same agents each with a library of its own, on the same episodes) on
 the streams of other seeds and on both splits, and writes reports/babyai_fleet_check[-<level>].md, so
-that the fleet's difference can be told from the spread between streams. Nothing is chosen here.
+that the fleet's difference can be told from the spread between streams. With `--bench digitnav` the same
+for DigitNav-C v2 (`digitnav.bench.run_fleet`, its splits; reports/digitnav_fleet_check.md). `--candidates`
+walks agents with other candidates than our default's (reports/*_fleet_check-<candidates>.md), on the same
+episodes; each report's JSON holds every episode's row, so variants can be paired.
 
     .venv/bin/python benchmarks/babyai_fleet_check.py --seeds 1 2
+    .venv/bin/python benchmarks/babyai_fleet_check.py --bench digitnav --splits val_seen val_unseen
 """
 
 from __future__ import annotations
@@ -15,24 +19,53 @@ import json
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from babyai_seed_check import parse, parser_for
 
 from assetbridge.digitnav.pools import worker_pool
 
+SPLITS = {"babyai": ("val", "test"), "digitnav": ("val_seen", "val_unseen", "test_unseen")}
+
 
 def walk(task) -> tuple[str, int, dict]:
-    split, seed, level, candidates = task
+    benchmark, split, seed, level, candidates = task
+    from assetbridge.client import UNSUPERVISED
+
+    agent_config = None if candidates is None else replace(UNSUPERVISED, candidates=tuple(candidates))
+    if benchmark == "digitnav":
+        from assetbridge.digitnav import bench as digitnav
+
+        return split, seed, digitnav.run_fleet(split, digitnav.BenchConfig(seed=seed), agent_config=agent_config)
     from assetbridge.babyai import bench
 
     config = replace(bench.BenchConfig.for_level(level), seed=seed)
-    agent_config = None if candidates is None else replace(bench.ALIGNED, candidates=tuple(candidates))
     return split, seed, bench.run_fleet(split, config, agent_config=agent_config)
+
+
+def pooled(results: dict, role: str) -> list[dict]:
+    """One role's rows over every stream, visits kept apart per stream (pairing and resampling hold)."""
+    return [dict(x, visit=f"{k}/{x['visit']}") for k, r in results.items() for x in r[role]]
+
+
+def against(results: dict, other: dict, path: Path, diff) -> list[str]:
+    """This run minus another variant's on the same episodes, per role, pooled over the streams."""
+    ours = {f"{split}/{seed}": r for (split, seed), r in results.items()}
+    missing = sorted(set(ours) - set(other))
+    if missing:
+        raise SystemExit(f"--against {path}: it lacks the streams {missing}")
+    theirs = {k: other[k] for k in ours}
+    out = [f"This variant minus `{path.name}`'s, paired on the same episodes, pooled over every stream above:", ""]
+    out += ["| role | this - that (SR) | episodes |", "|---|---|---|"]
+    for role in ("fleet", "alone", "late", "fresh"):
+        out.append(f"| {role} | {diff(pooled(ours, role), pooled(theirs, role))} | {len(pooled(ours, role))} |")
+    return out
 
 
 def main(argv=None) -> int:
     parser = parser_for(__doc__.splitlines()[0], "babyai_fleet_check")
-    parser.add_argument("--splits", nargs="+", default=["val", "test"], choices=["val", "test"])
+    parser.add_argument("--bench", default="babyai", choices=sorted(SPLITS))
+    parser.add_argument("--splits", nargs="+", default=None, help="default: the benchmark's val and test splits")
     parser.add_argument(
         "--candidates",
         nargs="+",
@@ -40,13 +73,27 @@ def main(argv=None) -> int:
         choices=["align", "bridge", "nearest"],
         help="the agents' candidates instead of our default's (the report's name gains them)",
     )
+    parser.add_argument(
+        "--against",
+        type=Path,
+        default=None,
+        help="another variant's JSON on the same seeds and splits: the report adds this run minus that one, paired",
+    )
     args = parse(parser, "babyai_fleet_check", argv)
+    if args.bench == "digitnav":
+        args.level = "DigitNav-C v2"
+        if args.out.name.startswith("babyai_fleet_check"):
+            args.out = args.out.with_name("digitnav_fleet_check.md")
+    args.splits = args.splits or list(SPLITS[args.bench])
+    unknown = [s for s in args.splits if s not in SPLITS[args.bench]]
+    if unknown:
+        parser.error(f"--splits: {args.bench} has {SPLITS[args.bench]}, not {unknown}")
     if args.candidates is not None and args.out.name.startswith("babyai_fleet_check"):
         args.out = args.out.with_name(args.out.stem + "-" + "+".join(args.candidates) + ".md")
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     start = time.perf_counter()
-    tasks = [(s, seed, args.level, args.candidates) for seed in args.seeds for s in args.splits]
+    tasks = [(args.bench, s, seed, args.level, args.candidates) for seed in args.seeds for s in args.splits]
     with worker_pool(args.workers) as pool:
         results = {(s, seed): r for s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
@@ -54,25 +101,33 @@ def main(argv=None) -> int:
     def sr(rows: list[dict]) -> str:
         return f"{100 * sum(r['success'] for r in rows) / len(rows):.1f}"
 
+    def used(rows: list[dict]) -> str:  # the share of steps acting with an asset the library gave
+        return f"{100 * sum(r.get('library', 0) for r in rows) / max(1, sum(r['steps'] for r in rows)):.0f}"
+
     def diff(a: list[dict], b: list[dict]) -> str:
         return interval_text(paired_difference(a, b), signed=True)
 
     lines = [
-        f"# Fresh-seed check of BabyAI-C's fleet result ({args.level})",
+        f"# Fresh-seed check of the fleet result ({args.level})",
         "",
-        f"Command: `python benchmarks/babyai_fleet_check.py --seeds {' '.join(map(str, args.seeds))} "
-        f"--splits {' '.join(args.splits)} --level {args.level} --workers {args.workers}"
+        f"Command: `python benchmarks/babyai_fleet_check.py --bench {args.bench} --seeds {' '.join(map(str, args.seeds))} "
+        f"--splits {' '.join(args.splits)}"
+        + (f" --level {args.level}" if args.bench == "babyai" else "")
+        + f" --workers {args.workers}"
         + (f" --candidates {' '.join(args.candidates)}" if args.candidates else "")
+        + (f" --against {args.against}" if args.against else "")
         + f"` ({minutes:.1f} min). "
-        "Each seed draws new domains of the same families and new layouts; 3 agents with our default take the "
-        "stream's visits in turn, sharing one library on a real server on loopback, and the same agents each with "
-        "a library of its own walk the same episodes. A late joiner starts from the fleet's library on later rounds "
-        "of the same domains, beside a fresh agent and the frozen policy on the same episodes. Paired differences, "
-        "95% bootstrap over visits. Seed 0's test stream is the main run (reports/babyai*.md).",
+        "Each seed draws new domains of the same families and new layouts; 3 agents with "
+        + (f"the candidates {', '.join(args.candidates)}" if args.candidates else "our default")
+        + " take the stream's visits in turn, sharing one library on a real server on loopback, and the same agents "
+        "each with a library of its own walk the same episodes. A late joiner starts from the fleet's library on "
+        + ("later rounds of the same domains" if args.bench == "babyai" else "visits of other houses")
+        + ", beside a fresh agent and the frozen policy on the same episodes. Paired differences, 95% bootstrap "
+        f"over visits. Seed 0's test stream is the main run (reports/{args.bench}*.md).",
         "",
         "| seed | split | frozen SR (late rounds) | alone SR | fleet SR | fleet - alone | late joiner - fresh "
-        "| fresh - frozen | library size | episodes |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| fresh - frozen | library size | steps on a library asset: fleet / alone / late (%) | episodes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in args.seeds:
         for split in args.splits:
@@ -80,11 +135,13 @@ def main(argv=None) -> int:
             lines.append(
                 f"| {seed} | {split} | {sr(r['late_source'])} | {sr(r['alone'])} | {sr(r['fleet'])} "
                 f"| {diff(r['fleet'], r['alone'])} | {diff(r['late'], r['fresh'])} "
-                f"| {diff(r['fresh'], r['late_source'])} | {r['library_size']} | {len(r['fleet'])} |"
+                f"| {diff(r['fresh'], r['late_source'])} | {r['library_size']} "
+                f"| {used(r['fleet'])} / {used(r['alone'])} / {used(r['late'])} | {len(r['fleet'])} |"
             )
-    pooled_fleet = [dict(x, visit=f"{k}/{x['visit']}") for k, r in results.items() for x in r["fleet"]]
-    pooled_alone = [dict(x, visit=f"{k}/{x['visit']}") for k, r in results.items() for x in r["alone"]]
+    pooled_fleet, pooled_alone = pooled(results, "fleet"), pooled(results, "alone")
     lines += ["", f"Pooled over every stream above: fleet - alone {diff(pooled_fleet, pooled_alone)} SR."]
+    if args.against is not None:
+        lines += ["", *against(results, json.loads(args.against.read_text()), args.against, diff)]
     args.out.write_text("\n".join(lines) + "\n")
     # every episode's row, for paired comparisons between variants (the same episodes in every variant)
     rows = {f"{split}/{seed}": r for (split, seed), r in results.items()}

@@ -84,6 +84,7 @@ Weighting = Literal["fisher", "decay", "uniform"]
 
 
 CANDIDATES = ("align", "bridge", "nearest")  # alignment mode's candidates besides the identity
+LIBRARY_CANDIDATES = ("bridge", "nearest")  # those the library gives
 
 
 @dataclass
@@ -205,6 +206,14 @@ class StepTrace:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @property
+    def from_library(self) -> bool:
+        """The step acted with an asset the library gave: a chosen bridge or nearest asset (alignment
+        mode), or a covered bridge (the step loop; a step reusing an earlier prompt is not counted)."""
+        if self.chosen is not None:
+            return self.chosen in LIBRARY_CANDIDATES
+        return bool(self.covered) and not self.optimised and not self.reused
 
 
 @dataclass

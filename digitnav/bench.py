@@ -111,6 +111,7 @@ def walk(
                     "steps": r.steps,
                     "covered": r.covered,
                     "optimised": r.optimised,
+                    "library": r.library,
                     "audit": r.audit,
                 }
             )
@@ -274,10 +275,10 @@ def run_unsupervised_library(split: str, config: BenchConfig) -> Row:
     )
 
 
-def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
-    """N agents with our default share one library of alignments on a live server (each walks every N-th
-    visit, in stream order) against the same agents each alone; then a late joiner starting from the
-    fleet's library against a fresh agent, on visits of other houses."""
+def run_fleet(split: str, config: BenchConfig, agents: int = 3, agent_config: AgentConfig | None = None) -> Row:
+    """N agents with our default (or agent_config) share one library of alignments on a live server (each
+    walks every N-th visit, in stream order) against the same agents each alone; then a late joiner
+    starting from the fleet's library against a fresh agent, on visits of other houses."""
     import torch
 
     from assetbridge.client import RemoteLibrary
@@ -287,8 +288,10 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3) -> Row:
     late_visits = [v for v in stream(split, config, house_offset=4) if not v.control][: max(1, len(visits) // 4)]
     moments = source_statistics_with_inputs()
 
+    ours = method("ours") if agent_config is None else replace(method("ours"), config=agent_config)
+
     def agent(library: AssetLibrary, k: int) -> Agent:
-        return method("ours").make(moments, library, config.seed + k)
+        return ours.make(moments, library, config.seed + k)
 
     out: Row = {"kind": "fleet", "split": split, "agents": agents}
     with fleet_server(SPECS["input_map"], moments, identity_map(), moments[0]) as client:

@@ -33,6 +33,7 @@ class EpisodeResult:
     steps: int
     covered: int  # steps answered by a bridge
     optimised: int  # steps that built a new asset
+    library: int  # steps acting with an asset the library gave (StepTrace.from_library)
     traces: list[StepTrace] = field(default_factory=list, repr=False)
     audit: list[tuple[str, bool, bool]] = field(
         default_factory=list, repr=False
@@ -100,6 +101,7 @@ def run_episode(
         steps=len(traces),
         covered=sum(bool(t.covered) for t in traces),
         optimised=sum(bool(t.optimised) for t in traces),
+        library=sum(t.from_library for t in traces),
         traces=traces if keep_traces else [],
         audit=audit,
     )

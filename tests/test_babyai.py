@@ -143,7 +143,7 @@ def test_the_public_shift_api_accepts_a_user_callable_and_rejects_a_broken_one()
     agent = SourceAgent(BabyAINetPolicy())
     rows = run_domains(agent, {"fog": fog}, visits=1, episodes_per_visit=2)
     assert len(rows) == 2 and {r["domain"] for r in rows} == {"fog"}
-    assert set(rows[0]) >= {"success", "spl", "steps", "reference", "ms", "covered"}
+    assert set(rows[0]) >= {"success", "spl", "steps", "reference", "ms", "covered", "library"}
 
     with pytest.raises(ValueError, match="uint8"):
         run_domains(agent, {"float": lambda image, rng: image / 255.0}, visits=1, episodes_per_visit=1)
@@ -182,6 +182,8 @@ def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
         best = min(others, key=others.get)
         assert t.chosen == (best if others[best] < t.bar else "identity")
     assert [t.chosen for t in traces[: agent.config.decide_every - 1]] == ["identity"] * (agent.config.decide_every - 1)
+    # each row counts the steps that acted with the library's asset
+    assert sum(r["library"] for r in rows) == sum(t.from_library for t in traces)
 
 
 def BabyAINetPolicy():

@@ -290,7 +290,7 @@ def test_the_demos_pooled_fleet_line_resamples_houses_not_agents():
     wins, source = rng.random(len(keys)) < 0.6, rng.random(len(keys)) < 0.45
 
     def run(name: str, successes) -> AgentRun:
-        results = [EpisodeResult("h", "d", 0, 0, bool(x), bool(x), 0.0, 0.0, 1, 1, 0) for x in successes]
+        results = [EpisodeResult("h", "d", 0, 0, bool(x), bool(x), 0.0, 0.0, 1, 1, 0, 0) for x in successes]
         return AgentRun(name, results, list(keys), [bool(x) for x in source])
 
     one = run("a", wins)

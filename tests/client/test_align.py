@@ -190,8 +190,10 @@ def test_the_nearest_shared_asset_is_a_candidate_acting_unmixed(setup):
     # untested, the nearest candidate acts: it is one shared asset exactly (the one nearest the window)
     untested = IdeaAgent(policy, lib, source, AgentConfig(candidates=("nearest",), decide_every=2, align_window=6,
                          accept="off"))  # fmt: skip
-    for s in range(6):
-        untested.step(shifted(100 + s))
+    steps = [untested.step(shifted(100 + s)).trace for s in range(6)]
+    # the steps acting with the library's asset say so (the episode rows count them); the first, unprompted, not
+    assert [t.from_library for t in steps] == [t.chosen == "nearest" for t in steps] and steps[-1].from_library
+    assert not steps[0].from_library
     name, acting = untested.acting
     assert name == "nearest" and acting is not None
     target = untested._moments.stats()
