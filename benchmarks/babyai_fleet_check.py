@@ -29,10 +29,15 @@ SPLITS = {"babyai": ("val", "test"), "digitnav": ("val_seen", "val_unseen", "tes
 
 
 def walk(task) -> tuple[str, int, dict]:
-    benchmark, split, seed, level, candidates = task
+    benchmark, split, seed, level, candidates, window = task
     from assetbridge.client import UNSUPERVISED
 
-    agent_config = None if candidates is None else replace(UNSUPERVISED, candidates=tuple(candidates))
+    agent_config = None
+    if candidates is not None or window is not None:
+        agent_config = replace(UNSUPERVISED, candidates=tuple(candidates or UNSUPERVISED.candidates))
+        if window is not None:  # a shorter window decides as often, over fewer steps
+            every = min(agent_config.decide_every, window)
+            agent_config = replace(agent_config, align_window=window, decide_every=every)
     if benchmark == "digitnav":
         from assetbridge.digitnav import bench as digitnav
 
@@ -74,6 +79,12 @@ def main(argv=None) -> int:
         help="the agents' candidates instead of our default's (the report's name gains them)",
     )
     parser.add_argument(
+        "--align-window",
+        type=int,
+        default=None,
+        help="the agents' alignment window in steps instead of our default's 32 (the report's name gains -w<N>)",
+    )
+    parser.add_argument(
         "--against",
         type=Path,
         default=None,
@@ -88,12 +99,20 @@ def main(argv=None) -> int:
     unknown = [s for s in args.splits if s not in SPLITS[args.bench]]
     if unknown:
         parser.error(f"--splits: {args.bench} has {SPLITS[args.bench]}, not {unknown}")
-    if args.candidates is not None and args.out.name.startswith("babyai_fleet_check"):
-        args.out = args.out.with_name(args.out.stem + "-" + "+".join(args.candidates) + ".md")
+    variant = [
+        *(["+".join(args.candidates)] if args.candidates else []),
+        *([f"w{args.align_window}"] if args.align_window else []),
+    ]
+    if variant and args.out.name.startswith(("babyai_fleet_check", "digitnav_fleet_check")):
+        args.out = args.out.with_name(args.out.stem + "-" + "-".join(variant) + ".md")
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     start = time.perf_counter()
-    tasks = [(args.bench, s, seed, args.level, args.candidates) for seed in args.seeds for s in args.splits]
+    tasks = [
+        (args.bench, s, seed, args.level, args.candidates, args.align_window)
+        for seed in args.seeds
+        for s in args.splits
+    ]
     with worker_pool(args.workers) as pool:
         results = {(s, seed): r for s, seed, r in pool.imap_unordered(walk, tasks)}
     minutes = (time.perf_counter() - start) / 60
@@ -115,10 +134,12 @@ def main(argv=None) -> int:
         + (f" --level {args.level}" if args.bench == "babyai" else "")
         + f" --workers {args.workers}"
         + (f" --candidates {' '.join(args.candidates)}" if args.candidates else "")
+        + (f" --align-window {args.align_window}" if args.align_window else "")
         + (f" --against {args.against}" if args.against else "")
         + f"` ({minutes:.1f} min). "
         "Each seed draws new domains of the same families and new layouts; 3 agents with "
         + (f"the candidates {', '.join(args.candidates)}" if args.candidates else "our default")
+        + (f" over a {args.align_window}-step window" if args.align_window else "")
         + " take the stream's visits in turn, sharing one library on a real server on loopback, and the same agents "
         "each with a library of its own walk the same episodes. A late joiner starts from the fleet's library on "
         + ("later rounds of the same domains" if args.bench == "babyai" else "visits of other houses")

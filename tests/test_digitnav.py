@@ -202,6 +202,28 @@ def test_a_tiny_benchmark_run_writes_the_report_and_plots(tmp_path):
     assert (tmp_path / "digitnav_sr_difference.png").stat().st_size > 1000
 
 
+@pytest.mark.slow  # two fleets on a live server each (about half a minute)
+def test_a_fleets_agents_take_the_settings_given_and_count_their_library_steps():
+    """run_fleet(agent_config=...) walks agents of those settings (the fleet check's variants): agents that
+    never ask the library act on none of its assets, while our default's do on a shifted stream."""
+    from dataclasses import replace
+
+    from assetbridge.client import UNSUPERVISED
+    from assetbridge.digitnav.bench import BenchConfig, run_fleet
+
+    # long enough visits that an alignment is shared (one per 32 steps) and bridged to
+    config = BenchConfig(stream=StreamConfig(domains_per_family=1, visits=2, episodes_per_visit=8, control=False))
+    default = run_fleet("val_seen", config)
+    alone = run_fleet("val_seen", config, agent_config=replace(UNSUPERVISED, candidates=("align",)))
+    roles = ("fleet", "alone", "late")
+    assert all(r["library"] == 0 for role in roles for r in alone[role])
+    assert any(r["library"] > 0 for role in roles for r in default[role])
+    # the same episodes either way (variants are paired on them)
+    assert [(r["visit"], r["episode"]) for r in default["fleet"]] == [
+        (r["visit"], r["episode"]) for r in alone["fleet"]
+    ]
+
+
 def test_oracle_and_labelled_assets_never_see_evaluation_houses():
     from assetbridge.digitnav.bench import BenchConfig, stream
 
