@@ -48,6 +48,17 @@ def walk(task) -> tuple[str, int, dict]:
     return split, seed, bench.run_fleet(split, config, agent_config=agent_config)
 
 
+KEPT = ("visit", "episode", "domain", "success", "spl", "steps", "library")  # what pairing and the tables read
+
+
+def slim(value):
+    """A role's rows with only the KEPT fields (DigitNav's per-step audit and timings left out); other
+    entries as they are."""
+    if isinstance(value, list):
+        return [{k: x[k] for k in KEPT if k in x} if isinstance(x, dict) else x for x in value]
+    return value
+
+
 def pooled(results: dict, role: str) -> list[dict]:
     """One role's rows over every stream, visits kept apart per stream (pairing and resampling hold)."""
     return [dict(x, visit=f"{k}/{x['visit']}") for k, r in results.items() for x in r[role]]
@@ -165,7 +176,7 @@ def main(argv=None) -> int:
         lines += ["", *against(results, json.loads(args.against.read_text()), args.against, diff)]
     args.out.write_text("\n".join(lines) + "\n")
     # every episode's row, for paired comparisons between variants (the same episodes in every variant)
-    rows = {f"{split}/{seed}": r for (split, seed), r in results.items()}
+    rows = {f"{split}/{seed}": {k: slim(v) for k, v in r.items()} for (split, seed), r in results.items()}
     args.out.with_suffix(".json").write_text(json.dumps(rows, default=str))
     print("\n".join(lines))
     return 0
