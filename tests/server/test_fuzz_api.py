@@ -13,7 +13,11 @@ operations that change or delete a library run after the others, so a fuzzed adm
 settings part (where it only ever gets 403) runs only under ASSETBRIDGE_RELIABILITY=full.
 
 25 examples per operation in the default suite; 500 under ASSETBRIDGE_RELIABILITY=full (see scale.py),
-or any number with ASSETBRIDGE_FUZZ_EXAMPLES=N.
+or any number with ASSETBRIDGE_FUZZ_EXAMPLES=N. Past GROUPED_ABOVE examples the "others" part runs as one
+schemathesis process per few operations: its fuzzing phase grows by about 25 MB a second (schemathesis
+4.32, measured: 12 GB after 8 minutes at 500 examples) and a full run in one process was ended by the
+kernel's OOM killer at 20.8 GB on this 24 GB machine. (A grouped run's stateful phase follows links only
+between the operations of one group.)
 """
 
 from __future__ import annotations
@@ -37,6 +41,40 @@ EXAMPLES = scaled(25, 500, env="ASSETBRIDGE_FUZZ_EXAMPLES")
 CHECKS = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"
 SETTINGS_OPERATIONS = "^(update_library|delete_library)$"
 MISMATCH = "Schema validation mismatch"
+GROUPED_ABOVE = 150  # examples per operation past which the "others" part runs in groups of operations
+GROUP_SIZE = 4  # operations per schemathesis process when grouped
+
+
+def _groups(url: str, selection: str) -> list[tuple[str, str]]:
+    """The (selection flag, regex) of each schemathesis process of one part: the part as one run, or,
+    past GROUPED_ABOVE examples, its operations GROUP_SIZE at a time (the settings part is two)."""
+    if EXAMPLES <= GROUPED_ABOVE or selection == "--include":
+        return [(selection, SETTINGS_OPERATIONS)]
+    import httpx
+
+    document = httpx.get(f"{url}/openapi.json", timeout=30).json()
+    ids = sorted(
+        op["operationId"]
+        for path in document["paths"].values()
+        for op in path.values()
+        if isinstance(op, dict) and "operationId" in op and not re.match(SETTINGS_OPERATIONS, op["operationId"])
+    )
+    chunks = [ids[i : i + GROUP_SIZE] for i in range(0, len(ids), GROUP_SIZE)]
+    return [("--include", "^(" + "|".join(map(re.escape, chunk)) + ")$") for chunk in chunks]
+
+
+def _merged(summaries: list[dict]) -> dict:
+    """One part's summary from its processes': test cases and operations added up, warnings pooled."""
+    if len(summaries) == 1:
+        return summaries[0]
+    out: dict = {"warnings": sorted({w for s in summaries for w in s["warnings"]})}
+    cases = [re.search(r"(\d+) generated, (\d+) passed", s.get("test_cases", "")) for s in summaries]
+    if all(cases):
+        out["test_cases"] = f"{sum(int(c[1]) for c in cases)} generated, {sum(int(c[2]) for c in cases)} passed"
+    selected = [re.search(r"(\d+) selected / (\d+) total", s.get("operations", "")) for s in summaries]
+    if all(selected):
+        out["operations"] = f"{sum(int(m[1]) for m in selected)} selected / {selected[0][2]} total"
+    return out
 
 
 def _summary(stdout: str) -> dict:
@@ -75,17 +113,21 @@ def test_schemathesis_finds_no_server_error(kind, request, tmp_path, figures):
             for part, selection in (("others", "--exclude"), ("settings", "--include")):
                 if (role, part) == ("agent", "settings") and not FULL:
                     continue  # an agent key only ever gets 403 there (tests/server/test_auth.py); full runs only
-                # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples took
-                # 19-25 min on PostgreSQL with the machine shared
-                out = subprocess.run(
-                    [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {key}",
-                     "-n", str(EXAMPLES), "--checks", CHECKS, "--seed", "1", "--workers", "1",
-                     f"{selection}-operation-id-regex", SETTINGS_OPERATIONS],
-                    capture_output=True, text=True, timeout=max(600, 6 * EXAMPLES), cwd=tmp_path, env=env,
-                )  # fmt: skip
-                assert out.returncode == 0, f"{role} key, {part}:\n{out.stdout[-6000:]}\n{out.stderr[-2000:]}"
-                assert MISMATCH not in out.stdout, f"{role} key, {part}:\n{out.stdout[-6000:]}"
-                runs[f"{role}_{part}"] = _summary(out.stdout)
+                parts = []
+                for flag, regex in _groups(server.url, selection):
+                    # a guard against a hang, not a time limit: the full run's 34 operations x 500 examples
+                    # took 19-25 min on PostgreSQL with the machine shared
+                    out = subprocess.run(
+                        [exe, "run", f"{server.url}/openapi.json", "-H", f"Authorization: Bearer {key}",
+                         "-n", str(EXAMPLES), "--checks", CHECKS, "--seed", "1", "--workers", "1",
+                         f"{flag}-operation-id-regex", regex],
+                        capture_output=True, text=True, timeout=max(600, 6 * EXAMPLES), cwd=tmp_path, env=env,
+                    )  # fmt: skip
+                    where = f"{role} key, {part} ({flag} {regex})"
+                    assert out.returncode == 0, f"{where}:\n{out.stdout[-6000:]}\n{out.stderr[-2000:]}"
+                    assert MISMATCH not in out.stdout, f"{where}:\n{out.stdout[-6000:]}"
+                    parts.append(_summary(out.stdout))
+                runs[f"{role}_{part}"] = _merged(parts)
     finally:
         server.stop()
     admin_run = runs["admin_others"]
