@@ -23,6 +23,7 @@ from pathlib import Path
 
 from babyai_seed_check import parse, parser_for
 
+from assetbridge.client.agent import CANDIDATES
 from assetbridge.digitnav.pools import worker_pool
 
 SPLITS = {"babyai": ("val", "test"), "digitnav": ("val_seen", "val_unseen", "test_unseen")}
@@ -86,7 +87,7 @@ def main(argv=None) -> int:
         "--candidates",
         nargs="+",
         default=None,
-        choices=["align", "bridge", "nearest"],
+        choices=CANDIDATES,
         help="the agents' candidates instead of our default's (the report's name gains them)",
     )
     parser.add_argument(
