@@ -19,6 +19,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from sqlalchemy.exc import SQLAlchemyError
 
 from assetbridge.core import Asset, new_asset_id, stats_w2
 from assetbridge.schemas import AssetSubmission, SubmitResponse
@@ -168,10 +169,18 @@ class Submissions:
     def _step(self, batch: _Batch, item: Submission) -> Outcome | Exception:
         try:
             decision = self._decide(batch, item)
+        except SQLAlchemyError:
+            # The database failed under this submission (a lost connection, a deadlock): the session's
+            # transaction is dead for every submission of the batch, so the batch fails, and is retried
+            # one by one. Kept as this submission's answer, it would commit nothing and come back as a
+            # PendingRollbackError (a 500) instead of the database's own error (a 503).
+            raise
         except Exception as exc:  # noqa: BLE001 - a refusal (ServiceError, SpecMismatch) or a failure: nothing written
             return exc
         try:
             self._write(batch, item, decision)
+        except SQLAlchemyError:
+            raise  # the database's own error, as above: the batch rolls back with it
         except Exception as exc:  # a half-written submission: the whole batch rolls back
             raise BatchBroken(f"a submission failed half-way through its write: {exc!r}") from exc
         return decision.answer

@@ -202,6 +202,8 @@ def test_postgres_outage_answers_503_then_recovers_without_losing_anything(mode,
         assert ready.status_code == 503 and ready.headers["retry-after"].isdigit()
         assert alive.status_code == 200  # the process itself is fine: liveness stays green
         assert during.get(503, 0) > 0, during
+        if traffic.errors:  # the server's log says what raised: pytest shows it beside the failure
+            print(server.log_text()[-20_000:])
         assert traffic.errors == [], traffic.errors[:5]
         assert 0 <= recovered_s < 30, "no successful request after PostgreSQL came back"
         with server.client() as admin:

@@ -402,6 +402,70 @@ def test_a_submission_that_fails_anywhere_in_its_write_changes_nothing(
     assert _state(service, "faulty") == _state(service, "reference")
 
 
+@pytest.mark.parametrize("batch", [1, 4])
+def test_a_connection_lost_while_deciding_fails_the_batch_with_the_databases_own_error(batch, tmp_path, request):
+    """PostgreSQL ends the writer's connection while one submission is being decided (the merge's
+    read of the asset it merges into; the same race as `pg_ctl stop -m immediate` under load). The
+    transaction is dead for the whole batch: a lone submission gets the database's OperationalError,
+    which the API answers 503, not a PendingRollbackError, which it would answer 500; in a batch,
+    each submission is tried again alone and lands. Nothing half-written stays."""
+    import sqlalchemy
+    from sqlalchemy.exc import OperationalError
+
+    from tests.support.stores import make_database_url
+
+    url = make_database_url("postgresql", tmp_path, request)
+    db = open_database(Settings(database_url=url))
+    ensure_schema(db.write_engine, url)
+    killer = sqlalchemy.create_engine(request.getfixturevalue("postgres_url"))
+    try:
+        service = LibraryService(db)
+        service.create_library(LibraryCreate(name="lib", feature_space="test@1", dim=8, prompt_len=2, k_max=2), ADMIN)
+        rng = np.random.default_rng(21)
+        for _ in range(2):  # full: every later submission merges, reading the asset it merges into
+            service.submit("lib", AssetSubmission.model_validate(asset_body(rng)), None, ADMIN)
+        killed: list[int] = []
+
+        def kill_once(conn, cursor, statement, parameters, context, executemany):
+            if not killed and statement.lstrip().startswith("SELECT") and "WHERE assets.id =" in statement:
+                killed.append(cursor.connection.info.backend_pid)
+                with killer.begin() as admin:
+                    admin.execute(sqlalchemy.text("select pg_terminate_backend(:pid)"), {"pid": killed[0]})
+
+        bodies = [AssetSubmission.model_validate(asset_body(rng)) for _ in range(batch)]
+        tickets = [Ticket(Submission(body, None, "", ADMIN)) for body in bodies]
+        sqlalchemy.event.listen(db.write_engine, "before_cursor_execute", kill_once)
+        try:
+            service._commit_submissions("lib", tickets)
+        finally:
+            sqlalchemy.event.remove(db.write_engine, "before_cursor_execute", kill_once)
+        assert killed, "no submission read an asset by id: the fault never fired"
+        outcomes = []
+        for ticket in tickets:
+            try:
+                outcomes.append(ticket.outcome()[1])
+            except Exception as exc:  # noqa: BLE001
+                outcomes.append(exc)
+        library = service.get_library("lib")
+        if batch == 1:
+            (lost,) = outcomes
+            assert isinstance(lost, OperationalError) and lost.connection_invalidated, repr(lost)
+            assert library.submissions == 2  # nothing of it was written
+        else:
+            assert outcomes == ["merged"] * batch  # the broken batch, each submission again alone
+            assert library.submissions == 2 + batch
+        # and the pool has a live connection again: the next submission lands
+        assert service.submit("lib", AssetSubmission.model_validate(asset_body(rng)), None, ADMIN)[1] == "merged"
+        with db.read() as session:
+            assert (
+                session.scalar(sqlalchemy.text("select sum(count) from assets"))
+                == service.get_library("lib").submissions
+            )
+    finally:
+        killer.dispose()
+        db.dispose()
+
+
 def test_a_version_check_in_flight_across_this_workers_commit_confirms_nothing(database_url, monkeypatch):
     """A version check that read the library just before this worker committed a change to it (here
     a delete, which is not carried into the cache) must not mark the older version fresh: the next
