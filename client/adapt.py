@@ -308,8 +308,10 @@ def optimise_window(
     lr: float = 1e-2,
     weight_decay: float = 0.01,
     kl_weight: float = 1.0,
+    anchor: torch.Tensor | None = None,
 ) -> Optimised:
     """P* by AdamW over a window of observations, from init (L, C); only the prompt has grad.
+    anchor: the asset whose decisions entropy-kl's KL holds to (default None: the unprompted policy's).
 
     discrepancy: the paper's moment matching with statistics pooled over the window (a policy that
     answers batch_layers runs the window as one forward); entropy-kl: decision_objective, which needs
@@ -323,7 +325,7 @@ def optimise_window(
     reference = []
     if objective == "entropy-kl":
         with torch.no_grad():
-            reference = [torch.log_softmax(z.double(), -1) for z in batch_logits(policy, observations, None)]
+            reference = [torch.log_softmax(z.double(), -1) for z in batch_logits(policy, observations, anchor)]
 
     def loss_of(p: torch.Tensor) -> torch.Tensor:
         if objective == "discrepancy":

@@ -83,7 +83,7 @@ from .policy import Policy, PolicyOutput, batch_layers, batch_logits, pair, poli
 Weighting = Literal["fisher", "decay", "uniform"]
 
 
-CANDIDATES = ("align", "bridge", "nearest")  # alignment mode's candidates besides the identity
+CANDIDATES = ("align", "bridge", "nearest", "refine")  # alignment mode's candidates besides the identity
 LIBRARY_CANDIDATES = ("bridge", "nearest")  # those the library gives
 
 
@@ -126,6 +126,11 @@ class AgentConfig:
     align_moments: Literal["window", "running"] = "window"
     align_shrink: float = 1.0  # 1: the source's moments exactly; s: s of the way; 0: the identity
     change: float | None = None  # restart the window when W2(block, rest) > change * W2(rest, source)
+    # "refine": the alignment sharpened by refine_steps AdamW steps of entropy + kl_weight x KL to the
+    # alignment's own decisions, on the window but its newest decide_every steps; it is scored only if it
+    # beats the alignment on those held-out steps (docs/method.md, "A refinement the test can trust")
+    refine_steps: int = 5
+    refine_lr: float = 1e-2
     share: bool = True  # submit accepted alignments to the library
 
     def __post_init__(self) -> None:
@@ -154,6 +159,10 @@ class AgentConfig:
             raise ValueError(f"align_shrink must be in [0, 1], got {self.align_shrink}")
         if self.change is not None and not self.change > 0:
             raise ValueError(f"change must be > 0 or None, got {self.change}")
+        if "refine" in self.candidates and "align" not in self.candidates:
+            raise ValueError("candidate 'refine' starts from the alignment: candidates must hold 'align' too")
+        if self.refine_steps < 1 or not self.refine_lr > 0:
+            raise ValueError(f"need refine_steps >= 1 and refine_lr > 0, got {self.refine_steps} and {self.refine_lr}")
 
 
 RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a detected change empties them)
@@ -188,10 +197,12 @@ class StepTrace:
     gate: float | None = None  # residual W2 / the window's W2 to the source (with AgentConfig.gate)
     abstained: bool = False  # the gate refused the bridge: acted unprompted
     reused: bool = False  # acted with an earlier step's prompt (AgentConfig.reuse), nothing else computed
-    chosen: str | None = None  # alignment mode: the candidate acted with (identity, align, bridge)
+    chosen: str | None = None  # alignment mode: the candidate acted with (identity, align, bridge, ...)
     scores: dict[str, float] = field(default_factory=dict)  # alignment mode, decision steps: each candidate's
     bar: float | None = None  # the score a candidate had to beat at this decision
     restarted: bool = False  # the window was restarted at this step (a change of environment)
+    # alignment mode with 'refine': the alignment's and the refinement's scores on the held-out steps
+    refine_held: tuple[float, float] | None = None
     bridge_weights: dict[str, float] = field(default_factory=dict)
     bridge_served_by: str | None = None
     library_version: int | None = None
@@ -578,6 +589,10 @@ class IdeaAgent:
             candidates["align"] = torch.as_tensor(
                 alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
             )
+        if "refine" in cfg.candidates and cfg.adapt and "align" in candidates:
+            refined = self._refine(candidates["align"], trace)
+            if refined is not None:
+                candidates["refine"] = refined
         for name, method in (("bridge", cfg.bridge_method), ("nearest", "nearest")):
             if name not in cfg.candidates or target is None:
                 continue
@@ -592,8 +607,38 @@ class IdeaAgent:
         choice = choose(scores, cfg.accept_margin, cfg.accept)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
-        if choice.chosen == "align" and cfg.share and self._since_shared >= cfg.align_window and target is not None:
-            self._share(candidates["align"], target, scores["align"], trace)
+        own = choice.chosen in ("align", "refine")
+        if own and cfg.share and self._since_shared >= cfg.align_window and target is not None:
+            self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
+
+    def _refine(self, aligned: torch.Tensor | None, trace: StepTrace) -> torch.Tensor | None:
+        """The alignment sharpened on the window's older steps (entropy + KL to the alignment's decisions),
+        or None where it does not beat the alignment's score on the newest decide_every steps, which it
+        never saw: a candidate fitted to the very score that judges it would always pass that judge."""
+        cfg = self.config
+        observed = list(self._observed)
+        if aligned is None or len(observed) <= cfg.decide_every or cfg.accept == "off":
+            return None
+        fit, held = observed[: -cfg.decide_every], observed[-cfg.decide_every :]
+        start = time.perf_counter()
+        refined = optimise_window(
+            self.policy,
+            fit,
+            aligned,
+            self.source,
+            self.alpha.to(self.device),
+            "entropy-kl",
+            cfg.refine_steps,
+            cfg.refine_lr,
+            0.0,
+            cfg.kl_weight,
+            anchor=aligned,
+        ).prompt
+        held_scores = score_candidates(self.policy, held, {"align": aligned, "refine": refined}, cfg.accept)
+        trace.optimisation_s += time.perf_counter() - start
+        trace.optimised = True
+        trace.refine_held = (held_scores["align"], held_scores["refine"])
+        return refined if held_scores["refine"] < held_scores["align"] else None
 
     def _scores(self, candidates: dict[str, torch.Tensor | None]) -> dict[str, float]:
         """Each candidate's score on the window: the identity's from the cached per-observation scores

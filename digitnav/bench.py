@@ -125,12 +125,13 @@ def stream(split: str, config: BenchConfig, house_offset: int = 0, costly: bool 
     return make_stream(split, split_pools(0), config.seed, c, house_offset=house_offset)
 
 
-def run_method(name: str, split: str, config: BenchConfig) -> Row:
+def run_method(name: str, split: str, config: BenchConfig, agent_config: AgentConfig | None = None) -> Row:
+    """A method's walk of the split's stream; agent_config: other settings for an IDEA variant (probes)."""
     import torch
 
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
-    m = method(name)
+    m = method(name) if agent_config is None else replace(method(name), config=agent_config)
     if m.asset == "input_map":  # the alignment rows compare the input rows' moments too
         source = source_statistics_with_inputs()
     else:

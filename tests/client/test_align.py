@@ -203,6 +203,58 @@ def test_the_nearest_shared_asset_is_a_candidate_acting_unmixed(setup):
         AgentConfig(candidates=("closest",))
 
 
+def test_a_refinement_is_scored_only_where_it_beats_the_alignment_on_steps_it_never_saw(setup):
+    """The refine candidate: the alignment sharpened on the window's older steps. It is a candidate at a
+    decision only if its mean entropy on the newest decide_every steps (held out from its optimisation)
+    is below the alignment's there; it acts only if it then passes the test; what it shares is the
+    refined map, not the alignment."""
+    from assetbridge.client.align import score_candidates
+
+    _, policy, source = setup
+    lib = library()
+    # an over-eager step size, so that some refinements overshoot and fail on the held-out steps
+    cfg = AgentConfig(candidates=("align", "refine"), decide_every=2, align_window=6, refine_steps=3, refine_lr=2.0)
+    agent = IdeaAgent(policy, lib, source, cfg)
+    observations = [shifted(s) for s in range(24)]
+    traces = []
+    for o in observations:
+        window_before = list(agent._observed)
+        trace = agent.step(o).trace
+        traces.append((trace, [*window_before, o][-cfg.align_window :]))
+    decided = [(t, w) for t, w in traces if t.scores]
+    first = decided[0][0]
+    assert first.refine_held is None and "refine" not in first.scores  # two steps: nothing held out to judge by
+    judged = [(t, w) for t, w in decided if t.refine_held is not None]
+    assert judged and all(t.optimised for t, _ in judged)
+    for t, window in judged:
+        align_held, refine_held = t.refine_held
+        assert ("refine" in t.scores) == (refine_held < align_held)
+        # the held-out steps are the window's newest decide_every: the alignment's score there, again
+        aligned_asset = torch.as_tensor(alignment_map(agent_moments(policy, window), agent.source_inputs, 1.0))
+        held = window[-cfg.decide_every :]
+        again = score_candidates(policy, held, {"align": aligned_asset}, "entropy")["align"]
+        assert again == pytest.approx(align_held, rel=1e-6)
+        if t.chosen == "refine":
+            assert t.scores["refine"] < t.bar
+    passed = ["refine" in t.scores for t, _ in judged]
+    assert any(passed) and not all(passed), passed  # both sides of the held-out check were taken
+    shared = [t for t, _ in traces if t.submitted]
+    assert shared and {t.chosen for t in shared} <= {"align", "refine"}
+    with pytest.raises(ValueError, match="'align' too"):
+        AgentConfig(candidates=("refine",))
+    with pytest.raises(ValueError, match="refine_steps"):
+        AgentConfig(candidates=("align", "refine"), refine_steps=0)
+
+
+def agent_moments(policy: HookedPolicy, window: list) -> np.ndarray:
+    """The window's input-row moments as the agent keeps them (Moments over its steps' unmapped rows)."""
+    kept = Moments(DIM, len(window))
+    with torch.no_grad():
+        for o in window:
+            kept.add(policy(o, None).inputs)
+    return kept.stats()
+
+
 def test_a_change_of_environment_restarts_the_window(setup):
     _, policy, source = setup
     cfg = AgentConfig(candidates=("align",), decide_every=2, align_window=8, change=0.5)

@@ -1,0 +1,127 @@
+"""Does a refinement the acceptance test can trust add anything to our default? A val-only probe.
+
+Our default's candidates are the closed-form alignment and bridges from its library. The "refine"
+candidate (client.AgentConfig, docs/method.md "A refinement the test can trust") sharpens the
+alignment by a few AdamW steps of entropy + KL to the alignment's own decisions on the window's
+older steps, and is scored only if it beats the alignment on the newest steps, which it never saw.
+This walks our default, the default with "refine", and Tent (the row the maze's goal compares with)
+on the same episodes, and writes a paired table. Settings are chosen here on val only; test is run
+only with --splits val test, after the choice.
+
+    .venv/bin/python benchmarks/babyai_refine_probe.py --seeds 0 1 2 --level GoToLocal
+    .venv/bin/python benchmarks/babyai_refine_probe.py --bench digitnav --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from assetbridge.digitnav.pools import worker_pool
+
+VARIANTS = ("source", "ours", "refine", "tent")
+
+
+def walk(task) -> tuple[str, str, int, list[dict], float]:
+    bench_name, variant, split, seed, level, steps = task
+    import torch
+
+    torch.manual_seed(seed)
+    start = time.perf_counter()
+    if bench_name == "babyai":
+        from assetbridge.babyai import bench
+
+        config = replace(bench.BenchConfig.for_level(level), seed=seed)
+        name = "ours" if variant == "refine" else variant
+        agent_config = replace(bench.ALIGNED, candidates=(*bench.ALIGNED.candidates, "refine"), refine_steps=steps)
+        agent = bench.make_agent(name, config, None, agent_config if variant == "refine" else None)
+        rows = bench._walk(agent, split, config)
+    else:
+        from assetbridge.digitnav import bench as dbench
+        from assetbridge.digitnav import methods
+
+        config = replace(dbench.BenchConfig(), seed=seed)
+        ours = replace(methods.OURS, candidates=(*methods.OURS.candidates, "refine"), refine_steps=steps)
+        name = "ours" if variant == "refine" else variant
+        rows = dbench.run_method(name, split, config, ours if variant == "refine" else None)["rows"]
+    return variant, split, seed, rows, time.perf_counter() - start
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bench", choices=("babyai", "digitnav"), default="babyai")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--splits", nargs="+", default=["val"])
+    parser.add_argument("--level", default="GoToLocal")
+    parser.add_argument("--refine-steps", type=int, default=5)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    from assetbridge.digitnav.stats import difference_text as diff
+
+    name = args.level.lower() if args.bench == "babyai" else "digitnav"
+    args.out = args.out or Path(f"reports/refine_probe-{name}.md")
+    start = time.perf_counter()
+    tasks = [
+        (args.bench, v, s, seed, args.level, args.refine_steps)
+        for seed in args.seeds
+        for s in args.splits
+        for v in VARIANTS
+    ]
+    rows: dict[tuple[str, str, int], list[dict]] = {}
+    seconds: dict[str, float] = {}
+    with worker_pool(args.workers) as pool:
+        for done, (variant, split, seed, result, took) in enumerate(pool.imap_unordered(walk, tasks), 1):
+            rows[(variant, split, seed)] = result
+            seconds[variant] = seconds.get(variant, 0.0) + took
+            print(f"[{done}/{len(tasks)}] {variant} {split} seed {seed}: {took:.0f} s", flush=True)
+    minutes = (time.perf_counter() - start) / 60
+    title = args.level if args.bench == "babyai" else "DigitNav-C v2"
+    command = (
+        f"python benchmarks/babyai_refine_probe.py --bench {args.bench} --seeds {' '.join(map(str, args.seeds))} "
+        f"--splits {' '.join(args.splits)}" + (f" --level {args.level}" if args.bench == "babyai" else "")
+        + f" --refine-steps {args.refine_steps} --workers {args.workers}"
+    )  # fmt: skip
+    lines = [
+        f"# The refinement candidate against our default ({title})",
+        "",
+        f"Command: `{command}` ({minutes:.1f} min). Paired episodes, 95% bootstrap over visits. `refine`: our "
+        f"default with the refinement candidate ({args.refine_steps} AdamW steps a decision). Seconds are the "
+        "walks' own, summed over seeds and splits (workers ran in parallel).",
+        "",
+        "| seed | split | frozen SR | ours SR | refine SR | Tent SR | refine - ours | refine - Tent | ours - Tent "
+        "| episodes |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def sr(x: list[dict]) -> float:
+        return 100 * sum(r["success"] for r in x) / len(x)
+
+    for seed in args.seeds:
+        for split in args.splits:
+            src, ours, ref, tent = (rows[(v, split, seed)] for v in VARIANTS)
+            lines.append(
+                f"| {seed} | {split} | {sr(src):.1f} | {sr(ours):.1f} | {sr(ref):.1f} | {sr(tent):.1f} "
+                f"| {diff(ref, ours)} | {diff(ref, tent)} | {diff(ours, tent)} | {len(src)} |"
+            )
+    for split in args.splits:
+
+        def pooled(v: str, split: str = split) -> list[dict]:
+            return [{**r, "visit": f"{seed}/{r['visit']}"} for seed in args.seeds for r in rows[(v, split, seed)]]
+
+        src, ours, ref, tent = (pooled(v) for v in VARIANTS)
+        lines.append(
+            f"| pooled | {split} | {sr(src):.1f} | {sr(ours):.1f} | {sr(ref):.1f} | {sr(tent):.1f} "
+            f"| {diff(ref, ours)} | {diff(ref, tent)} | {diff(ours, tent)} | {len(src)} |"
+        )
+    lines += ["", "Walk time (s, summed): " + ", ".join(f"{v} {seconds[v]:.0f}" for v in VARIANTS)]
+    args.out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
