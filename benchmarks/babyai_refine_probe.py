@@ -26,7 +26,7 @@ VARIANTS = ("source", "ours", "refine", "tent")
 
 
 def walk(task) -> tuple[str, str, int, list[dict], float]:
-    bench_name, variant, split, seed, level, steps = task
+    bench_name, variant, split, seed, level, steps, every, fit = task
     import torch
 
     torch.manual_seed(seed)
@@ -36,7 +36,13 @@ def walk(task) -> tuple[str, str, int, list[dict], float]:
 
         config = replace(bench.BenchConfig.for_level(level), seed=seed)
         name = "ours" if variant == "refine" else variant
-        agent_config = replace(bench.ALIGNED, candidates=(*bench.ALIGNED.candidates, "refine"), refine_steps=steps)
+        agent_config = replace(
+            bench.ALIGNED,
+            candidates=(*bench.ALIGNED.candidates, "refine"),
+            refine_steps=steps,
+            refine_every=every,
+            refine_fit=fit,
+        )
         agent = bench.make_agent(name, config, None, agent_config if variant == "refine" else None)
         rows = bench._walk(agent, split, config)
     else:
@@ -44,7 +50,13 @@ def walk(task) -> tuple[str, str, int, list[dict], float]:
         from assetbridge.digitnav import methods
 
         config = replace(dbench.BenchConfig(), seed=seed)
-        ours = replace(methods.OURS, candidates=(*methods.OURS.candidates, "refine"), refine_steps=steps)
+        ours = replace(
+            methods.OURS,
+            candidates=(*methods.OURS.candidates, "refine"),
+            refine_steps=steps,
+            refine_every=every,
+            refine_fit=fit,
+        )
         name = "ours" if variant == "refine" else variant
         rows = dbench.run_method(name, split, config, ours if variant == "refine" else None)["rows"]
     return variant, split, seed, rows, time.perf_counter() - start
@@ -57,40 +69,42 @@ def main(argv=None) -> int:
     parser.add_argument("--splits", nargs="+", default=["val"])
     parser.add_argument("--level", default="GoToLocal")
     parser.add_argument("--refine-steps", type=int, default=5)
+    parser.add_argument("--refine-every", type=int, default=1, help="decisions between refinements' optimisations")
+    parser.add_argument("--refine-fit", type=int, default=24, help="the steps a refinement is fitted on")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     from assetbridge.digitnav.stats import difference_text as diff
 
     name = args.level.lower() if args.bench == "babyai" else "digitnav"
-    args.out = args.out or Path(f"reports/refine_probe-{name}.md")
+    every = f"-s{args.refine_steps}e{args.refine_every}f{args.refine_fit}"
+    args.out = args.out or Path(f"reports/refine_probe-{name}{every}.md")
     start = time.perf_counter()
     tasks = [
-        (args.bench, v, s, seed, args.level, args.refine_steps)
+        (args.bench, v, s, seed, args.level, args.refine_steps, args.refine_every, args.refine_fit)
         for seed in args.seeds
         for s in args.splits
         for v in VARIANTS
     ]
     rows: dict[tuple[str, str, int], list[dict]] = {}
-    seconds: dict[str, float] = {}
     with worker_pool(args.workers) as pool:
         for done, (variant, split, seed, result, took) in enumerate(pool.imap_unordered(walk, tasks), 1):
             rows[(variant, split, seed)] = result
-            seconds[variant] = seconds.get(variant, 0.0) + took
             print(f"[{done}/{len(tasks)}] {variant} {split} seed {seed}: {took:.0f} s", flush=True)
     minutes = (time.perf_counter() - start) / 60
     title = args.level if args.bench == "babyai" else "DigitNav-C v2"
     command = (
         f"python benchmarks/babyai_refine_probe.py --bench {args.bench} --seeds {' '.join(map(str, args.seeds))} "
         f"--splits {' '.join(args.splits)}" + (f" --level {args.level}" if args.bench == "babyai" else "")
-        + f" --refine-steps {args.refine_steps} --workers {args.workers}"
+        + f" --refine-steps {args.refine_steps} --refine-every {args.refine_every} --refine-fit {args.refine_fit} --workers {args.workers}"
     )  # fmt: skip
     lines = [
         f"# The refinement candidate against our default ({title})",
         "",
         f"Command: `{command}` ({minutes:.1f} min). Paired episodes, 95% bootstrap over visits. `refine`: our "
-        f"default with the refinement candidate ({args.refine_steps} AdamW steps a decision). Seconds are the "
-        "walks' own, summed over seeds and splits (workers ran in parallel).",
+        f"default with the refinement candidate ({args.refine_steps} AdamW steps on {args.refine_fit} steps, "
+        f"optimised at most every {args.refine_every} decisions). `x frozen`: the agent's ms per step over the frozen policy's, pooled "
+        "over the seeds and splits (two workers ran side by side: read it as a rough ratio).",
         "",
         "| seed | split | frozen SR | ours SR | refine SR | Tent SR | refine - ours | refine - Tent | ours - Tent "
         "| episodes |",
@@ -117,7 +131,12 @@ def main(argv=None) -> int:
             f"| pooled | {split} | {sr(src):.1f} | {sr(ours):.1f} | {sr(ref):.1f} | {sr(tent):.1f} "
             f"| {diff(ref, ours)} | {diff(ref, tent)} | {diff(ours, tent)} | {len(src)} |"
         )
-    lines += ["", "Walk time (s, summed): " + ", ".join(f"{v} {seconds[v]:.0f}" for v in VARIANTS)]
+
+    def per_step(v: str) -> float:
+        every_row = [r for key, x in rows.items() if key[0] == v for r in x]
+        return sum(r["ms"] for r in every_row) / max(1, sum(r["steps"] for r in every_row))
+
+    lines += ["", "Cost, x frozen: " + ", ".join(f"{v} {per_step(v) / per_step('source'):.2f}" for v in VARIANTS[1:])]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

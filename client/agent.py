@@ -131,6 +131,8 @@ class AgentConfig:
     # beats the alignment on those held-out steps (docs/method.md, "A refinement the test can trust")
     refine_steps: int = 5
     refine_lr: float = 1e-2
+    refine_every: int = 1  # optimise at most every this many decisions; between, the last offset carries over
+    refine_fit: int = 24  # the refinement is fitted on at most this many steps before the held-out ones
     share: bool = True  # submit accepted alignments to the library
 
     def __post_init__(self) -> None:
@@ -161,8 +163,11 @@ class AgentConfig:
             raise ValueError(f"change must be > 0 or None, got {self.change}")
         if "refine" in self.candidates and "align" not in self.candidates:
             raise ValueError("candidate 'refine' starts from the alignment: candidates must hold 'align' too")
-        if self.refine_steps < 1 or not self.refine_lr > 0:
-            raise ValueError(f"need refine_steps >= 1 and refine_lr > 0, got {self.refine_steps} and {self.refine_lr}")
+        if min(self.refine_steps, self.refine_every, self.refine_fit) < 1 or not self.refine_lr > 0:
+            raise ValueError(
+                f"need refine_steps, refine_every and refine_fit >= 1 and refine_lr > 0, got {self.refine_steps}, "
+                f"{self.refine_every}, {self.refine_fit} and {self.refine_lr}"
+            )
 
 
 RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a detected change empties them)
@@ -391,6 +396,8 @@ class IdeaAgent:
         self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
         self._since_decision = 0
         self._since_shared = self.config.align_window
+        # "refine": the last refinement's offset from its alignment, and the decisions it has served
+        self._refined: tuple[torch.Tensor, int] | None = None
 
     @property
     def acting(self) -> tuple[str, np.ndarray | None]:
@@ -416,6 +423,7 @@ class IdeaAgent:
         self._observed.clear()
         self._plain_scores.clear()
         self._acting, self._since_decision = (IDENTITY, None), 0
+        self._refined = None
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
@@ -589,6 +597,8 @@ class IdeaAgent:
             candidates["align"] = torch.as_tensor(
                 alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
             )
+        if trace.restarted:
+            self._refined = None  # a refinement of the last environment's alignment
         if "refine" in cfg.candidates and cfg.adapt and "align" in candidates:
             refined = self._refine(candidates["align"], trace)
             if refined is not None:
@@ -603,7 +613,7 @@ class IdeaAgent:
             if bridge is not None and bridge.prompt is not None and np.abs(bridge.prompt).max() > 0:
                 # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
-        scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates)
+        scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
         choice = choose(scores, cfg.accept_margin, cfg.accept)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
@@ -612,18 +622,22 @@ class IdeaAgent:
             self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
 
     def _refine(self, aligned: torch.Tensor | None, trace: StepTrace) -> torch.Tensor | None:
-        """The alignment sharpened on the window's older steps (entropy + KL to the alignment's decisions),
-        or None where it does not beat the alignment's score on the newest decide_every steps, which it
-        never saw: a candidate fitted to the very score that judges it would always pass that judge."""
+        """The alignment sharpened on the window's older steps (entropy + KL to the alignment's decisions).
+        It is optimised at most every refine_every decisions; in between, the last refinement's offset
+        from its alignment is added to the new alignment. _scores keeps it only if it beats the alignment
+        on the newest decide_every steps, which no refinement has seen. It is fitted on the refine_fit steps
+        before those."""
         cfg = self.config
-        observed = list(self._observed)
-        if aligned is None or len(observed) <= cfg.decide_every or cfg.accept == "off":
+        if aligned is None or len(self._observed) <= cfg.decide_every or cfg.accept == "off":
             return None
-        fit, held = observed[: -cfg.decide_every], observed[-cfg.decide_every :]
+        if self._refined is not None and self._refined[1] < cfg.refine_every:
+            offset, age = self._refined
+            self._refined = (offset, age + 1)
+            return aligned + offset
         start = time.perf_counter()
         refined = optimise_window(
             self.policy,
-            fit,
+            list(self._observed)[: -cfg.decide_every][-cfg.refine_fit :],
             aligned,
             self.source,
             self.alpha.to(self.device),
@@ -634,15 +648,16 @@ class IdeaAgent:
             cfg.kl_weight,
             anchor=aligned,
         ).prompt
-        held_scores = score_candidates(self.policy, held, {"align": aligned, "refine": refined}, cfg.accept)
+        self._refined = (refined - aligned, 1)
         trace.optimisation_s += time.perf_counter() - start
         trace.optimised = True
-        trace.refine_held = (held_scores["align"], held_scores["refine"])
-        return refined if held_scores["refine"] < held_scores["align"] else None
+        return refined
 
-    def _scores(self, candidates: dict[str, torch.Tensor | None]) -> dict[str, float]:
+    def _scores(self, candidates: dict[str, torch.Tensor | None], trace: StepTrace) -> dict[str, float]:
         """Each candidate's score on the window: the identity's from the cached per-observation scores
-        (the missing ones in one batched forward), the others one batched forward each."""
+        (the missing ones in one batched forward), the others one batched forward each. A refinement
+        and the alignment are first scored on the newest decide_every steps, which the refinement never saw:
+        the one that loses there is dropped (the alignment, then, is not scored on the whole window)."""
         observed = list(self._observed)
         missing = [i for i, v in enumerate(self._plain_scores) if v is None]
         if missing:
@@ -652,6 +667,12 @@ class IdeaAgent:
                 self._plain_scores[i] = v
         plain = [v for v in self._plain_scores if v is not None]
         others = {k: v for k, v in candidates.items() if k != IDENTITY}
+        if "refine" in others:  # the refinement against the alignment on the steps it never saw; the loser goes
+            pair = {k: others[k] for k in ("align", "refine")}
+            held = score_candidates(self.policy, observed[-self.config.decide_every :], pair, self.config.accept)
+            trace.refine_held = (held["align"], held["refine"])
+            loser = "refine" if not held["refine"] < held["align"] else "align"
+            del others[loser], candidates[loser]
         return {IDENTITY: float(np.mean(plain)), **score_candidates(self.policy, observed, others, self.config.accept)}
 
     def _share(self, asset: torch.Tensor | None, target: np.ndarray, score: float, trace: StepTrace) -> None:

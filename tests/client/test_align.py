@@ -3,6 +3,8 @@ change detection from the statistics, and sharing what passed (docs/method.md)."
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -206,8 +208,8 @@ def test_the_nearest_shared_asset_is_a_candidate_acting_unmixed(setup):
 def test_a_refinement_is_scored_only_where_it_beats_the_alignment_on_steps_it_never_saw(setup):
     """The refine candidate: the alignment sharpened on the window's older steps. It is a candidate at a
     decision only if its mean entropy on the newest decide_every steps (held out from its optimisation)
-    is below the alignment's there; it acts only if it then passes the test; what it shares is the
-    refined map, not the alignment."""
+    is below the alignment's there, and then replaces the alignment; it acts only if it passes the
+    test; what it shares is the refined map, not the alignment."""
     from assetbridge.client.align import score_candidates
 
     _, policy, source = setup
@@ -229,6 +231,7 @@ def test_a_refinement_is_scored_only_where_it_beats_the_alignment_on_steps_it_ne
     for t, window in judged:
         align_held, refine_held = t.refine_held
         assert ("refine" in t.scores) == (refine_held < align_held)
+        assert ("align" in t.scores) != ("refine" in t.scores)  # the loser held out is not scored again
         # the held-out steps are the window's newest decide_every: the alignment's score there, again
         aligned_asset = torch.as_tensor(alignment_map(agent_moments(policy, window), agent.source_inputs, 1.0))
         held = window[-cfg.decide_every :]
@@ -240,6 +243,12 @@ def test_a_refinement_is_scored_only_where_it_beats_the_alignment_on_steps_it_ne
     assert any(passed) and not all(passed), passed  # both sides of the held-out check were taken
     shared = [t for t, _ in traces if t.submitted]
     assert shared and {t.chosen for t in shared} <= {"align", "refine"}
+    # refine_every: optimised at one decision in three; in between the last refinement's offset from its
+    # alignment is added to the new alignment (and still judged on the steps it has not seen)
+    sparse = IdeaAgent(policy, library(), source, replace(cfg, refine_every=3))
+    steps = [sparse.step(o).trace for o in observations]
+    judged_sparse = [t for t in steps if t.refine_held is not None]
+    assert [t.optimised for t in judged_sparse] == [i % 3 == 0 for i in range(len(judged_sparse))]
     with pytest.raises(ValueError, match="'align' too"):
         AgentConfig(candidates=("refine",))
     with pytest.raises(ValueError, match="refine_steps"):
