@@ -25,40 +25,35 @@ from assetbridge.digitnav.pools import worker_pool
 VARIANTS = ("source", "ours", "refine", "tent")
 
 
+def variants(default, steps: int, every: int, fit: int) -> tuple:
+    """The alignment default without the refinement (our default before 2026-12-24) and with it."""
+    before = replace(default, candidates=tuple(c for c in default.candidates if c != "refine"))
+    refined = replace(before, candidates=(*before.candidates, "refine"), refine_steps=steps, refine_every=every,
+                      refine_fit=fit)  # fmt: skip
+    return before, refined
+
+
 def walk(task) -> tuple[str, str, int, list[dict], float]:
     bench_name, variant, split, seed, level, steps, every, fit = task
     import torch
 
     torch.manual_seed(seed)
     start = time.perf_counter()
+    name = "ours" if variant == "refine" else variant
     if bench_name == "babyai":
         from assetbridge.babyai import bench
 
         config = replace(bench.BenchConfig.for_level(level), seed=seed)
-        name = "ours" if variant == "refine" else variant
-        agent_config = replace(
-            bench.ALIGNED,
-            candidates=(*bench.ALIGNED.candidates, "refine"),
-            refine_steps=steps,
-            refine_every=every,
-            refine_fit=fit,
-        )
-        agent = bench.make_agent(name, config, None, agent_config if variant == "refine" else None)
+        before, refined = variants(bench.ALIGNED, steps, every, fit)
+        agent = bench.make_agent(name, config, None, {"ours": before, "refine": refined}.get(variant))
         rows = bench._walk(agent, split, config)
     else:
         from assetbridge.digitnav import bench as dbench
         from assetbridge.digitnav import methods
 
         config = replace(dbench.BenchConfig(), seed=seed)
-        ours = replace(
-            methods.OURS,
-            candidates=(*methods.OURS.candidates, "refine"),
-            refine_steps=steps,
-            refine_every=every,
-            refine_fit=fit,
-        )
-        name = "ours" if variant == "refine" else variant
-        rows = dbench.run_method(name, split, config, ours if variant == "refine" else None)["rows"]
+        before, refined = variants(methods.OURS, steps, every, fit)
+        rows = dbench.run_method(name, split, config, {"ours": before, "refine": refined}.get(variant))["rows"]
     return variant, split, seed, rows, time.perf_counter() - start
 
 
@@ -101,8 +96,9 @@ def main(argv=None) -> int:
     lines = [
         f"# The refinement candidate against our default ({title})",
         "",
-        f"Command: `{command}` ({minutes:.1f} min). Paired episodes, 95% bootstrap over visits. `refine`: our "
-        f"default with the refinement candidate ({args.refine_steps} AdamW steps on {args.refine_fit} steps, "
+        f"Command: `{command}` ({minutes:.1f} min). Paired episodes, 95% bootstrap over visits. `ours`: the "
+        "alignment default without the refinement (our default before 2026-12-24); `refine`: with the "
+        f"refinement candidate ({args.refine_steps} AdamW steps on {args.refine_fit} steps, "
         f"optimised at most every {args.refine_every} decisions). `x frozen`: the agent's ms per step over the frozen policy's, pooled "
         "over the seeds and splits (two workers ran side by side: read it as a rough ratio).",
         "",

@@ -176,14 +176,19 @@ RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a dete
 # test"): half-way alignment of the input embeddings, bridges from the library, the window's mean entropy as
 # the test, decisions every 8 steps over 32, the window restarted on a jump of its moments. Chosen on
 # BabyAI-C's val domains (reports/babyai_align_probe.md); the source statistics need the input moments
-# (adapt.source_stats(..., window=32, inputs=True)).
+# (adapt.source_stats(..., window=32, inputs=True)). Since 2026-12-24 it also weighs a refinement of the
+# alignment (3 AdamW steps on 8 steps, optimised at most every 16 decisions), by a rule written before
+# DigitNav-C's val ran: reports/refine_probe-*.md, docs/method.md "A refinement the test can trust".
 UNSUPERVISED = AgentConfig(
-    candidates=("align", "bridge"),
+    candidates=("align", "bridge", "refine"),
     accept="entropy",
     align_shrink=0.5,
     decide_every=8,
     align_window=32,
     change=1.0,
+    refine_steps=3,
+    refine_every=16,
+    refine_fit=8,
 )
 
 
