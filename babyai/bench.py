@@ -423,10 +423,12 @@ def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = (
     return tasks
 
 
-def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int:
+def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun: tuple[str, ...] = ()) -> int:
     """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
     result cannot have changed: those that depend on no agent setting of ours (_agent_configs). A run then
-    resumes them and runs the rest; the report says how many it resumed. Returns that count."""
+    resumes them and runs the rest; the report says how many it resumed. rerun: methods run again all the
+    same (the frozen policy and ours, so that the cost ratio compares steps timed in one sitting). Returns
+    that count."""
     earlier, now = payload["config"], asdict(config)
     defaults = asdict(BenchConfig())
     # a setting the earlier run did not have yet must be at its default (what that run did implicitly)
@@ -439,9 +441,9 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path) -> int
     seeded = 0
     with cache.open("a") as f:
         for task in [*fit_tasks(config), *method_tasks(config, fits)]:
-            if _agent_configs(task):
-                continue
             fn, args = task
+            if _agent_configs(task) or (fn == "run_method" and args[0] in rerun):
+                continue
             probe = _call_identity(fn, args)
             if probe in rows:
                 f.write(json.dumps({"key": _key(task), "result": rows[probe]}) + "\n")
@@ -488,6 +490,13 @@ def main(argv: list[str] | None = None) -> int:
         help="an earlier run's JSON (e.g. the committed report's): its tasks that depend on none of our agent "
         "settings are resumed from it, the rest run",
     )
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        default=[],
+        metavar="METHOD",
+        help="with --resume-from: methods run again all the same (source ours: the cost ratio timed in one sitting)",
+    )
     args = parser.parse_args(argv)
     if args.render_only:
         name = report_name(args.level)
@@ -512,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume_from is not None:
         if cache is None:
             parser.error("--resume-from needs the cache (not with --quick or --no-cache)")
-        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache)
+        seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache, tuple(args.rerun))
         print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     start = time.perf_counter()
     tally: dict[str, int] = {}

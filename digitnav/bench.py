@@ -450,7 +450,9 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
     with cache.open("a") as f:
         for task in [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]:
             row = rows.get(_task_identity(task))
-            if recorded is not None and recorded.get(json.dumps(_task_identity(task))) != _configs_of(task):
+            if recorded is not None and not same_settings(
+                recorded.get(json.dumps(_task_identity(task))), _configs_of(task)
+            ):
                 continue  # an agent setting changed since: run it again
             if task[0] == "run_method" and task[1][0] in rerun:
                 continue
@@ -458,6 +460,20 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
                 f.write(json.dumps({"key": task_key(task, config), "result": row}) + "\n")
                 seeded += 1
     return seeded
+
+
+def same_settings(earlier: list[dict[str, Any]] | None, now: list[dict[str, Any]]) -> bool:
+    """Whether agent settings recorded by an earlier run are those of now: equal, where a setting the earlier
+    run did not have yet counts as its default (what that run did implicitly)."""
+    from assetbridge.client import AgentConfig
+
+    defaults = json.loads(json.dumps(asdict(AgentConfig())))
+    if earlier is None or len(earlier) != len(now):
+        return False
+    return all(
+        not set(old) - set(new) and all(old.get(k, defaults[k]) == v for k, v in new.items())
+        for old, new in zip(earlier, now, strict=True)
+    )
 
 
 def _configs_of(task: Task) -> list[dict[str, Any]]:

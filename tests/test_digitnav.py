@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -661,3 +662,20 @@ def test_resuming_from_an_earlier_run_takes_its_rows_and_runs_what_it_lacks(tmp_
     }
     with pytest.raises(ValueError, match="other settings"):
         seed_cache(replace(config, fit_epochs=3), payload, cache)
+
+
+def test_a_resumed_run_counts_a_setting_added_since_at_its_default_as_unchanged():
+    """--resume-from: settings an earlier run recorded match a config whose newer fields are at their
+    defaults (the earlier run did that implicitly); a changed or an unknown setting does not."""
+    from dataclasses import asdict
+
+    from assetbridge.client import AgentConfig
+    from assetbridge.digitnav.bench import same_settings
+
+    now = json.loads(json.dumps(asdict(AgentConfig(window=8))))
+    earlier = {k: v for k, v in now.items() if k != "refine_fit"}  # recorded before refine_fit existed
+    assert same_settings([earlier], [now])
+    assert not same_settings([earlier], [json.loads(json.dumps(asdict(AgentConfig(window=8, refine_fit=4))))])
+    assert not same_settings([{**earlier, "window": 1}], [now])
+    assert not same_settings([{**now, "retired": 1}], [now])  # a setting that no longer exists
+    assert not same_settings(None, [now]) and not same_settings([], [now])
