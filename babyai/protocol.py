@@ -54,5 +54,5 @@ METHODS = {
     "entropy-kl": "Our earlier default: token-map assets, windowed, gated, neutral start, entropy+KL",
     "align": "Alignment alone (closed form, half-way, no test)",
     "align+test": "Alignment + entropy test (no library)",
-    "ours": "Ours: alignment, its held-out refinement and bridges from its library, entropy test, shares what passed",
+    "ours": "Ours: alignment + bridges from its library, entropy test, shares what passed",
 }

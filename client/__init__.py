@@ -33,12 +33,32 @@ from .http import AssetBridgeClient, AsyncAssetBridgeClient
 from .library import AssetLibrary, CachedRemoteLibrary, LocalLibrary, RemoteLibrary
 
 if TYPE_CHECKING:
-    from .agent import UNSUPERVISED, Agent, AgentConfig, IdeaAgent, SourceAgent, StepResult, StepTrace, TentAgent
+    from .agent import (
+        UNSUPERVISED,
+        UNSUPERVISED_REFINED,
+        Agent,
+        AgentConfig,
+        IdeaAgent,
+        SourceAgent,
+        StepResult,
+        StepTrace,
+        TentAgent,
+    )
     from .policy import HookedPolicy, Policy, PolicyOutput
 
 _NEEDS_TORCH = {
     **dict.fromkeys(
-        ("Agent", "AgentConfig", "IdeaAgent", "SourceAgent", "StepResult", "StepTrace", "TentAgent", "UNSUPERVISED"),
+        (
+            "Agent",
+            "AgentConfig",
+            "IdeaAgent",
+            "SourceAgent",
+            "StepResult",
+            "StepTrace",
+            "TentAgent",
+            "UNSUPERVISED",
+            "UNSUPERVISED_REFINED",
+        ),
         "agent",
     ),
     **dict.fromkeys(("HookedPolicy", "Policy", "PolicyOutput"), "policy"),
@@ -55,6 +75,7 @@ def __getattr__(name: str) -> Any:
 __all__ = [
     "__version__",
     "UNSUPERVISED",
+    "UNSUPERVISED_REFINED",
     "APIError",
     "Agent",
     "AgentConfig",

@@ -43,7 +43,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -176,19 +176,20 @@ RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a dete
 # test"): half-way alignment of the input embeddings, bridges from the library, the window's mean entropy as
 # the test, decisions every 8 steps over 32, the window restarted on a jump of its moments. Chosen on
 # BabyAI-C's val domains (reports/babyai_align_probe.md); the source statistics need the input moments
-# (adapt.source_stats(..., window=32, inputs=True)). Since 2026-12-24 it also weighs a refinement of the
-# alignment (3 AdamW steps on 8 steps, optimised at most every 16 decisions), by a rule written before
-# DigitNav-C's val ran: reports/refine_probe-*.md, docs/method.md "A refinement the test can trust".
+# (adapt.source_stats(..., window=32, inputs=True)). The held-out refinement of the alignment (candidate
+# "refine") gained on val but is not in it: with it the default cost 3.1x a plain forward on DigitNav-C
+# against the 3x goal (docs/method.md, "A refinement the test can trust").
 UNSUPERVISED = AgentConfig(
-    candidates=("align", "bridge", "refine"),
+    candidates=("align", "bridge"),
     accept="entropy",
     align_shrink=0.5,
     decide_every=8,
     align_window=32,
     change=1.0,
-    refine_steps=3,
-    refine_every=16,
-    refine_fit=8,
+)
+# The default with the refinement, as measured (3 AdamW steps on 8 steps, optimised every 16 decisions at most).
+UNSUPERVISED_REFINED = replace(
+    UNSUPERVISED, candidates=("align", "bridge", "refine"), refine_steps=3, refine_every=16, refine_fit=8
 )
 
 

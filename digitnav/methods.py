@@ -110,7 +110,7 @@ METHODS: dict[str, Method] = {
         ),
         Method(
             "ours",
-            "Ours: alignment, its held-out refinement and bridges from its library, entropy test, shares what passed",
+            "Ours: alignment + bridges from its library, entropy test, shares what passed",
             OURS,
             asset="input_map",
         ),

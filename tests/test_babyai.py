@@ -157,7 +157,7 @@ def test_the_public_shift_api_accepts_a_user_callable_and_rejects_a_broken_one()
 
 def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
     """make_agent("ours", BenchConfig()) and run_domains with a shift of the user's own, as an independent check
-    would: the alignment (or its refinement) is a candidate at every decision and the test's verdict is what acts."""
+    would: the alignment is a candidate at every decision and the test's verdict is what acts."""
     from assetbridge.babyai.bench import BenchConfig, make_agent
 
     def dim(image, rng):  # a low-light camera: no family of ours
@@ -176,8 +176,7 @@ def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
     rows = run_domains(agent, {"dim": dim}, visits=1, episodes_per_visit=4)
     assert len(rows) == 4
     decided = [t for t in traces if t.scores]
-    # the alignment, or its refinement where that beat it on the steps it was not fitted on, at every decision
-    assert decided and all("identity" in t.scores and {"align", "refine"} & set(t.scores) for t in decided)
+    assert decided and all({"identity", "align"} <= set(t.scores) for t in decided)
     for t in decided:
         others = {k: v for k, v in t.scores.items() if k != "identity"}
         best = min(others, key=others.get)
