@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))  # the tests package: its live server helper
 
 from assetbridge.client import (  # noqa: E402
     UNSUPERVISED,
+    UNSUPERVISED_REFINED,
     AgentConfig,
     AssetBridgeClient,
     IdeaAgent,
@@ -70,6 +71,9 @@ def median_ms(agent, obs, warmup: int = 3, mean: bool = False) -> tuple[float, l
     return 1e3 * (statistics.fmean(times) if mean else statistics.median(times)), traces
 
 
+STEPS = 128
+
+
 def interleaved(agents: dict, obs, warmup: int = 3) -> dict:
     """Every agent steps through the same observations in turn, observation by observation, so a slow
     moment of a shared machine falls on every row alike: {label: (median or mean ms, traces)}."""
@@ -100,7 +104,8 @@ def seeded_library(spec: LibrarySpec, policy, source, obs) -> LocalLibrary:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=40, help="timed steps per row")
+    # 128: the aligned rows then hold a whole cycle of the refinement's schedule (16 decisions of 8 steps)
+    parser.add_argument("--steps", type=int, default=STEPS, help="timed steps per row")
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--device", default="cpu", help="where the policy runs: cpu (default), cuda, cuda:1, ...")
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"), help="the policy's")
@@ -140,6 +145,11 @@ def main() -> int:
         f"aligned step (client.UNSUPERVISED: a decision every {UNSUPERVISED.decide_every} steps; mean per step), "
         "local library"
     ] = (IdeaAgent(aligning, library, moments, UNSUPERVISED), True)
+    refined = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map"))
+    agents[
+        f"aligned step with the refinement (client.UNSUPERVISED_REFINED: {UNSUPERVISED_REFINED.refine_steps} AdamW "
+        f"steps at most every {UNSUPERVISED_REFINED.refine_every} decisions; mean per step), local library"
+    ] = (IdeaAgent(aligning, refined, moments, UNSUPERVISED_REFINED), True)
     rows = interleaved(agents, obs)
 
     if not args.no_server:
@@ -236,6 +246,7 @@ def render(rows: dict, args, where: str) -> str:
     command = "./dev bench agent_step" + ("" if on_cpu else f" --device {args.device}")
     command += "" if args.dtype == "float32" else f" --dtype {args.dtype}"
     command += " --no-server" if args.no_server else ""
+    command += "" if args.steps == STEPS else f" --steps {args.steps}"
     lines = [
         "## Agent step" + ("" if on_cpu else f" on {where.split(',')[0]}"),
         "",
