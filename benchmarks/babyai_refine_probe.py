@@ -73,6 +73,7 @@ def main(argv=None) -> int:
 
     name = args.level.lower() if args.bench == "babyai" else "digitnav"
     every = f"-s{args.refine_steps}e{args.refine_every}f{args.refine_fit}"
+    every += "" if all(s.startswith("val") for s in args.splits) else "-test"  # after the choice, beside val's
     args.out = args.out or Path(f"reports/refine_probe-{name}{every}.md")
     start = time.perf_counter()
     tasks = [
