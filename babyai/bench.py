@@ -46,7 +46,7 @@ from assetbridge.digitnav.harness import (
     shared_row,
 )
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
-from assetbridge.digitnav.pools import Task, TaskRunner
+from assetbridge.digitnav.pools import Task, TaskRunner, forget_cached
 from assetbridge.digitnav.stats import Row
 
 from .env import FIT_SEEDS, LEVEL
@@ -438,9 +438,11 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
         )
     rows = {row_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
+    tasks = [*fit_tasks(config), *method_tasks(config, fits)]
+    forget_cached(cache, {_key(t) for t in tasks if t[0] == "run_method" and t[1][0] in rerun})
     seeded = 0
     with cache.open("a") as f:
-        for task in [*fit_tasks(config), *method_tasks(config, fits)]:
+        for task in tasks:
             fn, args = task
             if _agent_configs(task) or (fn == "run_method" and args[0] in rerun):
                 continue

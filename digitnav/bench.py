@@ -53,7 +53,7 @@ from .methods import (
     method,
 )
 from .navigate import run_episode
-from .pools import Task, TaskRunner
+from .pools import Task, TaskRunner, forget_cached
 from .report import write_report
 from .stats import Row, best_gate, summarise_rows
 from .train import load_policy
@@ -446,9 +446,11 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
     rows = {row_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     recorded = payload.get("agent_configs")  # None: a run from before they were recorded, taken as it is
+    tasks = [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]
+    forget_cached(cache, {task_key(t, config) for t in tasks if t[0] == "run_method" and t[1][0] in rerun})
     seeded = 0
     with cache.open("a") as f:
-        for task in [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]:
+        for task in tasks:
             row = rows.get(_task_identity(task))
             if recorded is not None and not same_settings(
                 recorded.get(json.dumps(_task_identity(task))), _configs_of(task)

@@ -42,6 +42,17 @@ def _keyed(call: Callable[[Task], Row], task: Task) -> tuple[Task, Row]:
     return task, call(task)
 
 
+def forget_cached(cache: Path, keys: set[str]) -> int:
+    """Drop the results of the given task keys from a TaskRunner cache (a --rerun must run them even where
+    an earlier invocation of the same settings left them there); returns how many lines went."""
+    if not cache.exists() or not keys:
+        return 0
+    lines = cache.read_text().splitlines()
+    kept = [line for line in lines if json.loads(line).get("key") not in keys]
+    cache.write_text("".join(line + "\n" for line in kept))
+    return len(lines) - len(kept)
+
+
 class TaskRunner:
     """A benchmark's tasks, run in a pool of spawned workers (in this process for one worker or one
     task), each result kept in a JSONL cache as it finishes, so an interrupted run resumes from

@@ -380,5 +380,9 @@ def test_resuming_from_an_earlier_run_takes_only_what_our_settings_cannot_change
     assert tasks["run_method:source"] in keys and tasks["run_method:tent"] in keys
     assert tasks["run_method:ours"] not in keys and tasks["run_fleet:test"] not in keys
     assert tasks["run_unsupervised_library:test"] not in keys
+    # --rerun: the frozen policy's rows run again, even where the cache already holds them
+    assert seed_cache(config, {"config": asdict(config), "results": rows}, cache, rerun=("source",)) == len(fits) + 2
+    keys = [json.loads(line)["key"] for line in cache.read_text().splitlines()]
+    assert tasks["run_method:source"] not in keys and tasks["run_method:tent"] in keys
     with pytest.raises(ValueError, match="other settings"):
         seed_cache(replace(config, visits=3), {"config": asdict(config), "results": rows}, cache)

@@ -660,6 +660,14 @@ def test_resuming_from_an_earlier_run_takes_its_rows_and_runs_what_it_lacks(tmp_
     assert by_name[("run_method", "source", "val_seen")] not in {
         json.loads(line)["key"] for line in again.read_text().splitlines()
     }
+    # even where the cache already holds them (an earlier invocation of the same settings): run again
+    assert by_name[("run_method", "source", "val_seen")] in {
+        json.loads(line)["key"] for line in cache.read_text().splitlines()
+    }
+    assert seed_cache(config, payload, cache, rerun=("source",)) == len(fits) + len(main) - 2 + 1
+    assert by_name[("run_method", "source", "val_seen")] not in {
+        json.loads(line)["key"] for line in cache.read_text().splitlines()
+    }
     with pytest.raises(ValueError, match="other settings"):
         seed_cache(replace(config, fit_epochs=3), payload, cache)
 
