@@ -140,12 +140,13 @@ def main() -> int:
     aligning.model.to(device=device, dtype=dtype)
     trajectories = [[observe(e, n, t) for t, n in enumerate(e.path)] for e in training_episodes(pools, 128, 99)]
     moments = source_stats(aligning, trajectories, window=UNSUPERVISED.align_window, inputs=True)
-    library = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map"))
+    input_maps = LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map")
+    library = LocalLibrary(input_maps)
     agents[
         f"aligned step (client.UNSUPERVISED: a decision every {UNSUPERVISED.decide_every} steps; mean per step), "
         "local library"
     ] = (IdeaAgent(aligning, library, moments, UNSUPERVISED), True)
-    refined = LocalLibrary(LibrarySpec(dim=64, prompt_len=4, k_max=32, feature_space="digitnav@shipped/input-map"))
+    refined = LocalLibrary(input_maps)
     agents[
         f"aligned step with the refinement (client.UNSUPERVISED_REFINED: {UNSUPERVISED_REFINED.refine_steps} AdamW "
         f"steps at most every {UNSUPERVISED_REFINED.refine_every} decisions; mean per step), local library"

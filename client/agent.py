@@ -597,14 +597,13 @@ class IdeaAgent:
                 self._observed.popleft()
                 self._plain_scores.popleft()
             trace.restarted = True
+            self._refined = None  # a refinement of the last environment's alignment
         target = self._moments.stats()
         candidates: dict[str, torch.Tensor | None] = {IDENTITY: None}
         if "align" in cfg.candidates and target is not None:
             candidates["align"] = torch.as_tensor(
                 alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
             )
-        if trace.restarted:
-            self._refined = None  # a refinement of the last environment's alignment
         if "refine" in cfg.candidates and cfg.adapt and "align" in candidates:
             refined = self._refine(candidates["align"], trace)
             if refined is not None:

@@ -122,6 +122,11 @@ def step_scores(logits: Sequence[torch.Tensor], test: AcceptTest = "entropy") ->
     return values
 
 
+def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
+    values = step_scores(logits, test)
+    return float(np.mean(values)) if values else float("nan")
+
+
 def score_candidates(
     policy: Policy,
     observations: Sequence[Any],
@@ -130,20 +135,9 @@ def score_candidates(
 ) -> dict[str, float]:
     """Each candidate asset's score on the observations (lower is better; None is the identity),
     one batched forward each where the policy can."""
-    per_step = candidate_step_scores(policy, observations, candidates, test)
-    return {name: float(np.mean(values)) if values else float("nan") for name, values in per_step.items()}
-
-
-def candidate_step_scores(
-    policy: Policy,
-    observations: Sequence[Any],
-    candidates: Mapping[str, torch.Tensor | None],
-    test: AcceptTest = "entropy",
-) -> dict[str, list[float]]:
-    """score_candidates per observation: each candidate's step_scores, one batched forward each."""
     with torch.no_grad():
         return {
-            name: step_scores(batch_logits(policy, observations, asset), "entropy" if test == "off" else test)
+            name: _score(batch_logits(policy, observations, asset), "entropy" if test == "off" else test)
             for name, asset in candidates.items()
         }
 

@@ -42,15 +42,12 @@ def _keyed(call: Callable[[Task], Row], task: Task) -> tuple[Task, Row]:
     return task, call(task)
 
 
-def forget_cached(cache: Path, keys: set[str]) -> int:
+def forget_cached(cache: Path, keys: set[str]) -> None:
     """Drop the results of the given task keys from a TaskRunner cache (a --rerun must run them even where
-    an earlier invocation of the same settings left them there); returns how many lines went."""
-    if not cache.exists() or not keys:
-        return 0
-    lines = cache.read_text().splitlines()
-    kept = [line for line in lines if json.loads(line).get("key") not in keys]
-    cache.write_text("".join(line + "\n" for line in kept))
-    return len(lines) - len(kept)
+    an earlier invocation of the same settings left them there)."""
+    if cache.exists() and keys:
+        kept = [line for line in cache.read_text().splitlines() if json.loads(line).get("key") not in keys]
+        cache.write_text("".join(line + "\n" for line in kept))
 
 
 class TaskRunner:
