@@ -27,10 +27,12 @@ VISITS, EPISODES = 2, 10
 
 
 def variants() -> dict[str, Any]:
-    from assetbridge.client import AgentConfig
+    from assetbridge.client import UNSUPERVISED, AgentConfig
 
     base = AgentConfig(candidates=("align",), share=False)
     return {
+        # our default with the paired test (AgentConfig.accept_z): a gain must stand out of the window's noise
+        **{f"ours-z{z:g}": replace(UNSUPERVISED, accept_z=z) for z in (1.0, 2.0)},
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),
         "align+entropy": base,

@@ -72,7 +72,9 @@ from .align import (
     AcceptTest,
     Moments,
     alignment_map,
+    candidate_step_scores,
     choose,
+    paired_upper,
     score_candidates,
     step_scores,
 )
@@ -119,6 +121,9 @@ class AgentConfig:
     candidates: tuple[str, ...] = ()
     accept: AcceptTest = "entropy"  # entropy | confidence | off (act with the first candidate, untested)
     accept_margin: float = 0.0  # a candidate must score below (1 - margin) x the identity's
+    # z > 0: and its mean per-step gain over the identity, on the same steps, must stay below zero at
+    # mean + z x its standard error (align.paired_upper): a gain the window's noise could make is not taken
+    accept_z: float = 0.0
     decide_every: int = 8  # steps between decisions
     align_window: int = 32  # steps whose input rows make the moments and whose observations the test scores
     # "window": the moments are the last align_window steps'; "running": every step's since the last restart
@@ -153,6 +158,8 @@ class AgentConfig:
             raise ValueError(f"accept must be one of {ACCEPT_TESTS}, got {self.accept!r}")
         if not 0.0 <= self.accept_margin < 1.0:
             raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
+        if not (np.isfinite(self.accept_z) and self.accept_z >= 0.0):
+            raise ValueError(f"accept_z must be a finite number >= 0, got {self.accept_z}")
         if self.decide_every < 1 or self.align_window < self.decide_every:
             raise ValueError(f"need 1 <= decide_every <= align_window, got {self.decide_every} and {self.align_window}")
         if self.align_moments not in ("window", "running"):
@@ -211,6 +218,8 @@ class StepTrace:
     chosen: str | None = None  # alignment mode: the candidate acted with (identity, align, bridge, ...)
     scores: dict[str, float] = field(default_factory=dict)  # alignment mode, decision steps: each candidate's
     bar: float | None = None  # the score a candidate had to beat at this decision
+    # AgentConfig.accept_z > 0: each candidate's paired upper bound on its gain over the identity (< 0 passes)
+    upper: dict[str, float] = field(default_factory=dict)
     restarted: bool = False  # the window was restarted at this step (a change of environment)
     # alignment mode with 'refine': the alignment's and the refinement's scores on the held-out steps
     refine_held: tuple[float, float] | None = None
@@ -619,7 +628,7 @@ class IdeaAgent:
                 # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
         scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
-        choice = choose(scores, cfg.accept_margin, cfg.accept)
+        choice = choose(scores, cfg.accept_margin, cfg.accept, trace.upper if cfg.accept_z > 0 else None)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
         own = choice.chosen in ("align", "refine")
@@ -670,7 +679,7 @@ class IdeaAgent:
                 fresh = step_scores(batch_logits(self.policy, [observed[i] for i in missing], None), self.config.accept)
             for i, v in zip(missing, fresh, strict=True):
                 self._plain_scores[i] = v
-        plain = [v for v in self._plain_scores if v is not None]
+        plain = np.array([v for v in self._plain_scores if v is not None], np.float64)
         others = {k: v for k, v in candidates.items() if k != IDENTITY}
         if "refine" in others:  # the refinement against the alignment on the steps it never saw; the loser goes
             pair = {k: others[k] for k in ("align", "refine")}
@@ -678,7 +687,10 @@ class IdeaAgent:
             trace.refine_held = (held["align"], held["refine"])
             loser = "refine" if not held["refine"] < held["align"] else "align"
             del others[loser], candidates[loser]
-        return {IDENTITY: float(np.mean(plain)), **score_candidates(self.policy, observed, others, self.config.accept)}
+        per_step = candidate_step_scores(self.policy, observed, others, self.config.accept)
+        if self.config.accept_z > 0:  # paired with the identity's scores of the same observations
+            trace.upper = {k: paired_upper(v - plain, self.config.accept_z) for k, v in per_step.items()}
+        return {IDENTITY: float(np.mean(plain)), **{k: float(np.mean(v)) for k, v in per_step.items()}}
 
     def _share(self, asset: torch.Tensor | None, target: np.ndarray, score: float, trace: StepTrace) -> None:
         assert asset is not None

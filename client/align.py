@@ -5,6 +5,7 @@ docs/method.md, "Alignment and the acceptance test". The pieces, one function ea
 Moments            running per-channel moments of a window of steps' input rows, by step
 alignment_map      the input_map asset [a, b, 0, 0] that gives a window the source's first two moments
 score_candidates   each candidate's label-free score on a window of observations, one batched forward each
+paired_upper       an upper bound on a candidate's mean per-step gain over the identity (its noise in the window)
 choose             the candidate to act with: the best only if it beats the identity by a margin
 
 An agent never knows when its environment changes; `Moments.changed` tells it from the
@@ -122,9 +123,20 @@ def step_scores(logits: Sequence[torch.Tensor], test: AcceptTest = "entropy") ->
     return values
 
 
-def _score(logits: Sequence[torch.Tensor], test: AcceptTest) -> float:
-    values = step_scores(logits, test)
-    return float(np.mean(values)) if values else float("nan")
+def candidate_step_scores(
+    policy: Policy,
+    observations: Sequence[Any],
+    candidates: Mapping[str, torch.Tensor | None],
+    test: AcceptTest = "entropy",
+) -> dict[str, np.ndarray]:
+    """Each candidate asset's score on every one of the observations (lower is better; None is the
+    identity), one batched forward each where the policy can."""
+    test = "entropy" if test == "off" else test
+    with torch.no_grad():
+        return {
+            name: np.asarray(step_scores(batch_logits(policy, observations, asset), test), np.float64)
+            for name, asset in candidates.items()
+        }
 
 
 def score_candidates(
@@ -133,13 +145,24 @@ def score_candidates(
     candidates: Mapping[str, torch.Tensor | None],
     test: AcceptTest = "entropy",
 ) -> dict[str, float]:
-    """Each candidate asset's score on the observations (lower is better; None is the identity),
-    one batched forward each where the policy can."""
-    with torch.no_grad():
-        return {
-            name: _score(batch_logits(policy, observations, asset), "entropy" if test == "off" else test)
-            for name, asset in candidates.items()
-        }
+    """Each candidate asset's score on the observations, the mean of candidate_step_scores."""
+    per_step = candidate_step_scores(policy, observations, candidates, test)
+    return {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_step.items()}
+
+
+def paired_upper(differences: np.ndarray, z: float) -> float:
+    """An upper confidence bound on the mean of per-step score differences (candidate minus identity):
+    mean + z x its standard error. With z = 0 the mean; with fewer than two finite steps and z > 0, +inf
+    (nothing to judge the spread by: the candidate cannot pass)."""
+    d = np.asarray(differences, np.float64)
+    d = d[np.isfinite(d)]
+    if not len(d):
+        return float("inf")
+    if z == 0:
+        return float(d.mean())
+    if len(d) < 2:
+        return float("inf")
+    return float(d.mean() + z * d.std(ddof=1) / np.sqrt(len(d)))
 
 
 @dataclass(frozen=True)
@@ -152,15 +175,23 @@ class Choice:
     bar: float
 
 
-def choose(scores: Mapping[str, float], margin: float, test: AcceptTest = "entropy") -> Choice:
-    """The lowest-scoring candidate if its score is below (1 - margin) times the identity's, else the
+def choose(
+    scores: Mapping[str, float],
+    margin: float,
+    test: AcceptTest = "entropy",
+    upper: Mapping[str, float] | None = None,
+) -> Choice:
+    """The lowest-scoring candidate if its score is below (1 - margin) times the identity's and, where
+    `upper` gives one, its paired upper bound against the identity (paired_upper) is below zero; else the
     identity. With test "off" the first candidate that is not the identity is chosen, untested."""
     if IDENTITY not in scores:
         raise ValueError("the scores must include the identity's")
     if test == "off":
         return Choice(next((k for k in scores if k != IDENTITY), IDENTITY), dict(scores), float("inf"))
-    others = {k: v for k, v in scores.items() if k != IDENTITY and np.isfinite(v)}
     bar = (1.0 - margin) * scores[IDENTITY]
+    others = {k: v for k, v in scores.items() if k != IDENTITY and np.isfinite(v)}
+    if upper is not None:  # a candidate whose gain the window cannot tell from its noise does not pass
+        others = {k: v for k, v in others.items() if k in upper and upper[k] < 0}
     if not others or not np.isfinite(bar):
         return Choice(IDENTITY, dict(scores), bar)
     best = min(others, key=lambda k: others[k])

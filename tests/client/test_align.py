@@ -11,7 +11,15 @@ import torch
 
 from assetbridge.client import AgentConfig, AssetBridgeClient, HookedPolicy, IdeaAgent, LocalLibrary, RemoteLibrary
 from assetbridge.client.adapt import source_stats
-from assetbridge.client.align import IDENTITY, Moments, alignment_map, choose, score_candidates
+from assetbridge.client.align import (
+    IDENTITY,
+    Moments,
+    alignment_map,
+    candidate_step_scores,
+    choose,
+    paired_upper,
+    score_candidates,
+)
 from assetbridge.core import LibrarySpec, stats_w2
 from assetbridge.schemas.library_file import LibraryFile
 from tests.support.fixtures import ADMIN_KEY
@@ -108,6 +116,57 @@ def test_the_test_picks_the_lowest_score_and_never_acts_on_one_that_failed():
     assert choose({IDENTITY: float("nan"), "align": float("nan")}, 0.0, "off").chosen == "align"
     with pytest.raises(ValueError, match="identity"):
         choose({"align": 0.1}, 0.0)
+
+
+def test_the_paired_test_takes_a_gain_only_where_it_stands_out_of_the_windows_noise():
+    steady = np.full(16, -0.05) + np.linspace(-1e-3, 1e-3, 16)  # a small gain on every step
+    noisy = np.tile([-0.9, 0.8], 8)  # a larger mean gain, made by a few steps that move a lot
+    assert paired_upper(steady, 2.0) < 0 < paired_upper(noisy, 2.0)
+    assert paired_upper(noisy, 0.0) == pytest.approx(noisy.mean())
+    se = noisy.std(ddof=1) / np.sqrt(16)
+    assert paired_upper(noisy, 1.5) == pytest.approx(noisy.mean() + 1.5 * se)
+    assert paired_upper(np.array([-1.0]), 1.0) == np.inf and paired_upper(np.array([np.nan]), 0.0) == np.inf
+    assert paired_upper(np.array([-1.0, np.nan, -3.0]), 1.0) == pytest.approx(-2.0 + np.sqrt(2) / np.sqrt(2))
+    scores = {IDENTITY: 0.5, "align": 0.3, "bridge": 0.4}
+    # the lower mean fails its bound: the other candidate, which passes, acts; none passing: the identity
+    assert choose(scores, 0.0, upper={"align": 0.01, "bridge": -0.02}).chosen == "bridge"
+    assert choose(scores, 0.0, upper={"align": 0.01, "bridge": 0.0}).chosen == IDENTITY
+    assert choose(scores, 0.0, upper={"bridge": -0.1}).chosen == "bridge"  # no bound given: not passed
+    assert choose(scores, 0.0, upper={"align": -0.2, "bridge": -0.1}).chosen == "align"
+    with pytest.raises(ValueError, match="accept_z"):
+        AgentConfig(candidates=("align",), accept_z=-1.0)
+    with pytest.raises(ValueError, match="accept_z"):
+        AgentConfig(candidates=("align",), accept_z=float("nan"))
+
+
+def test_the_agents_paired_bounds_are_its_window_scores_against_the_identitys(setup):
+    """With accept_z the trace holds each candidate's bound, recomputed here from the window's per-step
+    scores; the agent acts only with a candidate whose bound is below zero, and a larger z passes less."""
+    _, policy, source = setup
+    observations = [shifted(s) for s in range(30)]
+    accepted = {}
+    for z in (0.5, 50.0):
+        agent = IdeaAgent(policy, library(), source, replace(ALIGN, accept_z=z))
+        decided = []
+        for o in observations:
+            window = [*list(agent._observed), o][-ALIGN.align_window :]
+            trace = agent.step(o).trace
+            if trace.scores:
+                decided.append((trace, window))
+        assert decided and all(set(t.upper) == set(t.scores) - {IDENTITY} for t, _ in decided)
+        checked = 0
+        for t, window in decided[:3]:
+            if "align" not in t.upper or t.restarted:
+                continue
+            checked += 1
+            asset = torch.as_tensor(alignment_map(agent_moments(policy, window), agent.source_inputs, 1.0))
+            per = candidate_step_scores(policy, window, {IDENTITY: None, "align": asset}, "entropy")
+            assert t.upper["align"] == pytest.approx(paired_upper(per["align"] - per[IDENTITY], z), rel=1e-6, abs=1e-9)
+        assert checked
+        for t, _ in decided:
+            assert t.chosen == IDENTITY or (t.upper[t.chosen] < 0 and t.scores[t.chosen] < t.bar)
+        accepted[z] = sum(t.chosen != IDENTITY for t, _ in decided)
+    assert accepted[0.5] > accepted[50.0]
 
 
 def test_an_input_map_acts_on_the_embed_output_and_the_inputs_come_back_unmapped(setup):
