@@ -128,6 +128,30 @@ def test_every_shift_changes_the_view_is_deterministic_and_leaves_the_grid_alone
     assert np.array_equal(env.unwrapped.grid.encode(), grid_before), "a shift acts on the view only"
 
 
+def test_the_shifts_in_no_family_keep_the_contract_at_every_severity_and_the_frozen_policy_picks_one():
+    """benchmarks/babyai_novel_shifts.py: each of its shifts returns the view's shape in uint8 at every
+    ladder level, is the same for the same seed and level, changes the view; the severity taken is the
+    level whose calibration SR is nearest 50%, the milder one on a tie."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "babyai_novel_shifts.py"
+    spec = importlib.util.spec_from_file_location("babyai_novel_shifts", path)
+    assert spec is not None and spec.loader is not None
+    novel = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(novel)
+
+    view = bot_demo("GoToLocal", 2).views[0]
+    assert not set(novel.SHIFTS) & set(FAMILIES) and set(novel.CHOOSE).isdisjoint(novel.HELD_OUT)
+    for name in novel.SHIFTS:
+        for level in novel.LEVELS:
+            out = checked(novel.shift("GoToLocal", 0, name, level), name)(view, np.random.default_rng(1))
+            again = novel.shift("GoToLocal", 0, name, level)(view, np.random.default_rng(1))
+            assert np.array_equal(out, again) and not np.array_equal(out, view), (name, level)
+    assert novel.pick({1: 95.0, 2: 60.0, 3: 40.0, 4: 0.0}) == 2  # 60 and 40 tie at 10 from 50: the milder
+    assert novel.pick({1: 100.0, 2: 100.0, 3: 90.0, 4: 95.0}) == 3
+
+
 def test_the_fixed_parts_of_a_domain_come_from_its_seed():
     view = bot_demo("GoToLocal", 2).views[0]
     rng = np.random.default_rng(0)
