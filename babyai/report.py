@@ -186,7 +186,35 @@ def _robustness_goals(level: str, path: Path) -> list[str]:
     return [
         f"- Robustness over every shift family at severities 2 and 4 ({len(rows)} domains, test seeds): pooled "
         f"{interval_text(pooled, True)} SR; domains made worse with an interval excluding zero: "
-        f"{', '.join(harmed) if harmed else 'none'} (goal: pooled at least +8 and none harmed): {verdict}."
+        f"{', '.join(harmed) if harmed else 'none'} (goal: pooled at least +8 and none harmed): {verdict}.",
+        *_novel_goal(path),
+    ]
+
+
+def _novel_goal(path: Path) -> list[str]:
+    """The line of the companion check on shifts in no family (benchmarks/babyai_novel_shifts.py), if run."""
+    import json
+
+    found = _companion(path, "babyai_novel_shifts")
+    if found is None or not (path.parent / found).with_suffix(".json").exists():
+        return []
+    rows = json.loads((path.parent / found).with_suffix(".json").read_text())["rows"]
+    if "ours" not in rows:
+        return []
+    ours, source = rows["ours"], rows["source"]
+    pooled = paired_difference(ours, source)
+    harmed = []
+    for shift in dict.fromkeys(r["domain"] for r in source):
+        d = paired_difference([r for r in ours if r["domain"] == shift], [r for r in source if r["domain"] == shift])
+        if d[0] < -3 and d[2] < 0:
+            harmed.append(f"{shift} {interval_text(d, True)}")
+    tent = f", Tent {interval_text(paired_difference(rows['tent'], source), True)}" if "tent" in rows else ""
+    return [
+        f"- Shifts in no family ({len({r['domain'] for r in source})} written through the public contract, each at "
+        f"the severity where the frozen policy falls nearest 50%; [{found}]({found})): pooled "
+        f"{interval_text(pooled, True)} SR{tent}; shifts made worse with an interval excluding zero: "
+        f"{', '.join(harmed) if harmed else 'none'} (the families' bar: pooled at least +8 and none harmed): "
+        f"{'met' if pooled[0] >= 8 and not harmed else '**NOT met**'}."
     ]
 
 

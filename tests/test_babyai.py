@@ -380,6 +380,28 @@ def test_a_quick_benchmark_run_writes_the_report(tmp_path):
     assert (tmp_path / "babyai-quick_sr_difference.png").stat().st_size > 1000
 
 
+def test_the_report_reads_the_check_on_shifts_in_no_family_and_names_a_shift_made_worse(tmp_path):
+    import json
+
+    from assetbridge.babyai.report import _novel_goal
+
+    def rows(successes: dict[str, list[int]]) -> list[dict]:
+        return [
+            {"visit": f"{shift}#{i // 5}", "episode": i % 5, "domain": shift, "success": bool(s)}
+            for shift, outcomes in successes.items()
+            for i, s in enumerate(outcomes)
+        ]
+
+    frozen = {"gamma": [0] * 20, "smudge": [1] * 20}
+    ours = {"gamma": [1] * 20, "smudge": [0] * 20}  # the smudge made worse on every episode
+    (tmp_path / "babyai_novel_shifts.md").write_text("# check\n")
+    payload = {"calibration": {}, "rows": {"source": rows(frozen), "ours": rows(ours)}}
+    (tmp_path / "babyai_novel_shifts.json").write_text(json.dumps(payload))
+    (line,) = _novel_goal(tmp_path / "babyai.md")
+    assert "2 written" in line and "pooled +0.0" in line and "smudge -100.0" in line and "NOT met" in line
+    assert _novel_goal(tmp_path / "babyai-gotoobjmazes4r2.md") == []  # that level's check was not run
+
+
 def test_resuming_from_an_earlier_run_takes_only_what_our_settings_cannot_change(tmp_path):
     """bench --resume-from: an earlier run's rows enter the cache only for tasks that depend on no agent
     setting of ours; a changed default (ours, the unsupervised library, the fleet) runs again."""
