@@ -131,6 +131,9 @@ class AgentConfig:
     align_moments: Literal["window", "running"] = "window"
     align_shrink: float = 1.0  # 1: the source's moments exactly; s: s of the way; 0: the identity
     change: float | None = None  # restart the window when W2(block, rest) > change * W2(rest, source)
+    # with change: also check for a change every this many steps between decisions (the block: these steps),
+    # and on one restart and decide at once; None: only at decisions (the block: decide_every steps)
+    change_every: int | None = None
     # "refine": the alignment sharpened by refine_steps AdamW steps of entropy + kl_weight x KL to the
     # alignment's own decisions, on the window but its newest decide_every steps; it is scored only if it
     # beats the alignment on those held-out steps (docs/method.md, "A refinement the test can trust")
@@ -168,6 +171,8 @@ class AgentConfig:
             raise ValueError(f"align_shrink must be in [0, 1], got {self.align_shrink}")
         if self.change is not None and not self.change > 0:
             raise ValueError(f"change must be > 0 or None, got {self.change}")
+        if self.change_every is not None and not 1 <= self.change_every <= self.decide_every:
+            raise ValueError(f"change_every must be None or in [1, decide_every], got {self.change_every}")
         if "refine" in self.candidates and "align" not in self.candidates:
             raise ValueError("candidate 'refine' starts from the alignment: candidates must hold 'align' too")
         if min(self.refine_steps, self.refine_every, self.refine_fit) < 1 or not self.refine_lr > 0:
@@ -410,6 +415,7 @@ class IdeaAgent:
         self._plain_scores: deque[float | None] = deque(maxlen=self.config.align_window)
         self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
         self._since_decision = 0
+        self._since_check = 0  # steps since the last check for a change (AgentConfig.change_every)
         self._since_shared = self.config.align_window
         # "refine": the last refinement's offset from its alignment, and the decisions it has served
         self._refined: tuple[torch.Tensor, int] | None = None
@@ -437,7 +443,7 @@ class IdeaAgent:
         self._moments.clear()
         self._observed.clear()
         self._plain_scores.clear()
-        self._acting, self._since_decision = (IDENTITY, None), 0
+        self._acting, self._since_decision, self._since_check = (IDENTITY, None), 0, 0
         self._refined = None
 
     def step(self, observation: Any) -> StepResult:
@@ -587,7 +593,14 @@ class IdeaAgent:
         self._plain_scores.append(step_scores([out.logits], self.config.accept)[0] if plain else None)
         self._since_decision += 1
         self._since_shared += 1
-        if trace.candidates >= 2 and self._since_decision >= self.config.decide_every:
+        cfg = self.config
+        decide = self._since_decision >= cfg.decide_every
+        if not decide and cfg.change is not None and cfg.change_every is not None:
+            self._since_check += 1
+            if self._since_check >= cfg.change_every:  # a change between decisions: restart and decide now
+                self._since_check = 0
+                decide = self._restart_on_change(cfg.change_every, trace)
+        if trace.candidates >= 2 and decide:
             self._decide(trace)
             if self._acting[0] != name:
                 with torch.no_grad():
@@ -599,14 +612,9 @@ class IdeaAgent:
     def _decide(self, trace: StepTrace) -> None:
         cfg = self.config
         assert self.source_inputs is not None  # alignment mode has them (checked when made)
-        self._since_decision = 0
-        if cfg.change is not None and self._moments.changed(cfg.decide_every, cfg.change, self.source_inputs):
-            self._moments.keep_last(cfg.decide_every)
-            while len(self._observed) > cfg.decide_every:
-                self._observed.popleft()
-                self._plain_scores.popleft()
-            trace.restarted = True
-            self._refined = None  # a refinement of the last environment's alignment
+        self._since_decision = self._since_check = 0
+        if not trace.restarted:
+            self._restart_on_change(cfg.decide_every, trace)
         target = self._moments.stats()
         candidates: dict[str, torch.Tensor | None] = {IDENTITY: None}
         if "align" in cfg.candidates and target is not None:
@@ -634,6 +642,21 @@ class IdeaAgent:
         own = choice.chosen in ("align", "refine")
         if own and cfg.share and self._since_shared >= cfg.align_window and target is not None:
             self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
+
+    def _restart_on_change(self, block: int, trace: StepTrace) -> bool:
+        """Restart the window from its newest `block` steps if they look like another environment than the
+        steps before them (AgentConfig.change); whether it restarted."""
+        cfg = self.config
+        assert self.source_inputs is not None  # alignment mode has them (checked when made)
+        if cfg.change is None or not self._moments.changed(block, cfg.change, self.source_inputs):
+            return False
+        self._moments.keep_last(block)
+        while len(self._observed) > block:
+            self._observed.popleft()
+            self._plain_scores.popleft()
+        trace.restarted = True
+        self._refined = None  # a refinement of the last environment's alignment
+        return True
 
     def _refine(self, aligned: torch.Tensor | None, trace: StepTrace) -> torch.Tensor | None:
         """The alignment sharpened on the window's older steps (entropy + KL to the alignment's decisions).

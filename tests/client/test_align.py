@@ -333,6 +333,28 @@ def test_a_change_of_environment_restarts_the_window(setup):
     assert any(t.restarted for t in second)
 
 
+def test_checking_for_a_change_between_decisions_restarts_and_decides_within_that_many_steps(setup):
+    """change_every: the agent looks for a change every change_every steps, not only at decisions (every
+    decide_every), and on one restarts the window from those steps and decides at once."""
+    _, policy, source = setup
+    cfg = AgentConfig(candidates=("align",), decide_every=6, align_window=12, change=0.5)
+    first = [shifted(s, shift=2.0, scale=1.0) for s in range(13)]  # the change after step 13: between decisions
+    second = [shifted(50 + s, shift=-2.0, scale=3.0) for s in range(6)]
+    late, early = IdeaAgent(policy, library(), source, cfg), IdeaAgent(policy, library(), source,
+                                                                       replace(cfg, change_every=2))  # fmt: skip
+    for agent in (late, early):
+        traces = [agent.step(o).trace for o in [*first, *second]]
+        assert not any(t.restarted for t in traces[: len(first)])
+        restart = next(i for i, t in enumerate(traces) if t.restarted) - len(first)
+        assert traces[restart + len(first)].scores  # a decision at the restart
+        if agent is late:
+            assert restart == 4  # at the next decision (step 18), five steps into the new environment
+        else:
+            assert restart <= 1 and len(agent._observed) <= 2 + 6  # within two steps; the window from the block
+    with pytest.raises(ValueError, match="change_every"):
+        AgentConfig(candidates=("align",), decide_every=4, change_every=5)
+
+
 def test_running_moments_hold_every_step_since_the_start_while_the_test_scores_the_window(setup):
     _, policy, source = setup
     stream = [shifted(s, shift=2.0, scale=1.0) for s in range(8)] + [shifted(50 + s, shift=-1.0) for s in range(6)]
