@@ -46,13 +46,21 @@ def parse_changes(items: list[str]) -> dict:
 
     from assetbridge.client import AgentConfig
 
-    kinds = {f.name: type(f.default) for f in fields(AgentConfig)}
-    out = {}
+    kinds = {f.name: f.type for f in fields(AgentConfig)}  # annotations as text (from __future__ import annotations)
+    out: dict = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in kinds:
             raise SystemExit(f"--change: need FIELD=VALUE with an AgentConfig field, got {item!r}")
-        out[key] = kinds[key](value) if kinds[key] in (int, float, str) else value
+        kind = str(kinds[key])
+        if value == "None" and "None" in kind:
+            out[key] = None
+        elif kind.startswith("int"):
+            out[key] = int(value)
+        elif kind.startswith("float"):
+            out[key] = float(value)
+        else:
+            out[key] = value
     return out
 
 
