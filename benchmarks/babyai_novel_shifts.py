@@ -189,6 +189,9 @@ def pick(srs: dict[int, float]) -> int:
     return min(LEVELS, key=lambda k: (abs(srs[k] - 50.0), k))
 
 
+PLAIN = ("source", "tent", "align", "align+test")  # make_agent's own methods: align+test is ours without a library
+
+
 def variants() -> dict[str, Any]:
     """Named changes of our default (AgentConfig fields) a run may put beside it."""
     return {"ours": None, **{f"ours-z{z:g}": {"accept_z": z} for z in (1.0, 2.0)}}
@@ -203,10 +206,8 @@ def walk(task: tuple[str, str, int, dict[str, Any] | None]) -> tuple[str, list[d
     torch.set_num_threads(1)
     name, level, seed, changes, visits, severities = task
     config = bench.BenchConfig.for_level(level)
-    if name == "source":
-        agent: Any = bench.make_agent("source", config)
-    elif name == "tent":
-        agent = bench.make_agent("tent", config)
+    if name in PLAIN:
+        agent: Any = bench.make_agent(name, config)
     else:
         agent_config = None if changes is None else replace(bench.ALIGNED, **changes)
         agent = bench.make_agent("ours", config, agent_config=agent_config)
@@ -285,21 +286,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--visits", type=int, default=VISITS, help="visits of each shift")
-    parser.add_argument("--methods", nargs="*", default=["ours", "tent"], help="of: tent, ours, ours-z1, ours-z2")
+    parser.add_argument(
+        "--methods", nargs="*", default=["ours", "tent"], help="of: tent, align, align+test, ours, ours-z1, ours-z2"
+    )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     given = sys.argv[1:] if argv is None else argv
     known = variants()
     for m in args.methods:
-        if m != "tent" and m not in known:
-            parser.error(f"--methods: unknown {m!r}; known: tent, {', '.join(known)}")
+        if m not in PLAIN and m not in known:
+            parser.error(f"--methods: unknown {m!r}; known: {', '.join([*PLAIN[1:], *known])}")
     start = time.perf_counter()
     with worker_pool(args.workers) as pool:
         calibration = dict(pool.imap_unordered(calibrate, [(args.level, name, args.seed) for name in SHIFTS]))
         severities = {name: pick(calibration[name]) for name in SHIFTS}
         print("severities:", severities, flush=True)
         tasks = [
-            (m, args.level, args.seed, None if m in ("source", "tent") else known[m], args.visits, severities)
+            (m, args.level, args.seed, None if m in PLAIN else known[m], args.visits, severities)
             for m in dict.fromkeys(["source", *args.methods])
         ]
         rows = dict(pool.imap_unordered(walk, tasks))
