@@ -55,6 +55,10 @@ def parse_changes(items: list[str]) -> dict:
         kind = str(kinds[key])
         if value == "None" and "None" in kind:
             out[key] = None
+        elif kind == "bool":
+            if value not in ("True", "False"):
+                raise SystemExit(f"--change: {key} takes True or False, got {value!r}")
+            out[key] = value == "True"
         elif kind.startswith("int"):
             out[key] = int(value)
         elif kind.startswith("float"):

@@ -70,6 +70,7 @@ from .align import (
     ACCEPT_TESTS,
     IDENTITY,
     AcceptTest,
+    Choice,
     Moments,
     alignment_map,
     candidate_step_scores,
@@ -124,6 +125,9 @@ class AgentConfig:
     # z > 0: and its mean per-step gain over the identity, on the same steps, must stay below zero at
     # mean + z x its standard error (align.paired_upper): a gain the window's noise could make is not taken
     accept_z: float = 0.0
+    # True: a library candidate (bridge, nearest) acts only where no candidate of the agent's own (align,
+    # refine) passes the test; False: the lowest score of all that pass
+    prefer_own: bool = False
     decide_every: int = 8  # steps between decisions
     align_window: int = 32  # steps whose input rows make the moments and whose observations the test scores
     # "window": the moments are the last align_window steps'; "running": every step's since the last restart
@@ -636,7 +640,13 @@ class IdeaAgent:
                 # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
         scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
-        choice = choose(scores, cfg.accept_margin, cfg.accept, trace.upper if cfg.accept_z > 0 else None)
+        upper = trace.upper if cfg.accept_z > 0 else None
+        choice = choose(scores, cfg.accept_margin, cfg.accept, upper)
+        if cfg.prefer_own and choice.chosen in LIBRARY_CANDIDATES:
+            own = choose({k: v for k, v in scores.items() if k not in LIBRARY_CANDIDATES}, cfg.accept_margin,
+                         cfg.accept, upper)  # fmt: skip
+            if own.chosen != IDENTITY:  # the agent's own candidate passed too: it acts
+                choice = Choice(own.chosen, choice.scores, choice.bar)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
         own = choice.chosen in ("align", "refine")

@@ -233,6 +233,33 @@ def test_a_bridge_from_shared_alignments_is_a_candidate_for_a_fresh_agent(setup)
     assert any(t.chosen == "bridge" for t in traces)
 
 
+def test_preferring_its_own_alignment_lets_the_library_act_only_where_that_failed_the_test(setup):
+    """prefer_own: where the alignment passes the test it acts, even if a bridge scored lower; a bridge acts
+    only where the alignment did not pass. Without it the lowest score of all that passed acts."""
+    _, policy, source = setup
+    lib = library()
+    builder = IdeaAgent(policy, lib, source, replace(ALIGN, align_shrink=0.5))  # half-way maps in the library
+    for s in range(30):
+        builder.step(shifted(s, shift=1.0 + 0.05 * s))
+    assert lib.library.size >= 2
+    cfg = replace(ALIGN, candidates=("align", "bridge"), share=False)
+    observations = [shifted(200 + s, shift=1.2) for s in range(30)]
+    overruled = 0
+    for prefer in (False, True):
+        agent = IdeaAgent(policy, lib, source, replace(cfg, prefer_own=prefer))
+        decided = [t for t in (agent.step(o).trace for o in observations) if t.scores]
+        for t in decided:
+            passed = {k for k in ("align", "bridge") if k in t.scores and t.scores[k] < t.bar}
+            if prefer and "align" in passed:
+                assert t.chosen == "align"
+            elif prefer:
+                assert t.chosen == ("bridge" if passed else IDENTITY)
+            else:
+                assert t.chosen == (min(passed, key=lambda k: t.scores[k]) if passed else IDENTITY)
+                overruled += t.chosen == "bridge" and "align" in passed
+    assert overruled  # somewhere the bridge scored lower than a passing alignment: prefer_own took the alignment
+
+
 def test_the_nearest_shared_asset_is_a_candidate_acting_unmixed(setup):
     _, policy, source = setup
     lib = library()
