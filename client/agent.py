@@ -643,10 +643,10 @@ class IdeaAgent:
         upper = trace.upper if cfg.accept_z > 0 else None
         choice = choose(scores, cfg.accept_margin, cfg.accept, upper)
         if cfg.prefer_own and choice.chosen in LIBRARY_CANDIDATES:
-            own = choose({k: v for k, v in scores.items() if k not in LIBRARY_CANDIDATES}, cfg.accept_margin,
-                         cfg.accept, upper)  # fmt: skip
-            if own.chosen != IDENTITY:  # the agent's own candidate passed too: it acts
-                choice = Choice(own.chosen, choice.scores, choice.bar)
+            mine = choose({k: v for k, v in scores.items() if k not in LIBRARY_CANDIDATES}, cfg.accept_margin,
+                          cfg.accept, upper)  # fmt: skip
+            if mine.chosen != IDENTITY:  # the agent's own candidate passed too: it acts
+                choice = Choice(mine.chosen, choice.scores, choice.bar)
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
         own = choice.chosen in ("align", "refine")
