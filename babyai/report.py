@@ -167,6 +167,14 @@ def _episodes(domain: str, success: list[bool]) -> list[Row]:
     return [{"visit": f"{domain}/{i}", "episode": 0, "success": s} for i, s in enumerate(success)]
 
 
+HARM = -3.0  # a domain is made worse when its paired SR difference is below this and its interval below zero
+
+
+def made_worse(difference: Sequence[float]) -> bool:
+    """Whether a paired difference (mean, low, high, ...) says the domain was made worse: the robustness bar."""
+    return difference[0] < HARM and difference[2] < 0
+
+
 def _robustness_goals(level: str, path: Path) -> list[str]:
     rows = robustness_rows(level, path)
     if not rows:
@@ -180,7 +188,7 @@ def _robustness_goals(level: str, path: Path) -> list[str]:
             _episodes(r["domain"], r["methods"]["ours"]["success"]),
             _episodes(r["domain"], r["methods"]["source"]["success"]),
         )
-        if d[0] < -3 and d[2] < 0:
+        if made_worse(d):
             harmed.append(f"{r['domain']} {interval_text(d, True)}")
     verdict = "met" if pooled[0] >= 8 and not harmed else "**NOT met**"
     return [
@@ -206,7 +214,7 @@ def _novel_goal(path: Path) -> list[str]:
     harmed = []
     for shift in dict.fromkeys(r["domain"] for r in source):
         d = paired_difference([r for r in ours if r["domain"] == shift], [r for r in source if r["domain"] == shift])
-        if d[0] < -3 and d[2] < 0:
+        if made_worse(d):
             harmed.append(f"{shift} {interval_text(d, True)}")
     tent = f", Tent {interval_text(paired_difference(rows['tent'], source), True)}" if "tent" in rows else ""
     return [

@@ -224,6 +224,7 @@ def render(
     argv: list[str],
     calibration: dict[str, dict[int, float]],
 ) -> str:
+    from assetbridge.babyai.report import made_worse
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     names = [n for n in rows if n != "source"]
@@ -271,10 +272,7 @@ def render(
         lines.append(f"| {name} | {half} | {chosen} ({ladder}) | {sr('source', {name}):.1f} | {cells({name})} |")
     for label, group in (("choose", CHOOSE), ("held out", HELD_OUT), ("all", SHIFTS)):
         lines.append(f"| **pooled** | {label} | | {sr('source', group):.1f} | {cells(group)} |")
-    harmed = {
-        n: [s for s in SHIFTS if (d := paired_difference(of(n, {s}), of("source", {s})))[0] < -3 and d[2] < 0]
-        for n in names
-    }
+    harmed = {n: [s for s in SHIFTS if made_worse(paired_difference(of(n, {s}), of("source", {s})))] for n in names}
     lines += ["", "Shifts made worse (a paired difference below -3 with its interval below zero):"]
     lines += [f"- {n}: {', '.join(h) if h else 'none'}" for n, h in harmed.items()]
     return "\n".join(lines) + "\n"

@@ -70,7 +70,6 @@ from .align import (
     ACCEPT_TESTS,
     IDENTITY,
     AcceptTest,
-    Choice,
     Moments,
     alignment_map,
     candidate_step_scores,
@@ -88,6 +87,7 @@ Weighting = Literal["fisher", "decay", "uniform"]
 
 CANDIDATES = ("align", "bridge", "nearest", "refine")  # alignment mode's candidates besides the identity
 LIBRARY_CANDIDATES = ("bridge", "nearest")  # those the library gives
+OWN_CANDIDATES = ("align", "refine")  # those the agent makes itself (and shares when they act)
 
 
 @dataclass
@@ -641,16 +641,15 @@ class IdeaAgent:
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
         scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
         upper = trace.upper if cfg.accept_z > 0 else None
-        choice = choose(scores, cfg.accept_margin, cfg.accept, upper)
-        if cfg.prefer_own and choice.chosen in LIBRARY_CANDIDATES:
-            mine = choose({k: v for k, v in scores.items() if k not in LIBRARY_CANDIDATES}, cfg.accept_margin,
-                          cfg.accept, upper)  # fmt: skip
-            if mine.chosen != IDENTITY:  # the agent's own candidate passed too: it acts
-                choice = Choice(mine.chosen, choice.scores, choice.bar)
+        choice = choose(scores, cfg.accept_margin, cfg.accept, upper, OWN_CANDIDATES if cfg.prefer_own else ())
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = choice.scores, choice.bar
-        own = choice.chosen in ("align", "refine")
-        if own and cfg.share and self._since_shared >= cfg.align_window and target is not None:
+        if (
+            choice.chosen in OWN_CANDIDATES
+            and cfg.share
+            and self._since_shared >= cfg.align_window
+            and target is not None
+        ):
             self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
 
     def _restart_on_change(self, block: int, trace: StepTrace) -> bool:

@@ -15,7 +15,7 @@ statistics themselves (the newest block of steps against the rest of the window)
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -180,10 +180,12 @@ def choose(
     margin: float,
     test: AcceptTest = "entropy",
     upper: Mapping[str, float] | None = None,
+    preferred: Collection[str] = (),
 ) -> Choice:
     """The lowest-scoring candidate if its score is below (1 - margin) times the identity's and, where
     `upper` gives one, its paired upper bound against the identity (paired_upper) is below zero; else the
-    identity. With test "off" the first candidate that is not the identity is chosen, untested."""
+    identity. Where one of `preferred` passes, the lowest of those passing acts, whatever the others
+    scored. With test "off" the first candidate that is not the identity is chosen, untested."""
     if IDENTITY not in scores:
         raise ValueError("the scores must include the identity's")
     if test == "off":
@@ -192,7 +194,8 @@ def choose(
     others = {k: v for k, v in scores.items() if k != IDENTITY and np.isfinite(v)}
     if upper is not None:  # a candidate whose gain the window cannot tell from its noise does not pass
         others = {k: v for k, v in others.items() if k in upper and upper[k] < 0}
-    if not others or not np.isfinite(bar):
+    passed = {k: v for k, v in others.items() if v < bar} if np.isfinite(bar) else {}
+    if not passed:
         return Choice(IDENTITY, dict(scores), bar)
-    best = min(others, key=lambda k: others[k])
-    return Choice(best if others[best] < bar else IDENTITY, dict(scores), bar)
+    pool = {k: v for k, v in passed.items() if k in preferred} or passed
+    return Choice(min(pool, key=lambda k: pool[k]), dict(scores), bar)
