@@ -33,6 +33,11 @@ def variants() -> dict[str, Any]:
     return {
         # our default with the paired test (AgentConfig.accept_z): a gain must stand out of the window's noise
         **{f"ours-z{z:g}": replace(UNSUPERVISED, accept_z=z) for z in (1.0, 2.0)},
+        # our default weighing each candidate's mean gap over its last n decisions (AgentConfig.accept_memory)
+        **{f"ours-mem{n}": replace(UNSUPERVISED, accept_memory=n) for n in (4, 16)},
+        # the alignment raising channels' std, never lowering it (AgentConfig.align_attenuate)
+        "ours-raise": replace(UNSUPERVISED, align_attenuate=False),
+        "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),
         "align+entropy": base,
@@ -127,7 +132,7 @@ def render(path: Path) -> str:
             picked = [r for r in rows if r["level"] == level and r["split"] == split]
             if not picked:
                 continue
-            names = [n for n in [*variants(), "ours"] if all(n in r["methods"] for r in picked)]
+            names = [n for n in ["ours", *variants()] if all(n in r["methods"] for r in picked)]
             count = len(picked[0]["methods"]["source"]["success"])
             lines += [
                 f"## {level}, {split} ({count} episodes per domain)",

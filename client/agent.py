@@ -125,6 +125,10 @@ class AgentConfig:
     # z > 0: and its mean per-step gain over the identity, on the same steps, must stay below zero at
     # mean + z x its standard error (align.paired_upper): a gain the window's noise could make is not taken
     accept_z: float = 0.0
+    # n > 1: the test weighs each candidate by its mean gap to the identity's score over its last n decisions
+    # since the window last restarted (this one included), not this window's alone: a sequential decision
+    # that one noisy window cannot overturn (docs/method.md, "Evidence over several decisions")
+    accept_memory: int = 1
     # True: a library candidate (bridge, nearest) acts only where no candidate of the agent's own (align,
     # refine) passes the test; False: the lowest score of all that pass
     prefer_own: bool = False
@@ -134,6 +138,8 @@ class AgentConfig:
     # (a detected change, or reset) up to RUNNING_STEPS, while the test still scores the last align_window
     align_moments: Literal["window", "running"] = "window"
     align_shrink: float = 1.0  # 1: the source's moments exactly; s: s of the way; 0: the identity
+    # False: the alignment never lowers a channel's std, only raises it and moves its mean (align.alignment_map)
+    align_attenuate: bool = True
     change: float | None = None  # restart the window when W2(block, rest) > change * W2(rest, source)
     # with change: also check for a change every this many steps between decisions (the block: these steps),
     # and on one restart and decide at once; None: only at decisions (the block: decide_every steps)
@@ -167,6 +173,8 @@ class AgentConfig:
             raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
         if not (np.isfinite(self.accept_z) and self.accept_z >= 0.0):
             raise ValueError(f"accept_z must be a finite number >= 0, got {self.accept_z}")
+        if self.accept_memory < 1:
+            raise ValueError(f"accept_memory must be >= 1, got {self.accept_memory}")
         if self.decide_every < 1 or self.align_window < self.decide_every:
             raise ValueError(f"need 1 <= decide_every <= align_window, got {self.decide_every} and {self.align_window}")
         if self.align_moments not in ("window", "running"):
@@ -230,6 +238,9 @@ class StepTrace:
     # AgentConfig.accept_z > 0: each candidate's paired upper bound on its gain over the identity (< 0 passes)
     upper: dict[str, float] = field(default_factory=dict)
     restarted: bool = False  # the window was restarted at this step (a change of environment)
+    # AgentConfig.accept_memory > 1: each candidate's mean gap to the identity's score over the decisions
+    # the test weighed (this one's gap is scores[k] - scores["identity"]); the choice is made on these
+    pooled: dict[str, float] = field(default_factory=dict)
     # alignment mode with 'refine': the alignment's and the refinement's scores on the held-out steps
     refine_held: tuple[float, float] | None = None
     bridge_weights: dict[str, float] = field(default_factory=dict)
@@ -423,6 +434,8 @@ class IdeaAgent:
         self._since_shared = self.config.align_window
         # "refine": the last refinement's offset from its alignment, and the decisions it has served
         self._refined: tuple[torch.Tensor, int] | None = None
+        # accept_memory: each candidate's score gaps to the identity at its last decisions since a restart
+        self._gaps: dict[str, deque[float]] = {}
 
     @property
     def acting(self) -> tuple[str, np.ndarray | None]:
@@ -449,6 +462,7 @@ class IdeaAgent:
         self._plain_scores.clear()
         self._acting, self._since_decision, self._since_check = (IDENTITY, None), 0, 0
         self._refined = None
+        self._gaps.clear()
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
@@ -623,7 +637,9 @@ class IdeaAgent:
         candidates: dict[str, torch.Tensor | None] = {IDENTITY: None}
         if "align" in cfg.candidates and target is not None:
             candidates["align"] = torch.as_tensor(
-                alignment_map(target, self.source_inputs, cfg.align_shrink), dtype=torch.float64, device=self.device
+                alignment_map(target, self.source_inputs, cfg.align_shrink, cfg.align_attenuate),
+                dtype=torch.float64,
+                device=self.device,
             )
         if "refine" in cfg.candidates and cfg.adapt and "align" in candidates:
             refined = self._refine(candidates["align"], trace)
@@ -641,9 +657,10 @@ class IdeaAgent:
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
         scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
         upper = trace.upper if cfg.accept_z > 0 else None
-        choice = choose(scores, cfg.accept_margin, cfg.accept, upper, OWN_CANDIDATES if cfg.prefer_own else ())
+        weighed = self._pooled(scores, trace) if cfg.accept_memory > 1 and cfg.accept != "off" else scores
+        choice = choose(weighed, cfg.accept_margin, cfg.accept, upper, OWN_CANDIDATES if cfg.prefer_own else ())
         self._acting = (choice.chosen, candidates[choice.chosen])
-        trace.scores, trace.bar = choice.scores, choice.bar
+        trace.scores, trace.bar = scores, choice.bar
         if (
             choice.chosen in OWN_CANDIDATES
             and cfg.share
@@ -651,6 +668,21 @@ class IdeaAgent:
             and target is not None
         ):
             self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
+
+    def _pooled(self, scores: dict[str, float], trace: StepTrace) -> dict[str, float]:
+        """The scores the test weighs with accept_memory: the identity's, and for each other candidate the
+        identity's plus its mean gap to it over its last accept_memory decisions since a restart (this one
+        included). The gaps are remembered per candidate name: the alignment of one environment is
+        recomputed at each decision, but it is the same kind of map of the same rows."""
+        plain = scores[IDENTITY]
+        weighed = dict(scores)
+        for name, score in scores.items():
+            if name != IDENTITY and np.isfinite(score) and np.isfinite(plain):  # (a NaN fails the test as it is)
+                gaps = self._gaps.setdefault(name, deque(maxlen=self.config.accept_memory))
+                gaps.append(score - plain)
+                trace.pooled[name] = float(np.mean(gaps))
+                weighed[name] = plain + trace.pooled[name]
+        return weighed
 
     def _restart_on_change(self, block: int, trace: StepTrace) -> bool:
         """Restart the window from its newest `block` steps if they look like another environment than the
@@ -665,6 +697,7 @@ class IdeaAgent:
             self._plain_scores.popleft()
         trace.restarted = True
         self._refined = None  # a refinement of the last environment's alignment
+        self._gaps.clear()  # and the evidence about the last environment's candidates
         return True
 
     def _refine(self, aligned: torch.Tensor | None, trace: StepTrace) -> torch.Tensor | None:

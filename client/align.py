@@ -85,12 +85,16 @@ class Moments:
         return float(stats_w2(recent, rest)) > threshold * max(float(stats_w2(rest, source)), 1e-12)
 
 
-def alignment_map(target: np.ndarray | None, source: np.ndarray, shrink: float = 1.0) -> np.ndarray:
+def alignment_map(
+    target: np.ndarray | None, source: np.ndarray, shrink: float = 1.0, attenuate: bool = True
+) -> np.ndarray:
     """The input_map asset (4, C) float32 x -> x * (1 + a) + b that moves rows with moments `target`
     ([mean; std], 2C) towards `source`'s: with shrink 1 they get the source's mean and std exactly,
     with shrink s in [0, 1] the moments s of the way (mean and std interpolated linearly), with 0 the
-    identity. A channel whose target or source std is degenerate (zero, NaN) is left unchanged; a
-    missing or non-finite target gives the identity. Rows 2 and 3 (the rank-1 term) are zero."""
+    identity. attenuate=False never lowers a channel's std (1 + a >= 1; its mean still moves): a
+    per-channel gain cannot take out variance a shift added (noise, texture) without taking the
+    signal's with it. A channel whose target or source std is degenerate (zero, NaN) is left unchanged;
+    a missing or non-finite target gives the identity. Rows 2 and 3 (the rank-1 term) are zero."""
     source = np.asarray(source, np.float64).reshape(-1)
     c = source.shape[0] // 2
     out = np.zeros((4, c), np.float32)
@@ -106,6 +110,8 @@ def alignment_map(target: np.ndarray | None, source: np.ndarray, shrink: float =
         good = np.isfinite(m_t) & np.isfinite(s_t) & np.isfinite(m_s) & np.isfinite(s_s)
         good &= (s_s > 0) & (s_t > _TINY * s_s)
         scale = np.where(good, (s_t + shrink * (s_s - s_t)) / s_t, 1.0)
+        if not attenuate:
+            scale = np.maximum(scale, 1.0)
         shift = np.where(good, m_t + shrink * (m_s - m_t) - m_t * scale, 0.0)
     out[0], out[1] = np.nan_to_num(scale - 1.0), np.nan_to_num(shift)
     return out

@@ -72,6 +72,22 @@ def test_the_alignment_gives_a_window_the_source_moments_exactly_and_is_the_iden
         alignment_map(moments(window), source, shrink=1.5)
 
 
+def test_an_alignment_that_may_not_attenuate_raises_a_channels_std_and_moves_its_mean_but_never_lowers_it():
+    rng = np.random.default_rng(1)
+    source = moments(rng.normal(0.0, 1.0, size=(500, 6)))
+    spread = np.array([0.3, 0.5, 0.8, 1.5, 2.0, 4.0])  # three channels narrower than the source, three wider
+    window = rng.normal(1.0, 1.0, size=(300, 6)) * spread
+    both, raise_only = alignment_map(moments(window), source, 0.5), alignment_map(moments(window), source, 0.5, False)
+    wide = moments(window)[6:] > source[6:]
+    assert np.all(both[0][wide] < 0) and np.all(raise_only[0][wide] == 0)  # kept, not lowered
+    assert np.array_equal(raise_only[0][~wide], both[0][~wide]) and np.all(raise_only[0][~wide] > 0)
+    mapped = window * (1 + raise_only[0]) + raise_only[1]
+    halfway = (moments(window) + source) / 2
+    assert np.allclose(moments(mapped)[:6], halfway[:6], atol=1e-5)  # every mean half-way still
+    assert np.allclose(moments(mapped)[6:][wide], moments(window)[6:][wide])  # the wide channels' std kept
+    assert np.allclose(moments(mapped)[6:][~wide], halfway[6:][~wide], atol=1e-5)
+
+
 def test_degenerate_windows_give_the_identity_never_a_nan():
     source = np.r_[np.zeros(4), np.ones(4)]
     flat = np.r_[np.ones(4), np.array([0.0, 2.0, 2.0, 2.0])]  # channel 0: zero std
@@ -380,6 +396,39 @@ def test_checking_for_a_change_between_decisions_restarts_and_decides_within_tha
             assert restart <= 1 and len(agent._observed) <= 2 + 6  # within two steps; the window from the block
     with pytest.raises(ValueError, match="change_every"):
         AgentConfig(candidates=("align",), decide_every=4, change_every=5)
+
+
+def test_evidence_over_several_decisions_weighs_each_candidates_mean_gap_since_the_last_restart(setup):
+    """accept_memory = n: the test weighs each candidate by its mean gap to the identity's score over its
+    last n decisions since the window restarted (this one's gap included), and acts only where that mean
+    passes; a restart forgets the gaps; n = 1 is the one-window test."""
+    _, policy, source = setup
+    cfg = replace(ALIGN, accept_memory=3, change=0.5)
+    agent = IdeaAgent(policy, library(), source, cfg)
+    observations = [shifted(s, shift=2.0, scale=1.0) for s in range(12)]
+    observations += [shifted(50 + s, shift=-2.0, scale=3.0) for s in range(10)]
+    gaps: list[float] = []
+    checked = restarts = overruled = 0
+    for o in observations:
+        t = agent.step(o).trace
+        if not t.scores:
+            continue
+        if t.restarted:
+            restarts += 1
+            gaps = []
+        if "align" not in t.scores:
+            continue
+        gaps = [*gaps, t.scores["align"] - t.scores[IDENTITY]][-3:]
+        assert t.pooled["align"] == pytest.approx(np.mean(gaps), abs=1e-12)
+        assert (t.chosen == "align") == (t.pooled["align"] < 0)  # no margin: the mean gap decides
+        checked += 1
+        overruled += (gaps[-1] < 0) != (t.pooled["align"] < 0)
+    assert checked >= 8 and restarts >= 1
+    assert overruled  # somewhere the mean decided otherwise than this window alone would have
+    one = IdeaAgent(policy, library(), source, replace(cfg, accept_memory=1))
+    assert not any(one.step(o).trace.pooled for o in observations)
+    with pytest.raises(ValueError, match="accept_memory"):
+        AgentConfig(candidates=("align",), accept_memory=0)
 
 
 def test_running_moments_hold_every_step_since_the_start_while_the_test_scores_the_window(setup):
