@@ -152,6 +152,20 @@ def test_the_shifts_in_no_family_keep_the_contract_at_every_severity_and_the_fro
     assert novel.pick({1: 100.0, 2: 100.0, 3: 90.0, 4: 95.0}) == 3
 
 
+def test_the_entropy_checks_call_is_right_only_where_the_signs_agree_and_the_effect_is_large():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "babyai_entropy_check.py"
+    spec = importlib.util.spec_from_file_location("babyai_entropy_check", path)
+    assert spec is not None and spec.loader is not None
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    assert check.verdict(True, 30.0) == "right" and check.verdict(False, -10.0) == "right"
+    assert check.verdict(False, 25.0) == "wrong" and check.verdict(True, -20.0) == "wrong"
+    assert check.verdict(True, 5.0) == "no call" and check.verdict(False, None) == "no call"
+
+
 def test_the_fixed_parts_of_a_domain_come_from_its_seed():
     view = bot_demo("GoToLocal", 2).views[0]
     rng = np.random.default_rng(0)

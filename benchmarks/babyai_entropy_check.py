@@ -1,0 +1,153 @@
+"""Does the acceptance test's signal point the right way? For each of the alignment probe's domains, the
+frozen policy's mean action entropy with and without the default's half-way alignment, its moments from
+all the domain's steps (the large-sample test, no window noise), beside what the same map does to SR
+when used blindly on the same episodes (`align-half-untested` in reports/babyai_align_probe.jsonl).
+
+    .venv/bin/python benchmarks/babyai_entropy_check.py [--level GoToLocal] [--split val] [--workers 2]
+
+Writes reports/babyai_entropy_check.md. A right call: the map lowers entropy where it raises SR, or
+raises entropy where it lowers SR; a domain where the blind map changes SR by less than 10 points
+(two episodes in twenty) counts as either.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from babyai_align_probe import EPISODES, SEVERITIES, VISITS, domain_seed  # noqa: E402
+
+from assetbridge.digitnav.pools import worker_pool  # noqa: E402
+
+OUT = Path("reports")
+BLIND = "align-half-untested"
+TIE = 10.0  # SR points: a blind map's effect below this is no call either way
+
+
+def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
+    import numpy as np
+    import torch
+
+    from assetbridge.babyai import bench
+    from assetbridge.babyai.run import run_domains
+    from assetbridge.babyai.shifts import Domain
+    from assetbridge.babyai.train import load_policy
+    from assetbridge.client import UNSUPERVISED, SourceAgent
+    from assetbridge.client.align import alignment_map, step_scores
+    from assetbridge.client.policy import batch_logits
+
+    level, split, family, severity = task
+    torch.set_num_threads(1)
+    name = f"{family}-{severity}"
+    policy = load_policy(level, "input_map")
+    observed: list[Any] = []
+    agent = SourceAgent(load_policy(level))
+    step = agent.step
+
+    def recorded(o: Any) -> Any:
+        observed.append(o)
+        return step(o)
+
+    agent.step = recorded  # type: ignore[method-assign]
+    start = time.perf_counter()
+    domain = {name: Domain(family, severity, domain_seed(level, split, family, severity))}
+    run_domains(agent, domain, level, VISITS, EPISODES, zlib.crc32(f"{split}/{name}".encode()) % 10_000)
+    with torch.no_grad():
+        rows = torch.cat([policy(o, None).inputs.reshape(-1, policy.dim) for o in observed]).double().numpy()
+        moments = np.r_[rows.mean(0), rows.std(0, ddof=1)]
+        source = bench.source_statistics_with_inputs(level)[0]
+        asset = torch.as_tensor(alignment_map(moments, source, UNSUPERVISED.align_shrink), dtype=torch.float64)
+        entropy = {
+            k: float(np.mean(step_scores(batch_logits(policy, observed, a), "entropy")))
+            for k, a in (("identity", None), ("map", asset))
+        }
+    c = policy.dim
+    distance = float(np.sqrt(np.sum((moments[:c] - source[:c]) ** 2) + np.sum((moments[c:] - source[c:]) ** 2)))
+    return {"level": level, "split": split, "domain": name, "steps": len(observed), "entropy": entropy,
+            "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
+
+
+def blind_effects(level: str, split: str) -> dict[str, float]:
+    """Each domain's SR change from the blind half-way map, from the alignment probe's runs."""
+    import numpy as np
+
+    out: dict[str, float] = {}
+    for line in (OUT / "babyai_align_probe.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if r["level"] == level and r["split"] == split and BLIND in r["methods"]:
+            m = r["methods"]
+            out[r["domain"]] = round(100 * (np.mean(m[BLIND]["success"]) - np.mean(m["source"]["success"])), 6)
+    return out
+
+
+def verdict(lower: bool, effect: float | None) -> str:
+    """The entropy test's call on one domain: whether the map lowering entropy (lower) agrees with what
+    it does to SR used blindly (effect, SR points); under TIE points, or unknown, no call."""
+    if effect is None or abs(effect) < TIE:
+        return "no call"
+    return "right" if lower == (effect > 0) else "wrong"
+
+
+def render(results: list[dict[str, Any]], level: str, split: str, command: str) -> str:
+    effects = blind_effects(level, split)
+    lines = [
+        f"# Does the entropy test point the right way? ({level}, {split})",
+        "",
+        f"Command: `{command}`. From `benchmarks/babyai_entropy_check.py`: the frozen policy walks each alignment "
+        f"probe domain ({VISITS} visits of {EPISODES} episodes, the probe's own episodes); the mean action "
+        "entropy over all its steps with and without our default's half-way alignment, whose moments come from "
+        "all those steps (the test with no window noise), beside the SR change of the same map used blindly on "
+        f"the same episodes (`{BLIND}`, reports/babyai_align_probe.md). A right call: entropy falls where SR "
+        f"rises, or rises where SR falls; a blind change under {TIE:g} points is no call.",
+        "",
+        "| domain | steps | input W2 to the source | entropy, identity | entropy, map | map lowers entropy "
+        "| blind map: Δ SR | call |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    tally = {"right": 0, "wrong": 0, "no call": 0}
+    for r in sorted(results, key=lambda r: r["domain"]):
+        e = r["entropy"]
+        lower = e["map"] < e["identity"]
+        effect = effects.get(r["domain"])
+        call = verdict(lower, effect)
+        tally[call] += 1
+        shown = "-" if effect is None else f"{effect:+.0f}"
+        lines.append(
+            f"| {r['domain']} | {r['steps']} | {r['w2']:.3f} | {e['identity']:.4f} | {e['map']:.4f} | {'yes' if lower else 'no'} "
+            f"| {shown} | {call} |"
+        )
+    lines += ["", f"Right {tally['right']}, wrong {tally['wrong']}, no call {tally['no call']}.", ""]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--level", default="GoToLocal")
+    parser.add_argument("--split", default="val", choices=("val", "test"))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    from assetbridge.babyai.shifts import FAMILIES
+
+    tasks = [(args.level, args.split, f, s) for f in FAMILIES if f != "clean" for s in SEVERITIES]
+    results = []
+    with worker_pool(args.workers) as pool:
+        for r in pool.imap_unordered(check, tasks):
+            results.append(r)
+            print(r["domain"], f"{r['seconds']:.0f} s", flush=True)
+    command = f"python benchmarks/babyai_entropy_check.py --level {args.level} --split {args.split}"
+    path = OUT / f"babyai_entropy_check-{args.level.lower()}-{args.split}.md"
+    path.write_text(render(results, args.level, args.split, command))
+    path.with_suffix(".json").write_text(json.dumps(results, indent=1))
+    print(path.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
