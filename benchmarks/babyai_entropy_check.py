@@ -28,6 +28,7 @@ from assetbridge.digitnav.pools import worker_pool  # noqa: E402
 
 OUT = Path("reports")
 BLIND = "align-half-untested"
+WINDOW = 32  # the default's window, for the fusion layers' discrepancy
 TIE = 10.0  # SR points: a blind map's effect below this is no call either way
 
 
@@ -40,8 +41,8 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     from assetbridge.babyai.shifts import Domain
     from assetbridge.babyai.train import load_policy
     from assetbridge.client import UNSUPERVISED, SourceAgent
+    from assetbridge.client.adapt import layer_discrepancies
     from assetbridge.client.align import alignment_map, step_scores
-    from assetbridge.client.policy import batch_logits
 
     level, split, family, severity = task
     torch.set_num_threads(1)
@@ -62,16 +63,30 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     with torch.no_grad():
         rows = torch.cat([policy(o, None).inputs.reshape(-1, policy.dim) for o in observed]).double().numpy()
         moments = np.r_[rows.mean(0), rows.std(0, ddof=1)]
-        source = bench.source_statistics_with_inputs(level)[0]
+        statistics = bench.source_statistics_with_inputs(level)
+        source, layers_source = statistics[0], statistics[1:]
         asset = torch.as_tensor(alignment_map(moments, source, UNSUPERVISED.align_shrink), dtype=torch.float64)
-        entropy = {
-            k: float(np.mean(step_scores(batch_logits(policy, observed, a), "entropy")))
-            for k, a in (("identity", None), ("map", asset))
-        }
+        entropy, confidence, deep = {}, {}, {}
+        for k, a in (("identity", None), ("map", asset)):
+            outs = [policy(o, a) for o in observed]
+            entropy[k] = float(np.mean(step_scores([o.logits for o in outs], "entropy")))
+            confidence[k] = float(np.mean(step_scores([o.logits for o in outs], "confidence")))
+            # the paper's discrepancy at the fusion layers, per window of the default's 32 steps (half-overlapping)
+            per_window = [
+                layer_discrepancies(
+                    [
+                        torch.cat([o.layers[m].double() for o in outs[i : i + WINDOW]])
+                        for m in range(len(outs[0].layers))
+                    ],
+                    torch.as_tensor(layers_source, dtype=torch.float64),
+                ).numpy()
+                for i in range(0, max(1, len(outs) - WINDOW + 1), WINDOW // 2)
+            ]
+            deep[k] = float(np.mean(per_window))
     c = policy.dim
     distance = float(np.sqrt(np.sum((moments[:c] - source[:c]) ** 2) + np.sum((moments[c:] - source[c:]) ** 2)))
     return {"level": level, "split": split, "domain": name, "steps": len(observed), "entropy": entropy,
-            "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
+            "confidence": confidence, "deep": deep, "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
 
 
 def blind_effects(level: str, split: str) -> dict[str, float]:
@@ -105,11 +120,14 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
         "entropy over all its steps with and without our default's half-way alignment, whose moments come from "
         "all those steps (the test with no window noise), beside the SR change of the same map used blindly on "
         f"the same episodes (`{BLIND}`, reports/babyai_align_probe.md). A right call: entropy falls where SR "
-        f"rises, or rises where SR falls; a blind change under {TIE:g} points is no call.",
+        f"rises, or rises where SR falls; a blind change under {TIE:g} points is no call. Beside it, two other "
+        "label-free signals over the same steps, as the map's value over the identity's: the mean of one minus "
+        "the top action probability (the `confidence` test), and the paper's discrepancy at the fusion layers "
+        f"(per window of {WINDOW} steps, half-overlapping).",
         "",
         "| domain | steps | input W2 to the source | entropy, identity | entropy, map | map lowers entropy "
-        "| blind map: Δ SR | call |",
-        "|---|---|---|---|---|---|---|---|",
+        "| 1 - top probability, map / identity | fusion discrepancy, map / identity | blind map: Δ SR | call |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     tally = {"right": 0, "wrong": 0, "no call": 0}
     for r in sorted(results, key=lambda r: r["domain"]):
@@ -121,6 +139,7 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
         shown = "-" if effect is None else f"{effect:+.0f}"
         lines.append(
             f"| {r['domain']} | {r['steps']} | {r['w2']:.3f} | {e['identity']:.4f} | {e['map']:.4f} | {'yes' if lower else 'no'} "
+            f"| {r['confidence']['map'] / r['confidence']['identity']:.2f} | {r['deep']['map'] / r['deep']['identity']:.2f} "
             f"| {shown} | {call} |"
         )
     lines += ["", f"Right {tally['right']}, wrong {tally['wrong']}, no call {tally['no call']}.", ""]
