@@ -29,6 +29,7 @@ from assetbridge.digitnav.pools import worker_pool  # noqa: E402
 OUT = Path("reports")
 BLIND = "align-half-untested"
 WINDOW = 32  # the default's window, for the fusion layers' discrepancy
+PERTURB = 0.1  # the perturbation's std, in units of the source's per-channel std of the input rows
 TIE = 10.0  # SR points: a blind map's effect below this is no call either way
 
 
@@ -66,9 +67,11 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
         statistics = bench.source_statistics_with_inputs(level)
         source, layers_source = statistics[0], statistics[1:]
         asset = torch.as_tensor(alignment_map(moments, source, UNSUPERVISED.align_shrink), dtype=torch.float64)
-        entropy, confidence, deep = {}, {}, {}
+        entropy, confidence, deep, sensitivity = {}, {}, {}, {}
+        embed = policy.model.get_submodule(policy.embed)
         for k, a in (("identity", None), ("map", asset)):
             outs = [policy(o, a) for o in observed]
+            sensitivity[k] = _sensitivity(policy, embed, observed, a, outs, source[policy.dim :])
             entropy[k] = float(np.mean(step_scores([o.logits for o in outs], "entropy")))
             confidence[k] = float(np.mean(step_scores([o.logits for o in outs], "confidence")))
             # the paper's discrepancy at the fusion layers, per window of the default's 32 steps (half-overlapping)
@@ -86,7 +89,36 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     c = policy.dim
     distance = float(np.sqrt(np.sum((moments[:c] - source[:c]) ** 2) + np.sum((moments[c:] - source[c:]) ** 2)))
     return {"level": level, "split": split, "domain": name, "steps": len(observed), "entropy": entropy,
-            "confidence": confidence, "deep": deep, "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
+            "confidence": confidence, "deep": deep, "sensitivity": sensitivity, "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
+
+
+def _sensitivity(policy: Any, embed: Any, observed: list[Any], asset: Any, outs: list[Any], std: Any) -> float:
+    """Prediction consistency under a small perturbation of the input rows: the mean KL from each step's
+    action distribution to the same step's with Gaussian noise of PERTURB x the source's std per channel
+    added to the rows after the asset's map (drawn before it, divided by the map's gain), the same draws
+    for every asset."""
+    import torch
+
+    gain = torch.ones(len(std)) if asset is None else (1 + asset[0]).float()
+    scale = torch.as_tensor(PERTURB * std, dtype=torch.float32) / gain
+    generator = torch.Generator().manual_seed(0)
+
+    def perturbed(_module: Any, _inputs: Any, out: torch.Tensor) -> torch.Tensor:
+        return out + scale.to(out.dtype) * torch.randn(out.shape, generator=generator, dtype=out.dtype)
+
+    handle = embed.register_forward_hook(perturbed)  # runs before the map, which HookedPolicy hooks per call
+    try:
+        noisy = [policy(o, asset).logits for o in observed]
+    finally:
+        handle.remove()
+    kl = [
+        float((p.exp() * (p - q)).sum())
+        for p, q in (
+            (torch.log_softmax(c.logits.double(), -1), torch.log_softmax(n.double(), -1))
+            for c, n in zip(outs, noisy, strict=True)
+        )
+    ]
+    return float(sum(kl) / len(kl))
 
 
 def blind_effects(level: str, split: str) -> dict[str, float]:
@@ -123,11 +155,14 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
         f"rises, or rises where SR falls; a blind change under {TIE:g} points is no call. Beside it, two other "
         "label-free signals over the same steps, as the map's value over the identity's: the mean of one minus "
         "the top action probability (the `confidence` test), and the paper's discrepancy at the fusion layers "
-        f"(per window of {WINDOW} steps, half-overlapping).",
+        f"(per window of {WINDOW} steps, half-overlapping), and prediction consistency under a small perturbation: "
+        f"the mean KL from each step's decision to the same step's with Gaussian noise of {PERTURB:g} x the "
+        "source's per-channel std added to the input rows after the map (lower is steadier).",
         "",
         "| domain | steps | input W2 to the source | entropy, identity | entropy, map | map lowers entropy "
-        "| 1 - top probability, map / identity | fusion discrepancy, map / identity | blind map: Δ SR | call |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| 1 - top probability, map / identity | fusion discrepancy, map / identity "
+        "| KL under a perturbation, map / identity | blind map: Δ SR | call |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     tally = {"right": 0, "wrong": 0, "no call": 0}
     for r in sorted(results, key=lambda r: r["domain"]):
@@ -140,9 +175,21 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
         lines.append(
             f"| {r['domain']} | {r['steps']} | {r['w2']:.3f} | {e['identity']:.4f} | {e['map']:.4f} | {'yes' if lower else 'no'} "
             f"| {r['confidence']['map'] / r['confidence']['identity']:.2f} | {r['deep']['map'] / r['deep']['identity']:.2f} "
+            f"| {r['sensitivity']['map'] / r['sensitivity']['identity']:.2f} "
             f"| {shown} | {call} |"
         )
-    lines += ["", f"Right {tally['right']}, wrong {tally['wrong']}, no call {tally['no call']}.", ""]
+    others = {"one minus the top probability": "confidence", "KL under a perturbation": "sensitivity"}
+    counts = []
+    for label, key in others.items():
+        calls = [verdict(r[key]["map"] < r[key]["identity"], effects.get(r["domain"])) for r in results]
+        counts.append(f"{label}: right {calls.count('right')}, wrong {calls.count('wrong')}")
+    lines += [
+        "",
+        f"Entropy: right {tally['right']}, wrong {tally['wrong']}, no call {tally['no call']}. On the same domains, "
+        + "; ".join(counts)
+        + " (the map lowering the signal read as a call that it helps).",
+        "",
+    ]
     return "\n".join(lines)
 
 
