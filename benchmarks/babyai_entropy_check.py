@@ -44,6 +44,7 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     from assetbridge.client import UNSUPERVISED, SourceAgent
     from assetbridge.client.adapt import layer_discrepancies
     from assetbridge.client.align import alignment_map, step_scores
+    from assetbridge.core import stats_w2
 
     level, split, family, severity = task
     torch.set_num_threads(1)
@@ -61,35 +62,41 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     start = time.perf_counter()
     domain = {name: Domain(family, severity, domain_seed(level, split, family, severity))}
     run_domains(agent, domain, level, VISITS, EPISODES, zlib.crc32(f"{split}/{name}".encode()) % 10_000)
+    statistics = bench.source_statistics_with_inputs(level)
+    source, layers_source = statistics[0], torch.as_tensor(statistics[1:], dtype=torch.float64)
+    embed = policy.model.get_submodule(policy.embed)
     with torch.no_grad():
-        rows = torch.cat([policy(o, None).inputs.reshape(-1, policy.dim) for o in observed]).double().numpy()
+        plain = [policy(o, None) for o in observed]
+        rows = torch.cat([o.inputs.reshape(-1, policy.dim) for o in plain]).double().numpy()
         moments = np.r_[rows.mean(0), rows.std(0, ddof=1)]
-        statistics = bench.source_statistics_with_inputs(level)
-        source, layers_source = statistics[0], statistics[1:]
         asset = torch.as_tensor(alignment_map(moments, source, UNSUPERVISED.align_shrink), dtype=torch.float64)
         entropy, confidence, deep, sensitivity = {}, {}, {}, {}
-        embed = policy.model.get_submodule(policy.embed)
         for k, a in (("identity", None), ("map", asset)):
-            outs = [policy(o, a) for o in observed]
+            outs = plain if a is None else [policy(o, a) for o in observed]
             sensitivity[k] = _sensitivity(policy, embed, observed, a, outs, source[policy.dim :])
             entropy[k] = float(np.mean(step_scores([o.logits for o in outs], "entropy")))
             confidence[k] = float(np.mean(step_scores([o.logits for o in outs], "confidence")))
             # the paper's discrepancy at the fusion layers, per window of the default's 32 steps (half-overlapping)
+            layers = range(len(outs[0].layers))
             per_window = [
                 layer_discrepancies(
-                    [
-                        torch.cat([o.layers[m].double() for o in outs[i : i + WINDOW]])
-                        for m in range(len(outs[0].layers))
-                    ],
-                    torch.as_tensor(layers_source, dtype=torch.float64),
+                    [torch.cat([o.layers[m].double() for o in outs[i : i + WINDOW]]) for m in layers], layers_source
                 ).numpy()
                 for i in range(0, max(1, len(outs) - WINDOW + 1), WINDOW // 2)
             ]
             deep[k] = float(np.mean(per_window))
-    c = policy.dim
-    distance = float(np.sqrt(np.sum((moments[:c] - source[:c]) ** 2) + np.sum((moments[c:] - source[c:]) ** 2)))
-    return {"level": level, "split": split, "domain": name, "steps": len(observed), "entropy": entropy,
-            "confidence": confidence, "deep": deep, "sensitivity": sensitivity, "w2": distance, "seconds": time.perf_counter() - start}  # fmt: skip
+    return {
+        "level": level,
+        "split": split,
+        "domain": name,
+        "steps": len(observed),
+        "entropy": entropy,
+        "confidence": confidence,
+        "deep": deep,
+        "sensitivity": sensitivity,
+        "w2": float(stats_w2(moments, source)),
+        "seconds": time.perf_counter() - start,
+    }
 
 
 def _sensitivity(policy: Any, embed: Any, observed: list[Any], asset: Any, outs: list[Any], std: Any) -> float:
@@ -210,7 +217,7 @@ def main() -> int:
     command = f"python benchmarks/babyai_entropy_check.py --level {args.level} --split {args.split}"
     path = OUT / f"babyai_entropy_check-{args.level.lower()}-{args.split}.md"
     path.write_text(render(results, args.level, args.split, command))
-    path.with_suffix(".json").write_text(json.dumps(results, indent=1))
+    path.with_suffix(".json").write_text(json.dumps(sorted(results, key=lambda r: r["domain"]), indent=1))
     print(path.read_text())
     return 0
 
