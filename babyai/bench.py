@@ -135,6 +135,15 @@ def source_statistics_with_inputs(level: str, window: int = ALIGN_WINDOW) -> np.
     return source_stats(load_policy(level, "input_map"), _clean_trajectories(level), window=window, inputs=True)
 
 
+@lru_cache(maxsize=2)
+def source_action_prior(level: str) -> np.ndarray:
+    """(A,): the frozen policy's mean action distribution on the same clean expert episodes, the prior test's
+    reference (AgentConfig(accept="prior"))."""
+    from assetbridge.client.adapt import source_actions
+
+    return source_actions(load_policy(level, "input_map"), _clean_trajectories(level))
+
+
 def _clean_trajectories(level: str) -> list[list[Any]]:
     """The source data of every statistics row: 128 clean expert episodes on training seeds."""
     return [[o for o, _ in labelled_steps(level, Domain(), [s])] for s in range(50_000, 50_128)]
@@ -184,6 +193,7 @@ def make_agent(
             source_statistics_with_inputs(level),
             replace(agent_config or METHOD_CONFIGS[name], seed=config.seed),
             name=name,
+            source_actions=source_action_prior(level),
         )
     if name == "entropy-kl":
         return token_map_agent(config, library, agent_config or ENTROPY_KL, name)

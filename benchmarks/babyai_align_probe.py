@@ -37,6 +37,8 @@ def variants() -> dict[str, Any]:
         **{f"ours-mem{n}": replace(UNSUPERVISED, accept_memory=n) for n in (4, 16)},
         # the alignment raising channels' std, never lowering it (AgentConfig.align_attenuate)
         "ours-raise": replace(UNSUPERVISED, align_attenuate=False),
+        # the prior test: the mean entropy plus the window's mean decision's KL from the source's (accept="prior")
+        "ours-prior": replace(UNSUPERVISED, accept="prior"),
         "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),
@@ -100,7 +102,11 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
             bench.make_agent("ours", bench.BenchConfig.for_level(level))  # exactly what a user gets
             if v == "ours"
             else IdeaAgent(
-                load_policy(level, "input_map"), LocalLibrary(bench.spec(level, "input_map")), source, every[v]
+                load_policy(level, "input_map"),
+                LocalLibrary(bench.spec(level, "input_map")),
+                source,
+                every[v],
+                source_actions=bench.source_action_prior(level),
             )
         )
         rows, tally = walk(agent)

@@ -28,6 +28,7 @@ import torch
 
 from assetbridge.core import split_stats, stack_stats
 
+from .align import source_prior, step_probabilities
 from .policy import Policy, batch_layers, batch_logits, policy_device
 
 EPS = 1e-6
@@ -242,6 +243,21 @@ def source_stats(
     if window is None:
         return np.stack([stats_vector(torch.cat(list(per_step))) for per_step in layers])
     return np.stack([windowed_stats(list(per_step), window) for per_step in layers])
+
+
+def source_actions(policy: Policy, trajectories: Iterable[Iterable[Any]], limit: int = 128) -> np.ndarray:
+    """The source action prior (A,) for the prior test (AgentConfig(accept="prior")): the frozen policy's
+    mean action distribution over the steps of up to `limit` source trajectories (no prompt), with a
+    trace of the uniform mixed in (align.source_prior). The policy must have a fixed set of actions."""
+    logits: list[torch.Tensor] = []
+    for count, trajectory in enumerate(trajectories):
+        if count >= limit:
+            break
+        with torch.no_grad():
+            logits += [policy(observation, None).logits for observation in trajectory]
+    if not logits:
+        raise ValueError("no source observations")
+    return source_prior(step_probabilities(logits))
 
 
 def window_stats(steps: Sequence[torch.Tensor]) -> np.ndarray:

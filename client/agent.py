@@ -72,15 +72,17 @@ from .align import (
     AcceptTest,
     Moments,
     alignment_map,
-    candidate_step_scores,
+    candidate_readings,
     choose,
     paired_upper,
     score_candidates,
+    step_probabilities,
     step_scores,
+    window_score,
 )
 from .errors import AssetBridgeError
 from .library import AssetLibrary
-from .policy import Policy, PolicyOutput, batch_layers, batch_logits, pair, policy_device
+from .policy import Policy, PolicyOutput, batch_layers, pair, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
 
@@ -120,7 +122,9 @@ class AgentConfig:
     # of "align", "bridge" and "nearest" (the library's one asset nearest the window's moments, unmixed):
     # what the test weighs against the identity
     candidates: tuple[str, ...] = ()
-    accept: AcceptTest = "entropy"  # entropy | confidence | off (act with the first candidate, untested)
+    # entropy | confidence | prior (the mean entropy plus the window's mean decision's KL from the source's,
+    # IdeaAgent(source_actions=...); a fixed action set) | off (act with the first candidate, untested)
+    accept: AcceptTest = "entropy"
     accept_margin: float = 0.0  # a candidate must score below (1 - margin) x the identity's
     # z > 0: and its mean per-step gain over the identity, on the same steps, must stay below zero at
     # mean + z x its standard error (align.paired_upper): a gain the window's noise could make is not taken
@@ -173,6 +177,8 @@ class AgentConfig:
             raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
         if not (np.isfinite(self.accept_z) and self.accept_z >= 0.0):
             raise ValueError(f"accept_z must be a finite number >= 0, got {self.accept_z}")
+        if self.accept == "prior" and self.accept_z > 0:
+            raise ValueError("accept_z needs a test scored step by step; the prior test scores a window whole")
         if self.accept_memory < 1:
             raise ValueError(f"accept_memory must be >= 1, got {self.accept_memory}")
         if self.decide_every < 1 or self.align_window < self.decide_every:
@@ -370,6 +376,7 @@ class IdeaAgent:
         agent_id: str | None = None,
         name: str = "idea",
         neutral_prompt: np.ndarray | None = None,
+        source_actions: np.ndarray | None = None,
     ) -> None:
         self.policy = policy
         self.library = library
@@ -400,6 +407,16 @@ class IdeaAgent:
                 f"source statistics have shape {self.source_stats.shape}, expected {(policy.num_layers, 2 * policy.dim)}"
             )
         self.source = torch.as_tensor(self.source_stats, dtype=torch.float64, device=self.device)
+        # the source's action prior (A,), for the prior test: align.source_prior of the frozen policy's
+        # decisions on source steps (adapt.source_actions)
+        self.source_actions: np.ndarray | None = None
+        if source_actions is not None:
+            prior = np.asarray(source_actions, np.float64).reshape(-1)
+            if not (len(prior) and np.isfinite(prior).all() and (prior > 0).all() and abs(prior.sum() - 1) < 1e-6):
+                raise ValueError("source_actions must be a probability vector with no zero (align.source_prior)")
+            self.source_actions = prior
+        if self.config.accept == "prior" and self.config.candidates and self.source_actions is None:
+            raise ValueError("AgentConfig(accept='prior') needs IdeaAgent(source_actions=...) (adapt.source_actions)")
         if self.config.init == "neutral" and neutral_prompt is None:
             raise ValueError("AgentConfig(init='neutral') needs IdeaAgent(neutral_prompt=...)")
         self.neutral_prompt = (
@@ -428,6 +445,8 @@ class IdeaAgent:
         # the identity's score of each observation in the window (the frozen policy's never changes):
         # from the step's own forward when it acted unprompted, else computed once at the next decision
         self._plain_scores: deque[float | None] = deque(maxlen=self.config.align_window)
+        # the prior test: the identity's action distribution of each observation, kept beside its score
+        self._plain_probs: deque[np.ndarray | None] = deque(maxlen=self.config.align_window)
         self._acting: tuple[str, torch.Tensor | None] = (IDENTITY, None)
         self._since_decision = 0
         self._since_check = 0  # steps since the last check for a change (AgentConfig.change_every)
@@ -460,6 +479,7 @@ class IdeaAgent:
         self._moments.clear()
         self._observed.clear()
         self._plain_scores.clear()
+        self._plain_probs.clear()
         self._acting, self._since_decision, self._since_check = (IDENTITY, None), 0, 0
         self._refined = None
         self._gaps.clear()
@@ -609,6 +629,14 @@ class IdeaAgent:
         self._observed.append(observation)
         plain = asset is None and self.config.accept != "off"
         self._plain_scores.append(step_scores([out.logits], self.config.accept)[0] if plain else None)
+        if self.config.accept == "prior":
+            assert self.source_actions is not None  # checked when made
+            if out.logits.numel() != len(self.source_actions):
+                raise ValueError(
+                    f"the prior test needs a fixed set of actions: this step has {out.logits.numel()}, the source "
+                    f"prior {len(self.source_actions)} (use accept='entropy' for a policy that picks among candidates)"
+                )
+            self._plain_probs.append(step_probabilities([out.logits])[0] if plain else None)
         self._since_decision += 1
         self._since_shared += 1
         cfg = self.config
@@ -695,6 +723,8 @@ class IdeaAgent:
         while len(self._observed) > block:
             self._observed.popleft()
             self._plain_scores.popleft()
+            if self._plain_probs:
+                self._plain_probs.popleft()
         trace.restarted = True
         self._refined = None  # a refinement of the last environment's alignment
         self._gaps.clear()  # and the evidence about the last environment's candidates
@@ -737,25 +767,29 @@ class IdeaAgent:
         (the missing ones in one batched forward), the others one batched forward each. A refinement
         and the alignment are first scored on the newest decide_every steps, which the refinement never saw:
         the one that loses there is dropped (the alignment, then, is not scored on the whole window)."""
+        test, prior = self.config.accept, self.source_actions
         observed = list(self._observed)
         missing = [i for i, v in enumerate(self._plain_scores) if v is None]
         if missing:
-            with torch.no_grad():
-                fresh = step_scores(batch_logits(self.policy, [observed[i] for i in missing], None), self.config.accept)
-            for i, v in zip(missing, fresh, strict=True):
-                self._plain_scores[i] = v
+            fresh = candidate_readings(self.policy, [observed[i] for i in missing], {IDENTITY: None}, test)[IDENTITY]
+            for j, i in enumerate(missing):
+                self._plain_scores[i] = float(fresh[0][j])
+                if fresh[1] is not None:
+                    self._plain_probs[i] = fresh[1][j]
         plain = np.array([v for v in self._plain_scores if v is not None], np.float64)
+        plain_probs = np.array([p for p in self._plain_probs if p is not None]) if test == "prior" else None
         others = {k: v for k, v in candidates.items() if k != IDENTITY}
         if "refine" in others:  # the refinement against the alignment on the steps it never saw; the loser goes
             pair = {k: others[k] for k in ("align", "refine")}
-            held = score_candidates(self.policy, observed[-self.config.decide_every :], pair, self.config.accept)
+            held = score_candidates(self.policy, observed[-self.config.decide_every :], pair, test, prior)
             trace.refine_held = (held["align"], held["refine"])
             loser = "refine" if not held["refine"] < held["align"] else "align"
             del others[loser], candidates[loser]
-        per_step = candidate_step_scores(self.policy, observed, others, self.config.accept)
+        readings = candidate_readings(self.policy, observed, others, test)
         if self.config.accept_z > 0:  # paired with the identity's scores of the same observations
-            trace.upper = {k: paired_upper(v - plain, self.config.accept_z) for k, v in per_step.items()}
-        return {IDENTITY: float(np.mean(plain)), **{k: float(np.mean(v)) for k, v in per_step.items()}}
+            trace.upper = {k: paired_upper(v - plain, self.config.accept_z) for k, (v, _) in readings.items()}
+        scores = {k: window_score(v, test, p, prior) for k, (v, p) in readings.items()}
+        return {IDENTITY: window_score(plain, test, plain_probs, prior), **scores}
 
     def _share(self, asset: torch.Tensor | None, target: np.ndarray, score: float, trace: StepTrace) -> None:
         assert asset is not None

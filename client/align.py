@@ -5,6 +5,7 @@ docs/method.md, "Alignment and the acceptance test". The pieces, one function ea
 Moments            running per-channel moments of a window of steps' input rows, by step
 alignment_map      the input_map asset [a, b, 0, 0] that gives a window the source's first two moments
 score_candidates   each candidate's label-free score on a window of observations, one batched forward each
+prior_gap          the "prior" test's window term: how far the window's mean decision is from the source's
 paired_upper       an upper bound on a candidate's mean per-step gain over the identity (its noise in the window)
 choose             the candidate to act with: the best only if it beats the identity by a margin
 
@@ -26,10 +27,11 @@ from assetbridge.core import stats_w2
 
 from .policy import Policy, batch_logits
 
-AcceptTest = Literal["entropy", "confidence", "off"]
-ACCEPT_TESTS = ("entropy", "confidence", "off")
+AcceptTest = Literal["entropy", "confidence", "prior", "off"]
+ACCEPT_TESTS = ("entropy", "confidence", "prior", "off")
 IDENTITY = "identity"
 _TINY = 1e-6  # a channel whose std is below this (relative to the source's) is left alone
+PRIOR_FLOOR = 1e-6  # the share of a uniform distribution mixed into a source action prior (no zero in it)
 
 
 class Moments:
@@ -118,7 +120,8 @@ def alignment_map(
 
 
 def step_scores(logits: Sequence[torch.Tensor], test: AcceptTest = "entropy") -> list[float]:
-    """Each step's score, lower is better: its action entropy, or one minus its top probability."""
+    """Each step's score, lower is better: its action entropy (the tests "entropy" and "prior"), or one
+    minus its top probability ("confidence")."""
     values = []
     for z in logits:
         logp = torch.log_softmax(z.detach().double(), -1)
@@ -129,6 +132,79 @@ def step_scores(logits: Sequence[torch.Tensor], test: AcceptTest = "entropy") ->
     return values
 
 
+def step_probabilities(logits: Sequence[torch.Tensor]) -> np.ndarray:
+    """(n, A) float64: each step's action distribution. The "prior" test needs a fixed action set: steps
+    whose numbers of actions differ (a policy that picks among candidates) are a ValueError."""
+    sizes = {int(z.numel()) for z in logits}
+    if len(sizes) > 1:
+        raise ValueError(
+            f"the prior test needs a fixed set of actions; these steps have {sorted(sizes)} (use accept='entropy')"
+        )
+    if not logits:
+        return np.zeros((0, 0))
+    return torch.stack([torch.softmax(z.detach().double().reshape(-1), -1) for z in logits]).cpu().numpy()
+
+
+def source_prior(probabilities: np.ndarray) -> np.ndarray:
+    """The source action prior (A,) from the frozen policy's action distributions on source steps (n, A):
+    their mean, with PRIOR_FLOOR of a uniform distribution mixed in so that no action has probability 0."""
+    p = np.asarray(probabilities, np.float64)
+    if p.ndim != 2 or not len(p) or not np.isfinite(p).all() or (p < 0).any():
+        raise ValueError(f"source action distributions must be a finite non-negative (n, A) array, got {p.shape}")
+    mean = p.mean(axis=0)
+    mean = mean / mean.sum()
+    return (1.0 - PRIOR_FLOOR) * mean + PRIOR_FLOOR / len(mean)
+
+
+def prior_gap(probabilities: np.ndarray, prior: np.ndarray) -> float:
+    """KL(q || prior) for q the window's mean action distribution (the rows of probabilities, (n, A)):
+    how far the window's decisions taken together are from the source's. A policy can be confident on
+    every step and still be wrong in a way this sees (every step turning, or picking up, where the source
+    walks); the entropy alone cannot (docs/method.md, "The prior test"). NaN for an empty window."""
+    p = np.asarray(probabilities, np.float64)
+    prior = np.asarray(prior, np.float64)
+    if not len(p):
+        return float("nan")
+    if p.shape[1] != prior.shape[0]:
+        raise ValueError(f"the window's decisions have {p.shape[1]} actions, the source prior {prior.shape[0]}")
+    q = p.mean(axis=0)
+    held = q > 0
+    return float(np.sum(q[held] * (np.log(q[held]) - np.log(prior[held]))))
+
+
+def window_score(
+    scores: np.ndarray, test: AcceptTest, probabilities: np.ndarray | None = None, prior: np.ndarray | None = None
+) -> float:
+    """A window's score from its per-step scores: their mean; for the "prior" test plus prior_gap of the
+    window's action distributions. NaN for an empty window."""
+    if not len(scores):
+        return float("nan")
+    mean = float(np.mean(scores))
+    if test != "prior":
+        return mean
+    if probabilities is None or prior is None:
+        raise ValueError("the prior test needs the window's action distributions and a source prior")
+    return mean + prior_gap(probabilities, prior)
+
+
+def candidate_readings(
+    policy: Policy,
+    observations: Sequence[Any],
+    candidates: Mapping[str, torch.Tensor | None],
+    test: AcceptTest = "entropy",
+) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+    """Each candidate's per-step scores on the observations (lower is better; None is the identity) and,
+    for the "prior" test, its action distributions (n, A); one batched forward each where the policy can."""
+    test = "entropy" if test == "off" else test
+    out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    with torch.no_grad():
+        for name, asset in candidates.items():
+            logits = batch_logits(policy, observations, asset)
+            probabilities = step_probabilities(logits) if test == "prior" else None
+            out[name] = (np.asarray(step_scores(logits, test), np.float64), probabilities)
+    return out
+
+
 def candidate_step_scores(
     policy: Policy,
     observations: Sequence[Any],
@@ -137,12 +213,7 @@ def candidate_step_scores(
 ) -> dict[str, np.ndarray]:
     """Each candidate asset's score on every one of the observations (lower is better; None is the
     identity), one batched forward each where the policy can."""
-    test = "entropy" if test == "off" else test
-    with torch.no_grad():
-        return {
-            name: np.asarray(step_scores(batch_logits(policy, observations, asset), test), np.float64)
-            for name, asset in candidates.items()
-        }
+    return {name: scores for name, (scores, _) in candidate_readings(policy, observations, candidates, test).items()}
 
 
 def score_candidates(
@@ -150,10 +221,12 @@ def score_candidates(
     observations: Sequence[Any],
     candidates: Mapping[str, torch.Tensor | None],
     test: AcceptTest = "entropy",
+    prior: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Each candidate asset's score on the observations, the mean of candidate_step_scores."""
-    per_step = candidate_step_scores(policy, observations, candidates, test)
-    return {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_step.items()}
+    """Each candidate asset's score on the observations (window_score of its per-step readings; the
+    "prior" test needs the source prior)."""
+    readings = candidate_readings(policy, observations, candidates, test)
+    return {name: window_score(s, test, p, prior) for name, (s, p) in readings.items()}
 
 
 def paired_upper(differences: np.ndarray, z: float) -> float:

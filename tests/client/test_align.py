@@ -10,15 +10,20 @@ import pytest
 import torch
 
 from assetbridge.client import AgentConfig, AssetBridgeClient, HookedPolicy, IdeaAgent, LocalLibrary, RemoteLibrary
-from assetbridge.client.adapt import source_stats
+from assetbridge.client.adapt import source_actions, source_stats
 from assetbridge.client.align import (
     IDENTITY,
+    PRIOR_FLOOR,
     Moments,
     alignment_map,
     candidate_step_scores,
     choose,
     paired_upper,
+    prior_gap,
     score_candidates,
+    source_prior,
+    step_probabilities,
+    window_score,
 )
 from assetbridge.core import LibrarySpec, stats_w2
 from assetbridge.schemas.library_file import LibraryFile
@@ -153,6 +158,72 @@ def test_the_paired_test_takes_a_gain_only_where_it_stands_out_of_the_windows_no
         AgentConfig(candidates=("align",), accept_z=-1.0)
     with pytest.raises(ValueError, match="accept_z"):
         AgentConfig(candidates=("align",), accept_z=float("nan"))
+
+
+def test_the_prior_test_adds_the_kl_of_the_windows_mean_decision_from_the_sources_to_its_mean_entropy():
+    source = np.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
+    prior = source_prior(source)
+    assert prior == pytest.approx((1 - PRIOR_FLOOR) * np.array([0.4, 0.5, 0.1]) + PRIOR_FLOOR / 3)
+    assert prior.sum() == pytest.approx(1.0) and (source_prior(np.array([[1.0, 0.0]])) > 0).all()
+    # two windows whose every step is as confident: one walks as the source does, one always turns
+    walks = np.array([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01]] * 4)
+    turns = np.array([[0.01, 0.01, 0.98]] * 8)
+    entropy = float(-(walks[0] * np.log(walks[0])).sum())
+    assert prior_gap(turns, prior) > 10 * prior_gap(walks, prior) > 0
+    q = turns.mean(0)
+    assert prior_gap(turns, prior) == pytest.approx(float((q * np.log(q / prior)).sum()))
+    assert prior_gap(np.tile(prior, (4, 1)), prior) == pytest.approx(0.0, abs=1e-12)
+    scores = np.full(8, entropy)
+    assert window_score(scores, "entropy") == window_score(scores, "confidence") == pytest.approx(entropy)
+    assert window_score(scores, "prior", walks, prior) == pytest.approx(entropy + prior_gap(walks, prior))
+    # the entropy test cannot tell these windows apart; the prior test prefers the one that walks
+    picked = {
+        "identity": window_score(scores, "prior", turns, prior),
+        "align": window_score(scores, "prior", walks, prior),
+    }
+    assert choose(picked, 0.0, "prior").chosen == "align"
+    assert np.isnan(window_score(np.zeros(0), "prior", np.zeros((0, 3)), prior))
+    with pytest.raises(ValueError, match="source prior"):
+        window_score(scores, "prior")
+    with pytest.raises(ValueError, match="3 actions"):
+        prior_gap(np.full((2, 3), 1 / 3), np.full(4, 0.25))
+    with pytest.raises(ValueError, match="fixed set of actions"):
+        step_probabilities([torch.zeros(3), torch.zeros(4)])
+    with pytest.raises(ValueError, match="non-negative"):
+        source_prior(np.array([[0.5, np.nan]]))
+    with pytest.raises(ValueError, match="accept_z"):
+        AgentConfig(candidates=("align",), accept="prior", accept_z=1.0)
+
+
+def test_the_agent_with_the_prior_test_scores_each_window_by_its_entropy_and_its_distance_from_the_source(setup):
+    """The trace's scores are the window's mean entropy plus prior_gap, recomputed here from the window's
+    steps; the agent acts only with what beat the identity; it needs the source prior and a fixed action set."""
+    _, policy, source = setup
+    prior = source_actions(policy, [[cast(observation(1000 + s, n=6))] for s in range(60)])
+    assert prior.shape == (6,) and prior.sum() == pytest.approx(1.0)
+    cfg = replace(ALIGN, accept="prior")
+    agent = IdeaAgent(policy, library(), source, cfg, source_actions=prior)
+    observations = [shifted(s) for s in range(14)]
+    traces = [agent.step(o).trace for o in observations]
+    decided = [t for t in traces if t.scores]
+    assert decided and any(t.chosen == "align" for t in decided)
+    for t in decided:
+        window = observations[max(0, t.step - ALIGN.align_window + 1) : t.step + 1]
+        with torch.no_grad():
+            logits = [policy(o, None).logits for o in window]
+        probabilities = step_probabilities(logits)
+        entropy = -(probabilities * np.log(probabilities)).sum(1).mean()
+        assert t.scores[IDENTITY] == pytest.approx(entropy + prior_gap(probabilities, prior), rel=1e-9)
+        best = min((k for k in t.scores if k != IDENTITY), key=lambda k: t.scores[k])
+        assert t.chosen == (best if t.scores[best] < t.bar else IDENTITY)
+    with pytest.raises(ValueError, match="source_actions"):
+        IdeaAgent(policy, library(), source, cfg)
+    with pytest.raises(ValueError, match="probability vector"):
+        IdeaAgent(policy, library(), source, cfg, source_actions=np.array([1.0, 0.0, 0, 0, 0, 0]))
+    varying = IdeaAgent(policy, library(), source, cfg, source_actions=prior)
+    with pytest.raises(ValueError, match="fixed set of actions"):
+        for s in range(4):
+            varying.step(cast(observation(s, n=5 + s % 2, shift=1.5, scale=2.5)))
 
 
 def test_the_agents_paired_bounds_are_its_window_scores_against_the_identitys(setup):
