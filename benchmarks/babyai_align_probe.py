@@ -39,6 +39,9 @@ def variants() -> dict[str, Any]:
         "ours-raise": replace(UNSUPERVISED, align_attenuate=False),
         # the prior test: the mean entropy plus the window's mean decision's KL from the source's (accept="prior")
         "ours-prior": replace(UNSUPERVISED, accept="prior"),
+        # and weighing each candidate over its last 4 decisions (the signal is right over a domain's steps,
+        # noisy over one window's)
+        "ours-prior-mem4": replace(UNSUPERVISED, accept="prior", accept_memory=4),
         "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),

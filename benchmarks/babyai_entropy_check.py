@@ -43,7 +43,7 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     from assetbridge.babyai.train import load_policy
     from assetbridge.client import UNSUPERVISED, SourceAgent
     from assetbridge.client.adapt import layer_discrepancies
-    from assetbridge.client.align import alignment_map, step_scores
+    from assetbridge.client.align import alignment_map, prior_gap, step_probabilities, step_scores
     from assetbridge.core import stats_w2
 
     level, split, family, severity = task
@@ -65,17 +65,24 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
     statistics = bench.source_statistics_with_inputs(level)
     source, layers_source = statistics[0], torch.as_tensor(statistics[1:], dtype=torch.float64)
     embed = policy.model.get_submodule(policy.embed)
+    prior = bench.source_action_prior(level)
     with torch.no_grad():
         plain = [policy(o, None) for o in observed]
         rows = torch.cat([o.inputs.reshape(-1, policy.dim) for o in plain]).double().numpy()
         moments = np.r_[rows.mean(0), rows.std(0, ddof=1)]
         asset = torch.as_tensor(alignment_map(moments, source, UNSUPERVISED.align_shrink), dtype=torch.float64)
-        entropy, confidence, deep, sensitivity = {}, {}, {}, {}
+        entropy, confidence, deep, sensitivity, with_prior, uniform = {}, {}, {}, {}, {}, {}
         for k, a in (("identity", None), ("map", asset)):
             outs = plain if a is None else [policy(o, a) for o in observed]
             sensitivity[k] = _sensitivity(policy, embed, observed, a, outs, source[policy.dim :])
             entropy[k] = float(np.mean(step_scores([o.logits for o in outs], "entropy")))
             confidence[k] = float(np.mean(step_scores([o.logits for o in outs], "confidence")))
+            # the prior test's score (entropy + KL of the mean decision from the source's), and SHOT's
+            # information maximisation (entropy minus the entropy of the mean decision: a uniform prior)
+            probabilities = step_probabilities([o.logits for o in outs])
+            mean = probabilities.mean(0)
+            with_prior[k] = entropy[k] + prior_gap(probabilities, prior)
+            uniform[k] = entropy[k] + float(np.sum(mean[mean > 0] * np.log(mean[mean > 0])))
             # the paper's discrepancy at the fusion layers, per window of the default's 32 steps (half-overlapping)
             layers = range(len(outs[0].layers))
             per_window = [
@@ -94,6 +101,8 @@ def check(task: tuple[str, str, str, int]) -> dict[str, Any]:
         "confidence": confidence,
         "deep": deep,
         "sensitivity": sensitivity,
+        "prior": with_prior,
+        "uniform": uniform,
         "w2": float(stats_w2(moments, source)),
         "seconds": time.perf_counter() - start,
     }
@@ -164,12 +173,16 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
         "the top action probability (the `confidence` test), and the paper's discrepancy at the fusion layers "
         f"(per window of {WINDOW} steps, half-overlapping), and prediction consistency under a small perturbation: "
         f"the mean KL from each step's decision to the same step's with Gaussian noise of {PERTURB:g} x the "
-        "source's per-channel std added to the input rows after the map (lower is steadier).",
+        "source's per-channel std added to the input rows after the map (lower is steadier). Last, two scores of "
+        "the steps' decisions taken together: the prior test's (`accept=\"prior\"`: the mean entropy plus the KL "
+        "of the mean action distribution from the frozen policy's on clean source steps) and information "
+        "maximisation with a uniform prior (the mean entropy minus the entropy of the mean action distribution).",
         "",
         "| domain | steps | input W2 to the source | entropy, identity | entropy, map | map lowers entropy "
         "| 1 - top probability, map / identity | fusion discrepancy, map / identity "
-        "| KL under a perturbation, map / identity | blind map: Δ SR | call |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| KL under a perturbation, map / identity | prior test, identity -> map | uniform prior, identity -> map "
+        "| blind map: Δ SR | call |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     tally = {"right": 0, "wrong": 0, "no call": 0}
     for r in sorted(results, key=lambda r: r["domain"]):
@@ -183,9 +196,15 @@ def render(results: list[dict[str, Any]], level: str, split: str, command: str) 
             f"| {r['domain']} | {r['steps']} | {r['w2']:.3f} | {e['identity']:.4f} | {e['map']:.4f} | {'yes' if lower else 'no'} "
             f"| {r['confidence']['map'] / r['confidence']['identity']:.2f} | {r['deep']['map'] / r['deep']['identity']:.2f} "
             f"| {r['sensitivity']['map'] / r['sensitivity']['identity']:.2f} "
+            f"| {r['prior']['identity']:.3f} -> {r['prior']['map']:.3f} | {r['uniform']['identity']:.3f} -> {r['uniform']['map']:.3f} "
             f"| {shown} | {call} |"
         )
-    others = {"one minus the top probability": "confidence", "KL under a perturbation": "sensitivity"}
+    others = {
+        "one minus the top probability": "confidence",
+        "KL under a perturbation": "sensitivity",
+        "the prior test (entropy + KL of the mean decision from the source's)": "prior",
+        "information maximisation with a uniform prior (entropy - entropy of the mean decision)": "uniform",
+    }
     counts = []
     for label, key in others.items():
         calls = [verdict(r[key]["map"] < r[key]["identity"], effects.get(r["domain"])) for r in results]
