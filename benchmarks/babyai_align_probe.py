@@ -41,7 +41,7 @@ def variants() -> dict[str, Any]:
         "ours-prior": replace(UNSUPERVISED, accept="prior"),
         # and weighing each candidate over its last 4 decisions (the signal is right over a domain's steps,
         # noisy over one window's)
-        "ours-prior-mem4": replace(UNSUPERVISED, accept="prior", accept_memory=4),
+        **{f"ours-prior-mem{n}": replace(UNSUPERVISED, accept="prior", accept_memory=n) for n in (4, 16)},
         "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),
