@@ -42,6 +42,8 @@ def variants() -> dict[str, Any]:
         # and weighing each candidate over its last 4 decisions (the signal is right over a domain's steps,
         # noisy over one window's)
         **{f"ours-prior-mem{n}": replace(UNSUPERVISED, accept="prior", accept_memory=n) for n in (4, 16)},
+        # each candidate judged on the steps it acted (AgentConfig.accept_onpolicy), by the prior test
+        "ours-prior-onpolicy": replace(UNSUPERVISED, accept="prior", accept_onpolicy=True),
         "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),

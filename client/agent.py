@@ -70,6 +70,7 @@ from .align import (
     ACCEPT_TESTS,
     IDENTITY,
     AcceptTest,
+    Choice,
     Moments,
     alignment_map,
     candidate_readings,
@@ -133,6 +134,11 @@ class AgentConfig:
     # since the window last restarted (this one included), not this window's alone: a sequential decision
     # that one noisy window cannot overturn (docs/method.md, "Evidence over several decisions")
     accept_memory: int = 1
+    # True: the test scores each candidate on the steps where it acted (the last align_window of them), not
+    # on the window's: a candidate not yet tried since the last restart acts for decide_every steps first,
+    # and every ONPOLICY_RECHECK-th decision the runner-up acts for one block so its evidence stays current
+    # (docs/method.md, "Judged on its own steps"). No extra forward: the scores are the acting forward's.
+    accept_onpolicy: bool = False
     # True: a library candidate (bridge, nearest) acts only where no candidate of the agent's own (align,
     # refine) passes the test; False: the lowest score of all that pass
     prefer_own: bool = False
@@ -177,6 +183,10 @@ class AgentConfig:
             raise ValueError(f"accept_margin must be in [0, 1), got {self.accept_margin}")
         if not (np.isfinite(self.accept_z) and self.accept_z >= 0.0):
             raise ValueError(f"accept_z must be a finite number >= 0, got {self.accept_z}")
+        if self.accept_onpolicy and (self.accept == "off" or self.accept_z > 0 or self.accept_memory > 1):
+            raise ValueError("accept_onpolicy needs a test (not 'off') and neither accept_z nor accept_memory")
+        if self.accept_onpolicy and "refine" in self.candidates:
+            raise ValueError("accept_onpolicy does not judge a refinement (it is scored on steps it never saw)")
         if self.accept == "prior" and self.accept_z > 0:
             raise ValueError("accept_z needs a test scored step by step; the prior test scores a window whole")
         if self.accept_memory < 1:
@@ -201,6 +211,7 @@ class AgentConfig:
 
 
 RUNNING_STEPS = 4096  # the most steps running moments hold (a restart on a detected change empties them)
+ONPOLICY_RECHECK = 4  # accept_onpolicy: every this many decisions the runner-up acts for one block
 
 # Our unsupervised default for a policy with an embed point (docs/method.md, "Alignment and the acceptance
 # test"): half-way alignment of the input embeddings, bridges from the library, the window's mean entropy as
@@ -455,6 +466,9 @@ class IdeaAgent:
         self._refined: tuple[torch.Tensor, int] | None = None
         # accept_memory: each candidate's score gaps to the identity at its last decisions since a restart
         self._gaps: dict[str, deque[float]] = {}
+        # accept_onpolicy: each candidate's (score, action distribution) on the steps it acted, since a restart
+        self._own: dict[str, deque[tuple[float, np.ndarray | None]]] = {}
+        self._decisions = 0
 
     @property
     def acting(self) -> tuple[str, np.ndarray | None]:
@@ -483,6 +497,7 @@ class IdeaAgent:
         self._acting, self._since_decision, self._since_check = (IDENTITY, None), 0, 0
         self._refined = None
         self._gaps.clear()
+        self._own.clear()
 
     def step(self, observation: Any) -> StepResult:
         start = time.perf_counter()
@@ -653,6 +668,10 @@ class IdeaAgent:
                     out = self.policy(observation, self._acting[1])
         trace.chosen = self._acting[0]
         trace.covered = self._acting[1] is not None
+        if cfg.accept_onpolicy:  # the step's own decision, under the candidate that made it
+            probabilities = step_probabilities([out.logits])[0] if cfg.accept == "prior" else None
+            own = self._own.setdefault(self._acting[0], deque(maxlen=cfg.align_window))
+            own.append((step_scores([out.logits], cfg.accept)[0], probabilities))
         return self._finish(trace, out.logits, start)
 
     def _decide(self, trace: StepTrace) -> None:
@@ -683,19 +702,49 @@ class IdeaAgent:
             if bridge is not None and bridge.prompt is not None and np.abs(bridge.prompt).max() > 0:
                 # (a bridge to the identity alone, a library's neutral asset, is the identity: not scored twice)
                 candidates[name] = torch.as_tensor(bridge.prompt, dtype=torch.float64, device=self.device)
-        scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
-        upper = trace.upper if cfg.accept_z > 0 else None
-        weighed = self._pooled(scores, trace) if cfg.accept_memory > 1 and cfg.accept != "off" else scores
-        choice = choose(weighed, cfg.accept_margin, cfg.accept, upper, OWN_CANDIDATES if cfg.prefer_own else ())
+        tested = True  # the choice is the test's (accept_onpolicy also tries candidates out, untested)
+        if cfg.accept_onpolicy:
+            scores, choice, tested = self._onpolicy_choice(candidates)
+        else:
+            scores = {k: float("nan") for k in candidates} if cfg.accept == "off" else self._scores(candidates, trace)
+            upper = trace.upper if cfg.accept_z > 0 else None
+            weighed = self._pooled(scores, trace) if cfg.accept_memory > 1 and cfg.accept != "off" else scores
+            choice = choose(weighed, cfg.accept_margin, cfg.accept, upper, OWN_CANDIDATES if cfg.prefer_own else ())
         self._acting = (choice.chosen, candidates[choice.chosen])
         trace.scores, trace.bar = scores, choice.bar
         if (
-            choice.chosen in OWN_CANDIDATES
+            tested
+            and choice.chosen in OWN_CANDIDATES
             and cfg.share
             and self._since_shared >= cfg.align_window
             and target is not None
         ):
             self._share(candidates[choice.chosen], target, scores[choice.chosen], trace)
+
+    def _onpolicy_choice(self, candidates: dict[str, torch.Tensor | None]) -> tuple[dict[str, float], Choice, bool]:
+        """accept_onpolicy: each candidate's score on its own steps since the last restart (NaN for one with
+        fewer than decide_every of them). One not tried enough acts next; else the test's choice, except at
+        every ONPOLICY_RECHECK-th decision, where the best of the others acts for one block. Also whether
+        the choice is the test's (a try-out is not: it is never shared)."""
+        cfg = self.config
+        scores: dict[str, float] = {}
+        for name in candidates:
+            own = self._own.get(name, ())
+            if len(own) < cfg.decide_every:
+                scores[name] = float("nan")
+                continue
+            values = np.array([v for v, _ in own], np.float64)
+            probabilities = np.array([p for _, p in own]) if cfg.accept == "prior" else None
+            scores[name] = window_score(values, cfg.accept, probabilities, self.source_actions)
+        untried = [k for k, v in scores.items() if not np.isfinite(v)]
+        if untried:  # (the identity acts first, so it is tried at the first decision)
+            return scores, Choice(untried[0], dict(scores), float("nan")), False
+        choice = choose(scores, cfg.accept_margin, cfg.accept)
+        self._decisions += 1
+        if self._decisions % ONPOLICY_RECHECK == 0 and len(scores) > 1:
+            runner = min((k for k in scores if k != choice.chosen), key=lambda k: scores[k])
+            return scores, Choice(runner, choice.scores, choice.bar), False
+        return scores, choice, True
 
     def _pooled(self, scores: dict[str, float], trace: StepTrace) -> dict[str, float]:
         """The scores the test weighs with accept_memory: the identity's, and for each other candidate the
@@ -728,6 +777,7 @@ class IdeaAgent:
         trace.restarted = True
         self._refined = None  # a refinement of the last environment's alignment
         self._gaps.clear()  # and the evidence about the last environment's candidates
+        self._own.clear()
         return True
 
     def _refine(self, aligned: torch.Tensor | None, trace: StepTrace) -> torch.Tensor | None:

@@ -226,6 +226,53 @@ def test_the_agent_with_the_prior_test_scores_each_window_by_its_entropy_and_its
             varying.step(cast(observation(s, n=5 + s % 2, shift=1.5, scale=2.5)))
 
 
+def test_judged_on_its_own_steps_each_candidate_is_tried_first_and_scored_on_the_steps_it_acted(setup):
+    """accept_onpolicy: a candidate acts for a block before the test may judge it; each score is the
+    window score of the decisions made under that candidate (recomputed here); try-outs and rechecks act
+    without passing the test and are never shared; no extra forward reads the window."""
+    _, policy, source = setup
+    prior = source_actions(policy, [[cast(observation(1000 + s, n=6))] for s in range(60)])
+    for test in ("prior", "entropy"):
+        cfg = replace(ALIGN, accept=test, accept_onpolicy=True)
+        lib = library()
+        agent = IdeaAgent(policy, lib, source, cfg, source_actions=prior)
+        own: dict[str, list[tuple[float, np.ndarray]]] = {}
+        decided, tried = 0, 0
+        for s in range(40):
+            o = shifted(s)
+            before = agent.acting
+            trace = agent.step(o).trace
+            if trace.scores:
+                decided += 1
+                for name, score in trace.scores.items():
+                    steps = own.get(name, [])[-cfg.align_window :]
+                    if len(steps) < cfg.decide_every:
+                        assert np.isnan(score)
+                        continue
+                    values = np.array([v for v, _ in steps])
+                    expected = window_score(values, test, np.array([p for _, p in steps]), prior)
+                    assert score == pytest.approx(expected, rel=1e-9)
+                if not np.isfinite(trace.scores[trace.chosen]):
+                    tried += 1
+                    assert trace.submitted is None  # a try-out is never shared
+                if trace.submitted:
+                    assert trace.scores[trace.chosen] < trace.bar
+            name, asset = agent.acting
+            assert name == trace.chosen
+            if name == before[0]:  # a decision that keeps the candidate acts with its new asset from the next step
+                asset = before[1]
+            with torch.no_grad():
+                logits = policy(o, None if asset is None else torch.as_tensor(asset, dtype=torch.float64)).logits
+            p = step_probabilities([logits])[0]
+            own.setdefault(name, []).append((float(-(p * np.log(p)).sum()), p))
+        assert decided >= 15 and tried >= 1 and "align" in own and IDENTITY in own
+    for bad in ({"accept": "off"}, {"accept_z": 1.0}, {"accept_memory": 2}):
+        with pytest.raises(ValueError, match="accept_onpolicy"):
+            AgentConfig(candidates=("align",), accept_onpolicy=True, **bad)
+    with pytest.raises(ValueError, match="refinement"):
+        AgentConfig(candidates=("align", "refine"), accept_onpolicy=True)
+
+
 def test_the_agents_paired_bounds_are_its_window_scores_against_the_identitys(setup):
     """With accept_z the trace holds each candidate's bound, recomputed here from the window's per-step
     scores; the agent acts only with a candidate whose bound is below zero, and a larger z passes less."""
