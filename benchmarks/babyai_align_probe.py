@@ -7,6 +7,7 @@ rows are the robustness table's: run once, with the settings chosen on val.
 
     .venv/bin/python benchmarks/babyai_align_probe.py --split val [--level GoToLocal] [--workers 2]
     .venv/bin/python benchmarks/babyai_align_probe.py --render
+    .venv/bin/python benchmarks/babyai_align_probe.py --null ours-prior   # how often noise alone fails the rule
 """
 
 from __future__ import annotations
@@ -120,6 +121,42 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
     return out
 
 
+def paired_domains(path: Path, variant: str, split: str = "val") -> dict[str, list[list[float]]]:
+    """Per level, each domain's per-episode differences (variant minus our default, 0/1 successes) where
+    both ran on the same episodes."""
+    out: dict[str, list[list[float]]] = {}
+    merged: dict[tuple[str, str], dict[str, Any]] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r["split"] == split:
+            merged.setdefault((r["level"], r["domain"]), {}).update(r["methods"])
+    for (level, _), methods in sorted(merged.items()):
+        if variant in methods and "ours" in methods:
+            a, b = methods[variant]["success"], methods["ours"]["success"]
+            out.setdefault(level, []).append([float(x) - float(y) for x, y in zip(a, b, strict=True)])
+    return out
+
+
+def null_trip_rate(
+    per_level: dict[str, list[list[float]]], bar: float = 10.0, draws: int = 4000, seed: int = 0
+) -> float:
+    """How often the per-domain clause of the probe's adoption rules ("no domain more than `bar` SR below
+    the default's") fails for a variant no different from the default: each episode's paired difference's
+    sign flipped at random (the null of exchangeable outcomes), the share of draws in which some domain's
+    mean falls below -bar. A rule that fails this often from noise alone cannot tell a good variant from
+    the default."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    domains = [np.asarray(d, np.float64) for per in per_level.values() for d in per if len(d)]
+    if not domains:
+        raise ValueError("no domain with paired episodes")
+    tripped = 0
+    for _ in range(draws):
+        tripped += any(100 * float((d * rng.choice([-1.0, 1.0], len(d))).mean()) < -bar for d in domains)
+    return tripped / draws
+
+
 def render(path: Path) -> str:
     import numpy as np
 
@@ -203,8 +240,17 @@ def main() -> int:
     parser.add_argument("--variants", nargs="*", default=None, help="of variants(), and 'ours' (the default)")
     parser.add_argument("--visits", type=int, default=VISITS)
     parser.add_argument("--render", action="store_true")
+    parser.add_argument("--null", metavar="VARIANT", help="the per-domain clause's trip rate under no difference")
     args = parser.parse_args()
     path = OUT / "babyai_align_probe.jsonl"
+    if args.null:
+        per_level = paired_domains(path, args.null)
+        count = sum(len(v) for v in per_level.values())
+        print(
+            f"{args.null}: {count} val domains on {', '.join(per_level)}; the clause fails from noise alone in "
+            f"{100 * null_trip_rate(per_level):.0f}% of sign-flip draws"
+        )
+        return 0
     if not args.render:
         from assetbridge.babyai.shifts import FAMILIES
 

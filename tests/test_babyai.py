@@ -166,6 +166,38 @@ def test_the_entropy_checks_call_is_right_only_where_the_signs_agree_and_the_eff
     assert check.verdict(True, 5.0) == "no call" and check.verdict(False, None) == "no call"
 
 
+def test_the_probes_null_trip_rate_counts_how_often_noise_alone_fails_the_per_domain_clause(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "babyai_align_probe.py"
+    spec = importlib.util.spec_from_file_location("babyai_align_probe", path)
+    assert spec is not None and spec.loader is not None
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    runs = tmp_path / "probe.jsonl"
+    rows = [
+        {"level": "L", "split": "val", "domain": "a", "methods": {"ours": {"success": [1, 0, 1, 1]}}},
+        {"level": "L", "split": "val", "domain": "a", "methods": {"v": {"success": [1, 1, 0, 1]}}},
+        {
+            "level": "L",
+            "split": "test",
+            "domain": "a",
+            "methods": {"v": {"success": [0] * 4}, "ours": {"success": [1] * 4}},
+        },
+    ]
+    runs.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert probe.paired_domains(runs, "v") == {"L": [[0.0, 1.0, -1.0, 0.0]]}
+    assert probe.null_trip_rate({"L": [[0.0] * 20] * 10}) == 0.0  # no discordant episode: never trips
+    # half of 20 episodes discordant in each of 20 domains: some domain falls 15 or more below by chance
+    noisy = {"L": [[1.0, -1.0] * 5 + [0.0] * 10] * 20}
+    assert probe.null_trip_rate(noisy, bar=10.0, draws=500) > 0.9
+    assert probe.null_trip_rate(noisy, bar=45.0, draws=500) < 0.1  # all ten against it: 1 in 1,024
+    with pytest.raises(ValueError, match="no domain"):
+        probe.null_trip_rate({})
+
+
 def test_the_fixed_parts_of_a_domain_come_from_its_seed():
     view = bot_demo("GoToLocal", 2).views[0]
     rng = np.random.default_rng(0)
