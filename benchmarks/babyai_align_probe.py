@@ -8,6 +8,7 @@ rows are the robustness table's: run once, with the settings chosen on val.
     .venv/bin/python benchmarks/babyai_align_probe.py --split val [--level GoToLocal] [--workers 2]
     .venv/bin/python benchmarks/babyai_align_probe.py --render
     .venv/bin/python benchmarks/babyai_align_probe.py --null ours-prior   # how often noise alone fails the rule
+    .venv/bin/python benchmarks/babyai_align_probe.py --judge ours-prior  # a variant against our default, paired
 """
 
 from __future__ import annotations
@@ -137,6 +138,48 @@ def paired_domains(path: Path, variant: str, split: str = "val") -> dict[str, li
     return out
 
 
+def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> list[str]:
+    """A variant against our default on the probe's domains, per level, paired on the same episodes: both
+    mean gains over the frozen policy, the pooled difference with a 95% interval that resamples whole
+    domains, and the domains it harms (a paired difference below -harm whose own interval, resampling
+    episodes, lies below zero). The calibrated form of the probe's adoption rules (docs/method.md)."""
+    import numpy as np
+
+    from assetbridge.digitnav.stats import bootstrap_mean
+
+    merged: dict[tuple[str, str], dict[str, Any]] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r["split"] == split:
+            merged.setdefault((r["level"], r["domain"]), {}).update(r["methods"])
+    lines = []
+    for level in sorted({lv for lv, _ in merged}):
+        rows = {d: m for (lv, d), m in merged.items() if lv == level and variant in m and "ours" in m}
+        if not rows:
+            continue
+        pooled: dict[tuple[str, int], float] = {}
+        harmed, gains = [], {"ours": [], variant: []}
+        for domain, m in sorted(rows.items()):
+            frozen = 100 * float(np.mean(m["source"]["success"]))
+            for name in gains:
+                gains[name].append(100 * float(np.mean(m[name]["success"])) - frozen)
+            per = {
+                (e, 0): 100.0 * (float(a) - float(b))
+                for e, (a, b) in enumerate(zip(m[variant]["success"], m["ours"]["success"], strict=True))
+            }
+            pooled.update({(domain, e): v for (e, _), v in per.items()})
+            mean, lo, hi = bootstrap_mean(per)
+            if mean < -harm and hi < 0:
+                harmed.append(f"{domain} {mean:+.1f} [{lo:+.1f}, {hi:+.1f}]")
+        mean, lo, hi = bootstrap_mean(pooled)
+        lines.append(
+            f"{level}, {len(rows)} {split} domains: gain over frozen {np.mean(gains['ours']):+.1f} (ours), "
+            f"{np.mean(gains[variant]):+.1f} ({variant}); {variant} - ours {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] "
+            f"(domains resampled); harmed: {', '.join(harmed) or 'none'}"
+        )
+    return lines
+
+
 def null_trip_rate(
     per_level: dict[str, list[list[float]]], bar: float = 10.0, draws: int = 4000, seed: int = 0
 ) -> float:
@@ -240,9 +283,13 @@ def main() -> int:
     parser.add_argument("--variants", nargs="*", default=None, help="of variants(), and 'ours' (the default)")
     parser.add_argument("--visits", type=int, default=VISITS)
     parser.add_argument("--render", action="store_true")
+    parser.add_argument("--judge", metavar="VARIANT", help="a variant against our default on val, paired")
     parser.add_argument("--null", metavar="VARIANT", help="the per-domain clause's trip rate under no difference")
     args = parser.parse_args()
     path = OUT / "babyai_align_probe.jsonl"
+    if args.judge:
+        print("\n".join(judge(path, args.judge)))
+        return 0
     if args.null:
         per_level = paired_domains(path, args.null)
         count = sum(len(v) for v in per_level.values())

@@ -196,6 +196,20 @@ def test_the_probes_null_trip_rate_counts_how_often_noise_alone_fails_the_per_do
     assert probe.null_trip_rate(noisy, bar=45.0, draws=500) < 0.1  # all ten against it: 1 in 1,024
     with pytest.raises(ValueError, match="no domain"):
         probe.null_trip_rate({})
+    # judge: the pooled paired difference and the domains harmed beyond their own interval
+    both = [
+        {
+            "level": "L",
+            "split": "val",
+            "domain": d,
+            "methods": {"source": {"success": [0] * 20}, "ours": {"success": o}, "v": {"success": v}},
+        }  # fmt: skip
+        for d, o, v in (("a", [1] * 20, [0] * 20), ("b", [0] * 20, [0] * 10 + [1] * 10))
+    ]
+    runs.write_text("".join(json.dumps(r) + "\n" for r in both))
+    (line,) = probe.judge(runs, "v")
+    assert "+50.0 (ours), +25.0 (v)" in line and "v - ours -25.0" in line
+    assert "harmed: a -100.0 [-100.0, -100.0]" in line and "b " not in line.split("harmed:")[1]
 
 
 def test_the_fixed_parts_of_a_domain_come_from_its_seed():
