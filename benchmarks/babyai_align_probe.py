@@ -138,7 +138,7 @@ def paired_domains(path: Path, variant: str, split: str = "val") -> dict[str, li
     return out
 
 
-def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> list[str]:
+def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> list[dict[str, Any]]:
     """A variant against our default on the probe's domains, per level, paired on the same episodes: both
     mean gains over the frozen policy, the pooled difference with a 95% interval that resamples whole
     domains, and the domains it harms (a paired difference below -harm whose own interval, resampling
@@ -152,7 +152,7 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
         r = json.loads(line)
         if r["split"] == split:
             merged.setdefault((r["level"], r["domain"]), {}).update(r["methods"])
-    lines = []
+    out = []
     for level in sorted({lv for lv, _ in merged}):
         rows = {d: m for (lv, d), m in merged.items() if lv == level and variant in m and "ours" in m}
         if not rows:
@@ -172,12 +172,53 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
             if mean < -harm and hi < 0:
                 harmed.append(f"{domain} {mean:+.1f} [{lo:+.1f}, {hi:+.1f}]")
         mean, lo, hi = bootstrap_mean(pooled)
-        lines.append(
-            f"{level}, {len(rows)} {split} domains: gain over frozen {np.mean(gains['ours']):+.1f} (ours), "
-            f"{np.mean(gains[variant]):+.1f} ({variant}); {variant} - ours {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] "
-            f"(domains resampled); harmed: {', '.join(harmed) or 'none'}"
+        out.append(
+            {
+                "level": level,
+                "variant": variant,
+                "domains": len(rows),
+                "ours": float(np.mean(gains["ours"])),
+                "gain": float(np.mean(gains[variant])),
+                "difference": (mean, lo, hi),
+                "harmed": harmed,
+            }
         )
-    return lines
+    return out
+
+
+def judged_line(j: dict[str, Any]) -> str:
+    mean, lo, hi = j["difference"]
+    return (
+        f"{j['level']}, {j['domains']} domains: gain over frozen {j['ours']:+.1f} (ours), {j['gain']:+.1f} "
+        f"({j['variant']}); {j['variant']} - ours {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] (domains resampled); "
+        f"harmed: {', '.join(j['harmed']) or 'none'}"
+    )
+
+
+def _judged(path: Path) -> list[str]:
+    """Every variant run beside our default on val, judged (judge): the probe's summary table."""
+    rows = [j for v in variants() for j in judge(path, v)]
+    if not rows:
+        return []
+    lines = [
+        "## Every variant against our default (val, paired)",
+        "",
+        "`--judge VARIANT`: the mean gain over the frozen policy of each, the variant minus our default on "
+        "the same episodes with a 95% interval that resamples whole domains, and the domains it harms (more "
+        "than 3 SR below our default's, with the domain's own interval, resampling episodes, below zero). "
+        "`--null VARIANT` gives how often the older rules' per-domain clause fails from noise alone "
+        '(docs/method.md, "How much these rules can tell").',
+        "",
+        "| variant | level | domains | ours: gain | variant: gain | variant - ours | harmed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for j in rows:
+        mean, lo, hi = j["difference"]
+        lines.append(
+            f"| {j['variant']} | {j['level']} | {j['domains']} | {j['ours']:+.1f} | {j['gain']:+.1f} "
+            f"| {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] | {', '.join(j['harmed']) or 'none'} |"
+        )
+    return [*lines, ""]
 
 
 def null_trip_rate(
@@ -245,6 +286,7 @@ def render(path: Path) -> str:
             lines.append("| mean difference | | " + " | ".join(f"{np.mean(pooled[n]):+.1f}" for n in names) + " |")
             lines.append("")
             lines += _record(picked)
+    lines += _judged(path)
     return "\n".join(lines)
 
 
@@ -288,7 +330,7 @@ def main() -> int:
     args = parser.parse_args()
     path = OUT / "babyai_align_probe.jsonl"
     if args.judge:
-        print("\n".join(judge(path, args.judge)))
+        print("\n".join(judged_line(j) for j in judge(path, args.judge)))
         return 0
     if args.null:
         per_level = paired_domains(path, args.null)

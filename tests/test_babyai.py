@@ -207,7 +207,8 @@ def test_the_probes_null_trip_rate_counts_how_often_noise_alone_fails_the_per_do
         for d, o, v in (("a", [1] * 20, [0] * 20), ("b", [0] * 20, [0] * 10 + [1] * 10))
     ]
     runs.write_text("".join(json.dumps(r) + "\n" for r in both))
-    (line,) = probe.judge(runs, "v")
+    (judged,) = probe.judge(runs, "v")
+    line = probe.judged_line(judged)
     assert "+50.0 (ours), +25.0 (v)" in line and "v - ours -25.0" in line
     assert "harmed: a -100.0 [-100.0, -100.0]" in line and "b " not in line.split("harmed:")[1]
 
