@@ -194,7 +194,7 @@ PLAIN = ("source", "tent", "align", "align+test")  # make_agent's own methods: a
 
 def variants() -> dict[str, Any]:
     """Named changes of our default (AgentConfig fields) a run may put beside it."""
-    return {"ours": None, **{f"ours-z{z:g}": {"accept_z": z} for z in (1.0, 2.0)}}
+    return {"ours": None, **{f"ours-z{z:g}": {"accept_z": z} for z in (1.0, 2.0)}, "ours-prior": {"accept": "prior"}}
 
 
 def walk(task: tuple[str, str, int, dict[str, Any] | None]) -> tuple[str, list[dict[str, Any]]]:
@@ -285,7 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--visits", type=int, default=VISITS, help="visits of each shift")
     parser.add_argument(
-        "--methods", nargs="*", default=["ours", "tent"], help="of: tent, align, align+test, ours, ours-z1, ours-z2"
+        "--methods",
+        nargs="*",
+        default=["ours", "tent"],
+        help="of: tent, align, align+test, ours, ours-z1, ours-z2, ours-prior",
     )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
