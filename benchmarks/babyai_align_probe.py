@@ -122,19 +122,26 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
     return out
 
 
+def merged_runs(path: Path) -> list[dict[str, Any]]:
+    """The probe's runs, one per (level, split, domain): several invocations add variants to the same
+    domains (each on the same episodes), so their methods are merged."""
+    merged: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        key = (r["level"], r["split"], r["domain"])
+        merged.setdefault(key, {**r, "methods": {}})["methods"].update(r["methods"])
+    return list(merged.values())
+
+
 def paired_domains(path: Path, variant: str, split: str = "val") -> dict[str, list[list[float]]]:
     """Per level, each domain's per-episode differences (variant minus our default, 0/1 successes) where
     both ran on the same episodes."""
     out: dict[str, list[list[float]]] = {}
-    merged: dict[tuple[str, str], dict[str, Any]] = {}
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
-        if r["split"] == split:
-            merged.setdefault((r["level"], r["domain"]), {}).update(r["methods"])
-    for (level, _), methods in sorted(merged.items()):
-        if variant in methods and "ours" in methods:
+    for r in sorted(merged_runs(path), key=lambda r: (r["level"], r["domain"])):
+        methods = r["methods"]
+        if r["split"] == split and variant in methods and "ours" in methods:
             a, b = methods[variant]["success"], methods["ours"]["success"]
-            out.setdefault(level, []).append([float(x) - float(y) for x, y in zip(a, b, strict=True)])
+            out.setdefault(r["level"], []).append([float(x) - float(y) for x, y in zip(a, b, strict=True)])
     return out
 
 
@@ -147,14 +154,12 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
 
     from assetbridge.digitnav.stats import bootstrap_mean
 
-    merged: dict[tuple[str, str], dict[str, Any]] = {}
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
-        if r["split"] == split:
-            merged.setdefault((r["level"], r["domain"]), {}).update(r["methods"])
+    runs = [r for r in merged_runs(path) if r["split"] == split]
     out = []
-    for level in sorted({lv for lv, _ in merged}):
-        rows = {d: m for (lv, d), m in merged.items() if lv == level and variant in m and "ours" in m}
+    for level in sorted({r["level"] for r in runs}):
+        rows = {
+            r["domain"]: r["methods"] for r in runs if r["level"] == level and {variant, "ours"} <= set(r["methods"])
+        }
         if not rows:
             continue
         pooled: dict[tuple[str, int], float] = {}
@@ -244,12 +249,7 @@ def null_trip_rate(
 def render(path: Path) -> str:
     import numpy as np
 
-    merged: dict[tuple[str, str, str], dict[str, Any]] = {}
-    for line in path.read_text().splitlines():  # several runs add variants to the same domains
-        r = json.loads(line)
-        key = (r["level"], r["split"], r["domain"])
-        merged.setdefault(key, {**r, "methods": {}})["methods"].update(r["methods"])
-    rows = list(merged.values())
+    rows = merged_runs(path)
     lines = [
         "# BabyAI-C alignment probe",
         "",
