@@ -66,7 +66,14 @@ ALIGN_WINDOW = 32  # an aligning agent's window (steps): its moments, its test's
 # The change threshold (restart the window when its newest 8 steps are further from the rest than the
 # rest is from the source) was chosen on a val stream of five val domains in turn (120 episodes: no
 # restart +16.7, 0.5 +16.7, 1.0 +20.0; unresolved between them).
-ALIGNED = UNSUPERVISED  # the client's named default is this choice
+# The acceptance test is the prior test (AgentConfig(accept="prior"): the window's mean entropy plus its mean
+# decision's KL from the frozen policy's action marginal on clean source steps), BabyAI-C's default since
+# 2026-12-25: on the val streams (benchmarks/babyai_refine_probe.py --change accept=prior, seeds 0-2) it
+# gained +3.1 [+1.1, +5.3] over the entropy test on GoToLocal and tied on the maze (+0.0 [-1.9, +1.9]),
+# the rule written before it ran. It needs a fixed action set and the source's action marginal
+# (source_action_prior), which a BabyAI-C agent has; DigitNav-C's varying candidate sets keep the entropy
+# test (the client's UNSUPERVISED).
+ALIGNED = replace(UNSUPERVISED, accept="prior")
 ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment + test, no library
 ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
 # A fresh agent that only bridges from a library of shared alignments (its own alignment off).

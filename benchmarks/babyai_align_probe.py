@@ -8,7 +8,11 @@ rows are the robustness table's: run once, with the settings chosen on val.
     .venv/bin/python benchmarks/babyai_align_probe.py --split val [--level GoToLocal] [--workers 2]
     .venv/bin/python benchmarks/babyai_align_probe.py --render
     .venv/bin/python benchmarks/babyai_align_probe.py --null ours-prior   # how often noise alone fails the rule
-    .venv/bin/python benchmarks/babyai_align_probe.py --judge ours-prior  # a variant against our default, paired
+    .venv/bin/python benchmarks/babyai_align_probe.py --judge ours-prior --against ours-entropy  # paired
+
+"ours" is our default as make_agent builds it now; "ours-entropy" is the default before 2026-12-25 (the
+entropy test), built the same way. Rows stored before that date under "ours" were renamed "ours-entropy",
+which is what they ran: every variant judged in docs/method.md up to then was judged against it.
 """
 
 from __future__ import annotations
@@ -61,6 +65,14 @@ def variants() -> dict[str, Any]:
     }
 
 
+def built(variant: str) -> Any:
+    """The AgentConfig make_agent is given for a variant built as a user gets it ("ours": None, the
+    default), or False for a variant of variants() built on a bare library."""
+    from assetbridge.client import UNSUPERVISED
+
+    return {"ours": None, "ours-entropy": UNSUPERVISED}.get(variant, False)
+
+
 def domain_seed(level: str, split: str, family: str, severity: int) -> int:
     return zlib.crc32(f"babyai/robust/{level}/{split}/{family}/{severity}".encode()) % 100_000
 
@@ -105,9 +117,10 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
     source = bench.source_statistics_with_inputs(level)
     every = variants()
     for v in names:
+        config = built(v)
         agent = (
-            bench.make_agent("ours", bench.BenchConfig.for_level(level))  # exactly what a user gets
-            if v == "ours"
+            bench.make_agent("ours", bench.BenchConfig.for_level(level), agent_config=config)  # as a user gets it
+            if config is not False
             else IdeaAgent(
                 load_policy(level, "input_map"),
                 LocalLibrary(bench.spec(level, "input_map")),
@@ -133,20 +146,22 @@ def merged_runs(path: Path) -> list[dict[str, Any]]:
     return list(merged.values())
 
 
-def paired_domains(path: Path, variant: str, split: str = "val") -> dict[str, list[list[float]]]:
-    """Per level, each domain's per-episode differences (variant minus our default, 0/1 successes) where
-    both ran on the same episodes."""
+def paired_domains(path: Path, variant: str, split: str = "val", against: str = "ours") -> dict[str, list[list[float]]]:
+    """Per level, each domain's per-episode differences (variant minus `against`, our default unless
+    named, 0/1 successes) where both ran on the same episodes."""
     out: dict[str, list[list[float]]] = {}
     for r in sorted(merged_runs(path), key=lambda r: (r["level"], r["domain"])):
         methods = r["methods"]
-        if r["split"] == split and variant in methods and "ours" in methods:
-            a, b = methods[variant]["success"], methods["ours"]["success"]
+        if r["split"] == split and variant in methods and against in methods:
+            a, b = methods[variant]["success"], methods[against]["success"]
             out.setdefault(r["level"], []).append([float(x) - float(y) for x, y in zip(a, b, strict=True)])
     return out
 
 
-def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> list[dict[str, Any]]:
-    """A variant against our default on the probe's domains, per level, paired on the same episodes: both
+def judge(
+    path: Path, variant: str, split: str = "val", harm: float = 3.0, against: str = "ours"
+) -> list[dict[str, Any]]:
+    """A variant against our default (or `against`) on the probe's domains, per level, paired on the same episodes: both
     mean gains over the frozen policy, the pooled difference with a 95% interval that resamples whole
     domains, and the domains it harms (a paired difference below -harm whose own interval, resampling
     episodes, lies below zero). The calibrated form of the probe's adoption rules (docs/method.md)."""
@@ -158,19 +173,19 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
     out = []
     for level in sorted({r["level"] for r in runs}):
         rows = {
-            r["domain"]: r["methods"] for r in runs if r["level"] == level and {variant, "ours"} <= set(r["methods"])
+            r["domain"]: r["methods"] for r in runs if r["level"] == level and {variant, against} <= set(r["methods"])
         }
         if not rows:
             continue
         pooled: dict[tuple[str, int], float] = {}
-        harmed, gains = [], {"ours": [], variant: []}
+        harmed, gains = [], {against: [], variant: []}
         for domain, m in sorted(rows.items()):
             frozen = 100 * float(np.mean(m["source"]["success"]))
             for name in gains:
                 gains[name].append(100 * float(np.mean(m[name]["success"])) - frozen)
             per = {
                 (e, 0): 100.0 * (float(a) - float(b))
-                for e, (a, b) in enumerate(zip(m[variant]["success"], m["ours"]["success"], strict=True))
+                for e, (a, b) in enumerate(zip(m[variant]["success"], m[against]["success"], strict=True))
             }
             pooled.update({(domain, e): v for (e, _), v in per.items()})
             mean, lo, hi = bootstrap_mean(per)
@@ -181,8 +196,9 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
             {
                 "level": level,
                 "variant": variant,
+                "against": against,
                 "domains": len(rows),
-                "ours": float(np.mean(gains["ours"])),
+                "ours": float(np.mean(gains[against])),
                 "gain": float(np.mean(gains[variant])),
                 "difference": (mean, lo, hi),
                 "harmed": harmed,
@@ -194,8 +210,8 @@ def judge(path: Path, variant: str, split: str = "val", harm: float = 3.0) -> li
 def judged_line(j: dict[str, Any]) -> str:
     mean, lo, hi = j["difference"]
     return (
-        f"{j['level']}, {j['domains']} domains: gain over frozen {j['ours']:+.1f} (ours), {j['gain']:+.1f} "
-        f"({j['variant']}); {j['variant']} - ours {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] (domains resampled); "
+        f"{j['level']}, {j['domains']} domains: gain over frozen {j['ours']:+.1f} ({j['against']}), {j['gain']:+.1f} "
+        f"({j['variant']}); {j['variant']} - {j['against']} {mean:+.1f} [{lo:+.1f}, {hi:+.1f}] (domains resampled); "
         f"harmed: {', '.join(j['harmed']) or 'none'}"
     )
 
@@ -264,7 +280,7 @@ def render(path: Path) -> str:
             picked = [r for r in rows if r["level"] == level and r["split"] == split]
             if not picked:
                 continue
-            names = [n for n in ["ours", *variants()] if all(n in r["methods"] for r in picked)]
+            names = [n for n in ["ours", "ours-entropy", *variants()] if all(n in r["methods"] for r in picked)]
             count = len(picked[0]["methods"]["source"]["success"])
             lines += [
                 f"## {level}, {split} ({count} episodes per domain)",
@@ -322,18 +338,21 @@ def main() -> int:
     parser.add_argument("--split", default="val", choices=("val", "test"))
     parser.add_argument("--level", default="GoToLocal")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--variants", nargs="*", default=None, help="of variants(), and 'ours' (the default)")
+    parser.add_argument(
+        "--variants", nargs="*", default=None, help="of variants(), 'ours' (the default) and 'ours-entropy'"
+    )
     parser.add_argument("--visits", type=int, default=VISITS)
     parser.add_argument("--render", action="store_true")
     parser.add_argument("--judge", metavar="VARIANT", help="a variant against our default on val, paired")
     parser.add_argument("--null", metavar="VARIANT", help="the per-domain clause's trip rate under no difference")
+    parser.add_argument("--against", default="ours", help="--judge and --null: the baseline (default ours)")
     args = parser.parse_args()
     path = OUT / "babyai_align_probe.jsonl"
     if args.judge:
-        print("\n".join(judged_line(j) for j in judge(path, args.judge)))
+        print("\n".join(judged_line(j) for j in judge(path, args.judge, against=args.against)))
         return 0
     if args.null:
-        per_level = paired_domains(path, args.null)
+        per_level = paired_domains(path, args.null, against=args.against)
         count = sum(len(v) for v in per_level.values())
         print(
             f"{args.null}: {count} val domains on {', '.join(per_level)}; the clause fails from noise alone in "

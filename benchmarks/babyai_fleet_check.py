@@ -31,11 +31,13 @@ SPLITS = {"babyai": ("val", "test"), "digitnav": ("val_seen", "val_unseen", "tes
 
 def walk(task) -> tuple[str, int, dict]:
     benchmark, split, seed, level, candidates, window = task
-    from assetbridge.client import UNSUPERVISED
+    from assetbridge.babyai import bench
+    from assetbridge.digitnav.methods import OURS
 
+    default = OURS if benchmark == "digitnav" else bench.ALIGNED  # each benchmark's own default
     agent_config = None
     if candidates is not None or window is not None:
-        agent_config = replace(UNSUPERVISED, candidates=tuple(candidates or UNSUPERVISED.candidates))
+        agent_config = replace(default, candidates=tuple(candidates or default.candidates))
         if window is not None:  # a shorter window decides as often, over fewer steps
             every = min(agent_config.decide_every, window)
             agent_config = replace(agent_config, align_window=window, decide_every=every)
@@ -43,7 +45,6 @@ def walk(task) -> tuple[str, int, dict]:
         from assetbridge.digitnav import bench as digitnav
 
         return split, seed, digitnav.run_fleet(split, digitnav.BenchConfig(seed=seed), agent_config=agent_config)
-    from assetbridge.babyai import bench
 
     config = replace(bench.BenchConfig.for_level(level), seed=seed)
     return split, seed, bench.run_fleet(split, config, agent_config=agent_config)

@@ -194,7 +194,12 @@ PLAIN = ("source", "tent", "align", "align+test")  # make_agent's own methods: a
 
 def variants() -> dict[str, Any]:
     """Named changes of our default (AgentConfig fields) a run may put beside it."""
-    return {"ours": None, **{f"ours-z{z:g}": {"accept_z": z} for z in (1.0, 2.0)}, "ours-prior": {"accept": "prior"}}
+    return {
+        "ours": None,
+        **{f"ours-z{z:g}": {"accept_z": z} for z in (1.0, 2.0)},
+        "ours-prior": {"accept": "prior"},  # our default since 2026-12-25: now the same as "ours"
+        "ours-entropy": {"accept": "entropy"},  # our default from 2026-12-18 to 2026-12-25
+    }
 
 
 def walk(task: tuple[str, str, int, dict[str, Any] | None]) -> tuple[str, list[dict[str, Any]]]:

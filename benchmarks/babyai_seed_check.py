@@ -17,6 +17,12 @@ from pathlib import Path
 
 from assetbridge.digitnav.pools import worker_pool
 
+# Our default with the entropy test (2026-12-18 to 2026-12-25), from this script's earlier reports
+ENTROPY_TEST = {
+    "GoToLocal": "+37.9 [+31.7, +44.6] on val and +19.4 [+14.4, +24.6] on test",
+    "GoToObjMazeS4R2": "+18.8 [+10.4, +27.1] on val and +13.9 [+5.6, +22.9] on test",
+}
+
 
 def walk(task) -> tuple[str, str, int, list[dict]]:
     method, split, seed, level = task
@@ -72,9 +78,10 @@ def main(argv=None) -> int:
         "visits; each seed draws new domains of the same families and new layouts. Seed 0 is the main run "
         "(reports/babyai*.md). The pooled rows keep each seed's visits apart (resampled within the pool).",
         "",
-        "Our default is the alignment mode since 2026-12-18 (babyai.bench.ALIGNED). The earlier default (entropy + KL "
-        "optimisation of token maps) gave, on GoToLocal's seeds 1 and 2, +16.7 and -5.8 on val and +0.4 and -5.8 on "
-        "test: a tie.",
+        "Our default is the alignment mode with the prior test since 2026-12-25 (babyai.bench.ALIGNED). With the "
+        f"entropy test (the default from 2026-12-18) it gave, on seeds 1 and 2 pooled, {ENTROPY_TEST[args.level]}. "
+        "The default before that (entropy + KL optimisation of token maps) gave, on GoToLocal's seeds 1 and 2, +16.7 "
+        "and -5.8 on val and +0.4 and -5.8 on test: a tie.",
         "",
         "| seed | split | frozen SR | ours SR | Tent SR | Δ SR (ours - frozen) | ours - Tent | episodes |"
         + (" unsupervised library - frozen |" if args.with_library else ""),

@@ -211,6 +211,12 @@ def test_the_probes_null_trip_rate_counts_how_often_noise_alone_fails_the_per_do
     line = probe.judged_line(judged)
     assert "+50.0 (ours), +25.0 (v)" in line and "v - ours -25.0" in line
     assert "harmed: a -100.0 [-100.0, -100.0]" in line and "b " not in line.split("harmed:")[1]
+    # against another baseline than our default: the roles swap, and so does the domain harmed
+    (swapped,) = probe.judge(runs, "ours", against="v")
+    line = probe.judged_line(swapped)
+    assert "+25.0 (v), +50.0 (ours)" in line and "ours - v +25.0" in line
+    assert "harmed: b -50.0" in line and "a " not in line.split("harmed:")[1]
+    assert probe.paired_domains(runs, "ours", against="v") == {"L": [[1.0] * 20, [0.0] * 10 + [-1.0] * 10]}
 
 
 def test_the_fixed_parts_of_a_domain_come_from_its_seed():
