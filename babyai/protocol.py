@@ -53,6 +53,6 @@ METHODS = {
     "idea-paper": "IDEA, paper settings (clip bridge)",
     "entropy-kl": "Our earlier default: token-map assets, windowed, gated, neutral start, entropy+KL",
     "align": "Alignment alone (closed form, half-way, no test)",
-    "align+test": "Alignment + entropy test (no library)",
-    "ours": "Ours: alignment + bridges from its library, entropy test, shares what passed",
+    "align+test": "Alignment + prior test (no library)",
+    "ours": "Ours: alignment + bridges from its library, prior test, shares what passed",
 }

@@ -333,8 +333,10 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "fits' learning rates, the candidate gates and our earlier default are DigitNav-C's.",
         '- **Our default** (`make_agent("ours", BenchConfig())`, docs/method.md "Alignment and the acceptance test"): '
         "every 8 steps it moves the window's patch-embedding moments half-way to the source's (a closed form, no "
-        "gradient), scores that map, a bridge from its library of such maps and the identity by the window's mean "
-        "action entropy, and acts with the best only if it beats the identity; it shares the alignments it used. "
+        "gradient), scores that map, a bridge from its library of such maps and the identity by the prior test (the "
+        "window's mean action entropy plus the KL of its mean decision from the frozen policy's on clean source "
+        "steps; the mean entropy alone until 2026-12-25), and acts with the best only if it beats the identity; it "
+        "shares the alignments it used. "
         "Alignment alone is the same map used on every step, untested; alignment + test is ours without the library.",
         "- **Labelled assets** are fitted on the expert's demonstrations of layouts no evaluation uses (seeds from "
         "`env.FIT_SEEDS` up) and shared only if they beat the frozen policy on held-out demonstrations.",
