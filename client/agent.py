@@ -49,7 +49,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from assetbridge.core import Bridge, BridgeMethod, stats_w2
+from assetbridge.core import Bridge, BridgeMethod, check_action_prior, stats_w2
 from assetbridge.schemas.asset import checked_agent_id
 
 from .adapt import (
@@ -82,7 +82,7 @@ from .align import (
     window_score,
 )
 from .errors import AssetBridgeError
-from .library import AssetLibrary
+from .library import AssetLibrary, source_actions_of
 from .policy import Policy, PolicyOutput, batch_layers, pair, policy_device
 
 Weighting = Literal["fisher", "decay", "uniform"]
@@ -420,14 +420,21 @@ class IdeaAgent:
         self.source = torch.as_tensor(self.source_stats, dtype=torch.float64, device=self.device)
         # the source's action prior (A,), for the prior test: align.source_prior of the frozen policy's
         # decisions on source steps (adapt.source_actions)
+        # (given, else the library's where the prior test needs it, as the source statistics are)
         self.source_actions: np.ndarray | None = None
+        prior_test = self.config.accept == "prior" and bool(self.config.candidates)
+        if source_actions is None and prior_test:
+            source_actions = source_actions_of(library)
         if source_actions is not None:
-            prior = np.asarray(source_actions, np.float64).reshape(-1)
-            if not (len(prior) and np.isfinite(prior).all() and (prior > 0).all() and abs(prior.sum() - 1) < 1e-6):
-                raise ValueError("source_actions must be a probability vector with no zero (align.source_prior)")
-            self.source_actions = prior
-        if self.config.accept == "prior" and self.config.candidates and self.source_actions is None:
-            raise ValueError("AgentConfig(accept='prior') needs IdeaAgent(source_actions=...) (adapt.source_actions)")
+            try:
+                self.source_actions = check_action_prior(np.asarray(source_actions, np.float64).reshape(-1))
+            except ValueError as exc:
+                raise ValueError(f"source_actions: {exc} (align.source_prior makes one)") from None
+        if prior_test and self.source_actions is None:
+            raise ValueError(
+                "AgentConfig(accept='prior') needs the source's action prior: IdeaAgent(source_actions=...) "
+                "(adapt.source_actions), or a library that holds one (set_source_stats(layers, actions))"
+            )
         if self.config.init == "neutral" and neutral_prompt is None:
             raise ValueError("AgentConfig(init='neutral') needs IdeaAgent(neutral_prompt=...)")
         self.neutral_prompt = (

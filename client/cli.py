@@ -503,19 +503,22 @@ def _libraries_import(args: argparse.Namespace) -> tuple[str, Any]:
 def _library_create(args: argparse.Namespace) -> tuple[str, Any]:
     ref = Remotes().library(args.ref)
     given, checks = _settings_given(args)
-    layers = _source_stats(args.source_stats, args.dim) if args.source_stats else None
+    layers, actions = _source_stats(args.source_stats, args.dim) if args.source_stats else (None, None)
     with client_for(ref.remote) as client:
         library = client.create_library(
             ref.library, args.feature_space, args.dim, args.prompt_len, admission=checks, **given
         )
         if layers is not None:
             try:
-                client.put_source_stats(ref.library, layers)
+                client.put_source_stats(ref.library, layers, actions)
             except APIError:
                 client.delete_library(ref.library)  # all or nothing: no library without the statistics asked for
                 raise
             library = client.get_library(ref.library)
-    stats = f", source statistics from {args.source_stats} ({layers.shape[0]} layers)" if layers is not None else ""
+    prior = f" and an action prior over {len(actions)} actions" if actions is not None else ""
+    stats = (
+        f", source statistics from {args.source_stats} ({layers.shape[0]} layers{prior})" if layers is not None else ""
+    )
     human = (
         f"created {ref}: feature space {shown(library.feature_space)}, C = {library.dim}, L = {library.prompt_len}, "
         f"k_max {library.k_max}{stats}"
@@ -523,27 +526,39 @@ def _library_create(args: argparse.Namespace) -> tuple[str, Any]:
     return human, plain(library)
 
 
-def _source_stats(path: Path, dim: int) -> Any:
+def _source_stats(path: Path, dim: int) -> tuple[Any, Any]:
     """(M, 2C) float32 rows [mean; std] from a safetensors file (its one tensor, or the one named
-    "source_stats") or JSON ({"layers": [{"mean", "std"}, ...]} or a list of rows), checked here so a
-    bad file creates nothing. No .npy: nothing in the product calls numpy's loader (it can unpickle)."""
+    "source_stats") or JSON ({"layers": [{"mean", "std"}, ...]} or a list of rows), and the source's
+    action prior (A,) where the file holds one (a tensor "source_actions", or "actions" beside "layers"),
+    else None; checked here so a bad file creates nothing. No .npy: nothing in the product calls numpy's
+    loader (it can unpickle)."""
     import numpy as np
 
+    from assetbridge.core import check_action_prior
+
+    actions: Any = None
     try:
         if path.suffix == ".safetensors":
             from safetensors.numpy import load as load_tensors
 
             tensors = load_tensors(path.read_bytes())
+            actions = tensors.pop("source_actions", None)
             if "source_stats" not in tensors and len(tensors) != 1:
                 raise ValueError(f"holds {sorted(tensors)}: name the tensor source_stats")
             matrix = tensors["source_stats"] if "source_stats" in tensors else next(iter(tensors.values()))
         else:
             data = json.loads(path.read_text())
             layers = data["layers"] if isinstance(data, dict) else data
+            actions = data.get("actions") if isinstance(data, dict) else None
             rows = [list(x["mean"]) + list(x["std"]) if isinstance(x, dict) else x for x in layers]
             matrix = np.asarray(rows, dtype=np.float64)
     except Exception as exc:  # noqa: BLE001 - any unreadable file: say so, create nothing
         raise CommandError(f"cannot read source statistics from {path}: {exc}", "invalid") from None
+    if actions is not None:
+        try:
+            actions = check_action_prior(np.asarray(actions, dtype=np.float64).reshape(-1))
+        except ValueError as exc:
+            raise CommandError(f"{path}: the source action prior: {exc}", "invalid") from None
     if matrix.ndim != 2 or matrix.shape[1] != 2 * dim or matrix.shape[0] < 1:
         raise CommandError(
             f"{path}: source statistics have shape {list(matrix.shape)}, expected [M, {2 * dim}] (rows [mean; std])",
@@ -551,7 +566,7 @@ def _source_stats(path: Path, dim: int) -> Any:
         )
     if not np.all(np.isfinite(matrix)) or np.any(matrix[:, dim:] < 0):
         raise CommandError(f"{path}: source statistics must be finite, with std >= 0", "invalid")
-    return matrix.astype(np.float32)
+    return matrix.astype(np.float32), actions
 
 
 def _library_settings(args: argparse.Namespace) -> tuple[str, Any]:

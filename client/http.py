@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
-from assetbridge.core import Bridge, BridgeMethod, WeightsShown, split_stats, stack_stats
+from assetbridge.core import Bridge, BridgeMethod, WeightsShown, check_action_prior, split_stats, stack_stats
 from assetbridge.schemas import (
     AssetOut,
     AssetPage,
@@ -160,11 +160,14 @@ class _Routes:
     def delete_library(self, name: str) -> None:
         return self._execute(Call("DELETE", f"/v1/libraries/{name}", parse=_no_content))
 
-    def put_source_stats(self, name: str, layers: Any) -> dict[str, int]:
-        """layers: (M, 2C) rows [mean; std], or a sequence of (mean, std) pairs."""
-        return self._execute(
-            Call("PUT", f"/v1/libraries/{name}/source-stats", json={"layers": self._layers(layers)}, retry=True)
-        )
+    def put_source_stats(self, name: str, layers: Any, actions: Any = None) -> dict[str, int]:
+        """layers: (M, 2C) rows [mean; std], or a sequence of (mean, std) pairs. actions: the source's action
+        prior (A,) for agents with the prior test (adapt.source_actions); None leaves the library's as it is
+        and sends nothing a server up to 0.2.0 would refuse."""
+        body: dict[str, Any] = {"layers": self._layers(layers)}
+        if actions is not None:
+            body["actions"] = tensor(actions, self.encoding, 1)
+        return self._execute(Call("PUT", f"/v1/libraries/{name}/source-stats", json=body, retry=True))
 
     def get_source_stats(self, name: str) -> np.ndarray:
         """(M, 2C) float32 rows [mean; std]."""
@@ -172,6 +175,18 @@ class _Routes:
         def parse(r: httpx.Response) -> np.ndarray:
             layers = r.json()["layers"]
             return np.stack([stack_stats(decode_tensor(x["mean"]), decode_tensor(x["std"])) for x in layers])
+
+        return self._execute(
+            Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
+        )
+
+    def get_source_actions(self, name: str) -> np.ndarray | None:
+        """The library's source action prior (A,) float64 summing to 1, or None where it has none (a
+        server up to 0.2.0 never has one); NotFound where the library has no source statistics at all."""
+
+        def parse(r: httpx.Response) -> np.ndarray | None:
+            actions = r.json().get("actions")
+            return None if actions is None else check_action_prior(decode_tensor(actions))
 
         return self._execute(
             Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
@@ -537,8 +552,9 @@ if TYPE_CHECKING:
         async def list_libraries(self, cursor: str | None = None, limit: int = 100) -> LibraryPage: ...
         async def update_library(self, name: str, **changes: Any) -> LibraryOut: ...
         async def delete_library(self, name: str) -> None: ...
-        async def put_source_stats(self, name: str, layers: Any) -> dict[str, int]: ...
+        async def put_source_stats(self, name: str, layers: Any, actions: Any = None) -> dict[str, int]: ...
         async def get_source_stats(self, name: str) -> np.ndarray: ...
+        async def get_source_actions(self, name: str) -> np.ndarray | None: ...
         async def submit_asset(
             self,
             name: str,

@@ -81,6 +81,13 @@ class AssetLibrary(Protocol):
     def source_stats(self) -> np.ndarray | None: ...
 
 
+def source_actions_of(library: AssetLibrary) -> np.ndarray | None:
+    """The library's source action prior (A,), for the prior test, or None: a library class written before
+    the prior (with no source_actions method) has none."""
+    read = getattr(library, "source_actions", None)
+    return None if read is None else read()
+
+
 def _bridged(
     library: Library, stats: np.ndarray, method: BridgeMethod, weights: WeightsShown, served_by: ServedBy
 ) -> Bridge:
@@ -111,9 +118,13 @@ class LocalLibrary:
     def source_stats(self) -> np.ndarray | None:
         return self.library.source_stats
 
-    def set_source_stats(self, layers: np.ndarray) -> None:
+    def source_actions(self) -> np.ndarray | None:
+        return self.library.source_actions
+
+    def set_source_stats(self, layers: np.ndarray, actions: np.ndarray | None = None) -> None:
+        """layers (M, 2C); actions, if given, the source's action prior (A,), else the library's stays."""
         with self._lock:
-            self.library.set_source_stats(layers)
+            self.library.set_source_stats(layers, actions)
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the library as the same safetensors file the server exports."""
@@ -148,6 +159,12 @@ class RemoteLibrary:
     def source_stats(self) -> np.ndarray | None:
         try:
             return self.client.get_source_stats(self.name)
+        except NotFound:
+            return None
+
+    def source_actions(self) -> np.ndarray | None:
+        try:
+            return self.client.get_source_actions(self.name)
         except NotFound:
             return None
 
@@ -189,6 +206,7 @@ class CachedRemoteLibrary:
         self._synced_version: int | None = None
         self._dirty = False  # local submissions applied to the copy since the last sync
         self._source: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
         self._copy_lock = threading.Lock()
         self._down_until = 0.0
         self._wake = threading.Event()
@@ -199,7 +217,7 @@ class CachedRemoteLibrary:
         self.copy_path = None if copy_path is None else Path(copy_path)
         if self.copy_path is not None and self.copy_path.exists():
             saved = LibraryFile.decode(self.copy_path.read_bytes()).to_library()
-            self._copy, self._source = saved, saved.source_stats
+            self._copy, self._source, self._actions = saved, saved.source_stats, saved.source_actions
             spec = spec or saved.spec
         self.spec = spec or self._fetch_spec()
         self.sync()
@@ -251,6 +269,9 @@ class CachedRemoteLibrary:
     def source_stats(self) -> np.ndarray | None:
         return self._source
 
+    def source_actions(self) -> np.ndarray | None:
+        return self._actions
+
     # ---- sync and delivery ----------------------------------------------------------
 
     def pending(self) -> int:
@@ -285,8 +306,9 @@ class CachedRemoteLibrary:
                     break
             try:
                 source: np.ndarray | None = self.client.get_source_stats(self.name)
+                actions = self.client.get_source_actions(self.name)
             except NotFound:
-                source = None
+                source = actions = None
         except (ServerUnreachable, ServerError) as exc:
             self._mark_down(exc)
             return False
@@ -294,11 +316,12 @@ class CachedRemoteLibrary:
             spec=_spec_of(info),
             assets=assets,
             source_stats=source,
+            source_actions=actions,
             version=info.version,
             submissions=info.submissions,
         )
         with self._copy_lock:
-            self._copy, self._source, self.spec = copy, source, copy.spec
+            self._copy, self._source, self._actions, self.spec = copy, source, actions, copy.spec
             self._synced_version, self._dirty = info.version, False
         if self.copy_path is not None:
             provenance = {"library": self.name, "version": info.version, "synced_at": time.time()}

@@ -24,6 +24,7 @@ from .budget import (
 from .distance import gaussian_w2, pairwise_w2, split_stats, stack_stats, stats_w2
 from .hull import Hull, solve_bridge
 from .library import (
+    MAX_ACTIONS,
     MAX_COUNT,
     Asset,
     Bridge,
@@ -31,6 +32,7 @@ from .library import (
     LibrarySpec,
     ServedBy,
     SubmitOutcome,
+    check_action_prior,
     merge_into,
     merge_libraries,
     new_asset_id,
@@ -38,6 +40,7 @@ from .library import (
 
 __all__ = [
     "BRIDGE_METHODS",
+    "MAX_ACTIONS",
     "MAX_COUNT",
     "MERGE_RULES",
     "Asset",
@@ -54,6 +57,7 @@ __all__ = [
     "blend",
     "bridge_weights",
     "center_stats",
+    "check_action_prior",
     "closest_pair",
     "evaluate_bridge",
     "gaussian_w2",

@@ -24,7 +24,28 @@ from .hull import Hull
 # The most submissions an asset or a library counts: the largest integer a JSON number holds exactly (and far
 # inside the database's BIGINT). Counters saturate there; a library file may not carry more per asset.
 MAX_COUNT = 2**53 - 1
+# The most actions a source action prior may name (a policy's fixed action set; BabyAI-C's is 7)
+MAX_ACTIONS = 4096
+# How far a stored action prior's sum may be from 1 (it travels as float32 on the wire): it is renormalised
+ACTION_PRIOR_TOLERANCE = 1e-4
 STACKED_PROMPTS_MAX_K = 128  # libraries up to this size keep their prompts stacked for bridges (1.5 MB at C = 768)
+
+
+def check_action_prior(values: ArrayLike) -> np.ndarray:
+    """A source action prior (A,) as float64, summing to 1: the frozen policy's mean action distribution on
+    source steps, which the prior test compares each window's decisions with (docs/method.md, "The prior
+    test"). ValueError unless it is 2 to MAX_ACTIONS finite positive numbers that sum to 1 (within
+    ACTION_PRIOR_TOLERANCE: it may have travelled as float32)."""
+    prior = np.asarray(values, dtype=np.float64)
+    if prior.ndim != 1 or not 2 <= len(prior) <= MAX_ACTIONS:
+        raise ValueError(
+            f"an action prior is a vector of 2 to {MAX_ACTIONS} probabilities, got shape {list(prior.shape)}"
+        )
+    if not np.isfinite(prior).all() or (prior <= 0).any():
+        raise ValueError("an action prior's probabilities must be finite and positive (no action at zero)")
+    if abs(float(prior.sum()) - 1.0) > ACTION_PRIOR_TOLERANCE:
+        raise ValueError(f"an action prior must sum to 1, got {float(prior.sum()):.6g}")
+    return prior / prior.sum()
 
 
 @dataclass(frozen=True)
@@ -153,6 +174,7 @@ class Library:
     spec: LibrarySpec
     assets: list[Asset] = field(default_factory=list)
     source_stats: np.ndarray | None = None  # (M, 2C)
+    source_actions: np.ndarray | None = None  # (A,) float64: the source's action prior (check_action_prior)
     version: int = 0
     submissions: int = 0
     # the statistics prepared for bridges (core.hull), kept current by every change below
@@ -278,9 +300,13 @@ class Library:
         else:
             self._bump()
 
-    def set_source_stats(self, layers: ArrayLike) -> None:
-        """layers: (M, 2C)."""
+    def set_source_stats(self, layers: ArrayLike, actions: ArrayLike | None = None) -> None:
+        """layers: (M, 2C); actions, if given, the source's action prior (A,) (check_action_prior), else the
+        library's stays as it is."""
+        prior = None if actions is None else check_action_prior(actions)
         self.source_stats = np.asarray(layers, dtype=np.float32).reshape(-1, self.spec.stats_dim)
+        if prior is not None:
+            self.source_actions = prior
         self._bump()
 
     def _bump(self, same_ids: bool = False) -> int:

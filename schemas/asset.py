@@ -23,7 +23,7 @@ from pydantic import (
     model_serializer,
 )
 
-from assetbridge.core import Asset, LibrarySpec, stack_stats
+from assetbridge.core import Asset, LibrarySpec, check_action_prior, stack_stats
 
 from . import examples
 from .errors import SpecMismatch
@@ -116,11 +116,25 @@ class AssetSubmission(Moments):
 
 
 class SourceStats(Strict):
-    """Source statistics Gamma_S^(l), l = 1..M, of the policy's watched layers."""
+    """Source statistics Gamma_S^(l), l = 1..M, of the policy's watched layers, and optionally the
+    source's action prior."""
 
     model_config = strict_with_example(examples.SOURCE_STATS)
 
     layers: Annotated[list[Moments], Field(min_length=1, max_length=64)]
+    actions: InputVector | None = Field(
+        default=None,
+        description="the source's action prior (A,): the frozen policy's mean action distribution on clean "
+        "source steps, for agents with the prior test; 2 to MAX_ACTIONS positive values summing to 1. "
+        "Omitted: the library's stays as it is. Servers up to 0.2.0 refuse the field.",
+    )
+
+    @field_validator("actions")
+    @classmethod
+    def _a_probability_vector(cls, actions: Vector | None) -> Vector | None:
+        if actions is not None:
+            check_action_prior(actions.array)  # its ValueError names the field through pydantic
+        return actions
 
     def check_spec(self, spec: LibrarySpec) -> None:
         for i, layer in enumerate(self.layers):

@@ -6,6 +6,9 @@ docs/method.md, "Sharing across deployments". Tensors:
     uncertainty  (K,)      float64   (float64 so export -> import is bit for bit)
     counts       (K,)      int64     submissions each asset carries
     source_stats (M, 2C)   float32   optional
+    source_actions (A,)    float64   optional: the source's action prior (the prior test); written only
+                                     when the library has one, so files without it stay readable by
+                                     readers older than it
 Metadata (strings): format tag, the library spec, asset and agent ids,
 provenance, and a SHA-256 checksum over all of it. Decoding validates the
 whole file before anything uses it; nothing is ever unpickled.
@@ -25,7 +28,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from assetbridge.core import MAX_COUNT, Library, LibrarySpec
+from assetbridge.core import MAX_COUNT, Library, LibrarySpec, check_action_prior
 
 from .library import ID_PATTERN, NUL
 from .tensor import MAX_VALUE
@@ -37,6 +40,7 @@ TENSOR_DTYPES = {
     "uncertainty": np.float64,
     "counts": np.int64,
     "source_stats": np.float32,
+    "source_actions": np.float64,
 }
 REQUIRED = ("prompts", "stats", "uncertainty", "counts")
 MAX_HEADER_BYTES = 16 << 20
@@ -56,6 +60,7 @@ class LibraryFile:
     uncertainty: np.ndarray  # (K,) float64
     counts: np.ndarray  # (K,) int64
     source_stats: np.ndarray | None = None  # (M, 2C) float32
+    source_actions: np.ndarray | None = None  # (A,) float64
     provenance: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -77,6 +82,7 @@ class LibraryFile:
             uncertainty=np.array([a.uncertainty for a in library.assets], dtype=np.float64),
             counts=np.array([a.count for a in library.assets], dtype=np.int64),
             source_stats=library.source_stats,
+            source_actions=library.source_actions,
             provenance=dict(provenance or {}),
         )
 
@@ -98,6 +104,7 @@ class LibraryFile:
             )
         library.submissions = min(sum(int(c) for c in self.counts), MAX_COUNT)  # Python ints: no int64 wrap
         library.source_stats = None if self.source_stats is None else self.source_stats.copy()
+        library.source_actions = None if self.source_actions is None else check_action_prior(self.source_actions)
         library.version = 1
         return library
 
@@ -112,6 +119,8 @@ class LibraryFile:
         }
         if self.source_stats is not None:
             tensors["source_stats"] = np.ascontiguousarray(self.source_stats, dtype=np.float32)
+        if self.source_actions is not None:
+            tensors["source_actions"] = np.ascontiguousarray(self.source_actions, dtype=np.float64)
         metadata = self._metadata()
         metadata["checksum"] = _checksum(tensors, metadata)
         return st_save(tensors, metadata=metadata)
@@ -176,6 +185,7 @@ class LibraryFile:
             uncertainty=tensors["uncertainty"],
             counts=tensors["counts"],
             source_stats=tensors.get("source_stats"),
+            source_actions=tensors.get("source_actions"),
             provenance=provenance if isinstance(provenance, dict) else {},
         )
         out._validate()
@@ -198,6 +208,11 @@ class LibraryFile:
             raise LibraryFileError(
                 f"source_stats has shape {list(self.source_stats.shape)}, expected [M, {2 * spec.dim}]"
             )
+        if self.source_actions is not None:
+            try:
+                check_action_prior(self.source_actions)
+            except ValueError as exc:
+                raise LibraryFileError(f"tensor 'source_actions': {exc}") from None
         if not all(isinstance(i, str) and re.fullmatch(ID_PATTERN, i) for i in self.asset_ids):
             raise LibraryFileError("asset_ids must be 1-64 characters of A-Z, a-z, 0-9, '_' and '-'")
         if len(set(self.asset_ids)) != k:

@@ -72,6 +72,7 @@ class LibraryRow(Base):
     next_seq: Mapped[int] = mapped_column(BigInteger, default=1)
     source_stats: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     source_layers: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    source_actions: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # (A,) "<f8", migration 0007
     admission: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # schemas.Admission, null: all off
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -84,6 +85,12 @@ class LibraryRow(Base):
         if self.source_stats is None or self.source_layers is None:
             return None
         return np.frombuffer(self.source_stats, dtype="<f4").reshape(self.source_layers, 2 * self.dim).copy()
+
+    def action_prior(self) -> np.ndarray | None:
+        """(A,) float64, the source's action prior, or None."""
+        if self.source_actions is None:
+            return None
+        return np.frombuffer(self.source_actions, dtype="<f8").copy()
 
     def touch(self) -> int:
         """Every change bumps the version; returns the new one. (Its commit tells this process's

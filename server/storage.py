@@ -100,6 +100,7 @@ class Summary:
     uncertainty: list[float]
     agent_ids: list[str | None]
     source_stats: np.ndarray | None  # (M, 2C)
+    source_actions: np.ndarray | None = None  # (A,)
 
     @property
     def size(self) -> int:
@@ -122,6 +123,7 @@ def summary(session: Session, row: LibraryRow) -> Summary:
         uncertainty=[r.uncertainty for r in found],
         agent_ids=[r.agent_id for r in found],
         source_stats=row.source_matrix(),
+        source_actions=row.action_prior(),
     )
 
 
@@ -157,6 +159,7 @@ def load_library(session: Session, row: LibraryRow) -> Library:
         spec=row.spec(),
         assets=[a.to_core() for a in asset_rows(session, row.id)],
         source_stats=row.source_matrix(),
+        source_actions=row.action_prior(),
         version=row.version,
         submissions=row.submissions,
     )

@@ -9,7 +9,7 @@ from sqlalchemy import func, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from assetbridge.core import Library, split_stats
+from assetbridge.core import Library, check_action_prior, split_stats
 from assetbridge.schemas import Encoding, LibraryCreate, LibraryOut, LibraryPage, LibraryUpdate, SourceStats, Vector
 
 from .. import storage
@@ -99,22 +99,29 @@ class Libraries:
             body.check_spec(row.spec())
             matrix = body.matrix().astype("<f4")
             row.source_stats, row.source_layers = matrix.tobytes(), matrix.shape[0]
+            detail: dict[str, Any] = {"layers": matrix.shape[0]}
+            if body.actions is not None:  # omitted: the library's prior stays as it is
+                row.source_actions = check_action_prior(body.actions.array).astype("<f8").tobytes()
+                detail["actions"] = len(body.actions.array)
             row.touch()
-            record(session, name, "source_stats_set", actor.key_id, layers=matrix.shape[0], version=row.version)
-            return {"layers": matrix.shape[0], "library_version": row.version}
+            record(session, name, "source_stats_set", actor.key_id, **detail, version=row.version)
+            return {**detail, "library_version": row.version}
 
     def get_source_stats(self, name: str, encoding: Encoding) -> dict[str, Any]:
         with self.ctx.reading(name) as (_, row):
-            matrix, version = row.source_matrix(), row.version
+            matrix, prior, version = row.source_matrix(), row.action_prior(), row.version
         if matrix is None:
             raise NotFound(f"library {name!r} has no source statistics")
-        return {
+        out: dict[str, Any] = {
             "layers": [
                 {"mean": Vector(mean).encode(encoding), "std": Vector(std).encode(encoding)}
                 for mean, std in (split_stats(m) for m in matrix)
             ],
             "library_version": version,
         }
+        if prior is not None:  # only where one was put: the answer of a library without is as it was
+            out["actions"] = Vector(prior).encode(encoding)
+        return out
 
     def ping(self) -> None:
         """One round trip to the database; raises (a 503 upstream) while it does not answer."""

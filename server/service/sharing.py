@@ -116,6 +116,9 @@ class Sharing:
                 stats = upload.file.source_stats.astype("<f4")
                 row.source_stats, row.source_layers = stats.tobytes(), stats.shape[0]
                 row.touch()
+            if upload.file.source_actions is not None and row.source_actions is None:  # as the statistics
+                row.source_actions = upload.file.source_actions.astype("<f8").tobytes()
+                row.touch()
             session.add(
                 ImportRow(
                     library_id=row.id,

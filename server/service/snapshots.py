@@ -43,6 +43,7 @@ class Snapshots:
             spec=row.spec(),
             assets=[r.to_core() for r in rows],
             source_stats=row.source_matrix(),
+            source_actions=row.action_prior(),
             version=row.version,
             submissions=row.submissions,
         )
@@ -156,6 +157,8 @@ class Snapshots:
             source = saved.source_stats
             row.source_stats = None if source is None else source.astype("<f4").tobytes()
             row.source_layers = None if source is None else source.shape[0]
+            prior = saved.source_actions
+            row.source_actions = None if prior is None else prior.astype("<f8").tobytes()
             row.submissions = submissions
             version = row.touch()
             events.add("restored", actor.key_id, version=version, **taken)

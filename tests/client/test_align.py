@@ -218,8 +218,16 @@ def test_the_agent_with_the_prior_test_scores_each_window_by_its_entropy_and_its
         assert t.chosen == (best if t.scores[best] < t.bar else IDENTITY)
     with pytest.raises(ValueError, match="source_actions"):
         IdeaAgent(policy, library(), source, cfg)
-    with pytest.raises(ValueError, match="probability vector"):
+    with pytest.raises(ValueError, match="source_actions: .* positive"):
         IdeaAgent(policy, library(), source, cfg, source_actions=np.array([1.0, 0.0, 0, 0, 0, 0]))
+    # a library that holds the prior (and the source statistics) is all a fresh agent needs: the same decisions
+    holding = library()
+    holding.set_source_stats(source, prior)
+    fresh = IdeaAgent(policy, holding, None, cfg)
+    np.testing.assert_allclose(fresh.source_actions, prior, rtol=1e-12)
+    assert [fresh.step(o).trace.chosen for o in observations] == [t.chosen for t in traces]
+    holding.set_source_stats(source)  # statistics put again without a prior keep the library's
+    np.testing.assert_allclose(holding.source_actions(), prior, rtol=1e-12)
     varying = IdeaAgent(policy, library(), source, cfg, source_actions=prior)
     with pytest.raises(ValueError, match="fixed set of actions"):
         for s in range(4):
@@ -604,3 +612,43 @@ def test_source_input_moments_round_trip_through_a_library_file_and_the_wire(set
         assert np.array_equal(remote.source_stats(), source.astype(np.float32))
         agent = IdeaAgent(policy, remote, config=ALIGN)  # the source input moments come from the server
         assert np.allclose(agent.source_inputs, source[0].astype(np.float32))
+        assert remote.source_actions() is None  # none was put
+
+
+def test_the_source_action_prior_travels_with_the_library_through_a_file_the_wire_and_a_cached_copy(
+    setup, server, lib_name, tmp_path
+):
+    """A fresh agent with the prior test needs only the library: its statistics and its action prior."""
+    from assetbridge.client import CachedRemoteLibrary
+
+    _, policy, source = setup
+    prior = source_actions(policy, [[cast(observation(1000 + s, n=6))] for s in range(60)])
+    cfg = replace(ALIGN, accept="prior")
+    local = library()
+    local.set_source_stats(source, prior)
+    local.save(tmp_path / "lib.safetensors")
+    again = LocalLibrary.load(tmp_path / "lib.safetensors")
+    assert np.array_equal(again.source_actions(), prior)  # float64 in the file: bit for bit
+    with AssetBridgeClient(server.url, api_key=ADMIN_KEY) as client:
+        client.create_library(lib_name, "tiny@1/input_map", dim=DIM, prompt_len=4)
+        assert client.put_source_stats(lib_name, source, prior)["actions"] == len(prior)
+        remote = RemoteLibrary(client, lib_name, bridge_timeout=5.0)
+        np.testing.assert_allclose(remote.source_actions(), prior, rtol=1e-6)  # float32 on the wire
+        agent = IdeaAgent(policy, remote, config=cfg)
+        np.testing.assert_allclose(agent.source_actions, prior, rtol=1e-6)
+        client.put_source_stats(lib_name, source)  # statistics again, no prior: the library keeps its own
+        np.testing.assert_allclose(client.get_source_actions(lib_name), prior, rtol=1e-6)
+        cached = CachedRemoteLibrary(client, lib_name, tmp_path / "spool", copy_path=tmp_path / "copy.safetensors")
+        try:
+            np.testing.assert_allclose(cached.source_actions(), prior, rtol=1e-6)
+        finally:
+            cached.close()
+        offline = CachedRemoteLibrary(  # a robot that boots with the server unreachable keeps the copy's
+            AssetBridgeClient("http://127.0.0.1:9", retries=0), lib_name, tmp_path / "spool2",
+            copy_path=tmp_path / "copy.safetensors",
+        )  # fmt: skip
+        try:
+            np.testing.assert_allclose(offline.source_actions(), prior, rtol=1e-6)
+            IdeaAgent(policy, offline, config=cfg)
+        finally:
+            offline.close()

@@ -308,3 +308,28 @@ def test_changes_applied_to_a_copy_match_the_same_submissions_and_leave_the_orig
         lib.hull().stats, np.stack(before[2])
     )  # its hull too (the merges wrote rows 0-4 of the copy's)
     assert len(lib.bridge(target).weights) == 3
+
+
+def test_an_action_prior_is_checked_and_renormalised_and_set_only_when_given():
+    from assetbridge.core import check_action_prior
+
+    got = check_action_prior(np.array([0.3, 0.09, 0.61], np.float32))  # off 1 by float32 rounding: renormalised
+    assert got.dtype == np.float64 and got.sum() == pytest.approx(1.0, abs=1e-15)
+    for bad, says in (
+        ([0.5, 0.5, 0.0], "positive"),
+        ([0.5, float("nan")], "finite"),
+        ([0.5, 0.6], "sum to 1"),
+        ([1.0], "2 to"),
+        ([[0.5, 0.5]], "2 to"),
+    ):
+        with pytest.raises(ValueError, match=says):
+            check_action_prior(bad)
+    library = Library(LibrarySpec(dim=2, prompt_len=1, k_max=2))
+    library.set_source_stats(np.ones((1, 4)), [0.25, 0.75])
+    version = library.version
+    library.set_source_stats(np.zeros((1, 4)))  # no prior given: the library keeps its own
+    assert library.source_actions is not None and library.source_actions.tolist() == [0.25, 0.75]
+    assert library.version == version + 1
+    with pytest.raises(ValueError, match="positive"):
+        library.set_source_stats(np.full((1, 4), 2.0), [1.0, 0.0])
+    assert library.source_stats is not None and library.source_stats.tolist() == [[0.0] * 4]  # unchanged

@@ -126,3 +126,17 @@ def test_values_beyond_the_wire_bound_are_refused_as_a_submission_would_be():
     lib.submit(np.full((2, 4), 3e38), np.r_[np.zeros(4), np.ones(4)], 0.5)
     with pytest.raises(LibraryFileError, match="magnitude above"):
         LibraryFile.decode(LibraryFile.from_library(lib).encode())
+
+
+def test_a_source_action_prior_round_trips_bit_for_bit_and_a_bad_one_is_refused():
+    f = LibraryFile.decode(GOOD)
+    assert f.source_actions is None and "source_actions" not in split(GOOD)[0]  # none: a file older readers read
+    prior = np.array([0.3, 0.09, 0.61])
+    f.source_actions = prior
+    again = LibraryFile.decode(f.encode())
+    assert again.source_actions is not None and np.array_equal(again.source_actions, prior)
+    assert np.array_equal(again.to_library().source_actions, prior / prior.sum())
+    for bad in (np.array([0.5, 0.0, 0.5]), np.array([0.5, 0.6]), np.array([1.0]), np.full((2, 2), 0.25)):
+        f.source_actions = bad  # encode() writes what it is given, with a valid checksum: decode must judge it
+        with pytest.raises(LibraryFileError, match="source_actions"):
+            LibraryFile.decode(f.encode())

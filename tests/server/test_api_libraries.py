@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from tests.support.bodies import asset_body, make_library
@@ -117,3 +119,35 @@ def test_source_stats_round_trip_and_are_checked_against_dim(admin, library, rng
     bad = layers[:1] + [{"mean": [0.0] * 7, "std": [1.0] * 7}]
     r = admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": bad})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "layers", 1, "mean"]
+    assert "actions" not in admin.get(f"/v1/libraries/{library}/source-stats").json()  # none put: as before
+
+
+def test_the_source_action_prior_rides_with_the_source_stats_and_is_checked(admin, library, rng):
+    layers = [{"mean": rng.normal(size=8).tolist(), "std": rng.uniform(0.5, 1, size=8).tolist()}]
+    prior = [0.3, 0.09, 0.61]
+    r = admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": layers, "actions": prior})
+    assert r.status_code == 200 and r.json()["actions"] == 3
+    got = admin.get(f"/v1/libraries/{library}/source-stats", params={"encoding": "list"}).json()["actions"]
+    np.testing.assert_allclose(got, prior, rtol=1e-6)
+    version = admin.get(f"/v1/libraries/{library}").json()["version"]
+    for bad, says in (
+        ([0.5, 0.5, 0.0], "positive"),
+        ([0.5, 0.6], "sum to 1"),
+        ([1.0], "2 to"),
+        ([0.5, float("nan")], None),  # not JSON: refused by the parser before any check of ours
+        ("none", None),
+    ):
+        body = json.dumps({"layers": layers, "actions": bad}, allow_nan=True)
+        r = admin.put(
+            f"/v1/libraries/{library}/source-stats", content=body, headers={"content-type": "application/json"}
+        )
+        assert r.status_code == 422, (bad, r.text)
+        detail = r.json()["detail"][0]
+        assert says is None or ("actions" in detail["loc"] and says in detail["msg"]), (bad, detail)
+    # nothing changed: the version and the prior are as they were
+    assert admin.get(f"/v1/libraries/{library}").json()["version"] == version
+    again = admin.get(f"/v1/libraries/{library}/source-stats", params={"encoding": "list"}).json()["actions"]
+    assert again == got
+    # statistics put again without the field keep the prior
+    assert "actions" not in admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": layers}).json()
+    assert admin.get(f"/v1/libraries/{library}/source-stats", params={"encoding": "list"}).json()["actions"] == got

@@ -31,7 +31,7 @@ def filled(admin, library, rng):
     for i in range(4):
         admin.post(f"/v1/libraries/{library}/assets", json=asset_body(rng, agent_id=f"r{i}"))
     layers = [{"mean": rng.normal(size=8).tolist(), "std": rng.uniform(0.5, 1, size=8).tolist()} for _ in range(3)]
-    admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": layers})
+    admin.put(f"/v1/libraries/{library}/source-stats", json={"layers": layers, "actions": [0.25, 0.25, 0.5]})
     return library
 
 
@@ -45,9 +45,8 @@ def test_export_then_import_into_an_empty_library_is_bit_for_bit(admin, filled, 
     assert result.json()["added"] == 4 and result.json()["merged"] == 0
     src, dst = snapshot(admin, filled)[2], snapshot(admin, target)[2]
     assert sorted(src) == sorted(dst)
-    a = admin.get(f"/v1/libraries/{filled}/source-stats").json()["layers"]
-    b = admin.get(f"/v1/libraries/{target}/source-stats").json()["layers"]
-    assert a == b
+    a, b = (admin.get(f"/v1/libraries/{n}/source-stats").json() for n in (filled, target))
+    assert a["layers"] == b["layers"] and a["actions"] == b["actions"]
 
 
 def test_exported_file_holds_the_spec_tensors(admin, filled):
@@ -55,6 +54,7 @@ def test_exported_file_holds_the_spec_tensors(admin, filled):
     f = LibraryFile.decode(data)
     assert f.prompts.shape == (4, 2, 8) and f.stats.shape == (4, 16) and f.source_stats.shape == (3, 16)
     assert f.counts.tolist() == [1, 1, 1, 1] and f.agent_ids == ["r0", "r1", "r2", "r3"]
+    assert f.source_actions is not None and f.source_actions.tolist() == [0.25, 0.25, 0.5]
     assert f.provenance["library"] == filled
 
 

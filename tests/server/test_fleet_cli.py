@@ -339,7 +339,8 @@ def test_library_create_settings_and_delete(cli, servers, remote, tmp_path, monk
     name = f"life-{remote}"
     stats = np.concatenate([np.zeros((2, 8)), np.ones((2, 8))], axis=1).astype(np.float32)
     stats[1, :8] = 0.5
-    save_file({"source_stats": stats}, tmp_path / "source.safetensors")
+    prior = np.array([0.3, 0.09, 0.61])
+    save_file({"source_stats": stats, "source_actions": prior}, tmp_path / "source.safetensors")
     code, out, err = cli(
         "library", "create", f"{remote}:{name}", "--feature-space", "test@1", "--dim", "8", "--prompt-len", "2",
         "--k-max", "8", "--max-uncertainty", "5", "--source-stats", str(tmp_path / "source.safetensors"), "--json",
@@ -351,7 +352,7 @@ def test_library_create_settings_and_delete(cli, servers, remote, tmp_path, monk
         got = admin.get(f"/v1/libraries/{name}/source-stats", params={"encoding": "list"}).json()
     assert "layers" in got, got
     rows = np.array([layer["mean"] + layer["std"] for layer in got["layers"]])
-    assert np.allclose(rows, stats)
+    assert np.allclose(rows, stats) and np.allclose(got["actions"], prior)
     assert (
         cli("library", "create", f"{remote}:{name}", "--feature-space", "x@1", "--dim", "8", "--prompt-len", "2")[0]
         == EXIT["conflict"]
@@ -389,8 +390,11 @@ def test_library_create_refuses_bad_source_statistics_and_creates_nothing(cli, s
     save_file({"source_stats": np.zeros((2, 9), dtype=np.float32)}, tmp_path / "wrong.safetensors")
     (tmp_path / "negative.json").write_text(json.dumps({"layers": [{"mean": [0.0] * 8, "std": [-1.0] * 8}]}))
     (tmp_path / "garbage.json").write_text("{not json")
+    row = {"mean": [0.0] * 8, "std": [1.0] * 8}
+    (tmp_path / "prior.json").write_text(json.dumps({"layers": [row], "actions": [0.5, 0.0, 0.5]}))
     for bad, says in (
         ("wrong.safetensors", "expected [M, 16]"),
+        ("prior.json", "action prior"),
         ("negative.json", "std >= 0"),
         ("garbage.json", "cannot read"),
     ):

@@ -22,14 +22,15 @@ def settings_of(admin, name):
 
 def source(admin, name):
     r = admin.get(f"/v1/libraries/{name}/source-stats")
-    return r.status_code, r.json().get("layers")
+    return r.status_code, r.json().get("layers"), r.json().get("actions")
 
 
 def test_restore_puts_assets_settings_and_source_back_and_can_be_undone(admin, lib_name, rng):
     make_library(admin, lib_name, k_max=6)
     for _ in range(4):
         admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng))
-    admin.put(f"/v1/libraries/{lib_name}/source-stats", json={"layers": [{"mean": [0.0] * 8, "std": [1.0] * 8}]})
+    first = {"layers": [{"mean": [0.0] * 8, "std": [1.0] * 8}], "actions": [0.5, 0.5]}
+    admin.put(f"/v1/libraries/{lib_name}/source-stats", json=first)
     saved, saved_settings, saved_source = assets(admin, lib_name), settings_of(admin, lib_name), source(admin, lib_name)
     snap = admin.post(f"/v1/libraries/{lib_name}/snapshots")
     assert snap.status_code == 201 and snap.json()["reason"] == "manual" and snap.json()["size"] == 4
@@ -37,7 +38,8 @@ def test_restore_puts_assets_settings_and_source_back_and_can_be_undone(admin, l
     for _ in range(4):
         admin.post(f"/v1/libraries/{lib_name}/assets", json=asset_body(rng))
     admin.patch(f"/v1/libraries/{lib_name}", json={"tau": 0.2, "admission": {"max_prompt_norm": 50.0}})
-    admin.put(f"/v1/libraries/{lib_name}/source-stats", json={"layers": [{"mean": [1.0] * 8, "std": [2.0] * 8}]})
+    then = {"layers": [{"mean": [1.0] * 8, "std": [2.0] * 8}], "actions": [0.2, 0.8]}
+    admin.put(f"/v1/libraries/{lib_name}/source-stats", json=then)
     changed, version = assets(admin, lib_name), admin.get(f"/v1/libraries/{lib_name}").json()["version"]
     r = admin.post(f"/v1/libraries/{lib_name}/snapshots/{snap.json()['id']}/restore")
     assert r.status_code == 200, r.text

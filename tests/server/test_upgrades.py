@@ -56,6 +56,7 @@ def test_every_migration_says_which_code_serves_its_schema():
     known = serves_from()
     assert head_revision() in known and all(oldest in known for oldest in known.values())
     assert known["0006"] == "0005"  # additive: 0.1.0 servers keep serving through it
+    assert known["0007"] == "0005"  # additive (the source action prior): 0.1.0 and 0.2.0 servers keep serving
 
 
 def test_a_server_runs_on_a_newer_schema_that_still_serves_its_code(database_url):
@@ -82,7 +83,8 @@ def test_db_downgrade_takes_every_migration_back_and_upgrade_brings_them_again(d
     up = cli("db", "upgrade", url=database_url)
     assert up.returncode == 0 and f"schema at revision {head_revision()}" in up.stdout, up.stderr
     one = cli("db", "downgrade", url=database_url)
-    assert one.returncode == 0 and "schema at revision 0005" in one.stdout, one.stderr
+    previous = f"{int(head_revision()) - 1:04d}"  # revisions are numbered in order
+    assert one.returncode == 0 and f"schema at revision {previous}" in one.stdout, one.stderr
     with pytest.raises(SchemaMismatch, match="assetbridge db upgrade"):
         create_app(Settings(database_url=database_url))
     to_base = cli("db", "downgrade", "--to", "base", url=database_url)
