@@ -255,6 +255,11 @@ def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
         return (image * 0.3 + rng.integers(0, 8, size=image.shape)).astype(np.uint8)
 
     agent = make_agent("ours", BenchConfig())
+    # BabyAI-C's default judges by the prior test, against the frozen policy's action marginal on source steps
+    from assetbridge.babyai.bench import source_action_prior
+
+    assert agent.config.accept == "prior" and agent.source_actions is not None
+    np.testing.assert_allclose(agent.source_actions, source_action_prior(BenchConfig().level))
     traces = []
     step = agent.step
 
