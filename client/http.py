@@ -171,26 +171,16 @@ class _Routes:
 
     def get_source_stats(self, name: str) -> np.ndarray:
         """(M, 2C) float32 rows [mean; std]."""
-
-        def parse(r: httpx.Response) -> np.ndarray:
-            layers = r.json()["layers"]
-            return np.stack([stack_stats(decode_tensor(x["mean"]), decode_tensor(x["std"])) for x in layers])
-
-        return self._execute(
-            Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
-        )
+        return self._execute(_source_call(name, lambda r: _source_of(r)[0]))
 
     def get_source_actions(self, name: str) -> np.ndarray | None:
         """The library's source action prior (A,) float64 summing to 1, or None where it has none (a
         server up to 0.2.0 never has one); NotFound where the library has no source statistics at all."""
+        return self._execute(_source_call(name, lambda r: _source_of(r)[1]))
 
-        def parse(r: httpx.Response) -> np.ndarray | None:
-            actions = r.json().get("actions")
-            return None if actions is None else check_action_prior(decode_tensor(actions))
-
-        return self._execute(
-            Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
-        )
+    def get_source(self, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """Both in one request: the source statistics (M, 2C) and the action prior (A,) or None."""
+        return self._execute(_source_call(name, _source_of))
 
     # ---- assets ------------------------------------------------------------------
 
@@ -400,6 +390,18 @@ class _Routes:
         return [{"mean": tensor(m, self.encoding, 1), "std": tensor(s, self.encoding, 1)} for m, s in pairs]
 
 
+def _source_call(name: str, parse: Callable[[httpx.Response], T]) -> Call[T]:
+    return Call("GET", f"/v1/libraries/{name}/source-stats", params={"encoding": "b64"}, parse=parse, retry=True)
+
+
+def _source_of(r: httpx.Response) -> tuple[np.ndarray, np.ndarray | None]:
+    """(source statistics (M, 2C), the action prior (A,) or None) from a source-stats answer."""
+    body = r.json()
+    layers = np.stack([stack_stats(decode_tensor(x["mean"]), decode_tensor(x["std"])) for x in body["layers"]])
+    actions = body.get("actions")
+    return layers, None if actions is None else check_action_prior(decode_tensor(actions))
+
+
 def _page(cursor: str | None, limit: int) -> dict[str, Any]:
     return {"limit": limit, **({"cursor": cursor} if cursor else {})}
 
@@ -555,6 +557,7 @@ if TYPE_CHECKING:
         async def put_source_stats(self, name: str, layers: Any, actions: Any = None) -> dict[str, int]: ...
         async def get_source_stats(self, name: str) -> np.ndarray: ...
         async def get_source_actions(self, name: str) -> np.ndarray | None: ...
+        async def get_source(self, name: str) -> tuple[np.ndarray, np.ndarray | None]: ...
         async def submit_asset(
             self,
             name: str,

@@ -305,8 +305,9 @@ class CachedRemoteLibrary:
                 if not cursor:
                     break
             try:
-                source: np.ndarray | None = self.client.get_source_stats(self.name)
-                actions = self.client.get_source_actions(self.name)
+                source: np.ndarray | None
+                actions: np.ndarray | None
+                source, actions = self.client.get_source(self.name)  # one request for both
             except NotFound:
                 source = actions = None
         except (ServerUnreachable, ServerError) as exc:

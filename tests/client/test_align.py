@@ -638,6 +638,8 @@ def test_the_source_action_prior_travels_with_the_library_through_a_file_the_wir
         np.testing.assert_allclose(agent.source_actions, prior, rtol=1e-6)
         client.put_source_stats(lib_name, source)  # statistics again, no prior: the library keeps its own
         np.testing.assert_allclose(client.get_source_actions(lib_name), prior, rtol=1e-6)
+        layers, actions = client.get_source(lib_name)  # both in one request
+        assert np.array_equal(layers, source.astype(np.float32)) and np.array_equal(actions, remote.source_actions())
         cached = CachedRemoteLibrary(client, lib_name, tmp_path / "spool", copy_path=tmp_path / "copy.safetensors")
         try:
             np.testing.assert_allclose(cached.source_actions(), prior, rtol=1e-6)
