@@ -23,7 +23,7 @@ from pydantic import (
     model_serializer,
 )
 
-from assetbridge.core import Asset, LibrarySpec, check_action_prior, stack_stats
+from assetbridge.core import MAX_ACTIONS, Asset, LibrarySpec, check_action_prior, stack_stats
 
 from . import examples
 from .errors import SpecMismatch
@@ -125,7 +125,7 @@ class SourceStats(Strict):
     actions: InputVector | None = Field(
         default=None,
         description="the source's action prior (A,): the frozen policy's mean action distribution on clean "
-        "source steps, for agents with the prior test; 2 to MAX_ACTIONS positive values summing to 1. "
+        f"source steps, for agents with the prior test; 2 to {MAX_ACTIONS:,} positive values summing to 1. "
         "Omitted: the library's stays as it is. Servers up to 0.2.0 refuse the field.",
     )
 
