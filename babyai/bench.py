@@ -53,7 +53,7 @@ from .env import FIT_SEEDS, LEVEL
 from .policy import DIM
 from .protocol import LEVEL_DOMAINS, LEVEL_RUN, METHODS, SPLITS, split_domains
 from .report import write_report
-from .run import episode_seeds, labelled_steps, run_domains
+from .run import episode_seeds, labelled_steps, run_domains, run_domains_in_turn
 from .shifts import Domain
 from .train import load_policy
 
@@ -167,11 +167,11 @@ def neutral_stats(level: str) -> np.ndarray:
 def fresh_library(level: str, kind: str) -> LocalLibrary:
     """A library with the windowed source statistics; a token-map library also holds the identity. An
     input-map library (our unsupervised default's) carries the source's input moments as its first
-    statistics row, and the identity addressed by them."""
+    statistics row, the source's action prior (the prior test's), and the identity addressed by them."""
     library = LocalLibrary(spec(level, kind))
     if kind == "input_map":
         source = source_statistics_with_inputs(level)
-        library.set_source_stats(source)
+        library.set_source_stats(source, source_action_prior(level))
         library.submit(np.zeros((4, DIM), np.float32), source[0], 0.0, agent_id="neutral")
         return library
     library.set_source_stats(source_statistics(level, WINDOW))
@@ -181,11 +181,18 @@ def fresh_library(level: str, kind: str) -> LocalLibrary:
 
 
 def make_agent(
-    name: str, config: BenchConfig, library: AssetLibrary | None = None, agent_config: AgentConfig | None = None
+    name: str,
+    config: BenchConfig,
+    library: AssetLibrary | None = None,
+    agent_config: AgentConfig | None = None,
+    from_library: bool = False,
 ) -> SourceAgent | TentAgent | IdeaAgent:
     """A fresh agent of a method (protocol.METHODS). "ours" is our unsupervised default (ALIGNED): the
     closed-form alignment at the policy's embed point, bridges from an input-map library, the label-free
-    test; library: the one it bridges from and shares to (default a fresh input-map library)."""
+    test; library: the one it bridges from and shares to (default a fresh input-map library).
+    from_library: an aligning agent takes the source's statistics and action prior from the library, as a
+    robot with no source data does, instead of computing them here (the same values where the library
+    holds this level's)."""
     level = config.level
     if name == "source":
         return SourceAgent(load_policy(level))
@@ -197,10 +204,10 @@ def make_agent(
         return IdeaAgent(
             load_policy(level, "input_map"),
             library,
-            source_statistics_with_inputs(level),
+            None if from_library else source_statistics_with_inputs(level),
             replace(agent_config or METHOD_CONFIGS[name], seed=config.seed),
             name=name,
-            source_actions=source_action_prior(level),
+            source_actions=None if from_library else source_action_prior(level),
         )
     if name == "entropy-kl":
         return token_map_agent(config, library, agent_config or ENTROPY_KL, name)
@@ -255,6 +262,25 @@ def run_method(name: str, split: str, config: BenchConfig) -> Row:
     start = time.perf_counter()
     rows = _walk(agent, split, config, config.costly_visits if name == "idea-paper" else None)
     return main_row(name, split, rows, seconds=time.perf_counter() - start)
+
+
+def run_cost(split: str, config: BenchConfig) -> Row:
+    """The cost goal's measurement: the frozen policy and our default walk the split's episodes in turn,
+    episode by episode (run_domains_in_turn), so both are timed under the same load; each walk's outcomes
+    are those of its main row (the same episodes, the same agent)."""
+    torch.manual_seed(config.seed)
+    agents = {"source": make_agent("source", config), "ours": make_agent("ours", config)}
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    walked = run_domains_in_turn(
+        agents,
+        domains(split, config),
+        config.level,
+        visits=config.visits,
+        episodes_per_visit=config.episodes_per_visit,
+        seed=config.seed,
+    )
+    return {"kind": "cost", "split": split, **walked, "seconds": time.perf_counter() - start}
 
 
 def run_clean(config: BenchConfig) -> Row:
@@ -352,12 +378,17 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3, agent_config: Ag
         )
 
     moments = source_statistics_with_inputs(config.level)
-    with fleet_server(library_spec, moments, np.zeros((4, DIM), np.float32), moments[0]) as client:
+    prior = source_action_prior(config.level)
+    with fleet_server(
+        library_spec, moments, np.zeros((4, DIM), np.float32), moments[0], source_actions=prior
+    ) as client:
 
-        def member(library: AssetLibrary, k: int) -> Agent:
-            return make_agent("ours", replace(config, seed=config.seed + k), library, agent_config)
+        def member(library: AssetLibrary, k: int, from_library: bool = False) -> Agent:
+            return make_agent("ours", replace(config, seed=config.seed + k), library, agent_config, from_library)
 
-        fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k) for k in range(agents)]
+        # the fleet's members and the late joiner read the source's statistics and action prior from the
+        # server's library, as robots with no source data do
+        fleet = [member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), k, True) for k in range(agents)]
         alone = [member(fresh_library(config.level, "input_map"), k) for k in range(agents)]
         turn = 0
         for round_ in range(config.visits):
@@ -367,7 +398,7 @@ def run_fleet(split: str, config: BenchConfig, agents: int = 3, agent_config: Ag
                 turn += 1
         out["library_size"] = client.get_library("fleet").size
         late_rounds = max(1, config.visits // 3)
-        late = member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents)
+        late = member(RemoteLibrary(client, "fleet", bridge_timeout=10.0), agents, True)
         out["late"] = [r for name in named for r in walk(late, name, 100, late_rounds)]
     fresh = member(fresh_library(config.level, "input_map"), agents)
     out["fresh"] = [r for name in named for r in walk(fresh, name, 100, late_rounds)]
@@ -392,6 +423,8 @@ def _agent_configs(task: Task) -> list[AgentConfig]:
         return [c for c in (METHOD_CONFIGS.get(str(args[0])),) if c is not None]
     if fn in ("run_unsupervised_library", "run_fleet"):
         return [ALIGNED, BRIDGE_FROM_ALIGNED]
+    if fn == "run_cost":
+        return [ALIGNED]
     return []
 
 
@@ -433,7 +466,7 @@ def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = (
     tasks: list[Task] = [("run_fleet", ("test", config))]
     tasks += [("run_unsupervised_library", (s, config)) for s in SPLITS]
     tasks += [("run_method", (m, s, config)) for m in methods for s in SPLITS]
-    tasks += [("run_clean", (config,))]
+    tasks += [("run_cost", ("test", config)), ("run_clean", (config,))]
     tasks += [("run_oracle", (s, fits, config, k)) for s in SPLITS for k in ("prompt", "token_map")]
     tasks += [("run_shared", (s, fits, config, g)) for s in SPLITS for g in GATES]
     tasks += [("run_shared_online", (s, fits, config)) for s in SPLITS]
@@ -486,6 +519,8 @@ def _call_identity(fn: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
         return "shared", "unsupervised", args[0], None
     if fn == "run_fleet":
         return "fleet", args[0]
+    if fn == "run_cost":
+        return "cost", args[0]
     return ("clean",)
 
 

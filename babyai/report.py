@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,12 +92,7 @@ def _goals(
             f"policy and {interval_text(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "
             f"zero): {verdict(ok)}{caveat}."
         )
-        plain_ms = _per_step(source)
-        ours_ms = _per_step(ours)
-        out.append(
-            f"- Cost: {ours_ms:.2f} ms per step for our default against {plain_ms:.2f} for the frozen policy's plain "
-            f"forward on the same episodes, {ours_ms / plain_ms:.2f}x (goal: at most 3x): {verdict(ours_ms <= 3 * plain_ms)}."
-        )
+        out.append(_cost_goal(results, ours, source, verdict))
     out += _robustness_goals(config["level"], path)
     gate = choose_gate(results)
     for r in results:
@@ -140,6 +135,36 @@ def _goals(
 
 
 GOAL_SR = {"GoToLocal": 15.0, "GoToObjMazeS4R2": 8.0}  # issue: our default's SR gain on the test families
+
+
+def _cost_goal(results: list[Row], ours: list[Row], source: list[Row], verdict: Callable[[bool], str]) -> str:
+    """The cost goal's line: from the in-turn walk (run_cost: both timed episode by episode side by side)
+    where the run has one, else from the main rows (timed in different tasks, whatever the load was then)."""
+    cost = next((r for r in results if r["kind"] == "cost" and r["split"] == "test"), None)
+    if cost is None:
+        plain_ms, ours_ms = _per_step(source), _per_step(ours)
+        how = "on the same episodes (the main rows, timed in separate tasks)"
+    else:
+        plain_ms, ours_ms = _per_step(cost["source"]), _per_step(cost["ours"])
+
+        def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
+            return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
+
+        same = outcomes(cost["ours"]) == outcomes(ours) and outcomes(cost["source"]) == outcomes(source)
+        per_episode = [sum(r["ms"] for r in cost[k]) / max(len(cost[k]), 1) for k in ("ours", "source")]
+        how = (
+            "on the test split's episodes, the two walked in turn, episode by episode, so that both are timed under "
+            f"the same load ({per_episode[0]:.0f} against {per_episode[1]:.0f} ms per episode; "
+            + (
+                "every episode's outcome repeats the main rows')"
+                if same
+                else "**the outcomes differ from the main rows'**: one of the two is not this code's)"
+            )
+        )
+    return (
+        f"- Cost: {ours_ms:.2f} ms per step for our default against {plain_ms:.2f} for the frozen policy's plain "
+        f"forward {how}, {ours_ms / plain_ms:.2f}x (goal: at most 3x): {verdict(ours_ms <= 3 * plain_ms)}."
+    )
 
 
 def _per_step(rows: list[Row]) -> float:

@@ -8,6 +8,9 @@ on the RGB view, so a user can test the shifts of their own deployment:
     from assetbridge.babyai.run import run_domains
     rows = run_domains(agent, {"my-fog": fog}, level=LEVEL, visits=3, episodes_per_visit=10)
 
+`run_domains_in_turn` walks several agents through the same episodes in turn, episode by
+episode (a cost comparison timed under one load).
+
 Metrics per episode: success (the mission done before minigrid's step limit), SPL with
 the bot's path length on the same seed as the reference, episode length, ms per
 episode, and the steps a bridge answered (coverage).
@@ -119,33 +122,69 @@ def run_domains(
     agents run on the same arguments see identical episodes (paired comparisons); a visit
     is named "domain#round". first_round starts later in the same sequence of rounds (a
     fleet splits one stream between agents by calling this per visit)."""
+    walked = _walk_in_turn(
+        {"agent": agent}, domains, level, visits, episodes_per_visit, seed, on_visit, progress, first_round
+    )
+    return walked["agent"]
+
+
+def run_domains_in_turn(
+    agents: Mapping[str, Agent],
+    domains: Mapping[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]],
+    level: str = LEVEL,
+    visits: int = 3,
+    episodes_per_visit: int = 10,
+    seed: int = 0,
+) -> dict[str, list[dict[str, Any]]]:
+    """Each agent's rows of run_domains on the same arguments, walked in turn episode by episode (every
+    agent's first episode, then every agent's second, ...): each agent sees exactly the episodes and views
+    its own run_domains gives it, and their timings are made side by side, so that a ratio of their costs
+    holds whatever else loads the machine meanwhile (the benchmark's cost goal)."""
+    if not agents:
+        raise ValueError("run_domains_in_turn needs at least one agent")
+    return _walk_in_turn(agents, domains, level, visits, episodes_per_visit, seed)
+
+
+def _walk_in_turn(
+    agents: Mapping[str, Agent],
+    domains: Mapping[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]],
+    level: str,
+    visits: int,
+    episodes_per_visit: int,
+    seed: int,
+    on_visit: Callable[[str], None] | None = None,
+    progress: Callable[[], None] | None = None,
+    first_round: int = 0,
+) -> dict[str, list[dict[str, Any]]]:
     if not domains:
         raise ValueError("run_domains needs at least one domain")
     wrapped = {name: checked(fn, name) for name, fn in domains.items()}
     env = make_env(level)
-    rows: list[dict[str, Any]] = []
+    rows: dict[str, list[dict[str, Any]]] = {k: [] for k in agents}
     for round_ in range(first_round, first_round + visits):
         for name, corrupt in wrapped.items():
             if on_visit is not None:
                 on_visit(name)
-            rng = np.random.default_rng([seed, zlib.crc32(name.encode()), round_])
+            # each agent its own stream of per-view randomness, the same one for every agent
+            rngs = {k: np.random.default_rng([seed, zlib.crc32(name.encode()), round_]) for k in agents}
             for i, s in enumerate(episode_seeds(f"{level}/{name}/{seed}", round_, episodes_per_visit)):
-                r = run_episode(agent, level, s, corrupt, rng, env)
-                rows.append(
-                    {
-                        "visit": f"{name}#{round_}",
-                        "episode": i,
-                        "domain": name,
-                        "success": r.success,
-                        "spl": r.spl,
-                        "steps": r.steps,
-                        "reference": r.reference,
-                        "ms": r.ms,
-                        "covered": r.covered,
-                        "optimised": r.optimised,
-                        "library": r.library,
-                    }
-                )
+                for k, agent in agents.items():
+                    r = run_episode(agent, level, s, corrupt, rngs[k], env)
+                    rows[k].append(
+                        {
+                            "visit": f"{name}#{round_}",
+                            "episode": i,
+                            "domain": name,
+                            "success": r.success,
+                            "spl": r.spl,
+                            "steps": r.steps,
+                            "reference": r.reference,
+                            "ms": r.ms,
+                            "covered": r.covered,
+                            "optimised": r.optimised,
+                            "library": r.library,
+                        }
+                    )
                 if progress is not None:
                     progress()
     return rows

@@ -62,7 +62,7 @@ def row_identity(row: Row) -> tuple[Any, ...]:
         return kind, row["method"], row["split"]
     if kind == "shared":
         return kind, row["protocol"], row["split"], row["gate"]
-    if kind == "fleet":
+    if kind in ("fleet", "cost"):
         return kind, row["split"]
     return (kind,)
 
@@ -106,10 +106,11 @@ def fleet_server(
     neutral_prompt: np.ndarray,
     neutral_stats: np.ndarray,
     neutral_uncertainty: float = 0.0,
+    source_actions: np.ndarray | None = None,
 ) -> Iterator[AssetBridgeClient]:
     """A live server on loopback (SQLite in a temporary folder) holding the library "fleet": the
-    spec, its source statistics and the neutral asset, as a deployment would start one. Yields an
-    admin client."""
+    spec, its source statistics (and the source's action prior, where given) and the neutral asset, as a
+    deployment would start one, so that a member needs no source data of its own. Yields an admin client."""
     from assetbridge.client import AssetBridgeClient
     from assetbridge.core import split_stats
     from assetbridge.server.embedded import thread_server
@@ -121,7 +122,7 @@ def fleet_server(
         AssetBridgeClient(url, api_key="bench") as client,
     ):
         client.create_library("fleet", spec.feature_space, spec.dim, spec.prompt_len, k_max=spec.k_max, lam=spec.lam)
-        client.put_source_stats("fleet", source_stats)
+        client.put_source_stats("fleet", source_stats, source_actions)
         client.submit_asset(
             "fleet", neutral_prompt, *split_stats(neutral_stats), neutral_uncertainty, agent_id="neutral"
         )

@@ -282,6 +282,53 @@ def test_our_default_aligns_on_a_users_own_shift_and_acts_only_on_what_passed():
     assert sum(r["library"] for r in rows) == sum(t.from_library for t in traces)
 
 
+def test_a_fleet_member_takes_the_source_statistics_and_prior_from_the_servers_library():
+    """run_fleet's members read the source's statistics and action prior from the fleet's library on a live
+    server (from_library=True), as robots with no source data do, and then walk as an agent given them
+    locally: the statistics exactly, the prior to float32's rounding (the wire's), the same decisions."""
+    from assetbridge.babyai.bench import (
+        DIM,
+        BenchConfig,
+        fresh_library,
+        make_agent,
+        source_action_prior,
+        source_statistics_with_inputs,
+        spec,
+    )
+    from assetbridge.client import RemoteLibrary
+    from assetbridge.digitnav.harness import fleet_server
+
+    config = BenchConfig()
+    level = config.level
+    moments, prior = source_statistics_with_inputs(level), source_action_prior(level)
+    local = make_agent("ours", config, fresh_library(level, "input_map"))
+    with pytest.raises(ValueError, match="action prior"):  # a library without the prior cannot serve the test
+        make_agent("ours", config, library_without_prior(level), from_library=True)
+    with fleet_server(
+        spec(level, "input_map"), moments, np.zeros((4, DIM), np.float32), moments[0], source_actions=prior
+    ) as client:
+        member = make_agent("ours", config, RemoteLibrary(client, "fleet"), from_library=True)
+        # (the wire carries tensors as float32: the prior arrives within float32's rounding, renormalised)
+        assert member.source_actions is not None
+        np.testing.assert_allclose(member.source_actions, local.source_actions, rtol=1e-6)
+        assert np.array_equal(member.source_inputs, local.source_inputs)
+        assert np.array_equal(member.source_stats, local.source_stats)
+        shift = {"dark": lambda image, rng: (image * 0.35).astype(np.uint8)}
+        walked = run_domains(member, shift, level, visits=1, episodes_per_visit=3)
+    alone = run_domains(local, shift, level, visits=1, episodes_per_visit=3)
+    assert [(r["success"], r["steps"]) for r in walked] == [(r["success"], r["steps"]) for r in alone]
+
+
+def library_without_prior(level: str):
+    """A library with this level's source statistics and no action prior."""
+    from assetbridge.babyai.bench import source_statistics_with_inputs, spec
+    from assetbridge.client import LocalLibrary
+
+    library = LocalLibrary(spec(level, "input_map"))
+    library.set_source_stats(source_statistics_with_inputs(level))
+    return library
+
+
 def BabyAINetPolicy():
     from assetbridge.babyai.policy import policy
 
@@ -450,6 +497,52 @@ def test_a_quick_benchmark_run_writes_the_report(tmp_path):
         "IDEA, the paper's settings but 2 AdamW steps" in report and "(2 AdamW steps on every uncovered step)" in report
     )
     assert (tmp_path / "babyai-quick_sr_difference.png").stat().st_size > 1000
+    # the cost goal is read off the in-turn walk, which repeats the main rows' outcomes
+    assert "the two walked in turn, episode by episode" in report
+    assert "every episode's outcome repeats the main rows'" in report
+
+
+def test_agents_walked_in_turn_see_their_own_run_domains_episodes():
+    """run_domains_in_turn: each agent's rows are those its own run_domains gives on the same arguments
+    (episodes, views, outcomes), whatever the other agent did in between."""
+    from assetbridge.babyai.bench import BenchConfig, make_agent
+    from assetbridge.babyai.run import run_domains_in_turn
+
+    def dim(image, rng):  # randomness per view: each agent must draw its own stream
+        return (image * 0.35 + rng.integers(0, 6, size=image.shape)).astype(np.uint8)
+
+    def fresh():
+        return {"source": SourceAgent(load_policy(LEVEL)), "ours": make_agent("ours", BenchConfig())}
+
+    walked = run_domains_in_turn(fresh(), {"dim": dim}, LEVEL, visits=2, episodes_per_visit=2, seed=3)
+    for name, agent in fresh().items():
+        alone = run_domains(agent, {"dim": dim}, LEVEL, visits=2, episodes_per_visit=2, seed=3)
+        assert [(r["visit"], r["episode"], r["success"], r["steps"]) for r in walked[name]] == [
+            (r["visit"], r["episode"], r["success"], r["steps"]) for r in alone
+        ], name
+    assert all(r["ms"] > 0 for rows in walked.values() for r in rows)
+    with pytest.raises(ValueError, match="at least one agent"):
+        run_domains_in_turn({}, {"dim": dim}, LEVEL)
+
+
+def test_the_cost_goal_reads_the_in_turn_walk_and_says_when_it_does_not_repeat_the_main_rows():
+    from assetbridge.babyai.report import _cost_goal
+
+    def rows(ms: float, steps: int, success: bool = True) -> list[dict]:
+        return [{"visit": "d#0", "episode": i, "success": success, "steps": steps, "ms": ms} for i in range(4)]
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    source, ours = rows(50.0, 10), rows(400.0, 10)  # the main rows: 8x, timed apart
+    cost = {"kind": "cost", "split": "test", "source": rows(50.0, 10), "ours": rows(140.0, 10)}
+    line = _cost_goal([cost], ours, source, verdict)
+    assert "14.00 ms per step" in line and "2.80x" in line and line.endswith(": met.")
+    assert "walked in turn" in line and "repeats the main rows'" in line
+    cost["ours"] = rows(140.0, 10, success=False)  # not the main rows' outcomes
+    assert "differ from the main rows'" in _cost_goal([cost], ours, source, verdict)
+    line = _cost_goal([], ours, source, verdict)  # an older run without the walk: the main rows, as before
+    assert "8.00x" in line and "NOT met" in line and "timed in separate tasks" in line
 
 
 def test_the_report_reads_the_check_on_shifts_in_no_family_and_names_a_shift_made_worse(tmp_path):
