@@ -43,6 +43,7 @@ from assetbridge.digitnav.harness import (
     main_row,
     oracle_assets,
     row_identity,
+    same_settings,
     shared_row,
 )
 from assetbridge.digitnav.methods import BRIDGE_ONLY, ENTROPY_KL, FIT_LR, GATES, PAPER, WINDOW, FixedPromptAgent
@@ -475,9 +476,10 @@ def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = (
 
 def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun: tuple[str, ...] = ()) -> int:
     """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
-    result cannot have changed: those that depend on no agent setting of ours (_agent_configs). A run then
-    resumes them and runs the rest; the report says how many it resumed. rerun: methods run again all the
-    same (the frozen policy and ours, so that the cost ratio compares steps timed in one sitting). Returns
+    result cannot have changed: those that depend on no agent setting of ours (_agent_configs), and those
+    whose agent settings the earlier run recorded (its "agent_configs") and are unchanged. A run then
+    resumes them and runs the rest; the report says how many it resumed. rerun: methods (or task kinds:
+    "cost", "fleet") run again all the same, e.g. `cost` to time the cost walk in a quiet sitting. Returns
     that count."""
     earlier, now = payload["config"], asdict(config)
     defaults = asdict(BenchConfig())
@@ -489,18 +491,38 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
     rows = {row_identity(r): r for r in payload["results"]}
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     tasks = [*fit_tasks(config), *method_tasks(config, fits)]
-    forget_cached(cache, {_key(t) for t in tasks if t[0] == "run_method" and t[1][0] in rerun})
+    recorded = payload.get("agent_configs")  # None: a run from before they were recorded
+
+    def asked_again(task: Task) -> bool:
+        fn, args = task
+        return (fn == "run_method" and args[0] in rerun) or _call_identity(fn, args)[0] in rerun
+
+    forget_cached(cache, {_key(t) for t in tasks if asked_again(t)})
     seeded = 0
     with cache.open("a") as f:
         for task in tasks:
             fn, args = task
-            if _agent_configs(task) or (fn == "run_method" and args[0] in rerun):
-                continue
             probe = _call_identity(fn, args)
+            if asked_again(task):
+                continue
+            if _agent_configs(task) and (
+                recorded is None or not same_settings(recorded.get(json.dumps(probe)), _configs_of(task))
+            ):
+                continue  # settings of ours it depends on, unrecorded or changed since: run it again
             if probe in rows:
                 f.write(json.dumps({"key": _key(task), "result": rows[probe]}) + "\n")
                 seeded += 1
     return seeded
+
+
+def _configs_of(task: Task) -> list[dict[str, Any]]:
+    return json.loads(json.dumps([asdict(c) for c in _agent_configs(task)], default=str))
+
+
+def agent_configs(config: BenchConfig, fits: list[Row]) -> dict[str, list[dict[str, Any]]]:
+    """Each task's agent settings, by the identity of its row: what a run's JSON records so that a later
+    --resume-from resumes the tasks whose settings are unchanged and runs the others."""
+    return {json.dumps(_call_identity(*t)): _configs_of(t) for t in [*fit_tasks(config), *method_tasks(config, fits)]}
 
 
 def _call_identity(fn: str, args: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -549,7 +571,8 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=[],
         metavar="METHOD",
-        help="with --resume-from: methods run again all the same (source ours: the cost ratio timed in one sitting)",
+        help="with --resume-from: methods (or task kinds: cost, fleet) run again all the same (cost: the cost "
+        "walk timed again in a quiet sitting)",
     )
     args = parser.parse_args(argv)
     if args.render_only:
@@ -594,6 +617,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": time.perf_counter() - start,
         "tasks": tally,
         "argv": sys.argv[1:],
+        "agent_configs": agent_configs(config, [r for r in results if r["kind"] == "fit"]),
     }
     name = report_name(args.level) + ("-quick" if args.quick else "")
     (args.out / f"{name}.json").write_text(json.dumps(payload))

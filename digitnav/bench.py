@@ -36,7 +36,16 @@ from .assets import (
     source_statistics,
     source_statistics_with_inputs,
 )
-from .harness import add_labelled, fit_row, fleet_server, main_row, oracle_assets, row_identity, shared_row
+from .harness import (
+    add_labelled,
+    fit_row,
+    fleet_server,
+    main_row,
+    oracle_assets,
+    row_identity,
+    same_settings,
+    shared_row,
+)
 from .images import split_pools
 from .methods import (
     BRIDGE_FROM_ALIGNED,
@@ -462,20 +471,6 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
                 f.write(json.dumps({"key": task_key(task, config), "result": row}) + "\n")
                 seeded += 1
     return seeded
-
-
-def same_settings(earlier: list[dict[str, Any]] | None, now: list[dict[str, Any]]) -> bool:
-    """Whether agent settings recorded by an earlier run are those of now: equal, where a setting the earlier
-    run did not have yet counts as its default (what that run did implicitly)."""
-    from assetbridge.client import AgentConfig
-
-    defaults = json.loads(json.dumps(asdict(AgentConfig())))
-    if earlier is None or len(earlier) != len(now):
-        return False
-    return all(
-        not set(old) - set(new) and all(old.get(k, defaults[k]) == v for k, v in new.items())
-        for old, new in zip(earlier, now, strict=True)
-    )
 
 
 def _configs_of(task: Task) -> list[dict[str, Any]]:

@@ -12,6 +12,7 @@ import json
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -65,6 +66,20 @@ def row_identity(row: Row) -> tuple[Any, ...]:
     if kind in ("fleet", "cost"):
         return kind, row["split"]
     return (kind,)
+
+
+def same_settings(earlier: list[dict[str, Any]] | None, now: list[dict[str, Any]]) -> bool:
+    """Whether agent settings recorded by an earlier run are those of now: equal, where a setting the earlier
+    run did not have yet counts as its default (what that run did implicitly)."""
+    from assetbridge.client import AgentConfig
+
+    defaults = json.loads(json.dumps(asdict(AgentConfig())))
+    if earlier is None or len(earlier) != len(now):
+        return False
+    return all(
+        not set(old) - set(new) and all(old.get(k, defaults[k]) == v for k, v in new.items())
+        for old, new in zip(earlier, now, strict=True)
+    )
 
 
 # ---- labelled assets ---------------------------------------------------------------------------

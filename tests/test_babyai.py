@@ -597,3 +597,36 @@ def test_resuming_from_an_earlier_run_takes_only_what_our_settings_cannot_change
     assert tasks["run_method:source"] not in keys and tasks["run_method:tent"] in keys
     with pytest.raises(ValueError, match="other settings"):
         seed_cache(replace(config, visits=3), {"config": asdict(config), "results": rows}, cache)
+
+
+def test_resuming_takes_the_tasks_whose_recorded_settings_are_unchanged(tmp_path):
+    """A run's JSON records each task's agent settings (agent_configs): a later --resume-from takes the tasks
+    of ours whose settings are unchanged, runs the changed ones again, and --rerun names a task kind too."""
+    import json
+    from dataclasses import asdict
+
+    from assetbridge.babyai.bench import BenchConfig, _key, agent_configs, method_tasks, seed_cache
+
+    config = BenchConfig()
+    rows = [
+        *({"kind": "main", "method": m, "split": s} for m in ("source", "ours") for s in ("val", "test")),
+        {"kind": "fleet", "split": "test"},
+        {"kind": "cost", "split": "test"},
+    ]
+    recorded = agent_configs(config, [])
+    payload = {"config": asdict(config), "results": rows, "agent_configs": recorded}
+    tasks = {t[0] + ":" + str(t[1][0]): _key(t) for t in method_tasks(config, [])}
+
+    def seeded_keys(payload, rerun=()):
+        cache = tmp_path / f"runs-{len(list(tmp_path.iterdir()))}.jsonl"
+        seed_cache(config, payload, cache, rerun)
+        return {json.loads(line)["key"] for line in cache.read_text().splitlines()}
+
+    keys = seeded_keys(payload)
+    assert {tasks["run_method:ours"], tasks["run_fleet:test"], tasks["run_cost:test"]} <= keys
+    keys = seeded_keys(payload, rerun=("cost",))  # the cost walk timed again, the rest resumed
+    assert tasks["run_cost:test"] not in keys and tasks["run_method:ours"] in keys
+    changed = {k: [{**c, "align_shrink": 0.75} for c in v] for k, v in recorded.items()}  # another default
+    keys = seeded_keys({**payload, "agent_configs": changed})
+    assert tasks["run_method:ours"] not in keys and tasks["run_fleet:test"] not in keys
+    assert tasks["run_method:source"] in keys
