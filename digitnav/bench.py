@@ -59,6 +59,7 @@ from .methods import (
     SPECS,
     WINDOW,
     FixedPromptAgent,
+    Method,
     method,
 )
 from .navigate import run_episode
@@ -98,33 +99,46 @@ def walk(
     reference: Policy | None = None,
     on_visit: Callable[[Visit], object] | None = None,
 ) -> list[Row]:
-    rows: list[Row] = []
+    return walk_in_turn({"agent": agent}, visits, reference, on_visit)["agent"]
+
+
+def walk_in_turn(
+    agents: dict[str, Agent],
+    visits: list[Visit],
+    reference: Policy | None = None,
+    on_visit: Callable[[Visit], object] | None = None,
+) -> dict[str, list[Row]]:
+    """Each agent's rows of walk on the same visits, walked in turn episode by episode, so that their
+    timings are made side by side under one load (the cost goal's measurement)."""
+    rows: dict[str, list[Row]] = {k: [] for k in agents}
     for visit in visits:
         if on_visit is not None:
             on_visit(visit)
         for i, episode in enumerate(visit.episodes):
-            r = run_episode(agent, episode, reference=reference)
-            rows.append(
-                {
-                    "visit": visit.index,
-                    "episode": i,
-                    "domain": visit_key(visit),
-                    "family": visit.domain.name,
-                    "control": visit.control,
-                    "success": r.success,
-                    "spl": r.spl,
-                    "ne": r.ne,
-                    "tl": r.tl,
-                    "oracle": r.oracle,
-                    "ms": r.ms,
-                    "steps": r.steps,
-                    "covered": r.covered,
-                    "optimised": r.optimised,
-                    "library": r.library,
-                    "audit": r.audit,
-                }
-            )
+            for name, agent in agents.items():
+                rows[name].append(_episode_row(visit, i, run_episode(agent, episode, reference=reference)))
     return rows
+
+
+def _episode_row(visit: Visit, i: int, r: Any) -> Row:
+    return {
+        "visit": visit.index,
+        "episode": i,
+        "domain": visit_key(visit),
+        "family": visit.domain.name,
+        "control": visit.control,
+        "success": r.success,
+        "spl": r.spl,
+        "ne": r.ne,
+        "tl": r.tl,
+        "oracle": r.oracle,
+        "ms": r.ms,
+        "steps": r.steps,
+        "covered": r.covered,
+        "optimised": r.optimised,
+        "library": r.library,
+        "audit": r.audit,
+    }
 
 
 def stream(split: str, config: BenchConfig, house_offset: int = 0, costly: bool = False) -> list[Visit]:
@@ -141,6 +155,17 @@ def run_method(name: str, split: str, config: BenchConfig, agent_config: AgentCo
     torch.set_num_threads(1)
     torch.manual_seed(config.seed)
     m = method(name) if agent_config is None else replace(method(name), config=agent_config)
+    agent, library = method_agent(m, config)
+    start = time.perf_counter()
+    rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
+    out = main_row(name, split, rows, seconds=time.perf_counter() - start)
+    if library is not None:
+        out["library_size"] = library.library.size
+    return out
+
+
+def method_agent(m: Method, config: BenchConfig) -> tuple[Agent, LocalLibrary | None]:
+    """A fresh agent of the method as run_method walks it, and the library it starts from (None: none)."""
     if m.asset == "input_map":  # the alignment rows compare the input rows' moments too
         source = source_statistics_with_inputs()
     else:
@@ -152,13 +177,25 @@ def run_method(name: str, split: str, config: BenchConfig, agent_config: AgentCo
 
         library = LocalLibrary(SPECS[m.asset])
     neutral = neutral_asset().prompt if neutral_start else None
-    agent = m.make(source, library=library, seed=config.seed, neutral=neutral)
+    return m.make(source, library=library, seed=config.seed, neutral=neutral), library
+
+
+COST_KEPT = ("visit", "episode", "domain", "control", "success", "steps", "ms")  # what the cost line reads
+
+
+def run_cost(split: str, config: BenchConfig) -> Row:
+    """The cost goal's measurement: the frozen policy and our default walk the split's stream in turn,
+    episode by episode (walk_in_turn), so both are timed under one load; each walk's outcomes are its
+    main row's (the same episodes, the same agent)."""
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(config.seed)
+    agents = {name: method_agent(method(name), config)[0] for name in ("source", "ours")}
     start = time.perf_counter()
-    rows = walk(agent, stream(split, config, costly=m.cost == "costly"), reference=load_policy())
-    out = main_row(name, split, rows, seconds=time.perf_counter() - start)
-    if library is not None:
-        out["library_size"] = library.library.size
-    return out
+    walked = walk_in_turn(agents, stream(split, config), reference=load_policy())
+    slim = {k: [{f: r[f] for f in COST_KEPT} for r in rows] for k, rows in walked.items()}
+    return {"kind": "cost", "split": split, **slim, "seconds": time.perf_counter() - start}
 
 
 # ---- labelled assets, the oracle, the sharing protocols ----------------------------------------
@@ -377,6 +414,8 @@ def _agent_configs(task: Task) -> list[AgentConfig]:
         return [BRIDGE_ONLY]
     if fn in ("run_unsupervised_library", "run_fleet"):
         return [OURS, BRIDGE_FROM_ALIGNED]
+    if fn == "run_cost":
+        return [OURS]
     return []
 
 
@@ -415,7 +454,7 @@ def shared_tasks(config: BenchConfig, fits: list[Row]) -> list[Task]:
         ("run_shared", (s, fits, config, g, p)) for s in SPLITS for g in GATES for p in ("labelled", "leave-one-out")
     ]
     shared += [("run_unsupervised_library", (s, config)) for s in SPLITS]
-    shared += [("run_fleet", ("test_unseen", config))]
+    shared += [("run_fleet", ("test_unseen", config)), ("run_cost", ("test_unseen", config))]
     return shared
 
 
@@ -436,8 +475,8 @@ def _task_identity(task: Task) -> tuple[Any, ...]:
         return "shared", args[4], args[0], args[3]
     if fn == "run_unsupervised_library":
         return "shared", "unsupervised library", args[0], None
-    if fn == "run_fleet":
-        return "fleet", args[0]
+    if fn in ("run_fleet", "run_cost"):
+        return "fleet" if fn == "run_fleet" else "cost", args[0]
     return ("clean",)
 
 
@@ -456,7 +495,11 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
     fits = [r for r in payload["results"] if r["kind"] == "fit"]
     recorded = payload.get("agent_configs")  # None: a run from before they were recorded, taken as it is
     tasks = [*fit_tasks(config), *main_tasks(config), *shared_tasks(config, fits)]
-    forget_cached(cache, {task_key(t, config) for t in tasks if t[0] == "run_method" and t[1][0] in rerun})
+
+    def asked_again(task: Task) -> bool:  # a method's rows, or a task kind ("cost": the cost walk)
+        return (task[0] == "run_method" and task[1][0] in rerun) or _task_identity(task)[0] in rerun
+
+    forget_cached(cache, {task_key(t, config) for t in tasks if asked_again(t)})
     seeded = 0
     with cache.open("a") as f:
         for task in tasks:
@@ -465,7 +508,7 @@ def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun:
                 recorded.get(json.dumps(_task_identity(task))), _configs_of(task)
             ):
                 continue  # an agent setting changed since: run it again
-            if task[0] == "run_method" and task[1][0] in rerun:
+            if asked_again(task):
                 continue
             if row is not None:
                 f.write(json.dumps({"key": task_key(task, config), "result": row}) + "\n")
@@ -536,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=[],
         metavar="METHOD",
-        help="with --resume-from: methods run again all the same (e.g. source, for cost ratios timed on this machine)",
+        help="with --resume-from: methods run again all the same, or cost (the cost walk, timed again on this machine)",
     )
     args = parser.parse_args(argv)
 
@@ -583,9 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume_from is not None:
         if cache is None or args.quick:
             parser.error("--resume-from needs the cache (not with --quick or --fresh)")
-        unknown = [m for m in args.rerun if m not in MAIN_METHODS]
+        unknown = [m for m in args.rerun if m not in (*MAIN_METHODS, "cost")]
         if unknown:
-            parser.error(f"--rerun: unknown methods {unknown}; known: {list(MAIN_METHODS)}")
+            parser.error(f"--rerun: unknown methods {unknown}; known: {list(MAIN_METHODS)} and cost (the cost walk)")
         seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache, tuple(args.rerun))
         print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     tally: dict[str, int] = {}

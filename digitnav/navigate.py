@@ -29,7 +29,7 @@ class EpisodeResult:
     success: bool
     oracle: bool
     spl: float
-    ms: float
+    ms: float  # the agent's episode, the environment included; the reference's audit forwards are not
     steps: int
     covered: int  # steps answered by a bridge
     optimised: int  # steps that built a new asset
@@ -38,6 +38,7 @@ class EpisodeResult:
     audit: list[tuple[str, bool, bool]] = field(
         default_factory=list, repr=False
     )  # (kind, agent right, reference right) per on-path step
+    audit_ms: float = 0.0  # the reference's forwards, timed apart and left out of ms
 
 
 def step_kind(trace: StepTrace) -> str:
@@ -59,7 +60,8 @@ def run_episode(
     """The agent acts until it picks STOP or runs out of steps (len(instruction) + 3).
 
     reference: a policy whose unprompted choice is compared with the agent's on every
-    step taken on the described path (where the right action is known).
+    step taken on the described path (where the right action is known). Its forwards are
+    timed apart (audit_ms) and left out of the episode's ms, which is the agent's cost.
     """
     import torch
 
@@ -68,6 +70,7 @@ def run_episode(
     traces: list[StepTrace] = []
     audit: list[tuple[str, bool, bool]] = []
     start = time.perf_counter()
+    audited = 0.0  # seconds spent in the reference's audit forwards
     agent.reset()
     for _ in range(episode.max_steps):
         observation = observe(episode, node, moves, walked)
@@ -76,8 +79,10 @@ def run_episode(
         neighbours = house.adjacency[node]
         if reference is not None and on_path(episode, walked):
             right = episode.right_action(moves)
+            audit_start = time.perf_counter()
             with torch.no_grad():
                 ref_action = int(torch.argmax(reference(observation).logits))
+            audited += time.perf_counter() - audit_start
             audit.append((step_kind(result.trace), result.action == right, ref_action == right))
         if result.action >= len(neighbours):  # STOP
             break
@@ -85,7 +90,7 @@ def run_episode(
         moves += 1
         walked.append(node)
     visited = set(walked)
-    elapsed_ms = 1e3 * (time.perf_counter() - start)
+    elapsed_ms = 1e3 * (time.perf_counter() - start - audited)
     ne = int(house.distances_from(episode.goal)[node])
     shortest = int(house.distances_from(episode.start)[episode.goal])
     success = ne == 0
@@ -104,6 +109,7 @@ def run_episode(
         library=sum(t.from_library for t in traces),
         traces=traces if keep_traces else [],
         audit=audit,
+        audit_ms=1e3 * audited,
     )
 
 

@@ -79,7 +79,9 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
         "([digitnav_unsup_seed_check.md](digitnav_unsup_seed_check.md)); this run's seed-0 rows, test included, "
         "were visible when the rule was written. The token-map fit's learning rate was set on blur-5. "
         "ms/episode: rows resumed from an earlier invocation keep that invocation's timings (another machine, "
-        "possibly); the cost finding compares rows timed by one invocation.",
+        "possibly), and rows timed before 2026-12-25 include the flip audit's forward of the frozen policy on "
+        "every on-path step (about one plain forward a step), which later rows leave out; the cost finding "
+        "walks the frozen policy and our default in turn on the test episodes, the audit left out.",
         "Intervals: 95% bootstrap over environment visits (episodes of a visit resampled together); differences are "
         "paired on identical episodes. SR success %, SPL, NE navigation error (hops), OSR oracle success, TL moves.",
         f"Frozen policy on clean houses of the unseen pool: SR {clean_sr:.1f} ({len(clean)} episodes).",
@@ -91,7 +93,14 @@ def write_report(out: Path, data: dict[str, Any]) -> Path:
         "## Findings",
         "",
     ]
-    lines += _findings(main, shared, gate, fits, next((r for r in results if r["kind"] == "fleet"), None))
+    lines += _findings(
+        main,
+        shared,
+        gate,
+        fits,
+        next((r for r in results if r["kind"] == "fleet"), None),
+        next((r for r in results if r["kind"] == "cost"), None),
+    )
     lines += ["", "## What changed from v1, and why", ""]
     lines += [
         "- **Observations shaped like DUET's.** v1 fused 3-6 candidate tokens; statistics over so few rows could not "
@@ -276,7 +285,14 @@ def _protocol_label(p: str) -> str:
     }[p]
 
 
-def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row], fleet: Row | None = None) -> list[str]:
+def _findings(
+    main: Main,
+    shared: Shared,
+    gate: float | None,
+    fits: list[Row],
+    fleet: Row | None = None,
+    cost: Row | None = None,
+) -> list[str]:
     out: list[str] = []
     test = "test_unseen"
     if ("ours", test) in main:
@@ -351,17 +367,43 @@ def _findings(main: Main, shared: Shared, gate: float | None, fits: list[Row], f
             f"{'met' if d[0] >= 0 else 'NOT met'}."
         )
     if ("ours", test) in main:
-        src, ours = main[("source", test)], main[("ours", test)]
-        ratio = np.mean([r["ms"] for r in ours]) / max(np.mean([r["ms"] for r in src]), 1e-9)
-        out.append(
-            f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode on the same episodes "
-            f"(goal: at most 3x): {'met' if ratio <= 3 else 'NOT met'}."
-        )
+        out.append(cost_line(main[("source", test)], main[("ours", test)], cost))
     shared_fits = sum(f["shareable"] for f in fits)
     out.append(
         f"- {shared_fits} of {len(fits)} labelled assets beat the unprompted policy on held-out houses and were shared."
     )
     return out
+
+
+def cost_line(source: list[Row], ours: list[Row], cost: Row | None) -> str:
+    """The cost goal's line: from the in-turn walk (bench.run_cost: the frozen policy and our default timed
+    episode by episode side by side, the audit's reference forwards left out) where the run has one, else
+    from the main rows (timed in separate tasks)."""
+    if cost is None:
+        ratio = np.mean([r["ms"] for r in ours]) / max(np.mean([r["ms"] for r in source]), 1e-9)
+        how = "on the same episodes (the main rows, timed in separate tasks)"
+    else:
+        walked = {k: _headline(cost[k]) for k in ("source", "ours")}
+        per_episode = {k: float(np.mean([r["ms"] for r in rows])) for k, rows in walked.items()}
+        ratio = per_episode["ours"] / max(per_episode["source"], 1e-9)
+
+        def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
+            return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
+
+        same = outcomes(walked["ours"]) == outcomes(ours) and outcomes(walked["source"]) == outcomes(source)
+        how = (
+            "on the test episodes, the two walked in turn, episode by episode, so that both are timed under the "
+            f"same load ({per_episode['ours']:.1f} against {per_episode['source']:.1f} ms; "
+            + (
+                "every episode's outcome repeats the main rows')"
+                if same
+                else "**the outcomes differ from the main rows'**: one of the two is not this code's)"
+            )
+        )
+    return (
+        f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode {how} "
+        f"(goal: at most 3x): {'met' if ratio <= 3 else 'NOT met'}."
+    )
 
 
 PART_SHORT = {

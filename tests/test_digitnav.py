@@ -174,6 +174,27 @@ def test_metrics_of_an_oracle_and_of_stopping_at_once():
     assert summary["SR"] == 50 and summary["SPL"] == 50 and summary["TL"] == len(ep.instruction) / 2
 
 
+def test_the_audits_reference_forwards_are_timed_apart_from_the_agents_episode():
+    """run_episode(reference=...) compares the frozen policy's choice on each on-path step; that forward is
+    the report's, not the agent's, so it is timed apart (audit_ms) and left out of ms (the cost goal's)."""
+    import time
+
+    ep = episodes_of(make_stream("val_seen", split_pools(0), seed=0, config=TINY))[0]
+    policy = load_policy()
+    calls = []
+
+    def slow_reference(observation):  # the frozen policy, made slow enough that leaving it in would show
+        calls.append(1)
+        time.sleep(0.02)
+        return policy(observation)
+
+    audited = run_episode(Scripted(ep, True), ep, reference=slow_reference)
+    assert len(audited.audit) == len(calls) >= 1  # every on-path step, the last (STOP) included
+    assert audited.audit_ms >= 20.0 * len(calls)  # every sleep is counted there
+    plain = run_episode(Scripted(ep, True), ep)
+    assert plain.audit_ms == 0.0 and plain.audit == []
+
+
 def test_the_shipped_policy_navigates_clean_houses():
     policy = load_policy()
     rng = np.random.default_rng(0)
@@ -201,6 +222,44 @@ def test_a_tiny_benchmark_run_writes_the_report_and_plots(tmp_path):
         assert heading in report
     assert "Oracle prompt per domain" in report and "leaving the test family's assets out" in report
     assert (tmp_path / "digitnav_sr_difference.png").stat().st_size > 1000
+    # the cost goal is read off the in-turn walk, which repeats the main rows' outcomes
+    assert "the two walked in turn, episode by episode" in report
+    assert "every episode's outcome repeats the main rows'" in report
+
+
+def test_agents_walked_in_turn_get_the_rows_each_gets_alone():
+    """walk_in_turn: each agent's rows are those walk gives it alone on the same visits (episodes,
+    outcomes), whatever the other agent did in between."""
+    from assetbridge.digitnav.bench import BenchConfig, method, method_agent, stream, walk, walk_in_turn
+
+    config = BenchConfig()
+    visits = stream("val_seen", config)[:3]
+
+    def fresh():
+        return {name: method_agent(method(name), config)[0] for name in ("source", "ours")}
+
+    walked = walk_in_turn(fresh(), visits, reference=load_policy())
+    for name, agent in fresh().items():
+        alone = walk(agent, visits, reference=load_policy())
+        assert [(r["visit"], r["episode"], r["success"], r["steps"], r["audit"]) for r in walked[name]] == [
+            (r["visit"], r["episode"], r["success"], r["steps"], r["audit"]) for r in alone
+        ], name
+
+
+def test_the_cost_line_reads_the_in_turn_walk_and_says_when_it_does_not_repeat_the_main_rows():
+    from assetbridge.digitnav.report import cost_line
+
+    def rows(ms: float, success: bool = True) -> list[dict]:
+        return [{"visit": 0, "episode": i, "success": success, "steps": 3, "ms": ms} for i in range(4)]
+
+    source, ours = rows(5.0), rows(40.0)  # the main rows: 8x, timed apart
+    cost = {"kind": "cost", "split": "test_unseen", "source": rows(5.0), "ours": rows(12.5)}
+    line = cost_line(source, ours, cost)
+    assert "2.5x" in line and line.endswith("): met.") and "repeats the main rows'" in line
+    cost["ours"] = rows(12.5, success=False)
+    assert "differ from the main rows'" in cost_line(source, ours, cost)
+    line = cost_line(source, ours, None)  # an older run without the walk: the main rows, as before
+    assert "8.0x" in line and "NOT met" in line and "timed in separate tasks" in line
 
 
 @pytest.mark.slow  # two fleets on a live server each (about half a minute)
