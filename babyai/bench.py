@@ -474,6 +474,9 @@ def method_tasks(config: BenchConfig, fits: list[Row], skip: tuple[str, ...] = (
     return tasks
 
 
+RERUN_KINDS = ("cost", "fleet")  # task kinds --rerun names beside the methods
+
+
 def seed_cache(config: BenchConfig, payload: dict[str, Any], cache: Path, rerun: tuple[str, ...] = ()) -> int:
     """Write the results of an earlier run (a committed report's JSON) into the cache for every task whose
     result cannot have changed: those that depend on no agent setting of ours (_agent_configs), and those
@@ -598,6 +601,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume_from is not None:
         if cache is None:
             parser.error("--resume-from needs the cache (not with --quick or --no-cache)")
+        unknown = [m for m in args.rerun if m not in (*METHODS, *RERUN_KINDS)]
+        if unknown:
+            parser.error(
+                f"--rerun: unknown names {unknown}; known: the methods {list(METHODS)} and {list(RERUN_KINDS)}"
+            )
         seeded = seed_cache(config, json.loads(args.resume_from.read_text()), cache, tuple(args.rerun))
         print(f"resuming {seeded} tasks from {args.resume_from}", flush=True)
     start = time.perf_counter()

@@ -630,3 +630,14 @@ def test_resuming_takes_the_tasks_whose_recorded_settings_are_unchanged(tmp_path
     keys = seeded_keys({**payload, "agent_configs": changed})
     assert tasks["run_method:ours"] not in keys and tasks["run_fleet:test"] not in keys
     assert tasks["run_method:source"] in keys
+
+
+def test_rerun_refuses_a_name_that_is_neither_a_method_nor_a_task_kind(tmp_path, capsys):
+    from assetbridge.babyai.bench import main
+
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text("{}")
+    with pytest.raises(SystemExit):
+        main(["--resume-from", str(earlier), "--rerun", "ours", "costs", "--out", str(tmp_path)])
+    assert "--rerun: unknown names ['costs']" in capsys.readouterr().err
+    assert not (tmp_path / ".runs-babyai.jsonl").exists()  # nothing was seeded
