@@ -74,7 +74,15 @@ ALIGN_WINDOW = 32  # an aligning agent's window (steps): its moments, its test's
 # the rule written before it ran. It needs a fixed action set and the source's action marginal
 # (source_action_prior), which a BabyAI-C agent has; DigitNav-C's varying candidate sets keep the entropy
 # test (the client's UNSUPERVISED).
-ALIGNED = replace(UNSUPERVISED, accept="prior")
+# Decisions every 16 steps, with a check for a change of environment every 8 (a detected change restarts
+# the window and decides at once), since 2026-12-25 (docs/method.md, "Deciding half as often"): a decision
+# scores three candidates on the 32-step window, about two thirds of the default's time, and the default
+# cost 3.61x a plain step on both levels. On the val streams, paired with deciding every 8 steps: seeds
+# 0-2 GoToLocal +0.3 [-0.6, +1.1], the maze -0.9 [-3.2, +1.4] (the first rule missed by its lower end);
+# the one registered replication, seeds 3-5, GoToLocal -0.6 [-2.2, +0.8], the maze -0.5 [-1.4, +0.0]
+# (rule: at least -1 with the lower end at least -3 on both levels): adopted.
+ALIGNED_EVERY_8 = replace(UNSUPERVISED, accept="prior")  # the default until then, kept as a probe variant
+ALIGNED = replace(ALIGNED_EVERY_8, decide_every=16, change_every=8)
 ALIGN_TESTED = replace(ALIGNED, candidates=("align",), share=False)  # alignment + test, no library
 ALIGN_UNTESTED = replace(ALIGN_TESTED, accept="off")  # alignment alone, no test
 # A fresh agent that only bridges from a library of shared alignments (its own alignment off).

@@ -357,7 +357,8 @@ def write_report(payload: dict[str, Any], path: Path) -> None:
         "family), and a val stream of five of them in turn; the sharing gate on the val split. The paper's settings, the "
         "fits' learning rates, the candidate gates and our earlier default are DigitNav-C's.",
         '- **Our default** (`make_agent("ours", BenchConfig())`, docs/method.md "Alignment and the acceptance test"): '
-        "every 8 steps it moves the window's patch-embedding moments half-way to the source's (a closed form, no "
+        "every 16 steps, and at once where a check every 8 steps finds the environment changed (every 8 steps until "
+        "2026-12-25), it moves the window's patch-embedding moments half-way to the source's (a closed form, no "
         "gradient), scores that map, a bridge from its library of such maps and the identity by the prior test (the "
         "window's mean action entropy plus the KL of its mean decision from the frozen policy's on clean source "
         "steps; the mean entropy alone until 2026-12-25), and acts with the best only if it beats the identity; it "

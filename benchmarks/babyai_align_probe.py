@@ -13,6 +13,8 @@ rows are the robustness table's: run once, with the settings chosen on val.
 "ours" is our default as make_agent builds it now; "ours-entropy" is the default before 2026-12-25 (the
 entropy test), built the same way. Rows stored before that date under "ours" were renamed "ours-entropy",
 which is what they ran: every variant judged in docs/method.md up to then was judged against it.
+"ours-d8" is the prior test's default deciding every 8 steps (bench.ALIGNED_EVERY_8), the default until
+decisions every 16 steps replaced it later on 2026-12-25; its stored rows were renamed the same way.
 """
 
 from __future__ import annotations
@@ -68,9 +70,10 @@ def variants() -> dict[str, Any]:
 def built(variant: str) -> Any:
     """The AgentConfig make_agent is given for a variant built as a user gets it ("ours": None, the
     default), or False for a variant of variants() built on a bare library."""
+    from assetbridge.babyai.bench import ALIGNED_EVERY_8
     from assetbridge.client import UNSUPERVISED
 
-    return {"ours": None, "ours-entropy": UNSUPERVISED}.get(variant, False)
+    return {"ours": None, "ours-entropy": UNSUPERVISED, "ours-d8": ALIGNED_EVERY_8}.get(variant, False)
 
 
 def domain_seed(level: str, split: str, family: str, severity: int) -> int:
@@ -280,7 +283,9 @@ def render(path: Path) -> str:
             picked = [r for r in rows if r["level"] == level and r["split"] == split]
             if not picked:
                 continue
-            names = [n for n in ["ours", "ours-entropy", *variants()] if all(n in r["methods"] for r in picked)]
+            names = [
+                n for n in ["ours", "ours-d8", "ours-entropy", *variants()] if all(n in r["methods"] for r in picked)
+            ]
             count = len(picked[0]["methods"]["source"]["success"])
             lines += [
                 f"## {level}, {split} ({count} episodes per domain)",
@@ -339,7 +344,7 @@ def main() -> int:
     parser.add_argument("--level", default="GoToLocal")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
-        "--variants", nargs="*", default=None, help="of variants(), 'ours' (the default) and 'ours-entropy'"
+        "--variants", nargs="*", default=None, help="of variants(), 'ours' (the default), 'ours-d8' and 'ours-entropy'"
     )
     parser.add_argument("--visits", type=int, default=VISITS)
     parser.add_argument("--render", action="store_true")
