@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from assetbridge.digitnav.methods import GATES, WINDOW
-from assetbridge.digitnav.report import resumed_note
+from assetbridge.digitnav.report import resumed_note, walked_in_turn
 from assetbridge.digitnav.stats import (
     Main,
     Row,
@@ -147,20 +147,9 @@ def _cost_goal(results: list[Row], ours: list[Row], source: list[Row], verdict: 
     else:
         plain_ms, ours_ms = _per_step(cost["source"]), _per_step(cost["ours"])
 
-        def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
-            return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
-
-        same = outcomes(cost["ours"]) == outcomes(ours) and outcomes(cost["source"]) == outcomes(source)
         per_episode = [sum(r["ms"] for r in cost[k]) / max(len(cost[k]), 1) for k in ("ours", "source")]
-        how = (
-            "on the test split's episodes, the two walked in turn, episode by episode, so that both are timed under "
-            f"the same load ({per_episode[0]:.0f} against {per_episode[1]:.0f} ms per episode; "
-            + (
-                "every episode's outcome repeats the main rows')"
-                if same
-                else "**the outcomes differ from the main rows'**: one of the two is not this code's)"
-            )
-        )
+        timings = f"{per_episode[0]:.0f} against {per_episode[1]:.0f} ms per episode"
+        how = walked_in_turn(cost, {"source": source, "ours": ours}, timings)
     return (
         f"- Cost: {ours_ms:.2f} ms per step for our default against {plain_ms:.2f} for the frozen policy's plain "
         f"forward {how}, {ours_ms / plain_ms:.2f}x (goal: at most 3x): {verdict(ours_ms <= 3 * plain_ms)}."

@@ -475,8 +475,10 @@ def _task_identity(task: Task) -> tuple[Any, ...]:
         return "shared", args[4], args[0], args[3]
     if fn == "run_unsupervised_library":
         return "shared", "unsupervised library", args[0], None
-    if fn in ("run_fleet", "run_cost"):
-        return "fleet" if fn == "run_fleet" else "cost", args[0]
+    if fn == "run_fleet":
+        return "fleet", args[0]
+    if fn == "run_cost":
+        return "cost", args[0]
     return ("clean",)
 
 

@@ -375,6 +375,25 @@ def _findings(
     return out
 
 
+def walked_in_turn(walked: dict[str, list[Row]], main: dict[str, list[Row]], timings: str) -> str:
+    """How a cost line was measured when the frozen policy and our default were walked in turn (both
+    benchmarks' run_cost), with its check that every walked episode repeats the main rows' outcome."""
+
+    def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
+        return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
+
+    same = all(outcomes(walked[k]) == outcomes(main[k]) for k in ("source", "ours"))
+    return (
+        "on the test episodes, the two walked in turn, episode by episode, so that both are timed under the same "
+        f"load ({timings}; "
+        + (
+            "every episode's outcome repeats the main rows')"
+            if same
+            else "**the outcomes differ from the main rows'**: one of the two is not this code's)"
+        )
+    )
+
+
 def cost_line(source: list[Row], ours: list[Row], cost: Row | None) -> str:
     """The cost goal's line: from the in-turn walk (bench.run_cost: the frozen policy and our default timed
     episode by episode side by side, the audit's reference forwards left out) where the run has one, else
@@ -387,18 +406,10 @@ def cost_line(source: list[Row], ours: list[Row], cost: Row | None) -> str:
         per_episode = {k: float(np.mean([r["ms"] for r in rows])) for k, rows in walked.items()}
         ratio = per_episode["ours"] / max(per_episode["source"], 1e-9)
 
-        def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
-            return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
-
-        same = outcomes(walked["ours"]) == outcomes(ours) and outcomes(walked["source"]) == outcomes(source)
-        how = (
-            "on the test episodes, the two walked in turn, episode by episode, so that both are timed under the "
-            f"same load ({per_episode['ours']:.1f} against {per_episode['source']:.1f} ms; "
-            + (
-                "every episode's outcome repeats the main rows')"
-                if same
-                else "**the outcomes differ from the main rows'**: one of the two is not this code's)"
-            )
+        how = walked_in_turn(
+            walked,
+            {"source": source, "ours": ours},
+            f"{per_episode['ours']:.1f} against {per_episode['source']:.1f} ms",
         )
     return (
         f"- Cost: an episode of our default takes {ratio:.1f}x a plain-forward episode {how} "
