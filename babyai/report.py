@@ -87,6 +87,8 @@ def _goals(
         seeds = _companion(path, "babyai_seed_check")
         if seeds:
             caveat += f"; fresh seeds, Tent beside: [{seeds}]({seeds})"
+        if spread := _companion(path, "babyai_tent_spread"):
+            caveat += f"; the same rows under other CPUs' kernel paths: [{spread}]({spread})"
         out.append(
             f"- Unsupervised online adaptation, our default, on the test families: {interval_text(d, True)} SR against the frozen "
             f"policy and {interval_text(t, True)} against Tent (goal: at least +{want:.0f} and above Tent, intervals excluding "

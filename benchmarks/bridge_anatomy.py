@@ -12,7 +12,12 @@ hull, half near one asset), one BLAS thread:
   cache of recent supports could give);
 - gap-safe screening: at each round's sub-solution w, with residual z = A w - b and f = J(w), the
   Frank-Wolfe gap G = nu - min_j g_j bounds ||z - z*||^2, and asset j is zero at the optimum when
-  (c_j - b) . z - d_j sqrt(G) > f (d_j = ||c_j - b||); how many assets that removes, per round.
+  (c_j - b) . z - d_j sqrt(G) > f (d_j = ||c_j - b||); how many assets that removes, per round;
+- shrinking (the same loop, in exact float64): after a check of every row, the next checks read only the
+  rows with the lowest gaps at it while those hold violators; checks of every row, checks of the pool,
+  and rows read per bridge (in units of K), against the plain loop;
+- a sketched first set: the same problem solved on a random projection of the statistics to d dimensions;
+  how much of the true support its support holds.
 """
 
 from __future__ import annotations
@@ -117,6 +122,65 @@ def safe_screening(stats: np.ndarray, u: np.ndarray, target: np.ndarray, lam: fl
     return rounds
 
 
+def _loop(
+    centred: np.ndarray, u: np.ndarray, b: np.ndarray, first: np.ndarray, lam: float, pool_size: int = 0
+) -> tuple[np.ndarray, int, int, float]:
+    """The working-set loop in exact float64 (32 entering a round), shrinking to pool_size rows after each
+    check of every row when pool_size > 0: (the support, checks of every row, checks of the pool, rows
+    read / K)."""
+    chosen, whole, pooled, read, pool = np.sort(first), 0, 0, 0, None
+    while True:
+        sub = centred[chosen]
+        w, _ = bridge_weights(sub @ sub.T, sub @ b, u[chosen], lam)
+        gradient = 2 * centred @ (w @ sub - b)
+        gradient[chosen] += 2 * lam * u[chosen] * w
+        level = float(np.mean(gradient[chosen][w > 0]))
+        gap, tol = gradient - level, 1e-10 * abs(level)
+        violating = np.array([], dtype=np.int64)
+        if pool is not None:
+            pooled, read = pooled + 1, read + len(pool)
+            violating = np.setdiff1d(pool[gap[pool] < -tol], chosen)
+            pool = pool if len(violating) else None
+        if pool is None:
+            whole, read = whole + 1, read + len(centred)
+            violating = np.setdiff1d(np.flatnonzero(gap < -tol), chosen)
+            pool = np.argsort(gap)[:pool_size] if pool_size else None
+            if not len(violating):
+                return chosen[w > 0], whole, pooled, read / len(centred)
+        chosen = np.union1d(chosen[w > 0], violating[np.argsort(gap[violating])[:32]])
+
+
+def shrinking(stats: np.ndarray, u: np.ndarray, goals: list[np.ndarray], lam: float, pool_size: int) -> np.ndarray:
+    """Mean (checks of every row, checks of the pool, rows read / K) over the targets."""
+    rows = stats.astype(np.float64)
+    centred = rows - rows.mean(axis=0)
+    norms = np.einsum("ij,ij->i", centred, centred)
+    out = []
+    for t in goals:
+        b = t - rows.mean(axis=0)
+        first = np.argpartition(norms - 2 * centred @ b, 64)[:64]
+        out.append(_loop(centred, u, b, first, lam, pool_size)[1:])
+    return np.mean(out, axis=0)
+
+
+def sketched_overlap(stats: np.ndarray, u: np.ndarray, goals: list[np.ndarray], lam: float, d: int) -> float:
+    """The mean share of each target's support that the support of the same problem on a Gaussian sketch of
+    the statistics to d dimensions holds."""
+    rows = stats.astype(np.float64)
+    centred = rows - rows.mean(axis=0)
+    projection = np.random.default_rng(1).normal(size=(centred.shape[1], d)) / np.sqrt(d)
+    sketch = centred @ projection
+    shares = []
+    for t in goals:
+        b = t - rows.mean(axis=0)
+        bs = b @ projection
+        near = np.argpartition(np.einsum("ij,ij->i", centred, centred) - 2 * centred @ b, 64)[:64]
+        true = _loop(centred, u, b, near, lam)[0]
+        near_s = np.argpartition(np.einsum("ij,ij->i", sketch, sketch) - 2 * sketch @ bs, 64)[:64]
+        shares.append(len(np.intersect1d(true, _loop(sketch, u, bs, near_s, lam)[0])) / len(true))
+    return float(np.mean(shares))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--libraries", type=int, default=3)
@@ -144,6 +208,16 @@ def main() -> int:
         for t in goals_of[:4]:
             rounds = safe_screening(stats, u, t, args.lam)
             print("gap-safe screening, per round (gap: assets removed):", ", ".join(f"{g:.2g}: {n}" for g, n in rounds))
+        for pool_size in (0, 256, 1024):
+            for label, start in (("far", 0), ("near", 1)):
+                whole, pooled, read = shrinking(stats, u, goals_of[start::2], args.lam, pool_size)
+                print(
+                    f"shrinking to {pool_size} rows, {label} targets: {whole:.1f} checks of every row, "
+                    f"{pooled:.1f} of the pool, {read:.2f} K rows read"
+                )
+        for d in (64, 256):
+            share = sketched_overlap(stats, u, goals_of[0::2], args.lam, d)
+            print(f"sketch to {d} dimensions: {100 * share:.0f}% of a far target's support in the sketch's")
     return 0
 
 

@@ -641,3 +641,31 @@ def test_rerun_refuses_a_name_that_is_neither_a_method_nor_a_task_kind(tmp_path,
         main(["--resume-from", str(earlier), "--rerun", "ours", "costs", "--out", str(tmp_path)])
     assert "--rerun: unknown names ['costs']" in capsys.readouterr().err
     assert not (tmp_path / ".runs-babyai.jsonl").exists()  # nothing was seeded
+
+
+def test_the_kernel_spread_counts_the_episodes_a_path_changed_and_checks_each_walk_against_the_stored_report():
+    """benchmarks/babyai_tent_spread.py's table, from the maze report's own rows: the native walk repeats the
+    report; a path whose walk differs in one episode says so, is not the report's, and widens the range."""
+    import copy
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "babyai_tent_spread.py"
+    spec = importlib.util.spec_from_file_location("babyai_tent_spread", path)
+    assert spec is not None and spec.loader is not None
+    spread = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(spread)
+    level = "GoToObjMazeS4R2"
+    stored = spread.stored(level, ["test"])
+    native, other = next(iter(spread.KERNEL_PATHS)), list(spread.KERNEL_PATHS)[1]
+    rows = {(m, "test", native): stored[(m, "test")] for m in ("source", "tent")}
+    moved = copy.deepcopy(stored[("tent", "test")])
+    failed = next(i for i, r in enumerate(moved) if r["success"])
+    moved[failed]["success"] = False
+    rows[("tent", "test", other)] = moved
+    rows[("source", "test", other)] = stored[("source", "test")]
+    text = spread.render(level, ["test"], rows, 1.0, ["--level", level])
+    lines = {line.split(" | ")[2]: line for line in text.splitlines() if line.startswith("| tent | test |")}
+    assert lines[native].endswith("| 0 of 72 | yes |") and lines[other].endswith("| 1 of 72 | no |")
+    base = 100.0 * (sum(r["success"] for r in moved) + 1 - sum(r["success"] for r in stored[("source", "test")])) / 72
+    assert f"- tent, test: {base - 100 / 72:+.1f} to {base:+.1f} (2 paths)" in text
