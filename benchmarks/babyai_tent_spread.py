@@ -138,6 +138,31 @@ def render(
                     f"| {method} | {split} | {path} | {sr:.1f} | {interval_text(diff, True)} | {changed} of "
                     f"{len(mine)} | {repeats} |"
                 )
+    for split in [s for s in splits if s.startswith("novel")]:  # a stream: each shift's Δ under each path
+        paths = [p for p in KERNEL_PATHS if ("source", split, p) in rows]
+        shifts = list(dict.fromkeys(r["domain"] for r in rows[("source", split, "native")]))
+        lines += [
+            "",
+            f"Each shift's Δ vs frozen (native) on {split}, one column per kernel path, in the order above:",
+            "",
+        ]
+        lines += ["| method | shift | " + " | ".join(f"path {i + 1}" for i in range(len(paths))) + " |"]
+        lines += ["|---|---|" + "---|" * len(paths)]
+        base = rows[("source", split, "native")]
+        for method in [m for m in methods if m != "source"]:
+            for shift in shifts:
+                cells = [
+                    interval_text(
+                        paired_difference(
+                            [r for r in rows[(method, split, p)] if r["domain"] == shift],
+                            [r for r in base if r["domain"] == shift],
+                        ),
+                        True,
+                    )
+                    for p in paths
+                    if (method, split, p) in rows
+                ]
+                lines.append(f"| {method} | {shift} | " + " | ".join(cells) + " |")
     lines += ["", "The range of each row's Δ vs frozen over the kernel paths:", ""]
     for (method, split), values in spread.items():
         lines.append(f"- {method}, {split}: {min(values):+.1f} to {max(values):+.1f} ({len(values)} paths)")
