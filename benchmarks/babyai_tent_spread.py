@@ -187,14 +187,16 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(walk(method, split, level)))
         return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--level", default="GoToObjMazeS4R2")
-    parser.add_argument("--methods", nargs="+", default=["source", "tent", "ours"])
+    parser.add_argument("--level", default="GoToObjMazeS4R2", help="the BabyAI-C level (default the maze)")
+    parser.add_argument(
+        "--methods", nargs="+", default=["source", "tent", "ours"], help="make_agent names; source is the baseline"
+    )
     parser.add_argument("--novel", type=int, default=None, help="walk this stream seed of the shifts in no family")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
         "--render", type=Path, default=None, help="re-render a stored .json of this script's, walking nothing"
     )
-    parser.add_argument("--out", type=Path, default=ROOT / "reports")
+    parser.add_argument("--out", type=Path, default=ROOT / "reports", help="where the .md and .json go")
     args = parser.parse_args(argv)
     splits = ["val", "test"] if args.novel is None else [f"novel{args.novel}"]
     if args.novel is not None and not novel_report(args.level, args.novel).exists():
