@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         "--methods", nargs="+", default=["source", "tent", "ours"], help="make_agent names; source is the baseline"
     )
     parser.add_argument("--novel", type=int, default=None, help="walk this stream seed of the shifts in no family")
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2, help="walks at once, each in its own process")
     parser.add_argument(
         "--render", type=Path, default=None, help="re-render a stored .json of this script's, walking nothing"
     )
