@@ -17,7 +17,9 @@ hull, half near one asset), one BLAS thread:
   rows with the lowest gaps at it while those hold violators; checks of every row, checks of the pool,
   and rows read per bridge (in units of K), against the plain loop;
 - a sketched first set: the same problem solved on a random projection of the statistics to d dimensions;
-  how much of the true support its support holds.
+  how much of the true support its support holds;
+- the far and near ratios to the GEMV floor over several library seeds, each library and its targets drawn
+  as bridge_scale draws them and timed in its loop (a GEMV, then a bridge, in turn).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from assetbridge.core import hull as hull_module  # noqa: E402
 from assetbridge.core.bridge import bridge_weights  # noqa: E402
-from benchmarks.bridge_scale import environments, targets  # noqa: E402
+from benchmarks.bridge_scale import C, L, environments, targets  # noqa: E402
 
 K = 4096
 PARTS = {  # (file suffix, function) -> part
@@ -181,11 +183,46 @@ def sketched_overlap(stats: np.ndarray, u: np.ndarray, goals: list[np.ndarray], 
     return float(np.mean(shares))
 
 
+def ratios_over_seeds(seeds: int, n_targets: int, lam: float) -> list[tuple[float, float]]:
+    """For each library seed: (far, near) cached-bridge p50 over the GEMV floor's p50, at K."""
+    import statistics
+    import time
+
+    from assetbridge.core import Library, LibrarySpec
+
+    out = []
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        stats = environments(K + 16, rng)
+        u = rng.uniform(0.2, 2.0, size=K + 16)
+        library = Library(LibrarySpec(dim=C, prompt_len=L, k_max=K, lam=lam))
+        prompts = rng.normal(size=(K + 16, L, C)).astype(np.float32)
+        for i in range(K):
+            library.submit(prompts[i], stats[i], float(u[i]))
+        goals = targets(stats[:K], rng, n_targets)
+        library.bridge(goals[0])
+        matrix = np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)
+        ones = np.ones(matrix.shape[1], dtype=np.float32)
+        floor: list[float] = []
+        kinds: tuple[list[float], list[float]] = ([], [])
+        for i, t in enumerate(goals):
+            start = time.perf_counter()
+            matrix @ ones
+            floor.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            library.bridge(t)
+            kinds[i % 2].append(time.perf_counter() - start)  # targets() alternates: far, near
+        gemv = statistics.median(floor)
+        out.append((statistics.median(kinds[0]) / gemv, statistics.median(kinds[1]) / gemv))
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--libraries", type=int, default=3)
     parser.add_argument("--targets", type=int, default=20)
     parser.add_argument("--lam", type=float, default=0.4)
+    parser.add_argument("--seeds", type=int, default=6, help="library seeds for the ratios to the GEMV floor")
     args = parser.parse_args()
     libs = libraries(args.libraries, args.targets)
     with threadpool_limits(1):
@@ -218,6 +255,12 @@ def main() -> int:
         for d in (64, 256):
             share = sketched_overlap(stats, u, goals_of[0::2], args.lam, d)
             print(f"sketch to {d} dimensions: {100 * share:.0f}% of a far target's support in the sketch's")
+        seeded = ratios_over_seeds(args.seeds, args.targets, args.lam)
+        print(
+            f"far / near x GEMV over library seeds 0-{args.seeds - 1}:",
+            ", ".join(f"{f:.2f} / {n:.2f}" for f, n in seeded),
+            f"(median far {float(np.median([f for f, _ in seeded])):.2f}, near {float(np.median([n for _, n in seeded])):.2f})",
+        )
     return 0
 
 
