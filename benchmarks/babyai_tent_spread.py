@@ -37,7 +37,6 @@ KERNEL_PATHS: dict[str, dict[str, str]] = {
     "MKL's reproducible path (MKL_CBWR=COMPATIBLE)": {"MKL_CBWR": "COMPATIBLE"},
     "oneDNN limited to SSE4.1 (ONEDNN_MAX_CPU_ISA=SSE41)": {"ONEDNN_MAX_CPU_ISA": "SSE41"},
 }
-KEY = ("visit", "episode", "success", "steps")  # what must repeat for a row to be the same walk
 
 
 def novel_report(level: str, seed: int) -> Path:
@@ -89,10 +88,6 @@ def stored(level: str, splits: list[str]) -> dict[tuple[str, str], list[dict[str
     return out
 
 
-def same_walk(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> bool:
-    return [tuple(r[k] for k in KEY) for r in a] == [tuple(r[k] for k in KEY) for r in b]
-
-
 def render(
     level: str,
     splits: list[str],
@@ -100,6 +95,7 @@ def render(
     minutes: float,
     argv: list[str],
 ) -> str:
+    from assetbridge.digitnav.report import outcome, outcomes
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     main = stored(level, splits)
@@ -129,10 +125,8 @@ def render(
                     continue
                 diff = paired_difference(mine, base)
                 spread.setdefault((method, split), []).append(diff[0])
-                changed = sum(
-                    tuple(a[k] for k in KEY) != tuple(b[k] for k in KEY) for a, b in zip(mine, native, strict=True)
-                )
-                repeats = "yes" if same_walk(mine, main.get((method, split), [])) else "no"
+                changed = sum(outcome(a) != outcome(b) for a, b in zip(mine, native, strict=True))
+                repeats = "yes" if outcomes(mine) == outcomes(main.get((method, split), [])) else "no"
                 sr = 100.0 * sum(r["success"] for r in mine) / len(mine)
                 lines.append(
                     f"| {method} | {split} | {path} | {sr:.1f} | {interval_text(diff, True)} | {changed} of "
@@ -201,27 +195,26 @@ def main(argv: list[str] | None = None) -> int:
     splits = ["val", "test"] if args.novel is None else [f"novel{args.novel}"]
     if args.novel is not None and not novel_report(args.level, args.novel).exists():
         parser.error(f"--novel: no stored report {novel_report(args.level, args.novel).relative_to(ROOT)}")
-    jobs = [(m, s, p) for p in KERNEL_PATHS for m in args.methods for s in splits]
-    start = time.perf_counter()
     rows: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
-    if args.render is not None:
+    if args.render is not None:  # a stored run: its rows, minutes and command
         payload = json.loads(args.render.read_text())
         rows = {tuple(key.split("|")): r for key, r in payload["rows"].items()}  # type: ignore[misc]
-        jobs, start = [], start - 60 * payload["minutes"]
-    with ThreadPoolExecutor(args.workers) as pool:
-        futures = {job: pool.submit(in_fresh_process, job[0], job[1], args.level, job[2]) for job in jobs}
-        for done, (job, future) in enumerate(futures.items(), 1):
-            rows[job] = future.result()
-            print(f"[{done}/{len(jobs)}] {job[0]} {job[1]} {job[2]}", file=sys.stderr, flush=True)
+        minutes, argv = payload["minutes"], payload["argv"]
+    else:
+        start = time.perf_counter()
+        jobs = [(m, s, p) for p in KERNEL_PATHS for m in args.methods for s in splits]
+        with ThreadPoolExecutor(args.workers) as pool:
+            futures = {job: pool.submit(in_fresh_process, job[0], job[1], args.level, job[2]) for job in jobs}
+            for done, (job, future) in enumerate(futures.items(), 1):
+                rows[job] = future.result()
+                print(f"[{done}/{len(jobs)}] {job[0]} {job[1]} {job[2]}", file=sys.stderr, flush=True)
+        minutes = (time.perf_counter() - start) / 60
     from assetbridge.babyai.bench import report_name
 
-    text = render(
-        args.level, splits, rows, (time.perf_counter() - start) / 60, argv if args.render is None else payload["argv"]
-    )
+    text = render(args.level, splits, rows, minutes, argv)
     name = "babyai_tent_spread" + report_name(args.level).removeprefix("babyai")
     name += "" if args.novel is None else f"-novel{args.novel}"
     (args.out / f"{name}.md").write_text(text)
-    minutes = (time.perf_counter() - start) / 60
     keyed = {f"{m}|{s}|{p}": r for (m, s, p), r in rows.items()}
     (args.out / f"{name}.json").write_text(json.dumps({"minutes": minutes, "argv": argv, "rows": keyed}))
     print(text)

@@ -27,7 +27,9 @@ from __future__ import annotations
 import argparse
 import cProfile
 import pstats
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +38,7 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from assetbridge.core import hull as hull_module  # noqa: E402
 from assetbridge.core.bridge import bridge_weights  # noqa: E402
-from benchmarks.bridge_scale import C, L, environments, targets  # noqa: E402
+from benchmarks.bridge_scale import environments, filled_library, targets  # noqa: E402
 
 K = 4096
 PARTS = {  # (file suffix, function) -> part
@@ -185,20 +187,10 @@ def sketched_overlap(stats: np.ndarray, u: np.ndarray, goals: list[np.ndarray], 
 
 def ratios_over_seeds(seeds: int, n_targets: int, lam: float) -> list[tuple[float, float]]:
     """For each library seed: (far, near) cached-bridge p50 over the GEMV floor's p50, at K."""
-    import statistics
-    import time
-
-    from assetbridge.core import Library, LibrarySpec
-
     out = []
     for seed in range(seeds):
         rng = np.random.default_rng(seed)
-        stats = environments(K + 16, rng)
-        u = rng.uniform(0.2, 2.0, size=K + 16)
-        library = Library(LibrarySpec(dim=C, prompt_len=L, k_max=K, lam=lam))
-        prompts = rng.normal(size=(K + 16, L, C)).astype(np.float32)
-        for i in range(K):
-            library.submit(prompts[i], stats[i], float(u[i]))
+        library, stats, _, _, _ = filled_library(K, lam, rng)
         goals = targets(stats[:K], rng, n_targets)
         library.bridge(goals[0])
         matrix = np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)

@@ -81,7 +81,11 @@ def timed(fn) -> tuple[float, object]:
     return time.perf_counter() - start, out
 
 
-def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> dict:
+def filled_library(
+    k: int, lam: float, rng: np.random.Generator
+) -> tuple[Library, np.ndarray, np.ndarray, np.ndarray, float]:
+    """A library of k assets at its budget, and 16 more drawn the same way for merges: (library, stats,
+    uncertainties and prompts of all k + 16, the seconds its k submissions took)."""
     stats = environments(k + 16, rng)
     u = rng.uniform(0.2, 2.0, size=k + 16)
     library = Library(LibrarySpec(dim=C, prompt_len=L, k_max=k, lam=lam))
@@ -89,7 +93,11 @@ def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> 
     fill_start = time.perf_counter()
     for i in range(k):
         library.submit(prompts[i], stats[i], float(u[i]))
-    fill_s = time.perf_counter() - fill_start
+    return library, stats, u, prompts, time.perf_counter() - fill_start
+
+
+def bench_size(k: int, n_targets: int, lam: float, rng: np.random.Generator) -> dict:
+    library, stats, u, prompts, fill_s = filled_library(k, lam, rng)
     goals = targets(stats[:k], rng, n_targets)
     build_s, _ = timed(lambda: library.bridge(goals[0]))  # the hull, built once
     matrix = np.ascontiguousarray(library.stats_matrix(), dtype=np.float32)

@@ -375,13 +375,18 @@ def _findings(
     return out
 
 
+def outcome(row: Row) -> tuple[Any, ...]:
+    """What must repeat for an episode to be the same walk: where it was, whether it succeeded, its length."""
+    return row["visit"], row["episode"], row["success"], row["steps"]
+
+
+def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
+    return [outcome(r) for r in rows]
+
+
 def walked_in_turn(walked: dict[str, list[Row]], main: dict[str, list[Row]], timings: str) -> str:
     """How a cost line was measured when the frozen policy and our default were walked in turn (both
     benchmarks' run_cost), with its check that every walked episode repeats the main rows' outcome."""
-
-    def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
-        return [(r["visit"], r["episode"], r["success"], r["steps"]) for r in rows]
-
     same = all(outcomes(walked[k]) == outcomes(main[k]) for k in ("source", "ours"))
     return (
         "on the test episodes, the two walked in turn, episode by episode, so that both are timed under the same "
