@@ -73,7 +73,8 @@ def run_tests(junit: Path, full: bool) -> float:
         "CI": "true",  # a missing PostgreSQL fails the run instead of skipping half of it
     }
     files = [f for f, _ in SUITES]
-    command = [sys.executable, "-m", "pytest", *files, "-p", "no:cacheprovider", f"--junitxml={junit}", "-q"]
+    # one process (-n 0): the figures the tests record are gathered in the process that writes them out
+    command = [sys.executable, "-m", "pytest", *files, "-p", "no:cacheprovider", f"--junitxml={junit}", "-q", "-n", "0"]
     print("running:", " ".join(command[2:]), flush=True)
     start = time.perf_counter()
     subprocess.run(command, cwd=ROOT, env=env, check=False)
