@@ -238,7 +238,28 @@ def _novel_goal(path: Path) -> list[str]:
         f"the severity where the frozen policy falls nearest 50%; [{found}]({found})): pooled "
         f"{interval_text(pooled, True)} SR{tent}; shifts made worse with an interval excluding zero: "
         f"{', '.join(harmed) if harmed else 'none'} (the families' bar: pooled at least +8 and none harmed): "
-        f"{'met' if pooled[0] >= 8 and not harmed else '**NOT met**'}."
+        f"{'met' if pooled[0] >= 8 and not harmed else '**NOT met**'}.",
+        *_novel_seeds_line(path),
+    ]
+
+
+def _novel_seeds_line(path: Path) -> list[str]:
+    """The line of the same check over several stream seeds (benchmarks/babyai_novel_seeds.py), if run."""
+    import json
+
+    found = _companion(path, "babyai_novel_seeds")
+    if found is None or not (path.parent / found).with_suffix(".json").exists():
+        return []
+    summary = json.loads((path.parent / found).with_suffix(".json").read_text())
+    ours = summary["methods"].get("ours")
+    if ours is None:
+        return []
+    met = ours["pooled"][0] >= 8 and not ours["made_worse"]
+    return [
+        f"- The same shifts over stream seeds {', '.join(map(str, summary['seeds']))}, each seed its own severities "
+        f"and episodes ([{found}]({found})): pooled {interval_text(ours['pooled'], True)} SR over "
+        f"{ours['pooled'][3]} paired episodes; shifts made worse on the pooled episodes: "
+        f"{', '.join(ours['made_worse']) or 'none'} (the same bar): {'met' if met else '**NOT met**'}."
     ]
 
 

@@ -669,3 +669,30 @@ def test_the_kernel_spread_counts_the_episodes_a_path_changed_and_checks_each_wa
     assert lines[native].endswith("| 0 of 72 | yes |") and lines[other].endswith("| 1 of 72 | no |")
     base = 100.0 * (sum(r["success"] for r in moved) + 1 - sum(r["success"] for r in stored[("source", "test")])) / 72
     assert f"- tent, test: {base - 100 / 72:+.1f} to {base:+.1f} (2 paths)" in text
+
+
+def test_the_novel_shift_seeds_pool_every_seeds_episodes_without_their_visits_colliding():
+    """benchmarks/babyai_novel_seeds.py over the two stored GoToLocal runs: every seed's episodes count
+    once in the pooled difference (the visits' names repeat across seeds), the pooled difference is the
+    episode-weighted mean of the seeds', and a shift made worse in one seed alone is listed as such."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("babyai_novel_seeds", root / "benchmarks" / "babyai_novel_seeds.py")
+    assert spec is not None and spec.loader is not None
+    seeds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seeds)
+    runs = {s: json.loads((root / "reports" / f).read_text()) for s, f in
+            ((0, "babyai_novel_shifts.json"), (1, "babyai_novel_shifts-seed1.json"))}  # fmt: skip
+    text = seeds.render("GoToLocal", runs, {0: "a.json", 1: "b.json"}, "cmd")
+    ours = text.split("## ours")[1].split("## ")[0]
+    row = next(line for line in ours.splitlines() if line.startswith("| salt_pepper |")).split(" | ")
+    per_seed = [float(cell.split(" ")[0]) for cell in row[3:5]]
+    pooled = float(row[5].split(" ")[0])
+    assert row[7] == "120" and abs(pooled - sum(per_seed) / 2) < 0.06, row  # 60 episodes a seed
+    assert next(line for line in ours.splitlines() if line.startswith("| **pooled** | all |")).split(" | ")[6] == "1200"
+    assert "seed 0: none; seed 1: salt_pepper." in ours
+    summary = seeds.summary(runs)["methods"]["ours"]  # what the benchmark report quotes: the same pooled episodes
+    assert summary["pooled"][3] == 1200 and summary["made_worse"] == [] and f"{summary['pooled'][0]:+.1f}" in ours

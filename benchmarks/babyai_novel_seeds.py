@@ -1,0 +1,152 @@
+"""Do the novel-shift findings survive fresh stream seeds? The shifts in no family
+(benchmarks/babyai_novel_shifts.py), one stored run per stream seed, taken together.
+
+    .venv/bin/python benchmarks/babyai_novel_seeds.py [--level GoToLocal] --runs SEED=PATH.json ... [--out PATH.md]
+
+Each run is one stream seed's `babyai_novel_shifts.py` JSON (its own calibration, severities and
+episodes). Per shift: each seed's paired SR difference of every method against the frozen policy, and
+the difference pooled over the seeds (a visit of a seed is one resampling unit, as in each run). A
+shift counts as made worse on the pooled episodes by the same bar as each run's (a paired difference
+below -3 whose 95% interval lies below zero). Only methods every run walked are shown. Beside the
+report, a JSON of each method's pooled difference and the shifts it made worse, which the level's
+benchmark report quotes (babyai/report.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from babyai_novel_shifts import CHOOSE, LEVELS, SHIFTS, pick  # noqa: E402
+
+from assetbridge.babyai.report import made_worse  # noqa: E402
+from assetbridge.digitnav.stats import interval_text, paired_difference  # noqa: E402
+
+Row = dict[str, Any]
+
+
+def rekeyed(rows: list[Row], seed: int) -> list[Row]:
+    """A run's episodes with its seed in the visit's key, so that seeds pool without colliding."""
+    return [{**r, "visit": f"{seed}/{r['visit']}"} for r in rows]
+
+
+def summary(runs: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Per method every run walked: the pooled paired difference over every seed's episodes and the shifts
+    made worse on them (what a benchmark report quotes from this check)."""
+    seeds = sorted(runs)
+    methods = [m for m in runs[seeds[0]]["rows"] if m != "source" and all(m in runs[s]["rows"] for s in seeds)]
+    source = [r for s in seeds for r in rekeyed(runs[s]["rows"]["source"], s)]
+    out: dict[str, Any] = {"seeds": seeds, "methods": {}}
+    for m in methods:
+        rows = [r for s in seeds for r in rekeyed(runs[s]["rows"][m], s)]
+        harmed = [
+            name
+            for name in SHIFTS
+            if made_worse(
+                paired_difference([r for r in rows if r["domain"] == name], [r for r in source if r["domain"] == name])
+            )
+        ]
+        out["methods"][m] = {"pooled": list(paired_difference(rows, source)), "made_worse": harmed}
+    return out
+
+
+def render(level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], command: str) -> str:
+    seeds = sorted(runs)
+    methods = [m for m in runs[seeds[0]]["rows"] if m != "source" and all(m in runs[s]["rows"] for s in seeds)]
+    rows = {m: {s: rekeyed(runs[s]["rows"][m], s) for s in seeds} for m in ["source", *methods]}
+
+    def of(method: str, shifts: Any, among: list[int]) -> list[Row]:
+        return [r for s in among for r in rows[method][s] if r["domain"] in shifts]
+
+    def diff(method: str, shifts: Any, among: list[int]) -> tuple[float, float, float, int]:
+        return paired_difference(of(method, shifts, among), of("source", shifts, among))
+
+    lines = [
+        f"# Shifts in no family over {len(seeds)} stream seeds ({level})",
+        "",
+        f"Command: `{command}`. The stored runs of `benchmarks/babyai_novel_shifts.py`, one per stream seed "
+        "(each its own calibration of the severities, its own layouts and episodes): "
+        + ", ".join(f"seed {s} `{paths[s]}`" for s in seeds)
+        + ". Per shift, each seed's paired SR difference against the frozen policy and the difference pooled "
+        "over the seeds' episodes; 95% bootstrap over visits (a visit of one seed is one unit). Made worse: a "
+        "paired difference below -3 with its interval below zero, the bar each run applies.",
+        "",
+    ]
+    for m in methods:
+        lines += [
+            f"## {m}",
+            "",
+            "| shift | half | severities by seed | "
+            + " | ".join(f"seed {s}" for s in seeds)
+            + " | pooled | frozen SR, pooled | episodes | made worse, pooled |",
+            "|---|---|---|" + "---|" * len(seeds) + "---|---|---|---|",
+        ]
+        harmed = []
+        for name in SHIFTS:
+            half = "choose" if name in CHOOSE else "held out"
+            severities = " / ".join(str(pick({k: runs[s]["calibration"][name][str(k)] for k in LEVELS})) for s in seeds)
+            per_seed = " | ".join(interval_text(diff(m, {name}, [s]), True) for s in seeds)
+            pooled = diff(m, {name}, seeds)
+            source = of("source", {name}, seeds)
+            frozen = 100.0 * sum(r["success"] for r in source) / max(1, len(source))
+            worse = made_worse(pooled)
+            harmed += [name] if worse else []
+            lines.append(
+                f"| {name} | {half} | {severities} | {per_seed} | {interval_text(pooled, True)} | {frozen:.1f} "
+                f"| {pooled[3]} | {'yes' if worse else 'no'} |"
+            )
+        for label, group in (("choose", CHOOSE), ("held out", set(SHIFTS) - set(CHOOSE)), ("all", SHIFTS)):
+            per_seed = " | ".join(interval_text(diff(m, group, [s]), True) for s in seeds)
+            pooled = diff(m, group, seeds)
+            source = of("source", group, seeds)
+            frozen = 100.0 * sum(r["success"] for r in source) / max(1, len(source))
+            lines.append(
+                f"| **pooled** | {label} | | {per_seed} | {interval_text(pooled, True)} | {frozen:.1f} | {pooled[3]} | |"
+            )
+        flagged = {s: [n for n in SHIFTS if made_worse(diff(m, {n}, [s]))] for s in seeds}
+        lines += [
+            "",
+            "Made worse in one seed's run alone: "
+            + "; ".join(f"seed {s}: {', '.join(f) if f else 'none'}" for s, f in flagged.items())
+            + f". On the pooled episodes: {', '.join(harmed) if harmed else 'none'}.",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--level", default="GoToLocal")
+    parser.add_argument("--runs", nargs="+", required=True, metavar="SEED=PATH", help="a stream seed and its JSON")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    runs, paths = {}, {}
+    for spec in args.runs:
+        seed, sep, path = spec.partition("=")
+        if not sep or not seed.isdigit():
+            parser.error(f"--runs: {spec!r} is not SEED=PATH")
+        if int(seed) in runs:
+            parser.error(f"--runs: seed {seed} is given twice")
+        try:
+            runs[int(seed)] = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            parser.error(f"--runs: {path}: {exc}")
+        paths[int(seed)] = path
+    given = sys.argv[1:] if argv is None else argv
+    command = "python benchmarks/babyai_novel_seeds.py " + " ".join(given)
+    suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
+    out = args.out or Path(f"reports/babyai_novel_seeds{suffix}.md")
+    text = render(args.level, runs, paths, command)
+    out.write_text(text)
+    out.with_suffix(".json").write_text(json.dumps(summary(runs), indent=1))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
