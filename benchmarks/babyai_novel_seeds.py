@@ -1,10 +1,11 @@
 """Do the novel-shift findings survive fresh stream seeds? The shifts in no family
 (benchmarks/babyai_novel_shifts.py), one stored run per stream seed, taken together.
 
-    .venv/bin/python benchmarks/babyai_novel_seeds.py [--level GoToLocal] --runs SEED=PATH.json ... [--out PATH.md]
+    .venv/bin/python benchmarks/babyai_novel_seeds.py [--level GoToLocal] --runs SEED=PATH.json[,PATH.json] ... [--out PATH.md]
 
 Each run is one stream seed's `babyai_novel_shifts.py` JSON (its own calibration, severities and
-episodes). Per shift: each seed's paired SR difference of every method against the frozen policy, and
+episodes); several JSONs of one seed (runs of other methods on the same stream) are merged, and must
+hold the same frozen-policy episodes. Per shift: each seed's paired SR difference of every method against the frozen policy, and
 the difference pooled over the seeds (a visit of a seed is one resampling unit, as in each run). A
 shift counts as made worse on the pooled episodes by the same bar as each run's (a paired difference
 below -3 whose 95% interval lies below zero). Only methods every run walked are shown. Beside the
@@ -33,6 +34,27 @@ Row = dict[str, Any]
 def rekeyed(rows: list[Row], seed: int) -> list[Row]:
     """A run's episodes with its seed in the visit's key, so that seeds pool without colliding."""
     return [{**r, "visit": f"{seed}/{r['visit']}"} for r in rows]
+
+
+def merged(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One seed's runs as one: every method's rows, the first run's calibration. A ValueError if their
+    frozen-policy episodes differ (then they are not runs of one stream) or two runs hold one method."""
+    out = {"calibration": runs[0]["calibration"], "rows": dict(runs[0]["rows"])}
+    for run in runs[1:]:
+        if run["calibration"] != out["calibration"] or outcomes(run["rows"]["source"]) != outcomes(
+            out["rows"]["source"]
+        ):
+            raise ValueError("these runs are not of one stream: the frozen policy's episodes differ")
+        for method, rows in run["rows"].items():
+            if method != "source":
+                if method in out["rows"]:
+                    raise ValueError(f"two runs hold {method!r}")
+                out["rows"][method] = rows
+    return out
+
+
+def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
+    return sorted((r["visit"], r["episode"], r["success"]) for r in rows)
 
 
 def summary(runs: dict[int, dict[str, Any]]) -> dict[str, Any]:
@@ -133,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         if int(seed) in runs:
             parser.error(f"--runs: seed {seed} is given twice")
         try:
-            runs[int(seed)] = json.loads(Path(path).read_text())
+            runs[int(seed)] = merged([json.loads(Path(p).read_text()) for p in path.split(",")])
         except (OSError, ValueError) as exc:
             parser.error(f"--runs: {path}: {exc}")
         paths[int(seed)] = path

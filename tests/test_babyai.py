@@ -696,3 +696,10 @@ def test_the_novel_shift_seeds_pool_every_seeds_episodes_without_their_visits_co
     assert "seed 0: none; seed 1: salt_pepper." in ours
     summary = seeds.summary(runs)["methods"]["ours"]  # what the benchmark report quotes: the same pooled episodes
     assert summary["pooled"][3] == 1200 and summary["made_worse"] == [] and f"{summary['pooled'][0]:+.1f}" in ours
+    # another method's run on one stream merges in; a run of another stream (other frozen episodes) does not
+    align = json.loads((root / "reports" / "babyai_novel_shifts-align.json").read_text())
+    assert set(seeds.merged([runs[0], align])["rows"]) == {"source", "ours", "tent", "align"}
+    with pytest.raises(ValueError, match="not of one stream"):
+        seeds.merged([runs[0], runs[1]])
+    with pytest.raises(ValueError, match="two runs hold 'ours'"):
+        seeds.merged([runs[0], runs[0]])
