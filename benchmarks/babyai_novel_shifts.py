@@ -311,7 +311,10 @@ def main(argv: list[str] | None = None) -> int:
             (m, args.level, args.seed, None if m in PLAIN else known[m], args.visits, severities)
             for m in dict.fromkeys(["source", *args.methods])
         ]
-        rows = dict(pool.imap_unordered(walk, tasks))
+        rows: dict[str, list[dict[str, Any]]] = {}
+        for name, walked in pool.imap_unordered(walk, tasks):  # a line per finished walk (each a few minutes)
+            rows[name] = walked
+            print(f"walked {name}: {len(walked)} episodes, {(time.perf_counter() - start) / 60:.1f} min", flush=True)
     rows = {m: rows[m] for m, *_ in tasks}
     minutes = (time.perf_counter() - start) / 60
     suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
