@@ -211,7 +211,25 @@ def _robustness_goals(level: str, path: Path) -> list[str]:
         f"- Robustness over every shift family at severities 2 and 4 ({len(rows)} domains, test seeds): pooled "
         f"{interval_text(pooled, True)} SR; domains made worse with an interval excluding zero: "
         f"{', '.join(harmed) if harmed else 'none'} (goal: pooled at least +8 and none harmed): {verdict}.",
+        *_robust_seeds_line(path),
         *_novel_goal(path),
+    ]
+
+
+def _robust_seeds_line(path: Path) -> list[str]:
+    """The line of the same table over fresh seeds (benchmarks/babyai_align_probe.py --robust-seeds), if run."""
+    import json
+
+    found = _companion(path, "babyai_robust_seeds")
+    if found is None or not (path.parent / found).with_suffix(".json").exists():
+        return []
+    summary = json.loads((path.parent / found).with_suffix(".json").read_text())
+    met = summary["pooled"][0] >= 8 and not summary["made_worse"]
+    return [
+        f"- The same families over seeds {', '.join(map(str, summary['seeds']))}, each seed its own domains and "
+        f"episodes ([{found}]({found})): pooled {interval_text(summary['pooled'], True)} SR over "
+        f"{summary['pooled'][3]} paired episodes; domains made worse on the pooled episodes: "
+        f"{', '.join(summary['made_worse']) or 'none'} (the same bar): {'met' if met else '**NOT met**'}."
     ]
 
 

@@ -76,11 +76,25 @@ def built(variant: str) -> Any:
     return {"ours": None, "ours-entropy": UNSUPERVISED, "ours-d8": ALIGNED_EVERY_8}.get(variant, False)
 
 
-def domain_seed(level: str, split: str, family: str, severity: int) -> int:
-    return zlib.crc32(f"babyai/robust/{level}/{split}/{family}/{severity}".encode()) % 100_000
+def domain_seed(level: str, split: str, family: str, severity: int, stream: int = 0) -> int:
+    """A domain's seed; stream > 0 draws a fresh domain of the same family and severity (--seed)."""
+    fresh = f"/seed{stream}" if stream else ""
+    return zlib.crc32(f"babyai/robust/{level}/{split}/{family}/{severity}{fresh}".encode()) % 100_000
 
 
-def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, Any]:
+def episode_seed(split: str, name: str, stream: int = 0) -> int:
+    """The seed of a domain's episodes (their layouts and missions); stream > 0 draws fresh ones."""
+    fresh = f"/seed{stream}" if stream else ""
+    return zlib.crc32(f"{split}/{name}{fresh}".encode()) % 10_000
+
+
+def probe_path(stream: int = 0) -> Path:
+    """Where a stream's rows go: seed 0's (the rows that chose the default and the reports' robustness
+    tables) in babyai_align_probe.jsonl, fresh seeds' beside it, never mixed with them."""
+    return OUT / ("babyai_align_probe.jsonl" if not stream else f"babyai_align_probe-seed{stream}.jsonl")
+
+
+def probe(task: tuple[str, str, str, int, tuple[str, ...], int, int]) -> dict[str, Any]:
     import numpy as np
     import torch
 
@@ -90,11 +104,11 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
     from assetbridge.babyai.train import load_policy
     from assetbridge.client import IdeaAgent, LocalLibrary, SourceAgent
 
-    level, split, family, severity, names, visits = task
+    level, split, family, severity, names, visits, stream = task
     torch.set_num_threads(1)
     name = f"{family}-{severity}"
-    domain = {name: Domain(family, severity, domain_seed(level, split, family, severity))}
-    seed = zlib.crc32(f"{split}/{name}".encode()) % 10_000
+    domain = {name: Domain(family, severity, domain_seed(level, split, family, severity, stream))}
+    seed = episode_seed(split, name, stream)
     start = time.perf_counter()
 
     def walk(agent: Any) -> list[dict[str, Any]]:
@@ -115,6 +129,8 @@ def probe(task: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, An
         ]
 
     out: dict[str, Any] = {"level": level, "split": split, "domain": name, "methods": {}}
+    if stream:
+        out["seed"] = stream
     rows, _ = walk(SourceAgent(load_policy(level)))
     out["methods"]["source"] = rows
     source = bench.source_statistics_with_inputs(level)
@@ -265,6 +281,64 @@ def null_trip_rate(
     return tripped / draws
 
 
+def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[str, dict[str, Any]]:
+    """The robustness table (every family at severities 2 and 4, test domains, `method` against the frozen
+    policy) per seed and pooled over the seeds: each seed its own domain seeds and episodes; an episode is
+    its own bootstrap unit, as in the reports' table (each has its own layout). Made worse: the reports' bar."""
+    from assetbridge.babyai.report import made_worse
+    from assetbridge.digitnav.stats import interval_text, paired_difference
+
+    runs: dict[int, dict[str, dict[str, Any]]] = {}
+    for s in seeds:
+        picked = [r for r in merged_runs(probe_path(s)) if r["level"] == level and r["split"] == "test"]
+        runs[s] = {r["domain"]: r["methods"] for r in picked if method in r["methods"]}
+    domains = sorted(set.intersection(*(set(v) for v in runs.values())))
+
+    def episodes(s: int, domain: str, who: str) -> list[dict[str, Any]]:
+        return [
+            {"visit": f"{s}/{domain}/{i}", "episode": 0, "success": x}
+            for i, x in enumerate(runs[s][domain][who]["success"])
+        ]
+
+    def diff(among: list[int], names: list[str]) -> tuple[float, float, float, int]:
+        return paired_difference(
+            [e for s in among for d in names for e in episodes(s, d, method)],
+            [e for s in among for d in names for e in episodes(s, d, "source")],
+        )
+
+    lines = [
+        f"# Robustness over {len(seeds)} seeds ({level}, test)",
+        "",
+        f"Command: `python benchmarks/babyai_align_probe.py --robust-seeds {' '.join(map(str, seeds))}`, from the "
+        "probe's test rows (`--split test --variants ours`; seed 0's are the reports' robustness table, the others "
+        "`--seed N`: fresh domain seeds and episodes of the same families and severities). Per domain, "
+        f"`{method}` against the frozen policy on the same episodes per seed and pooled over the seeds; 95% "
+        "bootstrap resampling episodes. Made worse: below -3 with the interval below zero.",
+        "",
+        "| domain | " + " | ".join(f"seed {s}" for s in seeds) + " | pooled | made worse, pooled |",
+        "|---|" + "---|" * len(seeds) + "---|---|",
+    ]
+    harmed = []
+    for d in domains:
+        pooled = diff(seeds, [d])
+        harmed += [d] if made_worse(pooled) else []
+        cells = " | ".join(interval_text(diff([s], [d]), True) for s in seeds)
+        lines.append(f"| {d} | {cells} | {interval_text(pooled, True)} | {'yes' if made_worse(pooled) else 'no'} |")
+    total = diff(seeds, domains)
+    cells = " | ".join(interval_text(diff([s], domains), True) for s in seeds)
+    lines.append(f"| **pooled** | {cells} | {interval_text(total, True)} | |")
+    flagged = {s: [d for d in domains if made_worse(diff([s], [d]))] for s in seeds}
+    lines += [
+        "",
+        "Made worse in one seed alone: "
+        + "; ".join(f"seed {s}: {', '.join(f) if f else 'none'}" for s, f in flagged.items())
+        + f". On the pooled episodes: {', '.join(harmed) if harmed else 'none'}.",
+        "",
+    ]
+    summary = {"seeds": seeds, "domains": len(domains), "pooled": list(total), "made_worse": harmed}
+    return "\n".join(lines), summary
+
+
 def render(path: Path) -> str:
     import numpy as np
 
@@ -347,12 +421,40 @@ def main() -> int:
         "--variants", nargs="*", default=None, help="of variants(), 'ours' (the default), 'ours-d8' and 'ours-entropy'"
     )
     parser.add_argument("--visits", type=int, default=VISITS)
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="fresh domains and episodes of the same families (rows to babyai_align_probe-seedN.jsonl; 0: the stored ones)",
+    )
+    parser.add_argument(
+        "--robust-seeds",
+        nargs="+",
+        type=int,
+        metavar="SEED",
+        help="write the robustness table (test, ours) over these seeds, seed 0's rows included: reports/babyai_robust_seeds*.md",
+    )
     parser.add_argument("--render", action="store_true")
     parser.add_argument("--judge", metavar="VARIANT", help="a variant against our default on val, paired")
     parser.add_argument("--null", metavar="VARIANT", help="the per-domain clause's trip rate under no difference")
     parser.add_argument("--against", default="ours", help="--judge and --null: the baseline (default ours)")
     args = parser.parse_args()
-    path = OUT / "babyai_align_probe.jsonl"
+    if args.seed < 0:
+        parser.error("--seed must be >= 0")
+    path = probe_path(args.seed)
+    if args.robust_seeds:
+        missing = [str(probe_path(s)) for s in args.robust_seeds if not probe_path(s).exists()]
+        if missing:
+            parser.error(f"--robust-seeds: no rows at {', '.join(missing)} (run --split test --seed N first)")
+        tested = [{r["level"] for r in merged_runs(probe_path(s)) if r["split"] == "test"} for s in args.robust_seeds]
+        for level in sorted(set.intersection(*tested)):
+            suffix = "" if level == "GoToLocal" else f"-{level.lower()}"
+            out = OUT / f"babyai_robust_seeds{suffix}.md"
+            text, summary = robust_seeds(level, args.robust_seeds)
+            out.write_text(text)
+            out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+            print(text)
+        return 0
     if args.judge:
         print("\n".join(judged_line(j) for j in judge(path, args.judge, against=args.against)))
         return 0
@@ -369,13 +471,19 @@ def main() -> int:
 
         names = tuple(args.variants or variants())
         tasks = [
-            (args.level, args.split, f, s, names, args.visits) for f in FAMILIES if f != "clean" for s in SEVERITIES
+            (args.level, args.split, f, s, names, args.visits, args.seed)
+            for f in FAMILIES
+            if f != "clean"
+            for s in SEVERITIES
         ]
         with worker_pool(args.workers) as pool, path.open("a") as f:
             for result in pool.imap_unordered(probe, tasks):
                 f.write(json.dumps(result) + "\n")
                 f.flush()
                 print(result["domain"], f"{result['seconds']:.0f} s", flush=True)
+    if args.seed:  # a fresh seed's rows are read by --robust-seeds; the probe's report is seed 0's
+        print(f"wrote {path}; `--robust-seeds 0 {args.seed}` tables them beside seed 0's")
+        return 0
     (OUT / "babyai_align_probe.md").write_text(render(path))
     print((OUT / "babyai_align_probe.md").read_text())
     return 0

@@ -703,3 +703,50 @@ def test_the_novel_shift_seeds_pool_every_seeds_episodes_without_their_visits_co
         seeds.merged([runs[0], runs[1]])
     with pytest.raises(ValueError, match="two runs hold 'ours'"):
         seeds.merged([runs[0], runs[0]])
+
+
+def test_the_robustness_table_over_seeds_keeps_seed_zero_as_stored_and_pools_fresh_seeds_apart(tmp_path, monkeypatch):
+    """benchmarks/babyai_align_probe.py --seed / --robust-seeds: seed 0 draws the stored domains and
+    episodes (the reports' table), a fresh seed other ones, whose rows go to a file of their own; the table
+    over seeds pools every seed's episodes, keeps only domains every seed ran, and flags a domain made worse
+    on one seed alone apart from the pooled verdict."""
+    import importlib.util
+    import json
+    import zlib
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "babyai_align_probe.py"
+    spec = importlib.util.spec_from_file_location("babyai_align_probe", path)
+    assert spec is not None and spec.loader is not None
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    stored = zlib.crc32(b"babyai/robust/GoToLocal/test/dark/4") % 100_000
+    assert (
+        probe.domain_seed("GoToLocal", "test", "dark", 4)
+        == stored
+        == probe.domain_seed("GoToLocal", "test", "dark", 4, 0)
+    )
+    assert probe.domain_seed("GoToLocal", "test", "dark", 4, 1) != stored
+    assert (
+        probe.episode_seed("test", "dark-4")
+        == zlib.crc32(b"test/dark-4") % 10_000
+        != probe.episode_seed("test", "dark-4", 2)
+    )
+    monkeypatch.setattr(probe, "OUT", tmp_path)
+    assert (
+        probe.probe_path(0).name == "babyai_align_probe.jsonl"
+        and probe.probe_path(3).name == "babyai_align_probe-seed3.jsonl"
+    )
+
+    def row(domain: str, source: list[int], ours: list[int]) -> str:
+        methods = {"source": {"success": source}, "ours": {"success": ours}}
+        return json.dumps({"level": "L", "split": "test", "domain": domain, "methods": methods}) + "\n"
+
+    probe.probe_path(0).write_text(
+        row("a", [0] * 10, [1] * 10) + row("b", [1] * 10, [1] * 10) + row("c", [1] * 4, [0] * 4)
+    )
+    probe.probe_path(1).write_text(row("a", [1] * 10, [1] * 10) + row("b", [1] * 10, [0] * 6 + [1] * 4))
+    text, summary = probe.robust_seeds("L", [0, 1])
+    assert summary["domains"] == 2 and "| c |" not in text  # c ran on seed 0 only
+    assert summary["pooled"][3] == 40 and abs(summary["pooled"][0] - 100.0 * (10 - 6) / 40) < 1e-9
+    assert "seed 0: none; seed 1: b." in text and summary["made_worse"] == ["b"]  # b: -30 over 20 episodes
