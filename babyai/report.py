@@ -225,11 +225,13 @@ def _robust_seeds_line(path: Path) -> list[str]:
         return []
     summary = json.loads((path.parent / found).with_suffix(".json").read_text())
     met = summary["pooled"][0] >= 8 and not summary["made_worse"]
+    differences = summary.get("differences", {})
+    harmed = [f"{d} {interval_text(differences[d], True)}" if d in differences else d for d in summary["made_worse"]]
     return [
         f"- The same families over seeds {', '.join(map(str, summary['seeds']))}, each seed its own domains and "
         f"episodes ([{found}]({found})): pooled {interval_text(summary['pooled'], True)} SR over "
         f"{summary['pooled'][3]} paired episodes; domains made worse on the pooled episodes: "
-        f"{', '.join(summary['made_worse']) or 'none'} (the same bar): {'met' if met else '**NOT met**'}."
+        f"{', '.join(harmed) or 'none'} (the same bar): {'met' if met else '**NOT met**'}."
     ]
 
 

@@ -335,7 +335,13 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
         + f". On the pooled episodes: {', '.join(harmed) if harmed else 'none'}.",
         "",
     ]
-    summary = {"seeds": seeds, "domains": len(domains), "pooled": list(total), "made_worse": harmed}
+    summary = {
+        "seeds": seeds,
+        "domains": len(domains),
+        "pooled": list(total),
+        "made_worse": harmed,
+        "differences": {d: list(diff(seeds, [d])) for d in domains},  # each domain's, pooled over the seeds
+    }
     return "\n".join(lines), summary
 
 
