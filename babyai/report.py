@@ -191,6 +191,15 @@ def made_worse(difference: Sequence[float]) -> bool:
     return difference[0] < HARM and difference[2] < 0
 
 
+def flagged_by_seed(flagged: dict[int, list[str]], pooled: list[str]) -> str:
+    """The sentence under a table over seeds: what each seed alone made worse, and what the pooled episodes did."""
+    return (
+        "Made worse in one seed alone: "
+        + "; ".join(f"seed {s}: {', '.join(f) if f else 'none'}" for s, f in flagged.items())
+        + f". On the pooled episodes: {', '.join(pooled) if pooled else 'none'}."
+    )
+
+
 def _robustness_goals(level: str, path: Path) -> list[str]:
     rows = robustness_rows(level, path)
     if not rows:

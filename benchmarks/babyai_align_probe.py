@@ -285,7 +285,7 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
     """The robustness table (every family at severities 2 and 4, test domains, `method` against the frozen
     policy) per seed and pooled over the seeds: each seed its own domain seeds and episodes; an episode is
     its own bootstrap unit, as in the reports' table (each has its own layout). Made worse: the reports' bar."""
-    from assetbridge.babyai.report import made_worse
+    from assetbridge.babyai.report import flagged_by_seed, made_worse
     from assetbridge.digitnav.stats import interval_text, paired_difference
 
     runs: dict[int, dict[str, dict[str, Any]]] = {}
@@ -328,13 +328,7 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
     cells = " | ".join(interval_text(diff([s], domains), True) for s in seeds)
     lines.append(f"| **pooled** | {cells} | {interval_text(total, True)} | |")
     flagged = {s: [d for d in domains if made_worse(diff([s], [d]))] for s in seeds}
-    lines += [
-        "",
-        "Made worse in one seed alone: "
-        + "; ".join(f"seed {s}: {', '.join(f) if f else 'none'}" for s, f in flagged.items())
-        + f". On the pooled episodes: {', '.join(harmed) if harmed else 'none'}.",
-        "",
-    ]
+    lines += ["", flagged_by_seed(flagged, harmed), ""]
     summary = {
         "seeds": seeds,
         "domains": len(domains),

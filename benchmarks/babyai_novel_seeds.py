@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from babyai_novel_shifts import CHOOSE, LEVELS, SHIFTS, pick  # noqa: E402
 
-from assetbridge.babyai.report import made_worse  # noqa: E402
+from assetbridge.babyai.report import flagged_by_seed, made_worse  # noqa: E402
 from assetbridge.digitnav.stats import interval_text, paired_difference  # noqa: E402
 
 Row = dict[str, Any]
@@ -131,13 +131,7 @@ def render(level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], c
                 f"| **pooled** | {label} | | {per_seed} | {interval_text(pooled, True)} | {frozen:.1f} | {pooled[3]} | |"
             )
         flagged = {s: [n for n in SHIFTS if made_worse(diff(m, {n}, [s]))] for s in seeds}
-        lines += [
-            "",
-            "Made worse in one seed's run alone: "
-            + "; ".join(f"seed {s}: {', '.join(f) if f else 'none'}" for s, f in flagged.items())
-            + f". On the pooled episodes: {', '.join(harmed) if harmed else 'none'}.",
-            "",
-        ]
+        lines += ["", flagged_by_seed(flagged, harmed), ""]
     return "\n".join(lines)
 
 
