@@ -227,15 +227,12 @@ def _robustness_goals(level: str, path: Path) -> list[str]:
 
 def _robust_seeds_line(path: Path) -> list[str]:
     """The line of the same table over fresh seeds (benchmarks/babyai_align_probe.py --robust-seeds), if run."""
-    import json
-
-    found = _companion(path, "babyai_robust_seeds")
-    if found is None or not (path.parent / found).with_suffix(".json").exists():
+    companion = _companion_json(path, "babyai_robust_seeds")
+    if companion is None:
         return []
-    summary = json.loads((path.parent / found).with_suffix(".json").read_text())
+    found, summary = companion
     met = summary["pooled"][0] >= 8 and not summary["made_worse"]
-    differences = summary.get("differences", {})
-    harmed = [f"{d} {interval_text(differences[d], True)}" if d in differences else d for d in summary["made_worse"]]
+    harmed = [f"{d} {interval_text(summary['differences'][d], True)}" for d in summary["made_worse"]]
     return [
         f"- The same families over seeds {', '.join(map(str, summary['seeds']))}, each seed its own domains and "
         f"episodes ([{found}]({found})): pooled {interval_text(summary['pooled'], True)} SR over "
@@ -246,12 +243,10 @@ def _robust_seeds_line(path: Path) -> list[str]:
 
 def _novel_goal(path: Path) -> list[str]:
     """The line of the companion check on shifts in no family (benchmarks/babyai_novel_shifts.py), if run."""
-    import json
-
-    found = _companion(path, "babyai_novel_shifts")
-    if found is None or not (path.parent / found).with_suffix(".json").exists():
+    companion = _companion_json(path, "babyai_novel_shifts")
+    if companion is None:
         return []
-    rows = json.loads((path.parent / found).with_suffix(".json").read_text())["rows"]
+    found, rows = companion[0], companion[1]["rows"]
     if "ours" not in rows:
         return []
     ours, source = rows["ours"], rows["source"]
@@ -274,15 +269,11 @@ def _novel_goal(path: Path) -> list[str]:
 
 def _novel_seeds_line(path: Path) -> list[str]:
     """The line of the same check over several stream seeds (benchmarks/babyai_novel_seeds.py), if run."""
-    import json
-
-    found = _companion(path, "babyai_novel_seeds")
-    if found is None or not (path.parent / found).with_suffix(".json").exists():
+    companion = _companion_json(path, "babyai_novel_seeds")
+    if companion is None or "ours" not in companion[1]["methods"]:
         return []
-    summary = json.loads((path.parent / found).with_suffix(".json").read_text())
-    ours = summary["methods"].get("ours")
-    if ours is None:
-        return []
+    found, summary = companion
+    ours = summary["methods"]["ours"]
     met = ours["pooled"][0] >= 8 and not ours["made_worse"]
     return [
         f"- The same shifts over stream seeds {', '.join(map(str, summary['seeds']))}, each seed its own severities "
@@ -322,6 +313,16 @@ def _companion(path: Path, name: str) -> str | None:
     suffix = path.stem.removeprefix("babyai").removesuffix("-quick")
     found = f"{name}{suffix}.md"
     return found if (path.parent / found).exists() else None
+
+
+def _companion_json(path: Path, name: str) -> tuple[str, dict[str, Any]] | None:
+    """A companion report's file name and the JSON written beside it, if both were written."""
+    import json
+
+    found = _companion(path, name)
+    if found is None or not (path.parent / found).with_suffix(".json").exists():
+        return None
+    return found, json.loads((path.parent / found).with_suffix(".json").read_text())
 
 
 def _splits_note(main: Main, config: dict[str, Any], path: Path) -> list[str]:

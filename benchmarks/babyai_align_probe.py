@@ -318,23 +318,23 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
         "| domain | " + " | ".join(f"seed {s}" for s in seeds) + " | pooled | made worse, pooled |",
         "|---|" + "---|" * len(seeds) + "---|---|",
     ]
-    harmed = []
+    per_seed = {(s, d): diff([s], [d]) for s in seeds for d in domains}
+    pooled = {d: diff(seeds, [d]) for d in domains}
+    harmed = [d for d in domains if made_worse(pooled[d])]
     for d in domains:
-        pooled = diff(seeds, [d])
-        harmed += [d] if made_worse(pooled) else []
-        cells = " | ".join(interval_text(diff([s], [d]), True) for s in seeds)
-        lines.append(f"| {d} | {cells} | {interval_text(pooled, True)} | {'yes' if made_worse(pooled) else 'no'} |")
+        cells = " | ".join(interval_text(per_seed[(s, d)], True) for s in seeds)
+        lines.append(f"| {d} | {cells} | {interval_text(pooled[d], True)} | {'yes' if d in harmed else 'no'} |")
     total = diff(seeds, domains)
     cells = " | ".join(interval_text(diff([s], domains), True) for s in seeds)
     lines.append(f"| **pooled** | {cells} | {interval_text(total, True)} | |")
-    flagged = {s: [d for d in domains if made_worse(diff([s], [d]))] for s in seeds}
+    flagged = {s: [d for d in domains if made_worse(per_seed[(s, d)])] for s in seeds}
     lines += ["", flagged_by_seed(flagged, harmed), ""]
     summary = {
         "seeds": seeds,
         "domains": len(domains),
         "pooled": list(total),
         "made_worse": harmed,
-        "differences": {d: list(diff(seeds, [d])) for d in domains},  # each domain's, pooled over the seeds
+        "differences": {d: list(pooled[d]) for d in domains},  # each domain's, pooled over the seeds
     }
     return "\n".join(lines), summary
 

@@ -57,27 +57,11 @@ def outcomes(rows: list[Row]) -> list[tuple[Any, ...]]:
     return sorted((r["visit"], r["episode"], r["success"]) for r in rows)
 
 
-def summary(runs: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """Per method every run walked: the pooled paired difference over every seed's episodes and the shifts
-    made worse on them (what a benchmark report quotes from this check)."""
-    seeds = sorted(runs)
-    methods = [m for m in runs[seeds[0]]["rows"] if m != "source" and all(m in runs[s]["rows"] for s in seeds)]
-    source = [r for s in seeds for r in rekeyed(runs[s]["rows"]["source"], s)]
-    out: dict[str, Any] = {"seeds": seeds, "methods": {}}
-    for m in methods:
-        rows = [r for s in seeds for r in rekeyed(runs[s]["rows"][m], s)]
-        harmed = [
-            name
-            for name in SHIFTS
-            if made_worse(
-                paired_difference([r for r in rows if r["domain"] == name], [r for r in source if r["domain"] == name])
-            )
-        ]
-        out["methods"][m] = {"pooled": list(paired_difference(rows, source)), "made_worse": harmed}
-    return out
-
-
-def render(level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], command: str) -> str:
+def render(
+    level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], command: str
+) -> tuple[str, dict[str, Any]]:
+    """The report, and per method every run walked the pooled paired difference over every seed's episodes
+    and the shifts made worse on them (the JSON a benchmark report quotes from this check)."""
     seeds = sorted(runs)
     methods = [m for m in runs[seeds[0]]["rows"] if m != "source" and all(m in runs[s]["rows"] for s in seeds)]
     rows = {m: {s: rekeyed(runs[s]["rows"][m], s) for s in seeds} for m in ["source", *methods]}
@@ -99,6 +83,7 @@ def render(level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], c
         "paired difference below -3 with its interval below zero, the bar each run applies.",
         "",
     ]
+    summary: dict[str, Any] = {"seeds": seeds, "methods": {}}
     for m in methods:
         lines += [
             f"## {m}",
@@ -132,7 +117,8 @@ def render(level: str, runs: dict[int, dict[str, Any]], paths: dict[int, str], c
             )
         flagged = {s: [n for n in SHIFTS if made_worse(diff(m, {n}, [s]))] for s in seeds}
         lines += ["", flagged_by_seed(flagged, harmed), ""]
-    return "\n".join(lines)
+        summary["methods"][m] = {"pooled": list(diff(m, SHIFTS, seeds)), "made_worse": harmed}
+    return "\n".join(lines), summary
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,9 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     command = "python benchmarks/babyai_novel_seeds.py " + " ".join(given)
     suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
     out = args.out or Path(f"reports/babyai_novel_seeds{suffix}.md")
-    text = render(args.level, runs, paths, command)
+    text, summary = render(args.level, runs, paths, command)
     out.write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(summary(runs), indent=1))
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     print(text)
     return 0
 

@@ -686,7 +686,7 @@ def test_the_novel_shift_seeds_pool_every_seeds_episodes_without_their_visits_co
     spec.loader.exec_module(seeds)
     runs = {s: json.loads((root / "reports" / f).read_text()) for s, f in
             ((0, "babyai_novel_shifts.json"), (1, "babyai_novel_shifts-seed1.json"))}  # fmt: skip
-    text = seeds.render("GoToLocal", runs, {0: "a.json", 1: "b.json"}, "cmd")
+    text, pooled_summary = seeds.render("GoToLocal", runs, {0: "a.json", 1: "b.json"}, "cmd")
     ours = text.split("## ours")[1].split("## ")[0]
     row = next(line for line in ours.splitlines() if line.startswith("| salt_pepper |")).split(" | ")
     per_seed = [float(cell.split(" ")[0]) for cell in row[3:5]]
@@ -694,7 +694,7 @@ def test_the_novel_shift_seeds_pool_every_seeds_episodes_without_their_visits_co
     assert row[7] == "120" and abs(pooled - sum(per_seed) / 2) < 0.06, row  # 60 episodes a seed
     assert next(line for line in ours.splitlines() if line.startswith("| **pooled** | all |")).split(" | ")[6] == "1200"
     assert "seed 0: none; seed 1: salt_pepper." in ours
-    summary = seeds.summary(runs)["methods"]["ours"]  # what the benchmark report quotes: the same pooled episodes
+    summary = pooled_summary["methods"]["ours"]  # what the benchmark report quotes: the same pooled episodes
     assert summary["pooled"][3] == 1200 and summary["made_worse"] == [] and f"{summary['pooled'][0]:+.1f}" in ours
     # another method's run on one stream merges in; a run of another stream (other frozen episodes) does not
     align = json.loads((root / "reports" / "babyai_novel_shifts-align.json").read_text())
