@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import re
 import threading
 
 import numpy as np
@@ -151,7 +152,9 @@ def _mixed_submissions() -> list[tuple[dict, str | None, Principal]]:
 
 def _described(outcome, library: str) -> tuple:
     if isinstance(outcome, ServiceError | SpecMismatch):
-        return (type(outcome).__name__, str(outcome).replace(repr(library), "LIBRARY"))
+        # a rate limit's "retry after N s" counts down the wall clock between the two runs (59 or 60 under load)
+        text = re.sub(r"retry after \d+ s", "retry after N s", str(outcome).replace(repr(library), "LIBRARY"))
+        return (type(outcome).__name__, text)
     response, action = outcome
     asset = response["asset"]
     return (action, response["library_version"], asset["count"], round(asset["uncertainty"], 9))
