@@ -35,6 +35,7 @@ VISITS, EPISODES = 2, 10
 
 
 def variants() -> dict[str, Any]:
+    from assetbridge.babyai.bench import ALIGNED as aligned
     from assetbridge.client import UNSUPERVISED, AgentConfig
 
     base = AgentConfig(candidates=("align",), share=False)
@@ -53,6 +54,10 @@ def variants() -> dict[str, Any]:
         # each candidate judged on the steps it acted (AgentConfig.accept_onpolicy), by the prior test
         "ours-prior-onpolicy": replace(UNSUPERVISED, accept="prior", accept_onpolicy=True),
         "align-half-raise-untested": replace(base, accept="off", align_shrink=0.5, align_attenuate=False),
+        # BabyAI-C's default (bench.ALIGNED: the prior test, decisions every 16 steps) with the map only
+        # raising channels' std, and with the map a quarter of the way (the maze's heavy noise, 2026-12-25)
+        "aligned-raise": replace(aligned, align_attenuate=False),
+        "aligned-quarter": replace(aligned, align_shrink=0.25),
         "align-untested": replace(base, accept="off"),
         "align-half-untested": replace(base, accept="off", align_shrink=0.5),
         "align+entropy": base,
@@ -339,6 +344,60 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
     return "\n".join(lines), summary
 
 
+def stored_seeds() -> list[int]:
+    """The stream seeds that have probe rows: 0 and every babyai_align_probe-seedN.jsonl."""
+    fresh = [int(p.stem.rsplit("-seed", 1)[1]) for p in OUT.glob("babyai_align_probe-seed*.jsonl")]
+    return [0, *sorted(fresh)] if probe_path(0).exists() else sorted(fresh)
+
+
+def domain_seeds(level: str, split: str, domains: list[str]) -> tuple[str, dict[str, Any]]:
+    """Each variant against the frozen policy on a few domains, pooled over every stored seed that ran
+    it there (each seed its own domain and episodes; an episode is one bootstrap unit, as in
+    robust_seeds), with how often its test passed a candidate: a closer look at one domain than the
+    robustness table's 20 episodes a seed."""
+    import numpy as np
+
+    from assetbridge.digitnav.stats import interval_text, paired_difference
+
+    runs = {
+        s: {r["domain"]: r["methods"] for r in merged_runs(probe_path(s)) if (r["level"], r["split"]) == (level, split)}
+        for s in stored_seeds()
+    }
+    lines = [
+        f"# {', '.join(domains)} over stream seeds ({level}, {split})",
+        "",
+        f"Command: `python benchmarks/babyai_align_probe.py --domain-seeds {' '.join(domains)} --split {split} "
+        f"--level {level}`, from the probe's stored rows (`--seed N --domains ...`). Each variant against the "
+        "frozen policy on the same episodes, pooled over the seeds where it ran; 95% bootstrap resampling "
+        "episodes. Accepted: the share of the test's decisions that acted with a candidate (untested variants: all).",
+        "",
+        "| domain | variant | seeds | episodes | SR frozen | SR variant | variant - frozen | accepted |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    summary: dict[str, Any] = {"level": level, "split": split, "rows": []}
+    for domain in domains:
+        names = sorted({v for r in runs.values() for v in r.get(domain, {})} - {"source"})
+        for v in names:
+            seeds = [s for s, r in runs.items() if v in r.get(domain, {})]
+            ours, frozen = [], []
+            for s in seeds:
+                m = runs[s][domain]
+                for i, (a, b) in enumerate(zip(m[v]["success"], m["source"]["success"], strict=True)):
+                    ours.append({"visit": f"{s}/{i}", "episode": 0, "success": a})
+                    frozen.append({"visit": f"{s}/{i}", "episode": 0, "success": b})
+            d = paired_difference(ours, frozen)
+            decided = sum(runs[s][domain][v].get("decisions", 0) for s in seeds)
+            passed = sum(runs[s][domain][v].get("accepted", 0) for s in seeds)
+            share = f"{100 * passed / decided:.0f}%" if decided else "-"
+            sr = [100 * float(np.mean([e["success"] for e in x])) for x in (frozen, ours)]
+            lines.append(
+                f"| {domain} | {v} | {', '.join(map(str, seeds))} | {len(ours)} | {sr[0]:.1f} | {sr[1]:.1f} "
+                f"| {interval_text(d, True)} | {share} |"
+            )
+            summary["rows"].append({"domain": domain, "variant": v, "seeds": seeds, "difference": list(d)})
+    return "\n".join(lines) + "\n", summary
+
+
 def render(path: Path) -> str:
     import numpy as np
 
@@ -434,6 +493,15 @@ def main() -> int:
         metavar="SEED",
         help="write the robustness table (test, ours) over these seeds, seed 0's rows included: reports/babyai_robust_seeds*.md",
     )
+    parser.add_argument(
+        "--domains", nargs="+", metavar="FAMILY-SEVERITY", help="only these domains (e.g. noise-4; default every one)"
+    )
+    parser.add_argument(
+        "--domain-seeds",
+        nargs="+",
+        metavar="FAMILY-SEVERITY",
+        help="these domains over every stored seed, each variant pooled: reports/babyai_domain_seeds-LEVEL-SPLIT.md",
+    )
     parser.add_argument("--render", action="store_true")
     parser.add_argument("--judge", metavar="VARIANT", help="a variant against our default on val, paired")
     parser.add_argument("--null", metavar="VARIANT", help="the per-domain clause's trip rate under no difference")
@@ -455,6 +523,13 @@ def main() -> int:
             out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
             print(text)
         return 0
+    if args.domain_seeds:
+        text, summary = domain_seeds(args.level, args.split, args.domain_seeds)
+        out = OUT / f"babyai_domain_seeds-{args.level.lower()}-{args.split}.md"
+        out.write_text(text)
+        out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+        print(text)
+        return 0
     if args.judge:
         print("\n".join(judged_line(j) for j in judge(path, args.judge, against=args.against)))
         return 0
@@ -469,12 +544,17 @@ def main() -> int:
     if not args.render:
         from assetbridge.babyai.shifts import FAMILIES
 
+        known = {f"{f}-{s}" for f in FAMILIES if f != "clean" for s in SEVERITIES}
+        if args.domains and not set(args.domains) <= known:
+            parser.error(f"--domains: unknown {sorted(set(args.domains) - known)} (known: {', '.join(sorted(known))})")
+
         names = tuple(args.variants or variants())
         tasks = [
             (args.level, args.split, f, s, names, args.visits, args.seed)
             for f in FAMILIES
             if f != "clean"
             for s in SEVERITIES
+            if not args.domains or f"{f}-{s}" in args.domains
         ]
         with worker_pool(args.workers) as pool, path.open("a") as f:
             for result in pool.imap_unordered(probe, tasks):

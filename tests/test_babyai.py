@@ -750,3 +750,22 @@ def test_the_robustness_table_over_seeds_keeps_seed_zero_as_stored_and_pools_fre
     assert summary["domains"] == 2 and "| c |" not in text  # c ran on seed 0 only
     assert summary["pooled"][3] == 40 and abs(summary["pooled"][0] - 100.0 * (10 - 6) / 40) < 1e-9
     assert "seed 0: none; seed 1: b." in text and summary["made_worse"] == ["b"]  # b: -30 over 20 episodes
+
+    # --domain-seeds: one domain over every stored seed that ran a variant there, with its test's pass rate
+    probe.probe_path(2).write_text(
+        json.dumps(
+            {
+                "level": "L",
+                "split": "test",
+                "domain": "a",
+                "methods": {"source": {"success": [0, 0]}, "x": {"success": [1, 0], "decisions": 4, "accepted": 1}},
+            }
+        )
+        + "\n"
+    )
+    assert probe.stored_seeds() == [0, 1, 2]
+    text, summary = probe.domain_seeds("L", "test", ["a"])
+    rows = {r["variant"]: r for r in summary["rows"]}
+    assert rows["ours"]["seeds"] == [0, 1] and rows["x"]["seeds"] == [2]
+    assert rows["ours"]["difference"][0] == 50.0 and rows["ours"]["difference"][3] == 20  # +10 of 20 episodes
+    assert "| a | x | 2 | 2 | 0.0 | 50.0 |" in text and text.rstrip().endswith("| 25% |")
