@@ -411,6 +411,12 @@ def render(path: Path) -> str:
         "robustness tables of the BabyAI reports, run once with it.",
         "",
     ]
+    fresh = [
+        f"[{p.name}]({p.name})"
+        for p in sorted(OUT.glob("babyai_robust_seeds*.md")) + sorted(OUT.glob("babyai_domain_seeds-*.md"))
+    ]
+    if fresh:
+        lines += [f"These are seed 0's rows. Fresh seeds (`--seed N`), pooled: {', '.join(fresh)}.", ""]
     for level in sorted({r["level"] for r in rows}):
         for split in ("val", "test"):
             picked = [r for r in rows if r["level"] == level and r["split"] == split]
