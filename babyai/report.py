@@ -275,10 +275,14 @@ def _novel_seeds_line(path: Path) -> list[str]:
     found, summary = companion
     ours = summary["methods"]["ours"]
     met = ours["pooled"][0] >= 8 and not ours["made_worse"]
+    tent = summary["methods"].get("tent")
+    beside = (
+        f" (Tent {interval_text(tent['pooled'], True)}, {len(tent['made_worse'])} shifts made worse)" if tent else ""
+    )
     return [
         f"- The same shifts over stream seeds {', '.join(map(str, summary['seeds']))}, each seed its own severities "
         f"and episodes ([{found}]({found})): pooled {interval_text(ours['pooled'], True)} SR over "
-        f"{ours['pooled'][3]} paired episodes; shifts made worse on the pooled episodes: "
+        f"{ours['pooled'][3]} paired episodes{beside}; shifts made worse on the pooled episodes: "
         f"{', '.join(ours['made_worse']) or 'none'} (the same bar): {'met' if met else '**NOT met**'}."
     ]
 

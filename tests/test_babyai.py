@@ -769,3 +769,25 @@ def test_the_robustness_table_over_seeds_keeps_seed_zero_as_stored_and_pools_fre
     assert rows["ours"]["seeds"] == [0, 1] and rows["x"]["seeds"] == [2]
     assert rows["ours"]["difference"][0] == 50.0 and rows["ours"]["difference"][3] == 20  # +10 of 20 episodes
     assert "| a | x | 2 | 2 | 0.0 | 50.0 |" in text and text.rstrip().endswith("| 25% |")
+
+
+def test_the_novel_seeds_goal_line_quotes_tent_beside_ours_only_where_it_ran(tmp_path):
+    """babyai.report: the goal line of the shifts in no family over seeds reads the companion's JSON; Tent's
+    pooled difference is quoted beside ours where the pooled runs hold it, and the verdict is ours alone."""
+    import json
+
+    from assetbridge.babyai import report
+
+    main = tmp_path / "babyai.md"
+    main.write_text("")
+    assert report._novel_seeds_line(main) == []  # no companion written
+    (tmp_path / "babyai_novel_seeds.md").write_text("")
+    summary = {"seeds": [0, 1], "methods": {"ours": {"pooled": [9.5, 7.6, 11.4, 3600], "made_worse": []}}}
+    (tmp_path / "babyai_novel_seeds.json").write_text(json.dumps(summary))
+    (line,) = report._novel_seeds_line(main)
+    assert "+9.5 [+7.6, +11.4] SR over 3600 paired episodes; shifts" in line and "Tent" not in line
+    assert line.endswith("none (the same bar): met.")
+    summary["methods"]["tent"] = {"pooled": [-20.0, -25.0, -15.0, 3600], "made_worse": ["gamma", "invert"]}
+    (tmp_path / "babyai_novel_seeds.json").write_text(json.dumps(summary))
+    (line,) = report._novel_seeds_line(main)
+    assert "episodes (Tent -20.0 [-25.0, -15.0], 2 shifts made worse); shifts" in line and line.endswith(": met.")
