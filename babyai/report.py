@@ -608,3 +608,46 @@ def _plot(main: Main, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def forest_plot(intervals: dict[str, dict[str, Sequence[float]]], out: Path, title: str) -> None:
+    """A forest plot of paired differences (mean, low, high, ...) against the frozen policy: a row per
+    domain or shift (`intervals` maps it to {method: difference}), one marker per method, 95% bars, the
+    zero line and the robustness bar (HARM); a difference made_worse is drawn in red."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return
+    labels = list(intervals)
+    methods = list(dict.fromkeys(m for per in intervals.values() for m in per))
+    fig, ax = plt.subplots(figsize=(7, 0.9 + 0.32 * len(labels) * max(1, len(methods)) ** 0.5))
+    step = 0.6 / max(1, len(methods))
+    for j, method in enumerate(methods):
+        ys, means, lows, highs, red = [], [], [], [], []
+        for i, label in enumerate(labels):
+            d = intervals[label].get(method)
+            if d is None:
+                continue
+            ys.append(len(labels) - 1 - i + 0.3 - step * (j + 0.5))
+            means.append(d[0])
+            lows.append(d[0] - d[1])
+            highs.append(d[2] - d[0])
+            red.append(made_worse(d))
+        colour = ["C0", "C1", "C2", "C4", "C5", "C6"][j % 6]  # C3 is red, kept for what was made worse
+        bars = ax.errorbar(means, ys, xerr=[lows, highs], fmt="o", ms=4, capsize=2, color=colour, label=method)
+        bad = [k for k, r in enumerate(red) if r]
+        if bad:
+            ax.plot([means[k] for k in bad], [ys[k] for k in bad], "o", ms=7, mfc="none", mec="red", mew=1.5)
+        bars.lines[0].set_zorder(3)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.axvline(HARM, color="red", lw=0.8, ls="--", label=f"made worse below {HARM:+.0f} (circled)")
+    ax.set_yticks(range(len(labels)), labels[::-1])
+    ax.set_xlabel("SR difference against the frozen policy (paired, 95%)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

@@ -478,6 +478,8 @@ def _record(picked: list[dict[str, Any]]) -> list[str]:
 
 
 def main() -> int:
+    from assetbridge.babyai.report import forest_plot
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--split", default="val", choices=("val", "test"))
     parser.add_argument("--level", default="GoToLocal")
@@ -525,6 +527,13 @@ def main() -> int:
             suffix = "" if level == "GoToLocal" else f"-{level.lower()}"
             out = OUT / f"babyai_robust_seeds{suffix}.md"
             text, summary = robust_seeds(level, args.robust_seeds)
+            plot = out.with_suffix(".png")
+            forest_plot(
+                {d: {"ours": v} for d, v in summary["differences"].items()},
+                plot,
+                f"{level}: every family at severities 2 and 4, seeds {', '.join(map(str, args.robust_seeds))} pooled",
+            )
+            text += f"\n![each domain pooled over the seeds]({plot.name})\n"
             out.write_text(text)
             out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
             print(text)

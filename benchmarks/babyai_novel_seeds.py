@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from babyai_novel_shifts import CHOOSE, LEVELS, SHIFTS, pick  # noqa: E402
 
-from assetbridge.babyai.report import flagged_by_seed, made_worse  # noqa: E402
+from assetbridge.babyai.report import flagged_by_seed, forest_plot, made_worse  # noqa: E402
 from assetbridge.digitnav.stats import interval_text, paired_difference  # noqa: E402
 
 Row = dict[str, Any]
@@ -93,12 +93,12 @@ def render(
             + " | pooled | frozen SR, pooled | episodes | made worse, pooled |",
             "|---|---|---|" + "---|" * len(seeds) + "---|---|---|---|",
         ]
-        harmed = []
+        harmed, shifts = [], {}
         for name in SHIFTS:
             half = "choose" if name in CHOOSE else "held out"
             severities = " / ".join(str(pick({k: runs[s]["calibration"][name][str(k)] for k in LEVELS})) for s in seeds)
             per_seed = " | ".join(interval_text(diff(m, {name}, [s]), True) for s in seeds)
-            pooled = diff(m, {name}, seeds)
+            pooled = shifts[name] = diff(m, {name}, seeds)
             source = of("source", {name}, seeds)
             frozen = 100.0 * sum(r["success"] for r in source) / max(1, len(source))
             worse = made_worse(pooled)
@@ -117,7 +117,11 @@ def render(
             )
         flagged = {s: [n for n in SHIFTS if made_worse(diff(m, {n}, [s]))] for s in seeds}
         lines += ["", flagged_by_seed(flagged, harmed), ""]
-        summary["methods"][m] = {"pooled": list(diff(m, SHIFTS, seeds)), "made_worse": harmed}
+        summary["methods"][m] = {
+            "pooled": list(diff(m, SHIFTS, seeds)),
+            "made_worse": harmed,
+            "shifts": {n: list(d) for n, d in shifts.items()},  # each shift's, pooled over the seeds
+        }
     return "\n".join(lines), summary
 
 
@@ -144,6 +148,13 @@ def main(argv: list[str] | None = None) -> int:
     suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
     out = args.out or Path(f"reports/babyai_novel_seeds{suffix}.md")
     text, summary = render(args.level, runs, paths, command)
+    plot = out.with_suffix(".png")
+    forest_plot(
+        {n: {m: v["shifts"][n] for m, v in summary["methods"].items()} for n in SHIFTS},
+        plot,
+        f"{args.level}: shifts in no family, stream seeds {', '.join(map(str, sorted(runs)))} pooled",
+    )
+    text += f"\n![each shift pooled over the seeds]({plot.name})\n"
     out.write_text(text)
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     print(text)

@@ -791,3 +791,21 @@ def test_the_novel_seeds_goal_line_quotes_tent_beside_ours_only_where_it_ran(tmp
     (tmp_path / "babyai_novel_seeds.json").write_text(json.dumps(summary))
     (line,) = report._novel_seeds_line(main)
     assert "episodes (Tent -20.0 [-25.0, -15.0], 2 shifts made worse); shifts" in line and line.endswith(": met.")
+
+
+def test_the_forest_plot_draws_every_row_and_circles_only_what_was_made_worse(tmp_path):
+    """babyai.report.forest_plot, the figure of the tables over seeds: a red circle on each difference made
+    worse, none on the same figure where that difference's interval reaches zero."""
+    from PIL import Image
+
+    from assetbridge.babyai import report
+
+    rows = {"a": {"ours": (5.0, 1.0, 9.0, 20), "tent": (-10.0, -15.0, -5.0, 20)}, "b": {"ours": (0.0, -2.0, 2.0, 20)}}
+    report.forest_plot(rows, tmp_path / "f.png", "t")
+    image = np.asarray(Image.open(tmp_path / "f.png").convert("RGB")).astype(int)
+    red = (image[..., 0] > 200) & (image[..., 1] < 60) & (image[..., 2] < 60)
+    report.forest_plot({**rows, "a": {**rows["a"], "tent": (-10.0, -15.0, 1.0, 20)}}, tmp_path / "g.png", "t")
+    calm = np.asarray(Image.open(tmp_path / "g.png").convert("RGB")).astype(int)
+    calm_red = (calm[..., 0] > 200) & (calm[..., 1] < 60) & (calm[..., 2] < 60)
+    assert red.sum() > calm_red.sum() + 20  # the circle around tent's -10 on a (the dashed bar is in both)
+    assert image.shape == calm.shape
