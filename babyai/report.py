@@ -651,3 +651,23 @@ def forest_plot(intervals: dict[str, dict[str, Sequence[float]]], out: Path, tit
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def write_companion(
+    out: Path,
+    text: str,
+    summary: dict[str, Any],
+    plot: tuple[dict[str, dict[str, Sequence[float]]], str, str] | None = None,
+) -> str:
+    """Write a companion check's report (`out`, Markdown) and its JSON summary beside it; with `plot`
+    (the forest plot's intervals, title and caption) also its figure (`out` as .png), linked at the end of
+    the text. Returns the text written."""
+    import json
+
+    if plot is not None:
+        intervals, title, caption = plot
+        forest_plot(intervals, out.with_suffix(".png"), title)
+        text += f"\n![{caption}]({out.with_suffix('.png').name})\n"
+    out.write_text(text)
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    return text

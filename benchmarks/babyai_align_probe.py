@@ -300,10 +300,7 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
     domains = sorted(set.intersection(*(set(v) for v in runs.values())))
 
     def episodes(s: int, domain: str, who: str) -> list[dict[str, Any]]:
-        return [
-            {"visit": f"{s}/{domain}/{i}", "episode": 0, "success": x}
-            for i, x in enumerate(runs[s][domain][who]["success"])
-        ]
+        return as_episodes(runs[s][domain][who]["success"], f"{s}/{domain}")
 
     def diff(among: list[int], names: list[str]) -> tuple[float, float, float, int]:
         return paired_difference(
@@ -344,6 +341,12 @@ def robust_seeds(level: str, seeds: list[int], method: str = "ours") -> tuple[st
     return "\n".join(lines), summary
 
 
+def as_episodes(successes: list[Any], unit: str) -> list[dict[str, Any]]:
+    """A walk's outcomes as rows of digitnav.stats.paired_difference, each episode its own resampling unit
+    (named `unit`/i, so that the episodes of several seeds and domains pooled keep apart)."""
+    return [{"visit": f"{unit}/{i}", "episode": 0, "success": x} for i, x in enumerate(successes)]
+
+
 def stored_seeds() -> list[int]:
     """The stream seeds that have probe rows: 0 and every babyai_align_probe-seedN.jsonl."""
     fresh = [int(p.stem.rsplit("-seed", 1)[1]) for p in OUT.glob("babyai_align_probe-seed*.jsonl")]
@@ -379,12 +382,8 @@ def domain_seeds(level: str, split: str, domains: list[str]) -> tuple[str, dict[
         names = sorted({v for r in runs.values() for v in r.get(domain, {})} - {"source"})
         for v in names:
             seeds = [s for s, r in runs.items() if v in r.get(domain, {})]
-            ours, frozen = [], []
-            for s in seeds:
-                m = runs[s][domain]
-                for i, (a, b) in enumerate(zip(m[v]["success"], m["source"]["success"], strict=True)):
-                    ours.append({"visit": f"{s}/{i}", "episode": 0, "success": a})
-                    frozen.append({"visit": f"{s}/{i}", "episode": 0, "success": b})
+            ours = [e for s in seeds for e in as_episodes(runs[s][domain][v]["success"], str(s))]
+            frozen = [e for s in seeds for e in as_episodes(runs[s][domain]["source"]["success"], str(s))]
             d = paired_difference(ours, frozen)
             decided = sum(runs[s][domain][v].get("decisions", 0) for s in seeds)
             passed = sum(runs[s][domain][v].get("accepted", 0) for s in seeds)
@@ -478,7 +477,7 @@ def _record(picked: list[dict[str, Any]]) -> list[str]:
 
 
 def main() -> int:
-    from assetbridge.babyai.report import forest_plot
+    from assetbridge.babyai.report import write_companion
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--split", default="val", choices=("val", "test"))
@@ -527,23 +526,14 @@ def main() -> int:
             suffix = "" if level == "GoToLocal" else f"-{level.lower()}"
             out = OUT / f"babyai_robust_seeds{suffix}.md"
             text, summary = robust_seeds(level, args.robust_seeds)
-            plot = out.with_suffix(".png")
-            forest_plot(
-                {d: {"ours": v} for d, v in summary["differences"].items()},
-                plot,
-                f"{level}: every family at severities 2 and 4, seeds {', '.join(map(str, args.robust_seeds))} pooled",
-            )
-            text += f"\n![each domain pooled over the seeds]({plot.name})\n"
-            out.write_text(text)
-            out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
-            print(text)
+            seeds = ", ".join(map(str, args.robust_seeds))
+            intervals = {d: {"ours": v} for d, v in summary["differences"].items()}
+            title = f"{level}: every family at severities 2 and 4, seeds {seeds} pooled"
+            print(write_companion(out, text, summary, (intervals, title, "each domain pooled over the seeds")))
         return 0
     if args.domain_seeds:
         text, summary = domain_seeds(args.level, args.split, args.domain_seeds)
-        out = OUT / f"babyai_domain_seeds-{args.level.lower()}-{args.split}.md"
-        out.write_text(text)
-        out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
-        print(text)
+        print(write_companion(OUT / f"babyai_domain_seeds-{args.level.lower()}-{args.split}.md", text, summary))
         return 0
     if args.judge:
         print("\n".join(judged_line(j) for j in judge(path, args.judge, against=args.against)))

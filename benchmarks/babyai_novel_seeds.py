@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from babyai_novel_shifts import CHOOSE, LEVELS, SHIFTS, pick  # noqa: E402
 
-from assetbridge.babyai.report import flagged_by_seed, forest_plot, made_worse  # noqa: E402
+from assetbridge.babyai.report import flagged_by_seed, made_worse, write_companion  # noqa: E402
 from assetbridge.digitnav.stats import interval_text, paired_difference  # noqa: E402
 
 Row = dict[str, Any]
@@ -148,16 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     suffix = "" if args.level == "GoToLocal" else f"-{args.level.lower()}"
     out = args.out or Path(f"reports/babyai_novel_seeds{suffix}.md")
     text, summary = render(args.level, runs, paths, command)
-    plot = out.with_suffix(".png")
-    forest_plot(
-        {n: {m: v["shifts"][n] for m, v in summary["methods"].items()} for n in SHIFTS},
-        plot,
-        f"{args.level}: shifts in no family, stream seeds {', '.join(map(str, sorted(runs)))} pooled",
-    )
-    text += f"\n![each shift pooled over the seeds]({plot.name})\n"
-    out.write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
-    print(text)
+    intervals = {n: {m: v["shifts"][n] for m, v in summary["methods"].items()} for n in SHIFTS}
+    title = f"{args.level}: shifts in no family, stream seeds {', '.join(map(str, sorted(runs)))} pooled"
+    print(write_companion(out, text, summary, (intervals, title, "each shift pooled over the seeds")))
     return 0
 
 
